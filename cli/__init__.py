@@ -1,0 +1,31 @@
+"""Command-line interface, zstd-style (installed as ``reccodec.cli``).
+
+Heavy imports happen inside each command so ``reccodec --help`` starts fast.
+"""
+
+from __future__ import annotations
+
+import click
+
+from reccodec import __version__
+
+from .commands import compress_cmd, decompress_cmd, info_cmd, test_cmd
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="reccodec")
+def main() -> None:
+    """reccodec: compress LiDAR scans into small, searchable .rec files."""
+
+
+main.add_command(compress_cmd)
+main.add_command(decompress_cmd)
+main.add_command(info_cmd)
+main.add_command(test_cmd)
+
+try:  # optional commands contributed by other modules
+    from .sim_cmd import sim as _sim
+
+    main.add_command(_sim)
+except ImportError:  # pragma: no cover
+    pass

@@ -1,0 +1,380 @@
+"""compress, decompress, info and test."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+import click
+
+from .common import (
+    REC_SUFFIX,
+    Run,
+    atomic_write_bytes,
+    check_target,
+    expand_inputs,
+    human,
+    one_line,
+    read_input_bytes,
+    write_stdout,
+)
+
+_verbosity = [
+    click.option("-q", "--quiet", is_flag=True, help="Only print errors."),
+    click.option("-v", "--verbose", count=True, help="Print more detail."),
+]
+
+
+def _common(fn):
+    for opt in reversed(_verbosity):
+        fn = opt(fn)
+    return fn
+
+
+def _guard(run: Run, label: str, fn, *args) -> None:
+    """Run one file's work; report project errors in one line and continue."""
+    from reccodec.errors import RecError
+
+    try:
+        fn(*args)
+    except RecError as exc:
+        run.error(f"{label}: {one_line(exc)}" if label not in str(exc) else one_line(exc))
+    except KeyboardInterrupt:
+        run.error(f"{label}: interrupted")
+        raise SystemExit(130)
+    except MemoryError:
+        run.error(f"{label}: out of memory")
+    except OSError as exc:
+        run.error(f"{label}: {exc.strerror or one_line(exc)}")
+    except Exception as exc:  # never a traceback; still one line and a non-zero exit
+        run.error(f"{label}: internal error: {type(exc).__name__}: {one_line(exc)}")
+
+
+# --------------------------------------------------------------------------- compress
+@click.command("compress")
+@click.argument("files", nargs=-1, required=True)
+@click.option("--codec", default=None, help="Codec id (default: range).")
+@click.option("--sensor", default="auto", show_default=True, help="Sensor preset, or 'auto' to estimate it.")
+@click.option("--max-error", type=float, default=None, help="range codec: max range error in metres (default 0.01).")
+@click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
+@click.option("--format", "fmt", default=None, help="Input point format (overrides the suffix).")
+@click.option("-o", "--output", default=None, help="Output file (single input only).")
+@click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")
+@click.option("-f", "--force", is_flag=True, help="Overwrite existing outputs.")
+@click.option("-k", "--keep", is_flag=True, default=True, help="Keep the source (default).")
+@click.option("--rm", "remove", is_flag=True, help="Delete the source after a verified write.")
+@click.option("-r", "--recursive", is_flag=True, help="Recurse into directories.")
+@_common
+def compress_cmd(files, codec, sensor, max_error, level, fmt, output, to_stdout, force, keep, remove, recursive, quiet, verbose):
+    """Compress point files (.bin .pcd .ply .npy .las) into .rec files."""
+    from reccodec.api import DEFAULT_CODEC
+    from reccodec.formats import format_for_path
+
+    run = Run(quiet, verbose)
+    codec = codec or DEFAULT_CODEC
+
+    def wanted(p: str) -> bool:
+        if p.endswith(REC_SUFFIX):
+            return False
+        try:
+            format_for_path(p, fmt)
+            return True
+        except Exception:
+            return False
+
+    inputs = expand_inputs(files, recursive, wanted, run)
+    if (output or to_stdout) and len(inputs) > 1:
+        raise click.UsageError("-o/--output and -c/--stdout take a single input file")
+    if output and to_stdout:
+        raise click.UsageError("-o and -c are mutually exclusive")
+    opts = {"max_error": max_error, "level": level}
+    for path in inputs:
+        _guard(run, path, _compress_one, run, path, codec, sensor, opts, fmt, output, to_stdout, force, remove)
+    run.exit()
+
+
+def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force, remove):
+    from reccodec import api
+    from reccodec.errors import RecError
+    from reccodec.formats import format_for_path, read_points
+
+    if path.endswith(REC_SUFFIX) and fmt is None:
+        raise RecError(f"{path}: already a .rec file")
+    if path == "-" and fmt is None:
+        raise RecError("reading points from stdin needs --format")
+    if path == "-" and not (output or to_stdout):
+        raise RecError("stdin input needs -o FILE or -c")
+    target = None if to_stdout else (output or _rec_name(path))
+    if target is not None:
+        check_target(target, force)
+    fmt_name = format_for_path(path if path != "-" else "stdin", fmt)
+    if path == "-":
+        cloud = _read_stdin_points(fmt_name)
+        src_bytes = None
+    else:
+        if not os.path.exists(path):
+            raise RecError(f"{path}: no such file")
+        cloud = read_points(path, fmt)
+        src_bytes = os.path.getsize(path)
+    source = {"format": fmt_name, "name": os.path.basename(path), "intensity": cloud.intensity is not None}
+    if path != "-":
+        source["suffix"] = os.path.splitext(path)[1].lower()
+    if src_bytes is not None:
+        source["bytes"] = int(src_bytes)
+    res = api.compress(cloud.xyz, codec=codec, sensor=sensor, source=source, **opts)
+    st = res.stats
+    if sensor.strip().lower() == "auto" and len(cloud):
+        run.info(f"{path}: sensor auto -> {res.sensor.summary()} ({res.sensor.description})")
+    if st.nonfinite:
+        run.warn(f"{path}: dropped {human(st.nonfinite)} non-finite (NaN/inf) points")
+    if len(cloud) == 0 or st.input == st.nonfinite:
+        run.warn(f"{path}: empty cloud; writing an empty .rec")
+    if target is None:
+        write_stdout(res.data, force)
+    else:
+        atomic_write_bytes(target, res.data, force)
+        if remove:
+            _verify_written(target, res.data)
+            os.unlink(path)
+    size = len(res.data)
+    ratio = f"{src_bytes / size:.1f}x, " if src_bytes else ""
+    run.info(
+        f"{path}: {human(src_bytes) + ' -> ' if src_bytes else ''}{human(size)} bytes ({ratio}{res.header['codec']})"
+        f" -> {target or 'stdout'}"
+    )
+    run.detail(
+        f"  {human(st.kept)} of {human(st.input)} points kept as pixels; dropped: {st.out_of_fov} outside FOV, "
+        f"{st.zero_range} at zero range, {st.nonfinite} non-finite, {st.beyond_max_range} beyond max range; "
+        f"{human(st.occluded)} merged into nearer points"
+    )
+
+
+def _rec_name(path: str) -> str:
+    root, _ = os.path.splitext(path)
+    return root + REC_SUFFIX
+
+
+def _read_stdin_points(fmt_name: str):
+    from reccodec.formats import read_points
+
+    data = read_input_bytes("-")
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "stdin." + fmt_name)
+        with open(p, "wb") as f:
+            f.write(data)
+        return read_points(p, fmt_name)
+
+
+def _verify_written(target: str, data: bytes) -> None:
+    from reccodec import api
+    from reccodec.errors import RecError
+
+    with open(target, "rb") as f:
+        back = f.read()
+    if back != data:
+        raise RecError(f"{target}: verification failed; source kept")
+    api.decompress(back)
+
+
+# --------------------------------------------------------------------------- decompress
+@click.command("decompress")
+@click.argument("files", nargs=-1, required=True)
+@click.option("-o", "--output", default=None, help="Output file; its suffix picks the format (single input only).")
+@click.option("--format", "fmt", default=None, help="Output point format (overrides the suffix).")
+@click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")
+@click.option("-f", "--force", is_flag=True, help="Overwrite existing outputs.")
+@click.option("--rm", "remove", is_flag=True, help="Delete the .rec after a successful write.")
+@click.option("-r", "--recursive", is_flag=True, help="Recurse into directories.")
+@_common
+def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, quiet, verbose):
+    """Decompress .rec files back to point files (the original format by default)."""
+    run = Run(quiet, verbose)
+    inputs = expand_inputs(files, recursive, lambda p: p.endswith(REC_SUFFIX), run)
+    if (output or to_stdout) and len(inputs) > 1:
+        raise click.UsageError("-o/--output and -c/--stdout take a single input file")
+    for path in inputs:
+        _guard(run, path, _decompress_one, run, path, output, fmt, to_stdout, force, remove)
+    run.exit()
+
+
+def _decompress_one(run, path, output, fmt, to_stdout, force, remove):
+    from reccodec import api
+    from reccodec.errors import RecError
+    from reccodec.formats import PointCloud, format_for_path, write_points
+
+    data = read_input_bytes(path)
+    points, header = api.decompress(data)
+    src = header.get("source") if isinstance(header.get("source"), dict) else {}
+    if to_stdout:
+        out_fmt = fmt or str(src.get("format") or "bin")
+        format_for_path("x", out_fmt)
+    else:
+        if output is None:
+            if path == "-":
+                raise RecError("stdin input needs -o FILE or -c")
+            output = _restored_name(path, src, fmt)
+        out_fmt = format_for_path(output, fmt)
+        check_target(output, force)
+    cloud = PointCloud(points, None)
+    if to_stdout:
+        with tempfile.TemporaryDirectory() as d:
+            tmp = os.path.join(d, "out." + out_fmt)
+            write_points(tmp, cloud, out_fmt)
+            with open(tmp, "rb") as f:
+                write_stdout(f.read(), force)
+    else:
+        write_points(output, cloud, out_fmt)
+        if remove:
+            os.unlink(path)
+    run.info(f"{path}: {human(len(points))} points ({header['codec']}) -> {output or 'stdout'}")
+
+
+def _restored_name(path: str, src: dict, fmt: str | None) -> str:
+    from reccodec.formats import FORMATS
+
+    root = path[: -len(REC_SUFFIX)] if path.endswith(REC_SUFFIX) else path
+    suffix = src.get("suffix")
+    if fmt is not None:
+        suffix = FORMATS[fmt].suffixes[0] if fmt in FORMATS else "." + fmt
+    if not isinstance(suffix, str) or not suffix.startswith(".") or "/" in suffix:
+        suffix = ".bin"
+    out = root + suffix
+    if out == path:
+        out = root + ".out" + suffix
+    return out
+
+
+# --------------------------------------------------------------------------- info / test
+def _describe(path: str) -> dict:
+    """Header summary and checksum status of every frame (payloads verified, not decoded)."""
+    from reccodec.container import RecFile
+    from reccodec.errors import ChecksumError
+
+    with RecFile.open(path) as rf:
+        frames = []
+        for i, fi in enumerate(rf.frames):
+            try:
+                rf.read_frame(i)
+                status = "ok"
+            except ChecksumError:
+                status = "bad"
+            frames.append((fi, status))
+        size, archive = rf.size, rf.archive
+    fi, status = frames[0]
+    h = fi.header
+    sensor = h["sensor"]
+    src = h.get("source") if isinstance(h.get("source"), dict) else {}
+    out = {
+        "file": path,
+        "version": f"{fi.version[0]}.{fi.version[1]}",
+        "flags": fi.flags,
+        "codec": h["codec"],
+        "codec_params": h.get("codec_params", {}),
+        "sensor": {k: sensor.get(k) for k in ("name", "fov_up", "fov_down", "height", "width", "max_range")},
+        "points": h["points"],
+        "decoded_points": (h.get("stats") or {}).get("kept"),
+        "stats": h.get("stats", {}),
+        "source": src,
+        "model": h.get("model"),
+        "latent": _latent_summary(h.get("latent")),
+        "meta": h.get("meta", {}),
+        "header_bytes": fi.header_length,
+        "payload_bytes": fi.payload_length,
+        "file_bytes": size,
+        "frames": len(frames),
+        "archive": archive,
+        "checksum": "ok" if all(s == "ok" for _, s in frames) else "bad",
+    }
+    if src.get("bytes"):
+        out["ratio"] = round(src["bytes"] / size, 3)
+    if archive:
+        out["bad_frames"] = [i for i, (_, s) in enumerate(frames) if s != "ok"]
+    return out
+
+
+def _latent_summary(lat) -> dict | None:
+    if not isinstance(lat, dict):
+        return None
+    return {k: v for k, v in lat.items() if k != "data"} | {"bytes": len(lat.get("data", b"") or b"")}
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, bytes):
+        return obj.hex()
+    return obj
+
+
+@click.command("info")
+@click.argument("files", nargs=-1, required=True)
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@_common
+def info_cmd(files, as_json, quiet, verbose):
+    """Show header, sizes, ratio and checksum status."""
+    run = Run(quiet, verbose)
+    records = []
+
+    def one(path):
+        d = _describe(path)
+        records.append(d)
+        if d["checksum"] != "ok":
+            run.error(f"{path}: checksum mismatch")
+        if not as_json:
+            _print_info(d)
+
+    for path in files:
+        _guard(run, path, one, path)
+    if as_json:
+        click.echo(json.dumps(_jsonable(records[0] if len(files) == 1 and records else records), indent=2))
+    run.exit()
+
+
+def _print_info(d: dict) -> None:
+    s = d["sensor"]
+    lines = [
+        f"{d['file']}",
+        f"  format      .rec v{d['version']}{' archive, %d frames' % d['frames'] if d['archive'] else ''}",
+        f"  codec       {d['codec']} {json.dumps(_jsonable(d['codec_params']))}",
+        f"  sensor      {s['name']}: {s['fov_up']:+g}/{s['fov_down']:+g} deg, {s['height']}x{s['width']}",
+        f"  points      {human(d['points'])} in, {human(d['decoded_points'] or 0)} decoded",
+        f"  sizes       header {human(d['header_bytes'])} B, payload {human(d['payload_bytes'])} B, "
+        f"file {human(d['file_bytes'])} B" + (f", ratio {d['ratio']:.2f}x" if d.get("ratio") else ""),
+        f"  source      {d['source'].get('name', '?')} ({d['source'].get('format', '?')})",
+        f"  model       {d['model']['id'] if d['model'] else '-'}",
+        f"  latent      {'yes' if d['latent'] else 'no'}",
+        f"  checksum    {d['checksum']}",
+    ]
+    click.echo("\n".join(lines))
+
+
+@click.command("test")
+@click.argument("files", nargs=-1, required=True)
+@_common
+def test_cmd(files, quiet, verbose):
+    """Fully decode .rec files and check their integrity; writes nothing."""
+    run = Run(quiet, verbose)
+
+    def one(path):
+        from reccodec.api import decode_frame
+        from reccodec.container import RecFile
+        from reccodec.errors import RecError
+
+        with RecFile.open(path) as rf:
+            bad = []
+            n = 0
+            for i in range(len(rf)):
+                try:
+                    n += len(decode_frame(rf.read_frame(i)))
+                except RecError as exc:
+                    bad.append(i)
+                    run.error(f"{path}: frame {i}: {one_line(exc)}")
+            if not bad:
+                run.info(f"{path}: OK ({len(rf)} frame{'s' if len(rf) != 1 else ''}, {human(n)} points)")
+
+    for path in files:
+        _guard(run, path, one, path)
+    run.exit()

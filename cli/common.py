@@ -1,0 +1,127 @@
+"""Shared CLI plumbing: exit codes, messages, output naming and atomic writes."""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import click
+
+EXIT_OK, EXIT_ERROR, EXIT_WARNING = 0, 1, 2
+REC_SUFFIX = ".rec"
+
+
+class Run:
+    """Collects the outcome of a multi-file run: errors win over warnings."""
+
+    def __init__(self, quiet: bool = False, verbose: int = 0):
+        self.quiet = quiet
+        self.verbose = verbose
+        self.status = EXIT_OK
+
+    def info(self, msg: str) -> None:
+        if not self.quiet:
+            click.echo(msg, err=True)
+
+    def detail(self, msg: str) -> None:
+        if self.verbose and not self.quiet:
+            click.echo(msg, err=True)
+
+    def warn(self, msg: str) -> None:
+        click.echo(f"reccodec: warning: {msg}", err=True)
+        if self.status == EXIT_OK:
+            self.status = EXIT_WARNING
+
+    def error(self, msg: str) -> None:
+        click.echo(f"reccodec: {msg}", err=True)
+        self.status = EXIT_ERROR
+
+    def exit(self) -> None:
+        sys.exit(self.status)
+
+
+def one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def expand_inputs(paths, recursive: bool, want, run: Run) -> list[str]:
+    """Expand directories (with -r) into the files ``want(path)`` accepts, sorted."""
+    out: list[str] = []
+    for p in paths:
+        if p != "-" and os.path.isdir(p):
+            if not recursive:
+                run.error(f"{p}: is a directory (use -r to recurse)")
+                continue
+            found = sorted(str(f) for f in Path(p).rglob("*") if f.is_file() and want(str(f)))
+            if not found:
+                run.warn(f"{p}: no matching files")
+            out.extend(found)
+        else:
+            out.append(p)
+    return out
+
+
+def check_target(path: str, force: bool) -> None:
+    from reccodec.errors import RecError
+
+    if os.path.lexists(path) and not force:
+        raise RecError(f"{path}: already exists; use -f to overwrite")
+
+
+def atomic_write_bytes(path: str, data: bytes, force: bool) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same folder and a rename."""
+    check_target(path, force)
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=d)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with _ignore_oserror():
+            os.unlink(tmp)
+        raise
+
+
+@contextmanager
+def _ignore_oserror():
+    try:
+        yield
+    except OSError:
+        pass
+
+
+def write_stdout(data: bytes, force: bool) -> None:
+    from reccodec.errors import RecError
+
+    out = click.get_binary_stream("stdout")
+    if not force and sys.stdout.isatty():
+        raise RecError("refusing to write binary data to a terminal (use -f to force, or -o FILE)")
+    out.write(data)
+    out.flush()
+
+
+def read_input_bytes(path: str) -> bytes:
+    from reccodec.errors import RecError
+
+    if path == "-":
+        return click.get_binary_stream("stdin").read()
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise RecError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise RecError(f"{path}: is a directory") from None
+    except OSError as exc:
+        raise RecError(f"{path}: {exc.strerror}") from None
+
+
+def human(n: int) -> str:
+    return f"{n:,}"
