@@ -1,0 +1,86 @@
+"""Golden vectors pin the `.rec` v1 byte layout (docs/FORMAT.md).
+
+Regenerate after a deliberate format change with ``pytest tests/test_golden.py --regen-golden``.
+"""
+
+import hashlib
+import io
+import json
+
+import numpy as np
+import pytest
+
+from reccodec import api, container
+from reccodec.container import RecFile
+
+from pathlib import Path
+
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
+GOLDEN = FIXTURES / "golden"
+KITTI_SCANS = sorted(FIXTURES.glob("kitti00_*.bin"))
+
+SENSOR = {"name": "kitti-hdl64", "fov_up": 3.0, "fov_down": -25.0, "height": 64, "width": 900}
+
+
+def _container_frame() -> bytes:
+    header = {"codec": "golden-test", "sensor": SENSOR, "points": 2, "meta": {"timestamp": 12.25, "frame": 7}}
+    return container.pack_frame(header, b"reccodec golden payload\x00\x01\x02")
+
+
+def _archive() -> bytes:
+    buf = io.BytesIO()
+    w = container.ArchiveWriter(buf, meta={"sequence": "golden"})
+    for i in range(2):
+        hdr = {"codec": "golden-test", "sensor": SENSOR, "points": i, "meta": {"frame": i}}
+        w.add(hdr, bytes([i]) * (5 + i), {"timestamp": 0.1 * i})
+    w.close()
+    return buf.getvalue()
+
+
+def _small_cloud() -> np.ndarray:
+    pts = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)
+    return pts[::40, :3].copy()
+
+
+def _range_frame() -> bytes:
+    src = {"format": "bin", "name": "kitti00_000000.bin", "suffix": ".bin", "intensity": True}
+    return api.compress(_small_cloud(), codec="range", sensor="kitti-hdl64", max_error=0.01, source=src).data
+
+
+VECTORS = {
+    "frame_v1.rec": _container_frame,
+    "archive_v1.rec": _archive,
+    "range_v1.rec": _range_frame,
+}
+
+
+def _digest(points: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(points, dtype=np.float32).tobytes()).hexdigest()
+
+
+@pytest.mark.parametrize("name", sorted(VECTORS))
+def test_writer_reproduces_golden(name, regen_golden):
+    data = VECTORS[name]()
+    path = GOLDEN / name
+    if regen_golden:
+        GOLDEN.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    assert path.read_bytes() == data, f"{name}: writer output changed; bump the format version or regenerate"
+
+
+def test_reader_decodes_golden(regen_golden):
+    manifest_path = GOLDEN / "manifest.json"
+    with RecFile.open(GOLDEN / "frame_v1.rec") as rf:
+        f = rf.read_frame(0)
+        assert f.payload == b"reccodec golden payload\x00\x01\x02"
+        assert f.header["meta"] == {"frame": 7, "timestamp": 12.25}
+    with RecFile.open(GOLDEN / "archive_v1.rec") as rf:
+        assert rf.archive and len(rf) == 2
+        assert rf.read_frame(1).payload == b"\x01" * 6
+    points, header = api.decompress((GOLDEN / "range_v1.rec").read_bytes())
+    got = {"range_v1.rec": {"points": len(points), "sha256": _digest(points)}}
+    if regen_golden:
+        manifest_path.write_text(json.dumps(got, indent=2) + "\n")
+    manifest = json.loads(manifest_path.read_text())
+    assert manifest == got
+    assert header["codec"] == "range" and header["codec_params"]["max_error"] == 0.01
