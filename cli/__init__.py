@@ -10,6 +10,7 @@ import click
 from reccodec import __version__
 
 from .commands import compress_cmd, decompress_cmd, info_cmd, test_cmd
+from .train_cmd import train_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -22,6 +23,7 @@ main.add_command(compress_cmd)
 main.add_command(decompress_cmd)
 main.add_command(info_cmd)
 main.add_command(test_cmd)
+main.add_command(train_cmd)
 
 try:  # optional commands contributed by other modules
     from .sim_cmd import sim as _sim

@@ -154,7 +154,7 @@ def estimate_sensor(points: np.ndarray) -> Sensor:
     desc = f"estimated {rows} rings from elevations {lo:+.2f}..{hi:+.2f} deg"
     if match is not None:
         desc += f"; matches preset {match.name}"
-        return Sensor("auto", match.fov_up, match.fov_down, match.height, match.width, description=desc)
+        return Sensor(match.name, match.fov_up, match.fov_down, match.height, match.width, description=desc)
     return Sensor("auto", fov_up, fov_down, rows, width, description=desc)
 
 

@@ -149,7 +149,12 @@ def test_stdout_and_stdin(scan, tmp_path):
     assert res.exit_code == 0, res.stderr
     assert np.load(tmp_path / "x.npy").shape[1] >= 3
     res = run("compress", "-", "--format", "bin", "-c", input=scan.read_bytes())
-    assert res.exit_code == 0 and res.stdout_bytes == data
+    assert res.exit_code == 0
+    from reccodec import api
+
+    a, ha = api.decompress(res.stdout_bytes)
+    b, hb = api.decompress(data)
+    assert np.array_equal(a, b) and ha["source"]["name"] == "-" and hb["source"]["name"] == "scan.bin"
 
 
 def test_output_needs_single_input(scan, tmp_path):
