@@ -58,6 +58,8 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--sensor", default="auto", show_default=True, help="Sensor preset, or 'auto' to estimate it.")
 @click.option("--max-error", type=float, default=None, help="range codec: max range error in metres (default 0.01).")
 @click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
+@click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: latent precision (default 8).")
+@click.option("--no-latent", is_flag=True, help="Do not embed the place-recognition latent (smaller range files).")
 @click.option("--format", "fmt", default=None, help="Input point format (overrides the suffix).")
 @click.option("-o", "--output", default=None, help="Output file (single input only).")
 @click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")
@@ -66,7 +68,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--rm", "remove", is_flag=True, help="Delete the source after a verified write.")
 @click.option("-r", "--recursive", is_flag=True, help="Recurse into directories.")
 @_common
-def compress_cmd(files, codec, sensor, max_error, level, fmt, output, to_stdout, force, keep, remove, recursive, quiet, verbose):
+def compress_cmd(files, codec, sensor, max_error, level, latent_bits, no_latent, fmt, output, to_stdout, force, keep, remove, recursive, quiet, verbose):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files."""
     from reccodec.api import DEFAULT_CODEC
     from reccodec.formats import format_for_path
@@ -88,7 +90,8 @@ def compress_cmd(files, codec, sensor, max_error, level, fmt, output, to_stdout,
         raise click.UsageError("-o/--output and -c/--stdout take a single input file")
     if output and to_stdout:
         raise click.UsageError("-o and -c are mutually exclusive")
-    opts = {"max_error": max_error, "level": level}
+    opts = {"max_error": max_error, "level": level, "latent_bits": int(latent_bits) if latent_bits else None,
+            "latent": not no_latent}
     for path in inputs:
         _guard(run, path, _compress_one, run, path, codec, sensor, opts, fmt, output, to_stdout, force, remove)
     run.exit()

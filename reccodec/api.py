@@ -19,6 +19,7 @@ from .sensor import Sensor, get_sensor
 __all__ = ["CompressResult", "compress", "decompress", "decode_frame", "DEFAULT_CODEC"]
 
 DEFAULT_CODEC = "range"
+DESCRIPTOR_BITS = 6  # latent precision embedded in non-recnet frames for place recognition
 
 
 @dataclass
@@ -45,12 +46,15 @@ def compress(
     sensor: "str | Sensor | dict" = "auto",
     source: dict | None = None,
     meta: dict | None = None,
+    latent: bool = True,
     **codec_options,
 ) -> CompressResult:
     """Encode an N×3 cloud as one `.rec` frame.
 
     Non-finite points and points the projection cannot place are dropped and counted in
-    ``result.stats``. An empty cloud gives a valid frame with no points.
+    ``result.stats``. An empty cloud gives a valid frame with no points. With ``latent``, the
+    header carries the RecNet latent descriptor for place recognition whatever the codec
+    (when a shipped model fits the sensor), so retrieval never decodes geometry.
     """
     pts = _as_xyz(xyz)
     finite = np.isfinite(pts).all(axis=1)
@@ -77,8 +81,23 @@ def compress(
     if meta:
         header["meta"] = dict(meta)
     header.update(enc.header_extras())
+    if latent and "latent" not in header:
+        header.update(latent_descriptor(image))
     data = container.pack_frame(header, payload)
     return CompressResult(data, header, sens, image.stats)
+
+
+def latent_descriptor(image) -> dict:
+    """Header keys ``latent`` (6-bit latent, zstd) and ``model`` for a range image, or {}."""
+    from .encode import model_for_sensor
+    from .pack import pack_latent
+
+    try:
+        model = model_for_sensor(image.sensor)
+    except CodecError:
+        return {}  # no model for this sensor: the frame simply has no descriptor
+    params, blob = pack_latent(model.encode(image.range), DESCRIPTOR_BITS)
+    return {"latent": dict(params, encoding="zstd", data=blob), "model": {"id": model.id, "sha256": model.sha256}}
 
 
 def decode_frame(frame: container.Frame) -> np.ndarray:

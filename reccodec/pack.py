@@ -42,3 +42,46 @@ def unshuffle_bytes(data: bytes, dtype, count: int) -> np.ndarray:
         raise CodecError("corrupt payload (wrong shuffled length)")
     b = np.frombuffer(data, dtype=np.uint8).reshape(dt.itemsize, count).T.copy()
     return b.view(dt).reshape(count)
+
+
+_LATENT_DTYPES = {"f2": np.float16, "i1": np.int8}
+
+
+def pack_latent(latent: np.ndarray, bits: int, level: int = 19) -> tuple[dict, bytes]:
+    """Quantize (:func:`reccodec.quantize.quantize_latent`) and zstd a C×W latent.
+
+    float16: byte shuffle. Integers: modulo-256 differences along the width (the latent is
+    smooth across columns), which roughly halves the zstd size of the raw integers.
+    """
+    from .quantize import quantize_latent
+
+    params, arr = quantize_latent(latent, bits)
+    if arr.dtype == np.int8:
+        d = np.diff(arr.view(np.uint8), axis=1, prepend=np.uint8(0))  # wraps modulo 256
+        return params, zstd_compress(d.tobytes(), level)
+    return params, zstd_compress(shuffle_bytes(arr), level)
+
+
+def unpack_latent(params: dict, data: bytes) -> np.ndarray:
+    """Inverse of :func:`pack_latent`: C×W float32."""
+    from .quantize import dequantize_latent
+
+    try:
+        dt = np.dtype(_LATENT_DTYPES[params["dtype"]])
+        shape = tuple(int(v) for v in params["shape"])
+        if len(shape) != 2 or not (0 < shape[0] <= 4096 and 0 < shape[1] <= 4096):
+            raise ValueError
+        if dt == np.int8 and len(params["scale"]) != 2 * shape[0]:
+            raise ValueError
+    except (KeyError, TypeError, ValueError):
+        raise CodecError("corrupt latent parameters") from None
+    n = shape[0] * shape[1]
+    raw = zstd_decompress(data, max_size=n * dt.itemsize)
+    if len(raw) != n * dt.itemsize:
+        raise CodecError("corrupt latent (wrong length)")
+    if dt == np.int8:
+        d = np.frombuffer(raw, dtype=np.uint8).reshape(shape)
+        arr = np.cumsum(d, axis=1, dtype=np.uint8).view(np.int8)
+    else:
+        arr = unshuffle_bytes(raw, dt, n).reshape(shape)
+    return dequantize_latent(params, arr)

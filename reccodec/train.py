@@ -283,3 +283,15 @@ def _save_ckpt(cfg, model, opt, sched, step, rng, history):
     tmp = cfg.out + ".tmp"
     torch.save(ck, tmp)
     os.replace(tmp, cfg.out)
+
+
+def export_weights(ckpt_path: str, model_id: str, out_dir=None, meta: dict | None = None):
+    """Write a checkpoint's model as shipped float16 weights (see :mod:`reccodec.encode`)."""
+    from .encode import WEIGHTS_DIR, save_weights
+
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    net = build_model(ck["variant"])
+    net.load_state_dict(ck["model"])
+    info = {"steps": ck["step"], "history": ck.get("history", [])}
+    info.update(meta or {})
+    return save_weights(net, model_id, get_sensor(ck["sensor"]), info, out_dir or WEIGHTS_DIR)

@@ -44,7 +44,7 @@ def _small_cloud() -> np.ndarray:
 
 def _range_frame() -> bytes:
     src = {"format": "bin", "name": "kitti00_000000.bin", "suffix": ".bin", "intensity": True}
-    return api.compress(_small_cloud(), codec="range", sensor="kitti-hdl64", max_error=0.01, source=src).data
+    return api.compress(_small_cloud(), codec="range", sensor="kitti-hdl64", max_error=0.01, source=src, latent=False).data
 
 
 VECTORS = {

@@ -1,0 +1,3 @@
+from reccodec.cli import main
+
+main()
