@@ -12,6 +12,7 @@ from reccodec import __version__
 from .commands import compress_cmd, decompress_cmd, info_cmd, test_cmd
 from .train_cmd import train_cmd
 from .bench_cmd import bench_cmd
+from .sim_cmd import sim
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -26,10 +27,4 @@ main.add_command(info_cmd)
 main.add_command(test_cmd)
 main.add_command(train_cmd)
 main.add_command(bench_cmd)
-
-try:  # optional commands contributed by other modules
-    from .sim_cmd import sim as _sim
-
-    main.add_command(_sim)
-except ImportError:  # pragma: no cover
-    pass
+main.add_command(sim)

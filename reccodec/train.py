@@ -100,14 +100,14 @@ def _sequences(root: str) -> list[str]:
 def load_pool(roots, sensor: Sensor, holdout: dict[str, set[int]], held_out: bool, keep_points_max: int = 200):
     """Project every scan of every KITTI-layout root; ``held_out`` selects the held-out frames.
 
-    Hold-outs apply to roots whose sequence ids match (so ``00`` hold-outs protect real KITTI 00).
+    Hold-outs apply by sequence id (``00`` protects real KITTI 00; give simulated drives other ids).
     """
     items: list[Item] = []
     drive = 0
     for root in roots:
         for seq in _sequences(root):
             ks = KittiSequence(root, seq)
-            hold = holdout.get(seq, set()) if _is_real(root) else set()
+            hold = holdout.get(seq, set())
             for f in ks.frames:
                 if (int(f) in hold) != held_out:
                     continue
@@ -117,11 +117,6 @@ def load_pool(roots, sensor: Sensor, holdout: dict[str, set[int]], held_out: boo
                 items.append(Item(img, scan.pose, keep, drive, f"{root}:{seq}:{int(f):06d}"))
             drive += 1
     return Pool(items)
-
-
-def _is_real(root: str) -> bool:
-    """Simulated drives carry a ``sim.json`` marker; everything else counts as real data."""
-    return not os.path.exists(os.path.join(root, "sim.json"))
 
 
 def _reproject(points: np.ndarray, sensor: Sensor, offset: np.ndarray) -> np.ndarray:
