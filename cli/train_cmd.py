@@ -23,8 +23,9 @@ import click
 @click.option("--threads", type=int, default=2, show_default=True, help="torch CPU threads.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
 @click.option("--resume", default=None, help="Continue from this checkpoint.")
+@click.option("--init", "init", default=None, help="Start from this checkpoint's weights (fresh optimizer).")
 @click.option("--val-every", type=int, default=500, show_default=True)
-def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, sensor, variant, holdout, seed, threads, device, resume, val_every):
+def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, sensor, variant, holdout, seed, threads, device, resume, init, val_every):
     """Train RecNet; progress with tqdm, validation on held-out frames, checkpoints to --out."""
     from tqdm import tqdm
 
@@ -40,7 +41,7 @@ def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, sensor, variant, ho
             steps = -1  # resolved after the pool is loaded
     cfg = TrainConfig(data=list(data), out=out, sensor=sensor, variant=variant, steps=steps, batch=batch, lr=lr,
                       alpha=alpha, m=m, seed=seed, threads=threads, holdout=holdout, device=device,
-                      resume=resume, val_every=val_every, epochs=epochs)
+                      resume=resume, init=init, val_every=val_every, epochs=epochs)
     bar = tqdm(total=None, unit="step", dynamic_ncols=True)
 
     def progress(step, total, loss, lpr):

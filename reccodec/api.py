@@ -18,7 +18,7 @@ from .sensor import Sensor, get_sensor
 
 __all__ = ["CompressResult", "compress", "decompress", "decode_frame", "DEFAULT_CODEC"]
 
-DEFAULT_CODEC = "range"
+DEFAULT_CODEC = "recnet"
 DESCRIPTOR_BITS = 6  # latent precision embedded in non-recnet frames for place recognition
 
 
@@ -92,6 +92,8 @@ def latent_descriptor(image) -> dict:
     from .encode import model_for_sensor
     from .pack import pack_latent
 
+    if not image.mask.any():
+        return {}  # an empty scan has nothing to recognise
     try:
         model = model_for_sensor(image.sensor)
     except CodecError:

@@ -177,12 +177,18 @@ def _count_rings(xyz: np.ndarray, elev: np.ndarray) -> int:
 
 
 def _closest_preset(fov_up: float, fov_down: float, rows: int) -> Sensor | None:
+    """The preset with this row count whose FOV holds the estimate (1-degree slack) and of
+    which the estimate covers at least 70 % (rings that saw only sky or nothing shrink it)."""
     best = None
     for s in PRESETS.values():
         if s.height != rows or s.name == "hdl64":
             continue
+        if fov_up > s.fov_up + 1.0 or fov_down < s.fov_down - 1.0:
+            continue
+        if min(fov_up, s.fov_up) - max(fov_down, s.fov_down) < 0.7 * s.fov:
+            continue
         err = abs(s.fov_up - fov_up) + abs(s.fov_down - fov_down)
-        if err < 3.0 and (best is None or err < best[0]):
+        if best is None or err < best[0]:
             best = (err, s)
     return None if best is None else best[1]
 

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from . import augment
 from .datasets import KittiSequence
 from .losses import masked_reconstruction_loss, place_loss
 from .metrics import chamfer, correspondence
@@ -52,6 +53,7 @@ class TrainConfig:
     noise_prob: float = 0.5
     device: str = "auto"
     resume: str | None = None
+    init: str | None = None  # start from these weights with a fresh optimizer and schedule
     epochs: float | None = None
     log: list = field(default_factory=list)
 
@@ -119,12 +121,10 @@ def load_pool(roots, sensor: Sensor, holdout: dict[str, set[int]], held_out: boo
     return Pool(items)
 
 
-def _reproject(points: np.ndarray, sensor: Sensor, offset: np.ndarray) -> np.ndarray:
-    return project(points - offset[None, :], sensor).range
-
-
 def _pair(pool: Pool, rng: np.random.Generator, sensor: Sensor, cfg: TrainConfig):
-    ia = int(rng.integers(len(pool)))
+    drives = sorted(pool.by_drive)  # drive-balanced: a short real drive is not drowned by simulation
+    members = pool.by_drive[drives[int(rng.integers(len(drives)))]]
+    ia = int(members[int(rng.integers(len(members)))])
     a = pool.items[ia]
     choice = rng.random()
     if a.points is not None and choice < 0.4:
@@ -132,7 +132,7 @@ def _pair(pool: Pool, rng: np.random.Generator, sensor: Sensor, cfg: TrainConfig
         dist = rng.uniform(0.0, 6.0)
         ang = rng.uniform(0, 2 * math.pi)
         off[:2] = dist * np.array([math.cos(ang), math.sin(ang)])
-        ib = _reproject(a.points, sensor, off)
+        ib = augment.reproject(a.points, off, sensor).range_image.range
         d = float(np.linalg.norm(off))
         img_a = a.image
     else:
@@ -149,9 +149,9 @@ def _pair(pool: Pool, rng: np.random.Generator, sensor: Sensor, cfg: TrainConfig
     flip = rng.random() < 0.5
     out = []
     for img in (img_a, ib):
-        x = np.roll(img, shift, axis=1)
+        x = augment.yaw_shift_image(img, shift)
         if flip:
-            x = x[:, ::-1]
+            x = augment.flip_image(x)
         if rng.random() < 0.3:
             x = x * (rng.random(x.shape) > rng.uniform(0.0, 0.1))
         out.append(np.ascontiguousarray(x, dtype=np.float32))
@@ -227,6 +227,8 @@ def train(cfg: TrainConfig, progress=None) -> dict:
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.05)
     step = 0
     history: list[dict] = []
+    if cfg.init and not cfg.resume:
+        model.load_state_dict(torch.load(cfg.init, map_location=device, weights_only=False)["model"])
     if cfg.resume:
         ck = torch.load(cfg.resume, map_location=device, weights_only=False)
         model.load_state_dict(ck["model"])

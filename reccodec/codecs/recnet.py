@@ -33,15 +33,22 @@ class RecNetCodec(Codec):
             raise CodecError(f"--latent-bits must be one of {', '.join(map(str, LATENT_BITS))}, got {latent_bits}")
         self.level = int(level)
         self.model = model
+        self._empty = False
 
     def compress(self, image: RangeImage) -> tuple[dict, bytes]:
         self.model = model_for_sensor(image.sensor)
+        self._empty = not image.mask.any()
+        if self._empty:
+            return {"empty": True}, b""  # nothing to rebuild: never let the decoder invent points
         latent = self.model.encode(image.range)
         params, payload = pack_latent(latent, self.latent_bits, self.level)
         return params, payload
 
     def header_extras(self) -> dict:
-        return {"model": {"id": self.model.id, "sha256": self.model.sha256}, "latent": {"in_payload": True}}
+        extras = {"model": {"id": self.model.id, "sha256": self.model.sha256}}
+        if not self._empty:
+            extras["latent"] = {"in_payload": True}
+        return extras
 
     @classmethod
     def for_header(cls, header: dict) -> "RecNetCodec":
@@ -53,6 +60,10 @@ class RecNetCodec(Codec):
     def decompress(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
         if not self.model.matches(sensor):
             raise CodecError("recnet frame's sensor does not match its model")
+        if params.get("empty") is True:
+            if payload:
+                raise CodecError("corrupt recnet frame (empty frame with a payload)")
+            return np.zeros(sensor.shape, dtype=np.float32)
         latent = unpack_latent(params, payload)
         if latent.shape != (self.model.net.latent_shape[0], self.model.net.latent_shape[2]):
             raise CodecError("corrupt latent (shape does not match the model)")
