@@ -1,8 +1,11 @@
 """Encode stage: the shipped RecNet weights, range image → latent β, and latent → range image.
 
-Weights ship inside the package (``reccodec/weights/``) as float16 state dicts named
-``<model id>-<sha256 prefix>.pt``; the prefix is checked on load. Inference runs in float32
-on the CPU with one torch thread, so the same input gives the same latent bits on every run.
+Weights ship inside the package (``reccodec/weights/``) as float16 arrays in an ``.npz`` named
+``<model id>-<sha256 prefix>.npz``; the prefix is checked on load. Compression and
+decompression run the encoder and decoder in plain numpy (:class:`NumpyRecNet`: im2col
+matmuls, BatchNorm folded into the convolutions), so they need no torch import and give the
+same bits on every run. The torch model (:attr:`ShippedModel.net`) is built only for the
+similarity tail and for training.
 """
 
 from __future__ import annotations
@@ -21,8 +24,107 @@ from .sensor import Sensor
 __all__ = ["ShippedModel", "WEIGHTS_DIR", "available_models", "load_model", "model_for_sensor", "save_weights"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-_NAME = re.compile(r"^(?P<id>recnet-[a-z0-9-]+?)-(?P<sha>[0-9a-f]{12})\.pt$")
+_NAME = re.compile(r"^(?P<id>recnet-[a-z0-9-]+?)-(?P<sha>[0-9a-f]{12})\.npz$")
 _CACHE: dict[str, "ShippedModel"] = {}
+
+
+_LOG_RMAX = float(np.log1p(120.0))  # reccodec.model.R_MAX
+
+
+def _conv(x: np.ndarray, w: np.ndarray, b: np.ndarray, stride) -> np.ndarray:
+    """Conv2d without padding, C×H×W → Cout×Ho×Wo, as one im2col matmul."""
+    cout, cin, kh, kw = w.shape
+    win = np.lib.stride_tricks.sliding_window_view(x, (kh, kw), axis=(1, 2))[:, :: stride[0], :: stride[1]]
+    ho, wo = win.shape[1], win.shape[2]
+    cols = np.ascontiguousarray(win.transpose(0, 3, 4, 1, 2)).reshape(cin * kh * kw, ho * wo)
+    return (w.reshape(cout, -1) @ cols + b[:, None]).reshape(cout, ho, wo)
+
+
+def _conv_t(x: np.ndarray, w: np.ndarray, b: np.ndarray, stride, out_pad) -> np.ndarray:
+    """ConvTranspose2d: one matmul, then an overlap-add per kernel tap."""
+    cin, cout, kh, kw = w.shape
+    _, h, wd = x.shape
+    sh, sw = stride
+    ho, wo = (h - 1) * sh + kh + out_pad[0], (wd - 1) * sw + kw + out_pad[1]
+    cols = (w.reshape(cin, -1).T @ x.reshape(cin, -1)).reshape(cout, kh, kw, h, wd)
+    y = np.zeros((cout, ho, wo), dtype=np.float32)
+    for i in range(kh):
+        for j in range(kw):
+            y[:, i : i + sh * (h - 1) + 1 : sh, j : j + sw * (wd - 1) + 1 : sw] += cols[:, i, j]
+    return y + b[:, None, None]
+
+
+class NumpyRecNet:
+    """Inference-only RecNet encoder and decoder in float32 numpy.
+
+    Built from the shipped arrays and the layer list recorded at export (kind, stride,
+    output padding); BatchNorm is folded into the preceding convolution.
+    """
+
+    def __init__(self, arrays: dict, layers: dict):
+        self.legs = {leg: self._fold(arrays, leg, layers[leg]) for leg in ("encoder", "decoder")}
+
+    @staticmethod
+    def _fold(arrays, leg, specs):
+        ops = []
+        for spec in specs:
+            p = f"{leg}.net.{spec['index']}."
+            kind = spec["kind"]
+            if kind in ("conv", "conv_t"):
+                ops.append([kind, arrays[p + "weight"].astype(np.float32), arrays[p + "bias"].astype(np.float32),
+                            tuple(spec["stride"]), tuple(spec.get("output_padding", (0, 0)))])
+            elif kind == "bn":
+                g = arrays[p + "weight"].astype(np.float64) / np.sqrt(arrays[p + "running_var"].astype(np.float64) + spec["eps"])
+                shift = arrays[p + "bias"].astype(np.float64) - arrays[p + "running_mean"].astype(np.float64) * g
+                op = ops[-1]
+                axis_shape = (-1, 1, 1, 1) if op[0] == "conv" else (1, -1, 1, 1)
+                op[1] = (op[1] * g.reshape(axis_shape)).astype(np.float32)
+                op[2] = (op[2] * g + shift).astype(np.float32)
+            elif kind == "prelu":
+                ops.append(["prelu", arrays[p + "weight"].astype(np.float32)[:, None, None]])
+        return ops
+
+    def _run(self, leg: str, x: np.ndarray) -> np.ndarray:
+        for op in self.legs[leg]:
+            if op[0] == "conv":
+                x = _conv(x, op[1], op[2], op[3])
+            elif op[0] == "conv_t":
+                x = _conv_t(x, op[1], op[2], op[3], op[4])
+            else:
+                x = np.where(x >= 0, x, x * op[1])
+        return x
+
+    def encode(self, image: np.ndarray) -> np.ndarray:
+        r = np.clip(np.asarray(image, dtype=np.float32), 0.0, 120.0)
+        x = (np.log1p(r) / np.float32(_LOG_RMAX)).astype(np.float32)[None]
+        return self._run("encoder", x)[:, 0, :]
+
+    def decode(self, latent: np.ndarray) -> np.ndarray:
+        y = self._run("decoder", np.asarray(latent, dtype=np.float32)[:, None, :])
+        r = np.expm1(np.clip(y[0], 0.0, 1.0) * np.float32(_LOG_RMAX))
+        return np.where(y[1] > 0, r, 0.0).astype(np.float32)
+
+
+def layer_specs(net) -> dict:
+    """The layer list :class:`NumpyRecNet` needs, read off a torch RecNet."""
+    from torch import nn
+
+    out = {}
+    for leg in ("encoder", "decoder"):
+        specs = []
+        for i, m in enumerate(getattr(net, leg).net):
+            if isinstance(m, nn.ConvTranspose2d):
+                specs.append({"index": i, "kind": "conv_t", "stride": list(m.stride), "output_padding": list(m.output_padding)})
+            elif isinstance(m, nn.Conv2d):
+                specs.append({"index": i, "kind": "conv", "stride": list(m.stride)})
+            elif isinstance(m, nn.BatchNorm2d):
+                specs.append({"index": i, "kind": "bn", "eps": float(m.eps)})
+            elif isinstance(m, nn.PReLU):
+                specs.append({"index": i, "kind": "prelu"})
+            else:
+                raise ValueError(f"cannot export layer {type(m).__name__}")
+        out[leg] = specs
+    return out
 
 
 @dataclass
@@ -32,46 +134,59 @@ class ShippedModel:
     path: Path
     sensor: Sensor
     variant: str
-    net: object  # reccodec.model.RecNet in eval mode
+    arrays: dict
     meta: dict
+    engine: NumpyRecNet
+    _net: object = None
+
+    @property
+    def net(self):
+        """The torch RecNet (eval mode), built on first use."""
+        if self._net is None:
+            import torch
+
+            from .model import build_model
+
+            net = build_model(self.variant)
+            net.load_state_dict({k: torch.from_numpy(v.astype(np.float32) if v.dtype.kind == "f" else v)
+                                 for k, v in self.arrays.items()})
+            self._net = net.eval()
+        return self._net
 
     def matches(self, sensor: Sensor) -> bool:
         s = self.sensor
         return (s.fov_up, s.fov_down, s.height, s.width) == (sensor.fov_up, sensor.fov_down, sensor.height, sensor.width)
 
     def encode(self, image: np.ndarray) -> np.ndarray:
-        """H×W range image (metres, 0 = none) → latent C×W' float32."""
-        import torch
-
-        from .model import normalize_range
-
-        with _one_thread(), torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32))[None, None]
-            z = self.net.encode(normalize_range(x))
-        return z[0, :, 0, :].numpy().copy()
+        """H×W range image (metres, 0 = none) → latent C×W' float32 (numpy engine)."""
+        with _blas_one_thread():
+            return self.engine.encode(image)
 
     def decode(self, latent: np.ndarray) -> np.ndarray:
         """Latent C×W' → H×W range image in metres (0 where the validity logit is negative)."""
-        import torch
-
-        from .model import denormalize_range
-
-        with _one_thread(), torch.inference_mode():
-            z = torch.from_numpy(np.ascontiguousarray(latent, dtype=np.float32))[None, :, None, :]
-            pred, logit = self.net.decode(z)
-            r = torch.where(logit > 0, denormalize_range(pred), torch.zeros_like(pred))
-        return r[0].numpy().astype(np.float32)
+        with _blas_one_thread():
+            return self.engine.decode(latent)
 
     def similarity(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Tail score ĉ ∈ [0, 1] for latents a (N×C×W or C×W) against b (broadcast)."""
         import torch
 
         with _one_thread(), torch.inference_mode():
-            ta = torch.from_numpy(np.asarray(a, np.float32)).reshape(-1, *self.net.latent_shape)
-            tb = torch.from_numpy(np.asarray(b, np.float32)).reshape(-1, *self.net.latent_shape)
+            net = self.net
+            ta = torch.from_numpy(np.asarray(a, np.float32)).reshape(-1, *net.latent_shape)
+            tb = torch.from_numpy(np.asarray(b, np.float32)).reshape(-1, *net.latent_shape)
             if len(ta) != len(tb):
                 ta, tb = torch.broadcast_tensors(ta, tb)
-            return self.net.similarity(ta, tb).numpy()
+            return net.similarity(ta, tb).numpy()
+
+
+@contextmanager
+def _blas_one_thread():
+    """One BLAS thread: identical float summation order on every machine and run."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 @contextmanager
@@ -119,16 +234,13 @@ def load_model(model_id: str | None = None, sha256: str | None = None) -> Shippe
         digest = _sha256(path)
         if not digest.startswith(prefix):
             raise CodecError(f"{path.name}: weights file is corrupt (sha256 {digest[:12]} != {prefix})")
-        import torch
+        import json
 
-        from .model import build_model
-
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        meta = blob["meta"]
-        net = build_model(meta["variant"])
-        net.load_state_dict({k: v.float() for k, v in blob["state_dict"].items()})
-        net.eval()
-        sm = ShippedModel(mid, digest, path, Sensor.from_dict(meta["sensor"]), meta["variant"], net, meta)
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+            meta = json.loads(str(z["__meta__"]))
+        sm = ShippedModel(mid, digest, path, Sensor.from_dict(meta["sensor"]), meta["variant"], arrays, meta,
+                          NumpyRecNet(arrays, meta["layers"]))
         _CACHE[key] = sm
     if sha256 is not None and sm.sha256 != sha256:
         raise CodecError(
@@ -151,18 +263,19 @@ def model_for_sensor(sensor: Sensor) -> ShippedModel:
 
 
 def save_weights(net, model_id: str, sensor: Sensor, meta: dict, out_dir: Path = WEIGHTS_DIR) -> Path:
-    """Write float16 weights as ``<id>-<sha256[:12]>.pt`` (deterministic bytes)."""
+    """Write float16 weights as ``<id>-<sha256[:12]>.npz`` with the layer list for numpy inference."""
     import io
+    import json
 
-    import torch
-
-    sd = {k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}
-    blob = {"meta": dict(meta, variant=net.variant, sensor=sensor.to_dict(), id=model_id), "state_dict": sd}
+    arrays = {k: (v.detach().cpu().numpy().astype(np.float16) if v.is_floating_point() else v.cpu().numpy())
+              for k, v in net.state_dict().items()}
+    full = dict(meta, variant=net.variant, sensor=sensor.to_dict(), id=model_id, layers=layer_specs(net))
+    arrays["__meta__"] = np.array(json.dumps(full, sort_keys=True))
     buf = io.BytesIO()
-    torch.save(blob, buf)
+    np.savez(buf, **arrays)
     data = buf.getvalue()
     digest = hashlib.sha256(data).hexdigest()
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{model_id}-{digest[:12]}.pt"
+    path = out_dir / f"{model_id}-{digest[:12]}.npz"
     path.write_bytes(data)
     return path

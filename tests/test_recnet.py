@@ -130,3 +130,37 @@ def test_cli_default_flow(tmp_path, held_out):
     assert info["latent"] is not None
     r = CliRunner().invoke(main, ["decompress", str(tmp_path / "scan.rec"), "-o", str(tmp_path / "out.ply")])
     assert r.exit_code == 0, r.stderr
+
+
+def test_compress_and_decompress_do_not_import_torch(tmp_path, held_out):
+    """The numpy inference engine keeps start-up light: no torch on the codec path."""
+    import subprocess
+    import sys
+
+    path, _ = held_out
+    code = (
+        "import sys, numpy as np\n"
+        "from reccodec import api\n"
+        f"pts = np.fromfile({str(path)!r}, np.float32).reshape(-1, 4)\n"
+        "data = api.compress(pts[:, :3], codec='recnet', sensor='kitti-hdl64').data\n"
+        "api.decompress(data)\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "False"
+
+
+def test_numpy_engine_matches_torch_model(held_out):
+    _, pts = held_out
+    sm = model_for_sensor(K)
+    img = project(pts, K).range
+    z = sm.encode(img)
+    from reccodec.model import normalize_range
+
+    with torch.no_grad():
+        zt = sm.net.encode(normalize_range(torch.from_numpy(img)[None, None]))[0, :, 0, :].numpy()
+    assert np.abs(z - zt).max() < 1e-3 * max(1.0, np.abs(zt).max())
+    r = sm.decode(z)
+    with torch.no_grad():
+        pr, logit = sm.net.decode(torch.from_numpy(zt)[None, :, None, :])
+    assert np.mean((r > 0) == (logit[0].numpy() > 0)) > 0.999
