@@ -140,6 +140,12 @@ class ShippedModel:
     _net: object = None
 
     @property
+    def latent_shape(self) -> tuple[int, int]:
+        """(channels, columns) of this model's latent β."""
+        c, w = self.meta["latent_shape"]
+        return int(c), int(w)
+
+    @property
     def net(self):
         """The torch RecNet (eval mode), built on first use."""
         if self._net is None:
@@ -269,7 +275,8 @@ def save_weights(net, model_id: str, sensor: Sensor, meta: dict, out_dir: Path =
 
     arrays = {k: (v.detach().cpu().numpy().astype(np.float16) if v.is_floating_point() else v.cpu().numpy())
               for k, v in net.state_dict().items()}
-    full = dict(meta, variant=net.variant, sensor=sensor.to_dict(), id=model_id, layers=layer_specs(net))
+    full = dict(meta, variant=net.variant, sensor=sensor.to_dict(), id=model_id, layers=layer_specs(net),
+                latent_shape=[int(net.latent_shape[0]), int(net.latent_shape[2])])
     arrays["__meta__"] = np.array(json.dumps(full, sort_keys=True))
     buf = io.BytesIO()
     np.savez(buf, **arrays)

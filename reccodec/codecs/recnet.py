@@ -65,6 +65,6 @@ class RecNetCodec(Codec):
                 raise CodecError("corrupt recnet frame (empty frame with a payload)")
             return np.zeros(sensor.shape, dtype=np.float32)
         latent = unpack_latent(params, payload)
-        if latent.shape != (self.model.net.latent_shape[0], self.model.net.latent_shape[2]):
+        if latent.shape != self.model.latent_shape:
             raise CodecError("corrupt latent (shape does not match the model)")
         return self.model.decode(latent)
