@@ -84,4 +84,8 @@ def unpack_latent(params: dict, data: bytes) -> np.ndarray:
         arr = np.cumsum(d, axis=1, dtype=np.uint8).view(np.int8)
     else:
         arr = unshuffle_bytes(raw, dt, n).reshape(shape)
-    return dequantize_latent(params, arr)
+    with np.errstate(invalid="ignore", over="ignore"):
+        z = dequantize_latent(params, arr)
+    if not np.isfinite(z).all():
+        raise CodecError("corrupt latent (non-finite values)")
+    return z
