@@ -13,6 +13,7 @@ from .commands import compress_cmd, decompress_cmd, info_cmd, test_cmd
 from .train_cmd import train_cmd
 from .bench_cmd import bench_cmd
 from .sim_cmd import sim
+from .archive_cmd import list_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -28,3 +29,4 @@ main.add_command(test_cmd)
 main.add_command(train_cmd)
 main.add_command(bench_cmd)
 main.add_command(sim)
+main.add_command(list_cmd)

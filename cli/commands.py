@@ -54,22 +54,33 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 # --------------------------------------------------------------------------- compress
 @click.command("compress")
 @click.argument("files", nargs=-1, required=True)
-@click.option("--codec", default=None, help="Codec id (default: range).")
+@click.option("--codec", default=None, help="Codec id: recnet (default; learned, KITTI HDL-64E) or range (error-bounded, any sensor).")
 @click.option("--sensor", default="auto", show_default=True, help="Sensor preset, or 'auto' to estimate it.")
 @click.option("--max-error", type=float, default=None, help="range codec: max range error in metres (default 0.01).")
 @click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
 @click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: latent precision (default 8).")
 @click.option("--no-latent", is_flag=True, help="Do not embed the place-recognition latent (smaller range files).")
 @click.option("--format", "fmt", default=None, help="Input point format (overrides the suffix).")
-@click.option("-o", "--output", default=None, help="Output file (single input only).")
+@click.option("-o", "--output", default=None, help="Output file (single input only; FILE.rec with a directory: an archive).")
 @click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")
 @click.option("-f", "--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("-k", "--keep", is_flag=True, default=True, help="Keep the source (default).")
 @click.option("--rm", "remove", is_flag=True, help="Delete the source after a verified write.")
 @click.option("-r", "--recursive", is_flag=True, help="Recurse into directories.")
+@click.option("--archive", "as_archive", is_flag=True, help="Pack several input files into one archive (-o FILE.rec).")
+@click.option("--poses", default=None, help="Archive: KITTI poses file (overrides a KITTI layout's own poses).")
+@click.option("--calib", default=None, help="Archive: calib.txt with Tr for --poses ('identity': poses are sensor poses).")
+@click.option("-T", "--threads", type=int, default=1, show_default=True, help="Archive: worker processes (0: all cores).")
+@click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True, help="Archive: process pool or Dask cluster.")
+@click.option("--scheduler", default=None, help="Archive, --engine dask: scheduler address (default: a LocalCluster).")
+@click.option("--resume", is_flag=True, help="Archive: continue the partial OUTPUT.part of an interrupted run.")
 @_common
-def compress_cmd(files, codec, sensor, max_error, level, latent_bits, no_latent, fmt, output, to_stdout, force, keep, remove, recursive, quiet, verbose):
-    """Compress point files (.bin .pcd .ply .npy .las) into .rec files."""
+def compress_cmd(files, codec, sensor, max_error, level, latent_bits, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
+                 as_archive, poses, calib, threads, engine, scheduler, resume, quiet, verbose):
+    """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
+
+    With -o FILE.rec and a directory (or --archive and several files), writes one archive.
+    """
     from reccodec.api import DEFAULT_CODEC
     from reccodec.formats import format_for_path
 
@@ -85,13 +96,30 @@ def compress_cmd(files, codec, sensor, max_error, level, latent_bits, no_latent,
         except Exception:
             return False
 
-    inputs = expand_inputs(files, recursive, wanted, run)
-    if (output or to_stdout) and len(inputs) > 1:
-        raise click.UsageError("-o/--output and -c/--stdout take a single input file")
-    if output and to_stdout:
-        raise click.UsageError("-o and -c are mutually exclusive")
     opts = {"max_error": max_error, "level": level, "latent_bits": int(latent_bits) if latent_bits else None,
             "latent": not no_latent}
+    archive_mode = bool(output) and output.endswith(REC_SUFFIX) and (
+        as_archive or any(p != "-" and os.path.isdir(p) for p in files))
+    if archive_mode:
+        if to_stdout or remove:
+            raise click.UsageError("archives are written with -o FILE.rec only (no -c, no --rm)")
+        if scheduler and engine != "dask":
+            raise click.UsageError("--scheduler needs --engine dask")
+        if threads < 0:
+            raise click.UsageError("-T/--threads must be >= 0")
+        from .archive_cmd import compress_archive
+
+        _guard(run, output, compress_archive, run, files, output, codec, sensor, opts, fmt, force, recursive,
+               wanted, poses, calib, threads, engine, scheduler, resume)
+        run.exit()
+    if as_archive or poses or calib or resume or scheduler or engine != "local" or threads != 1:
+        raise click.UsageError("--archive, --poses, --calib, -T, --engine, --scheduler and --resume make an archive: "
+                               "give -o FILE.rec and a directory (-r) or --archive")
+    inputs = expand_inputs(files, recursive, wanted, run)
+    if (output or to_stdout) and len(inputs) > 1:
+        raise click.UsageError("-o/--output and -c/--stdout take a single input file (--archive packs them into one .rec)")
+    if output and to_stdout:
+        raise click.UsageError("-o and -c are mutually exclusive")
     for path in inputs:
         _guard(run, path, _compress_one, run, path, codec, sensor, opts, fmt, output, to_stdout, force, remove)
     run.exit()
@@ -183,21 +211,40 @@ def _verify_written(target: str, data: bytes) -> None:
 # --------------------------------------------------------------------------- decompress
 @click.command("decompress")
 @click.argument("files", nargs=-1, required=True)
-@click.option("-o", "--output", default=None, help="Output file; its suffix picks the format (single input only).")
+@click.option("-o", "--output", default=None, help="Output file; its suffix picks the format (single input only). "
+              "Archives: a directory, or the map file with --merge.")
 @click.option("--format", "fmt", default=None, help="Output point format (overrides the suffix).")
 @click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")
 @click.option("-f", "--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("--rm", "remove", is_flag=True, help="Delete the .rec after a successful write.")
 @click.option("-r", "--recursive", is_flag=True, help="Recurse into directories.")
+@click.option("--frames", default=None, help="Archive: frames to extract, python slice syntax (100:200, ::10, -5:, 7).")
+@click.option("--merge", is_flag=True, help="Archive: move every frame by its pose into one map (-o MAP.pcd).")
+@click.option("--voxel", type=float, default=None, help="--merge: voxel size in metres for downsampling.")
+@click.option("--poses", default=None, help="--merge: KITTI poses file instead of the archive's poses.")
+@click.option("--calib", default=None, help="--merge: calib.txt with Tr for --poses ('identity': sensor poses).")
 @_common
-def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, quiet, verbose):
-    """Decompress .rec files back to point files (the original format by default)."""
+def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, frames, merge, voxel, poses, calib, quiet, verbose):
+    """Decompress .rec files back to point files (the original format by default).
+
+    An archive extracts to a directory (-o DIR, default: its name without .rec), or with
+    --merge to one world map.
+    """
     run = Run(quiet, verbose)
+    if (voxel is not None or poses or calib) and not merge:
+        raise click.UsageError("--voxel, --poses and --calib go with --merge")
     inputs = expand_inputs(files, recursive, lambda p: p.endswith(REC_SUFFIX), run)
     if (output or to_stdout) and len(inputs) > 1:
         raise click.UsageError("-o/--output and -c/--stdout take a single input file")
+    from .archive_cmd import decompress_archive, looks_like_archive
+
     for path in inputs:
-        _guard(run, path, _decompress_one, run, path, output, fmt, to_stdout, force, remove)
+        if frames is not None or merge or looks_like_archive(path):
+            if to_stdout or remove:
+                raise click.UsageError("archives decompress to files (-o), without -c or --rm")
+            _guard(run, path, decompress_archive, run, path, output, fmt, force, frames, merge, voxel, poses, calib)
+        else:
+            _guard(run, path, _decompress_one, run, path, output, fmt, to_stdout, force, remove)
     run.exit()
 
 
@@ -366,6 +413,10 @@ def test_cmd(files, quiet, verbose):
         from reccodec.container import RecFile
         from reccodec.errors import RecError
 
+        from .archive_cmd import looks_like_archive, test_archive
+
+        if looks_like_archive(path):
+            return test_archive(run, path)
         with RecFile.open(path) as rf:
             bad = []
             n = 0

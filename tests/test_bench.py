@@ -63,8 +63,7 @@ def test_every_baseline_round_trips(decoded):
 
 
 def test_range_baselines_within_bound_of_projected(xyz, decoded):
-    if not _range_available():
-        pytest.skip("range codec not importable")
+    assert _range_available()
     proj = unproject(project(xyz, SENSOR).range, SENSOR)
     for e in baselines.RANGE_MAX_ERRORS:
         _, _, pts = decoded[f"range-e{e:g}"]
@@ -86,15 +85,11 @@ def test_lossless_image_codecs_agree(xyz, decoded):
 def test_voxel_draco_raw_plausible(xyz, decoded):
     tree = cKDTree(xyz)
     for v in baselines.VOXEL_SIZES:
-        if f"voxel-{v:g}" not in decoded:
-            pytest.skip("open3d not available")
         pts = decoded[f"voxel-{v:g}"][2]
         assert len(pts) < len(xyz)
         assert tree.query(pts)[0].max() <= v * np.sqrt(3) + 1e-4  # a centroid stays in its voxel
     extent = float((xyz.max(0) - xyz.min(0)).max())
     for b in baselines.DRACO_BITS:
-        if f"draco-q{b}" not in decoded:
-            pytest.skip("DracoPy not available")
         pts = decoded[f"draco-q{b}"][2]
         assert len(pts) == len(xyz)
         assert tree.query(pts)[0].max() <= np.sqrt(3) * extent / (2**b - 1) + 1e-4

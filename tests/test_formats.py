@@ -127,7 +127,7 @@ def test_pcd_binary_compressed_is_smaller_and_exact(tmp_path, scan):
 
 
 def test_las_round_trip(tmp_path, small):
-    pytest.importorskip("laspy")
+    import laspy  # noqa: F401  (a test dependency)
     p = tmp_path / "a.las"
     write_points(p, small)
     back = read_points(p)
@@ -139,7 +139,7 @@ def test_las_round_trip(tmp_path, small):
 
 
 def test_las_integer_intensity(tmp_path, small):
-    laspy = pytest.importorskip("laspy")
+    import laspy
     inten = np.arange(len(small), dtype=np.float32) % 4096
     p = tmp_path / "a.las"
     write_points(p, PointCloud(small.xyz, inten))
@@ -150,7 +150,7 @@ def test_las_integer_intensity(tmp_path, small):
 
 
 def test_las_rejects_non_finite(tmp_path):
-    pytest.importorskip("laspy")
+    import laspy  # noqa: F401  (a test dependency)
     p = tmp_path / "a.las"
     with pytest.raises(FormatError, match="non-finite"):
         write_points(p, PointCloud(np.array([[np.nan, 0, 0]], np.float32), None))
@@ -158,7 +158,7 @@ def test_las_rejects_non_finite(tmp_path):
 
 
 def test_laz_needs_backend_or_works(tmp_path, small):
-    pytest.importorskip("laspy")
+    import laspy  # noqa: F401  (a test dependency)
     p = tmp_path / "a.laz"
     try:
         write_points(p, small)
@@ -255,7 +255,7 @@ def test_directory_is_rejected(tmp_path, small):
 @pytest.mark.parametrize("name", ["g.pcd", "g.ply", "g.npy", "g.las"])
 def test_garbage_is_a_format_error(tmp_path, name):
     if name.endswith(".las"):
-        pytest.importorskip("laspy")
+        import laspy  # noqa: F401  (a test dependency)
     rng = np.random.default_rng(0)
     p = tmp_path / name
     p.write_bytes(rng.integers(0, 256, 3000, dtype=np.uint8).tobytes())
@@ -294,7 +294,7 @@ def test_truncated_ply(tmp_path, small, opts):
 @pytest.mark.parametrize("name,opts", FULL + SMALL + [("a.las", {})])
 def test_corrupted_files_raise_only_format_error(tmp_path, small, name, opts):
     if name.endswith(".las"):
-        pytest.importorskip("laspy")
+        import laspy  # noqa: F401  (a test dependency)
     p = tmp_path / name
     write_points(p, PointCloud(small.xyz[:200], small.intensity[:200]), **opts)
     data = p.read_bytes()
