@@ -47,7 +47,7 @@ VOXEL_SIZES = (0.1, 0.3, 0.75, 1.5)
 DRACO_BITS = (8, 11, 14)
 DRACO_LEVEL = 7
 ZSTD_LEVEL = 19
-RECNET_BITS = {16: "recnet-f16", 8: "recnet-int8"}
+RECNET_BITS = {16: "recnet-f16", 8: "recnet-int8", 4: "recnet-int4"}
 
 
 class BenchCodec:
@@ -226,11 +226,14 @@ def _recnet_loss(sensor, want, note):
     ]
 
 
-@register_family("range", tuple(f"range-e{e:g}" for e in RANGE_MAX_ERRORS))
+@register_family("range", tuple(f"range-e{e:g}" for e in RANGE_MAX_ERRORS) + ("range-e0.01+latent",))
 def _range(sensor, want, note):
+    """Geometry only (``latent=False``) to compare like with like; ``+latent`` is the default
+    file, which also carries the 6-bit place-recognition descriptor."""
     if not _reccodec_available("range", "range", note):
         return []
-    return [ApiCodec("range", f"range-e{e:g}", "range", sensor, max_error=e) for e in RANGE_MAX_ERRORS]
+    out = [ApiCodec("range", f"range-e{e:g}", "range", sensor, max_error=e, latent=False) for e in RANGE_MAX_ERRORS]
+    return out + [ApiCodec("range", "range-e0.01+latent", "range", sensor, max_error=0.01)]
 
 
 # ----------------------------------------------------------------------------- voxel grid

@@ -229,7 +229,7 @@ def test_recnet_included_when_registered(tmp_path, kitti_path, monkeypatch):
     assert res.exit_code == 0, res.stderr
     doc = json.loads((tmp_path / "results.json").read_text())
     names = [r["codec"] for r in doc["records"]]
-    assert names[:4] == ["recnet-f16", "recnet-int8", "recnet-mse", "recnet-mse-grad"]
+    assert names[:5] == ["recnet-f16", "recnet-int8", "recnet-int4", "recnet-mse", "recnet-mse-grad"]
     assert doc["config"]["table2_variants"] is True
     md = (tmp_path / "results.md").read_text()
     row = next(l for l in md.splitlines() if l.startswith("| L_MSE + L_grad |"))
