@@ -14,6 +14,8 @@ from .train_cmd import train_cmd
 from .bench_cmd import bench_cmd
 from .sim_cmd import sim
 from .archive_cmd import list_cmd
+from .evalpr_cmd import evalpr_cmd
+from .query_cmd import query_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -30,3 +32,5 @@ main.add_command(train_cmd)
 main.add_command(bench_cmd)
 main.add_command(sim)
 main.add_command(list_cmd)
+main.add_command(query_cmd)
+main.add_command(evalpr_cmd)

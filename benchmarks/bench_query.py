@@ -1,0 +1,150 @@
+"""Query speed of :class:`reccodec.retrieve.LatentDB` on a 10k-entry database, single-threaded.
+
+    python benchmarks/bench_query.py [--entries 10000] [--queries 10] [--prefilter 48]
+                                     [--data DIR_KITTI_LAYOUT [--sequence 00]]
+
+The database is made of the fixture scans' latents at random yaw rolls plus noise (content
+does not change the cost). Times are reported in ms and as a ratio to a fixed baseline
+measured in the same process (a 1024³ float32 matmul), so runs on loaded machines compare.
+With ``--data`` the prefilter's recall cost is measured on that drive's revisits (LoGG3D-Net
+split: candidates at least 30 s older, top-1 within 3 m), full tail scoring vs prefiltered.
+"""
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ[_v] = "1"
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+from reccodec.encode import model_for_sensor  # noqa: E402
+from reccodec.projection import project  # noqa: E402
+from reccodec.retrieve import LatentDB, Query, col_px, encode_query  # noqa: E402
+from reccodec.sensor import get_sensor  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _baseline(reps: int = 3) -> float:
+    a = np.random.default_rng(0).random((1024, 1024), dtype=np.float32)
+    best = np.inf
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ a
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def _fixture_queries(model, rolls):
+    out = []
+    for p in sorted((ROOT / "fixtures").glob("kitti00_*.bin")):
+        pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)[:, :3]
+        out.append(encode_query(model, project(pts, model.sensor).range, rolls))
+    return out
+
+
+def _synthetic_db(model, queries, n, seed=0):
+    rng = np.random.default_rng(seed)
+    base = np.concatenate([q.latents for q in queries])  # every roll of every fixture
+    idx = rng.integers(0, len(base), n)
+    lat = base[idx] * rng.uniform(0.8, 1.2, (n, base.shape[1], 1)).astype(np.float32)
+    lat += rng.normal(0, 0.3 * base.std(), lat.shape).astype(np.float32)
+    return LatentDB.from_latents(model, lat)
+
+
+def _recall_cost(model, data, sequence, prefilter, rolls):
+    from reccodec.placerec import encode_sequence, protocol_mask
+
+    enc = encode_sequence(data, sequence, model, rolls, 6, cache_dir=os.path.join("/tmp", "reccodec-bench-cache"))
+    db = LatentDB.from_latents(model, enc.latents)
+    pos = enc.poses[:, :3, 3]
+    D = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    V = protocol_mask("logg3d", enc.times, enc.frames)
+    qs = [i for i in range(len(D)) if (V[i] & (D[i] <= 3.0)).any()]
+    if not qs:
+        print(f"recall cost: {data} has no revisit under the LoGG3D split")
+        return
+    hits = {"full": 0, "prefilter": 0}
+    agree = 0
+    t_full = t_pf = 0.0
+    for i in qs:
+        z = enc.rolls[i].astype(np.float32)
+        z[0] = enc.latents[i]
+        q = Query(z, enc.rolls_px, model.net.input_hw[1], col_px(model.net))
+        tops = {}
+        for name, pf in (("full", 0), ("prefilter", prefilter)):
+            t = time.perf_counter()
+            s = db.score(q, candidates=V[i], prefilter=pf)
+            dt = time.perf_counter() - t
+            if name == "full":
+                t_full += dt
+            else:
+                t_pf += dt
+            key = np.where(V[i], s.rank_key, -np.inf)
+            tops[name] = int(np.argmax(key))
+            hits[name] += D[i, tops[name]] <= 3.0
+        agree += tops["full"] == tops["prefilter"]
+    n = len(qs)
+    print(f"recall cost on {data} ({n} revisit queries, candidates >= 30 s older, "
+          f"{int(V[qs].sum(1).mean())} per query on average):")
+    print(f"  R@1 full tail {hits['full'] / n:.3f} ({t_full / n * 1e3:.0f} ms/query), "
+          f"prefilter {prefilter} + tail {hits['prefilter'] / n:.3f} ({t_pf / n * 1e3:.0f} ms/query); "
+          f"same top-1 {agree / n:.3f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--entries", type=int, default=10000)
+    ap.add_argument("--queries", type=int, default=10)
+    ap.add_argument("--prefilter", type=int, default=48)
+    ap.add_argument("--rolls", type=int, default=8)
+    ap.add_argument("--full-queries", type=int, default=1, help="queries timed with full tail scoring")
+    ap.add_argument("--data", default=None, help="KITTI-layout drive for the recall cost")
+    ap.add_argument("--sequence", default="00")
+    args = ap.parse_args()
+
+    model = model_for_sensor(get_sensor("kitti-hdl64"))
+    model.net  # build the torch tail outside the timings
+    qs = _fixture_queries(model, args.rolls)
+    t = time.perf_counter()
+    db = _synthetic_db(model, qs, args.entries)
+    db.latents  # pooled descriptors are built once, at the first query
+    build = time.perf_counter() - t
+    base = _baseline()
+    print(f"database: {len(db)} entries (latents {db.latents.nbytes / 2**20:.0f} MiB float16), built in {build:.2f} s")
+    print(f"baseline (1024^3 float32 matmul, 1 thread): {base * 1e3:.1f} ms")
+
+    db.search(qs[0], k=5, prefilter=args.prefilter)  # warm-up
+    times, pf_times = [], []
+    for i in range(args.queries):
+        q = qs[i % len(qs)]
+        t = time.perf_counter()
+        db.prefilter(q)
+        pf_times.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        db.search(q, k=5, prefilter=args.prefilter)
+        times.append(time.perf_counter() - t)
+    med = float(np.median(times))
+    full = []
+    for i in range(args.full_queries):
+        t = time.perf_counter()
+        db.search(qs[i % len(qs)], k=5, prefilter=0)
+        full.append(time.perf_counter() - t)
+    fmed = float(np.median(full))
+    print(f"prefiltered ({args.rolls} rolls, top {args.prefilter} reranked): {med * 1e3:7.1f} ms  "
+          f"= {med / base:6.1f} x baseline  (prefilter alone {np.median(pf_times) * 1e3:.1f} ms)")
+    print(f"full tail on all {len(db)} entries:            {fmed * 1e3:7.1f} ms  = {fmed / base:6.1f} x baseline")
+    print(f"speed-up {fmed / med:.0f}x")
+    if args.data:
+        _recall_cost(model, args.data, args.sequence, args.prefilter, args.rolls)
+
+
+if __name__ == "__main__":
+    main()

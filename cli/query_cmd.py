@@ -1,0 +1,150 @@
+"""``reccodec query``: rank database scans by RecNet similarity ĉ to a query scan."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import click
+
+from .common import EXIT_ERROR, EXIT_OK, EXIT_WARNING, one_line
+
+
+def _is_rec(path: str) -> bool:
+    if path.lower().endswith(".rec"):
+        return True
+    try:
+        with open(path, "rb") as f:
+            return f.read(4) == b"\x89REC"
+    except OSError:
+        return False
+
+
+@click.command("query")
+@click.argument("query")
+@click.argument("more_db", nargs=-1, metavar="[DB]...")
+@click.option("--db", "dbs", multiple=True, metavar="DB",
+              help="Database: .rec files, archives or directories (searched recursively); repeatable.")
+@click.option("-k", "--top", "k", type=int, default=5, show_default=True, help="Number of candidates to list.")
+@click.option("--json", "as_json", is_flag=True, help="Print the ranking as JSON on stdout.")
+@click.option("--frame", type=int, default=0, show_default=True, help="Query frame of a .rec archive.")
+@click.option("--format", "fmt", default=None, help="Point format of the query (overrides the suffix).")
+@click.option("--prefilter", type=int, default=None,
+              help="Candidates reranked by the tail after the pooled-latent prefilter (0: score all; default 48).")
+@click.option("--rolls", type=int, default=None,
+              help="Yaw rolls the query is encoded at (default 8; 1: no yaw search).")
+@click.option("-q", "--quiet", is_flag=True, help="Only print errors and the ranking.")
+def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, quiet):
+    """Find the scans of the database most similar to QUERY (.rec or a point file).
+
+    A point file is projected and encoded with the shipped RecNet model; a .rec query uses its
+    stored latent (its geometry gives the extra yaw rolls). Database scans are read from
+    headers and latents only. Each candidate gets its tail score ĉ, the estimated yaw of the
+    query relative to it (degrees, counter-clockwise), and its distance to the query when both
+    poses are known (header meta.pose or the archive index).
+    """
+    from reccodec.errors import RecError
+    from reccodec.retrieve import DEFAULT_PREFILTER, DEFAULT_ROLLS
+
+    prefilter = DEFAULT_PREFILTER if prefilter is None else prefilter
+    rolls = DEFAULT_ROLLS if rolls is None else rolls
+    paths = list(dbs) + list(more_db)
+    status = EXIT_OK
+
+    def err(msg):
+        click.echo(f"reccodec: {msg}", err=True)
+
+    def warn(msg):
+        if not quiet:
+            click.echo(f"reccodec: warning: {msg}", err=True)
+
+    if not paths:
+        err("no database given (use --db DB)")
+        sys.exit(EXIT_ERROR)
+    if k < 1:
+        err(f"-k must be at least 1, not {k}")
+        sys.exit(EXIT_ERROR)
+    if prefilter < 0 or not 1 <= rolls <= 64:
+        err("--prefilter must be >= 0 and --rolls between 1 and 64")
+        sys.exit(EXIT_ERROR)
+    try:
+        t0 = time.perf_counter()
+        res = _run(query, paths, k, frame, fmt, prefilter, rolls)
+    except RecError as exc:
+        err(one_line(exc) if query in str(exc) else f"{query}: {one_line(exc)}")
+        sys.exit(EXIT_ERROR)
+    except OSError as exc:
+        err(f"{exc.filename or query}: {exc.strerror or one_line(exc)}")
+        sys.exit(EXIT_ERROR)
+    except Exception as exc:  # one line, never a traceback
+        err(f"{query}: internal error: {type(exc).__name__}: {one_line(exc)}")
+        sys.exit(EXIT_ERROR)
+    db, q, matches, t_search = res
+    for p, why in db.errors:
+        err(f"{p}: {why}")
+        status = EXIT_ERROR
+    if db.skipped:
+        for label, why in db.skipped[:5]:
+            warn(f"{label}: skipped ({why})")
+        if len(db.skipped) > 5:
+            warn(f"{len(db.skipped) - 5} more frames skipped")
+        status = max(status, EXIT_WARNING) if status != EXIT_ERROR else status
+    if as_json:
+        out = {
+            "query": os.path.abspath(query) if os.path.exists(query) else query,
+            "query_frame": frame, "query_pose": q.pose is not None,
+            "model": {"id": db.model.id, "sha256": db.model.sha256},
+            "database": {"frames": len(db), "skipped": len(db.skipped), "errors": len(db.errors)},
+            "settings": {"prefilter": prefilter, "rolls": int(len(q.latents)),
+                         "yaw_convention": "query heading relative to the candidate, degrees, counter-clockwise"},
+            "search_ms": round(t_search * 1e3, 2),
+            "results": [dict(m.to_dict(), rank=r + 1) for r, m in enumerate(matches)],
+        }
+        click.echo(json.dumps(out, indent=1))
+    else:
+        if not quiet:
+            click.echo(f"query {query}: {len(q.latents)} yaw roll(s), model {db.model.id}; database {len(db)} scans; "
+                       f"{t_search * 1e3:.0f} ms", err=True)
+        click.echo(f"{'rank':>4}  {'score':>6}  {'yaw_deg':>7}  {'dist_m':>7}  candidate")
+        for r, m in enumerate(matches):
+            dist = f"{m.distance_m:7.2f}" if m.distance_m is not None else f"{'-':>7}"
+            click.echo(f"{r + 1:4d}  {m.score:6.3f}  {m.yaw_deg:+7.1f}  {dist}  {m.entry.label}")
+    sys.exit(status)
+
+
+def _run(query, paths, k, frame, fmt, prefilter, rolls):
+    from reccodec.errors import InputError
+    from reccodec.retrieve import LatentDB, query_from_points, query_from_rec
+
+    if not os.path.exists(query):
+        raise InputError(f"{query}: no such file")
+    if os.path.isdir(query):
+        raise InputError(f"{query}: is a directory")
+    for p in paths:
+        if not os.path.exists(p):
+            raise InputError(f"{p}: no such file or directory")
+    if _is_rec(query) and fmt is None:
+        q, model = query_from_rec(query, frame, rolls=rolls)
+        db = LatentDB.from_paths(paths, model, exclude={(q.path, q.frame)})
+    else:
+        from reccodec.formats import read_points
+
+        db = LatentDB.from_paths(paths)
+        if db.model is None:
+            raise InputError(_empty(paths, db))
+        cloud = read_points(query, fmt)
+        q = query_from_points(db.model, cloud.xyz, rolls, label=query)
+    if len(db) == 0:
+        raise InputError(_empty(paths, db))
+    t = time.perf_counter()
+    matches = db.search(q, k=k, prefilter=prefilter)
+    return db, q, matches, time.perf_counter() - t
+
+
+def _empty(paths, db) -> str:
+    why = f" ({len(db.skipped)} frames without a usable latent)" if db.skipped else ""
+    if db.errors and not db.skipped:
+        why = f" ({db.errors[0][0]}: {db.errors[0][1]})"
+    return f"the database ({', '.join(paths)}) holds no searchable scans{why}"

@@ -1,0 +1,524 @@
+"""Place recognition on RecNet latents: ĉ = T(β_query, β_map), the tail of Sec. III-D of the paper.
+
+A :class:`LatentDB` holds the latents of `.rec` files, directories and archives, read from the
+frame headers (``range`` frames carry a 6-bit descriptor there) or from ``recnet`` payloads (the
+payload *is* the latent); geometry is never decoded. A query is scored against the whole
+database by a cheap prefilter and a batched tail call on the best candidates.
+
+Yaw. The encoder's convolutions are not circular: its width stride is 8, so rolling the range
+image by 8 columns shifts the 64 latent columns *linearly* by one (exactly, away from the
+ends), and a latent column summarises a ~158° window of the front ~200° of the scan. A circular
+shift of the latent therefore does not model a large yaw change (a 180° revisit shares only a
+few columns). The query is instead encoded at ``rolls`` evenly spaced yaw rolls of its range
+image (8 by default: 45° apart), and each candidate is aligned to the best roll by a residual
+linear column shift found by normalised cross-correlation.
+
+Yaw convention. ``yaw_deg`` is the heading of the query sensor relative to the matched scan,
+counter-clockwise about z, in (−180, 180]: a query taken by the same sensor turned left by ψ
+reports +ψ; rotating the query's points by +α about z reports −α. One latent column is
+8 image columns (3.2° at 900 columns).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CodecError, InputError, RecError
+
+__all__ = [
+    "Entry", "Match", "Query", "Scores", "LatentDB", "col_px", "encode_query", "query_from_latent",
+    "query_from_points", "query_from_rec", "read_rec_latents", "pooled_descriptor", "DEFAULT_ROLLS",
+    "DEFAULT_PREFILTER",
+]
+
+DEFAULT_ROLLS = 8
+DEFAULT_PREFILTER = 48  # candidates reranked by the tail
+_BLOCKS = 16  # coarse column pooling of the prefilter descriptor (4 latent columns each)
+_CHUNK = 512
+
+
+def col_px(net) -> int:
+    """Image columns per latent column: the product of the encoder's width strides (8)."""
+    from .model import VARIANTS
+
+    return int(np.prod([s[1] for s, _, _ in VARIANTS[net.variant]["layers"]]))
+
+
+def _wrap_deg(a):
+    a = np.mod(np.asarray(a, dtype=np.float64) + 180.0, 360.0) - 180.0
+    return np.where(a == -180.0, 180.0, a)
+
+
+# --------------------------------------------------------------------------- records
+@dataclass
+class Entry:
+    """Where a database latent came from."""
+
+    path: str
+    frame: int = 0
+    pose: np.ndarray | None = None  # 4×4 T_world_sensor
+    timestamp: float | None = None
+    codec: str = ""
+    archive: bool = False
+
+    @property
+    def label(self) -> str:
+        return f"{self.path}#{self.frame}" if self.archive else self.path
+
+
+@dataclass
+class Match:
+    index: int
+    score: float
+    yaw_deg: float
+    entry: Entry
+    prefilter: float = float("nan")
+    roll_px: int = 0
+    shift_cols: int = 0
+    distance_m: float | None = None
+
+    def to_dict(self) -> dict:
+        e = self.entry
+        return {
+            "path": e.path, "frame": e.frame, "score": round(float(self.score), 6),
+            "yaw_deg": round(float(self.yaw_deg), 2), "prefilter": round(float(self.prefilter), 6),
+            "distance_m": None if self.distance_m is None else round(float(self.distance_m), 3),
+            "timestamp": e.timestamp, "codec": e.codec,
+        }
+
+
+@dataclass
+class Query:
+    """A query's latents at ``rolls_px`` yaw rolls of its range image (R×C×W float32)."""
+
+    latents: np.ndarray
+    rolls_px: np.ndarray
+    width: int
+    col_px: int
+    pose: np.ndarray | None = None
+    timestamp: float | None = None
+    label: str = ""
+    path: str | None = None
+    frame: int = 0
+
+
+@dataclass
+class Scores:
+    """Per-entry results of one query (length N of the database).
+
+    ``score`` is the tail's ĉ where the entry was reranked and NaN elsewhere; ``rank_key``
+    orders every entry (reranked ones first, by ĉ, then the rest by prefilter similarity).
+    """
+
+    score: np.ndarray
+    prefilter: np.ndarray
+    yaw_deg: np.ndarray
+    roll_px: np.ndarray
+    shift_cols: np.ndarray
+
+    @property
+    def rank_key(self) -> np.ndarray:
+        k = np.where(np.isnan(self.score), self.prefilter - 4.0, self.score)
+        return np.where(np.isnan(self.prefilter) & np.isnan(self.score), -np.inf, k)
+
+
+# --------------------------------------------------------------------------- descriptors
+def pooled_descriptor(latents: np.ndarray, blocks: int = _BLOCKS) -> np.ndarray:
+    """Prefilter descriptor of N×C×W latents: per-channel means of ``blocks`` groups of
+    adjacent columns (coarse column pooling), N×C·blocks float32."""
+    z = np.asarray(latents, dtype=np.float32)
+    if z.ndim == 2:
+        z = z[None]
+    n, c, w = z.shape
+    blocks = max(1, min(int(blocks), w))
+    return z[:, :, : w - w % blocks].reshape(n, c, blocks, -1).mean(axis=3).reshape(n, c * blocks)
+
+
+def _normalize_rows(x: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(x, axis=1, keepdims=True)
+    return x / np.maximum(n, 1e-12)
+
+
+# --------------------------------------------------------------------------- queries
+def encode_query(model, image: np.ndarray, rolls: int = DEFAULT_ROLLS, latent: np.ndarray | None = None,
+                 **info) -> Query:
+    """Encode a range image at ``rolls`` yaw rolls in one batch (roll 0 may be given as ``latent``)."""
+    import torch
+
+    from .encode import _one_thread
+    from .model import normalize_range
+
+    img = np.asarray(image, dtype=np.float32)
+    h, w = model.net.input_hw
+    if img.shape != (h, w):
+        raise InputError(f"range image is {img.shape[0]}x{img.shape[1]}, the model needs {h}x{w}")
+    rolls = max(1, int(rolls))
+    offs = np.array([int(round(i * w / rolls)) for i in range(rolls)], dtype=np.int64)
+    stack = np.stack([np.roll(img, int(o), axis=1) for o in offs])[:, None]
+    with _one_thread(), torch.inference_mode():
+        z = model.net.encode(normalize_range(torch.from_numpy(stack)))[:, :, 0, :].numpy().copy()
+    if latent is not None:
+        z[0] = np.asarray(latent, dtype=np.float32)
+    return Query(z, offs, w, col_px(model.net), **info)
+
+
+def query_from_latent(model, latent: np.ndarray, **info) -> Query:
+    """A single-roll query (no yaw search beyond the residual column shift)."""
+    z = np.asarray(latent, dtype=np.float32)[None]
+    return Query(z, np.zeros(1, np.int64), model.net.input_hw[1], col_px(model.net), **info)
+
+
+def query_from_points(model, xyz: np.ndarray, rolls: int = DEFAULT_ROLLS, **info) -> Query:
+    from .projection import project
+
+    pts = np.asarray(xyz)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise InputError(f"points must be an N×3 array, got shape {pts.shape}")
+    pts = pts[np.isfinite(pts[:, :3]).all(axis=1), :3]
+    if not len(pts):
+        raise InputError("the query has no finite points")
+    return encode_query(model, project(pts, model.sensor).range, rolls, **info)
+
+
+def query_from_rec(path, frame: int = 0, model=None, rolls: int = DEFAULT_ROLLS,
+                   decode: bool = True) -> tuple[Query, object]:
+    """Query from frame ``frame`` of a `.rec` file: its stored latent is roll 0; with ``decode``
+    the frame's range image (the recnet decoder's output for recnet frames) gives the other rolls.
+    Returns (query, model)."""
+    from .container import RecFile
+
+    with RecFile.open(path) as rf:
+        if not 0 <= frame < len(rf):
+            raise InputError(f"{path}: no frame {frame} (the file has {len(rf)})")
+        entries, lats, models, skipped = [], [], [], []
+        _read_frames(rf, [frame], entries, lats, models, skipped)
+        if skipped:
+            raise InputError(f"{path}: {skipped[0][1]}")
+        m = models[0]
+        if model is not None and model.sha256 != m.sha256:
+            raise CodecError(f"{path}: made with model {m.id} {m.sha256[:12]}, not {model.id} {model.sha256[:12]}")
+        e = entries[0]
+        info = dict(pose=e.pose, timestamp=e.timestamp, label=e.label, path=os.path.abspath(path), frame=frame)
+        if not decode or rolls <= 1:
+            return query_from_latent(m, lats[0], **info), m
+        img = _decode_range(rf.read_frame(frame), m)
+    return encode_query(m, img, rolls, latent=lats[0], **info), m
+
+
+def _decode_range(frame, model) -> np.ndarray:
+    """The frame's range image in the model's geometry (decodes the payload)."""
+    from .codecs import codec_class
+    from .sensor import Sensor
+
+    h = frame.header
+    sens = Sensor.from_dict(h["sensor"])
+    if not model.matches(sens):
+        raise CodecError("the frame's sensor does not match the RecNet model")
+    dec = codec_class(h["codec"]).for_header(h)
+    return np.asarray(dec.decompress(h.get("codec_params", {}), frame.payload, sens), dtype=np.float32)
+
+
+# --------------------------------------------------------------------------- reading latents
+def _as_pose(v) -> np.ndarray | None:
+    try:
+        a = np.asarray(v, dtype=np.float64).reshape(4, 4)
+    except (TypeError, ValueError):
+        return None
+    return a if np.isfinite(a).all() else None
+
+
+def _as_time(v) -> float | None:
+    try:
+        t = float(v)
+    except (TypeError, ValueError):
+        return None
+    return t if math.isfinite(t) else None
+
+
+def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
+    """Latents of ``frames`` of an open RecFile: headers only, except recnet payloads (the latent)."""
+    from .encode import load_model
+    from .pack import unpack_latent
+
+    idx = (rf.index or {}).get("frames", []) if rf.archive else []
+    for i in frames:
+        info = rf.frames[i]
+        h = info.header
+        label = f"{rf.path}#{i}" if rf.archive else rf.path
+        lat = h.get("latent")
+        mod = h.get("model")
+        if not isinstance(lat, dict):
+            skipped.append((label, "no latent descriptor (written with --no-latent or without a RecNet model)"))
+            continue
+        if not isinstance(mod, dict) or not isinstance(mod.get("id"), str) or not isinstance(mod.get("sha256"), str):
+            skipped.append((label, "latent without a model id"))
+            continue
+        try:
+            m = load_model(mod["id"], mod["sha256"])
+            if lat.get("in_payload") is True:
+                fr = rf.read_frame(i)  # the payload is the packed latent
+                z = unpack_latent(h.get("codec_params", {}), fr.payload)
+            else:
+                z = unpack_latent(lat, lat.get("data", b""))
+        except RecError as exc:
+            skipped.append((label, str(exc).splitlines()[0] if str(exc) else type(exc).__name__))
+            continue
+        if z.shape != (m.net.latent_shape[0], m.net.latent_shape[2]):
+            skipped.append((label, "latent shape does not match its model"))
+            continue
+        meta = h.get("meta") if isinstance(h.get("meta"), dict) else {}
+        ie = idx[i] if i < len(idx) and isinstance(idx[i], dict) else {}
+        pose = _as_pose(meta.get("pose")) if "pose" in meta else None
+        if pose is None and "pose" in ie:
+            pose = _as_pose(ie["pose"])
+        ts = _as_time(meta.get("timestamp")) if "timestamp" in meta else None
+        if ts is None and "timestamp" in ie:
+            ts = _as_time(ie["timestamp"])
+        entries.append(Entry(os.path.abspath(rf.path), i, pose, ts, str(h.get("codec", "")), rf.archive))
+        lats.append(z)
+        models.append(m)
+
+
+def read_rec_latents(path) -> tuple[list[Entry], list[np.ndarray], list, list[tuple[str, str]]]:
+    """(entries, latents, models, skipped) of every frame of one `.rec` file or archive."""
+    from .container import RecFile
+
+    entries, lats, models, skipped = [], [], [], []
+    with RecFile.open(path) as rf:
+        _read_frames(rf, range(len(rf)), entries, lats, models, skipped)
+    return entries, lats, models, skipped
+
+
+def _expand(paths) -> list[str]:
+    out = []
+    for p in paths:
+        p = os.fspath(p)
+        if os.path.isdir(p):
+            found = sorted(str(f) for f in Path(p).rglob("*.rec") if f.is_file())
+            out.extend(found)
+        else:
+            out.append(p)
+    return out
+
+
+# --------------------------------------------------------------------------- database
+@dataclass
+class LatentDB:
+    """Latents (float16, N×C×W) of one RecNet model, with their entries and prefilter descriptors."""
+
+    model: object
+    entries: list[Entry] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (label, reason)
+    errors: list[tuple[str, str]] = field(default_factory=list)  # unreadable files
+    _parts: list[np.ndarray] = field(default_factory=list, repr=False)
+    _lat: np.ndarray | None = field(default=None, repr=False)
+    _desc: np.ndarray | None = field(default=None, repr=False)
+    _mu: np.ndarray | None = field(default=None, repr=False)
+    _sd: np.ndarray | None = field(default=None, repr=False)
+
+    # ---- building
+    @classmethod
+    def from_paths(cls, paths, model=None, exclude: set[tuple[str, int]] | None = None) -> "LatentDB":
+        """Database of every frame of ``paths`` (`.rec` files, archives, directories searched
+        recursively for ``*.rec``). Unreadable files go to ``errors``; frames without a latent,
+        or made by another model than ``model`` (default: the first frame's), to ``skipped``."""
+        db = cls(model)
+        exclude = exclude or set()
+        files = _expand(paths)
+        for p in files:
+            try:
+                entries, lats, models, skipped = read_rec_latents(p)
+            except (RecError, OSError) as exc:
+                db.errors.append((p, str(exc).splitlines()[0] if str(exc) else type(exc).__name__))
+                continue
+            db.skipped.extend(skipped)
+            for e, z, m in zip(entries, lats, models):
+                if (e.path, e.frame) in exclude:
+                    continue
+                if db.model is None:
+                    db.model = m
+                if m.sha256 != db.model.sha256:
+                    why = f"made with model {m.id} {m.sha256[:12]}, not {db.model.id} {db.model.sha256[:12]}"
+                    db.skipped.append((e.label, why))
+                    continue
+                db.add(z, e)
+        return db
+
+    @classmethod
+    def from_latents(cls, model, latents: np.ndarray, entries: list[Entry] | None = None) -> "LatentDB":
+        db = cls(model)
+        z = np.asarray(latents)
+        db._parts.append(z.astype(np.float16))
+        db.entries = list(entries) if entries is not None else [Entry(f"#{i}", i) for i in range(len(z))]
+        if len(db.entries) != len(z):
+            raise InputError("entries and latents differ in length")
+        return db
+
+    def add(self, latent: np.ndarray, entry: Entry | None = None) -> int:
+        z = np.asarray(latent, dtype=np.float32)
+        self._parts.append(z[None].astype(np.float16))
+        self.entries.append(entry or Entry(f"#{len(self.entries)}", len(self.entries)))
+        return len(self.entries) - 1
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def _finalize(self) -> None:
+        if not self._parts:
+            return
+        parts = ([self._lat] if self._lat is not None else []) + self._parts
+        self._lat = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
+        self._parts = []
+        d = np.concatenate([pooled_descriptor(self._lat[i : i + 2048]) for i in range(0, len(self._lat), 2048)])
+        self._mu = d.mean(axis=0)
+        sd = d.std(axis=0)
+        self._sd = np.where(sd > 1e-6 * max(float(sd.max()), 1e-12), sd, max(float(sd.max()), 1.0))
+        self._desc = self._standardize(d)
+
+    def _standardize(self, d: np.ndarray) -> np.ndarray:
+        return _normalize_rows((d - self._mu) / self._sd).astype(np.float32)
+
+    @property
+    def latents(self) -> np.ndarray:
+        """N×C×W float16."""
+        self._finalize()
+        if self._lat is None:
+            c, _, w = self.model.net.latent_shape
+            return np.zeros((0, c, w), np.float16)
+        return self._lat
+
+    def poses(self) -> np.ndarray:
+        """N×3 positions (NaN where unknown)."""
+        rows = [e.pose[:3, 3] if e.pose is not None else [np.nan] * 3 for e in self.entries]
+        return np.array(rows, float).reshape(-1, 3)
+
+    # ---- scoring
+    def prefilter(self, query: Query, candidates=None) -> tuple[np.ndarray, np.ndarray]:
+        """Cosine of pooled descriptors, max over the query's rolls: (similarity N, per-roll N×R)."""
+        self._finalize()
+        n = len(self)
+        qd = self._standardize(pooled_descriptor(query.latents))
+        if candidates is None:
+            per = self._desc @ qd.T
+        else:
+            per = np.full((n, len(qd)), np.nan, np.float32)
+            per[candidates] = self._desc[candidates] @ qd.T
+        with np.errstate(invalid="ignore"):
+            best = np.max(per, axis=1) if len(qd) > 1 else per[:, 0]
+        return best, per
+
+    def score(self, query: Query, candidates=None, prefilter: int | None = DEFAULT_PREFILTER,
+              rolls_per_candidate: int = 1, max_shift: int | None = None) -> Scores:
+        """Score one query against the database (or ``candidates``: a bool mask or indices).
+
+        With ``prefilter`` = N > 0 only the N best entries by pooled-descriptor cosine are scored
+        by the tail; ``None`` or 0 scores every candidate (one tail call per entry).
+        """
+        if self.model is None or len(self) == 0:
+            raise InputError("the database is empty")
+        n = len(self)
+        cand = np.arange(n) if candidates is None else np.asarray(candidates)
+        if cand.dtype == bool:
+            cand = np.flatnonzero(cand)
+        pf, per = self.prefilter(query, cand if candidates is not None else None)
+        out = Scores(np.full(n, np.nan, np.float32), pf.astype(np.float32), np.full(n, np.nan),
+                     np.zeros(n, np.int64), np.zeros(n, np.int64))
+        if len(cand) == 0:
+            return out
+        if prefilter:
+            k = min(int(prefilter), len(cand))
+            sel = cand[np.argpartition(-pf[cand], k - 1)[:k]] if k < len(cand) else cand
+        else:
+            sel = cand
+        sc, yaw, rp, sh = self.tail_scores(query, sel, per[sel], rolls_per_candidate, max_shift)
+        out.score[sel], out.yaw_deg[sel], out.roll_px[sel], out.shift_cols[sel] = sc, yaw, rp, sh
+        return out
+
+    def tail_scores(self, query: Query, idx, per: np.ndarray | None = None, rolls_per_candidate: int = 1,
+                    max_shift: int | None = None):
+        """(ĉ, yaw_deg, roll_px, shift_cols) of entries ``idx``: each is aligned to its best
+        query rolls (by prefilter similarity ``per``, len(idx)×R) and scored by the tail."""
+        idx = np.asarray(idx, dtype=np.int64)
+        R = len(query.latents)
+        if per is None:
+            per = self.prefilter(query)[1][idx]
+        m = max(1, min(int(rolls_per_candidate), R))
+        if max_shift is None:
+            step = query.width / (R * query.col_px)  # latent columns between rolls
+            max_shift = int(math.ceil(step / 2)) + 1 if R > 1 else 12
+        n = len(idx)
+        score, yaw = np.full(n, -np.inf), np.full(n, np.nan)
+        roll, shift = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        for s in range(0, n, _CHUNK):
+            sl = slice(s, s + _CHUNK)
+            rolls = np.argsort(-per[sl], axis=1, kind="stable")[:, :m]  # best rolls per entry
+            for j in range(m):
+                sc, y, rp, sh = self._align_and_tail(query, idx[sl], rolls[:, j], max_shift)
+                upd = sc > score[sl]
+                for arr, v in ((score, sc), (yaw, y), (roll, rp), (shift, sh)):
+                    arr[sl][upd] = v[upd]
+        return score, yaw, roll, shift
+
+    def _align_and_tail(self, query: Query, idx: np.ndarray, roll: np.ndarray, T: int):
+        import torch
+
+        from .encode import _one_thread
+
+        d = self.latents[idx].astype(np.float32)  # n×C×W
+        q = query.latents[roll]  # n×C×W
+        t = best_shift(q, d, T)
+        W = d.shape[2]
+        cols = np.arange(W)[None, :] + t[:, None]  # aligned[:, i] = q[:, i + t]
+        ok = (cols >= 0) & (cols < W)
+        a = np.take_along_axis(q, np.clip(cols, 0, W - 1)[:, None, :].repeat(q.shape[1], 1), axis=2)
+        a = np.where(ok[:, None, :], a, d)  # uncovered columns: zero delta
+        with _one_thread(), torch.inference_mode():
+            sc = self.model.net.tail(torch.from_numpy(a)[:, :, None, :], torch.from_numpy(d)[:, :, None, :]).numpy()
+        rp = query.rolls_px[roll]
+        yaw = _wrap_deg((query.col_px * t - rp) * 360.0 / query.width)
+        return sc.astype(np.float64), yaw, rp, t
+
+    def search(self, query: Query, k: int = 5, **kw) -> list[Match]:
+        """The ``k`` best matches by tail score (see :meth:`score`)."""
+        if kw.get("prefilter", DEFAULT_PREFILTER):
+            kw["prefilter"] = max(int(kw.get("prefilter", DEFAULT_PREFILTER)), int(k))  # rerank at least k
+        s = self.score(query, **kw)
+        key = s.rank_key
+        valid = np.flatnonzero(~np.isnan(s.score))
+        order = valid[np.argsort(-key[valid], kind="stable")][: max(0, int(k))]
+        qpos = query.pose[:3, 3] if query.pose is not None else None
+        res = []
+        for i in order:
+            e = self.entries[i]
+            dist = float(np.linalg.norm(e.pose[:3, 3] - qpos)) if (qpos is not None and e.pose is not None) else None
+            res.append(Match(int(i), float(s.score[i]), float(s.yaw_deg[i]), e, float(s.prefilter[i]),
+                             int(s.roll_px[i]), int(s.shift_cols[i]), dist))
+        return res
+
+
+def best_shift(q: np.ndarray, d: np.ndarray, T: int) -> np.ndarray:
+    """Linear column shift t ∈ [−T, T] maximising the normalised cross-correlation of
+    q[:, j] and d[:, j − t] over their overlap (per-channel centred), for n×C×W batches."""
+    qc = q - q.mean(axis=2, keepdims=True)
+    dc = d - d.mean(axis=2, keepdims=True)
+    G = np.matmul(qc.transpose(0, 2, 1), dc)  # n×W×W, G[j, i] = q_j · d_i
+    W = q.shape[2]
+    nq = np.concatenate([np.zeros((len(q), 1)), np.cumsum((qc * qc).sum(axis=1), axis=1)], axis=1)
+    nd = np.concatenate([np.zeros((len(d), 1)), np.cumsum((dc * dc).sum(axis=1), axis=1)], axis=1)
+    T = int(min(T, W - 8))
+    best = np.full(len(q), -np.inf)
+    arg = np.zeros(len(q), np.int64)
+    for t in sorted(range(-T, T + 1), key=lambda v: (abs(v), v)):  # ties keep the smaller shift
+        lo, hi = max(0, t), min(W, W + t)  # q columns j with 0 <= j - t < W
+        num = np.trace(G, offset=-t, axis1=1, axis2=2)
+        den = np.sqrt((nq[:, hi] - nq[:, lo]) * (nd[:, hi - t] - nd[:, lo - t]))
+        c = num / np.maximum(den, 1e-12)
+        upd = c > best
+        best[upd] = c[upd]
+        arg[upd] = t
+    return arg
