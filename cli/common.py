@@ -108,19 +108,12 @@ def write_stdout(data: bytes, force: bool) -> None:
 
 
 def read_input_bytes(path: str) -> bytes:
-    from reccodec.errors import RecError
+    from reccodec.container import open_binary
 
     if path == "-":
         return click.get_binary_stream("stdin").read()
-    try:
-        with open(path, "rb") as f:
-            return f.read()
-    except FileNotFoundError:
-        raise RecError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise RecError(f"{path}: is a directory") from None
-    except OSError as exc:
-        raise RecError(f"{path}: {exc.strerror}") from None
+    with open_binary(path) as f:
+        return f.read()
 
 
 def human(n: int) -> str:

@@ -584,14 +584,7 @@ class Archive:
     @classmethod
     def open(cls, path: str, recover: bool = False) -> "Archive":
         path = os.fspath(path)
-        try:
-            f = open(path, "rb")
-        except FileNotFoundError:
-            raise ContainerError(f"{path}: no such file") from None
-        except IsADirectoryError:
-            raise ContainerError(f"{path}: is a directory") from None
-        except OSError as exc:
-            raise ContainerError(f"{path}: {exc.strerror}") from None
+        f = container.open_binary(path)
         try:
             size = os.fstat(f.fileno()).st_size
             if size == 0:

@@ -31,7 +31,7 @@ __all__ = [
     "MAGIC", "INDEX_MAGIC", "FOOTER_MAGIC", "MAJOR", "MINOR",
     "FLAG_ARCHIVE_MEMBER", "FLAG_LATENT", "FLAGS_RESERVED",
     "Frame", "FrameInfo", "pack_frame", "unpack_frame", "pack_header", "unpack_header",
-    "read_frame_header", "RecFile", "ArchiveWriter", "is_rec",
+    "read_frame_header", "RecFile", "ArchiveWriter", "is_rec", "open_binary",
 ]
 
 MAGIC = b"\x89REC"
@@ -187,6 +187,19 @@ def unpack_frame(buf: bytes, offset: int = 0) -> tuple[Frame, int]:
     return Frame(info.header, payload, info.flags), info.end
 
 
+def open_binary(path: str | os.PathLike) -> BinaryIO:
+    """Open a file for reading; a missing file, a folder or an OS error is one clear line."""
+    path = os.fspath(path)
+    try:
+        return open(path, "rb")
+    except FileNotFoundError:
+        raise ContainerError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ContainerError(f"{path}: is a directory") from None
+    except OSError as exc:
+        raise ContainerError(f"{path}: {exc.strerror}") from None
+
+
 def is_rec(head: bytes) -> bool:
     return head[:4] == MAGIC
 
@@ -208,14 +221,7 @@ class RecFile:
     @classmethod
     def open(cls, path: str | os.PathLike) -> "RecFile":
         path = os.fspath(path)
-        try:
-            f = open(path, "rb")
-        except FileNotFoundError:
-            raise ContainerError(f"{path}: no such file") from None
-        except IsADirectoryError:
-            raise ContainerError(f"{path}: is a directory") from None
-        except OSError as exc:
-            raise ContainerError(f"{path}: {exc.strerror}") from None
+        f = open_binary(path)
         try:
             return cls._parse(path, f)
         except BaseException:
