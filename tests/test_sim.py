@@ -145,7 +145,7 @@ def test_beam_models():
 
 
 def test_cli_writes_loop_drive(tmp_path):
-    from cli.sim_cmd import sim as sim_cmd
+    from reccodec.cli.sim_cmd import sim as sim_cmd
 
     out = tmp_path / "drive"
     r = CliRunner().invoke(sim_cmd, ["--out", str(out), "--scans", "200", "--seed", "1", "--sensor", "vlp16", "-q"])
