@@ -323,7 +323,7 @@ def _describe(path: str) -> dict:
         "codec_params": h.get("codec_params", {}),
         "sensor": {k: sensor.get(k) for k in ("name", "fov_up", "fov_down", "height", "width", "max_range")},
         "points": h["points"],
-        "decoded_points": (h.get("stats") or {}).get("kept"),
+        "projected_points": (h.get("stats") or {}).get("kept"),
         "stats": h.get("stats", {}),
         "source": src,
         "model": h.get("model"),
@@ -347,6 +347,15 @@ def _latent_summary(lat) -> dict | None:
     if not isinstance(lat, dict):
         return None
     return {k: v for k, v in lat.items() if k != "data"} | {"bytes": len(lat.get("data", b"") or b"")}
+
+
+def _short(obj):
+    """Human view: binary blobs as their size."""
+    if isinstance(obj, dict):
+        return {str(k): _short(v) for k, v in obj.items()}
+    if isinstance(obj, bytes):
+        return f"<{len(obj)} bytes>"
+    return obj
 
 
 def _jsonable(obj):
@@ -388,9 +397,9 @@ def _print_info(d: dict) -> None:
     lines = [
         f"{d['file']}",
         f"  format      .rec v{d['version']}{' archive, %d frames' % d['frames'] if d['archive'] else ''}",
-        f"  codec       {d['codec']} {json.dumps(_jsonable(d['codec_params']))}",
+        f"  codec       {d['codec']} {json.dumps(_short(d['codec_params']))}",
         f"  sensor      {s['name']}: {s['fov_up']:+g}/{s['fov_down']:+g} deg, {s['height']}x{s['width']}",
-        f"  points      {human(d['points'])} in, {human(d['decoded_points'] or 0)} decoded",
+        f"  points      {human(d['points'])} in, {human(d['projected_points'] or 0)} kept as range-image pixels",
         f"  sizes       header {human(d['header_bytes'])} B, payload {human(d['payload_bytes'])} B, "
         f"file {human(d['file_bytes'])} B" + (f", ratio {d['ratio']:.2f}x" if d.get("ratio") else ""),
         f"  source      {d['source'].get('name', '?')} ({d['source'].get('format', '?')})",
