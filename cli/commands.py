@@ -45,6 +45,8 @@ def _guard(run: Run, label: str, fn, *args) -> None:
         raise SystemExit(130)
     except MemoryError:
         run.error(f"{label}: out of memory")
+    except BrokenPipeError:
+        raise  # a reader such as `head` closed stdout: click exits quietly
     except OSError as exc:
         run.error(f"{label}: {exc.strerror or one_line(exc)}")
     except Exception as exc:  # never a traceback; still one line and a non-zero exit
