@@ -70,7 +70,6 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, qui
         err("--prefilter must be >= 0 and --rolls between 1 and 64")
         sys.exit(EXIT_ERROR)
     try:
-        t0 = time.perf_counter()
         res = _run(query, paths, k, frame, fmt, prefilter, rolls)
     except RecError as exc:
         err(one_line(exc) if query in str(exc) else f"{query}: {one_line(exc)}")

@@ -8,8 +8,6 @@ import pytest
 
 from conftest import FIXTURES
 
-import torch  # noqa: E402
-
 from reccodec import api, container  # noqa: E402
 from reccodec.encode import model_for_sensor  # noqa: E402
 from reccodec.retrieve import LatentDB, best_shift, query_from_points, query_from_rec  # noqa: E402
