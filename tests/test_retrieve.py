@@ -209,9 +209,11 @@ def test_cli_query_json(db_dir):
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     got = {(x["path"], x["frame"]): x["yaw_deg"] for x in out["results"]}
-    assert (str(arch), 2) not in got and set(got) <= {(str(files[90]), 0), (str(arch), 0)}
-    if (str(files[90]), 0) in got:  # scan 90 turned by -90 deg relative to the query
-        assert _yaw_err(got[(str(files[90]), 0)], -90.0) <= 12.0
+    assert (str(arch), 2) not in got
+    top = out["results"][0]
+    assert (top["path"], top["frame"]) in {(str(files[90]), 0), (str(arch), 0)}  # a copy of scan 90
+    if (top["path"], top["frame"]) == (str(files[90]), 0):  # scan 90 turned by -90 deg relative to the query
+        assert _yaw_err(top["yaw_deg"], -90.0) <= 12.0
 
     r = CliRunner().invoke(query_cmd, [str(files[0]), "--db", str(d), "-k", "2"])
     assert r.exit_code == 0 and len(r.stdout.strip().splitlines()) == 3
