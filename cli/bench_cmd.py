@@ -19,27 +19,16 @@ def bench_cmd(files, out_dir, scans, codecs, no_ssim, sensor, repeats, quiet):
 
     Writes results.json, results.md and rate–distortion plots to --out.
     """
-    import os
+    from reccodec.threads import one_thread_env
 
     # one thread, set before numpy/open3d/torch load (OpenMP and BLAS read the env at load time)
-    saved = {v: os.environ.get(v) for v in _THREAD_VARS}
-    os.environ.update({v: "1" for v in _THREAD_VARS})
-    try:
+    with one_thread_env():
         from reccodec.bench import single_threaded
         from reccodec.codecs import codec_ids
 
         learned = "recnet" in codec_ids() and (codecs is None or "recnet" in codecs)
         with single_threaded(import_torch=learned):
             _bench(files, out_dir, scans, codecs, no_ssim, sensor, repeats, quiet)
-    finally:
-        for v, val in saved.items():
-            if val is None:
-                os.environ.pop(v, None)
-            else:
-                os.environ[v] = val
-
-
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _bench(files, out_dir, scans, codecs, no_ssim, sensor, repeats, quiet):

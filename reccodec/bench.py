@@ -33,6 +33,7 @@ from .baselines import BenchCodec, recnet_loss_variants
 from .metrics import KITTI_PEAK, evaluate
 from .projection import project, unproject
 from .sensor import Sensor, get_sensor
+from .threads import one_thread_env
 
 __all__ = [
     "SCHEMA",
@@ -168,36 +169,29 @@ def load_scan(path: str, sensor: Sensor) -> ScanData:
 def single_threaded(import_torch: bool = False):
     """One thread for OpenMP/BLAS (env; effective for libraries loaded later) and torch, with
     fixed numpy/torch seeds; previous thread count, env and RNG states are restored on exit."""
-    saved_env = {v: os.environ.get(v) for v in _THREAD_VARS}
-    os.environ.update({v: "1" for v in _THREAD_VARS})
-    np_state = np.random.get_state()
-    np.random.seed(0)
-    torch = None
-    if import_torch or "torch" in sys.modules:
-        try:
-            import torch
-        except Exception:
-            torch = None
-    if torch is not None:
-        threads = torch.get_num_threads()
-        t_state = torch.random.get_rng_state()
-        torch.set_num_threads(1)
-        torch.manual_seed(0)
-    try:
-        yield
-    finally:
-        np.random.set_state(np_state)
+    with one_thread_env():
+        np_state = np.random.get_state()
+        np.random.seed(0)
+        torch = None
+        if import_torch or "torch" in sys.modules:
+            try:
+                import torch
+            except Exception:
+                torch = None
         if torch is not None:
-            torch.set_num_threads(threads)
-            torch.random.set_rng_state(t_state)
-        for v, val in saved_env.items():
-            if val is None:
-                os.environ.pop(v, None)
-            else:
-                os.environ[v] = val
+            threads = torch.get_num_threads()
+            t_state = torch.random.get_rng_state()
+            torch.set_num_threads(1)
+            torch.manual_seed(0)
+        try:
+            yield
+        finally:
+            np.random.set_state(np_state)
+            if torch is not None:
+                torch.set_num_threads(threads)
+                torch.random.set_rng_state(t_state)
 
 
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _timed(fn, arg, repeats: int, budget_s: float = 0.5):

@@ -7,7 +7,7 @@ stable names; ``auto`` estimates the field of view and the row count from a clou
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -191,7 +191,3 @@ def _closest_preset(fov_up: float, fov_down: float, rows: int) -> Sensor | None:
         if best is None or err < best[0]:
             best = (err, s)
     return None if best is None else best[1]
-
-
-def sensor_dict(sensor: Sensor) -> dict:
-    return asdict(sensor)
