@@ -5,7 +5,7 @@
 
 Reads KITTI ``.bin`` scans: a sequence directory (``--data``, e.g. from ``reccodec sim``) or,
 by default, a temporary KITTI layout whose frames are links to the three fixture scans.
-Each run writes one archive with :func:`reccodec.archive.create_archive` (local process pool,
+Each run writes one archive with :func:`reccodec.batch.create_archive` (local process pool,
 spawned workers, one torch thread each). ``wall`` counts everything, worker start-up included;
 ``steady`` is the rate after the first 2·T frames. Peak RSS is measured in a fresh process per
 frame count (``VmHWM`` of the writer, and the largest ``VmHWM`` among its worker processes).
@@ -69,7 +69,7 @@ def _descendants(root: int) -> list[int]:
 
 
 def run_once(seq: str, n: int, codec: str, latent: bool, threads: int, out: str, sample=None) -> dict:
-    from reccodec import archive
+    from reccodec import batch as archive
 
     items, meta = archive.collect_inputs([seq])
     items = items[:n]

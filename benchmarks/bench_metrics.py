@@ -1,4 +1,4 @@
-"""Time each metric of :mod:`reccodec.metrics` on one real KITTI scan pair, single-threaded.
+"""Time each metric of :mod:`reccodec.eval.metrics` on one real KITTI scan pair, single-threaded.
 
     python benchmarks/bench_metrics.py [--scan fixtures/kitti00_000000.bin] [--noise 0.02]
 
@@ -17,7 +17,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from reccodec import metrics  # noqa: E402
+from reccodec.eval import metrics  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

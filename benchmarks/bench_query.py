@@ -1,4 +1,4 @@
-"""Query speed of :class:`reccodec.retrieve.LatentDB` on a 10k-entry database, single-threaded.
+"""Query speed of :class:`reccodec.search.retrieve.LatentDB` on a 10k-entry database, single-threaded.
 
     python benchmarks/bench_query.py [--entries 10000] [--queries 10] [--prefilter 48]
                                      [--data DIR_KITTI_LAYOUT [--sequence 00]]
@@ -24,9 +24,9 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
-from reccodec.encode import model_for_sensor  # noqa: E402
+from reccodec.codecs.recnet.engine import model_for_sensor  # noqa: E402
 from reccodec.projection import project  # noqa: E402
-from reccodec.retrieve import LatentDB, Query, col_px, encode_query  # noqa: E402
+from reccodec.search.retrieve import LatentDB, Query, col_px, encode_query  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +60,7 @@ def _synthetic_db(model, queries, n, seed=0):
 
 
 def _recall_cost(model, data, sequence, prefilter, rolls):
-    from reccodec.placerec import encode_sequence, protocol_mask
+    from reccodec.eval.placerec import encode_sequence, protocol_mask
 
     enc = encode_sequence(data, sequence, model, rolls, 6, cache_dir=os.path.join("/tmp", "reccodec-bench-cache"))
     db = LatentDB.from_latents(model, enc.latents)

@@ -1,4 +1,4 @@
-"""Benchmark the lossless range-image coder (reccodec.predictive) against PNG-16, JPEG-XL and zstd.
+"""Benchmark the lossless range-image coder (reccodec.codecs.range.predictive) against PNG-16, JPEG-XL and zstd.
 
     python benchmarks/bench_range.py [scan.bin] [--step 0.02] [--repeat 30] [--level 3]
 
@@ -22,7 +22,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import zstandard  # noqa: E402
 
-from reccodec import predictive  # noqa: E402
+from reccodec.codecs.range import predictive  # noqa: E402
 from reccodec.projection import project  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 

@@ -40,8 +40,8 @@ def main(paths):
 
     torch.set_num_threads(1)
     from reccodec import api
-    from reccodec.encode import model_for_sensor
-    from reccodec.metrics import evaluate
+    from reccodec.codecs.recnet.engine import model_for_sensor
+    from reccodec.eval.metrics import evaluate
     from reccodec.projection import project, unproject
     from reccodec.sensor import get_sensor
 

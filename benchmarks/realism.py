@@ -84,7 +84,7 @@ def mean_stats(scans) -> dict:
 
 
 def load_kitti(root: str, max_scans: int):
-    from reccodec.datasets import KittiSequence
+    from reccodec.learn.datasets import KittiSequence
 
     ds = KittiSequence(root, "00")
     idx = np.unique(np.linspace(0, len(ds) - 1, min(max_scans, len(ds))).round().astype(int))

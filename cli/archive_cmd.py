@@ -11,7 +11,7 @@ from .common import REC_SUFFIX, Run, human, one_line
 
 
 def looks_like_archive(path: str) -> bool:
-    from reccodec.archive import is_archive
+    from reccodec.batch import is_archive
 
     return is_archive(path)
 
@@ -20,7 +20,7 @@ def looks_like_archive(path: str) -> bool:
 def compress_archive(run: Run, files, output, codec, sensor, opts, fmt, force, recursive, wanted, poses, calib,
                      threads, engine, scheduler, resume) -> None:
     """``compress -o FILE.rec`` over a directory or several files: one archive."""
-    from reccodec import archive
+    from reccodec import batch as archive
     from reccodec.errors import RecError
     from reccodec.sensor import Sensor
 
@@ -68,7 +68,7 @@ def compress_archive(run: Run, files, output, codec, sensor, opts, fmt, force, r
 
 # --------------------------------------------------------------------------- decompress
 def decompress_archive(run: Run, path, output, fmt, force, frames, merge, voxel, poses, calib) -> None:
-    from reccodec import archive
+    from reccodec import batch as archive
 
     root = path[: -len(REC_SUFFIX)] if path.endswith(REC_SUFFIX) else path + ".d"
     if merge:
@@ -91,10 +91,10 @@ def decompress_archive(run: Run, path, output, fmt, force, frames, merge, voxel,
 # --------------------------------------------------------------------------- test
 def test_archive(run: Run, path: str) -> None:
     """Decode every frame of an archive; report each bad one by index."""
-    from reccodec.archive import Archive
+    from reccodec.container import RecFile
     from reccodec.errors import RecError
 
-    with Archive.open(path, recover=True) as ar:
+    with RecFile.open(path, recover=True) as ar:
         if ar.problem:
             run.error(f"{path}: {ar.problem}; {len(ar)} frames found by walking the file")
         bad, n = [], 0
@@ -138,9 +138,9 @@ def list_cmd(files, as_json, check, quiet, verbose):
     records = []
 
     def one(path):
-        from reccodec.archive import Archive
+        from reccodec.container import RecFile
 
-        with Archive.open(path, recover=check) as ar:
+        with RecFile.open(path, recover=check) as ar:
             if ar.problem:
                 run.error(f"{path}: {ar.problem}; {len(ar)} frames found by walking the file")
             rows = []

@@ -23,7 +23,7 @@ def bench_cmd(files, out_dir, scans, codecs, no_ssim, sensor, repeats, quiet):
 
     # one thread, set before numpy/open3d/torch load (OpenMP and BLAS read the env at load time)
     with one_thread_env():
-        from reccodec.bench import single_threaded
+        from reccodec.eval.bench import single_threaded
         from reccodec.codecs import codec_ids
 
         learned = "recnet" in codec_ids() and (codecs is None or "recnet" in codecs)
@@ -32,10 +32,10 @@ def bench_cmd(files, out_dir, scans, codecs, no_ssim, sensor, repeats, quiet):
 
 
 def _bench(files, out_dir, scans, codecs, no_ssim, sensor, repeats, quiet):
-    from reccodec.baselines import bench_codecs
-    from reccodec.bench import bench_config, collect_inputs, run_bench, table2_note, write_outputs
+    from reccodec.eval.baselines import bench_codecs
+    from reccodec.eval.bench import bench_config, collect_inputs, run_bench, table2_note, write_outputs
     from reccodec.errors import RecError
-    from reccodec.metrics import KITTI_PEAK
+    from reccodec.eval.metrics import KITTI_PEAK
     from reccodec.sensor import get_sensor
 
     notes: list[str] = []

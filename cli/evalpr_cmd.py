@@ -47,7 +47,7 @@ def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits
     distributions and AUC of known pairs (consecutive scans ≤ 3 m vs scans > 20 m apart).
     """
     from reccodec.errors import RecError
-    from reccodec.placerec import PROTOCOLS, run_eval
+    from reccodec.eval.placerec import PROTOCOLS, run_eval
 
     protos = PROTOCOLS if "all" in protocols else tuple(dict.fromkeys(protocols))
     if prefilter < 0 or not 1 <= rolls <= 64:

@@ -46,7 +46,7 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, qui
     poses are known (header meta.pose or the archive index).
     """
     from reccodec.errors import RecError
-    from reccodec.retrieve import DEFAULT_PREFILTER, DEFAULT_ROLLS
+    from reccodec.search.retrieve import DEFAULT_PREFILTER, DEFAULT_ROLLS
 
     prefilter = DEFAULT_PREFILTER if prefilter is None else prefilter
     rolls = DEFAULT_ROLLS if rolls is None else rolls
@@ -115,7 +115,7 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, qui
 
 def _run(query, paths, k, frame, fmt, prefilter, rolls):
     from reccodec.errors import InputError
-    from reccodec.retrieve import LatentDB, query_from_points, query_from_rec
+    from reccodec.search.retrieve import LatentDB, query_from_points, query_from_rec
 
     if not os.path.exists(query):
         raise InputError(f"{query}: no such file")

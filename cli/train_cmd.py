@@ -30,7 +30,7 @@ def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, sensor, variant, ho
     from tqdm import tqdm
 
     from reccodec.sensor import get_sensor
-    from reccodec.train import TrainConfig, train
+    from reccodec.learn.train import TrainConfig, train
 
     s = get_sensor(sensor)
     if variant is None:

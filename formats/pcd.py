@@ -10,7 +10,7 @@ from reccodec.errors import FormatError
 
 from . import lzf
 from .cloud import PointCloud
-from .registry import pick_field, register_format
+from .registry import header_lines, pick_field, register_format
 
 _KEYS = {"VERSION", "FIELDS", "COLUMNS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA"}
 _TYPES = {("F", 2): "<f2", ("F", 4): "<f4", ("F", 8): "<f8"}
@@ -34,26 +34,16 @@ def _parse_header(buf: bytes, path: str):
     """Returns (fields, dtypes, counts, n_points, data_kind, data_offset)."""
     hdr: dict[str, list[str]] = {}
     pos = 0
-    for _ in range(_MAX_HEADER_LINES):
-        nl = buf.find(b"\n", pos)
-        if nl < 0:
-            raise FormatError(f"{path}: truncated PCD header (no DATA line)")
-        raw, pos = buf[pos:nl], nl + 1
-        try:
-            line = raw.decode("ascii").strip()
-        except UnicodeDecodeError:
-            raise FormatError(f"{path}: not a PCD file (non-ASCII header)") from None
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+    lines = header_lines(buf, 0, max_lines=_MAX_HEADER_LINES, truncated=f"{path}: truncated PCD header (no DATA line)",
+                         too_long=f"{path}: PCD header too long (no DATA line)",
+                         non_ascii=f"{path}: not a PCD file (non-ASCII header)", skip=lambda w: w[0].startswith("#"))
+    for line, parts, pos in lines:
         key = parts[0].upper()
         if key not in _KEYS:
             raise FormatError(f"{path}: not a PCD file (unexpected header line {line[:40]!r})")
         hdr["FIELDS" if key == "COLUMNS" else key] = parts[1:]
         if key == "DATA":
             break
-    else:
-        raise FormatError(f"{path}: PCD header too long (no DATA line)")
 
     fields = hdr.get("FIELDS")
     if not fields:

@@ -7,7 +7,7 @@ import numpy as np
 from reccodec.errors import FormatError
 
 from .cloud import PointCloud
-from .registry import pick_field, register_format
+from .registry import header_lines, pick_field, register_format
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -26,17 +26,10 @@ def _parse_header(buf: bytes, path: str):
     pos = buf.find(b"\n") + 1
     fmt = None
     elements: list[tuple[str, int, list]] = []
-    for _ in range(_MAX_HEADER_LINES):
-        nl = buf.find(b"\n", pos)
-        if nl < 0:
-            raise FormatError(f"{path}: truncated PLY header (no end_header)")
-        raw, pos = buf[pos:nl], nl + 1
-        try:
-            parts = raw.decode("ascii").split()
-        except UnicodeDecodeError:
-            raise FormatError(f"{path}: non-ASCII PLY header") from None
-        if not parts or parts[0] in ("comment", "obj_info"):
-            continue
+    lines = header_lines(buf, pos, max_lines=_MAX_HEADER_LINES, truncated=f"{path}: truncated PLY header (no end_header)",
+                         too_long=f"{path}: PLY header too long (no end_header)", non_ascii=f"{path}: non-ASCII PLY header",
+                         skip=lambda w: w[0] in ("comment", "obj_info"))
+    for _line, parts, pos in lines:
         key = parts[0]
         if key == "end_header":
             break
@@ -59,8 +52,6 @@ def _parse_header(buf: bytes, path: str):
                 raise FormatError(f"{path}: bad PLY property line {' '.join(parts)!r}")
         else:
             raise FormatError(f"{path}: unexpected PLY header line {' '.join(parts)[:40]!r}")
-    else:
-        raise FormatError(f"{path}: PLY header too long (no end_header)")
     if fmt is None:
         raise FormatError(f"{path}: PLY header has no format line")
     return fmt, elements, pos

@@ -78,6 +78,26 @@ def pick_field(names, candidates=INTENSITY_NAMES) -> str | None:
     return None
 
 
+def header_lines(buf: bytes, pos: int, *, max_lines: int, truncated: str, too_long: str, non_ascii: str,
+                 skip: Callable[[list[str]], bool] = lambda parts: False):
+    """Yield ``(line, words, end)`` for each non-blank ASCII header line of a text-headed file
+    (PCD, PLY) from byte ``pos``; ``end`` is where the next line starts. The caller stops at its
+    end-of-header keyword; the three messages name what went wrong otherwise."""
+    for _ in range(max_lines):
+        nl = buf.find(b"\n", pos)
+        if nl < 0:
+            raise FormatError(truncated)
+        raw, pos = buf[pos:nl], nl + 1
+        try:
+            line = raw.decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise FormatError(non_ascii) from None
+        parts = line.split()
+        if parts and not skip(parts):
+            yield line, parts, pos
+    raise FormatError(too_long)
+
+
 def _check_input(path: str) -> None:
     try:
         os.stat(path)

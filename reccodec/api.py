@@ -1,7 +1,9 @@
 """Compress a point cloud into `.rec` bytes and back (the library entry points).
 
-compress:   drop non-finite points → project (eq. 1) → codec → `.rec` frame
-decompress: verify frame → codec → inverse projection at pixel centres
+compress:   drop non-finite points → sensor (preset or fitted) → codec (an image codec projects
+            by eq. 1) → latent descriptor → `.rec` frame
+decompress: verify frame → codec → :class:`~reccodec.cloud.Cloud` (image codecs unproject at
+            pixel centres)
 """
 
 from __future__ import annotations
@@ -13,10 +15,12 @@ import numpy as np
 from . import container
 from .codecs import codec_class, get_codec
 from .errors import CodecError, ContainerError, InputError, SensorError
-from .projection import ProjectionStats, project, unproject
+from .cloud import Cloud
+from .projection import ProjectionStats, project
 from .sensor import Sensor, get_sensor
 
-__all__ = ["CompressResult", "compress", "decompress", "decode_frame", "DEFAULT_CODEC"]
+__all__ = ["CompressResult", "compress", "decompress", "decompress_cloud", "decode_frame", "decode_frame_cloud",
+           "latent_descriptor", "DEFAULT_CODEC"]
 
 DEFAULT_CODEC = "recnet"
 DESCRIPTOR_BITS = 6  # latent precision embedded in non-recnet frames for place recognition
@@ -39,6 +43,13 @@ def _as_xyz(xyz) -> np.ndarray:
     return a[:, :3]
 
 
+def _per_point(name: str, v, n: int) -> np.ndarray:
+    a = np.asarray(v)
+    if a.ndim != 1 or len(a) != n:
+        raise InputError(f"{name} must have one value per point ({n}), got shape {a.shape}")
+    return a
+
+
 def compress(
     xyz,
     *,
@@ -47,34 +58,47 @@ def compress(
     source: dict | None = None,
     meta: dict | None = None,
     latent: bool = True,
+    intensity=None,
+    attrs: dict | None = None,
     **codec_options,
 ) -> CompressResult:
-    """Encode an N×3 cloud as one `.rec` frame.
+    """Encode an N×3 cloud (with optional per-point ``intensity`` and ``attrs`` such as
+    ``ring``) as one `.rec` frame.
 
-    Non-finite points and points the projection cannot place are dropped and counted in
+    Non-finite points, and points the codec cannot place, are dropped and counted in
     ``result.stats``. An empty cloud gives a valid frame with no points. With ``latent``, the
     header carries the RecNet latent descriptor for place recognition whatever the codec
     (when a shipped model fits the sensor), so retrieval never decodes geometry.
     """
+    if isinstance(xyz, Cloud):
+        cloud_in = xyz
+        xyz, intensity = cloud_in.xyz, cloud_in.intensity if intensity is None else intensity
+        attrs = dict(cloud_in.attrs, **(attrs or {}))
     pts = _as_xyz(xyz)
+    n = len(pts)
+    inten = None if intensity is None else _per_point("intensity", intensity, n)
+    extra = {k: _per_point(k, v, n) for k, v in (attrs or {}).items()}
     finite = np.isfinite(pts).all(axis=1)
     n_nonfinite = int(np.count_nonzero(~finite))
     if n_nonfinite:
         pts = pts[finite]
+        inten = None if inten is None else inten[finite]
+        extra = {k: v[finite] for k, v in extra.items()}
     if isinstance(sensor, str) and sensor.strip().lower() == "auto" and len(pts) == 0:
         sensor = "kitti-hdl64"  # nothing to estimate from; the frame is empty anyway
     sens = get_sensor(sensor, points=pts)
     enc = get_codec(codec, **codec_options)
-    image = project(pts, sens)
-    image.stats.input += n_nonfinite
-    image.stats.nonfinite += n_nonfinite
-    params, payload = enc.compress(image)
+    cloud = Cloud(pts, inten, extra, sens)
+    params, payload = enc.encode(cloud)
+    stats = enc.stats if enc.stats is not None else ProjectionStats(input=len(pts), kept=len(pts))
+    stats.input += n_nonfinite
+    stats.nonfinite += n_nonfinite
     header = {
         "codec": enc.codec_id,
         "codec_params": params,
         "sensor": sens.to_dict(),
-        "points": int(len(finite)),
-        "stats": image.stats.to_dict(),
+        "points": int(n),
+        "stats": stats.to_dict(),
     }
     if source:
         header["source"] = dict(source)
@@ -82,15 +106,19 @@ def compress(
         header["meta"] = dict(meta)
     header.update(enc.header_extras())
     if latent and "latent" not in header:
-        header.update(latent_descriptor(image))
+        image = enc.image if enc.image is not None else None
+        if image is None and len(pts):
+            image = project(pts, sens)
+        if image is not None:
+            header.update(latent_descriptor(image))
     data = container.pack_frame(header, payload)
-    return CompressResult(data, header, sens, image.stats)
+    return CompressResult(data, header, sens, stats)
 
 
 def latent_descriptor(image) -> dict:
     """Header keys ``latent`` (6-bit latent, zstd) and ``model`` for a range image, or {}."""
-    from .encode import model_for_sensor
-    from .pack import pack_latent
+    from .codecs.recnet.engine import model_for_sensor
+    from .codecs.recnet.pack import pack_latent
 
     if not image.mask.any():
         return {}  # an empty scan has nothing to recognise
@@ -102,8 +130,8 @@ def latent_descriptor(image) -> dict:
     return {"latent": dict(params, encoding="zstd", data=blob), "model": {"id": model.id, "sha256": model.sha256}}
 
 
-def decode_frame(frame: container.Frame) -> np.ndarray:
-    """Decoded N×3 float32 points of a verified frame."""
+def decode_frame_cloud(frame: container.Frame) -> Cloud:
+    """The decoded :class:`Cloud` of a verified frame (attributes the codec keeps included)."""
     header = frame.header
     try:
         sens = Sensor.from_dict(header["sensor"])
@@ -113,15 +141,30 @@ def decode_frame(frame: container.Frame) -> np.ndarray:
     if not isinstance(params, dict):
         raise ContainerError("corrupt header (codec_params)")
     dec = codec_class(header["codec"]).for_header(header)
-    img = dec.decompress(params, frame.payload, sens)
-    if img.shape != sens.shape:
-        raise CodecError("decoded image does not match the sensor resolution")
-    return unproject(img, sens)
+    cloud = dec.decode(params, frame.payload, sens)
+    cloud.sensor = sens
+    return cloud
+
+
+def decode_frame(frame: container.Frame) -> np.ndarray:
+    """Decoded N×3 float32 points of a verified frame."""
+    return decode_frame_cloud(frame).xyz
+
+
+def _single(data: bytes) -> container.Frame:
+    frame, end = container.unpack_frame(data, 0)
+    if end != len(data):
+        raise ContainerError("trailing data after frame (use RecFile for archives)")
+    return frame
 
 
 def decompress(data: bytes) -> tuple[np.ndarray, dict]:
     """Decode a single-frame `.rec` from bytes; returns (points N×3 float32, header)."""
-    frame, end = container.unpack_frame(data, 0)
-    if end != len(data):
-        raise ContainerError("trailing data after frame (use RecFile for archives)")
+    frame = _single(data)
     return decode_frame(frame), frame.header
+
+
+def decompress_cloud(data: bytes) -> tuple[Cloud, dict]:
+    """Decode a single-frame `.rec` from bytes; returns (:class:`Cloud`, header)."""
+    frame = _single(data)
+    return decode_frame_cloud(frame), frame.header

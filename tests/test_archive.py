@@ -16,11 +16,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from reccodec import api, archive
+from reccodec import api
+from reccodec import batch as archive
 from reccodec.cli import main
 from reccodec.cli.archive_cmd import list_cmd
 from reccodec.container import RecFile
-from reccodec.datasets import KittiSequence
+from reccodec.errors import RecError
+from reccodec.learn.datasets import KittiSequence
 
 # KITTI odometry 00's velodyne -> left camera transform (calib.txt's Tr line)
 KITTI00_CALIB = (
@@ -85,7 +87,7 @@ def test_archive_index_poses_and_random_access(drive, kitti):
     ks = KittiSequence(str(kitti.parent.parent), "00")
     with RecFile.open(drive) as rf:  # the container's own reader accepts it
         assert rf.archive and len(rf) == 3
-    with archive.Archive.open(drive) as ar:
+    with RecFile.open(drive) as ar:
         assert ar.indexed and len(ar) == 3
         assert ar.meta["sequence"] == "00" and ar.meta["codec"] == "range"
         off = 0
@@ -116,7 +118,7 @@ def test_list_json_and_text(drive):
 
 
 def _has_model() -> bool:
-    from reccodec.encode import model_for_sensor
+    from reccodec.codecs.recnet.engine import model_for_sensor
     from reccodec.errors import RecError
     from reccodec.sensor import get_sensor
 
@@ -131,13 +133,13 @@ def test_latent_location(kitti, tmp_path):
     assert _has_model(), "no shipped RecNet model for kitti-hdl64"
     out = tmp_path / "lat.rec"
     assert run("compress", "-r", kitti, "-o", out, "--codec", "range", "--sensor", "kitti-hdl64", "-q").exit_code == 0
-    with archive.Archive.open(out) as ar:
+    with RecFile.open(out) as ar:
         assert all(e["latent_in"] == "header" for e in ar.entries)
         assert "data" in ar.read_header(1)["latent"]
     out = tmp_path / "net.rec"
     res = run("compress", "-r", kitti, "-o", out, "--codec", "recnet", "--sensor", "kitti-hdl64", "-q")
     assert res.exit_code == 0, res.stderr
-    with archive.Archive.open(out) as ar:
+    with RecFile.open(out) as ar:
         assert all(e["latent_in"] == "payload" and e["codec"] == "recnet" for e in ar.entries)
         assert len(ar.decode(0)) > 1000
 
@@ -161,7 +163,7 @@ def test_several_files_need_archive_flag(tmp_path):
     assert res.exit_code == 1 and "--calib" in res.stderr and not (tmp_path / "x.rec").exists()
     res = run("compress", "--archive", b, a, "-o", tmp_path / "x.rec", "--poses", poses, "--calib", "identity", *FAST)
     assert res.exit_code == 0, res.stderr
-    with archive.Archive.open(tmp_path / "x.rec") as ar:
+    with RecFile.open(tmp_path / "x.rec") as ar:
         assert [e["name"] for e in ar.entries] == ["000002.bin", "000001.bin"]  # order given
         assert [e["frame"] for e in ar.entries] == [2, 1]  # numeric names index the poses
         np.testing.assert_allclose(ar.pose(0), _poses(3)[2])
@@ -176,7 +178,7 @@ def test_parse_frames():
     assert archive.parse_frames("7,0:2,7", 10) == [7, 0, 1]
     assert archive.parse_frames(None, 3) == [0, 1, 2]
     for bad in ("1:2:0", "x", "1:2:3:4", "10"):
-        with pytest.raises(archive.RecError):
+        with pytest.raises(RecError):
             archive.parse_frames(bad, 10)
 
 
@@ -186,7 +188,7 @@ def test_decompress_frames_slice(drive, tmp_path):
     res = run("decompress", drive, "--frames", "1:", "-o", out, "-q")
     assert res.exit_code == 0, res.stderr
     assert sorted(p.name for p in out.iterdir()) == ["000090.bin", "000199.bin"]
-    with archive.Archive.open(drive) as ar:
+    with RecFile.open(drive) as ar:
         back = np.fromfile(out / "000199.bin", np.float32).reshape(-1, 4)
         assert np.array_equal(back[:, :3], ar.decode(2))
     res = run("decompress", drive, "--frames", "0", "-o", out, "--format", "pcd", "-q")
@@ -215,7 +217,7 @@ def test_merge_map(drive, tmp_path):
 
     got = read_points(out).xyz
     ref = archive.VoxelMap(0.5)
-    with archive.Archive.open(drive) as ar:
+    with RecFile.open(drive) as ar:
         for i in range(len(ar)):
             ref.add(archive.transform(ar.decode(i), ar.pose(i)))
     np.testing.assert_allclose(got, ref.points(), atol=1e-4)
@@ -255,7 +257,7 @@ def test_resume_truncated_partial(tmp_path):
     seq = make_kitti(tmp_path / "k", range(5), n_poses=5, link=True)
     ref = tmp_path / "ref.rec"
     assert run("compress", "-r", seq, "-o", ref, *FAST).exit_code == 0
-    with archive.Archive.open(ref) as ar:
+    with RecFile.open(ref) as ar:
         cut = ar.entries[2]["offset"] + ar.entries[2]["length"] // 2  # torn inside frame 2
     out = tmp_path / "out.rec"
     part = tmp_path / "out.rec.part"
@@ -307,7 +309,7 @@ def _flip(path: Path, pos: int, out: Path) -> Path:
 
 @pytest.mark.parametrize("where", ["payload", "header"])
 def test_corrupt_frame_is_reported_and_others_decode(drive, tmp_path, where):
-    with archive.Archive.open(drive) as ar:
+    with RecFile.open(drive) as ar:
         e = ar.entries[1]
     pos = e["offset"] + (e["header_length"] // 2 + 20 if where == "header" else e["length"] - 100)
     bad = _flip(drive, pos, tmp_path / "bad.rec")
@@ -324,7 +326,7 @@ def test_corrupt_frame_is_reported_and_others_decode(drive, tmp_path, where):
 
 
 def test_corrupt_index_falls_back_to_walking(drive, tmp_path):
-    with archive.Archive.open(drive) as ar:
+    with RecFile.open(drive) as ar:
         idx = ar.entries[-1]["offset"] + ar.entries[-1]["length"]
     bad = _flip(drive, idx + 12, tmp_path / "idx.rec")
     res = run("test", bad)
@@ -349,7 +351,7 @@ def test_archive_golden(tmp_path, regen_golden):
     if regen_golden:
         path.write_bytes(data)
     assert path.read_bytes() == data, "archive writer output changed; bump the format version or regenerate"
-    with archive.Archive.open(path) as ar:
+    with RecFile.open(path) as ar:
         assert [e["frame"] for e in ar.entries] == [0, 90, 199]
         assert [e["timestamp"] for e in ar.entries] == pytest.approx([0.05, 9.05, 19.95])
         assert ar.entries[0]["header_length"] > 0 and ar.entries[2]["codec"] == "range"

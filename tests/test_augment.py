@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from reccodec import augment as aug
+from reccodec.learn import augment as aug
 from reccodec.projection import project, unproject
 from reccodec.sensor import get_sensor
 

@@ -10,12 +10,12 @@ import zstandard
 from click.testing import CliRunner
 from scipy.spatial import cKDTree
 
-from reccodec import baselines
-from reccodec.baselines import IMAGE_STEP, BenchCodec, bench_codecs, bench_names
-from reccodec.bench import SCHEMA_VERSION, TIMING_FIELDS, collect_inputs
+from reccodec.eval import baselines
+from reccodec.eval.baselines import IMAGE_STEP, BenchCodec, bench_codecs, bench_names
+from reccodec.eval.bench import SCHEMA_VERSION, TIMING_FIELDS, collect_inputs
 from reccodec.cli.bench_cmd import bench_cmd
 from reccodec.codecs import _REGISTRY, codec_ids
-from reccodec.codecs.base import Codec
+from reccodec.codecs.base import ImageCodec
 from reccodec.projection import project, unproject
 from reccodec.sensor import get_sensor
 
@@ -198,7 +198,7 @@ def test_bench_skips_missing_library(tmp_path, kitti_path, monkeypatch):
 
 
 # --------------------------------------------------------------------------- learned codec hook
-class FakeRecnet(Codec):
+class FakeRecnet(ImageCodec):
     """Stands in for the learned codec: coarse range quantization (step from latent_bits)."""
 
     codec_id = "recnet"
@@ -208,11 +208,11 @@ class FakeRecnet(Codec):
         self.step = 0.02 if int(latent_bits) == 16 else 0.2
         self.model = model
 
-    def compress(self, image):
+    def encode_image(self, image):
         q = np.where(image.range > 0, np.rint(image.range / self.step) + 1, 0).astype("<u2")
         return {"step": self.step}, zstandard.ZstdCompressor(level=3).compress(q.tobytes())
 
-    def decompress(self, params, payload, sensor):
+    def decode_image(self, params, payload, sensor):
         q = np.frombuffer(zstandard.ZstdDecompressor().decompress(payload), dtype="<u2").reshape(sensor.shape)
         return np.where(q > 0, (q.astype(np.float32) - 1) * params["step"], 0).astype(np.float32)
 
@@ -237,7 +237,7 @@ def test_recnet_included_when_registered(tmp_path, kitti_path, monkeypatch):
 
 
 class BrokenRecnet(FakeRecnet):
-    def compress(self, image):
+    def encode_image(self, image):
         from reccodec.errors import CodecError
 
         raise CodecError("no trained model for this sensor")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reccodec.datasets import KittiSequence, available_datasets, get_dataset, read_calib, register_dataset, scan_times
+from reccodec.learn.datasets import KittiSequence, available_datasets, get_dataset, read_calib, register_dataset, scan_times
 from reccodec.errors import RecError
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"

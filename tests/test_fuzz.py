@@ -7,7 +7,8 @@ import zlib
 import numpy as np
 import pytest
 
-from reccodec import api, container
+from reccodec import api
+from reccodec import container
 from reccodec.container import RecFile
 from reccodec.errors import RecError
 

@@ -10,7 +10,8 @@ import json
 import numpy as np
 import pytest
 
-from reccodec import api, container
+from reccodec import api
+from reccodec import container
 from reccodec.container import RecFile
 
 from pathlib import Path

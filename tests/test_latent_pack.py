@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from reccodec.errors import CodecError
-from reccodec.pack import pack_latent, unpack_latent
+from reccodec.codecs.recnet.pack import pack_latent, unpack_latent
 
 
 @pytest.fixture

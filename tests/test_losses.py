@@ -2,7 +2,7 @@ import math
 
 import torch
 
-from reccodec.losses import masked_reconstruction_loss, place_loss, reconstruction_loss, similarity_target
+from reccodec.learn.losses import masked_reconstruction_loss, place_loss, reconstruction_loss, similarity_target
 
 
 def test_rec_loss_zero_on_identity():

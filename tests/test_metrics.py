@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from reccodec import metrics as M
+from reccodec.eval import metrics as M
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 KEYS = {

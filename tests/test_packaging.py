@@ -30,6 +30,16 @@ def test_single_top_level_name(wheel):
     assert not any(n.startswith(("formats/", "cli/", "tests/")) for n in names)
 
 
+def test_every_subpackage_ships(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for init in (ROOT / "reccodec").rglob("__init__.py"):
+        rel = init.relative_to(ROOT).as_posix()
+        assert rel in names, f"{rel} missing from the wheel (pyproject packages list)"
+        for mod in init.parent.glob("*.py"):
+            assert mod.relative_to(ROOT).as_posix() in names
+    assert any(n.startswith("reccodec/weights/") and n.endswith(".npz") for n in names)
+
+
 def test_console_script_declared(wheel):
     z = zipfile.ZipFile(wheel)
     ep = next(n for n in z.namelist() if n.endswith("entry_points.txt"))

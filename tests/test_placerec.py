@@ -7,8 +7,8 @@ import pytest
 
 from conftest import FIXTURES
 
-from reccodec.placerec import evaluate_matrix, known_pairs, pr_curve, protocol_mask, roc_auc, segments
-from reccodec.scancontext import (RINGS, SECTORS, ScanContextDB, ring_key, scan_context, sc_distance,
+from reccodec.eval.placerec import evaluate_matrix, known_pairs, pr_curve, protocol_mask, roc_auc, segments
+from reccodec.eval.scancontext import (RINGS, SECTORS, ScanContextDB, ring_key, scan_context, sc_distance,
                                   sc_distance_matrix)
 
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import zstandard
 
-from reccodec import predictive
+from reccodec.codecs.range import predictive
 from reccodec.errors import CodecError
-from reccodec.predictive import QMAX, decode_image, encode_image
+from reccodec.codecs.range.predictive import QMAX, decode_image, encode_image
 from reccodec.projection import project
 from reccodec.sensor import get_sensor
 

@@ -10,10 +10,10 @@ from click.testing import CliRunner
 
 from reccodec import api
 from reccodec.cli import main
-from reccodec.encode import available_models, load_model, model_for_sensor
+from reccodec.codecs.recnet.engine import available_models, load_model, model_for_sensor
 from reccodec.errors import CodecError
-from reccodec.metrics import correspondence
-from reccodec.model import build_model
+from reccodec.eval.metrics import correspondence
+from reccodec.learn.model import build_model
 from reccodec.projection import project, unproject
 from reccodec.sensor import get_sensor
 
@@ -155,7 +155,7 @@ def test_numpy_engine_matches_torch_model(held_out):
     sm = model_for_sensor(K)
     img = project(pts, K).range
     z = sm.encode(img)
-    from reccodec.model import normalize_range
+    from reccodec.learn.model import normalize_range
 
     with torch.no_grad():
         zt = sm.net.encode(normalize_range(torch.from_numpy(img)[None, None]))[0, :, 0, :].numpy()

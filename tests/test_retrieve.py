@@ -8,9 +8,10 @@ import pytest
 
 from conftest import FIXTURES
 
-from reccodec import api, container  # noqa: E402
-from reccodec.encode import model_for_sensor  # noqa: E402
-from reccodec.retrieve import LatentDB, best_shift, query_from_points, query_from_rec  # noqa: E402
+from reccodec import api  # noqa: E402
+from reccodec import container  # noqa: E402
+from reccodec.codecs.recnet.engine import model_for_sensor  # noqa: E402
+from reccodec.search.retrieve import LatentDB, best_shift, query_from_points, query_from_rec  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 
 SCANS = {n: FIXTURES / f"kitti00_{n:06d}.bin" for n in (0, 90, 199)}
@@ -72,15 +73,15 @@ def db_dir(tmp_path_factory):
 
 def test_db_reads_headers_only(db_dir, monkeypatch):
     d, _ = db_dir
-    import reccodec.encode
-    import reccodec.predictive
+    import reccodec.codecs.range.predictive
+    import reccodec.codecs.recnet.engine
 
     def boom(*a, **k):
         raise AssertionError("geometry decoded")
 
-    monkeypatch.setattr(reccodec.predictive, "decode_image", boom)
+    monkeypatch.setattr(reccodec.codecs.range.predictive, "decode_image", boom)
     monkeypatch.setattr(api, "decode_frame", boom)
-    monkeypatch.setattr(reccodec.encode.ShippedModel, "decode", boom)
+    monkeypatch.setattr(reccodec.codecs.recnet.engine.ShippedModel, "decode", boom)
 
     counted = {"n": 0}
     real_open = open

@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from scipy.spatial import cKDTree
 
 from reccodec import sim
-from reccodec.datasets import KittiSequence
+from reccodec.learn.datasets import KittiSequence
 from reccodec.errors import RecError
 
 

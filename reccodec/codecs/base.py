@@ -1,4 +1,9 @@
-"""The codec interface: a range image in, header parameters and payload bytes out."""
+"""The codec interface: a :class:`~reccodec.cloud.Cloud` in, header parameters and payload bytes out.
+
+:class:`ImageCodec` is the shared projection step of the range-image codecs (``range``,
+``recnet``): it projects by eq. (1) on encode and unprojects at pixel centres on decode, so a
+subclass only codes an H×W range image.
+"""
 
 from __future__ import annotations
 
@@ -7,26 +12,36 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..projection import RangeImage
+from ..cloud import Cloud
+from ..projection import ProjectionStats, RangeImage, project, unproject
 from ..sensor import Sensor
+
+__all__ = ["Codec", "ImageCodec"]
 
 
 class Codec(ABC):
     """A stable ``codec_id`` names the codec in `.rec` headers; it never changes once released.
 
     ``options`` lists the keyword options the codec accepts (CLI flags such as ``max_error``).
+    After :meth:`encode`, ``stats`` counts where the input points went (recorded in the
+    header), and ``image`` holds the range image when the codec projected one, so the latent
+    descriptor can reuse it.
     """
 
     codec_id: ClassVar[str] = ""
     options: ClassVar[tuple[str, ...]] = ()
 
-    @abstractmethod
-    def compress(self, image: RangeImage) -> tuple[dict, bytes]:
-        """Return (codec_params for the header, payload bytes)."""
+    stats: ProjectionStats | None = None
+    image: RangeImage | None = None
 
     @abstractmethod
-    def decompress(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
-        """Return the decoded H×W float32 range image (0 = no return)."""
+    def encode(self, cloud: Cloud) -> tuple[dict, bytes]:
+        """Return (codec_params for the header, payload bytes). ``cloud.sensor`` is set and
+        ``cloud.xyz`` holds only finite points."""
+
+    @abstractmethod
+    def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
+        """Rebuild the cloud of a frame."""
 
     @classmethod
     def for_header(cls, header: dict) -> "Codec":
@@ -36,3 +51,28 @@ class Codec(ABC):
     def header_extras(self) -> dict:
         """Extra header keys (for example a model id and hash)."""
         return {}
+
+
+class ImageCodec(Codec):
+    """A codec of the eq. (1) range image: one point per pixel, no attributes."""
+
+    def encode(self, cloud: Cloud) -> tuple[dict, bytes]:
+        self.image = project(cloud.xyz, cloud.sensor)
+        self.stats = self.image.stats
+        return self.encode_image(self.image)
+
+    def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
+        img = self.decode_image(params, payload, sensor)
+        if img.shape != sensor.shape:
+            from ..errors import CodecError
+
+            raise CodecError("decoded image does not match the sensor resolution")
+        return Cloud(unproject(img, sensor), sensor=sensor)
+
+    @abstractmethod
+    def encode_image(self, image: RangeImage) -> tuple[dict, bytes]:
+        """Return (codec_params, payload) for a projected range image."""
+
+    @abstractmethod
+    def decode_image(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
+        """Return the decoded H×W float32 range image (0 = no return)."""

@@ -1,7 +1,7 @@
 """The ``range`` codec: error-bounded range-image coding.
 
-Projection (eq. 1) → uniform quantization with step 2(e − δ) (:mod:`reccodec.quantize`) →
-lossless predictive coding of the integer image (:mod:`reccodec.predictive`). Every decoded
+Projection (eq. 1) → uniform quantization with step 2(e − δ) (:mod:`reccodec.codecs.range.quantize`) →
+lossless predictive coding of the integer image (:mod:`reccodec.codecs.range.predictive`). Every decoded
 pixel's range lies within ``max_error`` of the projected range.
 """
 
@@ -9,19 +9,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import predictive
-from ..errors import CodecError
-from ..projection import RangeImage
-from ..quantize import dequantize_range, quantize_range, range_step
-from ..sensor import Sensor
-from . import register_codec
-from .base import Codec
+from . import predictive
+from ...errors import CodecError
+from ...projection import RangeImage
+from .quantize import dequantize_range, quantize_range, range_step
+from ...sensor import Sensor
+from .. import register_codec
+from ..base import ImageCodec
 
 DEFAULT_MAX_ERROR = 0.01
 
 
 @register_codec("range")
-class RangeCodec(Codec):
+class RangeCodec(ImageCodec):
     options = ("max_error", "level")
 
     def __init__(self, max_error: float = DEFAULT_MAX_ERROR, level: int = 3):
@@ -29,12 +29,12 @@ class RangeCodec(Codec):
         self.step = range_step(self.max_error)
         self.level = int(level)
 
-    def compress(self, image: RangeImage) -> tuple[dict, bytes]:
+    def encode_image(self, image: RangeImage) -> tuple[dict, bytes]:
         q = quantize_range(image.range, self.step)
         payload = predictive.encode_image(q, level=self.level)
         return {"max_error": self.max_error, "step": self.step}, payload
 
-    def decompress(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
+    def decode_image(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
         try:
             step = float(params["step"])
         except (KeyError, TypeError, ValueError):

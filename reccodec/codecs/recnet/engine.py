@@ -18,17 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CodecError
-from .sensor import Sensor
+from ...errors import CodecError
+from ...sensor import Sensor
 
 __all__ = ["ShippedModel", "WEIGHTS_DIR", "available_models", "load_model", "model_for_sensor", "save_weights"]
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
 _NAME = re.compile(r"^(?P<id>recnet-[a-z0-9-]+?)-(?P<sha>[0-9a-f]{12})\.npz$")
 _CACHE: dict[str, "ShippedModel"] = {}
 
 
-_LOG_RMAX = float(np.log1p(120.0))  # reccodec.model.R_MAX
+_LOG_RMAX = float(np.log1p(120.0))  # reccodec.learn.model.R_MAX
 
 
 def _conv(x: np.ndarray, w: np.ndarray, b: np.ndarray, stride) -> np.ndarray:
@@ -151,7 +151,7 @@ class ShippedModel:
         if self._net is None:
             import torch
 
-            from .model import build_model
+            from ...learn.model import build_model
 
             net = build_model(self.variant)
             net.load_state_dict({k: torch.from_numpy(v.astype(np.float32) if v.dtype.kind == "f" else v)

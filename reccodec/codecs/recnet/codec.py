@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..encode import load_model, model_for_sensor
-from ..errors import CodecError
-from ..pack import pack_latent, unpack_latent
-from ..projection import RangeImage
-from ..quantize import LATENT_BITS
-from ..sensor import Sensor
-from . import register_codec
-from .base import Codec
+from .engine import load_model, model_for_sensor
+from ...errors import CodecError
+from .pack import pack_latent, unpack_latent
+from ...projection import RangeImage
+from .quantize import LATENT_BITS
+from ...sensor import Sensor
+from .. import register_codec
+from ..base import ImageCodec
 
 
 # 8-bit per-channel latents decode indistinguishably from float16 at well under half the size.
@@ -24,7 +24,7 @@ DEFAULT_LATENT_BITS = 8
 
 
 @register_codec("recnet")
-class RecNetCodec(Codec):
+class RecNetCodec(ImageCodec):
     options = ("latent_bits", "level")
 
     def __init__(self, latent_bits: int = DEFAULT_LATENT_BITS, level: int = 19, model=None):
@@ -35,7 +35,7 @@ class RecNetCodec(Codec):
         self.model = model
         self._empty = False
 
-    def compress(self, image: RangeImage) -> tuple[dict, bytes]:
+    def encode_image(self, image: RangeImage) -> tuple[dict, bytes]:
         self.model = model_for_sensor(image.sensor)
         self._empty = not image.mask.any()
         if self._empty:
@@ -57,7 +57,7 @@ class RecNetCodec(Codec):
             raise CodecError("recnet frame without a model id and sha256")
         return cls(model=load_model(m["id"], m["sha256"]))
 
-    def decompress(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
+    def decode_image(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
         if not self.model.matches(sensor):
             raise CodecError("recnet frame's sensor does not match its model")
         if params.get("empty") is True:

@@ -7,7 +7,7 @@ yaw roll (a circular column shift) and mirror flip. The loss is eq. (2)–(5)::
 
     L = L_rec(a) + L_rec(b) + α·(exp(−d/m) − ĉ)²
 
-with L_rec masked to valid pixels plus a validity BCE (see :mod:`reccodec.losses`). The latent
+with L_rec masked to valid pixels plus a validity BCE (see :mod:`reccodec.learn.losses`). The latent
 sees uniform noise of one 8-bit quantization step half the time, so the decoder tolerates the
 8-bit latent mode. Checkpoints hold model, optimizer, step and RNG state for exact resumes.
 """
@@ -25,10 +25,10 @@ import torch
 from . import augment
 from .datasets import KittiSequence
 from .losses import masked_reconstruction_loss, place_loss
-from .metrics import chamfer, correspondence
+from ..eval.metrics import chamfer, correspondence
 from .model import build_model, denormalize_range, normalize_range
-from .projection import project, unproject
-from .sensor import Sensor, get_sensor
+from ..projection import project, unproject
+from ..sensor import Sensor, get_sensor
 
 __all__ = ["TrainConfig", "Pool", "load_pool", "train", "evaluate_model", "parse_holdout"]
 
@@ -283,8 +283,8 @@ def _save_ckpt(cfg, model, opt, sched, step, rng, history):
 
 
 def export_weights(ckpt_path: str, model_id: str, out_dir=None, meta: dict | None = None):
-    """Write a checkpoint's model as shipped float16 weights (see :mod:`reccodec.encode`)."""
-    from .encode import WEIGHTS_DIR, save_weights
+    """Write a checkpoint's model as shipped float16 weights (see :mod:`reccodec.codecs.recnet.engine`)."""
+    from ..codecs.recnet.engine import WEIGHTS_DIR, save_weights
 
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     net = build_model(ck["variant"])

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = [
     "PROTOCOLS", "protocol_mask", "evaluate_matrix", "pr_curve", "roc_auc", "pairs_report", "known_pairs", "segments",
@@ -250,10 +250,10 @@ def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8,
                     cache_dir: str | None = None, progress=None) -> Encoded:
     """Latent (``bits``-bit, as stored in `.rec` headers), roll latents and Scan Context of
     every scan, cached in ``cache_dir`` by model, frames and file stamps."""
-    from .datasets import KittiSequence
-    from .pack import pack_latent, unpack_latent
-    from .projection import project
-    from .retrieve import encode_query
+    from ..learn.datasets import KittiSequence
+    from ..codecs.recnet.pack import pack_latent, unpack_latent
+    from ..projection import project
+    from ..search.retrieve import encode_query
     from .scancontext import scan_context
 
     seq = KittiSequence(root, sequence)
@@ -262,8 +262,8 @@ def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8,
     if seq.poses is None:
         raise InputError(f"{root}: sequence {sequence} has no poses; place recognition needs ground truth")
     if model is None:
-        from .encode import model_for_sensor
-        from .sensor import get_sensor
+        from ..codecs.recnet.engine import model_for_sensor
+        from ..sensor import get_sensor
 
         model = model_for_sensor(get_sensor("kitti-hdl64"))
     times = seq.scan_times if seq.scan_times is not None else seq.frames * 0.1
@@ -310,7 +310,7 @@ def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8,
 def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, progress=None):
     """Per protocol: rank-key matrix (tail ĉ for reranked candidates) and yaw matrix; tail
     scores are shared between protocols."""
-    from .retrieve import LatentDB, Query, col_px
+    from ..search.retrieve import LatentDB, Query, col_px
 
     db = LatentDB.from_latents(model, enc.latents)
     n = len(enc.latents)
@@ -349,7 +349,7 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
 
 
 def _pair_scores_recnet(enc, db, model, pairs, tail):
-    from .retrieve import Query, col_px
+    from ..search.retrieve import Query, col_px
 
     W = model.net.input_hw[1]
     cp = col_px(model.net)
@@ -380,8 +380,8 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
     from .scancontext import sc_distance_matrix, shift_to_yaw
 
     if model is None:
-        from .encode import model_for_sensor
-        from .sensor import get_sensor
+        from ..codecs.recnet.engine import model_for_sensor
+        from ..sensor import get_sensor
 
         model = model_for_sensor(get_sensor("kitti-hdl64"))
     log = log or (lambda msg: None)

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .projection import RangeImage, project
-from .sensor import Sensor, get_sensor
+from ..projection import RangeImage, project
+from ..sensor import Sensor, get_sensor
 
 __all__ = [
     "Augmented",

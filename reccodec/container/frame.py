@@ -1,8 +1,4 @@
-"""The `.rec` container, version 1.0 (byte layout in docs/FORMAT.md).
-
-A file is one or more *frames*. A single-scan file is exactly one frame; a multi-frame
-archive is frames followed by an *index block* and a fixed 24-byte *footer* that ends in a
-magic, so a reader can seek from the end and reach frame i without reading the others.
+"""One `.rec` frame, container version 1.0 (byte layout in docs/FORMAT.md).
 
 Frame::
 
@@ -25,13 +21,13 @@ from typing import BinaryIO, Iterator
 
 import msgpack
 
-from .errors import ChecksumError, ContainerError, VersionError
+from ..errors import ChecksumError, ContainerError, VersionError
 
 __all__ = [
     "MAGIC", "INDEX_MAGIC", "FOOTER_MAGIC", "MAJOR", "MINOR",
     "FLAG_ARCHIVE_MEMBER", "FLAG_LATENT", "FLAGS_RESERVED",
     "Frame", "FrameInfo", "pack_frame", "unpack_frame", "pack_header", "unpack_header",
-    "read_frame_header", "RecFile", "ArchiveWriter", "is_rec", "open_binary",
+    "read_frame_header", "is_rec", "open_binary",
 ]
 
 MAGIC = b"\x89REC"
@@ -202,140 +198,3 @@ def open_binary(path: str | os.PathLike) -> BinaryIO:
 
 def is_rec(head: bytes) -> bool:
     return head[:4] == MAGIC
-
-
-@dataclass
-class RecFile:
-    """A `.rec` file opened for random access: a single frame or an indexed archive.
-
-    Only prefixes, headers and the index are read on open; payloads are read on demand.
-    """
-
-    path: str
-    size: int
-    frames: list[FrameInfo]
-    archive: bool
-    index: dict | None = None
-    _f: BinaryIO | None = field(default=None, repr=False)
-
-    @classmethod
-    def open(cls, path: str | os.PathLike) -> "RecFile":
-        path = os.fspath(path)
-        f = open_binary(path)
-        try:
-            return cls._parse(path, f)
-        except BaseException:
-            f.close()
-            raise
-
-    @classmethod
-    def _parse(cls, path: str, f: BinaryIO) -> "RecFile":
-        size = os.fstat(f.fileno()).st_size
-        if size == 0:
-            raise ContainerError("empty file (not a .rec)")
-        first = read_frame_header(f, 0, size)
-        if first.end == size:
-            return cls(path, size, [first], archive=False, _f=f)
-        if size - first.end < _FOOTER.size:
-            raise ContainerError(f"trailing data after frame (byte {first.end})")
-        index, frames = _read_index(f, size)
-        if not frames or frames[0].offset != 0:
-            raise ContainerError("archive index does not start at the first frame")
-        return cls(path, size, frames, archive=True, index=index, _f=f)
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-
-    def __enter__(self) -> "RecFile":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def read_frame(self, i: int) -> Frame:
-        """Read and verify frame ``i`` (its payload included)."""
-        info = self.frames[i]
-        self._f.seek(info.offset)
-        data = self._f.read(info.length)
-        if len(data) != info.length:
-            raise ContainerError(f"truncated frame {i}")
-        frame, _ = unpack_frame(data, 0)
-        return frame
-
-    def __iter__(self) -> Iterator[Frame]:
-        for i in range(len(self.frames)):
-            yield self.read_frame(i)
-
-
-def _read_index(f: BinaryIO, size: int) -> tuple[dict, list[FrameInfo]]:
-    f.seek(size - _FOOTER.size)
-    foot = f.read(_FOOTER.size)
-    idx_off, idx_len, major, minor, fflags, magic = _FOOTER.unpack(foot)
-    if magic != FOOTER_MAGIC:
-        raise ContainerError("trailing data after frame (no archive footer)")
-    if major != MAJOR:
-        raise VersionError(f"unsupported .rec archive major version {major}")
-    if fflags & 0xFFFF:
-        raise ContainerError(f"reserved footer flag bits set (0x{fflags:04x})")
-    if idx_off + idx_len != size - _FOOTER.size or idx_len < _INDEX_PREFIX.size + 4 or idx_len > MAX_INDEX:
-        raise ContainerError("corrupt archive footer (index offset/length)")
-    f.seek(idx_off)
-    block = f.read(idx_len)
-    imagic, mlen = _INDEX_PREFIX.unpack(block[: _INDEX_PREFIX.size])
-    if imagic != INDEX_MAGIC or _INDEX_PREFIX.size + mlen + 4 != idx_len:
-        raise ContainerError("corrupt archive index block")
-    if _CRC.unpack(block[-4:])[0] != _crc(block[:-4]):
-        raise ChecksumError("archive index checksum mismatch")
-    try:
-        index = msgpack.unpackb(block[_INDEX_PREFIX.size : -4], raw=False, strict_map_key=True)
-        entries = index["frames"]
-        offsets = [(int(e["offset"]), int(e["length"])) for e in entries]
-    except Exception as exc:
-        raise ContainerError(f"corrupt archive index ({type(exc).__name__})") from None
-    frames: list[FrameInfo] = []
-    expect = 0
-    for i, (off, length) in enumerate(offsets):
-        if off != expect:
-            raise ContainerError(f"archive index entry {i} does not follow frame {i - 1}")
-        info = read_frame_header(f, off, idx_off)
-        if info.length != length:
-            raise ContainerError(f"archive index entry {i} disagrees with its frame")
-        frames.append(info)
-        expect = info.end
-    if expect != idx_off:
-        raise ContainerError("archive index does not cover the frames")
-    return index, frames
-
-
-class ArchiveWriter:
-    """Stream frames into a multi-frame archive; ``close()`` writes the index and footer.
-
-    Memory does not grow with the frame count beyond one small index entry per frame.
-    """
-
-    def __init__(self, f: BinaryIO, meta: dict | None = None):
-        self._f = f
-        self._entries: list[dict] = []
-        self._offset = 0
-        self._meta = meta or {}
-
-    def add(self, header: dict, payload: bytes, entry: dict | None = None) -> int:
-        data = pack_frame(header, payload, FLAG_ARCHIVE_MEMBER)
-        self._f.write(data)
-        e = {"offset": self._offset, "length": len(data)}
-        e.update(entry or {})
-        self._entries.append(e)
-        self._offset += len(data)
-        return len(self._entries) - 1
-
-    def close(self) -> None:
-        body = msgpack.packb(_canonical({"frames": self._entries, "meta": self._meta}), use_bin_type=True)
-        block = _INDEX_PREFIX.pack(INDEX_MAGIC, len(body)) + body
-        block += _CRC.pack(_crc(block))
-        self._f.write(block)
-        self._f.write(_FOOTER.pack(self._offset, len(block), MAJOR, MINOR, 0, FOOTER_MAGIC))

@@ -38,7 +38,7 @@ import constriction
 import numpy as np
 import zstandard
 
-from .errors import CodecError
+from ...errors import CodecError
 
 __all__ = ["encode_image", "decode_image", "QMAX"]
 

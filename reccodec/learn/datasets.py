@@ -21,7 +21,7 @@ from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
 
-from .errors import RecError
+from ..errors import RecError
 
 __all__ = [
     "Scan",

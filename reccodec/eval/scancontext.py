@@ -10,7 +10,7 @@ prefilter.
 Shift convention. Sector k spans azimuths [k, k+1)·360°/sectors (counter-clockwise from +x);
 rotating the points by +α about z moves their cells to higher sectors. ``sc_distance`` returns
 shift s with ``a ≈ roll(b, s)``, and ``yaw_deg = −s·360/sectors`` (wrapped) is the heading of
-a's sensor relative to b's, the convention of :mod:`reccodec.retrieve`.
+a's sensor relative to b's, the convention of :mod:`reccodec.search.retrieve`.
 """
 
 from __future__ import annotations

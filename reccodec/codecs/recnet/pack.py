@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import zstandard
 
-from .errors import CodecError
+from ...errors import CodecError
 
 __all__ = ["zstd_compress", "zstd_decompress", "shuffle_bytes", "unshuffle_bytes"]
 
@@ -48,7 +48,7 @@ _LATENT_DTYPES = {"f2": np.float16, "i1": np.int8}
 
 
 def pack_latent(latent: np.ndarray, bits: int, level: int = 19) -> tuple[dict, bytes]:
-    """Quantize (:func:`reccodec.quantize.quantize_latent`) and zstd a C×W latent.
+    """Quantize (:func:`reccodec.codecs.recnet.quantize.quantize_latent`) and zstd a C×W latent.
 
     float16: byte shuffle. Integers: modulo-256 differences along the width (the latent is
     smooth across columns), which roughly halves the zstd size of the raw integers.

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CodecError, InputError, RecError
+from ..errors import CodecError, InputError, RecError
 
 __all__ = [
     "Entry", "Match", "Query", "Scores", "LatentDB", "col_px", "encode_query", "query_from_latent",
@@ -44,7 +44,7 @@ _CHUNK = 512
 
 def col_px(net) -> int:
     """Image columns per latent column: the product of the encoder's width strides (8)."""
-    from .model import VARIANTS
+    from ..learn.model import VARIANTS
 
     return int(np.prod([s[1] for s, _, _ in VARIANTS[net.variant]["layers"]]))
 
@@ -150,8 +150,8 @@ def encode_query(model, image: np.ndarray, rolls: int = DEFAULT_ROLLS, latent: n
     """Encode a range image at ``rolls`` yaw rolls in one batch (roll 0 may be given as ``latent``)."""
     import torch
 
-    from .encode import _one_thread
-    from .model import normalize_range
+    from ..codecs.recnet.engine import _one_thread
+    from ..learn.model import normalize_range
 
     img = np.asarray(image, dtype=np.float32)
     h, w = model.net.input_hw
@@ -174,7 +174,7 @@ def query_from_latent(model, latent: np.ndarray, **info) -> Query:
 
 
 def query_from_points(model, xyz: np.ndarray, rolls: int = DEFAULT_ROLLS, **info) -> Query:
-    from .projection import project
+    from ..projection import project
 
     pts = np.asarray(xyz)
     if pts.ndim != 2 or pts.shape[1] < 3:
@@ -190,7 +190,7 @@ def query_from_rec(path, frame: int = 0, model=None, rolls: int = DEFAULT_ROLLS,
     """Query from frame ``frame`` of a `.rec` file: its stored latent is roll 0; with ``decode``
     the frame's range image (the recnet decoder's output for recnet frames) gives the other rolls.
     Returns (query, model)."""
-    from .container import RecFile
+    from ..container import RecFile
 
     with RecFile.open(path) as rf:
         if not 0 <= frame < len(rf):
@@ -212,15 +212,20 @@ def query_from_rec(path, frame: int = 0, model=None, rolls: int = DEFAULT_ROLLS,
 
 def _decode_range(frame, model) -> np.ndarray:
     """The frame's range image in the model's geometry (decodes the payload)."""
-    from .codecs import codec_class
-    from .sensor import Sensor
+    from ..codecs import codec_class
+    from ..codecs.base import ImageCodec
+    from ..projection import project
+    from ..sensor import Sensor
 
     h = frame.header
     sens = Sensor.from_dict(h["sensor"])
     if not model.matches(sens):
         raise CodecError("the frame's sensor does not match the RecNet model")
     dec = codec_class(h["codec"]).for_header(h)
-    return np.asarray(dec.decompress(h.get("codec_params", {}), frame.payload, sens), dtype=np.float32)
+    params = h.get("codec_params", {})
+    if isinstance(dec, ImageCodec):
+        return np.asarray(dec.decode_image(params, frame.payload, sens), dtype=np.float32)
+    return project(dec.decode(params, frame.payload, sens).xyz, sens).range
 
 
 # --------------------------------------------------------------------------- reading latents
@@ -242,8 +247,8 @@ def _as_time(v) -> float | None:
 
 def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
     """Latents of ``frames`` of an open RecFile: headers only, except recnet payloads (the latent)."""
-    from .encode import load_model
-    from .pack import unpack_latent
+    from ..codecs.recnet.engine import load_model
+    from ..codecs.recnet.pack import unpack_latent
 
     idx = (rf.index or {}).get("frames", []) if rf.archive else []
     for i in frames:
@@ -286,7 +291,7 @@ def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
 
 def read_rec_latents(path) -> tuple[list[Entry], list[np.ndarray], list, list[tuple[str, str]]]:
     """(entries, latents, models, skipped) of every frame of one `.rec` file or archive."""
-    from .container import RecFile
+    from ..container import RecFile
 
     entries, lats, models, skipped = [], [], [], []
     with RecFile.open(path) as rf:
@@ -467,7 +472,7 @@ class LatentDB:
     def _align_and_tail(self, query: Query, idx: np.ndarray, roll: np.ndarray, T: int):
         import torch
 
-        from .encode import _one_thread
+        from ..codecs.recnet.engine import _one_thread
 
         d = self.latents[idx].astype(np.float32)  # n×C×W
         q = query.latents[roll]  # n×C×W

@@ -26,9 +26,9 @@ from typing import Callable
 
 import numpy as np
 
-from .projection import project, unproject
-from .quantize import dequantize_range, quantize_range
-from .sensor import Sensor, get_sensor
+from ..projection import project, unproject
+from ..codecs.range.quantize import dequantize_range, quantize_range
+from ..sensor import Sensor, get_sensor
 
 __all__ = [
     "BenchCodec",
@@ -158,18 +158,18 @@ class ApiCodec(BenchCodec):
         self.params = dict(options)
 
     def encode(self, points: np.ndarray) -> bytes:
-        from . import api
+        from .. import api
 
         return api.compress(points, codec=self.codec, sensor=self.sensor, **self.options).data
 
     def decode(self, data: bytes) -> np.ndarray:
-        from . import api
+        from .. import api
 
         return api.decompress(data)[0]
 
 
 def _reccodec_available(codec_id: str, family: str, note, **probe) -> bool:
-    from .codecs import codec_ids, get_codec
+    from ..codecs import codec_ids, get_codec
 
     if codec_id not in codec_ids():
         note(f"{family}: skipped (codec {codec_id!r} is not registered)")
@@ -197,7 +197,7 @@ def recnet_loss_variants() -> dict | None:
     ``api.compress``). Returns None when the codec or the hook or either variant is missing.
     """
     try:
-        from .codecs import codec_class, codec_ids
+        from ..codecs import codec_class, codec_ids
 
         if "recnet" not in codec_ids():
             return None
@@ -213,7 +213,7 @@ def recnet_loss_variants() -> dict | None:
 
 @register_family("recnet-loss", ("recnet-mse", "recnet-mse-grad"))
 def _recnet_loss(sensor, want, note):
-    from .codecs import codec_ids
+    from ..codecs import codec_ids
 
     if "recnet" not in codec_ids():
         return []  # the recnet family already says why

@@ -1,7 +1,7 @@
-"""Rate–distortion benchmark of reccodec against classical baselines (:mod:`reccodec.baselines`).
+"""Rate–distortion benchmark of reccodec against classical baselines (:mod:`reccodec.eval.baselines`).
 
 For every scan and codec setting: bytes per scan, bits per input point, encode/decode time and
-every metric of :func:`reccodec.metrics.evaluate` against two references:
+every metric of :func:`reccodec.eval.metrics.evaluate` against two references:
 
 * ``vs_original``  — the input cloud (all finite points), the paper's Table II protocol;
 * ``vs_projected`` — the input projected to the sensor's range image (eq. 1, nearest point per
@@ -31,9 +31,9 @@ import numpy as np
 
 from .baselines import BenchCodec, recnet_loss_variants
 from .metrics import KITTI_PEAK, evaluate
-from .projection import project, unproject
-from .sensor import Sensor, get_sensor
-from .threads import one_thread_env
+from ..projection import project, unproject
+from ..sensor import Sensor, get_sensor
+from ..threads import one_thread_env
 
 __all__ = [
     "SCHEMA",
@@ -124,7 +124,7 @@ SCHEMA = {
 
 # ----------------------------------------------------------------------------- inputs
 def _is_point_file(path: str) -> bool:
-    from .formats import format_for_path
+    from ..formats import format_for_path
 
     try:
         format_for_path(path)
@@ -156,7 +156,7 @@ class ScanData:
 
 def load_scan(path: str, sensor: Sensor) -> ScanData:
     """Read a scan, drop non-finite points, and build the projected reference."""
-    from .formats import read_points
+    from ..formats import read_points
 
     xyz = read_points(path).xyz
     xyz = np.ascontiguousarray(xyz[np.isfinite(xyz).all(axis=1)], dtype=np.float32)

@@ -1,0 +1,193 @@
+"""Writing an archive: stream encoded frames to ``OUT.part``, index + footer, rename; ``--resume``
+continues a cut-short ``.part`` after its last valid frame."""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .. import container
+from ..container import entry_for, walk_frames
+from ..errors import RecError
+from .engine import EncodeConfig, _cores, _dask_stream, _local_stream, encode_item
+from .inputs import Item
+
+PART_SUFFIX = ".part"
+
+__all__ = ['create_archive', 'CreateResult', 'resolve_sensor', 'PART_SUFFIX']
+
+
+@dataclass
+class CreateResult:
+    path: str
+    frames: int
+    bytes: int
+    resumed: int = 0
+    failed: list = field(default_factory=list)  # (input path, message)
+    seconds: float = 0.0
+
+
+class _Quiet:
+    def info(self, msg):
+        pass
+
+    def warn(self, msg):
+        pass
+
+    def error(self, msg):
+        pass
+
+
+def resolve_sensor(items: list[Item], cfg: EncodeConfig) -> dict:
+    """The sensor every frame uses: ``auto`` is estimated once, from the first readable scan."""
+    from ..formats import read_points
+    from ..sensor import get_sensor
+
+    if not (isinstance(cfg.sensor, str) and cfg.sensor.strip().lower() == "auto"):
+        return get_sensor(cfg.sensor).to_dict()
+    for it in items:
+        try:
+            pts = read_points(it.path, cfg.fmt).xyz
+        except RecError:
+            continue
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if len(pts):
+            return get_sensor("auto", points=pts).to_dict()
+    return get_sensor("kitti-hdl64").to_dict()
+
+
+def _recover(part: str, items: list[Item], cfg: EncodeConfig) -> tuple[list[dict], int, int]:
+    """Keep a partial archive's valid prefix: (entries, byte end, inputs done); truncates the rest."""
+    entries: list[dict] = []
+    end = 0
+    pos = 0
+    first: tuple[int, dict] | None = None
+    with open(part, "r+b") as f:
+        size = os.fstat(f.fileno()).st_size
+        for off, frame, hlen in walk_frames(f, size):
+            h = frame.header
+            src = h.get("source") if isinstance(h.get("source"), dict) else {}
+            fno = (h.get("meta") or {}).get("frame") if isinstance(h.get("meta"), dict) else None
+            while pos < len(items) and not (items[pos].name == src.get("name") and items[pos].frame == fno):
+                pos += 1
+            if pos >= len(items):
+                raise RecError(f"{part}: frame {len(entries)} ({src.get('name')}) is not among these inputs; "
+                               "remove the partial archive or resume with the same inputs")
+            if h["codec"] != cfg.codec or (isinstance(cfg.sensor, dict) and h["sensor"] != cfg.sensor):
+                raise RecError(f"{part}: was written with another codec or sensor ({h['codec']}, {h['sensor'].get('name')})")
+            if first is None:
+                first = (pos, h)
+            length = 28 + hlen + len(frame.payload)
+            e = entry_for(h, hlen, length)
+            e["offset"] = off
+            entries.append(e)
+            end = off + length
+            pos += 1
+        if first is not None and _settings(first[1]) != _settings(_probe_header(items[first[0]], cfg)):
+            raise RecError(f"{part}: was written with other codec options (e.g. --max-error, --no-latent); "
+                           "resume with the same options, or -f to start over")
+        f.truncate(end)
+    return entries, end, pos
+
+
+def _probe_header(item: Item, cfg: EncodeConfig) -> dict:
+    data, _, _ = encode_item(item, cfg)
+    return container.unpack_frame(data)[0].header
+
+
+def _settings(h: dict) -> tuple:
+    """What the encoder options decide in a header (data-dependent binary values left out)."""
+    params = h.get("codec_params") if isinstance(h.get("codec_params"), dict) else {}
+    plain = sorted((k, repr(v)) for k, v in params.items() if not isinstance(v, (bytes, bytearray)))
+    return h["codec"], plain, "latent" in h, repr(h.get("model")), repr(h.get("sensor"))
+
+
+def create_archive(
+    items: list[Item],
+    output: str,
+    cfg: EncodeConfig,
+    *,
+    threads: int = 1,
+    engine: str = "local",
+    scheduler: str | None = None,
+    resume: bool = False,
+    force: bool = False,
+    meta: dict | None = None,
+    progress: bool = False,
+    report=None,
+    on_frame: Callable[[int, dict], None] | None = None,
+) -> CreateResult:
+    """Encode ``items`` into one archive at ``output``, in order, streaming.
+
+    Frames go to ``output + ".part"`` as they arrive and the file is renamed once index and
+    footer are written, so ``output`` is either absent or complete. ``resume`` continues an
+    existing ``.part``. Inputs that fail are reported and left out. ``on_frame(i, entry)``
+    is called after frame i is written.
+    """
+    import time
+
+    report = report or _Quiet()
+    t0 = time.perf_counter()
+    if os.path.lexists(output) and not force:
+        raise RecError(f"{output}: already exists; use -f to overwrite")
+    if engine not in ("local", "dask"):
+        raise RecError(f"unknown engine {engine!r} (local or dask)")
+    threads = _cores() if threads <= 0 else int(threads)
+    part = output + PART_SUFFIX
+    cfg.sensor = resolve_sensor(items, cfg)
+    entries, offset, done = [], 0, 0
+    if os.path.exists(part):
+        if resume:
+            entries, offset, done = _recover(part, items, cfg)
+            report.info(f"{part}: resuming after {len(entries)} valid frames ({offset:,} bytes)")
+        elif not force:
+            raise RecError(f"{part}: a partial archive exists; --resume continues it, -f starts over")
+    elif resume:
+        report.info(f"{output}: no partial archive to resume; starting")
+    todo = items[done:]
+    meta = dict(meta or {}, codec=cfg.codec, sensor=cfg.sensor.get("name"))
+    failed: list = []
+    from tqdm import tqdm
+
+    mode = "r+b" if entries else "wb"
+    with open(part, mode) as f:
+        f.seek(offset)
+        if not entries:
+            f.truncate(0)
+        w = container.ArchiveWriter(f, meta, entries, offset)
+        stream = (_dask_stream(todo, cfg, threads, scheduler) if engine == "dask"
+                  else _local_stream(todo, cfg, threads))
+        bar = tqdm(total=len(items), initial=done, unit="scan", disable=not progress, file=sys.stderr,
+                   dynamic_ncols=True, leave=False)
+        try:
+            for it, res in zip(todo, stream):
+                if isinstance(res, str):
+                    failed.append((it.path, res))
+                    report.error(f"{it.path}: {res}" if it.path not in res else res)
+                else:
+                    data, entry, notes = res
+                    k = w.add_packed(data, entry)
+                    f.flush()  # a killed run leaves whole frames for --resume
+                    if on_frame is not None:
+                        on_frame(k, entry)
+                    for n in notes:
+                        report.warn(f"{it.path}: {n}")
+                bar.update(1)
+        finally:
+            stream.close()
+            bar.close()
+        empty = not len(w)
+        if not empty:
+            w.close()
+            f.truncate()
+            f.flush()
+            os.fsync(f.fileno())
+    if empty:
+        os.unlink(part)
+        raise RecError(f"{output}: no frame could be encoded; nothing written")
+    os.replace(part, output)
+    return CreateResult(output, len(w), os.path.getsize(output), len(entries), failed, time.perf_counter() - t0)

@@ -1,0 +1,194 @@
+"""Encoding archive frames: one scan per task, in input order, on a local process pool or a Dask cluster."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Iterator
+
+from .. import container
+from ..container import FLAG_ARCHIVE_MEMBER, entry_for, one_line
+from ..errors import RecError
+from .inputs import Item
+
+__all__ = ["EncodeConfig", "encode_item"]
+
+
+@dataclass
+class EncodeConfig:
+    """What every worker needs to encode a frame (picklable)."""
+
+    codec: str = "range"
+    sensor: "str | dict" = "auto"
+    latent: bool = True
+    options: dict = field(default_factory=dict)  # codec options (None values are dropped)
+    fmt: str | None = None  # input format override
+
+
+_WORKER_LOCK = threading.Lock()
+_WORKER_READY: set = set()
+
+
+def _prepare_worker(cfg: EncodeConfig) -> None:
+    """Once per process: single-threaded math, and the models loaded (cached by reccodec.codecs.recnet.engine)."""
+    key = (cfg.codec, cfg.latent)
+    if key in _WORKER_READY:
+        return
+    with _WORKER_LOCK:
+        if key in _WORKER_READY:
+            return
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        if cfg.codec == "recnet" or cfg.latent:
+            from ..codecs.recnet.engine import available_models, load_model
+
+            for mid, _, _ in available_models():
+                try:
+                    load_model(mid)
+                except RecError:
+                    pass  # reported by the frame that needs it
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
+        _WORKER_READY.add(key)
+
+
+def encode_item(item: Item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
+    """Read and encode one scan: (archive-member frame bytes, index entry, warnings)."""
+    from .. import api
+    from ..formats import format_for_path, read_points
+
+    _prepare_worker(cfg)
+    fmt_name = format_for_path(item.path, cfg.fmt)
+    cloud = read_points(item.path, cfg.fmt)
+    source = {"format": fmt_name, "name": item.name, "suffix": os.path.splitext(item.path)[1].lower(),
+              "bytes": int(os.path.getsize(item.path)), "intensity": cloud.intensity is not None}
+    meta = {"frame": int(item.frame)}
+    if item.pose is not None:
+        meta["pose"] = list(item.pose)
+    if item.timestamp is not None:
+        meta["timestamp"] = float(item.timestamp)
+    opts = {k: v for k, v in cfg.options.items() if v is not None}
+    res = api.compress(cloud.xyz, codec=cfg.codec, sensor=cfg.sensor, source=source, meta=meta,
+                       latent=cfg.latent, **opts)
+    frame, _ = container.unpack_frame(res.data)
+    data = container.pack_frame(frame.header, frame.payload, FLAG_ARCHIVE_MEMBER)
+    hlen = int.from_bytes(data[8:12], "little")
+    notes = []
+    if res.stats.nonfinite:
+        notes.append(f"dropped {res.stats.nonfinite:,} non-finite (NaN/inf) points")
+    if len(cloud) == 0 or res.stats.input == res.stats.nonfinite:
+        notes.append("empty cloud; writing an empty frame")
+    return data, entry_for(frame.header, hlen, len(data)), notes
+
+
+def _encode_safe(item: Item, cfg: EncodeConfig):
+    """encode_item, with project errors returned (as one line) instead of raised."""
+    try:
+        return encode_item(item, cfg)
+    except RecError as exc:
+        return one_line(exc)
+    except MemoryError:
+        return "out of memory"
+    except OSError as exc:
+        return exc.strerror or one_line(exc)
+
+
+def _encode_batch(items: list[Item], cfg: EncodeConfig) -> list:
+    return [_encode_safe(it, cfg) for it in items]
+
+
+def _cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover
+        return max(1, os.cpu_count() or 1)
+
+
+def _local_stream(items: list[Item], cfg: EncodeConfig, threads: int) -> Iterator:
+    """Results in input order; at most ``2·T + 2`` frames in flight."""
+    if threads <= 1:
+        for it in items:
+            yield _encode_safe(it, cfg)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    # Workers fork from a fresh server process (never from this one, which may hold torch or
+    # open3d threads) that imports the heavy modules once; spawn where there is no forkserver.
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        mods = ["reccodec.api", "reccodec.formats", "reccodec.codecs.range"]
+        if cfg.codec == "recnet" or cfg.latent:
+            mods += ["reccodec.codecs.recnet.engine", "reccodec.codecs.recnet"]
+        ctx.set_forkserver_preload(mods)
+    else:  # pragma: no cover
+        ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(threads, mp_context=ctx, initializer=_prepare_worker, initargs=(cfg,)) as ex:
+        pending: deque = deque()
+        it = iter(items)
+        window = 2 * threads + 2
+        try:
+            for x in it:
+                pending.append(ex.submit(_encode_safe, x, cfg))
+                if len(pending) >= window:
+                    break
+            while pending:
+                try:
+                    res = pending.popleft().result()
+                except BrokenProcessPool:
+                    raise RecError("a worker process died (out of memory, or killed)") from None
+                nxt = next(it, None)
+                if nxt is not None:
+                    pending.append(ex.submit(_encode_safe, nxt, cfg))
+                yield res
+        finally:
+            for f in pending:
+                f.cancel()
+
+
+def _dask_stream(items: list[Item], cfg: EncodeConfig, workers: int, scheduler: str | None,
+                 batch: int = 4) -> Iterator:
+    """Results in input order from a Dask cluster (a LocalCluster without ``scheduler``);
+    batches of ``batch`` frames, two batches per worker in flight."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise RecError("--engine dask needs Dask distributed: pip install 'reccodec[dask]'") from None
+    import logging
+
+    cluster = None
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise RecError(f"cannot reach the Dask scheduler at {scheduler} ({one_line(exc)})") from None
+    else:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
+        client = Client(cluster)
+    try:
+        nworkers = max(1, len(client.scheduler_info().get("workers", {})) or workers)
+        batches = [items[i : i + batch] for i in range(0, len(items), batch)]
+        window = 2 * nworkers
+        pending: deque = deque()
+        it = iter(batches)
+        for b in it:
+            pending.append(client.submit(_encode_batch, b, cfg, pure=False))
+            if len(pending) >= window:
+                break
+        while pending:
+            fut = pending.popleft()
+            res = fut.result()
+            fut.release()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append(client.submit(_encode_batch, nxt, cfg, pure=False))
+            yield from res
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

@@ -1,0 +1,223 @@
+"""Reading archives back: a slice of frames to point files (``extract``), or every frame moved by
+its pose into one world map (``merge``), optionally voxel-downsampled while streaming."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+from ..container import RecFile, one_line
+from ..errors import RecError
+from .inputs import load_poses
+
+__all__ = ['parse_frames', 'extract', 'merge', 'VoxelMap', 'transform', 'map_accumulator']
+
+
+def parse_frames(spec: str | None, n: int) -> list[int]:
+    """Frame indices from python-slice syntax: ``100:200``, ``::10``, ``-5:``, ``7``, and
+    comma-separated unions of those (``0,10:20``); duplicates removed, order kept."""
+    if spec is None or not str(spec).strip():
+        return list(range(n))
+    out: list[int] = []
+    seen = set()
+    for part in str(spec).split(","):
+        part = part.strip()
+        try:
+            if ":" in part:
+                bits = part.split(":")
+                if len(bits) > 3:
+                    raise ValueError
+                vals = [int(b) if b.strip() else None for b in bits] + [None] * (3 - len(bits))
+                if vals[2] == 0:
+                    raise ValueError
+                idx = range(n)[slice(*vals)]
+            else:
+                k = int(part)
+                if not -n <= k < n:
+                    raise RecError(f"--frames {spec}: frame {k} out of range (archive has {n} frames)")
+                idx = [k % n]
+        except ValueError:
+            raise RecError(f"--frames {spec!r}: use python slice syntax, e.g. 100:200, ::10, -5:, 7") from None
+        for k in idx:
+            if k not in seen:
+                seen.add(k)
+                out.append(k)
+    return out
+
+
+def _out_name(entry: dict, i: int, fmt: str | None, src_suffix: str | None) -> str:
+    from ..formats import FORMATS
+
+    name = entry.get("name")
+    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
+        name = f"{i:06d}{src_suffix or '.bin'}"
+    stem, suffix = os.path.splitext(name)
+    if fmt is not None:
+        suffix = FORMATS[fmt].suffixes[0]
+    elif isinstance(src_suffix, str) and src_suffix.startswith(".") and "/" not in src_suffix:
+        suffix = src_suffix
+    return stem + (suffix or ".bin")
+
+
+def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None = None, force: bool = False,
+            progress: bool = False, report=None) -> tuple[int, list[int]]:
+    """Write the selected frames as point files in ``outdir``; (written, bad frame indices)."""
+    from tqdm import tqdm
+
+    from ..api import decode_frame
+    from ..formats import PointCloud, format_for_path, write_points
+
+    report = report or _Quiet()
+    if fmt is not None:
+        fmt = format_for_path("x", fmt)
+    with RecFile.open(path, recover=True) as ar:
+        if ar.problem:
+            report.error(f"{path}: {ar.problem}; {len(ar)} frames recovered by walking the file")
+        sel = parse_frames(frames, len(ar))
+        os.makedirs(outdir, exist_ok=True)
+        used: set = set()
+        bad: list[int] = []
+        written = 0
+        for i in tqdm(sel, unit="scan", disable=not progress, file=sys.stderr, dynamic_ncols=True, leave=False):
+            try:
+                frame = ar.read_frame(i)
+                src = frame.header.get("source") if isinstance(frame.header.get("source"), dict) else {}
+                name = _out_name(ar.entries[i], i, fmt, src.get("suffix"))
+                if name in used:
+                    stem, suf = os.path.splitext(name)
+                    name = f"{stem}.{i:06d}{suf}"
+                used.add(name)
+                target = os.path.join(outdir, name)
+                if os.path.lexists(target) and not force:
+                    raise RecError(f"{target}: already exists; use -f to overwrite")
+                try:
+                    pts = decode_frame(frame)
+                except RecError as exc:
+                    raise type(exc)(f"frame {i}: {one_line(exc)}") from None
+                write_points(target, PointCloud(pts, None), fmt)
+                written += 1
+            except RecError as exc:
+                bad.append(i)
+                report.error(f"{path}: {one_line(exc)}")
+        return written, bad
+
+
+
+class VoxelMap:
+    """Streaming voxel downsampling: one centroid per occupied voxel of a grid anchored at the
+    world origin, so adding clouds in pieces gives the same map as adding them at once."""
+
+    _BITS = 21
+    _OFF = 1 << 20
+
+    def __init__(self, voxel: float, flush_points: int = 2_000_000):
+        if not voxel > 0:
+            raise RecError("--voxel must be > 0")
+        self.voxel = float(voxel)
+        self.flush_points = flush_points
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.sums = np.zeros((0, 3), dtype=np.float64)
+        self.counts = np.zeros(0, dtype=np.int64)
+        self._pending: list[np.ndarray] = []
+        self._n = 0
+
+    def add(self, pts: np.ndarray) -> None:
+        if len(pts):
+            self._pending.append(np.asarray(pts, dtype=np.float64))
+            self._n += len(pts)
+            if self._n >= self.flush_points:
+                self._flush()
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        p = np.concatenate(self._pending)
+        self._pending, self._n = [], 0
+        ijk = np.floor(p / self.voxel).astype(np.int64) + self._OFF
+        if ijk.min() < 0 or ijk.max() >= (1 << self._BITS):
+            raise RecError(f"map too large for --voxel {self.voxel:g} (over {self._OFF * self.voxel:g} m from the origin)")
+        key = (ijk[:, 0] << (2 * self._BITS)) | (ijk[:, 1] << self._BITS) | ijk[:, 2]
+        allk = np.concatenate([self.keys, key])
+        uk, inv = np.unique(allk, return_inverse=True)
+        m = len(self.keys)
+        sums = np.zeros((len(uk), 3))
+        for j in range(3):
+            sums[:, j] = np.bincount(inv[m:], weights=p[:, j], minlength=len(uk))
+        counts = np.bincount(inv[m:], minlength=len(uk)).astype(np.int64)
+        if m:
+            sums[inv[:m]] += self.sums
+            counts[inv[:m]] += self.counts
+        self.keys, self.sums, self.counts = uk, sums, counts
+
+    def points(self) -> np.ndarray:
+        self._flush()
+        return (self.sums / self.counts[:, None]).astype(np.float32) if len(self.keys) else np.zeros((0, 3), np.float32)
+
+
+class _PointList:
+    """All points, kept as float32 chunks (the map without downsampling)."""
+
+    def __init__(self):
+        self._chunks: list[np.ndarray] = []
+
+    def add(self, pts: np.ndarray) -> None:
+        if len(pts):
+            self._chunks.append(np.asarray(pts, dtype=np.float32))
+
+    def points(self) -> np.ndarray:
+        return np.concatenate(self._chunks) if self._chunks else np.zeros((0, 3), np.float32)
+
+
+def transform(pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points (N×3) moved by a 4×4 pose, in float64."""
+    p = np.asarray(pts, dtype=np.float64)
+    return p @ pose[:3, :3].T + pose[:3, 3]
+
+
+def map_accumulator(voxel: float | None):
+    return VoxelMap(voxel) if voxel else _PointList()
+
+
+def merge(path: str, output: str | None, voxel: float | None = None, frames: str | None = None,
+          poses: str | None = None, calib: str | None = None, fmt: str | None = None, force: bool = False,
+          progress: bool = False, report=None) -> tuple[np.ndarray, list[int]]:
+    """Every selected frame, decoded and moved by its pose, into one world map written to
+    ``output`` (when given); returns (map points, bad frame indices). Only the map is held."""
+    from tqdm import tqdm
+
+    from ..formats import PointCloud, write_points
+
+    report = report or _Quiet()
+    if output is not None and os.path.lexists(output) and not force:
+        raise RecError(f"{output}: already exists; use -f to overwrite")
+    P = load_poses(poses, calib) if poses else None
+    acc = map_accumulator(voxel)
+    bad: list[int] = []
+    with RecFile.open(path, recover=True) as ar:
+        if ar.problem:
+            report.error(f"{path}: {ar.problem}; {len(ar)} frames recovered by walking the file")
+        sel = parse_frames(frames, len(ar))
+        for i in tqdm(sel, unit="scan", disable=not progress, file=sys.stderr, dynamic_ncols=True, leave=False):
+            e = ar.entries[i]
+            if P is not None:
+                k = int(e.get("frame", i))
+                if not 0 <= k < len(P):
+                    raise RecError(f"{poses}: no pose for frame {k}")
+                pose = P[k]
+            else:
+                pose = ar.pose(i)
+                if pose is None:
+                    raise RecError(f"{path}: frame {i} has no pose; give --poses")
+            try:
+                pts = ar.decode(i)
+            except RecError as exc:
+                bad.append(i)
+                report.error(f"{path}: {one_line(exc)}")
+                continue
+            acc.add(transform(pts, pose))
+    pts = acc.points()
+    if output is not None:
+        write_points(output, PointCloud(pts, None), fmt)
+    return pts, bad
