@@ -5,6 +5,9 @@
 
 ``f_down`` is the (negative) elevation of the bottom edge, so ``asin(z/r) − f_down`` is the
 paper's "pitch + |f_down|" (the OverlapNet convention for KITTI, +3/−25 deg at 64×900).
+A fitted sensor with one row per laser (``Sensor.laser_rows``) replaces the row of eq. (1) by
+the nearest laser's (apparent elevation with the laser's vertical offset, tilt removed) and
+stores the range from that laser's origin; its inverse fires each row from its laser.
 Where several points fall in one pixel the nearest wins (the vertex map). Points dropped on the
 way are counted in :class:`ProjectionStats`, never lost silently.
 """
@@ -15,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .sensor import Sensor
+from .sensor import Sensor, tilt_matrix
 
 __all__ = ["ProjectionStats", "RangeImage", "project", "unproject", "pixel_directions"]
 
@@ -84,17 +87,24 @@ def _project(points: np.ndarray, sensor: Sensor) -> RangeImage:
         stats.beyond_max_range = int(np.count_nonzero(far))
         ok &= ~far
 
-    yaw = np.arctan2(y, x)
-    pitch = np.arcsin(np.clip(z / r, -1.0, 1.0))
-    vf = (ft(1.0) - (pitch - ft(np.radians(sensor.fov_down))) / ft(np.radians(sensor.fov))) * ft(H)
-    inside = (vf >= 0.0) & (vf < H)  # NaN compares False
+    if sensor.laser_rows:
+        a = sensor.lasers.assign(np.stack([x, y, z], axis=1))
+        inside = a.row >= 0
+        v = np.maximum(a.row, 0).astype(np.int32)
+        yaw = np.arctan2(a.xyz[:, 1], a.xyz[:, 0]).astype(ft)
+        r = np.where(ok, a.range, r).astype(ft)
+    else:
+        yaw = np.arctan2(y, x)
+        pitch = np.arcsin(np.clip(z / r, -1.0, 1.0))
+        vf = (ft(1.0) - (pitch - ft(np.radians(sensor.fov_down))) / ft(np.radians(sensor.fov))) * ft(H)
+        inside = (vf >= 0.0) & (vf < H)  # NaN compares False
+        v = np.clip(vf, 0, H - 1).astype(np.int32)
     stats.out_of_fov = int(np.count_nonzero(ok & ~inside))
     ok &= inside
 
     # every point gets a pixel; dropped points go to a spare bin at H*W (no gathers needed)
     u = (ft(0.5) * (ft(1.0) - yaw / ft(np.pi)) * ft(W)).astype(np.int32)
     np.clip(u, 0, W - 1, out=u)  # yaw = −π lands on u = W
-    v = np.clip(vf, 0, H - 1).astype(np.int32)
     pix = v * np.int32(W) + u
     pix[~ok] = H * W
 
@@ -114,12 +124,16 @@ def _project(points: np.ndarray, sensor: Sensor) -> RangeImage:
 
 
 def pixel_directions(sensor: Sensor) -> np.ndarray:
-    """Unit ray through every pixel centre, H×W×3 (the inverse of eq. (1) at r = 1)."""
+    """Unit ray through every pixel centre, H×W×3 (the inverse of eq. (1) at r = 1; with a row
+    per laser, along the laser's elevation, in the sensor's frame)."""
     H, W = sensor.shape
     u = np.arange(W, dtype=np.float64) + 0.5
     v = np.arange(H, dtype=np.float64) + 0.5
     yaw = (1.0 - 2.0 * u / W) * np.pi
-    pitch = (1.0 - v / H) * np.radians(sensor.fov) + np.radians(sensor.fov_down)
+    if sensor.laser_rows:
+        pitch = np.radians(np.asarray(sensor.lasers.elevations, dtype=np.float64))
+    else:
+        pitch = (1.0 - v / H) * np.radians(sensor.fov) + np.radians(sensor.fov_down)
     cp = np.cos(pitch)[:, None]
     d = np.empty((H, W, 3))
     d[..., 0] = cp * np.cos(yaw)[None, :]
@@ -133,12 +147,21 @@ _DIR_CACHE: dict[tuple, np.ndarray] = {}
 
 def unproject(range_image: np.ndarray, sensor: Sensor, dtype=np.float32) -> np.ndarray:
     """Points at pixel centres for every pixel with range > 0, in row-major pixel order."""
-    key = (sensor.fov_up, sensor.fov_down, sensor.height, sensor.width)
+    key = sensor.geometry
     dirs = _DIR_CACHE.get(key)
     if dirs is None:
+        if len(_DIR_CACHE) > 64:
+            _DIR_CACHE.clear()
         dirs = _DIR_CACHE.setdefault(key, pixel_directions(sensor))
     img = np.asarray(range_image, dtype=np.float64)
     if img.shape != sensor.shape:
         raise ValueError(f"range image {img.shape} does not match sensor {sensor.shape}")
     m = img > 0
-    return (dirs[m] * img[m][:, None]).astype(dtype)
+    pts = dirs[m] * img[m][:, None]
+    if sensor.laser_rows:
+        t = sensor.lasers
+        if t.offsets is not None:
+            pts[:, 2] += np.broadcast_to(t.offset_array()[:, None], img.shape)[m]
+        if t.tilt is not None:
+            pts = pts @ tilt_matrix(t.tilt)  # sensor frame back to the cloud's: R^T
+    return pts.astype(dtype)

@@ -132,14 +132,18 @@ def test_beam_models():
     assert hdl is sim.HDL64E and hdl.beams == 64 and 2000 <= hdl.azimuth_steps <= 2200
     e = np.asarray(hdl.elevations)
     assert np.all(np.diff(e) < 0)
-    assert 1.5 < e[0] < 2.5 and -25.0 < e[-1] < -24.0
+    # one table for the simulator and the preset, fitted to KITTI's rings
+    assert hdl.elevations == sim.get_sensor("kitti-hdl64").lasers.elevations
+    assert 1.5 < e[0] < 2.5 and -24.5 < e[-1] < -23.0
     up, lo = -np.diff(e[:32]), -np.diff(e[32:])
     assert abs(up.mean() - 1 / 3) < 0.05 and abs(lo.mean() - 0.5) < 0.05
     assert sim.beam_model("hdl64") is sim.HDL64E
     for name, n in (("vlp16", 16), ("hdl32", 32), ("os1-128", 128), ("os1-32", 32)):
         b = sim.beam_model(name)
         assert b.beams == n
-        assert np.allclose(np.diff(b.elevations), np.diff(b.elevations)[0])
+        assert np.allclose(np.diff(b.elevations), np.diff(b.elevations)[0], atol=1e-3)
+    assert sim.beam_model("vlp16").elevations == tuple(float(v) for v in range(15, -16, -2))
+    assert abs(sim.beam_model("hdl32").elevations[-1] + 30.67) < 1e-6
     with pytest.raises(RecError):
         sim.beam_model("nope")
 

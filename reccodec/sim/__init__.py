@@ -9,7 +9,7 @@ the blocks that closes loops and revisits streets in both directions, so place-r
 pairs (the similarity loss, eq. 5) exist at known distances.
 
 Sensor model (:class:`BeamModel`, :class:`Simulator`): per-laser elevations and vertical origin
-offsets (the HDL-64E table is fitted to KITTI 00), KITTI's firing azimuths, the sensor 1.73 m
+offsets from the presets' laser tables (the HDL-64E table is fitted to KITTI 00), KITTI's firing azimuths, the sensor 1.73 m
 above the road and slightly tilted on the car, the ego car's roof hiding the lowest beams,
 2 cm range noise, ground unevenness, leaf penetration, dropouts on glass, dark and grazing
 surfaces, no return into the sky or beyond 120 m, and a rolling shutter: each column is fired

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import RecError, SensorError
-from ..sensor import Sensor, get_sensor
+from ..sensor import HDL64E_TABLE, Sensor, get_sensor
 from .scene import Scene, _MAT_BUMP, _MAT_DROP, _MAT_PEN, _MAT_ROUGH, _bumps
 from .trajectory import _rot_exp, _rot_log
 
@@ -59,31 +59,19 @@ class BeamModel:
         return np.zeros(self.beams)
 
 
-def _hdl64e_table() -> tuple[tuple[float, ...], tuple[float, ...]]:
-    # Upper block: 32 lasers +1.93 .. -8.63 deg (~1/3 deg); lower block: 32 lasers -8.9 .. -24.7
-    # (~1/2 deg). The laser origins sit above the sensor origin (upper ~0.2 m, lower 0.1..0 m),
-    # so close returns appear higher than the laser's own elevation, as in KITTI's calibrated
-    # clouds. Upper-block figures are fitted to KITTI 00 rings (z against horizontal range).
-    upper = np.linspace(1.93, -8.63, 32)
-    lower = np.linspace(-8.9, -24.7, 32)
-    elev = np.concatenate([upper, lower])
-    offs = np.concatenate([np.linspace(0.212, 0.182, 32), np.linspace(0.10, 0.0, 32)])
-    return tuple(np.round(elev, 4).tolist()), tuple(np.round(offs, 4).tolist())
-
-
-_E64, _O64 = _hdl64e_table()
-#: Velodyne HDL-64E S2 as in KITTI: 2156 firings per turn at 10 Hz (0.167 deg on average).
+#: Velodyne HDL-64E S2 as in KITTI: the preset's laser table (fitted to KITTI 00), 2156 firings
+#: per turn at 10 Hz (0.167 deg on average).
 HDL64E = BeamModel(
-    "hdl64e", _E64, 2156, _O64, max_range=120.0, half_step_every=7, description="Velodyne HDL-64E S2 (KITTI), 64 beams, non-uniform"
+    "hdl64e", HDL64E_TABLE.elevations, 2156, HDL64E_TABLE.offsets, max_range=120.0, half_step_every=7,
+    description="Velodyne HDL-64E S2 (KITTI), 64 beams, non-uniform",
 )
 
 
-def _uniform(sensor: Sensor, az: int, name: str, max_range: float) -> BeamModel:
-    # beams at row centres of the preset's image, so each ring maps to its own row
-    H = sensor.height
-    step = sensor.fov / H
-    elev = tuple(float(sensor.fov_up - (i + 0.5) * step) for i in range(H))
-    return BeamModel(name, elev, az, max_range=max_range, description=f"{sensor.description}, uniform beams")
+def _from_table(sensor: Sensor, max_range: float) -> BeamModel:
+    # the preset's laser table: published Velodyne angles; Ouster beams at the image's row centres
+    t = sensor.lasers
+    return BeamModel(sensor.name, t.elevations, t.columns, t.offsets or (), max_range=max_range,
+                     description=f"{sensor.description}, {len(t)} beams")
 
 
 def beam_model(sensor: "str | Sensor | BeamModel") -> BeamModel:
@@ -95,10 +83,9 @@ def beam_model(sensor: "str | Sensor | BeamModel") -> BeamModel:
     s = get_sensor(sensor)
     if s.name in ("kitti-hdl64", "hdl64"):
         return HDL64E
-    az = {"hdl32": 2048, "os1-32": 1024, "os1-64": 1024, "os1-128": 1024, "vlp16": 1800}.get(s.name)
-    if az is None:
+    if s.lasers is None:
         raise SensorError(f"no beam model for sensor {s.name!r}")
-    return _uniform(s, az, s.name, 120.0 if s.name.startswith("os1") or s.name == "hdl32" else 100.0)
+    return _from_table(s, 120.0 if s.name.startswith("os1") or s.name == "hdl32" else 100.0)
 
 
 

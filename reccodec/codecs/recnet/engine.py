@@ -161,7 +161,8 @@ class ShippedModel:
 
     def matches(self, sensor: Sensor) -> bool:
         s = self.sensor
-        return (s.fov_up, s.fov_down, s.height, s.width) == (sensor.fov_up, sensor.fov_down, sensor.height, sensor.width)
+        return (not sensor.laser_rows and
+                (s.fov_up, s.fov_down, s.height, s.width) == (sensor.fov_up, sensor.fov_down, sensor.height, sensor.width))
 
     def encode(self, image: np.ndarray) -> np.ndarray:
         """H×W range image (metres, 0 = none) → latent C×W' float32 (numpy engine)."""

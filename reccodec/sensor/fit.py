@@ -1,0 +1,511 @@
+"""``--sensor auto``: fit a laser table to a cloud, and snap to a preset when the data agrees.
+
+Ring ids come, in this order, from a ``ring``/``laser_id``/``channel`` field, from the firing
+order (KITTI ``.bin`` files list one ring after another, so the azimuth wraps once per ring;
+organised clouds list one column after another), or from clustering elevations. Each ring is
+then fitted as the cone ``z = ρ·tan e_k + o_k`` (elevation and vertical origin offset), a sensor
+tilt is fitted as the sinusoid ``α sin φ + β cos φ`` that every ring's elevation shares, points
+are reassigned to the nearest laser, and points far from every laser (strays above or below the
+fan, multipath) stay unassigned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import SensorError
+from .core import Sensor
+from .lasers import MAX_LASERS, LaserTable, tilt_matrix
+
+__all__ = ["LaserFit", "fit_lasers", "estimate_sensor", "RING_FIELDS"]
+
+#: Per-point fields read as laser ids (compared case-insensitively), in order of preference.
+RING_FIELDS = ("ring", "laser_id", "channel", "laser", "ring_index")
+
+MIN_POINTS = 100
+SUBSAMPLE = 30000  # points the iterations fit on; every point is assigned at the end
+TOL = 0.3  # a point is on a laser within this share of the laser's neighbour spacing
+_TOL_MIN, _TOL_MAX = 0.02, 0.6  # degrees
+
+
+@dataclass
+class LaserFit:
+    """A fitted table and, per input point, its row (top first) or −1 (non-finite, stray)."""
+
+    table: LaserTable
+    row: np.ndarray
+    method: str
+    valid: int
+    assigned: int
+    notes: list[str] = field(default_factory=list)
+    ranges: np.ndarray | None = None  # per laser, the median horizontal range of its points (m)
+
+    @property
+    def share(self) -> float:
+        """Share of the valid points assigned to a laser."""
+        return self.assigned / max(self.valid, 1)
+
+    @property
+    def rings(self) -> int:
+        return len(self.table)
+
+    def summary(self) -> str:
+        top, bottom = self.table.elevations[0], self.table.elevations[-1]
+        s = (f"{self.rings} rings from {self.method}, lasers {top:+.2f}..{bottom:+.2f} deg, "
+             f"{self.table.columns} azimuth steps ({self.table.azimuth_step:.3f} deg), "
+             f"{100 * self.share:.1f}% of points on a ring")
+        if self.table.tilt is not None:
+            s += f", tilt {self.table.tilt[0]:+.2f}/{self.table.tilt[1]:+.2f} deg"
+        if self.table.offsets is not None:
+            s += ", laser offsets"
+        return s + "".join(f"; {n}" for n in self.notes)
+
+
+# --------------------------------------------------------------------------------------------
+# entry points
+
+
+def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
+    """Fit a laser table to an N×3 cloud (``ring``: optional per-point laser ids)."""
+    xyz = np.asarray(points)
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise SensorError("--sensor auto needs an N×3 point array")
+    xyz = xyz[:, :3].astype(np.float64, copy=False)
+    with np.errstate(invalid="ignore", over="ignore"):
+        r = np.sqrt((xyz * xyz).sum(axis=1))
+    ok = np.isfinite(r) & (r > 1e-3)
+    idx = np.flatnonzero(ok)
+    if len(idx) < MIN_POINTS:
+        raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
+    p = xyz[idx]
+    notes: list[str] = []
+    fit = None
+    if ring is not None:
+        labels = _labels_from_field(ring, idx, len(xyz), notes)
+        if labels is not None:
+            fit = _refine(p, labels, "ring field")
+            if fit is None or fit.share < 0.5:
+                notes.append("ring field inconsistent with elevations, ignored")
+                fit = None
+    if fit is None:
+        labels, how = _labels_from_order(p, idx)
+        if labels is not None:
+            fit = _refine(p, labels, how)
+            if fit is not None and fit.share < 0.5:
+                fit = None
+    if fit is None:
+        fit = _cluster(p)
+    if fit is None:
+        raise SensorError("--sensor auto found no laser rings in this cloud")
+    row = np.full(len(xyz), -1, dtype=np.int64)
+    row[idx] = fit.row
+    fit.row = row
+    fit.notes = notes + fit.notes
+    return fit
+
+
+def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Sensor:
+    """The sensor of a cloud: a preset whose table agrees with the fit, else the fitted table
+    with one range-image row per laser, else (no rings found) uniform rows over the FOV."""
+    from .presets import PRESETS
+
+    try:
+        fit = fit_lasers(points, ring)
+    except SensorError as exc:
+        if "at least" in str(exc) or "N×3" in str(exc):
+            raise
+        return _uniform_estimate(points, str(exc))
+    desc = fit.summary()
+    match = _matching_preset(fit)
+    if match is not None:
+        s = PRESETS[match]
+        return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
+                      description=f"{desc}; matches preset {s.name}", lasers=s.lasers)
+    if fit.share < 0.5 or fit.rings < 4:
+        return _uniform_estimate(points, desc)
+    t = fit.table
+    top, bottom = t.edges
+    width = int(min(max(t.columns, 256), 4096))
+    return Sensor("auto", round(float(top), 4), round(float(bottom), 4), t.lasers, width,
+                  description=desc, lasers=t, laser_rows=True)
+
+
+# --------------------------------------------------------------------------------------------
+# ring ids
+
+
+def _labels_from_field(ring, idx, n, notes) -> np.ndarray | None:
+    ring = np.asarray(ring)
+    if ring.shape != (n,):
+        notes.append("ring field has the wrong length, ignored")
+        return None
+    v = ring[idx]
+    if not np.issubdtype(v.dtype, np.number) or not np.all(np.isfinite(v)):
+        notes.append("ring field not finite, ignored")
+        return None
+    iv = np.round(v).astype(np.int64) if v.dtype.kind == "f" else v.astype(np.int64)
+    if (v.dtype.kind == "f" and np.any(np.abs(v - iv) > 1e-3)) or iv.min() < 0 or iv.max() >= MAX_LASERS:
+        notes.append(f"ring field out of range (0..{MAX_LASERS - 1} integers), ignored")
+        return None
+    return iv
+
+
+def _labels_from_order(p, idx) -> tuple[np.ndarray | None, str]:
+    """Ring ids from the file order: ring after ring (azimuth wraps), or column after column."""
+    phi = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
+    d = np.diff(phi)
+    cont = np.abs(d) < 5.0
+    if len(d) and np.mean(cont) > 0.8:
+        s = 1.0 if np.median(d[cont]) >= 0 else -1.0
+        sd = s * d
+        # unwrapped azimuth along the file: one turn per ring
+        u = s * phi + 360.0 * np.concatenate([[0], np.cumsum((sd < -180.0).astype(np.int64) - (sd > 180.0))])
+        if 4 <= (u.max() - u.min()) / 360.0 <= MAX_LASERS:
+            lab = _cut_rings(p, u)
+            cnt = np.bincount(lab)
+            if 4 <= np.count_nonzero(cnt >= 20) <= MAX_LASERS:
+                return lab, "firing order"
+        # organised clouds: one column of all lasers after another
+        best = None
+        el = np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
+        span = max(float(np.ptp(el)), 1e-3)
+        for k in (16, 32, 40, 64, 128):
+            g = idx % k
+            c = np.bincount(g, minlength=k)
+            m = np.bincount(g, el, minlength=k) / np.maximum(c, 1)
+            sdv = math.sqrt(np.mean((el - m[g]) ** 2))
+            if sdv < 0.25 * span / k and (best is None or sdv < best[0]):
+                best = (sdv, g)
+        if best is not None:
+            return best[1].astype(np.int64), "firing order (columns)"
+    return None, ""
+
+
+def _cut_rings(p, u) -> np.ndarray:
+    """Ring ids from the unwrapped azimuth ``u``: a ring is one turn, starting where the cones
+    fit the rings best within 90 degrees before and 30 after the file's first point (the first
+    firing starts a ring; a de-skewed cloud has a second jump where its sweep starts)."""
+    sub = slice(None, None, max(1, len(p) // 12000))
+    rho, z, uu = np.hypot(p[sub, 0], p[sub, 1]), p[sub, 2], u[sub]
+
+    def cost(c):
+        lab = np.floor((uu - c) / 360.0).astype(np.int64)
+        lab -= lab.min()
+        n = int(lab.max()) + 1
+        t, o, _ = _cones(rho, z, lab, n)
+        res = np.arctan2(z - o[lab], rho) - np.arctan(t[lab])
+        return float(np.mean(np.minimum(res * res, 1e-3)))
+
+    start = float(u.min())
+    best = min(np.arange(-90.0, 31.0, 10.0), key=lambda c: cost(start + c))
+    best = min(best + np.arange(-8.0, 9.0, 2.0), key=lambda c: cost(start + c))
+    best = min(best + np.arange(-1.0, 2.0, 1.0), key=lambda c: cost(start + c))
+    lab = np.floor((u - start - best) / 360.0).astype(np.int64)
+    return lab - lab.min()
+
+
+# --------------------------------------------------------------------------------------------
+# fitting rings to labels
+
+
+def _cones(rho, z, lab, n, w=None):
+    """Per label, least-squares z = t·ρ + o (closed form); returns (t, o, count)."""
+    w = np.ones(len(rho)) if w is None else w
+    S = np.bincount(lab, w, n)
+    Sr = np.bincount(lab, w * rho, n)
+    Sz = np.bincount(lab, w * z, n)
+    Srr = np.bincount(lab, w * rho * rho, n)
+    Srz = np.bincount(lab, w * rho * z, n)
+    den = S * Srr - Sr * Sr
+    good = den > 1e-9 * np.maximum(S * Srr, 1e-300)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(good, (S * Srz - Sr * Sz) / np.where(good, den, 1), Srz / np.maximum(Srr, 1e-300))
+        o = np.where(good, (Sz - t * Sr) / np.maximum(S, 1e-300), 0.0)
+    return t, o, S
+
+
+def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> LaserFit | None:
+    """Fit a cone per label, then the shared tilt, and assign points; None when too few rings.
+
+    With ``authoritative`` labels (a ring field, the firing order) a point stays on its own
+    ring unless it lies beyond 3 σ of it (σ: the ring's spread after clipping); otherwise
+    points go to the nearest laser within ``TOL`` of its spacing.
+    """
+    full_p, full_lab = p, np.asarray(labels, dtype=np.int64)
+    k = max(1, len(p) // SUBSAMPLE)
+    p, lab = full_p[::k], full_lab[::k]
+    need = 1 if method == "ring field" else 4
+    use_offsets = True
+    for it in range(6):
+        q = p @ tilt_matrix(tilt).T if tilt is not None else p
+        rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
+        has = lab >= 0
+        if not has.any():
+            return None
+        n = int(lab.max()) + 1
+        ll = np.where(has, lab, n)
+        cnt = np.bincount(ll, minlength=n + 1)[:n]
+        floor = min_pts if min_pts is not None else max(8, int(0.02 * np.median(cnt[cnt > 0])))
+        live = cnt >= floor
+        if np.count_nonzero(live) < need:
+            return None
+        w = (has & np.r_[live, False][ll]).astype(np.float64)
+        for _ in range(3):  # clip outliers at 2.5 sigma of each ring's elevation residual
+            t, o = _cones(rho, z, ll, n + 1, w)[:2] if use_offsets else _no_offset(rho, z, ll, n + 1, w)
+            res = np.degrees(np.arctan2(z - o[ll], rho) - np.arctan(t[ll]))
+            res[~has] = 0.0
+            sw = np.bincount(ll, w, n + 1)
+            sig = np.maximum(np.sqrt(np.bincount(ll, w * res * res, n + 1) / np.maximum(sw, 1)), 0.005)
+            w = w * (np.abs(res) <= 2.5 * sig[ll] + 0.005)
+        elev, offs = np.degrees(np.arctan(t[:n])), o[:n]
+        keep = live & np.isfinite(elev) & np.isfinite(offs) & (np.abs(elev) < 89.0) & (sw[:n] >= max(3, floor // 2))
+        keys = np.flatnonzero(keep)
+        if len(keys) < need:
+            return None
+        if use_offsets and np.percentile(np.abs(offs[keys]), 90) < 0.02:
+            use_offsets = False
+            continue
+        order = keys[np.argsort(-elev[keys], kind="stable")]
+        # split rings (one laser under two ids) come back as duplicates: one row for both
+        e_s, o_s = elev[order], offs[order]
+        new = np.concatenate([[True], (-np.diff(e_s) >= 0.03) | (np.abs(np.diff(o_s)) >= 0.05)])
+        grp = np.cumsum(new) - 1
+        wk = sw[order]
+        ng = int(grp[-1]) + 1
+        e_g = np.bincount(grp, wk * e_s, ng) / np.maximum(np.bincount(grp, wk, ng), 1e-12)
+        o_g = np.bincount(grp, wk * o_s, ng) / np.maximum(np.bincount(grp, wk, ng), 1e-12)
+        if ng < need or np.any(np.diff(e_g) >= 0):
+            return None
+        try:
+            table = LaserTable(tuple(np.round(e_g, 4).tolist()),
+                               tuple(np.round(o_g, 4).tolist()) if use_offsets else None, 0.2, tilt)
+        except SensorError:
+            return None
+        spacing = table.spacing()
+        if authoritative:
+            rowmap = np.full(n + 1, -1)
+            rowmap[order] = grp
+            row = rowmap[ll]
+            okr = row >= 0
+            resid = np.full(len(p), np.nan)
+            oa, ea = table.offset_array(), np.asarray(table.elevations)
+            resid[okr] = np.degrees(np.arctan2(z[okr] - oa[row[okr]], rho[okr])) - ea[row[okr]]
+            sig_row = np.zeros(ng)
+            np.maximum.at(sig_row, grp, sig[order])
+            thr = np.clip(np.maximum(3.0 * sig_row, TOL * spacing), _TOL_MIN, 2.0)
+        else:
+            a = table.assign(p)
+            row, resid = a.row, a.residual
+            thr = np.clip(TOL * spacing, _TOL_MIN, _TOL_MAX)
+        on = (row >= 0) & (np.abs(np.nan_to_num(resid, nan=1e9)) <= thr[np.maximum(row, 0)])
+        if not authoritative:
+            lab = np.where(on, row, -1)
+        # tilt: the sinusoid in azimuth that every ring shares
+        if it < 5 and np.count_nonzero(on) > 50:
+            phi = np.arctan2(q[on, 1], q[on, 0])
+            ab, *_ = np.linalg.lstsq(np.stack([np.sin(phi), np.cos(phi)], axis=1), resid[on], rcond=None)
+            if math.hypot(*ab) > 0.01:
+                roll, pitch = tilt if tilt is not None else (0.0, 0.0)
+                tilt = (roll - float(ab[0]), pitch + float(ab[1]))
+                continue
+        break
+    if tilt is not None and math.hypot(*tilt) < 0.05:
+        table = table.with_tilt(None)
+    # every point: its own ring within 3 σ (authoritative labels) or the nearest laser
+    if authoritative:
+        q = full_p @ tilt_matrix(table.tilt).T if table.tilt is not None else full_p
+        rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
+        ll = np.where(full_lab >= 0, full_lab, n)
+        row = rowmap[np.minimum(ll, n)]
+        okr = row >= 0
+        resid = np.full(len(q), np.nan)
+        resid[okr] = np.degrees(np.arctan2(z[okr] - oa[row[okr]], rho[okr])) - ea[row[okr]]
+    else:
+        a = table.assign(full_p)
+        row, resid, q = a.row, a.residual, a.xyz
+        rho = np.hypot(q[:, 0], q[:, 1])
+    on = (row >= 0) & (np.abs(np.nan_to_num(resid, nan=1e9)) <= thr[np.maximum(row, 0)])
+    row = np.where(on, row, -1)
+    table = LaserTable(table.elevations, table.offsets, _azimuth_step(q, row), table.tilt)
+    ranges = np.full(len(table), 20.0)
+    if np.any(on):
+        o2 = np.lexsort((rho[on], row[on]))
+        rr, rw = rho[on][o2], row[on][o2]
+        first = np.searchsorted(rw, np.arange(len(table)))
+        last = np.searchsorted(rw, np.arange(len(table)), side="right")
+        has_r = last > first
+        ranges[has_r] = rr[((first + last - 1) // 2)[has_r]]
+    return LaserFit(table, row, method, len(full_p), int(np.count_nonzero(on)), ranges=ranges)
+
+
+def _no_offset(rho, z, lab, n, w):
+    S = np.bincount(lab, w * rho * rho, n)
+    t = np.bincount(lab, w * rho * z, n) / np.maximum(S, 1e-300)
+    return t, np.zeros(n)
+
+
+def _azimuth_step(q, row) -> float:
+    """Median azimuth gap between neighbouring returns of a ring, over the fullest rings."""
+    on = row >= 0
+    if np.count_nonzero(on) < 10:
+        return 0.2
+    cnt = np.bincount(row[on])
+    full = np.argsort(-cnt, kind="stable")[:6]
+    on &= np.isin(row, full)
+    phi = np.degrees(np.arctan2(q[on, 1], q[on, 0]))
+    r = row[on]
+    o = np.lexsort((phi, r))
+    d = np.diff(phi[o])
+    same = (r[o][1:] == r[o][:-1]) & (d > 1e-4)
+    if not same.any():
+        return 0.2
+    step = float(np.median(d[same]))
+    return float(min(max(step, 0.001), 10.0))
+
+
+# --------------------------------------------------------------------------------------------
+# clustering (file order carries no rings)
+
+
+def _elev_hist(el, lo, hi, bin_deg):
+    nb = max(1, int(math.ceil((hi - lo) / bin_deg)))
+    h = np.bincount(np.clip(((el - lo) / bin_deg).astype(np.int64), 0, nb - 1), minlength=nb)
+    return h
+
+
+def _search_tilt(p, rng_deg=10.0) -> tuple[float, float] | None:
+    """Tilt whose compensation makes the elevation histogram sharpest (coarse to fine)."""
+    sub = p[:: max(1, len(p) // 6000)]
+    rho = np.hypot(sub[:, 0], sub[:, 1])
+    el = np.degrees(np.arctan2(sub[:, 2], rho))
+    phi = np.arctan2(sub[:, 1], sub[:, 0])
+    s, c = np.sin(phi), np.cos(phi)
+    lo, hi = el.min() - rng_deg * 1.5, el.max() + rng_deg * 1.5
+
+    def score(a, b, bin_deg):
+        # elevation after removing a·sin φ + b·cos φ; sharpness = Σ h²
+        out = np.empty(len(a))
+        for i0 in range(0, len(a), 64):
+            E = el[None, :] - a[i0:i0 + 64, None] * s[None] - b[i0:i0 + 64, None] * c[None]
+            nb = int(math.ceil((hi - lo) / bin_deg))
+            k = np.clip(((E - lo) / bin_deg).astype(np.int64), 0, nb - 1) + nb * np.arange(len(E))[:, None]
+            h = np.bincount(k.ravel(), minlength=nb * len(E)).reshape(len(E), nb)
+            out[i0:i0 + 64] = (h.astype(np.float64) ** 2).sum(axis=1)
+        return out
+
+    best = (0.0, 0.0)
+    for half, step, bin_deg in ((rng_deg, 0.5, 0.25), (0.6, 0.1, 0.05), (0.12, 0.02, 0.02)):
+        g = np.arange(-half, half + 1e-9, step)
+        A, B = np.meshgrid(best[0] + g, best[1] + g, indexing="ij")
+        sc = score(A.ravel(), B.ravel(), bin_deg)
+        zero = score(np.zeros(1), np.zeros(1), bin_deg)[0] if best == (0.0, 0.0) else -1
+        i = int(np.argmax(sc))
+        if sc[i] > 1.02 * zero:
+            best = (float(A.ravel()[i]), float(B.ravel()[i]))
+    if math.hypot(*best) < 0.05:
+        return None
+    # apparent a·sin φ + b·cos φ → rotation removing it (first order)
+    return (-best[0], best[1])
+
+
+def _peaks(el, min_count) -> np.ndarray:
+    from scipy.signal import find_peaks
+
+    bin_deg = 0.01
+    lo, hi = float(el.min()) - 0.05, float(el.max()) + 0.05
+    h = _elev_hist(el, lo, hi, bin_deg).astype(np.float64)
+    k = np.array([1, 2, 3, 2, 1], dtype=np.float64)
+    hs = np.convolve(h, k / k.sum(), mode="same")
+    pk, prop = find_peaks(hs, prominence=0.0, distance=5)
+    if len(pk) == 0:
+        return np.zeros(0)
+    prom = prop["prominences"]
+    # a ring: a prominent peak holding enough points within ±0.05 deg
+    mass = np.array([h[max(0, i - 5): i + 6].sum() for i in pk])
+    keep = (prom >= 0.4 * hs[pk]) & (mass >= min_count)
+    return lo + (pk[keep] + 0.5) * bin_deg
+
+
+def _cluster(p) -> LaserFit | None:
+    tilt = _search_tilt(p)
+    q = p @ tilt_matrix(tilt).T if tilt is not None else p
+    rho = np.hypot(q[:, 0], q[:, 1])
+    best = None
+    for off in (0.0, 0.1, 0.2):  # a common laser origin above the sensor's sharpens near returns
+        el = np.degrees(np.arctan2(q[:, 2] - off, rho))
+        h = _elev_hist(el, el.min(), el.max() + 1e-6, 0.02).astype(np.float64)
+        sharp = float((h ** 2).sum())
+        if best is None or sharp > best[0] * 1.05:
+            best = (sharp, off, el)
+    _, off, el = best
+    centres = _peaks(el, max(10, int(3e-4 * len(p))))
+    if len(centres) < 4:
+        return None
+    centres = np.sort(centres)[::-1]
+    table = LaserTable(tuple(centres.tolist()), tuple([off] * len(centres)) if off else None, 0.2, None)
+    a = table.assign(q)
+    tol = np.clip(TOL * table.spacing(), _TOL_MIN, _TOL_MAX)
+    lab = np.where((a.row >= 0) & (np.abs(np.nan_to_num(a.residual, nan=1e9)) <= tol[np.maximum(a.row, 0)]), a.row, -1)
+    return _refine(p, lab, "clustering", authoritative=False, tilt=tilt, min_pts=max(10, int(3e-4 * len(p))))
+
+
+# --------------------------------------------------------------------------------------------
+# presets
+
+
+def _matching_preset(fit: LaserFit) -> str | None:
+    """The preset whose laser table the fitted rings agree with: no more than a few lasers
+    missing (sky, the ego car), 85 % of the fitted lasers within half the preset's spacing of a
+    preset laser at the rings' ranges (a de-skewed moving scan bends its near rings), nearly
+    every preset laser matched, and any tilt under one degree."""
+    from .presets import PRESETS
+
+    t = fit.table
+    if t.tilt is not None and math.hypot(*t.tilt) > 1.0:
+        return None
+    e = np.asarray(t.elevations)
+    rk = fit.ranges if fit.ranges is not None else np.full(len(e), 20.0)
+    fa = np.degrees(np.arctan2(rk * np.tan(np.radians(e)) + t.offset_array(), rk))
+    best = None
+    for name, s in PRESETS.items():
+        pt = s.lasers
+        if pt is None or name == "hdl64":
+            continue
+        n = len(pt)
+        slack = max(2, n // 8)
+        if not (n - slack <= len(e) <= n + 2):
+            continue
+        pe = np.asarray(pt.elevations)
+        pa = np.degrees(np.arctan2(rk[:, None] * np.tan(np.radians(pe))[None] + pt.offset_array()[None], rk[:, None]))
+        g = -np.diff(pe)
+        gap = 0.5 * (np.r_[g[0], g] + np.r_[g, g[-1]])
+        j = np.argmin(np.abs(fa[:, None] - pa), axis=1)
+        err = np.abs(fa - pa[np.arange(len(e)), j])
+        ok = err <= np.maximum(0.5 * gap[j], 0.1)
+        if np.count_nonzero(ok) >= 0.85 * len(e) and len(np.unique(j[ok])) >= n - 2 * slack:
+            score = float(err[ok].mean())
+            if best is None or score < best[0]:
+                best = (score, name)
+    return None if best is None else best[1]
+
+
+def _uniform_estimate(points: np.ndarray, why: str) -> Sensor:
+    """No laser structure: uniform rows over the 0.05..99.95 % elevation quantiles."""
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    r = np.linalg.norm(xyz, axis=1)
+    xyz, r = xyz[r > 1e-3], r[r > 1e-3]
+    if len(r) < MIN_POINTS:
+        raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
+    elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / r, -1.0, 1.0)))
+    lo, hi = np.quantile(elev, [0.0005, 0.9995])
+    rows = 64
+    pad = 0.5 * (hi - lo) / (rows - 1)
+    fov_up, fov_down = round(float(hi + pad), 2), round(float(lo - pad), 2)
+    if fov_up <= fov_down:
+        fov_up, fov_down = fov_down + 1.0, fov_down
+    return Sensor("auto", min(fov_up, 90.0), max(fov_down, -90.0), rows, 1024,
+                  description=f"no laser rings ({why}); uniform 64 rows over {lo:+.2f}..{hi:+.2f} deg")

@@ -1,0 +1,99 @@
+"""Sensor presets with their laser tables, keyed by stable names."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import SensorError
+from .core import Sensor
+from .lasers import LaserTable
+
+__all__ = ["PRESETS", "HDL64E_TABLE", "get_sensor", "preset_names"]
+
+
+# Velodyne HDL-64E S2 as in KITTI, fitted to KITTI 00's rings (firing order, cone fits of
+# z against horizontal range, medians over 13 scans): elevations (deg) and the laser origins'
+# heights (m). The upper block (32 lasers, ~1/3 deg apart) sits ~0.2 m above the sensor
+# origin, so close returns appear higher than the laser's own elevation.
+_HDL64E_ELEVATIONS = (
+    1.941, 1.581, 1.311, 0.882, 0.591, 0.189, -0.081, -0.458, -0.807, -1.212, -1.5, -1.833, -2.208, -2.536,
+    -2.86, -3.221, -3.515, -3.906, -4.181, -4.539, -4.864, -5.202, -5.552, -5.904, -6.265, -6.606, -6.92,
+    -7.203, -7.58, -7.949, -8.196, -8.578, -8.9, -9.412, -9.874, -10.256, -10.605, -11.336, -11.878, -12.135,
+    -12.67, -13.056, -13.355, -13.819, -14.247, -14.574, -15.122, -15.238, -15.685, -16.096, -16.381, -16.836,
+    -17.621, -18.046, -18.266, -18.532, -19.208, -19.921, -20.327, -21.485, -21.624, -22.365, -22.801, -23.555,
+)
+_HDL64E_OFFSETS = (
+    0.21, 0.208, 0.208, 0.207, 0.206, 0.207, 0.207, 0.208, 0.206, 0.208, 0.206, 0.204, 0.203, 0.2, 0.199,
+    0.199, 0.194, 0.192, 0.191, 0.189, 0.189, 0.188, 0.186, 0.188, 0.186, 0.185, 0.183, 0.182, 0.18, 0.178,
+    0.177, 0.175, 0.104, 0.101, 0.098, 0.093, 0.078, 0.087, 0.09, 0.07, 0.075, 0.068, 0.044, 0.04, 0.023,
+    0.011, 0.013, -0.014, -0.034, -0.039, -0.066, -0.066, -0.057, -0.072, -0.072, -0.097, -0.083, -0.073,
+    -0.068, -0.018, -0.005, 0.02, -0.014, -0.003,
+)
+
+
+def _hdl64e_table() -> LaserTable:
+    # 2156 firings per turn at 10 Hz (0.167 deg on average)
+    return LaserTable(_HDL64E_ELEVATIONS, _HDL64E_OFFSETS, 360.0 / 2156)
+
+
+def _linear(top: float, bottom: float, n: int, columns: int) -> LaserTable:
+    return LaserTable(tuple(np.round(np.linspace(top, bottom, n), 4).tolist()), None, 360.0 / columns)
+
+
+def _row_centres(fov_up: float, fov_down: float, n: int, columns: int) -> LaserTable:
+    # uniform beams at the row centres of the preset's image (Ouster: evenly spaced beams)
+    step = (fov_up - fov_down) / n
+    return LaserTable(tuple(float(fov_up - (i + 0.5) * step) for i in range(n)), None, 360.0 / columns)
+
+
+#: Velodyne HDL-64E S2 as in KITTI (the simulator's beam model uses the same table).
+HDL64E_TABLE = _hdl64e_table()
+#: Published Velodyne angles: HDL-32E −30.67..+10.67 deg in 4/3-degree steps, VLP-16 −15..+15 in 2.
+HDL32E_TABLE = _linear(10.67, -30.67, 32, 2048)
+VLP16_TABLE = _linear(15.0, -15.0, 16, 1800)
+
+PRESETS: dict[str, Sensor] = {
+    s.name: s
+    for s in [
+        # The OverlapNet / RecNet convention for KITTI's Velodyne HDL-64E.
+        Sensor("kitti-hdl64", 3.0, -25.0, 64, 900, description="Velodyne HDL-64E, KITTI, 64x900 (paper)",
+               lasers=HDL64E_TABLE),
+        # Same sensor at close to its native azimuth resolution (~0.17 deg at 10 Hz).
+        Sensor("hdl64", 3.0, -25.0, 64, 2048, description="Velodyne HDL-64E, full resolution 64x2048",
+               lasers=HDL64E_TABLE),
+        Sensor("hdl32", 10.67, -30.67, 32, 1024, description="Velodyne HDL-32E", lasers=HDL32E_TABLE),
+        # The paper's LTU variant (Ouster OS1-32 at 32x450).
+        Sensor("os1-32", 16.6, -16.6, 32, 450, description="Ouster OS1-32 (paper's LTU variant)",
+               lasers=_row_centres(16.6, -16.6, 32, 1024)),
+        Sensor("os1-64", 16.6, -16.6, 64, 1024, description="Ouster OS1-64", lasers=_row_centres(16.6, -16.6, 64, 1024)),
+        Sensor("os1-128", 22.5, -22.5, 128, 1024, description="Ouster OS1-128",
+               lasers=_row_centres(22.5, -22.5, 128, 1024)),
+        Sensor("vlp16", 15.0, -15.0, 16, 1800, description="Velodyne VLP-16 (Puck)", lasers=VLP16_TABLE),
+    ]
+}
+
+_ALIASES = {"kitti": "kitti-hdl64", "hdl64e": "hdl64", "hdl-64e": "hdl64", "hdl32e": "hdl32", "vlp-16": "vlp16"}
+
+
+def preset_names() -> list[str]:
+    return list(PRESETS)
+
+
+def get_sensor(spec: "str | Sensor | dict", points: np.ndarray | None = None, ring: np.ndarray | None = None) -> Sensor:
+    """Resolve a preset name, ``auto`` (needs ``points``; ``ring`` ids when the file has them),
+    a dict, or a ``Sensor``."""
+    if isinstance(spec, Sensor):
+        return spec
+    if isinstance(spec, dict):
+        return Sensor.from_dict(spec)
+    name = str(spec).strip().lower()
+    name = _ALIASES.get(name, name)
+    if name == "auto":
+        if points is None:
+            raise SensorError("--sensor auto needs a point cloud to estimate from")
+        from .fit import estimate_sensor
+
+        return estimate_sensor(points, ring=ring)
+    if name in PRESETS:
+        return PRESETS[name]
+    raise SensorError(f"unknown sensor {spec!r}; choose one of: auto, {', '.join(PRESETS)}")
