@@ -26,6 +26,7 @@ __all__ = ["LaserFit", "fit_lasers", "estimate_sensor", "RING_FIELDS"]
 RING_FIELDS = ("ring", "laser_id", "channel", "laser", "ring_index")
 
 MIN_POINTS = 100
+MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
 SUBSAMPLE = 30000  # points the iterations fit on; every point is assigned at the end
 TOL = 0.3  # a point is on a laser within this share of the laser's neighbour spacing
 _TOL_MIN, _TOL_MAX = 0.02, 0.6  # degrees
@@ -124,7 +125,7 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
         s = PRESETS[match]
         return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
                       description=f"{desc}; matches preset {s.name}", lasers=s.lasers)
-    if fit.share < 0.5 or fit.rings < 4:
+    if fit.share < MIN_SHARE or fit.rings < 4:
         return _uniform_estimate(points, desc)
     t = fit.table
     top, bottom = t.edges
@@ -239,7 +240,7 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
     p, lab = full_p[::k], full_lab[::k]
     need = 1 if method == "ring field" else 4
     use_offsets = True
-    for it in range(6):
+    for it in range(10):
         q = p @ tilt_matrix(tilt).T if tilt is not None else p
         rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
         has = lab >= 0
@@ -303,10 +304,12 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         on = (row >= 0) & (np.abs(np.nan_to_num(resid, nan=1e9)) <= thr[np.maximum(row, 0)])
         if not authoritative:
             lab = np.where(on, row, -1)
-        # tilt: the sinusoid in azimuth that every ring shares
-        if it < 5 and np.count_nonzero(on) > 50:
-            phi = np.arctan2(q[on, 1], q[on, 0])
-            ab, *_ = np.linalg.lstsq(np.stack([np.sin(phi), np.cos(phi)], axis=1), resid[on], rcond=None)
+        # tilt: the sinusoid in azimuth that every ring shares (fitted on every point near its
+        # ring, not only those within the tolerance, which would clip the sinusoid's peaks)
+        near = (row >= 0) & (np.abs(np.nan_to_num(resid, nan=1e9)) <= np.maximum(thr, 2.0)[np.maximum(row, 0)])
+        if it < 9 and np.count_nonzero(near) > 50:
+            phi = np.arctan2(q[near, 1], q[near, 0])
+            ab, *_ = np.linalg.lstsq(np.stack([np.sin(phi), np.cos(phi)], axis=1), resid[near], rcond=None)
             if math.hypot(*ab) > 0.01:
                 roll, pitch = tilt if tilt is not None else (0.0, 0.0)
                 tilt = (roll - float(ab[0]), pitch + float(ab[1]))
@@ -411,41 +414,46 @@ def _search_tilt(p, rng_deg=10.0) -> tuple[float, float] | None:
     return (-best[0], best[1])
 
 
-def _peaks(el, min_count) -> np.ndarray:
+def _peaks(el, sigma, min_count) -> np.ndarray:
+    """Ring elevations: prominent peaks of the elevation histogram smoothed by ``sigma`` deg."""
+    from scipy.ndimage import gaussian_filter1d
     from scipy.signal import find_peaks
 
-    bin_deg = 0.01
-    lo, hi = float(el.min()) - 0.05, float(el.max()) + 0.05
+    bin_deg = 0.005
+    lo, hi = float(el.min()) - 0.1, float(el.max()) + 0.1
     h = _elev_hist(el, lo, hi, bin_deg).astype(np.float64)
-    k = np.array([1, 2, 3, 2, 1], dtype=np.float64)
-    hs = np.convolve(h, k / k.sum(), mode="same")
-    pk, prop = find_peaks(hs, prominence=0.0, distance=5)
+    hs = gaussian_filter1d(h, sigma / bin_deg)
+    pk, prop = find_peaks(hs, prominence=0.0)
     if len(pk) == 0:
         return np.zeros(0)
-    prom = prop["prominences"]
-    # a ring: a prominent peak holding enough points within ±0.05 deg
-    mass = np.array([h[max(0, i - 5): i + 6].sum() for i in pk])
-    keep = (prom >= 0.4 * hs[pk]) & (mass >= min_count)
-    return lo + (pk[keep] + 0.5) * bin_deg
+    mass = hs[pk] * math.sqrt(2 * math.pi) * sigma / bin_deg
+    keep = (prop["prominences"] >= 0.5 * hs[pk]) & (mass >= min_count)
+    return np.sort(lo + (pk[keep] + 0.5) * bin_deg)[::-1]
 
 
 def _cluster(p) -> LaserFit | None:
+    """Rings from the elevation histogram (tilt searched first), at the smoothing that puts
+    the most points on a ring; then refined like ring ids."""
     tilt = _search_tilt(p)
     q = p @ tilt_matrix(tilt).T if tilt is not None else p
-    rho = np.hypot(q[:, 0], q[:, 1])
+    sub = q[:: max(1, len(q) // SUBSAMPLE)]
+    el = np.degrees(np.arctan2(sub[:, 2], np.hypot(sub[:, 0], sub[:, 1])))
+    min_count = max(10, int(3e-4 * len(sub)))
     best = None
-    for off in (0.0, 0.1, 0.2):  # a common laser origin above the sensor's sharpens near returns
-        el = np.degrees(np.arctan2(q[:, 2] - off, rho))
-        h = _elev_hist(el, el.min(), el.max() + 1e-6, 0.02).astype(np.float64)
-        sharp = float((h ** 2).sum())
-        if best is None or sharp > best[0] * 1.05:
-            best = (sharp, off, el)
-    _, off, el = best
-    centres = _peaks(el, max(10, int(3e-4 * len(p))))
-    if len(centres) < 4:
+    for sigma in (0.01, 0.02, 0.04, 0.08, 0.16):
+        c = _peaks(el, sigma, min_count)
+        if len(c) < 4 or np.any(np.diff(c) >= 0):
+            continue
+        table = LaserTable(tuple(c.tolist()), None, 0.2, None)
+        a = table.assign(sub)
+        tol = np.clip(TOL * table.spacing(), _TOL_MIN, _TOL_MAX)
+        on = (a.row >= 0) & (np.abs(np.nan_to_num(a.residual, nan=1e9)) <= tol[np.maximum(a.row, 0)])
+        share = float(np.mean(on))
+        if best is None or share > best[0] + 0.01:
+            best = (share, table)
+    if best is None:
         return None
-    centres = np.sort(centres)[::-1]
-    table = LaserTable(tuple(centres.tolist()), tuple([off] * len(centres)) if off else None, 0.2, None)
+    table = best[1]
     a = table.assign(q)
     tol = np.clip(TOL * table.spacing(), _TOL_MIN, _TOL_MAX)
     lab = np.where((a.row >= 0) & (np.abs(np.nan_to_num(a.residual, nan=1e9)) <= tol[np.maximum(a.row, 0)]), a.row, -1)
@@ -458,9 +466,9 @@ def _cluster(p) -> LaserFit | None:
 
 def _matching_preset(fit: LaserFit) -> str | None:
     """The preset whose laser table the fitted rings agree with: no more than a few lasers
-    missing (sky, the ego car), 85 % of the fitted lasers within half the preset's spacing of a
-    preset laser at the rings' ranges (a de-skewed moving scan bends its near rings), nearly
-    every preset laser matched, and any tilt under one degree."""
+    missing (sky, the ego car), 85 % of the fitted lasers within half the preset's spacing of
+    distinct preset lasers at the rings' ranges (a de-skewed moving scan bends its near rings),
+    and any tilt under one degree."""
     from .presets import PRESETS
 
     t = fit.table
@@ -475,7 +483,7 @@ def _matching_preset(fit: LaserFit) -> str | None:
         if pt is None or name == "hdl64":
             continue
         n = len(pt)
-        slack = max(2, n // 8)
+        slack = max(2, n // 4)  # lasers unseen: sky above, the ego car below
         if not (n - slack <= len(e) <= n + 2):
             continue
         pe = np.asarray(pt.elevations)
@@ -485,15 +493,26 @@ def _matching_preset(fit: LaserFit) -> str | None:
         j = np.argmin(np.abs(fa[:, None] - pa), axis=1)
         err = np.abs(fa - pa[np.arange(len(e)), j])
         ok = err <= np.maximum(0.5 * gap[j], 0.1)
-        if np.count_nonzero(ok) >= 0.85 * len(e) and len(np.unique(j[ok])) >= n - 2 * slack:
+        if (np.count_nonzero(ok) >= 0.85 * len(e) and len(np.unique(j[ok])) >= 0.85 * len(e)
+                and len(np.unique(j[ok])) >= n - slack):
             score = float(err[ok].mean())
             if best is None or score < best[0]:
                 best = (score, name)
     return None if best is None else best[1]
 
 
+_STANDARD_ROWS = (16, 32, 64, 128)
+
+
 def _uniform_estimate(points: np.ndarray, why: str) -> Sensor:
-    """No laser structure: uniform rows over the 0.05..99.95 % elevation quantiles."""
+    """No usable laser table: uniform rows over the FOV, as eq. (1) projects.
+
+    Rings are counted within narrow azimuth slices and the count snapped to 16/32/64/128; the
+    FOV spans the 0.05 % to 99.95 % elevation quantiles padded by half a row; a preset with
+    that row count whose FOV agrees is used instead.
+    """
+    from .presets import PRESETS
+
     xyz = np.asarray(points, dtype=np.float64)[:, :3]
     xyz = xyz[np.isfinite(xyz).all(axis=1)]
     r = np.linalg.norm(xyz, axis=1)
@@ -502,10 +521,34 @@ def _uniform_estimate(points: np.ndarray, why: str) -> Sensor:
         raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
     elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / r, -1.0, 1.0)))
     lo, hi = np.quantile(elev, [0.0005, 0.9995])
-    rows = 64
-    pad = 0.5 * (hi - lo) / (rows - 1)
-    fov_up, fov_down = round(float(hi + pad), 2), round(float(lo - pad), 2)
+    rows = _count_rings(xyz, elev)
+    rows = min(_STANDARD_ROWS, key=lambda n: abs(math.log(n / max(rows, 1))))
+    pad = 0.5 * (hi - lo) / max(rows - 1, 1)
+    fov_up, fov_down = min(round(float(hi + pad), 2), 90.0), max(round(float(lo - pad), 2), -90.0)
     if fov_up <= fov_down:
-        fov_up, fov_down = fov_down + 1.0, fov_down
-    return Sensor("auto", min(fov_up, 90.0), max(fov_down, -90.0), rows, 1024,
-                  description=f"no laser rings ({why}); uniform 64 rows over {lo:+.2f}..{hi:+.2f} deg")
+        fov_up = fov_down + 0.01
+    width = {16: 1800, 32: 1024, 64: 900, 128: 1024}[rows]
+    desc = f"{why}; uniform {rows} rows from elevations {lo:+.2f}..{hi:+.2f} deg"
+    for s in PRESETS.values():
+        if s.height != rows or s.name == "hdl64":
+            continue
+        if fov_up > s.fov_up + 1.0 or fov_down < s.fov_down - 1.0:
+            continue
+        if min(fov_up, s.fov_up) - max(fov_down, s.fov_down) < 0.7 * s.fov:
+            continue
+        return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
+                      description=f"{desc}; FOV matches preset {s.name}", lasers=s.lasers)
+    return Sensor("auto", fov_up, fov_down, rows, width, description=desc)
+
+
+def _count_rings(xyz: np.ndarray, elev: np.ndarray) -> int:
+    """Distinct elevations (gaps over 0.2 deg) inside 0.5-degree azimuth slices, 95th percentile."""
+    az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
+    sl = np.floor((az + 180.0) / 0.5).astype(np.int64)
+    order = np.lexsort((elev, sl))
+    s, e = sl[order], elev[order]
+    new = np.ones(len(e), dtype=bool)
+    new[1:] = (s[1:] != s[:-1]) | (np.diff(e) > 0.2)
+    counts = np.bincount(s, weights=new)
+    counts = counts[counts > 0]
+    return int(round(float(np.percentile(counts, 95))))
