@@ -41,6 +41,12 @@ def compress_archive(run: Run, files, output, codec, sensor, opts, fmt, force, r
     cfg.sensor = archive.resolve_sensor(items, cfg)
     if auto:
         run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from {items[0].name}, used for every frame)")
+    if str(codec).strip().lower() == "auto":
+        from reccodec.api import choose_codec
+
+        cfg.codec, why = choose_codec(Sensor.from_dict(cfg.sensor), **cfg.options)
+        codec = cfg.codec
+        run.info(f"{output}: codec auto -> {cfg.codec} ({why})")
     posed = sum(it.pose is not None for it in items)
     run.detail(f"{output}: {len(items)} scans, {posed} with poses, engine {engine}, -T {threads}")
     try:

@@ -56,8 +56,10 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 # --------------------------------------------------------------------------- compress
 @click.command("compress")
 @click.argument("files", nargs=-1, required=True)
-@click.option("--codec", default=None, help="Codec id: recnet (default; learned, KITTI HDL-64E) or range (error-bounded, any sensor).")
-@click.option("--sensor", default="auto", show_default=True, help="Sensor preset, or 'auto' to estimate it.")
+@click.option("--codec", default=None, help="Codec id: auto (default: recnet where a shipped model fits the sensor, "
+              "else the every-point codec), recnet (learned, KITTI HDL-64E) or range (error-bounded range image).")
+@click.option("--sensor", default="auto", show_default=True,
+              help="Sensor preset, or 'auto' to fit the laser table (ring field, firing order or elevations).")
 @click.option("--max-error", type=float, default=None, help="range codec: max range error in metres (default 0.01).")
 @click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
 @click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: latent precision (default 8).")
@@ -155,10 +157,12 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
         source["suffix"] = os.path.splitext(path)[1].lower()
     if src_bytes is not None:
         source["bytes"] = int(src_bytes)
-    res = api.compress(cloud.xyz, codec=codec, sensor=sensor, source=source, **opts)
+    res = api.compress(cloud.xyz, codec=codec, sensor=sensor, source=source, attrs=cloud.attrs, **opts)
     st = res.stats
     if sensor.strip().lower() == "auto" and len(cloud):
         run.info(f"{path}: sensor auto -> {res.sensor.summary()} ({res.sensor.description})")
+    if res.choice is not None:
+        run.info(f"{path}: codec auto -> {res.header['codec']} ({res.choice})")
     if st.nonfinite:
         run.warn(f"{path}: dropped {human(st.nonfinite)} non-finite (NaN/inf) points")
     if len(cloud) == 0 or st.input == st.nonfinite:

@@ -1,4 +1,4 @@
-"""NumPy ``.npy``: an (N,3)/(N,4) float array, or a structured array with x, y, z[, intensity]."""
+"""NumPy ``.npy``: an (N,3)/(N,4) float array, or a structured array with x, y, z[, intensity][, ring]."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 from reccodec.errors import FormatError
 
 from .cloud import PointCloud
-from .registry import pick_field, register_format
+from .registry import RING_NAMES, pick_field, register_format
 
 
 @register_format("npy", suffixes=(".npy",))
@@ -39,7 +39,11 @@ class Npy:
                 if a.dtype[ic].shape or a.dtype[ic].kind not in "fiub":
                     raise FormatError(f"{path}: structured .npy field {ic!r} is not a numeric scalar")
                 inten = a[ic].astype(np.float32)
-            return PointCloud(xyz, inten)
+            rc = pick_field(names, RING_NAMES)
+            attrs = {}
+            if rc is not None and not a.dtype[rc].shape and a.dtype[rc].kind in "fiu":
+                attrs["ring"] = np.array(a[rc])
+            return PointCloud(xyz, inten, attrs)
         if a.ndim != 2 or a.shape[1] not in (3, 4) or a.dtype.kind not in "fiu":
             raise FormatError(f"{path}: expected a numeric (N,3) or (N,4) array, got {a.dtype} {a.shape}")
         xyz = np.ascontiguousarray(a[:, :3], dtype=np.float32)

@@ -10,7 +10,7 @@ from reccodec.errors import FormatError
 
 from . import lzf
 from .cloud import PointCloud
-from .registry import header_lines, pick_field, register_format
+from .registry import RING_NAMES, header_lines, pick_field, register_format
 
 _KEYS = {"VERSION", "FIELDS", "COLUMNS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA"}
 _TYPES = {("F", 2): "<f2", ("F", 4): "<f4", ("F", 8): "<f8"}
@@ -85,7 +85,7 @@ def _parse_header(buf: bytes, path: str):
 
 
 def _columns(path, fields, counts):
-    """Indices of x, y, z and (optional) intensity fields."""
+    """Indices of x, y, z and the optional intensity and ring fields."""
     idx = []
     for name in ("x", "y", "z"):
         f = pick_field(fields, (name,))
@@ -94,6 +94,8 @@ def _columns(path, fields, counts):
         idx.append(fields.index(f))
     f = pick_field(fields)
     idx.append(fields.index(f) if f is not None else None)
+    f = pick_field(fields, RING_NAMES)
+    idx.append(fields.index(f) if f is not None and counts[fields.index(f)] == 1 else None)
     for k in idx:
         if k is not None and counts[k] != 1:
             raise FormatError(f"{path}: PCD field {fields[k]!r} has COUNT {counts[k]}, expected 1")
@@ -157,7 +159,8 @@ def _read_pcd(path: str) -> PointCloud:
     for j in range(3):
         xyz[:, j] = get(cols[j])
     inten = np.array(get(cols[3]), dtype=np.float32) if cols[3] is not None else None
-    return PointCloud(xyz, inten)
+    attrs = {"ring": np.array(get(cols[4]))} if cols[4] is not None else {}
+    return PointCloud(xyz, inten, attrs)
 
 
 def _header(cloud: PointCloud, data: str) -> bytes:

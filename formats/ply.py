@@ -7,7 +7,7 @@ import numpy as np
 from reccodec.errors import FormatError
 
 from .cloud import PointCloud
-from .registry import header_lines, pick_field, register_format
+from .registry import RING_NAMES, header_lines, pick_field, register_format
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -78,6 +78,7 @@ def _read_ply(path: str) -> PointCloud:
             raise FormatError(f"{path}: PLY vertex has no {c!r} property")
         cols.append(f)
     icol = pick_field(pnames)
+    rcol = pick_field(pnames, RING_NAMES)
 
     if fmt == "ascii":
         try:
@@ -114,7 +115,8 @@ def _read_ply(path: str) -> PointCloud:
     for j, c in enumerate(cols):
         xyz[:, j] = get(c)
     inten = np.array(get(icol), dtype=np.float32) if icol is not None else None
-    return PointCloud(xyz, inten)
+    attrs = {"ring": np.array(get(rcol))} if rcol is not None else {}
+    return PointCloud(xyz, inten, attrs)
 
 
 @register_format("ply", suffixes=(".ply",), options={"ply_format": ("binary_little_endian", "binary", "ascii")})

@@ -19,6 +19,8 @@ _SUFFIXES: dict[str, str] = {}
 
 #: Field names accepted as intensity (compared case-insensitively), in order of preference.
 INTENSITY_NAMES = ("intensity", "scalar_intensity", "reflectance", "i")
+#: Field names read as the laser (ring) id, delivered as ``attrs["ring"]``.
+RING_NAMES = ("ring", "laser_id", "channel", "laser", "ring_index")
 
 
 def register_format(name: str, suffixes: tuple[str, ...], options: dict | None = None) -> Callable:

@@ -20,9 +20,12 @@ from .projection import ProjectionStats, project
 from .sensor import Sensor, get_sensor
 
 __all__ = ["CompressResult", "compress", "decompress", "decompress_cloud", "decode_frame", "decode_frame_cloud",
-           "latent_descriptor", "DEFAULT_CODEC"]
+           "latent_descriptor", "choose_codec", "DEFAULT_CODEC", "AUTO_FALLBACK"]
 
-DEFAULT_CODEC = "recnet"
+#: ``auto`` picks ``recnet`` where a shipped model fits the sensor, else :data:`AUTO_FALLBACK`.
+DEFAULT_CODEC = "auto"
+#: The codec ``auto`` falls back to: every point back, any sensor (``range`` until it is registered).
+AUTO_FALLBACK = "points"
 DESCRIPTOR_BITS = 6  # latent precision embedded in non-recnet frames for place recognition
 
 
@@ -32,6 +35,27 @@ class CompressResult:
     header: dict
     sensor: Sensor
     stats: ProjectionStats
+    choice: str | None = None  # why ``auto`` picked the codec it did
+
+
+def choose_codec(sensor: Sensor, **codec_options) -> tuple[str, str]:
+    """The codec ``auto`` picks for ``sensor``, and why: ``recnet`` where a shipped model fits
+    the sensor (and no option only another codec takes was given), else :data:`AUTO_FALLBACK`
+    (``range`` while that codec is not registered)."""
+    from .codecs import codec_ids
+    from .codecs.recnet.engine import model_for_sensor
+
+    fallback = AUTO_FALLBACK if AUTO_FALLBACK in codec_ids() else "range"
+    given = {k for k, v in codec_options.items() if v is not None}
+    try:
+        model = model_for_sensor(sensor)
+    except CodecError:
+        return fallback, f"no shipped RecNet model for sensor {sensor.name}"
+    extra = sorted(given - set(codec_class("recnet").options))
+    if extra:
+        flags = ", ".join("--" + k.replace("_", "-") for k in extra)
+        return fallback, f"{flags} given (model {model.id} fits sensor {sensor.name})"
+    return "recnet", f"model {model.id} fits sensor {sensor.name}"
 
 
 def _as_xyz(xyz) -> np.ndarray:
@@ -63,7 +87,8 @@ def compress(
     **codec_options,
 ) -> CompressResult:
     """Encode an N×3 cloud (with optional per-point ``intensity`` and ``attrs`` such as
-    ``ring``) as one `.rec` frame.
+    ``ring``, which ``sensor="auto"`` fits the laser table from) as one `.rec` frame.
+    ``codec="auto"`` (the default) picks one by :func:`choose_codec`.
 
     Non-finite points, and points the codec cannot place, are dropped and counted in
     ``result.stats``. An empty cloud gives a valid frame with no points. With ``latent``, the
@@ -86,7 +111,10 @@ def compress(
         extra = {k: v[finite] for k, v in extra.items()}
     if isinstance(sensor, str) and sensor.strip().lower() == "auto" and len(pts) == 0:
         sensor = "kitti-hdl64"  # nothing to estimate from; the frame is empty anyway
-    sens = get_sensor(sensor, points=pts)
+    sens = get_sensor(sensor, points=pts, ring=extra.get("ring"))
+    choice = None
+    if str(codec).strip().lower() == "auto":
+        codec, choice = choose_codec(sens, **codec_options)
     enc = get_codec(codec, **codec_options)
     cloud = Cloud(pts, inten, extra, sens)
     params, payload = enc.encode(cloud)
@@ -112,7 +140,7 @@ def compress(
         if image is not None:
             header.update(latent_descriptor(image))
     data = container.pack_frame(header, payload)
-    return CompressResult(data, header, sens, stats)
+    return CompressResult(data, header, sens, stats, choice)
 
 
 def latent_descriptor(image) -> dict:

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 from scipy.spatial import cKDTree
 
 from reccodec import sim
+from reccodec.sensor import get_sensor
 from reccodec.learn.datasets import KittiSequence
 from reccodec.errors import RecError
 
@@ -133,7 +134,7 @@ def test_beam_models():
     e = np.asarray(hdl.elevations)
     assert np.all(np.diff(e) < 0)
     # one table for the simulator and the preset, fitted to KITTI's rings
-    assert hdl.elevations == sim.get_sensor("kitti-hdl64").lasers.elevations
+    assert hdl.elevations == get_sensor("kitti-hdl64").lasers.elevations
     assert 1.5 < e[0] < 2.5 and -24.5 < e[-1] < -23.0
     up, lo = -np.diff(e[:32]), -np.diff(e[32:])
     assert abs(up.mean() - 1 / 3) < 0.05 and abs(lo.mean() - 0.5) < 0.05

@@ -51,12 +51,13 @@ def resolve_sensor(items: list[Item], cfg: EncodeConfig) -> dict:
         return get_sensor(cfg.sensor).to_dict()
     for it in items:
         try:
-            pts = read_points(it.path, cfg.fmt).xyz
+            cloud = read_points(it.path, cfg.fmt)
         except RecError:
             continue
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        if len(pts):
-            return get_sensor("auto", points=pts).to_dict()
+        ok = np.isfinite(cloud.xyz).all(axis=1)
+        ring = cloud.attrs.get("ring")
+        if ok.any():
+            return get_sensor("auto", points=cloud.xyz[ok], ring=None if ring is None else ring[ok]).to_dict()
     return get_sensor("kitti-hdl64").to_dict()
 
 

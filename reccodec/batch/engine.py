@@ -72,7 +72,7 @@ def encode_item(item: Item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
         meta["timestamp"] = float(item.timestamp)
     opts = {k: v for k, v in cfg.options.items() if v is not None}
     res = api.compress(cloud.xyz, codec=cfg.codec, sensor=cfg.sensor, source=source, meta=meta,
-                       latent=cfg.latent, **opts)
+                       latent=cfg.latent, attrs=cloud.attrs, **opts)
     frame, _ = container.unpack_frame(res.data)
     data = container.pack_frame(frame.header, frame.payload, FLAG_ARCHIVE_MEMBER)
     hlen = int.from_bytes(data[8:12], "little")

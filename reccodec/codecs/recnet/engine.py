@@ -265,7 +265,7 @@ def model_for_sensor(sensor: Sensor) -> ShippedModel:
             return sm
     raise CodecError(
         f"no trained RecNet model for sensor {sensor.name} ({sensor.height}x{sensor.width}, "
-        f"{sensor.fov_up:+g}/{sensor.fov_down:+g} deg); use --codec range"
+        f"{sensor.fov_up:+g}/{sensor.fov_down:+g} deg); use --codec auto (the default) or --codec range"
     )
 
 
