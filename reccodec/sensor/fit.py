@@ -27,7 +27,7 @@ RING_FIELDS = ("ring", "laser_id", "channel", "laser", "ring_index")
 
 MIN_POINTS = 100
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
-SUBSAMPLE = 30000  # points the iterations fit on; every point is assigned at the end
+SUBSAMPLE = 20000  # points the iterations fit on; every point is assigned at the end
 TOL = 0.3  # a point is on a laser within this share of the laser's neighbour spacing
 _TOL_MIN, _TOL_MAX = 0.02, 0.6  # degrees
 
@@ -95,6 +95,11 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
         labels, how = _labels_from_order(p, idx)
         if labels is not None:
             fit = _refine(p, labels, how)
+            if fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5:
+                # a tilted sensor: cut the turns again with the tilt removed
+                tilt = fit.table.tilt
+                labels, how = _labels_from_order(p @ tilt_matrix(tilt).T, idx)
+                fit = None if labels is None else _refine(p, labels, how, tilt=tilt)
             if fit is not None and fit.share < 0.5:
                 fit = None
     if fit is None:
@@ -165,10 +170,14 @@ def _labels_from_order(p, idx) -> tuple[np.ndarray | None, str]:
         # unwrapped azimuth along the file: one turn per ring
         u = s * phi + 360.0 * np.concatenate([[0], np.cumsum((sd < -180.0).astype(np.int64) - (sd > 180.0))])
         if 4 <= (u.max() - u.min()) / 360.0 <= MAX_LASERS:
-            lab = _cut_rings(p, u)
+            # a point far in azimuth from both neighbours is no part of a ring's sweep (a stray)
+            alone = ~np.concatenate([[False], cont]) & ~np.concatenate([cont, [False]])
+            lab = _cut_rings(p[~alone], u[~alone])
             cnt = np.bincount(lab)
             if 4 <= np.count_nonzero(cnt >= 20) <= MAX_LASERS:
-                return lab, "firing order"
+                full = np.full(len(p), -1, dtype=np.int64)
+                full[~alone] = lab
+                return full, "firing order"
         # organised clouds: one column of all lasers after another
         best = None
         el = np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
@@ -212,19 +221,24 @@ def _cut_rings(p, u) -> np.ndarray:
 # fitting rings to labels
 
 
-def _cones(rho, z, lab, n, w=None):
-    """Per label, least-squares z = t·ρ + o (closed form); returns (t, o, count)."""
+def _cones(rho, z, lab, n, w=None, prior=0.05):
+    """Per label, least squares z = t·ρ + o (closed form); returns (t, o, count).
+
+    ``prior`` adds that share of the ring's weight as pseudo-points z = 0 at ρ = 0, pulling
+    the offset towards 0 where the ring's ranges do not tell elevation and offset apart (a
+    ground ring seen at one range)."""
     w = np.ones(len(rho)) if w is None else w
     S = np.bincount(lab, w, n)
     Sr = np.bincount(lab, w * rho, n)
     Sz = np.bincount(lab, w * z, n)
     Srr = np.bincount(lab, w * rho * rho, n)
     Srz = np.bincount(lab, w * rho * z, n)
-    den = S * Srr - Sr * Sr
-    good = den > 1e-9 * np.maximum(S * Srr, 1e-300)
+    S0 = S * (1.0 + prior)
+    den = S0 * Srr - Sr * Sr
+    good = den > 1e-9 * np.maximum(S0 * Srr, 1e-300)
     with np.errstate(invalid="ignore", divide="ignore"):
-        t = np.where(good, (S * Srz - Sr * Sz) / np.where(good, den, 1), Srz / np.maximum(Srr, 1e-300))
-        o = np.where(good, (Sz - t * Sr) / np.maximum(S, 1e-300), 0.0)
+        t = np.where(good, (S0 * Srz - Sr * Sz) / np.where(good, den, 1), Srz / np.maximum(Srr, 1e-300))
+        o = np.where(good, (Sz - t * Sr) / np.maximum(S0, 1e-300), 0.0)
     return t, o, S
 
 
@@ -254,6 +268,11 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         if np.count_nonzero(live) < need:
             return None
         w = (has & np.r_[live, False][ll]).astype(np.float64)
+        # start from points near their ring's median elevation (a few strays in a ring's ids
+        # would otherwise lever its cone fit)
+        el = np.degrees(np.arctan2(z, rho))
+        med, mad = _median_mad(ll, el, n + 1)
+        w *= np.abs(el - med[ll]) <= 6.0 * mad[ll] + 0.5
         for _ in range(3):  # clip outliers at 2.5 sigma of each ring's elevation residual
             t, o = _cones(rho, z, ll, n + 1, w)[:2] if use_offsets else _no_offset(rho, z, ll, n + 1, w)
             res = np.degrees(np.arctan2(z - o[ll], rho) - np.arctan(t[ll]))
@@ -266,9 +285,14 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         keys = np.flatnonzero(keep)
         if len(keys) < need:
             return None
-        if use_offsets and np.percentile(np.abs(offs[keys]), 90) < 0.02:
-            use_offsets = False
-            continue
+        if use_offsets and it == 0:
+            # offsets only where they explain the rings: 10 % less spread than a common origin
+            t0, _ = _no_offset(rho, z, ll, n + 1, w)
+            r0 = np.degrees(np.arctan2(z, rho) - np.arctan(t0[ll]))
+            r1 = np.degrees(np.arctan2(z - o[ll], rho) - np.arctan(t[ll]))
+            if np.sum(w * r0 * r0) < 1.21 * np.sum(w * r1 * r1) or np.percentile(np.abs(offs[keys]), 90) < 0.02:
+                use_offsets = False
+                continue
         order = keys[np.argsort(-elev[keys], kind="stable")]
         # split rings (one laser under two ids) come back as duplicates: one row for both
         e_s, o_s = elev[order], offs[order]
@@ -342,6 +366,21 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         has_r = last > first
         ranges[has_r] = rr[((first + last - 1) // 2)[has_r]]
     return LaserFit(table, row, method, len(full_p), int(np.count_nonzero(on)), ranges=ranges)
+
+
+def _median_mad(lab, v, n):
+    """Per label, the median of ``v`` and the median absolute deviation from it."""
+    o = np.lexsort((v, lab))
+    ls, vs = lab[o], v[o]
+    first = np.searchsorted(ls, np.arange(n))
+    last = np.searchsorted(ls, np.arange(n), side="right")
+    mid = np.clip((first + last - 1) // 2, 0, max(len(vs) - 1, 0))
+    med = np.where(last > first, vs[mid], 0.0)
+    dev = np.abs(v - med[lab])
+    o2 = np.lexsort((dev, lab))
+    ds = dev[o2]
+    mad = np.where(last > first, ds[mid], 0.0)
+    return med, mad
 
 
 def _no_offset(rho, z, lab, n, w):
