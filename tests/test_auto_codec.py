@@ -1,0 +1,169 @@
+"""The default codec ``auto`` and the ring field: recnet where a shipped model fits the fitted
+sensor, the every-point codec otherwise; readers deliver ``ring`` to the fit."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from reccodec import api, sim
+from reccodec.cli import main
+from reccodec.codecs import codec_ids
+from reccodec.formats import read_points, write_points
+from reccodec.sensor import get_sensor
+
+# until the every-point codec registers, auto falls back to the range image
+FALLBACK = api.AUTO_FALLBACK if api.AUTO_FALLBACK in codec_ids() else "range"
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def write_bin(path, xyz):
+    a = np.zeros((len(xyz), 4), dtype="<f4")
+    a[:, :3] = xyz
+    a.tofile(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def sim_scans():
+    """One simulated scan (firing order, as the simulator writes) per sensor."""
+    scene = sim.build_scene(2)
+    traj = sim.plan_trajectory(scene.layout, 3, 2)
+    out = {}
+    for name in ("vlp16", "hdl32", "os1-128"):
+        s = sim.Simulator(scene, name, nthreads=2)
+        out[name] = s.scan(traj.poses[1], np.random.default_rng(5), traj.poses[0], traj.poses[2])[:, :3]
+    return out
+
+
+def test_fallback_constant_names_the_every_point_codec():
+    assert api.DEFAULT_CODEC == "auto" and api.AUTO_FALLBACK == "points"
+    assert FALLBACK == ("points" if "points" in codec_ids() else "range")
+
+
+def test_choose_codec():
+    assert api.choose_codec(get_sensor("kitti-hdl64"))[0] == "recnet"
+    assert api.choose_codec(get_sensor("kitti-hdl64"), latent_bits=6)[0] == "recnet"
+    codec, why = api.choose_codec(get_sensor("kitti-hdl64"), max_error=0.02)
+    assert codec == FALLBACK and "--max-error" in why  # an error bound recnet cannot give
+    codec, why = api.choose_codec(get_sensor("vlp16"))
+    assert codec == FALLBACK and "no shipped RecNet model" in why
+
+
+@pytest.mark.parametrize("name", ["vlp16", "hdl32", "os1-128"])
+def test_auto_picks_the_fallback_on_simulated_scans(sim_scans, name, tmp_path):
+    path = write_bin(tmp_path / f"{name}.bin", sim_scans[name])
+    r = run("compress", path)
+    assert r.exit_code == 0, r.output
+    assert f"sensor auto -> {name}:" in r.stderr  # the fit recognises the simulated preset
+    assert f"codec auto -> {FALLBACK} (no shipped RecNet model for sensor {name})" in r.stderr
+    pts, header = api.decompress((tmp_path / f"{name}.rec").read_bytes())
+    assert header["codec"] == FALLBACK and "latent" not in header and len(pts) > 0.5 * len(sim_scans[name])
+    r = run("compress", "-f", "--codec", "recnet", path)
+    assert r.exit_code == 1 and "no trained RecNet model for sensor" in r.stderr
+    assert len([ln for ln in r.stderr.splitlines() if ln.strip()]) == 1 and "Traceback" not in r.stderr
+
+
+def test_auto_picks_recnet_on_kitti(tmp_path):
+    from conftest import KITTI_SCANS
+
+    for src in KITTI_SCANS:
+        path = tmp_path / src.name
+        path.write_bytes(src.read_bytes())
+        r = run("compress", path)
+        assert r.exit_code == 0 and "codec auto -> recnet (model recnet-kitti-v1 fits sensor kitti-hdl64)" in r.stderr
+        assert api.decompress(path.with_suffix(".rec").read_bytes())[1]["codec"] == "recnet"
+    r = run("compress", "-q", "-f", path)
+    assert r.exit_code == 0 and r.stderr == ""
+
+
+def test_auto_picks_recnet_with_stray_points_above_3_degrees(tmp_path, kitti_points):
+    rng = np.random.default_rng(7)
+    n = int(0.003 * len(kitti_points))
+    az, el, r = rng.uniform(-np.pi, np.pi, n), np.radians(rng.uniform(4, 6, n)), rng.uniform(5, 50, n)
+    s = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1)
+    xyz = np.concatenate([kitti_points[:, :3], s])
+    path = write_bin(tmp_path / "stray.bin", xyz)
+    r = run("compress", path)
+    assert r.exit_code == 0 and "sensor auto -> kitti-hdl64" in r.stderr and "codec auto -> recnet" in r.stderr
+    h = api.decompress((tmp_path / "stray.rec").read_bytes())[1]
+    assert h["codec"] == "recnet" and h["stats"]["out_of_fov"] >= 0.9 * n
+
+
+def test_descriptor_kept_whenever_a_model_fits(kitti_points):
+    res = api.compress(kitti_points[:, :3], codec="range", sensor="auto")
+    assert res.header["sensor"]["name"] == "kitti-hdl64" and "latent" in res.header
+
+
+def test_archive_resolves_auto_once(tmp_path, kitti_path):
+    d = tmp_path / "scans"
+    d.mkdir()
+    for i in range(2):
+        (d / f"{i:06d}.bin").write_bytes(kitti_path.read_bytes())
+    r = run("compress", "-r", d, "-o", tmp_path / "a.rec")
+    assert r.exit_code == 0, r.output
+    assert "codec auto -> recnet" in r.stderr and ", recnet," in r.stderr
+
+
+# --------------------------------------------------------------------------- ring field
+
+def ring_cloud(n_rings=16, columns=900):
+    e = np.radians(np.linspace(15, -15, n_rings))
+    az = np.arange(columns) * 2 * np.pi / columns
+    E, A = np.meshgrid(e, az, indexing="ij")
+    rho = np.where(E < 0, np.minimum(1.7 / np.maximum(-np.tan(E), 1e-3), 30.0), 30.0)
+    xyz = np.stack([rho * np.cos(A), rho * np.sin(A), rho * np.tan(E)], -1).reshape(-1, 3)
+    ring = np.repeat(np.arange(n_rings)[::-1], columns)  # ring 0 at the bottom, as ROS drivers number them
+    perm = np.random.default_rng(0).permutation(len(xyz))
+    return xyz[perm].astype(np.float32), ring[perm].astype(np.uint16)
+
+
+@pytest.mark.parametrize("suffix", [".pcd", ".ply", ".npy"])
+def test_readers_deliver_the_ring_field(tmp_path, suffix):
+    xyz, ring = ring_cloud()
+    path = tmp_path / f"scan{suffix}"
+    if suffix == ".npy":
+        a = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("ring", "<u2")])
+        a["x"], a["y"], a["z"], a["ring"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], ring
+        np.save(path, a)
+    elif suffix == ".pcd":
+        head = ("VERSION 0.7\nFIELDS x y z ring\nSIZE 4 4 4 2\nTYPE F F F U\nCOUNT 1 1 1 1\n"
+                f"WIDTH {len(xyz)}\nHEIGHT 1\nPOINTS {len(xyz)}\nDATA binary\n")
+        a = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("ring", "<u2")])
+        a["x"], a["y"], a["z"], a["ring"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], ring
+        path.write_bytes(head.encode() + a.tobytes())
+    else:
+        head = ("ply\nformat binary_little_endian 1.0\n"
+                f"element vertex {len(xyz)}\nproperty float x\nproperty float y\nproperty float z\n"
+                "property ushort laser_id\nend_header\n")
+        a = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "<u2")])
+        a["x"], a["y"], a["z"], a["r"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], ring
+        path.write_bytes(head.encode() + a.tobytes())
+    cloud = read_points(path)
+    np.testing.assert_array_equal(cloud.attrs["ring"], ring)
+    r = run("compress", "--codec", "range", path)
+    assert r.exit_code == 0, r.output
+    assert "16 rings from ring field" in r.stderr and "sensor auto -> vlp16" in r.stderr
+
+
+def test_bad_ring_field_is_reported_not_fatal(tmp_path):
+    xyz, ring = ring_cloud()
+    a = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("ring", "<i4")])
+    a["x"], a["y"], a["z"], a["ring"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], ring.astype(np.int32) - 40
+    np.save(tmp_path / "neg.npy", a)
+    r = run("compress", "--codec", "range", tmp_path / "neg.npy")
+    assert r.exit_code == 0 and "ring field out of range" in r.stderr and "from clustering" in r.stderr
+    a["ring"] = np.random.default_rng(1).integers(0, 16, len(a))
+    np.save(tmp_path / "mixed.npy", a)
+    r = run("compress", "--codec", "range", tmp_path / "mixed.npy")
+    assert r.exit_code == 0 and "ring field inconsistent with elevations" in r.stderr
+
+
+def test_writers_keep_working_with_attrs(tmp_path):
+    xyz, ring = ring_cloud()
+    from reccodec.cloud import Cloud
+
+    write_points(str(tmp_path / "o.pcd"), Cloud(xyz, None, {"ring": ring}))
+    assert len(read_points(tmp_path / "o.pcd")) == len(xyz)
