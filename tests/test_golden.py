@@ -48,10 +48,25 @@ def _range_frame() -> bytes:
     return api.compress(_small_cloud(), codec="range", sensor="kitti-hdl64", max_error=0.01, source=src, latent=False).data
 
 
+def _laser_sensor():
+    from reccodec.sensor import LaserTable, Sensor
+
+    table = LaserTable((2.0, 0.5, -1.0, -3.0, -6.0, -10.0, -15.0, -22.0), (0.2, 0.2, 0.2, 0.1, 0.1, 0.05, 0.0, 0.0),
+                       0.4, (0.5, -1.0))
+    top, bottom = table.edges
+    return Sensor("auto", top, bottom, len(table), 900, lasers=table, laser_rows=True)
+
+
+def _range_lasers_frame() -> bytes:
+    """A fitted sensor (one row per laser, offsets, tilt): the sensor map's optional keys."""
+    return api.compress(_small_cloud(), codec="range", sensor=_laser_sensor(), max_error=0.01, latent=False).data
+
+
 VECTORS = {
     "frame_v1.rec": _container_frame,
     "archive_v1.rec": _archive,
     "range_v1.rec": _range_frame,
+    "range_lasers_v1.rec": _range_lasers_frame,
 }
 
 
@@ -80,6 +95,9 @@ def test_reader_decodes_golden(regen_golden):
         assert rf.read_frame(1).payload == b"\x01" * 6
     points, header = api.decompress((GOLDEN / "range_v1.rec").read_bytes())
     got = {"range_v1.rec": {"points": len(points), "sha256": _digest(points)}}
+    lp, lh = api.decompress((GOLDEN / "range_lasers_v1.rec").read_bytes())
+    got["range_lasers_v1.rec"] = {"points": len(lp), "sha256": _digest(lp)}
+    assert lh["sensor"]["projection"] == "lasers" and lh["sensor"]["lasers"] == _laser_sensor().lasers.to_dict()
     if regen_golden:
         manifest_path.write_text(json.dumps(got, indent=2) + "\n")
     manifest = json.loads(manifest_path.read_text())
