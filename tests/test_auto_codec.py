@@ -167,3 +167,23 @@ def test_writers_keep_working_with_attrs(tmp_path):
 
     write_points(str(tmp_path / "o.pcd"), Cloud(xyz, None, {"ring": ring}))
     assert len(read_points(tmp_path / "o.pcd")) == len(xyz)
+
+
+@pytest.mark.parametrize("case", ["one", "fifty", "identical", "far", "nan"])
+def test_bad_clouds_compress_by_default(tmp_path, kitti_points, case):
+    rng = np.random.default_rng(0)
+    xyz = {
+        "one": np.array([[5.0, 1.0, -0.5]]),
+        "fifty": rng.normal(size=(50, 3)) * 10,
+        "identical": np.tile([[12.0, -3.0, 0.5]], (1000, 1)),
+        "far": kitti_points[:, :3] * 1e5,  # coordinates of ~1e6 m
+        "nan": np.where(rng.random((len(kitti_points), 1)) < 0.01, np.nan, kitti_points[:, :3]),
+    }[case]
+    path = write_bin(tmp_path / f"{case}.bin", xyz)
+    r = run("compress", path)
+    assert r.exit_code in (0, 2) and "Traceback" not in r.stderr, r.stderr
+    assert "codec auto ->" in r.stderr
+    pts, header = api.decompress((tmp_path / f"{case}.rec").read_bytes())
+    assert len(pts) >= 1 and np.isfinite(pts).all()
+    if case in ("far", "nan"):
+        assert header["sensor"]["name"] == "kitti-hdl64" and header["codec"] == "recnet"

@@ -206,8 +206,10 @@ def test_laser_rows_round_trip_in_header_and_codec():
 
 
 def test_degenerate_clouds():
-    with pytest.raises(SensorError, match="at least 100"):
+    with pytest.raises(SensorError, match="away from the origin"):
         estimate_sensor(np.zeros((5, 3)))
+    few = estimate_sensor(np.array([[10.0, 0.0, 1.0], [0.0, 5.0, -2.0]]))
+    assert few.fov_down < np.degrees(np.arctan2(-2, 5)) and few.fov_up > np.degrees(np.arctan2(1, 10))
     same = np.tile([[10.0, 2.0, -1.0]], (500, 1))
     s = estimate_sensor(same)
     assert s.name and s.fov_up > s.fov_down

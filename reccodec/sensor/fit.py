@@ -121,7 +121,7 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
     try:
         fit = fit_lasers(points, ring)
     except SensorError as exc:
-        if "at least" in str(exc) or "N×3" in str(exc):
+        if "N×3" in str(exc):
             raise
         return _uniform_estimate(points, str(exc))
     desc = fit.summary()
@@ -556,9 +556,14 @@ def _uniform_estimate(points: np.ndarray, why: str) -> Sensor:
     xyz = xyz[np.isfinite(xyz).all(axis=1)]
     r = np.linalg.norm(xyz, axis=1)
     xyz, r = xyz[r > 1e-3], r[r > 1e-3]
-    if len(r) < MIN_POINTS:
-        raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
+    if len(r) == 0:
+        raise SensorError("--sensor auto needs points away from the origin to estimate a sensor")
     elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / r, -1.0, 1.0)))
+    if len(r) < MIN_POINTS:
+        # too few to count rings: 64 uniform rows over the points' elevations
+        lo, hi = float(elev.min()) - 1.0, float(elev.max()) + 1.0
+        return Sensor("auto", round(min(hi, 90.0), 2), round(max(lo, -90.0), 2), 64, 1024,
+                      description=f"{len(r)} points, too few to fit lasers; uniform 64 rows over {lo:+.2f}..{hi:+.2f} deg")
     lo, hi = np.quantile(elev, [0.0005, 0.9995])
     rows = _count_rings(xyz, elev)
     rows = min(_STANDARD_ROWS, key=lambda n: abs(math.log(n / max(rows, 1))))
