@@ -327,7 +327,8 @@ def _describe(path: str) -> dict:
         "flags": fi.flags,
         "codec": h["codec"],
         "codec_params": h.get("codec_params", {}),
-        "sensor": {k: sensor.get(k) for k in ("name", "fov_up", "fov_down", "height", "width", "max_range")},
+        "sensor": {k: sensor.get(k) for k in ("name", "fov_up", "fov_down", "height", "width", "max_range")}
+        | ({"projection": sensor["projection"]} if "projection" in sensor else {}),
         "points": h["points"],
         "projected_points": (h.get("stats") or {}).get("kept"),
         "stats": h.get("stats", {}),
@@ -404,7 +405,8 @@ def _print_info(d: dict) -> None:
         f"{d['file']}",
         f"  format      .rec v{d['version']}{' archive, %d frames' % d['frames'] if d['archive'] else ''}",
         f"  codec       {d['codec']} {json.dumps(_short(d['codec_params']))}",
-        f"  sensor      {s['name']}: {s['fov_up']:+g}/{s['fov_down']:+g} deg, {s['height']}x{s['width']}",
+        f"  sensor      {s['name']}: {s['fov_up']:+g}/{s['fov_down']:+g} deg, {s['height']}x{s['width']}"
+        + (" (a row per laser)" if s.get("projection") == "lasers" else ""),
         f"  points      {human(d['points'])} in, {human(d['projected_points'] or 0)} kept as range-image pixels",
         f"  sizes       header {human(d['header_bytes'])} B, payload {human(d['payload_bytes'])} B, "
         f"file {human(d['file_bytes'])} B" + (f", ratio {d['ratio']:.2f}x" if d.get("ratio") else ""),
