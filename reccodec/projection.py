@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .sensor import Sensor, tilt_matrix
+from .sensor.lasers import rotate
 
 __all__ = ["ProjectionStats", "RangeImage", "project", "unproject", "pixel_directions"]
 
@@ -163,5 +164,5 @@ def unproject(range_image: np.ndarray, sensor: Sensor, dtype=np.float32) -> np.n
         if t.offsets is not None:
             pts[:, 2] += np.broadcast_to(t.offset_array()[:, None], img.shape)[m]
         if t.tilt is not None:
-            pts = pts @ tilt_matrix(t.tilt)  # sensor frame back to the cloud's: R^T
+            pts = rotate(pts, tilt_matrix(t.tilt).T)  # sensor frame back to the cloud's: R^T
     return pts.astype(dtype)

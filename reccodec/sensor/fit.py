@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import SensorError
 from .core import Sensor
-from .lasers import MAX_LASERS, LaserTable, tilt_matrix
+from .lasers import MAX_LASERS, LaserTable, rotate, tilt_matrix
 
 __all__ = ["LaserFit", "fit_lasers", "estimate_sensor", "RING_FIELDS"]
 
@@ -98,7 +98,7 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
             if fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5:
                 # a tilted sensor: cut the turns again with the tilt removed
                 tilt = fit.table.tilt
-                labels, how = _labels_from_order(p @ tilt_matrix(tilt).T, idx)
+                labels, how = _labels_from_order(rotate(p, tilt_matrix(tilt)), idx)
                 fit = None if labels is None else _refine(p, labels, how, tilt=tilt)
             if fit is not None and fit.share < 0.5:
                 fit = None
@@ -255,7 +255,7 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
     need = 1 if method == "ring field" else 4
     use_offsets = True
     for it in range(10):
-        q = p @ tilt_matrix(tilt).T if tilt is not None else p
+        q = rotate(p, tilt_matrix(tilt)) if tilt is not None else p
         rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
         has = lab >= 0
         if not has.any():
@@ -270,12 +270,14 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         w = (has & np.r_[live, False][ll]).astype(np.float64)
         # start from points near their ring's median elevation (a few strays in a ring's ids
         # would otherwise lever its cone fit)
-        el = np.degrees(np.arctan2(z, rho))
-        med, mad = _median_mad(ll, el, n + 1)
-        w *= np.abs(el - med[ll]) <= 6.0 * mad[ll] + 0.5
+        if it == 0 or not authoritative:
+            el = np.degrees(np.arctan2(z, rho))
+            med, mad = _median_mad(ll, el, n + 1)
+            near_med = np.abs(el - med[ll]) <= 6.0 * mad[ll] + 0.5
+        w *= near_med
         for _ in range(3):  # clip outliers at 2.5 sigma of each ring's elevation residual
             t, o = _cones(rho, z, ll, n + 1, w)[:2] if use_offsets else _no_offset(rho, z, ll, n + 1, w)
-            res = np.degrees(np.arctan2(z - o[ll], rho) - np.arctan(t[ll]))
+            res = _resid(rho, z, t[ll], o[ll])
             res[~has] = 0.0
             sw = np.bincount(ll, w, n + 1)
             sig = np.maximum(np.sqrt(np.bincount(ll, w * res * res, n + 1) / np.maximum(sw, 1)), 0.005)
@@ -288,8 +290,8 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         if use_offsets and it == 0:
             # offsets only where they explain the rings: 10 % less spread than a common origin
             t0, _ = _no_offset(rho, z, ll, n + 1, w)
-            r0 = np.degrees(np.arctan2(z, rho) - np.arctan(t0[ll]))
-            r1 = np.degrees(np.arctan2(z - o[ll], rho) - np.arctan(t[ll]))
+            r0 = _resid(rho, z, t0[ll], 0.0)
+            r1 = _resid(rho, z, t[ll], o[ll])
             if np.sum(w * r0 * r0) < 1.21 * np.sum(w * r1 * r1) or np.percentile(np.abs(offs[keys]), 90) < 0.02:
                 use_offsets = False
                 continue
@@ -325,12 +327,14 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
             a = table.assign(p)
             row, resid = a.row, a.residual
             thr = np.clip(TOL * spacing, _TOL_MIN, _TOL_MAX)
-        on = (row >= 0) & (np.abs(np.nan_to_num(resid, nan=1e9)) <= thr[np.maximum(row, 0)])
+        with np.errstate(invalid="ignore"):
+            on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
         if not authoritative:
             lab = np.where(on, row, -1)
         # tilt: the sinusoid in azimuth that every ring shares (fitted on every point near its
         # ring, not only those within the tolerance, which would clip the sinusoid's peaks)
-        near = (row >= 0) & (np.abs(np.nan_to_num(resid, nan=1e9)) <= np.maximum(thr, 2.0)[np.maximum(row, 0)])
+        with np.errstate(invalid="ignore"):
+            near = (row >= 0) & (np.abs(resid) <= np.maximum(thr, 2.0)[np.maximum(row, 0)])
         if it < 9 and np.count_nonzero(near) > 50:
             phi = np.arctan2(q[near, 1], q[near, 0])
             ab, *_ = np.linalg.lstsq(np.stack([np.sin(phi), np.cos(phi)], axis=1), resid[near], rcond=None)
@@ -343,29 +347,39 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         table = table.with_tilt(None)
     # every point: its own ring within 3 σ (authoritative labels) or the nearest laser
     if authoritative:
-        q = full_p @ tilt_matrix(table.tilt).T if table.tilt is not None else full_p
+        q = rotate(full_p, tilt_matrix(table.tilt)) if table.tilt is not None else full_p
         rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
         ll = np.where(full_lab >= 0, full_lab, n)
         row = rowmap[np.minimum(ll, n)]
         okr = row >= 0
-        resid = np.full(len(q), np.nan)
-        resid[okr] = np.degrees(np.arctan2(z[okr] - oa[row[okr]], rho[okr])) - ea[row[okr]]
+        ta = np.tan(np.radians(ea))
+        rs = np.maximum(row, 0)
+        resid = np.where(okr, _resid(rho, z, ta[rs], oa[rs]), np.nan)
     else:
         a = table.assign(full_p)
         row, resid, q = a.row, a.residual, a.xyz
         rho = np.hypot(q[:, 0], q[:, 1])
-    on = (row >= 0) & (np.abs(np.nan_to_num(resid, nan=1e9)) <= thr[np.maximum(row, 0)])
+    with np.errstate(invalid="ignore"):
+        on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
     row = np.where(on, row, -1)
     table = LaserTable(table.elevations, table.offsets, _azimuth_step(q, row), table.tilt)
     ranges = np.full(len(table), 20.0)
-    if np.any(on):
-        o2 = np.lexsort((rho[on], row[on]))
-        rr, rw = rho[on][o2], row[on][o2]
+    sub = slice(None, None, k)  # each ring's median range, from the subsample
+    on_s = on[sub]
+    if np.any(on_s):
+        o2 = np.lexsort((rho[sub][on_s], row[sub][on_s]))
+        rr, rw = rho[sub][on_s][o2], row[sub][on_s][o2]
         first = np.searchsorted(rw, np.arange(len(table)))
         last = np.searchsorted(rw, np.arange(len(table)), side="right")
         has_r = last > first
         ranges[has_r] = rr[((first + last - 1) // 2)[has_r]]
     return LaserFit(table, row, method, len(full_p), int(np.count_nonzero(on)), ranges=ranges)
+
+
+def _resid(rho, z, t, o):
+    """Apparent minus laser elevation (degrees) to first order: ((z − o)/ρ − t) / (1 + t²)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.degrees(((z - o) / rho - t) / (1.0 + t * t))
 
 
 def _median_mad(lab, v, n):
@@ -474,7 +488,7 @@ def _cluster(p) -> LaserFit | None:
     """Rings from the elevation histogram (tilt searched first), at the smoothing that puts
     the most points on a ring; then refined like ring ids."""
     tilt = _search_tilt(p)
-    q = p @ tilt_matrix(tilt).T if tilt is not None else p
+    q = rotate(p, tilt_matrix(tilt)) if tilt is not None else p
     sub = q[:: max(1, len(q) // SUBSAMPLE)]
     el = np.degrees(np.arctan2(sub[:, 2], np.hypot(sub[:, 0], sub[:, 1])))
     min_count = max(10, int(3e-4 * len(sub)))

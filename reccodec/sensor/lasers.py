@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import SensorError
 
-__all__ = ["LaserTable", "Assignment", "tilt_matrix"]
+__all__ = ["LaserTable", "Assignment", "tilt_matrix", "rotate"]
 
 MAX_LASERS = 1024
 
@@ -30,6 +30,16 @@ def tilt_matrix(tilt: "tuple[float, float] | None") -> np.ndarray:
     rx = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
     ry = np.array([[math.cos(b), 0, math.sin(b)], [0, 1, 0], [-math.sin(b), 0, math.cos(b)]])
     return ry @ rx
+
+
+def rotate(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``p @ R.T`` for an N×3 array, column by column (no BLAS call: fast and thread-free)."""
+    p = np.asarray(p, dtype=np.float64)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    out = np.empty((len(p), 3))
+    for i in range(3):
+        out[:, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z
+    return out
 
 
 @dataclass
@@ -131,7 +141,7 @@ class LaserTable:
         """
         p = np.asarray(xyz, dtype=np.float64)[:, :3]
         if self.tilt is not None:
-            p = p @ tilt_matrix(self.tilt).T
+            p = rotate(p, tilt_matrix(self.tilt))
         rho = np.hypot(p[:, 0], p[:, 1])
         z = p[:, 2]
         e = np.asarray(self.elevations, dtype=np.float64)
