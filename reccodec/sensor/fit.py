@@ -1,6 +1,7 @@
 """``--sensor auto``: fit a laser table to a cloud, and snap to a preset when the data agrees.
 
-Ring ids come, in this order, from a ``ring``/``laser_id``/``channel`` field, from the firing
+Ring ids come, in this order, from a ring field (``ring``/``laser_id``/``channel``, which the
+readers deliver as ``attrs["ring"]``), from the firing
 order (KITTI ``.bin`` files list one ring after another, so the azimuth wraps once per ring;
 organised clouds list one column after another), or from clustering elevations. Each ring is
 then fitted as the cone ``z = ρ·tan e_k + o_k`` (elevation and vertical origin offset), a sensor
@@ -20,10 +21,7 @@ from ..errors import SensorError
 from .core import Sensor
 from .lasers import MAX_LASERS, LaserTable, rotate, tilt_matrix
 
-__all__ = ["LaserFit", "fit_lasers", "estimate_sensor", "RING_FIELDS"]
-
-#: Per-point fields read as laser ids (compared case-insensitively), in order of preference.
-RING_FIELDS = ("ring", "laser_id", "channel", "laser", "ring_index")
+__all__ = ["LaserFit", "fit_lasers", "estimate_sensor"]
 
 MIN_POINTS = 100
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
@@ -103,7 +101,9 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
             if fit is not None and fit.share < 0.5:
                 fit = None
     if fit is None:
-        fit = _cluster(p)
+        from .cluster import cluster
+
+        fit = cluster(p)
     if fit is None:
         raise SensorError("--sensor auto found no laser rings in this cloud")
     row = np.full(len(xyz), -1, dtype=np.int64)
@@ -117,21 +117,22 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
     """The sensor of a cloud: a preset whose table agrees with the fit, else the fitted table
     with one range-image row per laser, else (no rings found) uniform rows over the FOV."""
     from .presets import PRESETS
+    from .snap import matching_preset, uniform_estimate
 
     try:
         fit = fit_lasers(points, ring)
     except SensorError as exc:
         if "N×3" in str(exc):
             raise
-        return _uniform_estimate(points, str(exc))
+        return uniform_estimate(points, str(exc))
     desc = fit.summary()
-    match = _matching_preset(fit)
+    match = matching_preset(fit)
     if match is not None:
         s = PRESETS[match]
         return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
                       description=f"{desc}; matches preset {s.name}", lasers=s.lasers)
     if fit.share < MIN_SHARE or fit.rings < 4:
-        return _uniform_estimate(points, desc)
+        return uniform_estimate(points, desc)
     t = fit.table
     top, bottom = t.edges
     width = int(min(max(t.columns, 256), 4096))
@@ -420,193 +421,3 @@ def _azimuth_step(q, row) -> float:
         return 0.2
     step = float(np.median(d[same]))
     return float(min(max(step, 0.001), 10.0))
-
-
-# --------------------------------------------------------------------------------------------
-# clustering (file order carries no rings)
-
-
-def _elev_hist(el, lo, hi, bin_deg):
-    nb = max(1, int(math.ceil((hi - lo) / bin_deg)))
-    h = np.bincount(np.clip(((el - lo) / bin_deg).astype(np.int64), 0, nb - 1), minlength=nb)
-    return h
-
-
-def _search_tilt(p, rng_deg=10.0) -> tuple[float, float] | None:
-    """Tilt whose compensation makes the elevation histogram sharpest (coarse to fine)."""
-    sub = p[:: max(1, len(p) // 6000)]
-    rho = np.hypot(sub[:, 0], sub[:, 1])
-    el = np.degrees(np.arctan2(sub[:, 2], rho))
-    phi = np.arctan2(sub[:, 1], sub[:, 0])
-    s, c = np.sin(phi), np.cos(phi)
-    lo, hi = el.min() - rng_deg * 1.5, el.max() + rng_deg * 1.5
-
-    def score(a, b, bin_deg):
-        # elevation after removing a·sin φ + b·cos φ; sharpness = Σ h²
-        out = np.empty(len(a))
-        for i0 in range(0, len(a), 64):
-            E = el[None, :] - a[i0:i0 + 64, None] * s[None] - b[i0:i0 + 64, None] * c[None]
-            nb = int(math.ceil((hi - lo) / bin_deg))
-            k = np.clip(((E - lo) / bin_deg).astype(np.int64), 0, nb - 1) + nb * np.arange(len(E))[:, None]
-            h = np.bincount(k.ravel(), minlength=nb * len(E)).reshape(len(E), nb)
-            out[i0:i0 + 64] = (h.astype(np.float64) ** 2).sum(axis=1)
-        return out
-
-    best = (0.0, 0.0)
-    for half, step, bin_deg in ((rng_deg, 0.5, 0.25), (0.6, 0.1, 0.05), (0.12, 0.02, 0.02)):
-        g = np.arange(-half, half + 1e-9, step)
-        A, B = np.meshgrid(best[0] + g, best[1] + g, indexing="ij")
-        sc = score(A.ravel(), B.ravel(), bin_deg)
-        zero = score(np.zeros(1), np.zeros(1), bin_deg)[0] if best == (0.0, 0.0) else -1
-        i = int(np.argmax(sc))
-        if sc[i] > 1.02 * zero:
-            best = (float(A.ravel()[i]), float(B.ravel()[i]))
-    if math.hypot(*best) < 0.05:
-        return None
-    # apparent a·sin φ + b·cos φ → rotation removing it (first order)
-    return (-best[0], best[1])
-
-
-def _peaks(el, sigma, min_count) -> np.ndarray:
-    """Ring elevations: prominent peaks of the elevation histogram smoothed by ``sigma`` deg."""
-    from scipy.ndimage import gaussian_filter1d
-    from scipy.signal import find_peaks
-
-    bin_deg = 0.005
-    lo, hi = float(el.min()) - 0.1, float(el.max()) + 0.1
-    h = _elev_hist(el, lo, hi, bin_deg).astype(np.float64)
-    hs = gaussian_filter1d(h, sigma / bin_deg)
-    pk, prop = find_peaks(hs, prominence=0.0)
-    if len(pk) == 0:
-        return np.zeros(0)
-    mass = hs[pk] * math.sqrt(2 * math.pi) * sigma / bin_deg
-    keep = (prop["prominences"] >= 0.5 * hs[pk]) & (mass >= min_count)
-    return np.sort(lo + (pk[keep] + 0.5) * bin_deg)[::-1]
-
-
-def _cluster(p) -> LaserFit | None:
-    """Rings from the elevation histogram (tilt searched first), at the smoothing that puts
-    the most points on a ring; then refined like ring ids."""
-    tilt = _search_tilt(p)
-    q = rotate(p, tilt_matrix(tilt)) if tilt is not None else p
-    sub = q[:: max(1, len(q) // SUBSAMPLE)]
-    el = np.degrees(np.arctan2(sub[:, 2], np.hypot(sub[:, 0], sub[:, 1])))
-    min_count = max(10, int(3e-4 * len(sub)))
-    best = None
-    for sigma in (0.01, 0.02, 0.04, 0.08, 0.16):
-        c = _peaks(el, sigma, min_count)
-        if len(c) < 4 or np.any(np.diff(c) >= 0):
-            continue
-        table = LaserTable(tuple(c.tolist()), None, 0.2, None)
-        a = table.assign(sub)
-        tol = np.clip(TOL * table.spacing(), _TOL_MIN, _TOL_MAX)
-        on = (a.row >= 0) & (np.abs(np.nan_to_num(a.residual, nan=1e9)) <= tol[np.maximum(a.row, 0)])
-        share = float(np.mean(on))
-        if best is None or share > best[0] + 0.01:
-            best = (share, table)
-    if best is None:
-        return None
-    table = best[1]
-    a = table.assign(q)
-    tol = np.clip(TOL * table.spacing(), _TOL_MIN, _TOL_MAX)
-    lab = np.where((a.row >= 0) & (np.abs(np.nan_to_num(a.residual, nan=1e9)) <= tol[np.maximum(a.row, 0)]), a.row, -1)
-    return _refine(p, lab, "clustering", authoritative=False, tilt=tilt, min_pts=max(10, int(3e-4 * len(p))))
-
-
-# --------------------------------------------------------------------------------------------
-# presets
-
-
-def _matching_preset(fit: LaserFit) -> str | None:
-    """The preset whose laser table the fitted rings agree with: no more than a few lasers
-    missing (sky, the ego car), 85 % of the fitted lasers within half the preset's spacing of
-    distinct preset lasers at the rings' ranges (a de-skewed moving scan bends its near rings),
-    and any tilt under one degree."""
-    from .presets import PRESETS
-
-    t = fit.table
-    if t.tilt is not None and math.hypot(*t.tilt) > 1.0:
-        return None
-    e = np.asarray(t.elevations)
-    rk = fit.ranges if fit.ranges is not None else np.full(len(e), 20.0)
-    fa = np.degrees(np.arctan2(rk * np.tan(np.radians(e)) + t.offset_array(), rk))
-    best = None
-    for name, s in PRESETS.items():
-        pt = s.lasers
-        if pt is None or name == "hdl64":
-            continue
-        n = len(pt)
-        slack = max(2, n // 4)  # lasers unseen: sky above, the ego car below
-        if not (n - slack <= len(e) <= n + 2):
-            continue
-        pe = np.asarray(pt.elevations)
-        pa = np.degrees(np.arctan2(rk[:, None] * np.tan(np.radians(pe))[None] + pt.offset_array()[None], rk[:, None]))
-        g = -np.diff(pe)
-        gap = 0.5 * (np.r_[g[0], g] + np.r_[g, g[-1]])
-        j = np.argmin(np.abs(fa[:, None] - pa), axis=1)
-        err = np.abs(fa - pa[np.arange(len(e)), j])
-        ok = err <= np.maximum(0.5 * gap[j], 0.1)
-        if (np.count_nonzero(ok) >= 0.85 * len(e) and len(np.unique(j[ok])) >= 0.85 * len(e)
-                and len(np.unique(j[ok])) >= n - slack):
-            score = float(err[ok].mean())
-            if best is None or score < best[0]:
-                best = (score, name)
-    return None if best is None else best[1]
-
-
-_STANDARD_ROWS = (16, 32, 64, 128)
-
-
-def _uniform_estimate(points: np.ndarray, why: str) -> Sensor:
-    """No usable laser table: uniform rows over the FOV, as eq. (1) projects.
-
-    Rings are counted within narrow azimuth slices and the count snapped to 16/32/64/128; the
-    FOV spans the 0.05 % to 99.95 % elevation quantiles padded by half a row; a preset with
-    that row count whose FOV agrees is used instead.
-    """
-    from .presets import PRESETS
-
-    xyz = np.asarray(points, dtype=np.float64)[:, :3]
-    xyz = xyz[np.isfinite(xyz).all(axis=1)]
-    r = np.linalg.norm(xyz, axis=1)
-    xyz, r = xyz[r > 1e-3], r[r > 1e-3]
-    if len(r) == 0:
-        raise SensorError("--sensor auto needs points away from the origin to estimate a sensor")
-    elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / r, -1.0, 1.0)))
-    if len(r) < MIN_POINTS:
-        # too few to count rings: 64 uniform rows over the points' elevations
-        lo, hi = float(elev.min()) - 1.0, float(elev.max()) + 1.0
-        return Sensor("auto", round(min(hi, 90.0), 2), round(max(lo, -90.0), 2), 64, 1024,
-                      description=f"{len(r)} points, too few to fit lasers; uniform 64 rows over {lo:+.2f}..{hi:+.2f} deg")
-    lo, hi = np.quantile(elev, [0.0005, 0.9995])
-    rows = _count_rings(xyz, elev)
-    rows = min(_STANDARD_ROWS, key=lambda n: abs(math.log(n / max(rows, 1))))
-    pad = 0.5 * (hi - lo) / max(rows - 1, 1)
-    fov_up, fov_down = min(round(float(hi + pad), 2), 90.0), max(round(float(lo - pad), 2), -90.0)
-    if fov_up <= fov_down:
-        fov_up = fov_down + 0.01
-    width = {16: 1800, 32: 1024, 64: 900, 128: 1024}[rows]
-    desc = f"{why}; uniform {rows} rows from elevations {lo:+.2f}..{hi:+.2f} deg"
-    for s in PRESETS.values():
-        if s.height != rows or s.name == "hdl64":
-            continue
-        if fov_up > s.fov_up + 1.0 or fov_down < s.fov_down - 1.0:
-            continue
-        if min(fov_up, s.fov_up) - max(fov_down, s.fov_down) < 0.7 * s.fov:
-            continue
-        return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
-                      description=f"{desc}; FOV matches preset {s.name}", lasers=s.lasers)
-    return Sensor("auto", fov_up, fov_down, rows, width, description=desc)
-
-
-def _count_rings(xyz: np.ndarray, elev: np.ndarray) -> int:
-    """Distinct elevations (gaps over 0.2 deg) inside 0.5-degree azimuth slices, 95th percentile."""
-    az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
-    sl = np.floor((az + 180.0) / 0.5).astype(np.int64)
-    order = np.lexsort((elev, sl))
-    s, e = sl[order], elev[order]
-    new = np.ones(len(e), dtype=bool)
-    new[1:] = (s[1:] != s[:-1]) | (np.diff(e) > 0.2)
-    counts = np.bincount(s, weights=new)
-    counts = counts[counts > 0]
-    return int(round(float(np.percentile(counts, 95))))
