@@ -127,6 +127,15 @@ def test_kitti_with_stray_points_above_the_fan(kitti, where):
     assert estimate_sensor(pts).name == "kitti-hdl64"
 
 
+def test_hdl32_with_strays_far_below_the_fan():
+    xyz, _ = spin(get_sensor("hdl32").lasers.elevations, columns=2048)
+    s = strays(int(0.003 * len(xyz)), np.random.default_rng(4), -60.0, -40.0)
+    for pts in (np.concatenate([xyz, s]), np.concatenate([xyz, s])[np.random.default_rng(5).permutation(len(xyz) + len(s))]):
+        fit = fit_lasers(pts)
+        assert fit.rings == 32 and fit.table.elevations[-1] > -31.0, fit.summary()
+        assert estimate_sensor(pts).name == "hdl32"
+
+
 def test_ring_field_wins_and_bad_ring_fields_are_ignored():
     table = get_sensor("vlp16").lasers
     xyz, ring = spin(table.elevations)
