@@ -111,8 +111,12 @@ def sim_cases(repeat):
         pts = s.scan(traj.poses[1], np.random.default_rng(1), traj.poses[0], traj.poses[2])[:, :3]
         if name.startswith("tilted"):
             pts = pts @ tilt_matrix((2.0, -4.0)).astype(np.float32)
-        ring = fit_lasers(pts).row  # firing-order rows serve as the file's ring field
-        ring = np.where(ring >= 0, ring, 1023)  # (points off every ring get an unused id)
+        # the file's ring field: every point's nearest laser of the firing-order fit (a driver
+        # numbers every return), beyond the fan the outer laser on that side
+        table = fit_lasers(pts).table
+        ring = table.assign(pts).row
+        up = np.degrees(np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))) > table.elevations[0]
+        ring = np.where(ring >= 0, ring, np.where(up, 0, len(table) - 1))
         perm = rng.permutation(len(pts))
         for variant, q, rf in (("order", pts, None), ("shuffled", pts[perm], None),
                                ("ring field, shuffled", pts[perm], ring[perm])):
