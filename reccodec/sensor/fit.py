@@ -363,7 +363,8 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
     with np.errstate(invalid="ignore"):
         on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
     row = np.where(on, row, -1)
-    table = LaserTable(table.elevations, table.offsets, _azimuth_step(q, row), table.tilt)
+    order_lab = full_lab if method.startswith("firing order") else None
+    table = LaserTable(table.elevations, table.offsets, _azimuth_step(q, row, order_lab), table.tilt)
     ranges = np.full(len(table), 20.0)
     sub = slice(None, None, k)  # each ring's median range, from the subsample
     on_s = on[sub]
@@ -404,11 +405,21 @@ def _no_offset(rho, z, lab, n, w):
     return t, np.zeros(n)
 
 
-def _azimuth_step(q, row) -> float:
-    """Median azimuth gap between neighbouring returns of a ring, over the fullest rings."""
+def _azimuth_step(q, row, order_lab=None) -> float:
+    """Degrees per firing: the mean single-step azimuth gap between consecutive returns of one
+    turn in file order (``order_lab``: the turn of each point), else the median gap between
+    azimuth-sorted returns of the fullest rings."""
     on = row >= 0
     if np.count_nonzero(on) < 10:
         return 0.2
+    if order_lab is not None:
+        phi = np.degrees(np.arctan2(q[:, 1], q[:, 0]))
+        d = np.abs(np.diff(phi))
+        same = on[1:] & on[:-1] & (order_lab[1:] == order_lab[:-1]) & (d > 1e-4) & (d < 5.0)
+        if np.count_nonzero(same) >= 10:
+            d = d[same]
+            d = d[d < 1.5 * np.median(d)]  # mean over single steps (KITTI: six long, one half)
+            return float(min(max(np.mean(d), 0.001), 10.0))
     cnt = np.bincount(row[on])
     full = np.argsort(-cnt, kind="stable")[:6]
     on &= np.isin(row, full)
