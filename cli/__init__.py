@@ -16,6 +16,7 @@ from .sim_cmd import sim
 from .archive_cmd import list_cmd
 from .evalpr_cmd import evalpr_cmd
 from .query_cmd import query_cmd
+from .serve_cmd import send_cmd, serve_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -34,3 +35,5 @@ main.add_command(sim)
 main.add_command(list_cmd)
 main.add_command(query_cmd)
 main.add_command(evalpr_cmd)
+main.add_command(serve_cmd)
+main.add_command(send_cmd)

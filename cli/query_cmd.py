@@ -35,8 +35,10 @@ def _is_rec(path: str) -> bool:
               help="Candidates reranked by the tail after the pooled-latent prefilter (0: score all; default 48).")
 @click.option("--rolls", type=int, default=None,
               help="Yaw rolls the query is encoded at (default 8; 1: no yaw search).")
+@click.option("--peer", default=None, metavar="URL", help="Query a peer (reccodec serve) instead of local files.")
+@click.option("--token", envvar="RECCODEC_TOKEN", default=None, help="Bearer token of the peer (or RECCODEC_TOKEN).")
 @click.option("-q", "--quiet", is_flag=True, help="Only print errors and the ranking.")
-def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, quiet):
+def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, peer, token, quiet):
     """Find the scans of the database most similar to QUERY (.rec or a point file).
 
     A point file is projected and encoded with the shipped RecNet model; a .rec query uses its
@@ -60,6 +62,14 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, qui
         if not quiet:
             click.echo(f"reccodec: warning: {msg}", err=True)
 
+    if peer is not None:
+        if paths:
+            err("give either --peer or a database, not both")
+            sys.exit(EXIT_ERROR)
+        if k < 1:
+            err(f"-k must be at least 1, not {k}")
+            sys.exit(EXIT_ERROR)
+        sys.exit(_peer_query(query, peer, token, k, as_json, frame, fmt, prefilter, rolls, quiet, err))
     if not paths:
         err("no database given (use --db DB)")
         sys.exit(EXIT_ERROR)
@@ -147,3 +157,65 @@ def _empty(paths, db) -> str:
     if db.errors and not db.skipped:
         why = f" ({db.errors[0][0]}: {db.errors[0][1]})"
     return f"the database ({', '.join(paths)}) holds no searchable scans{why}"
+
+
+def _peer_query(query, url, token, k, as_json, frame, fmt, prefilter, rolls, quiet, err) -> int:
+    """Send QUERY's frame to a peer; print its ranking like a local query."""
+    from reccodec.errors import RecError
+    from reccodec.serve.client import Peer
+
+    try:
+        with Peer(url, token, retry_s=5.0) as peer:
+            data = _query_frame(query, frame, fmt, peer)
+            res = peer.query(data, k=k, rolls=rolls, prefilter=prefilter)
+    except RecError as exc:
+        err(one_line(exc))
+        return EXIT_ERROR
+    except OSError as exc:
+        err(f"{exc.filename or query}: {exc.strerror or one_line(exc)}")
+        return EXIT_ERROR
+    if as_json:
+        res = dict(query=os.path.abspath(query), query_frame=frame, peer=url, **res)
+        click.echo(json.dumps(res, indent=1))
+        return EXIT_OK
+    if not quiet:
+        s = res["settings"]
+        click.echo(f"query {query}: {s['rolls']} yaw roll(s), model {res['model']['id']}; peer {url} "
+                   f"{res['database']['frames']} scans; {res['search_ms']:.0f} ms", err=True)
+    click.echo(f"{'rank':>4}  {'score':>6}  {'yaw_deg':>7}  {'dist_m':>7}  candidate")
+    for r in res["results"]:
+        dist = f"{r['distance_m']:7.2f}" if r.get("distance_m") is not None else f"{'-':>7}"
+        where = f"frame {r['index']}" if r.get("index") is not None else f"header {r['hash'][:12]}"
+        name = f" ({r['name']})" if r.get("name") else ""
+        click.echo(f"{r['rank']:4d}  {r['score']:6.3f}  {r['yaw_deg']:+7.1f}  {dist}  {where}{name}")
+    return EXIT_OK
+
+
+def _query_frame(query, frame, fmt, peer) -> bytes:
+    """The frame to send: frame ``frame`` of a .rec, or a point file encoded (range + latent)."""
+    from reccodec.errors import InputError
+
+    if not os.path.exists(query):
+        raise InputError(f"{query}: no such file")
+    if os.path.isdir(query):
+        raise InputError(f"{query}: is a directory")
+    if _is_rec(query) and fmt is None:
+        from reccodec.serve.client import iter_rec_frames
+
+        for i, (_, data) in enumerate(iter_rec_frames(query)):
+            if i == frame:
+                return data
+        raise InputError(f"{query}: no frame {frame}")
+    from reccodec import api
+    from reccodec.encode import load_model
+    from reccodec.formats import read_points
+
+    mod = peer.status().get("model")
+    if not mod:
+        raise InputError(f"{peer.url}: the map holds no searchable frames yet")
+    model = load_model(mod["id"], mod["sha256"])
+    cloud = read_points(query, fmt)
+    res = api.compress(cloud.xyz, codec="range", sensor=model.sensor, source={"name": os.path.basename(query)})
+    if "latent" not in res.header:
+        raise InputError(f"{query}: no latent could be computed for this scan")
+    return res.data

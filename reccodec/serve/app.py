@@ -1,0 +1,365 @@
+"""HTTP routes of the peer (aiohttp); the API is specified in docs/PROTOCOL.md.
+
+Uploads are verified off the event loop, then appended by one committer task in batches
+(group commit: one ``fdatasync`` for every frame that arrived meanwhile), and acknowledged
+only once durable. The committer also writes the archive index when appends pause.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from aiohttp import web
+
+from ..errors import RecError
+from .frames import Rejected, check_decodes, frame_latent, parse_upload
+from .store import MapStore
+
+__all__ = ["make_app", "PeerConfig", "DEFAULT_PORT", "HASH_HEADER"]
+
+DEFAULT_PORT = 7433
+HASH_HEADER = "X-Rec-Hash"
+MAX_K = 100
+_STORE = web.AppKey("store", MapStore)
+_STATE = web.AppKey("state", object)
+
+
+class PeerConfig:
+    def __init__(self, token: str | None = None, max_body: int = 32 << 20, want: str = "match",
+                 want_score: float = 0.5, index_delay: float = 0.5, verify_decode: bool = True):
+        if want not in ("match", "all", "none"):
+            raise RecError(f"--want must be match, all or none, not {want!r}")
+        self.token, self.max_body, self.want, self.want_score = token, int(max_body), want, float(want_score)
+        self.index_delay, self.verify_decode = float(index_delay), bool(verify_decode)
+
+
+def _error(status: int, reason: str) -> web.Response:
+    return web.json_response({"error": reason}, status=status)
+
+
+class _Committer:
+    """The only writer: batches of verified uploads → store.plan / write (thread) / apply."""
+
+    def __init__(self, store: MapStore, index_delay: float):
+        self.store, self.index_delay = store, index_delay
+        self.queue: list = []
+        self.wake = asyncio.Event()
+        self.io = ThreadPoolExecutor(1, thread_name_prefix="rec-io")
+        self.task = asyncio.get_running_loop().create_task(self._run())
+        self.batches = 0
+
+    async def submit(self, up) -> dict:
+        fut = asyncio.get_running_loop().create_future()
+        self.queue.append((up, fut))
+        self.wake.set()
+        return await fut
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            if not self.queue:
+                if self.store.index_stale():
+                    try:
+                        await asyncio.wait_for(self.wake.wait(), self.index_delay)
+                    except asyncio.TimeoutError:
+                        snap = self.store.index_block()
+                        await loop.run_in_executor(self.io, self.store.write_index, snap)
+                        continue
+                else:
+                    await self.wake.wait()
+            self.wake.clear()
+            batch, self.queue = self.queue, []
+            if not batch:
+                continue
+            ups = [u for u, _ in batch]
+            try:
+                plan = self.store.plan(ups)
+                await loop.run_in_executor(self.io, self.store.write, plan)
+                replies = self.store.apply(plan)
+            except Exception as exc:  # a write failed: nothing was registered
+                for _, fut in batch:
+                    if not fut.done():
+                        fut.set_exception(exc)
+                continue
+            self.batches += 1
+            for (_, fut), r in zip(batch, replies):
+                if not fut.done():
+                    fut.set_result(r)
+
+    async def close(self) -> None:
+        self.task.cancel()
+        try:
+            await self.task
+        except asyncio.CancelledError:
+            pass
+        self.io.shutdown(wait=True)
+
+
+class _State:
+    def __init__(self, cfg: PeerConfig):
+        self.cfg = cfg
+        self.committer: _Committer | None = None
+        self.cpu = ThreadPoolExecutor(2, thread_name_prefix="rec-verify")
+        self.started = time.time()
+        self.rejected = 0
+
+
+def make_app(store: MapStore, cfg: PeerConfig | None = None) -> web.Application:
+    """The peer's application for an opened :class:`MapStore` (closed with the app)."""
+    cfg = cfg or PeerConfig()
+    app = web.Application(client_max_size=cfg.max_body, middlewares=[_guard])
+    app[_STORE] = store
+    app[_STATE] = _State(cfg)
+    app.router.add_post("/frames", post_frame)
+    app.router.add_get("/frames", list_frames)
+    app.router.add_get("/frames/{ref}", get_frame)
+    app.router.add_post("/query", query)
+    app.router.add_get("/status", status)
+    app.router.add_get("/wanted", wanted)
+    app.on_startup.append(_start)
+    app.on_cleanup.append(_stop)
+    return app
+
+
+async def _start(app: web.Application) -> None:
+    app[_STATE].committer = _Committer(app[_STORE], app[_STATE].cfg.index_delay)
+
+
+async def _stop(app: web.Application) -> None:
+    st = app[_STATE]
+    if st.committer is not None:
+        await st.committer.close()
+    st.cpu.shutdown(wait=True)
+    app[_STORE].flush()
+    app[_STORE].close()
+
+
+@web.middleware
+async def _guard(request: web.Request, handler):
+    """Token check, and every failure as a 4xx with a one-line JSON ``error``."""
+    st = request.app[_STATE]
+    token = st.cfg.token
+    if token is not None:
+        got = request.headers.get("Authorization", "")
+        if not got.startswith("Bearer ") or not hmac.compare_digest(got[7:].strip().encode(), token.encode()):
+            st.rejected += 1
+            return _error(401, "missing or bad token (send Authorization: Bearer TOKEN)")
+    length = request.content_length
+    if length is not None and length > st.cfg.max_body:
+        st.rejected += 1
+        return _error(413, f"body of {length:,} bytes exceeds the limit of {st.cfg.max_body:,}")
+    try:
+        return await handler(request)
+    except Rejected as exc:
+        st.rejected += 1
+        return _error(exc.status, str(exc))
+    except web.HTTPRequestEntityTooLarge:
+        st.rejected += 1
+        return _error(413, f"body exceeds the limit of {st.cfg.max_body:,} bytes")
+    except web.HTTPException as exc:
+        if exc.status >= 400:
+            return _error(exc.status, exc.reason or "error")
+        raise
+    except RecError as exc:
+        st.rejected += 1
+        return _error(422, (str(exc).splitlines() or [type(exc).__name__])[0])
+
+
+async def _body(request: web.Request) -> bytes:
+    data = await request.read()
+    if not data:
+        raise Rejected(400, "empty body (send a .rec frame)")
+    return data
+
+
+def _verify(data: bytes, claimed: str | None, decode: bool):
+    up = parse_upload(data, claimed)
+    if decode and not up.header_only:
+        check_decodes(up)
+    return up
+
+
+async def post_frame(request: web.Request) -> web.Response:
+    store, st = request.app[_STORE], request.app[_STATE]
+    data = await _body(request)
+    loop = asyncio.get_running_loop()
+    up = await loop.run_in_executor(st.cpu, _verify, data, request.headers.get(HASH_HEADER), st.cfg.verify_decode)
+    store.check_model(up)
+    reply = await st.committer.submit(up)
+    reply["payload_wanted"] = False
+    if not reply["payload"]:
+        reply["payload_wanted"], why = _want_payload(store, st.cfg, up.hash, reply["duplicate"])
+        if why:
+            reply["why"] = why
+    return web.json_response(reply, status=200 if reply["duplicate"] else 201)
+
+
+def _want_payload(store: MapStore, cfg: PeerConfig, h: str, duplicate: bool) -> tuple[bool, str | None]:
+    """Whether the peer asks for a header-only frame's payload (policy ``--want``)."""
+    if h in store.wanted:
+        return True, "requested"
+    if duplicate or cfg.want == "none":
+        return False, None
+    if cfg.want == "all":
+        store.wanted.add(h)
+        return True, "this peer keeps every payload"
+    rec = store.by_hash[h]
+    if store.db is None or rec.pos < 0 or len(store.db) < 2:
+        return False, None
+    from ..retrieve import query_from_latent
+
+    q = query_from_latent(store.model, store._latent(rec.pos))
+    mask = np.ones(len(store.db), bool)
+    mask[rec.pos] = False
+    best = store.db.search(q, k=1, candidates=mask)
+    if best and best[0].score >= cfg.want_score:
+        other = store.record_at(best[0].index)
+        what = f"frame {other.index}" if other.index is not None else f"header {other.hash[:12]}"
+        store.wanted.add(h)
+        return True, f"loop closure: matches {what} (score {best[0].score:.3f})"
+    return False, None
+
+
+def _int_param(request: web.Request, name: str, default: int, lo: int, hi: int) -> int:
+    raw = request.query.get(name)
+    if raw is None:
+        return default
+    try:
+        v = int(raw)
+    except ValueError:
+        raise Rejected(400, f"{name} must be an integer, not {raw!r}") from None
+    if not lo <= v <= hi:
+        raise Rejected(400, f"{name} must be between {lo} and {hi}, not {v}")
+    return v
+
+
+def _build_query(store: MapStore, data: bytes, rolls: int | None):
+    """(Query, upload) from a whole frame (decoded for the extra yaw rolls) or a header-only one."""
+    from ..retrieve import _decode_range, encode_query, query_from_latent
+    from .. import container
+
+    up = parse_upload(data, need_hash=False)
+    got = frame_latent(up)
+    if got is None:
+        raise Rejected(422, "the query frame carries no latent descriptor")
+    m, z = got
+    if store.model is not None and m.sha256 != store.model.sha256:
+        raise Rejected(422, f"query made with model {m.id} {m.sha256[:12]}; this map uses "
+                            f"{store.model.id} {store.model.sha256[:12]}")
+    from .store import Record
+
+    info = Record(up.hash, None, False, 0, up.header)
+    kw = dict(pose=info.pose, timestamp=info.timestamp, label=info.name or "query")
+    if rolls is None:
+        rolls = 1 if up.header_only else 8
+    if up.header_only or rolls <= 1:
+        return query_from_latent(m, z, **kw), up, 1
+    try:
+        img = _decode_range(container.Frame(up.header, up.payload, up.flags), m)
+    except RecError as exc:
+        raise Rejected(422, f"the query frame does not decode ({(str(exc).splitlines() or [''])[0]})") from None
+    return encode_query(m, img, rolls, latent=z, **kw), up, rolls
+
+
+async def query(request: web.Request) -> web.Response:
+    store, st = request.app[_STORE], request.app[_STATE]
+    k = _int_param(request, "k", 5, 1, MAX_K)
+    pre = _int_param(request, "prefilter", 48, 0, 1_000_000)
+    rolls = _int_param(request, "rolls", -1, 1, 64) if "rolls" in request.query else None
+    data = await _body(request)
+    if store.db is None or len(store.db) == 0:
+        raise Rejected(409, "the map holds no searchable frames yet")
+    t0 = time.perf_counter()
+    q, up, used = await asyncio.get_running_loop().run_in_executor(st.cpu, _build_query, store, data, rolls)
+    t1 = time.perf_counter()
+    cand = None
+    own = store.by_hash.get(up.hash)
+    if own is not None and own.pos >= 0:
+        cand = np.ones(len(store.db), bool)
+        cand[own.pos] = False
+    matches = store.db.search(q, k=k, prefilter=pre, candidates=cand)
+    t2 = time.perf_counter()
+    rows = []
+    for r, mt in enumerate(matches):
+        rec = store.record_at(mt.index)
+        if rec.index is None and st.cfg.want != "none" and mt.score >= st.cfg.want_score:
+            store.wanted.add(rec.hash)
+        rows.append(dict(rec.summary(), rank=r + 1, score=round(float(mt.score), 6),
+                         yaw_deg=round(float(mt.yaw_deg), 2), prefilter=round(float(mt.prefilter), 6),
+                         distance_m=None if mt.distance_m is None else round(float(mt.distance_m), 3)))
+    return web.json_response({
+        "model": {"id": store.model.id, "sha256": store.model.sha256},
+        "database": {"frames": len(store.db)},
+        "settings": {"k": k, "prefilter": pre, "rolls": used, "query": "header" if up.header_only else "frame",
+                     "yaw_convention": "query heading relative to the candidate, degrees, counter-clockwise"},
+        "encode_ms": round((t1 - t0) * 1e3, 2), "search_ms": round((t2 - t1) * 1e3, 2),
+        "results": rows,
+    })
+
+
+def _ref(request: web.Request, store: MapStore):
+    ref = request.match_info["ref"]
+    if len(ref) == 64 and all(c in "0123456789abcdef" for c in ref.lower()):
+        rec = store.by_hash.get(ref.lower())
+        if rec is None:
+            raise Rejected(404, f"no frame with hash {ref[:12]}…")
+        return rec
+    try:
+        i = int(ref)
+    except ValueError:
+        raise Rejected(400, f"frame reference must be an index or a SHA-256 hash, not {ref!r}") from None
+    if not 0 <= i < len(store.frames):
+        raise Rejected(404, f"no frame {i} (the map has {len(store.frames)})")
+    return store.frames[i]
+
+
+async def get_frame(request: web.Request) -> web.Response:
+    store, st = request.app[_STORE], request.app[_STATE]
+    rec = _ref(request, store)
+    if rec.index is None:
+        if st.cfg.want != "none":
+            store.wanted.add(rec.hash)
+        raise Rejected(404, f"frame {rec.hash[:12]}… has only its header here; its payload is requested from the sender")
+    return web.Response(body=store.frame_bytes(rec.index), content_type="application/x-rec",
+                        headers={HASH_HEADER: rec.hash, "X-Rec-Index": str(rec.index)})
+
+
+async def list_frames(request: web.Request) -> web.Response:
+    store = request.app[_STORE]
+    since = _int_param(request, "since", 0, 0, 1 << 62)
+    limit = _int_param(request, "limit", 1000, 1, 100_000)
+    n = len(store.frames)
+    idx = range(min(since, n), min(n, since + limit))
+    nxt = str(idx.stop)
+    if request.query.get("json") in ("1", "true", "yes"):
+        return web.json_response({"frames": [store.frames[i].summary() for i in idx], "next": idx.stop, "total": n})
+    body = b"".join(store.header_bytes(i) for i in idx)
+    return web.Response(body=body, content_type="application/x-rec-headers",
+                        headers={"X-Rec-Count": str(len(idx)), "X-Rec-Next": nxt})
+
+
+async def status(request: web.Request) -> web.Response:
+    store, st = request.app[_STORE], request.app[_STATE]
+    out = store.status()
+    out.update(rss_bytes=_rss(), index_bytes=0 if store.db is None else store.db.memory_bytes(),
+               rejected=st.rejected, uptime_s=round(time.time() - st.started, 1),
+               commits=st.committer.batches if st.committer else 0)
+    return web.json_response(out)
+
+
+async def wanted(request: web.Request) -> web.Response:
+    store = request.app[_STORE]
+    return web.json_response({"wanted": sorted(store.wanted)})
+
+
+def _rss() -> int:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0

@@ -1,0 +1,246 @@
+"""Talking to a peer (docs/PROTOCOL.md): send frames with retry, query, status.
+
+Plain ``http.client`` on one keep-alive connection. A lost connection (the peer restarting,
+a dropped link) is retried with backoff for up to ``retry_s`` seconds; resending is safe
+because the peer deduplicates frames by content hash.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Iterator
+from urllib.parse import urlencode, urlsplit
+
+from .. import container
+from ..errors import RecError
+from .frames import content_hash, split_frame
+
+__all__ = ["Peer", "PeerError", "iter_rec_frames", "header_part", "frame_hash", "SendStats", "send_frames"]
+
+HASH_HEADER = "X-Rec-Hash"
+
+
+class PeerError(RecError):
+    """The peer refused a request (``status`` is its HTTP status) or could not be reached."""
+
+    def __init__(self, msg: str, status: int | None = None):
+        super().__init__(msg)
+        self.status = status
+
+
+def header_part(frame: bytes) -> bytes:
+    """A frame's header-only form: the bytes before its payload."""
+    return bytes(frame[: split_frame(frame)[3]])
+
+
+def frame_hash(frame: bytes) -> str:
+    header, raw, _, poff, plen = split_frame(frame)
+    return content_hash(raw, frame[poff : poff + plen])
+
+
+class Peer:
+    def __init__(self, url: str, token: str | None = None, timeout: float = 30.0, retry_s: float = 60.0):
+        u = urlsplit(url if "://" in url else "http://" + url)
+        if u.scheme != "http" or not u.hostname:
+            raise RecError(f"{url}: give the peer as http://HOST:PORT")
+        self.url = f"http://{u.hostname}:{u.port or 7433}"
+        self.host, self.port = u.hostname, u.port or 7433
+        self.token, self.timeout, self.retry_s = token, timeout, retry_s
+        self._conn: http.client.HTTPConnection | None = None
+        self.retries = 0
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> "Peer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def request(self, method: str, path: str, body: bytes | None = None, headers: dict | None = None,
+                retry: bool = True) -> tuple[int, dict, bytes]:
+        """(status, headers, body); connection failures are retried (the request is idempotent)."""
+        hdrs = {"Content-Type": "application/x-rec"} if body is not None else {}
+        if self.token:
+            hdrs["Authorization"] = f"Bearer {self.token}"
+        hdrs.update(headers or {})
+        deadline = time.monotonic() + (self.retry_s if retry else 0)
+        delay = 0.05
+        while True:
+            try:
+                if self._conn is None:
+                    self._conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
+                self._conn.request(method, path, body=body, headers=hdrs)
+                resp = self._conn.getresponse()
+                data = resp.read()
+                if resp.status in (502, 503, 504):
+                    raise ConnectionError(f"HTTP {resp.status}")
+                return resp.status, {k.lower(): v for k, v in resp.getheaders()}, data
+            except (OSError, http.client.HTTPException) as exc:
+                self.close()
+                if time.monotonic() + delay > deadline:
+                    why = exc.strerror if isinstance(exc, OSError) and exc.strerror else (str(exc) or type(exc).__name__)
+                    raise PeerError(f"{self.url}: cannot reach the peer ({why})") from None
+                self.retries += 1
+                time.sleep(delay)
+                delay = min(delay * 2, 1.0)
+
+    def _json(self, method, path, body=None, headers=None, ok=(200, 201)) -> dict:
+        status, _, data = self.request(method, path, body, headers)
+        try:
+            doc = json.loads(data) if data else {}
+        except ValueError:
+            doc = {}
+        if status not in ok:
+            raise PeerError(f"{self.url}{path.split('?')[0]}: HTTP {status}: {doc.get('error', data[:200])}", status)
+        return doc
+
+    def post_frame(self, frame: bytes, header_only: bool = False, hash_: str | None = None) -> dict:
+        """Send a whole frame, or only its header (the reply says whether the payload is wanted)."""
+        if header_only:
+            return self._json("POST", "/frames", header_part(frame), {HASH_HEADER: hash_ or frame_hash(frame)})
+        return self._json("POST", "/frames", frame)
+
+    def query(self, frame: bytes, k: int = 5, rolls: int | None = None, prefilter: int | None = None) -> dict:
+        params = {"k": k}
+        if rolls is not None:
+            params["rolls"] = rolls
+        if prefilter is not None:
+            params["prefilter"] = prefilter
+        return self._json("POST", "/query?" + urlencode(params), frame)
+
+    def status(self) -> dict:
+        return self._json("GET", "/status")
+
+    def wanted(self) -> list[str]:
+        return list(self._json("GET", "/wanted").get("wanted", []))
+
+    def frame(self, ref) -> bytes:
+        status, _, data = self.request("GET", f"/frames/{ref}")
+        if status != 200:
+            try:
+                why = json.loads(data).get("error")
+            except ValueError:
+                why = data[:200]
+            raise PeerError(f"{self.url}/frames/{ref}: HTTP {status}: {why}", status)
+        return data
+
+    def summaries(self, since: int = 0, limit: int = 1000) -> dict:
+        return self._json("GET", f"/frames?since={since}&limit={limit}&json=1")
+
+
+def iter_rec_frames(path: str) -> Iterator[tuple[str, bytes]]:
+    """(label, frame bytes) of every frame of a `.rec` file or archive, as stored."""
+    from ..archive import Archive
+
+    with Archive.open(path, recover=True) as ar:
+        for i, e in enumerate(ar.entries):
+            ar._f.seek(e["offset"])
+            data = ar._f.read(e["length"])
+            container.unpack_frame(data, 0)  # verify before sending
+            yield (f"{path}#{i}" if len(ar) > 1 or ar.indexed else path), data
+
+
+@dataclass
+class SendStats:
+    frames: int = 0
+    new: int = 0
+    duplicates: int = 0
+    headers: int = 0
+    payloads: int = 0
+    failed: list = field(default_factory=list)  # (label, message)
+    retries: int = 0
+    seconds: float = 0.0
+
+
+def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None) -> SendStats:
+    """Send every frame of ``sources`` (`.rec` files/archives, or (label, bytes) pairs), in order.
+
+    With ``header_only`` only headers go first; a payload follows when the reply asks for it,
+    and once more for every frame the peer lists under ``/wanted`` at the end.
+    """
+    st = SendStats()
+    t0 = time.perf_counter()
+    held: dict[str, tuple[str, str | None, int]] = {}  # hash -> (label, file, frame number) for late requests
+
+    def frames():
+        for src in sources:
+            if isinstance(src, (str, os.PathLike)):
+                for i, (label, data) in enumerate(iter_rec_frames(os.fspath(src))):
+                    yield label, data, os.fspath(src), i
+            else:
+                yield src[0], src[1], None, -1
+
+    def send_whole(label, data):
+        r = peer.post_frame(data)
+        if r.get("duplicate"):
+            st.duplicates += 1
+        else:
+            st.new += 1
+        if on_reply:
+            on_reply(label, r)
+        return r
+
+    for label, data, path, i in frames():
+        st.frames += 1
+        try:
+            if not header_only:
+                send_whole(label, data)
+                continue
+            h = frame_hash(data)
+            r = peer.post_frame(data, header_only=True, hash_=h)
+            st.headers += 1
+            if on_reply:
+                on_reply(label, r)
+            if r.get("payload"):
+                st.duplicates += 1
+            elif r.get("payload_wanted"):
+                send_whole(label, data)
+                st.payloads += 1
+            else:
+                held[h] = (label, path, i)
+                if path is None:  # bytes given directly: keep them for a later request
+                    held[h] = (label, data, -1)
+        except PeerError as exc:
+            if exc.status is None:
+                raise
+            st.failed.append((label, str(exc).split(": HTTP ", 1)[-1]))
+    if header_only and held:
+        for h in peer.wanted():
+            if h not in held:
+                continue
+            label, where, i = held[h]
+            data = where if isinstance(where, bytes) else _frame_at(where, i)
+            try:
+                send_whole(label, data)
+                st.payloads += 1
+            except PeerError as exc:
+                if exc.status is None:
+                    raise
+                st.failed.append((label, str(exc).split(": HTTP ", 1)[-1]))
+    st.retries = peer.retries
+    st.seconds = time.perf_counter() - t0
+    return st
+
+
+def _frame_at(path: str, i: int) -> bytes:
+    for j, (_, data) in enumerate(iter_rec_frames(path)):
+        if j == i:
+            return data
+    raise RecError(f"{path}: frame {i} is gone")
+
+
+def wait_until_up(url: str, token: str | None = None, timeout: float = 30.0) -> dict:
+    """Poll ``/status`` until the peer answers (for scripts and tests)."""
+    with Peer(url, token, timeout=2.0, retry_s=timeout) as p:
+        return p.status()
+
+
+__all__ += ["wait_until_up"]

@@ -1,0 +1,469 @@
+"""The peer's map: a durable, append-only `.rec` archive plus a journal of header-only frames.
+
+Archive ``map.rec``: frames, then (when the map is idle) the index block and footer of
+docs/FORMAT.md, so at rest it is an ordinary archive. An append first cuts the index off,
+writes the frames where it stood and ``fdatasync``\\ s before anything is acknowledged;
+the index is written again once appends pause. A crash therefore leaves whole acknowledged
+frames, at worst followed by a torn frame or a torn index: on open the frames are walked from
+byte 0 (every CRC checked), the torn tail is cut and the index rewritten.
+
+Journal ``map.rec.headers``: header-only frames, each ``prefix | header | header_crc``
+followed by the 32-byte content hash and a CRC-32 of the record; walked and cut the same way.
+A header-only frame whose whole frame has since arrived is kept in the journal and ignored.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import struct
+from array import array
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from .. import container
+from ..archive import entry_for
+from ..errors import RecError
+from ..retrieve import Entry
+from .frames import PREFIX_SIZE, Rejected, Upload, content_hash, frame_latent, split_frame
+from .livedb import LiveLatentDB
+
+__all__ = ["MapStore", "Record", "Plan", "JOURNAL_SUFFIX"]
+
+JOURNAL_SUFFIX = ".headers"
+LOCK_SUFFIX = ".lock"
+_CRC = struct.Struct("<I")
+
+
+class Record:
+    """One frame the map knows: whole (``index`` is its archive position) or header-only."""
+
+    __slots__ = ("hash", "index", "journal", "offset", "pos", "name", "pose", "timestamp", "codec")
+
+    def __init__(self, hash_, index, journal, offset, header):
+        self.hash, self.index, self.journal, self.offset, self.pos = hash_, index, journal, offset, -1
+        meta = header.get("meta") if isinstance(header.get("meta"), dict) else {}
+        src = header.get("source") if isinstance(header.get("source"), dict) else {}
+        self.name = src.get("name") if isinstance(src.get("name"), str) else None
+        pose = meta.get("pose")
+        try:
+            p = np.asarray(pose, dtype=np.float64).reshape(4, 4) if pose is not None else None
+            self.pose = p if p is not None and np.isfinite(p).all() else None
+        except (TypeError, ValueError):
+            self.pose = None
+        ts = meta.get("timestamp")
+        self.timestamp = float(ts) if isinstance(ts, (int, float)) and np.isfinite(ts) else None
+        self.codec = str(header.get("codec", ""))
+
+    def summary(self) -> dict:
+        return {"index": self.index, "hash": self.hash, "payload": self.index is not None, "name": self.name,
+                "pose": None if self.pose is None else [float(v) for v in self.pose.ravel()],
+                "timestamp": self.timestamp, "codec": self.codec}
+
+
+@dataclass
+class Plan:
+    """What one batch of uploads will write (made and applied on the event loop, written off it)."""
+
+    ups: list
+    actions: list = field(default_factory=list)  # per upload: (dup | same | frame | header, upload)
+    frames: list = field(default_factory=list)  # (upload, bytes)
+    headers: list = field(default_factory=list)  # (upload, journal record bytes)
+
+
+class MapStore:
+    """The map archive, its journal, the content-hash set and the live latent database."""
+
+    def __init__(self, path: str, log=None):
+        self.path = os.path.abspath(os.fspath(path))
+        self.journal_path = self.path + JOURNAL_SUFFIX
+        self._log = log or (lambda msg: None)
+        self.records: list[Record] = []
+        self.by_hash: dict[str, Record] = {}
+        self.frames: list[Record] = []  # by archive index
+        self._offsets = array("q")
+        self._lengths = array("q")
+        self._entries: list[bytes] = []  # packed index entries
+        self.db: LiveLatentDB | None = None
+        self.model = None
+        self.wanted: set[str] = set()
+        self._by_pos: list[Record] = []  # by latent-database position
+        self.frames_end = 0
+        self._size = 0
+        self._indexed = False
+        self._jend = 0
+        self._fd = self._jfd = self._lockfd = None
+        self.recovered = {"frames": 0, "headers": 0, "dropped_bytes": 0, "unsearchable": 0}
+
+    # ------------------------------------------------------------------ open / recover
+    def open(self) -> "MapStore":
+        d = os.path.dirname(self.path)
+        if not os.path.isdir(d):
+            raise RecError(f"{os.path.dirname(self.path)}: no such directory")
+        if os.path.isdir(self.path):
+            raise RecError(f"{self.path}: is a directory")
+        self._lockfd = os.open(self.path + LOCK_SUFFIX, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._lockfd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self._lockfd)
+            self._lockfd = None
+            raise RecError(f"{self.path}: another reccodec serve holds this map") from None
+        try:
+            created = not os.path.exists(self.path)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            self._jfd = os.open(self.journal_path, os.O_RDWR | os.O_CREAT, 0o644)
+            if created:
+                _fsync_dir(d)
+            self._recover_archive()
+            self._recover_journal()
+            if self.frames and not self._indexed:
+                self.write_index()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _recover_archive(self) -> None:
+        size = os.fstat(self._fd).st_size
+        off = 0
+        problem = None
+        while off < size:
+            try:
+                up, length = _read_stored(self._fd, off, size)
+            except Rejected as exc:
+                problem = str(exc)
+                break
+            self._register_frame(up, off, length)
+            off += length
+        self.frames_end = self._size = size
+        self.recovered["frames"] = len(self.frames)
+        if off < size:
+            listed = _index_frames(self._fd, size)
+            if listed is not None and listed[0] == off and listed[1] == len(self.frames):
+                self._indexed = True
+                self._size = size
+            else:
+                if listed is not None and listed[1] > len(self.frames):
+                    raise RecError(f"{self.path}: frame {len(self.frames)} (byte {off}) is damaged ({problem}) but the "
+                                   f"index lists {listed[1]} frames; not truncating (check it with reccodec test)")
+                if off == 0 and size >= PREFIX_SIZE and _pread(self._fd, 0, 4) != container.MAGIC:
+                    raise RecError(f"{self.path}: not a .rec archive")
+                self.recovered["dropped_bytes"] = size - off
+                self._log(f"{self.path}: cut a torn tail of {size - off:,} bytes after {len(self.frames)} frames")
+                os.ftruncate(self._fd, off)
+                os.fsync(self._fd)
+                self._size = off
+        self.frames_end = off
+
+    def _recover_journal(self) -> None:
+        size = os.fstat(self._jfd).st_size
+        off = 0
+        while off < size:
+            try:
+                up, length = _read_journal(self._jfd, off, size)
+            except Rejected:
+                break
+            if up.hash not in self.by_hash:
+                self._register_header(up, off)
+                self.recovered["headers"] += 1
+            off += length
+        if off < size:
+            self._log(f"{self.journal_path}: cut a torn tail of {size - off:,} bytes")
+            os.ftruncate(self._jfd, off)
+            os.fsync(self._jfd)
+        self._jend = off
+
+    def close(self) -> None:
+        for name in ("_fd", "_jfd", "_lockfd"):
+            fd = getattr(self, name)
+            if fd is not None:
+                os.close(fd)
+                setattr(self, name, None)
+
+    def __enter__(self) -> "MapStore":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.flush()
+        self.close()
+
+    # ------------------------------------------------------------------ in-memory registration
+    def _searchable(self, up: Upload, rec: Record) -> None:
+        try:
+            got = frame_latent(up)
+        except Rejected:
+            got = None
+        if got is None:
+            self.recovered["unsearchable"] += 1
+            return
+        m, z = got
+        if self.db is None:
+            self.model = m
+            self.db = LiveLatentDB(m, self._latent)
+        elif m.sha256 != self.model.sha256:
+            self.recovered["unsearchable"] += 1
+            return
+        rec.pos = self.db.add(z, Entry(self.path, -1 if rec.index is None else rec.index, rec.pose, rec.timestamp,
+                                       rec.codec, True))
+        self._by_pos.append(rec)
+
+    def record_at(self, pos: int) -> Record:
+        return self._by_pos[pos]
+
+    def _register_frame(self, up: Upload, offset: int, length: int) -> Record:
+        rec = self.by_hash.get(up.hash)
+        k = len(self.frames)
+        if rec is not None and rec.index is None:  # header-only frame upgraded
+            rec.index, rec.journal, rec.offset = k, False, offset
+            if rec.pos >= 0:
+                self.db.entries[rec.pos].frame = k
+            self.wanted.discard(up.hash)
+        else:
+            rec = Record(up.hash, k, False, offset, up.header)
+            self.by_hash[up.hash] = rec
+            self.records.append(rec)
+            self._searchable(up, rec)
+        self.frames.append(rec)
+        self._offsets.append(offset)
+        self._lengths.append(length)
+        hlen = len(up.raw_header)
+        e = entry_for(up.header, hlen, length)
+        e.update(offset=offset, sha256=up.hash)
+        self._entries.append(msgpack.packb(container._canonical(e), use_bin_type=True))
+        return rec
+
+    def _register_header(self, up: Upload, offset: int) -> Record:
+        rec = Record(up.hash, None, True, offset, up.header)
+        self.by_hash[up.hash] = rec
+        self.records.append(rec)
+        self._searchable(up, rec)
+        return rec
+
+    def _latent(self, pos: int) -> np.ndarray:
+        rec = self._by_pos[pos]
+        fd = self._jfd if rec.journal else self._fd
+        head = _pread(fd, rec.offset, PREFIX_SIZE)
+        hlen, plen = struct.unpack_from("<IQ", head, 8)
+        data = _pread(fd, rec.offset, PREFIX_SIZE + hlen + 4)
+        header = split_frame(data)[0]
+        payload = None
+        if isinstance(header.get("latent"), dict) and header["latent"].get("in_payload"):
+            payload = _pread(fd, rec.offset + PREFIX_SIZE + hlen + 4, plen)
+        return frame_latent(header, payload)[1]
+
+    # ------------------------------------------------------------------ model policy
+    def check_model(self, up: Upload) -> None:
+        """422 when a latent frame was made by another model than the map's."""
+        if self.model is None or not isinstance(up.header.get("latent"), dict):
+            return
+        mod = up.header.get("model") or {}
+        if mod.get("sha256") != self.model.sha256:
+            raise Rejected(422, f"made with model {mod.get('id')} {str(mod.get('sha256'))[:12]}; this map uses "
+                                f"{self.model.id} {self.model.sha256[:12]}")
+
+    # ------------------------------------------------------------------ appending
+    def plan(self, ups: list[Upload]) -> Plan:
+        """Decide each upload's fate: duplicate, new whole frame (or upgrade), new header-only frame."""
+        p = Plan(ups)
+        seen: dict[str, bool] = {}  # hash -> a whole frame is planned
+        for up in ups:
+            rec = self.by_hash.get(up.hash)
+            have_whole = seen.get(up.hash, rec is not None and rec.index is not None)
+            have_any = up.hash in seen or rec is not None
+            if have_whole or (have_any and up.header_only):
+                p.actions.append(("same" if up.hash in seen else "dup", up))
+                continue
+            seen[up.hash] = not up.header_only
+            if up.header_only:
+                body = up.stub() + bytes.fromhex(up.hash)
+                p.headers.append((up, body + _CRC.pack(container._crc(body))))
+                p.actions.append(("header", up))
+            else:
+                p.frames.append((up, up.frame()))
+                p.actions.append(("frame", up))
+        return p
+
+    def write(self, p: Plan) -> None:
+        """Write a plan's frames and journal records and make them durable (no memory changes)."""
+        if p.frames:
+            if self._size != self.frames_end:  # cut the index (or a failed write) off first
+                os.ftruncate(self._fd, self.frames_end)
+                self._size = self.frames_end
+                self._indexed = False
+            data = b"".join(b for _, b in p.frames)
+            try:
+                _pwrite_all(self._fd, data, self.frames_end)
+                os.fdatasync(self._fd)
+            except BaseException:
+                self._size = -1  # unknown: cut back before the next write
+                raise
+            self._size = self.frames_end + len(data)
+        if p.headers:
+            data = b"".join(b for _, b in p.headers)
+            os.ftruncate(self._jfd, self._jend)
+            _pwrite_all(self._jfd, data, self._jend)
+            os.fdatasync(self._jfd)
+
+    def apply(self, p: Plan) -> list[dict]:
+        """Register what :meth:`write` made durable, in upload order; one reply per upload."""
+        frames, headers = iter(p.frames), iter(p.headers)
+        out = []
+        for kind, up in p.actions:
+            if kind == "frame":
+                data = next(frames)[1]
+                rec = self._register_frame(up, self.frames_end, len(data))
+                self.frames_end += len(data)
+            elif kind == "header":
+                data = next(headers)[1]
+                rec = self._register_header(up, self._jend)
+                self._jend += len(data)
+            else:
+                rec = self.by_hash[up.hash]
+            out.append(self._reply(rec, duplicate=kind in ("dup", "same")))
+        return out
+
+    def _reply(self, rec: Record, duplicate: bool) -> dict:
+        return {"index": rec.index, "hash": rec.hash, "duplicate": duplicate, "payload": rec.index is not None}
+
+    def add(self, up: Upload) -> dict:
+        """Plan, write and apply one upload (the synchronous path)."""
+        self.check_model(up)
+        p = self.plan([up])
+        self.write(p)
+        return self.apply(p)[0]
+
+    # ------------------------------------------------------------------ index
+    def index_stale(self) -> bool:
+        return bool(self.frames) and not self._indexed
+
+    def index_block(self) -> tuple[int, int, bytes]:
+        """(frames end, frame count, index block + footer) for the frames registered now."""
+        pk = msgpack.Packer(use_bin_type=True)
+        body = (pk.pack_map_header(2) + pk.pack("frames") + pk.pack_array_header(len(self._entries))
+                + b"".join(self._entries) + pk.pack("meta") + pk.pack({"writer": "reccodec serve"}))
+        block = container._INDEX_PREFIX.pack(container.INDEX_MAGIC, len(body)) + body
+        block += _CRC.pack(container._crc(block))
+        foot = container._FOOTER.pack(self.frames_end, len(block), container.MAJOR, container.MINOR, 0,
+                                      container.FOOTER_MAGIC)
+        return self.frames_end, len(self._entries), block + foot
+
+    def write_index(self, snapshot: tuple[int, int, bytes] | None = None) -> None:
+        """Write the index and footer after the frames (the archive is then complete at rest)."""
+        end, n, blob = snapshot or self.index_block()
+        if end != self.frames_end or n != len(self.frames):
+            return  # frames arrived meanwhile; the next pause writes it
+        os.ftruncate(self._fd, end)
+        _pwrite_all(self._fd, blob, end)
+        os.fsync(self._fd)
+        self._size = end + len(blob)
+        self._indexed = True
+
+    def flush(self) -> None:
+        if self._fd is not None and self.index_stale():
+            self.write_index()
+
+    # ------------------------------------------------------------------ reading
+    def frame_bytes(self, i: int) -> bytes:
+        return _pread(self._fd, self._offsets[i], self._lengths[i])
+
+    def header_bytes(self, i: int) -> bytes:
+        """Frame i's header-only form (prefix, header, header CRC)."""
+        head = _pread(self._fd, self._offsets[i], PREFIX_SIZE)
+        hlen = struct.unpack_from("<I", head, 8)[0]
+        return _pread(self._fd, self._offsets[i], PREFIX_SIZE + hlen + 4)
+
+    def header_of(self, rec: Record) -> dict:
+        fd = self._jfd if rec.journal else self._fd
+        head = _pread(fd, rec.offset, PREFIX_SIZE)
+        hlen = struct.unpack_from("<I", head, 8)[0]
+        return split_frame(_pread(fd, rec.offset, PREFIX_SIZE + hlen + 4))[0]
+
+    def status(self) -> dict:
+        return {
+            "frames": len(self.frames), "headers_only": len(self.records) - len(self.frames),
+            "searchable": 0 if self.db is None else len(self.db),
+            "model": None if self.model is None else {"id": self.model.id, "sha256": self.model.sha256},
+            "bytes": int(self._size if self._size >= 0 else os.fstat(self._fd).st_size),
+            "frames_bytes": int(self.frames_end), "indexed": self._indexed, "wanted": len(self.wanted),
+            "path": self.path,
+        }
+
+
+# ---------------------------------------------------------------------- file helpers
+def _pread(fd: int, offset: int, n: int) -> bytes:
+    out = bytearray()
+    while len(out) < n:
+        chunk = os.pread(fd, n - len(out), offset + len(out))
+        if not chunk:
+            break
+        out += chunk
+    return bytes(out)
+
+
+def _pwrite_all(fd: int, data: bytes, offset: int) -> None:
+    mv = memoryview(data)
+    while mv:
+        k = os.pwrite(fd, mv, offset)
+        mv, offset = mv[k:], offset + k
+
+
+def _fsync_dir(d: str) -> None:
+    fd = os.open(d or ".", os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _read_stored(fd: int, off: int, size: int) -> tuple[Upload, int]:
+    """The whole frame at ``off`` (every CRC checked) as an Upload, and its length."""
+    head = _pread(fd, off, PREFIX_SIZE)
+    if len(head) < PREFIX_SIZE or head[:4] != container.MAGIC:
+        raise Rejected(400, f"no frame at byte {off}")
+    hlen, plen = struct.unpack_from("<IQ", head, 8)
+    length = PREFIX_SIZE + hlen + 4 + plen + 4
+    if hlen > container.MAX_HEADER or off + length > size:
+        raise Rejected(400, f"truncated frame at byte {off}")
+    data = _pread(fd, off, length)
+    header, raw, flags, poff, plen = split_frame(data)
+    if struct.unpack_from("<I", data, length - 4)[0] != container._crc(memoryview(data)[: length - 4]):
+        raise Rejected(400, f"frame checksum mismatch at byte {off}")
+    payload = data[poff : poff + plen]
+    return Upload(header, raw, flags, plen, payload, content_hash(raw, payload)), length
+
+
+def _read_journal(fd: int, off: int, size: int) -> tuple[Upload, int]:
+    head = _pread(fd, off, PREFIX_SIZE)
+    if len(head) < PREFIX_SIZE or head[:4] != container.MAGIC:
+        raise Rejected(400, "bad journal record")
+    hlen, plen = struct.unpack_from("<IQ", head, 8)
+    length = PREFIX_SIZE + hlen + 4 + 32 + 4
+    if hlen > container.MAX_HEADER or off + length > size:
+        raise Rejected(400, "torn journal record")
+    data = _pread(fd, off, length)
+    if _CRC.unpack_from(data, length - 4)[0] != container._crc(data[: length - 4]):
+        raise Rejected(400, "journal record checksum mismatch")
+    stub = data[: length - 36]
+    header, raw, flags, _, plen = split_frame(stub)
+    return Upload(header, raw, flags, plen, None, data[length - 36 : length - 4].hex()), length
+
+
+def _index_frames(fd: int, size: int) -> tuple[int, int] | None:
+    """(index offset, frame count) when the file ends in a valid index block and footer."""
+    foot = _pread(fd, size - container._FOOTER.size, container._FOOTER.size) if size >= container._FOOTER.size else b""
+    if len(foot) != container._FOOTER.size:
+        return None
+    idx_off, idx_len, major, _minor, fflags, magic = container._FOOTER.unpack(foot)
+    if magic != container.FOOTER_MAGIC or idx_off + idx_len != size - len(foot) or idx_len < 8:
+        return None
+    block = _pread(fd, idx_off, idx_len)
+    if _CRC.unpack(block[-4:])[0] != container._crc(block[:-4]) or block[:4] != container.INDEX_MAGIC:
+        return None
+    try:
+        index = msgpack.unpackb(block[8:-4], raw=False, strict_map_key=True)
+        return idx_off, len(index["frames"])
+    except Exception:
+        return None
