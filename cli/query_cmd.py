@@ -207,7 +207,7 @@ def _query_frame(query, frame, fmt, peer) -> bytes:
                 return data
         raise InputError(f"{query}: no frame {frame}")
     from reccodec import api
-    from reccodec.encode import load_model
+    from reccodec.codecs.recnet.engine import load_model
     from reccodec.formats import read_points
 
     mod = peer.status().get("model")

@@ -31,7 +31,7 @@ _STATE = web.AppKey("state", object)
 
 class PeerConfig:
     def __init__(self, token: str | None = None, max_body: int = 32 << 20, want: str = "match",
-                 want_score: float = 0.5, index_delay: float = 0.5, verify_decode: bool = True):
+                 want_score: float = 0.7, index_delay: float = 0.5, verify_decode: bool = True):
         if want not in ("match", "all", "none"):
             raise RecError(f"--want must be match, all or none, not {want!r}")
         self.token, self.max_body, self.want, self.want_score = token, int(max_body), want, float(want_score)
@@ -211,7 +211,7 @@ def _want_payload(store: MapStore, cfg: PeerConfig, h: str, duplicate: bool) -> 
     rec = store.by_hash[h]
     if store.db is None or rec.pos < 0 or len(store.db) < 2:
         return False, None
-    from ..retrieve import query_from_latent
+    from ..search.retrieve import query_from_latent
 
     q = query_from_latent(store.model, store._latent(rec.pos))
     mask = np.ones(len(store.db), bool)
@@ -240,7 +240,7 @@ def _int_param(request: web.Request, name: str, default: int, lo: int, hi: int) 
 
 def _build_query(store: MapStore, data: bytes, rolls: int | None):
     """(Query, upload) from a whole frame (decoded for the extra yaw rolls) or a header-only one."""
-    from ..retrieve import _decode_range, encode_query, query_from_latent
+    from ..search.retrieve import _decode_range, encode_query, query_from_latent
     from .. import container
 
     up = parse_upload(data, need_hash=False)
@@ -363,3 +363,61 @@ def _rss() -> int:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
         return 0
+
+
+class ThreadedPeer:
+    """A peer served from a background thread on 127.0.0.1 (an ephemeral port by default),
+    for embedding in a program, benchmarks and tests: ``with ThreadedPeer(path) as p: p.url``."""
+
+    def __init__(self, path: str, cfg: PeerConfig | None = None, host: str = "127.0.0.1", port: int = 0):
+        self.path, self.cfg, self.host, self.port = path, cfg, host, port
+        self.store: MapStore | None = None
+        self._loop = None
+        self._runner = None
+        self._thread = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def __enter__(self) -> "ThreadedPeer":
+        import threading
+
+        self.store = MapStore(self.path).open()
+        self._loop = asyncio.new_event_loop()
+        ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(ready,), daemon=True)
+        self._thread.start()
+        ready.wait()
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def _run(self, ready) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._error = None
+        try:
+            self._loop.run_until_complete(self._start())
+        except BaseException as exc:  # reported by __enter__
+            self._error = exc
+            ready.set()
+            return
+        ready.set()
+        self._loop.run_forever()
+
+    async def _start(self) -> None:
+        self._runner = web.AppRunner(make_app(self.store, self.cfg), access_log=None, handle_signals=False)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, self.host, self.port)
+        await site.start()
+        self.port = site._server.sockets[0].getsockname()[1]
+
+    def __exit__(self, *exc) -> None:
+        fut = asyncio.run_coroutine_threadsafe(self._runner.cleanup(), self._loop)
+        fut.result(timeout=60)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=10)
+        self._loop.close()
+
+
+__all__ += ["ThreadedPeer"]

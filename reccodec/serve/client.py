@@ -138,9 +138,9 @@ class Peer:
 
 def iter_rec_frames(path: str) -> Iterator[tuple[str, bytes]]:
     """(label, frame bytes) of every frame of a `.rec` file or archive, as stored."""
-    from ..archive import Archive
+    from ..container import RecFile
 
-    with Archive.open(path, recover=True) as ar:
+    with RecFile.open(path, recover=True) as ar:
         for i, e in enumerate(ar.entries):
             ar._f.seek(e["offset"])
             data = ar._f.read(e["length"])

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import container
+from ..container import frame as fmt
 from ..errors import ChecksumError, CodecError, ContainerError, RecError, SensorError
 
 __all__ = ["Upload", "parse_upload", "stub_bytes", "content_hash", "split_frame", "member_frame",
@@ -43,6 +44,7 @@ class Upload:
     payload_length: int
     payload: bytes | None
     hash: str  # hex SHA-256 of raw_header + payload
+    latent: tuple | None = None  # (model, C×W latent) once checked by parse_upload(check_latent=True)
 
     @property
     def header_only(self) -> bool:
@@ -64,13 +66,13 @@ def content_hash(raw_header: bytes, payload: bytes) -> str:
 
 def stub_bytes(raw_header: bytes, payload_length: int, flags: int) -> bytes:
     prefix = _PREFIX.pack(container.MAGIC, container.MAJOR, container.MINOR, flags, len(raw_header), payload_length)
-    return prefix + raw_header + struct.pack("<I", container._crc(prefix, raw_header))
+    return prefix + raw_header + struct.pack("<I", fmt._crc(prefix, raw_header))
 
 
 def member_frame(raw_header: bytes, payload: bytes, flags: int) -> bytes:
     """Frame bytes with the archive-member flag set; the header bytes are kept as they are."""
     body = stub_bytes(raw_header, len(payload), flags | container.FLAG_ARCHIVE_MEMBER) + bytes(payload)
-    return body + struct.pack("<I", container._crc(body))
+    return body + struct.pack("<I", fmt._crc(body))
 
 
 def split_frame(data: bytes) -> tuple[dict, bytes, int, int, int]:
@@ -78,14 +80,14 @@ def split_frame(data: bytes) -> tuple[dict, bytes, int, int, int]:
     if len(data) < PREFIX_SIZE + 4:
         raise Rejected(400, f"not a .rec frame ({len(data)} bytes)")
     try:
-        _, minor, flags, hlen, plen = container._check_prefix(data[:PREFIX_SIZE], 0)
+        _, minor, flags, hlen, plen = fmt._check_prefix(data[:PREFIX_SIZE], 0)
     except ContainerError as exc:
         raise Rejected(400, _plain(exc)) from None
     hend = PREFIX_SIZE + hlen
     if len(data) < hend + 4:
         raise Rejected(400, f"truncated frame header ({len(data)} bytes, the header needs {hend + 4})")
     raw = bytes(data[PREFIX_SIZE:hend])
-    if struct.unpack_from("<I", data, hend)[0] != container._crc(data[:PREFIX_SIZE], raw):
+    if struct.unpack_from("<I", data, hend)[0] != fmt._crc(data[:PREFIX_SIZE], raw):
         raise Rejected(400, "header checksum mismatch")
     try:
         header = container.unpack_header(raw)
@@ -94,7 +96,8 @@ def split_frame(data: bytes) -> tuple[dict, bytes, int, int, int]:
     return header, raw, flags, hend + 4, plen
 
 
-def parse_upload(data: bytes, claimed_hash: str | None = None, need_hash: bool = True) -> Upload:
+def parse_upload(data: bytes, claimed_hash: str | None = None, need_hash: bool = True,
+                 check_latent: bool = True) -> Upload:
     """Verify an uploaded whole frame, or header-only frame (then ``claimed_hash`` is required,
     unless ``need_hash`` is False: a query)."""
     header, raw, flags, poff, plen = split_frame(data)
@@ -114,13 +117,15 @@ def parse_upload(data: bytes, claimed_hash: str | None = None, need_hash: bool =
         end = poff + plen + 4
         if len(data) != end:
             raise Rejected(400, f"frame length disagrees with its prefix ({len(data)} bytes, expected {end})")
-        if struct.unpack_from("<I", data, end - 4)[0] != container._crc(memoryview(data)[: end - 4]):
+        if struct.unpack_from("<I", data, end - 4)[0] != fmt._crc(memoryview(data)[: end - 4]):
             raise Rejected(400, "frame checksum mismatch")
         payload = bytes(data[poff : end - 4])
         up = Upload(header, raw, flags, plen, payload, content_hash(raw, payload))
         if claimed_hash and claimed_hash.strip().lower() != up.hash:
             raise Rejected(409, "X-Rec-Hash does not match the frame")
     _check_header(header)
+    if check_latent:
+        up.latent = frame_latent(up)
     return up
 
 
@@ -144,7 +149,7 @@ def _check_header(h: dict) -> None:
 
 def model_of(h: dict):
     """The shipped model a header names; 422 when it names none or an unknown one."""
-    from ..encode import load_model
+    from ..codecs.recnet.engine import load_model
 
     mod = h.get("model")
     if not isinstance(mod, dict) or not isinstance(mod.get("id"), str) or not isinstance(mod.get("sha256"), str):
@@ -157,9 +162,11 @@ def model_of(h: dict):
 
 def frame_latent(up_or_header, payload: bytes | None = None):
     """(model, C×W float32 latent) of a verified upload or header, or None without a latent."""
-    from ..pack import unpack_latent
+    from ..codecs.recnet.pack import unpack_latent
 
     if isinstance(up_or_header, Upload):
+        if up_or_header.latent is not None:
+            return up_or_header.latent
         h, payload = up_or_header.header, up_or_header.payload
     else:
         h = up_or_header

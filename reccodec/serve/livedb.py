@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..retrieve import Entry, LatentDB, pooled_descriptor
+from ..search.retrieve import Entry, LatentDB, pooled_descriptor
 
 __all__ = ["LiveLatentDB"]
 
@@ -113,5 +113,5 @@ class LiveLatentDB(LatentDB):
         return best, per
 
     def memory_bytes(self) -> int:
-        """Bytes held for search (the descriptor blocks)."""
-        return sum(b.nbytes for b in self._blocks)
+        """Bytes of descriptors held for search (allocated blocks are zero pages until used)."""
+        return len(self.entries) * self._dim * 4

@@ -24,9 +24,10 @@ import msgpack
 import numpy as np
 
 from .. import container
-from ..archive import entry_for
+from ..container import entry_for
+from ..container import frame as fmt
 from ..errors import RecError
-from ..retrieve import Entry
+from ..search.retrieve import Entry
 from .frames import PREFIX_SIZE, Rejected, Upload, content_hash, frame_latent, split_frame
 from .livedb import LiveLatentDB
 
@@ -232,7 +233,7 @@ class MapStore:
         hlen = len(up.raw_header)
         e = entry_for(up.header, hlen, length)
         e.update(offset=offset, sha256=up.hash)
-        self._entries.append(msgpack.packb(container._canonical(e), use_bin_type=True))
+        self._entries.append(msgpack.packb(fmt._canonical(e), use_bin_type=True))
         return rec
 
     def _register_header(self, up: Upload, offset: int) -> Record:
@@ -279,7 +280,7 @@ class MapStore:
             seen[up.hash] = not up.header_only
             if up.header_only:
                 body = up.stub() + bytes.fromhex(up.hash)
-                p.headers.append((up, body + _CRC.pack(container._crc(body))))
+                p.headers.append((up, body + _CRC.pack(fmt._crc(body))))
                 p.actions.append(("header", up))
             else:
                 p.frames.append((up, up.frame()))
@@ -344,9 +345,9 @@ class MapStore:
         pk = msgpack.Packer(use_bin_type=True)
         body = (pk.pack_map_header(2) + pk.pack("frames") + pk.pack_array_header(len(self._entries))
                 + b"".join(self._entries) + pk.pack("meta") + pk.pack({"writer": "reccodec serve"}))
-        block = container._INDEX_PREFIX.pack(container.INDEX_MAGIC, len(body)) + body
-        block += _CRC.pack(container._crc(block))
-        foot = container._FOOTER.pack(self.frames_end, len(block), container.MAJOR, container.MINOR, 0,
+        block = fmt._INDEX_PREFIX.pack(container.INDEX_MAGIC, len(body)) + body
+        block += _CRC.pack(fmt._crc(block))
+        foot = fmt._FOOTER.pack(self.frames_end, len(block), container.MAJOR, container.MINOR, 0,
                                       container.FOOTER_MAGIC)
         return self.frames_end, len(self._entries), block + foot
 
@@ -429,7 +430,7 @@ def _read_stored(fd: int, off: int, size: int) -> tuple[Upload, int]:
         raise Rejected(400, f"truncated frame at byte {off}")
     data = _pread(fd, off, length)
     header, raw, flags, poff, plen = split_frame(data)
-    if struct.unpack_from("<I", data, length - 4)[0] != container._crc(memoryview(data)[: length - 4]):
+    if struct.unpack_from("<I", data, length - 4)[0] != fmt._crc(memoryview(data)[: length - 4]):
         raise Rejected(400, f"frame checksum mismatch at byte {off}")
     payload = data[poff : poff + plen]
     return Upload(header, raw, flags, plen, payload, content_hash(raw, payload)), length
@@ -444,7 +445,7 @@ def _read_journal(fd: int, off: int, size: int) -> tuple[Upload, int]:
     if hlen > container.MAX_HEADER or off + length > size:
         raise Rejected(400, "torn journal record")
     data = _pread(fd, off, length)
-    if _CRC.unpack_from(data, length - 4)[0] != container._crc(data[: length - 4]):
+    if _CRC.unpack_from(data, length - 4)[0] != fmt._crc(data[: length - 4]):
         raise Rejected(400, "journal record checksum mismatch")
     stub = data[: length - 36]
     header, raw, flags, _, plen = split_frame(stub)
@@ -453,14 +454,14 @@ def _read_journal(fd: int, off: int, size: int) -> tuple[Upload, int]:
 
 def _index_frames(fd: int, size: int) -> tuple[int, int] | None:
     """(index offset, frame count) when the file ends in a valid index block and footer."""
-    foot = _pread(fd, size - container._FOOTER.size, container._FOOTER.size) if size >= container._FOOTER.size else b""
-    if len(foot) != container._FOOTER.size:
+    foot = _pread(fd, size - fmt._FOOTER.size, fmt._FOOTER.size) if size >= fmt._FOOTER.size else b""
+    if len(foot) != fmt._FOOTER.size:
         return None
-    idx_off, idx_len, major, _minor, fflags, magic = container._FOOTER.unpack(foot)
+    idx_off, idx_len, major, _minor, fflags, magic = fmt._FOOTER.unpack(foot)
     if magic != container.FOOTER_MAGIC or idx_off + idx_len != size - len(foot) or idx_len < 8:
         return None
     block = _pread(fd, idx_off, idx_len)
-    if _CRC.unpack(block[-4:])[0] != container._crc(block[:-4]) or block[:4] != container.INDEX_MAGIC:
+    if _CRC.unpack(block[-4:])[0] != fmt._crc(block[:-4]) or block[:4] != container.INDEX_MAGIC:
         return None
     try:
         index = msgpack.unpackb(block[8:-4], raw=False, strict_map_key=True)

@@ -1,0 +1,359 @@
+"""The map-sharing peer: a real aiohttp server on 127.0.0.1 (ephemeral ports)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from reccodec import api, container
+from reccodec.container import RecFile
+from reccodec.serve.app import PeerConfig, ThreadedPeer
+from reccodec.serve.client import Peer, PeerError, frame_hash, header_part, send_frames
+from reccodec.serve.store import MapStore
+
+from conftest import KITTI_SCANS
+
+POSE = np.eye(4)
+
+
+def _frame(i: int, scan: int, step: int, start: int = 0, rot_deg: float = 0.0) -> bytes:
+    pts = np.fromfile(KITTI_SCANS[scan], dtype=np.float32).reshape(-1, 4)[start::step, :3].astype(np.float64)
+    if rot_deg:
+        a = np.deg2rad(rot_deg)
+        R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        pts = pts @ R.T
+    pose = POSE.copy()
+    pose[0, 3] = 10.0 * i
+    res = api.compress(pts.astype(np.float32), codec="range", sensor="kitti-hdl64",
+                       meta={"frame": i, "pose": pose.ravel().tolist()}, source={"name": f"scan{i:03d}.bin"})
+    return res.data
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[bytes]:
+    """Six range frames with latents: the three fixture scans, each at two subsamplings."""
+    return [_frame(i, i % 3, 6, start=i // 3) for i in range(6)]
+
+
+@pytest.fixture
+def peer_at(tmp_path):
+    """Start an in-process peer on a map in tmp_path; yields a factory (closed at the end)."""
+    opened = []
+
+    def start(name="map.rec", **cfg):
+        p = ThreadedPeer(str(tmp_path / name), PeerConfig(**cfg))
+        opened.append(p.__enter__())
+        return p
+
+    yield start
+    for p in opened:
+        if p._thread.is_alive():
+            p.__exit__(None, None, None)
+
+
+def _stop(p: ThreadedPeer) -> None:
+    p.__exit__(None, None, None)
+
+
+def _raw(url, method, path, body=None, headers=None):
+    import http.client
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    c = http.client.HTTPConnection(u.hostname, u.port, timeout=30)
+    c.request(method, path, body=body, headers=headers or {})
+    r = c.getresponse()
+    data = r.read()
+    c.close()
+    return r.status, data
+
+
+def _reason(data: bytes) -> str:
+    msg = json.loads(data)["error"]
+    assert "\n" not in msg and msg
+    return msg
+
+
+def test_post_get_status_and_duplicates(peer_at, frames):
+    p = peer_at()
+    with Peer(p.url) as c:
+        got = [c.post_frame(f) for f in frames[:3]]
+        assert [r["index"] for r in got] == [0, 1, 2] and not any(r["duplicate"] for r in got)
+        again = c.post_frame(frames[1])
+        assert again == dict(got[1], duplicate=True, payload_wanted=False)
+        st = c.status()
+        assert st["frames"] == 3 and st["model"]["id"] == "recnet-kitti-v1" and st["bytes"] >= sum(map(len, frames[:3]))
+        back = container.unpack_frame(c.frame(1))[0]
+        orig = container.unpack_frame(frames[1])[0]
+        assert back.header == orig.header and back.payload == orig.payload
+        assert back.flags & container.FLAG_ARCHIVE_MEMBER
+        assert c.frame(got[2]["hash"]) == c.frame(2)
+        summ = c.summaries(since=1)
+        assert [s["index"] for s in summ["frames"]] == [1, 2] and summ["frames"][0]["name"] == "scan001.bin"
+        assert summ["frames"][1]["pose"][3] == 20.0
+        status, stubs = _raw(p.url, "GET", "/frames?since=1")
+        assert status == 200 and stubs == header_part(c.frame(1)) + header_part(c.frame(2))
+        with pytest.raises(PeerError, match="no frame 7"):
+            c.frame(7)
+    _stop(p)
+    with RecFile.open(p.path) as rf:  # the map at rest is an indexed archive
+        assert rf.indexed and len(rf) == 3 and rf.entries[1]["sha256"] == got[1]["hash"]
+        assert rf.read_frame(1).payload == orig.payload
+
+
+def _crafted(frame: bytes, **changes) -> bytes:
+    f = container.unpack_frame(frame)[0]
+    h = dict(f.header, **{k: v for k, v in changes.items() if v is not None})
+    for k, v in changes.items():
+        if v is None:
+            h.pop(k, None)
+    return container.pack_frame(h, f.payload)
+
+
+def test_bad_input_is_refused_and_nothing_is_appended(peer_at, frames):
+    p = peer_at(max_body=48 << 10)
+    with Peer(p.url) as c:
+        c.post_frame(frames[0])
+    before = os.path.getsize(p.path)
+    f = bytearray(frames[1])
+    flip_payload = bytes(f[:-10]) + bytes([f[-10] ^ 0xFF]) + bytes(f[-9:])
+    flip_header = bytes(f[:30]) + bytes([f[30] ^ 0x01]) + bytes(f[31:])
+    lat = container.unpack_frame(frames[1])[0].header["latent"]
+    cases = [
+        (flip_payload, 400, "frame checksum mismatch"),
+        (flip_header, 400, "header checksum mismatch"),
+        (frames[1][:-7], 400, "frame length disagrees"),
+        (b"hello world, not a frame at all", 400, "bad magic"),
+        (b"", 400, "empty body"),
+        (_crafted(frames[1], codec="nosuch"), 422, "unknown codec 'nosuch'"),
+        (_crafted(frames[1], model=None), 422, "no model id"),
+        (_crafted(frames[1], model={"id": "recnet-kitti-v1", "sha256": "0" * 64}), 422, "unknown model"),
+        (_crafted(frames[1], latent=dict(lat, data=b"\x00" * 40)), 422, "corrupt latent"),
+        (frames[1] + b"\x00" * (60 << 10), 413, "exceeds the limit"),
+    ]
+    for body, status, why in cases:
+        st, data = _raw(p.url, "POST", "/frames", body)
+        assert st == status and why in _reason(data), (why, st, data)
+    for q, why in [("k=abc", "k must be an integer"), ("k=0", "k must be between 1"), ("rolls=99", "rolls must be"),
+                   ("prefilter=-1", "prefilter must be")]:
+        st, data = _raw(p.url, "POST", f"/query?{q}", frames[0])
+        assert st == 400 and why in _reason(data)
+    st, data = _raw(p.url, "GET", "/frames/notanumber")
+    assert st == 400 and "index or a SHA-256" in _reason(data)
+    with Peer(p.url) as c:  # still up, nothing half-appended
+        assert c.status()["frames"] == 1 and c.status()["rejected"] >= len(cases)
+    assert os.path.getsize(p.path) == before
+    _stop(p)
+    r = CliRunner().invoke(_cli(), ["test", p.path])
+    assert r.exit_code == 0 and "OK (1 frame" in r.output
+
+
+def _cli():
+    from reccodec.cli import main
+
+    return main
+
+
+def test_token(peer_at, frames):
+    p = peer_at(token="s3cret")
+    for hdrs in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret"}):
+        st, data = _raw(p.url, "POST", "/frames", frames[0], hdrs)
+        assert st == 401 and "token" in _reason(data)
+    st, _ = _raw(p.url, "GET", "/status")
+    assert st == 401
+    with Peer(p.url, token="s3cret") as c:
+        assert c.post_frame(frames[0])["index"] == 0 and c.status()["frames"] == 1
+
+
+def test_header_first_exchange(peer_at, frames):
+    """Headers travel first; the peer asks for the payloads of loop-closure candidates."""
+    p = peer_at(want_score=0.9)
+    same_place = _frame(10, 0, 6, start=3)  # scan 0 again, other points: a revisit of frame 0
+    elsewhere = frames[2]
+    with Peer(p.url) as c:
+        c.post_frame(frames[0])
+        c.post_frame(frames[1])
+        r = c.post_frame(same_place, header_only=True)
+        assert r["index"] is None and not r["payload"] and r["payload_wanted"], r
+        assert "loop closure: matches frame 0" in r["why"]
+        r2 = c.post_frame(elsewhere, header_only=True)
+        assert r2["index"] is None and not r2["payload_wanted"], r2.get("why")
+        assert c.status()["headers_only"] == 2
+        st, data = _raw(p.url, "POST", "/frames", header_part(elsewhere))
+        assert st == 400 and "X-Rec-Hash" in _reason(data)
+        # a header-only record is searchable: a query near `elsewhere` finds it and asks for it
+        res = c.query(frames[5], k=3)
+        top = res["results"][0]
+        assert top["hash"] == frame_hash(elsewhere) and top["index"] is None and not top["payload"]
+        assert frame_hash(elsewhere) in c.wanted()
+        with pytest.raises(PeerError, match="has only its header"):
+            c.frame(frame_hash(elsewhere))
+        # the sender's header-only stream delivers exactly the wanted payloads
+        unseen = _frame(30, 2, 1)  # full density: unlike every map frame (ĉ < 0.5)
+        stats = send_frames(c, [("a", same_place), ("b", elsewhere), ("c", unseen)], header_only=True)
+        assert (stats.headers, stats.payloads, stats.duplicates) == (3, 2, 0)
+        st = c.status()
+        assert st["frames"] == 4 and st["headers_only"] == 1 and st["wanted"] == 0
+        summ = c.summaries()["frames"]
+        assert {s["hash"] for s in summ} == {frame_hash(f) for f in (frames[0], frames[1], same_place, elsewhere)}
+    _stop(p)
+    with MapStore(p.path) as s:  # the journal survives a restart; upgraded headers are not counted twice
+        assert len(s.frames) == 4 and len(s.records) == 5 and s.by_hash[frame_hash(unseen)].index is None
+
+
+def test_query_matches_local_query(peer_at, frames, tmp_path):
+    p = peer_at()
+    with Peer(p.url) as c:
+        for f in frames:
+            c.post_frame(f)
+    _stop(p)
+    q = tmp_path / "q.rec"
+    q.write_bytes(_frame(20, 1, 5, rot_deg=30.0))
+    cli = _cli()
+    local = CliRunner().invoke(cli, ["query", str(q), "--db", p.path, "--json", "-k", "4"])
+    assert local.exit_code == 0, local.output
+    p2 = peer_at()
+    remote = CliRunner().invoke(cli, ["query", str(q), "--peer", p2.url, "--json", "-k", "4"])
+    assert remote.exit_code == 0, remote.output
+    a = json.loads(local.stdout)["results"]
+    b = json.loads(remote.stdout)["results"]
+    assert len(a) == len(b) == 4
+    assert [(x["frame"], x["score"], x["yaw_deg"]) for x in a] == [(x["index"], x["score"], x["yaw_deg"]) for x in b]
+    assert all(x["name"] == f"scan{x['index']:03d}.bin" and x["payload"] for x in b)
+    assert b[0]["pose"][3] == 10.0 * b[0]["index"]
+    # a query by header alone uses the stored latent only (one roll)
+    with Peer(p2.url) as c:
+        res = c.query(header_part(q.read_bytes()), k=2)
+    assert res["settings"]["query"] == "header" and res["settings"]["rolls"] == 1 and len(res["results"]) == 2
+    table = CliRunner().invoke(cli, ["query", str(q), "--peer", p2.url, "-k", "2"])
+    assert table.exit_code == 0 and f"frame {b[0]['index']} (scan" in table.stdout
+
+
+def test_store_recovers_torn_tails(tmp_path, frames):
+    path = str(tmp_path / "map.rec")
+    with MapStore(path) as s:
+        for f in frames[:3]:
+            s.add(_upload(f))
+        s.add(_upload(frames[3], header_only=True))
+    size = os.path.getsize(path)
+    with open(path, "ab") as f:  # a frame torn by a crash, after the index
+        f.write(frames[4][: len(frames[4]) // 2])
+    with open(path + ".headers", "ab") as f:
+        f.write(header_part(frames[5])[:100])
+    with MapStore(path) as s:
+        assert len(s.frames) == 3 and s.recovered["dropped_bytes"] > 0 and s.recovered["headers"] == 1
+        assert s.add(_upload(frames[4]))["index"] == 3
+    with RecFile.open(path) as rf:
+        assert rf.indexed and len(rf) == 4
+    assert os.path.getsize(path) > size
+    # a damaged frame in the middle of an indexed archive is not silently cut off
+    data = bytearray(open(path, "rb").read())
+    data[len(frames[0]) + 40] ^= 0xFF
+    open(path, "wb").write(bytes(data))
+    with pytest.raises(Exception, match="is damaged"):
+        MapStore(path).open()
+
+
+def _upload(frame: bytes, header_only: bool = False):
+    from reccodec.serve.frames import parse_upload
+
+    if header_only:
+        return parse_upload(header_part(frame), frame_hash(frame))
+    return parse_upload(frame)
+
+
+def _start_serve(db: str, port: int = 0, *extra: str) -> tuple[subprocess.Popen, int, list[str]]:
+    proc = subprocess.Popen([sys.executable, "-m", "reccodec", "serve", "--db", db, "--port", str(port), *extra],
+                            stderr=subprocess.PIPE, text=True)
+    lines = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.startswith("listening on http://"):
+            threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep the pipe drained
+            return proc, int(line.strip().rsplit(":", 1)[1]), lines
+    proc.kill()
+    raise AssertionError("serve did not start: " + "".join(lines))
+
+
+def test_kill9_mid_stream_then_restart(tmp_path, frames):
+    """Every acknowledged frame survives kill -9; the client's resend loses and duplicates nothing."""
+    db = str(tmp_path / "map.rec")
+    stream = [(f"f{i}", _renumber(frames[i % len(frames)], i)) for i in range(40)]
+    proc, port, _ = _start_serve(db)
+    acked: list[str] = []
+    result = {}
+
+    def sender():
+        with Peer(f"http://127.0.0.1:{port}", retry_s=60) as c:
+            result["stats"] = send_frames(c, stream, on_reply=lambda label, r: acked.append(r["hash"]))
+
+    t = threading.Thread(target=sender)
+    t.start()
+    while len(acked) < 12 and t.is_alive():
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before_kill = list(acked)
+    time.sleep(0.3)  # the sender is retrying now
+    with MapStore(db) as s:  # what the killed peer left: every acknowledged frame, whole
+        kept = set(s.by_hash)
+        assert set(before_kill) <= kept
+    r = CliRunner().invoke(_cli(), ["test", db])
+    assert r.exit_code == 0, r.output
+    proc, port2, _ = _start_serve(db, port)
+    try:
+        t.join(timeout=120)
+        assert not t.is_alive()
+        st = result["stats"]
+        assert st.retries >= 1 and not st.failed
+        with Peer(f"http://127.0.0.1:{port}") as c:
+            status = c.status()
+            hashes = [x["hash"] for x in c.summaries(limit=1000)["frames"]]
+        want = [frame_hash(d) for _, d in stream]
+        assert status["frames"] == len(want) and sorted(hashes) == sorted(want)  # nothing lost, nothing twice
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    r = CliRunner().invoke(_cli(), ["test", db])
+    assert r.exit_code == 0 and f"OK ({len(stream)} frames" in r.output
+    with RecFile.open(db) as rf:
+        assert rf.indexed and len(rf) == len(stream)
+
+
+def _renumber(frame: bytes, i: int) -> bytes:
+    f = container.unpack_frame(frame)[0]
+    return container.pack_frame(dict(f.header, meta=dict(f.header["meta"], frame=i)), f.payload)
+
+
+def test_serve_cli_warns_beyond_localhost_and_send_cli(tmp_path, frames):
+    proc, port, lines = _start_serve(str(tmp_path / "w.rec"), 0, "--host", "0.0.0.0")
+    try:
+        assert any("without --token" in ln for ln in lines)
+        files = []
+        for i, f in enumerate(frames[:2]):
+            files.append(str(tmp_path / f"s{i}.rec"))
+            open(files[-1], "wb").write(f)
+        r = CliRunner().invoke(_cli(), ["send", *files, "--to", f"http://127.0.0.1:{port}"])
+        assert r.exit_code == 0 and "2 new, 0 already there" in r.output
+        r = CliRunner().invoke(_cli(), ["send", *files, "--to", f"http://127.0.0.1:{port}", "--header-only"])
+        assert r.exit_code == 0 and "0 new, 2 already there" in r.output
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    r = CliRunner().invoke(_cli(), ["send", files[0], "--to", f"http://127.0.0.1:{port}", "--retry-for", "0.2"])
+    assert r.exit_code == 1 and "cannot reach the peer" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(_cli(), ["send", str(KITTI_SCANS[0]), "--to", f"http://127.0.0.1:{port}"])
+    assert r.exit_code == 1 and "not a .rec file" in r.output
