@@ -47,6 +47,8 @@ def serve_cmd(db, host, port, token, max_body, want, want_score, no_decode_check
     Robots POST frames (whole, or header first), query it by latent, and read frames back.
     Every acknowledged frame is on disk; after a crash, restarting recovers the archive.
     """
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")  # one BLAS thread per request: no oversubscribed spinning
     import asyncio
 
     from reccodec.errors import RecError
@@ -117,9 +119,11 @@ async def _serve(db, host, port, token, limit, want, want_score, decode, quiet) 
 @click.option("--token", envvar="RECCODEC_TOKEN", default=None, help="Bearer token of the peer (or RECCODEC_TOKEN).")
 @click.option("--retry-for", type=float, default=60.0, show_default=True,
               help="Seconds to keep retrying a lost connection before giving up.")
+@click.option("--window", type=click.IntRange(1, 64), default=4, show_default=True,
+              help="Requests in flight at once (hides the link's round trip).")
 @click.option("-q", "--quiet", is_flag=True, help="Only print errors.")
 @click.option("-v", "--verbose", count=True, help="Print the peer's reply per frame.")
-def send_cmd(files, url, header_only, token, retry_for, quiet, verbose):
+def send_cmd(files, url, header_only, token, retry_for, window, quiet, verbose):
     """Stream the frames of .rec FILES (single scans or archives) to a peer.
 
     A lost connection is retried; resending is safe (the peer keys frames by content hash).
@@ -145,7 +149,7 @@ def send_cmd(files, url, header_only, token, retry_for, quiet, verbose):
 
     try:
         with Peer(url, token, retry_s=retry_for) as peer:
-            st = send_frames(peer, list(files), header_only=header_only, on_reply=on_reply)
+            st = send_frames(peer, list(files), header_only=header_only, on_reply=on_reply, window=window)
     except RecError as exc:
         _err(one_line(exc))
         sys.exit(EXIT_ERROR)

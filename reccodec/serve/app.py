@@ -346,7 +346,8 @@ async def list_frames(request: web.Request) -> web.Response:
 async def status(request: web.Request) -> web.Response:
     store, st = request.app[_STORE], request.app[_STATE]
     out = store.status()
-    out.update(rss_bytes=_rss(), index_bytes=0 if store.db is None else store.db.memory_bytes(),
+    t = os.times()
+    out.update(rss_bytes=_rss(), cpu_s=round(t.user + t.system, 3), index_bytes=0 if store.db is None else store.db.memory_bytes(),
                rejected=st.rejected, uptime_s=round(time.time() - st.started, 1),
                commits=st.committer.batches if st.committer else 0)
     return web.json_response(out)

@@ -160,15 +160,47 @@ class SendStats:
     seconds: float = 0.0
 
 
-def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None) -> SendStats:
+def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, window: int = 4) -> SendStats:
     """Send every frame of ``sources`` (`.rec` files/archives, or (label, bytes) pairs), in order.
 
-    With ``header_only`` only headers go first; a payload follows when the reply asks for it,
-    and once more for every frame the peer lists under ``/wanted`` at the end.
+    Up to ``window`` requests are in flight (one connection each), so a link's round trip
+    and the peer's fsync overlap; replies are reported in input order. With ``header_only``
+    only headers go first; a payload follows when the reply asks for it, and once more for
+    every frame the peer lists under ``/wanted`` at the end.
     """
+    import threading
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
     st = SendStats()
     t0 = time.perf_counter()
-    held: dict[str, tuple[str, str | None, int]] = {}  # hash -> (label, file, frame number) for late requests
+    held: dict[str, tuple[str, object, int]] = {}  # hash -> (label, file or bytes, frame number)
+    local = threading.local()
+    conns: list[Peer] = []
+    lock = threading.Lock()
+
+    def conn() -> Peer:
+        c = getattr(local, "peer", None)
+        if c is None:
+            c = local.peer = Peer(peer.url, peer.token, peer.timeout, peer.retry_s)
+            with lock:
+                conns.append(c)
+        return c
+
+    def one(data: bytes):
+        c = conn()
+        try:
+            if not header_only:
+                return "whole", c.post_frame(data), None
+            h = frame_hash(data)
+            r = c.post_frame(data, header_only=True, hash_=h)
+            if not r.get("payload") and r.get("payload_wanted"):
+                return "header", r, c.post_frame(data)
+            return "header", r, None
+        except PeerError as exc:
+            if exc.status is None:
+                raise
+            return "failed", str(exc).split(": HTTP ", 1)[-1], None
 
     def frames():
         for src in sources:
@@ -178,40 +210,48 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None) -
             else:
                 yield src[0], src[1], None, -1
 
-    def send_whole(label, data):
-        r = peer.post_frame(data)
+    def whole(label, r):
         if r.get("duplicate"):
             st.duplicates += 1
         else:
             st.new += 1
         if on_reply:
             on_reply(label, r)
-        return r
 
-    for label, data, path, i in frames():
-        st.frames += 1
-        try:
-            if not header_only:
-                send_whole(label, data)
-                continue
-            h = frame_hash(data)
-            r = peer.post_frame(data, header_only=True, hash_=h)
+    def collect(item):
+        (label, data, path, i), fut = item
+        kind, r, r2 = fut.result()
+        if kind == "failed":
+            st.failed.append((label, r))
+        elif kind == "whole":
+            whole(label, r)
+        else:
             st.headers += 1
             if on_reply:
                 on_reply(label, r)
             if r.get("payload"):
                 st.duplicates += 1
-            elif r.get("payload_wanted"):
-                send_whole(label, data)
+            elif r2 is not None:
+                whole(label, r2)
                 st.payloads += 1
             else:
-                held[h] = (label, path, i)
-                if path is None:  # bytes given directly: keep them for a later request
-                    held[h] = (label, data, -1)
-        except PeerError as exc:
-            if exc.status is None:
-                raise
-            st.failed.append((label, str(exc).split(": HTTP ", 1)[-1]))
+                held[frame_hash(data)] = (label, data if path is None else path, i)
+
+    pending: deque = deque()
+    with ThreadPoolExecutor(max(1, int(window)), thread_name_prefix="rec-send") as ex:
+        try:
+            for item in frames():
+                st.frames += 1
+                pending.append((item, ex.submit(one, item[1])))
+                while len(pending) >= max(1, int(window)):
+                    collect(pending.popleft())
+            while pending:
+                collect(pending.popleft())
+        finally:
+            for _, fut in pending:
+                fut.cancel()
+            for c in conns:
+                c.close()
     if header_only and held:
         for h in peer.wanted():
             if h not in held:
@@ -219,13 +259,13 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None) -
             label, where, i = held[h]
             data = where if isinstance(where, bytes) else _frame_at(where, i)
             try:
-                send_whole(label, data)
+                whole(label, peer.post_frame(data))
                 st.payloads += 1
             except PeerError as exc:
                 if exc.status is None:
                     raise
                 st.failed.append((label, str(exc).split(": HTTP ", 1)[-1]))
-    st.retries = peer.retries
+    st.retries = peer.retries + sum(c.retries for c in conns)
     st.seconds = time.perf_counter() - t0
     return st
 
