@@ -236,6 +236,11 @@ def test_query_matches_local_query(peer_at, frames, tmp_path):
     assert res["settings"]["query"] == "header" and res["settings"]["rolls"] == 1 and len(res["results"]) == 2
     table = CliRunner().invoke(cli, ["query", str(q), "--peer", p2.url, "-k", "2"])
     assert table.exit_code == 0 and f"frame {b[0]['index']} (scan" in table.stdout
+    # a point file is encoded on the client (range + latent) and sent whole
+    pts = CliRunner().invoke(cli, ["query", str(KITTI_SCANS[1]), "--peer", p2.url, "--json", "-k", "6"])
+    assert pts.exit_code == 0, pts.output
+    got = json.loads(pts.stdout)
+    assert got["settings"]["rolls"] == 8 and sorted(r["index"] for r in got["results"]) == list(range(6))
 
 
 def test_store_recovers_torn_tails(tmp_path, frames):

@@ -391,6 +391,7 @@ class ThreadedPeer:
         self._thread.start()
         ready.wait()
         if self._error is not None:
+            self.store.close()
             raise self._error
         return self
 

@@ -271,10 +271,16 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
 
 
 def _frame_at(path: str, i: int) -> bytes:
-    for j, (_, data) in enumerate(iter_rec_frames(path)):
-        if j == i:
-            return data
-    raise RecError(f"{path}: frame {i} is gone")
+    from ..container import RecFile
+
+    with RecFile.open(path, recover=True) as rf:
+        if not 0 <= i < len(rf):
+            raise RecError(f"{path}: frame {i} is gone")
+        e = rf.entries[i]
+        rf._f.seek(e["offset"])
+        data = rf._f.read(e["length"])
+    container.unpack_frame(data, 0)
+    return data
 
 
 def wait_until_up(url: str, token: str | None = None, timeout: float = 30.0) -> dict:
