@@ -226,6 +226,10 @@ def main() -> None:
     print(f"[query] {len(lat_f)} whole-frame queries (KITTI fixture scans, decoded, 8 yaw rolls), k=5: p50 {pct(lat_f, 50):.1f} ms, "
           f"p99 {pct(lat_f, 99):.1f} ms")
     stop(proc)
+    t0 = time.perf_counter()
+    proc, port = serve(os.path.join(tmp, "map.rec"))
+    print(f"[restart] reopening the {N}-frame map (every frame walked and checked): {time.perf_counter() - t0:.1f} s")
+    stop(proc)
 
     # 4. kill -9 mid-stream -------------------------------------------------------------
     db = os.path.join(tmp, "fault.rec")

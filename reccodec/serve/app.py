@@ -20,7 +20,7 @@ from ..errors import RecError
 from .frames import Rejected, check_decodes, frame_latent, parse_upload
 from .store import MapStore
 
-__all__ = ["make_app", "PeerConfig", "DEFAULT_PORT", "HASH_HEADER"]
+__all__ = ["make_app", "PeerConfig", "ThreadedPeer", "DEFAULT_PORT", "HASH_HEADER"]
 
 DEFAULT_PORT = 7433
 HASH_HEADER = "X-Rec-Hash"
@@ -420,6 +420,3 @@ class ThreadedPeer:
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=10)
         self._loop.close()
-
-
-__all__ += ["ThreadedPeer"]

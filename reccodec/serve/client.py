@@ -281,12 +281,3 @@ def _frame_at(path: str, i: int) -> bytes:
         data = rf._f.read(e["length"])
     container.unpack_frame(data, 0)
     return data
-
-
-def wait_until_up(url: str, token: str | None = None, timeout: float = 30.0) -> dict:
-    """Poll ``/status`` until the peer answers (for scripts and tests)."""
-    with Peer(url, token, timeout=2.0, retry_s=timeout) as p:
-        return p.status()
-
-
-__all__ += ["wait_until_up"]

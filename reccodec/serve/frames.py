@@ -17,10 +17,10 @@ import numpy as np
 
 from .. import container
 from ..container import frame as fmt
-from ..errors import ChecksumError, CodecError, ContainerError, RecError, SensorError
+from ..errors import CodecError, ContainerError, RecError, SensorError
 
-__all__ = ["Upload", "parse_upload", "stub_bytes", "content_hash", "split_frame", "member_frame",
-           "frame_latent", "PREFIX_SIZE"]
+__all__ = ["Upload", "Rejected", "parse_upload", "check_decodes", "stub_bytes", "content_hash", "split_frame",
+           "member_frame", "frame_latent", "model_of", "PREFIX_SIZE"]
 
 PREFIX_SIZE = 20
 _PREFIX = struct.Struct("<4sBBHIQ")
@@ -193,8 +193,6 @@ def _plain(exc: BaseException) -> str:
     return s.replace(" in frame at byte 0", "").replace(" at byte 0", "")
 
 
-__all__ += ["Rejected", "model_of", "ChecksumError"]
-
 
 def check_decodes(up: Upload) -> None:
     """Decode a whole frame's payload, so every stored frame passes ``reccodec test``."""
@@ -206,6 +204,3 @@ def check_decodes(up: Upload) -> None:
         raise Rejected(422, f"payload does not decode ({_plain(exc)})") from None
     except (ValueError, TypeError, IndexError, MemoryError) as exc:
         raise Rejected(422, f"payload does not decode ({type(exc).__name__})") from None
-
-
-__all__ += ["check_decodes"]
