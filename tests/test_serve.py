@@ -362,3 +362,23 @@ def test_serve_cli_warns_beyond_localhost_and_send_cli(tmp_path, frames):
     assert r.exit_code == 1 and "cannot reach the peer" in r.output and "Traceback" not in r.output
     r = CliRunner().invoke(_cli(), ["send", str(KITTI_SCANS[0]), "--to", f"http://127.0.0.1:{port}"])
     assert r.exit_code == 1 and "not a .rec file" in r.output
+
+
+def test_failed_write_appends_nothing(peer_at, frames, monkeypatch):
+    """A write that fails (disk full) is answered 503 and leaves no partial frame behind."""
+    p = peer_at()
+    with Peer(p.url, retry_s=0) as c:
+        c.post_frame(frames[0])
+        real = os.fdatasync
+
+        def full(fd):
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(os, "fdatasync", full)
+        st, data = _raw(p.url, "POST", "/frames", frames[1])
+        assert st == 503 and "No space left on device" in _reason(data)
+        monkeypatch.setattr(os, "fdatasync", real)
+        assert c.post_frame(frames[2])["index"] == 1 and c.status()["frames"] == 2
+    _stop(p)
+    with RecFile.open(p.path) as rf:
+        assert len(rf) == 2 and rf.read_frame(1).payload == container.unpack_frame(frames[2])[0].payload

@@ -168,6 +168,10 @@ async def _guard(request: web.Request, handler):
     except RecError as exc:
         st.rejected += 1
         return _error(422, (str(exc).splitlines() or [type(exc).__name__])[0])
+    except OSError as exc:  # the map could not be written: nothing was acknowledged or registered
+        return _error(503, f"cannot write the map ({exc.strerror or type(exc).__name__}); retry later")
+    except Exception as exc:  # a bug: still one line, and the server stays up
+        return _error(500, f"internal error: {type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}")
 
 
 async def _body(request: web.Request) -> bytes:
