@@ -266,6 +266,11 @@ def test_store_recovers_torn_tails(tmp_path, frames):
     open(path, "wb").write(bytes(data))
     with pytest.raises(Exception, match="is damaged"):
         MapStore(path).open()
+    other = tmp_path / "notes.txt"
+    other.write_bytes(b"hi\n")
+    with pytest.raises(Exception, match="not a .rec archive"):
+        MapStore(str(other)).open()
+    assert other.read_bytes() == b"hi\n"
 
 
 def _upload(frame: bytes, header_only: bool = False):

@@ -150,8 +150,9 @@ class MapStore:
                 if listed is not None and listed[1] > len(self.frames):
                     raise RecError(f"{self.path}: frame {len(self.frames)} (byte {off}) is damaged ({problem}) but the "
                                    f"index lists {listed[1]} frames; not truncating (check it with reccodec test)")
-                if off == 0 and size >= PREFIX_SIZE and _pread(self._fd, 0, 4) != container.MAGIC:
-                    raise RecError(f"{self.path}: not a .rec archive")
+                head = _pread(self._fd, 0, 4)
+                if off == 0 and head != container.MAGIC[: len(head)]:
+                    raise RecError(f"{self.path}: not a .rec archive (left untouched)")
                 self.recovered["dropped_bytes"] = size - off
                 self._log(f"{self.path}: cut a torn tail of {size - off:,} bytes after {len(self.frames)} frames")
                 os.ftruncate(self._fd, off)
