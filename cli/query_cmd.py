@@ -45,7 +45,8 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
     stored latent (its geometry gives the extra yaw rolls). Database scans are read from
     headers and latents only. Each candidate gets its tail score ĉ, the estimated yaw of the
     query relative to it (degrees, counter-clockwise), and its distance to the query when both
-    poses are known (header meta.pose or the archive index).
+    poses are known (header meta.pose or the archive index). With --peer URL the query frame
+    goes to a peer (reccodec serve) and is ranked against its map instead.
     """
     from reccodec.errors import RecError
     from reccodec.search.retrieve import DEFAULT_PREFILTER, DEFAULT_ROLLS
