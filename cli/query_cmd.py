@@ -201,12 +201,9 @@ def _query_frame(query, frame, fmt, peer) -> bytes:
     if os.path.isdir(query):
         raise InputError(f"{query}: is a directory")
     if _is_rec(query) and fmt is None:
-        from reccodec.serve.client import iter_rec_frames
+        from reccodec.serve.client import frame_at
 
-        for i, (_, data) in enumerate(iter_rec_frames(query)):
-            if i == frame:
-                return data
-        raise InputError(f"{query}: no frame {frame}")
+        return frame_at(query, frame)
     from reccodec import api
     from reccodec.codecs.recnet.engine import load_model
     from reccodec.formats import read_points

@@ -19,7 +19,7 @@ from .. import container
 from ..errors import RecError
 from .frames import content_hash, split_frame
 
-__all__ = ["Peer", "PeerError", "iter_rec_frames", "header_part", "frame_hash", "SendStats", "send_frames"]
+__all__ = ["Peer", "PeerError", "iter_rec_frames", "frame_at", "header_part", "frame_hash", "SendStats", "send_frames"]
 
 HASH_HEADER = "X-Rec-Hash"
 
@@ -136,16 +136,26 @@ class Peer:
         return self._json("GET", f"/frames?since={since}&limit={limit}&json=1")
 
 
+def _raw_frames(path: str, which=None) -> Iterator[tuple[int, bool, bytes]]:
+    """(index, archive?, verified bytes as stored) of the frames of a `.rec` (all, or ``which``)."""
+    from ..container import RecFile, open_binary
+
+    with RecFile.open(path, recover=True) as rf, open_binary(path) as f:
+        n = len(rf)
+        for i in range(n) if which is None else which:
+            if not 0 <= i < n:
+                raise RecError(f"{path}: no frame {i} (the file has {n})")
+            e = rf.entries[i]
+            f.seek(e["offset"])
+            data = f.read(e["length"])
+            container.unpack_frame(data, 0)  # verify before sending
+            yield i, rf.archive, data
+
+
 def iter_rec_frames(path: str) -> Iterator[tuple[str, bytes]]:
     """(label, frame bytes) of every frame of a `.rec` file or archive, as stored."""
-    from ..container import RecFile
-
-    with RecFile.open(path, recover=True) as ar:
-        for i, e in enumerate(ar.entries):
-            ar._f.seek(e["offset"])
-            data = ar._f.read(e["length"])
-            container.unpack_frame(data, 0)  # verify before sending
-            yield (f"{path}#{i}" if len(ar) > 1 or ar.indexed else path), data
+    for i, archive, data in _raw_frames(path):
+        yield (f"{path}#{i}" if archive else path), data
 
 
 @dataclass
@@ -257,7 +267,7 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
             if h not in held:
                 continue
             label, where, i = held[h]
-            data = where if isinstance(where, bytes) else _frame_at(where, i)
+            data = where if isinstance(where, bytes) else frame_at(where, i)
             try:
                 whole(label, peer.post_frame(data))
                 st.payloads += 1
@@ -270,14 +280,6 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
     return st
 
 
-def _frame_at(path: str, i: int) -> bytes:
-    from ..container import RecFile
-
-    with RecFile.open(path, recover=True) as rf:
-        if not 0 <= i < len(rf):
-            raise RecError(f"{path}: frame {i} is gone")
-        e = rf.entries[i]
-        rf._f.seek(e["offset"])
-        data = rf._f.read(e["length"])
-    container.unpack_frame(data, 0)
-    return data
+def frame_at(path: str, i: int) -> bytes:
+    """Frame i of a `.rec` file or archive, verified, as stored."""
+    return next(_raw_frames(path, [i]))[2]
