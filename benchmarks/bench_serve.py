@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -55,13 +56,18 @@ def _baseline(reps: int = 3) -> float:
 
 
 _PROCS: list[subprocess.Popen] = []
+_DIRS: list[str] = []
 
 
 @atexit.register
 def _reap() -> None:
+    """Servers left running (an interrupted run) are killed, then the scratch maps removed."""
     for p in _PROCS:
         if p.poll() is None:
             p.kill()
+            p.wait()
+    for d in _DIRS:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def serve(db: str, port: int = 0, *extra: str) -> tuple[subprocess.Popen, int]:
@@ -152,6 +158,7 @@ def main() -> None:
     base = _baseline()
     print(f"baseline (1024^3 matmul): {base * 1e3:.1f} ms")
     tmp = tempfile.mkdtemp(prefix="bench_serve_")
+    _DIRS.append(tmp)
 
     # 1. throughput --------------------------------------------------------------------
     n = args.frames
