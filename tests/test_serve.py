@@ -139,6 +139,7 @@ def test_bad_input_is_refused_and_nothing_is_appended(peer_at, frames):
         (_crafted(frames[1], model={"id": "recnet-kitti-v1", "sha256": "0" * 64}), 422, "unknown model"),
         (_crafted(frames[1], latent=dict(lat, data=b"\x00" * 40)), 422, "corrupt latent"),
         (frames[1] + b"\x00" * (60 << 10), 413, "exceeds the limit"),
+        (_garbage_payload(frames[1]), 422, "payload does not decode"),
     ]
     for body, status, why in cases:
         st, data = _raw(p.url, "POST", "/frames", body)
@@ -155,6 +156,12 @@ def test_bad_input_is_refused_and_nothing_is_appended(peer_at, frames):
     _stop(p)
     r = CliRunner().invoke(_cli(), ["test", p.path])
     assert r.exit_code == 0 and "OK (1 frame" in r.output
+
+
+def _garbage_payload(frame: bytes) -> bytes:
+    """Valid CRCs and header, a payload the codec cannot decode."""
+    f = container.unpack_frame(frame)[0]
+    return container.pack_frame(f.header, bytes(range(256)) * 8)
 
 
 def _cli():
