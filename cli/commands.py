@@ -62,7 +62,8 @@ def _guard(run: Run, label: str, fn, *args) -> None:
               help="Sensor preset, or 'auto' to fit the laser table (ring field, firing order or elevations).")
 @click.option("--max-error", type=float, default=None, help="range codec: max range error in metres (default 0.01).")
 @click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
-@click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: latent precision (default 8).")
+@click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: pack the latent as float16 or per-channel integers + zstd instead of the prior.")
+@click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None, help="recnet: latent prior rate, 1 (smallest) to 5 (default 3).")
 @click.option("--no-latent", is_flag=True, help="Do not embed the place-recognition latent (smaller range files).")
 @click.option("--format", "fmt", default=None, help="Input point format (overrides the suffix).")
 @click.option("-o", "--output", default=None, help="Output file (single input only; FILE.rec with a directory: an archive).")
@@ -79,7 +80,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--scheduler", default=None, help="Archive, --engine dask: scheduler address (default: a LocalCluster).")
 @click.option("--resume", is_flag=True, help="Archive: continue the partial OUTPUT.part of an interrupted run.")
 @_common
-def compress_cmd(files, codec, sensor, max_error, level, latent_bits, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
+def compress_cmd(files, codec, sensor, max_error, level, latent_bits, rate, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
                  as_archive, poses, calib, threads, engine, scheduler, resume, quiet, verbose):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
 
@@ -101,6 +102,7 @@ def compress_cmd(files, codec, sensor, max_error, level, latent_bits, no_latent,
             return False
 
     opts = {"max_error": max_error, "level": level, "latent_bits": int(latent_bits) if latent_bits else None,
+            "rate": int(rate) if rate else None,
             "latent": not no_latent}
     archive_mode = bool(output) and output.endswith(REC_SUFFIX) and (
         as_archive or any(p != "-" and os.path.isdir(p) for p in files))

@@ -237,9 +237,9 @@ class Encoded:
     seconds: dict
 
 
-def _fingerprint(seq, model, rolls: int, bits: int) -> str:
+def _fingerprint(seq, model, rolls: int, bits: int, rate: int | None = None) -> str:
     h = hashlib.sha256()
-    h.update(f"{model.sha256}|{rolls}|{bits}|v1".encode())
+    h.update((f"{model.sha256}|{rolls}|{bits}|v1" + (f"|rate{rate}" if rate else "")).encode())
     for f in seq.frames:
         st = os.stat(seq.path(int(f)))
         h.update(f"{int(f)}:{st.st_size}:{st.st_mtime_ns};".encode())
@@ -247,9 +247,10 @@ def _fingerprint(seq, model, rolls: int, bits: int) -> str:
 
 
 def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8, bits: int = 6,
-                    cache_dir: str | None = None, progress=None) -> Encoded:
-    """Latent (``bits``-bit, as stored in `.rec` headers), roll latents and Scan Context of
-    every scan, cached in ``cache_dir`` by model, frames and file stamps."""
+                    cache_dir: str | None = None, progress=None, rate: int | None = None) -> Encoded:
+    """Latent (``bits``-bit, as stored in `.rec` headers, or coded by the model's latent prior
+    at ``rate`` as in recnet payloads), roll latents and Scan Context of every scan, cached in
+    ``cache_dir`` by model, frames and file stamps."""
     from ..learn.datasets import KittiSequence
     from ..codecs.recnet.pack import pack_latent, unpack_latent
     from ..projection import project
@@ -266,11 +267,18 @@ def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8,
         from ..sensor import get_sensor
 
         model = model_for_sensor(get_sensor("kitti-hdl64"))
+    prior = None
+    if rate:
+        from ..codecs.recnet.prior import pack_prior_latent, prior_for_model
+
+        prior = prior_for_model(model)
+        if prior is None:
+            raise InputError(f"RecNet model {model.id} has no latent prior installed (--rate)")
     times = seq.scan_times if seq.scan_times is not None else seq.frames * 0.1
     cache = None
     if cache_dir:
         os.makedirs(cache_dir, exist_ok=True)
-        cache = os.path.join(cache_dir, f"placerec-{sequence}-{_fingerprint(seq, model, rolls, bits)}.npz")
+        cache = os.path.join(cache_dir, f"placerec-{sequence}-{_fingerprint(seq, model, rolls, bits, rate)}.npz")
         if os.path.exists(cache):
             try:
                 z = np.load(cache)
@@ -285,7 +293,10 @@ def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8,
         t0 = time.perf_counter()
         img = project(scan.points[:, :3], model.sensor).range
         q = encode_query(model, img, rolls)
-        if bits < 32:
+        if rate:
+            params, blob = pack_prior_latent(q.latents[0], prior, rate)
+            q.latents[0] = unpack_latent(params, blob)
+        elif bits < 32:
             params, blob = pack_latent(q.latents[0], bits)
             q.latents[0] = unpack_latent(params, blob)
         t1 = time.perf_counter()
@@ -372,7 +383,8 @@ def _pair_scores_recnet(enc, db, model, pairs, tail):
 
 
 def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str | None = None, *,
-             prefilter: int | None = 48, rolls: int = 8, bits: int = 6, map_seconds: float = 170.0,
+             prefilter: int | None = 48, rolls: int = 8, bits: int = 6, rate: int | None = None,
+             map_seconds: float = 170.0,
              exclude_seconds: float = 30.0, exclude_frames: int = 100, threshold: float = 0.75,
              cache_dir: str | None = None, pairs: bool = True, model=None, progress=None, log=None) -> dict:
     """Encode (cached) and evaluate RecNet and Scan Context on one sequence; writes
@@ -388,7 +400,7 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
     if cache_dir is None and out_dir:
         cache_dir = os.path.join(out_dir, "cache")
     t0 = time.perf_counter()
-    enc = encode_sequence(root, sequence, model, rolls, bits, cache_dir, progress)
+    enc = encode_sequence(root, sequence, model, rolls, bits, cache_dir, progress, rate)
     t_enc = time.perf_counter() - t0
     n = len(enc.frames)
     pos3 = enc.poses[:, :3, 3]
@@ -407,7 +419,8 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
         "dataset": os.path.abspath(root), "sequence": sequence, "scans": n,
         "duration_s": float(enc.times.max() - enc.times.min()) if n else 0.0,
         "model": {"id": model.id, "sha256": model.sha256},
-        "settings": {"prefilter": prefilter, "rolls": rolls, "latent_bits": bits, "map_seconds": map_seconds,
+        "settings": {"prefilter": prefilter, "rolls": rolls, "latent_bits": None if rate else bits, "rate": rate,
+                     "map_seconds": map_seconds,
                      "exclude_seconds": exclude_seconds, "exclude_frames": exclude_frames,
                      "pos_radius_m": POS_RADIUS, "neg_radius_m": NEG_RADIUS, "threshold": threshold},
         "timing_s": {"encode": t_enc, "recnet_scoring": t_rec, "scancontext_scoring": t_sc},

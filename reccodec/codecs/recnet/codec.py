@@ -1,8 +1,11 @@
 """The ``recnet`` codec: the learned RecNet pipeline of the paper.
 
-projection (eq. 1) → encoder → latent β (256×64) → float16 (byte shuffle) or per-channel
-8/6/4-bit integers (column deltas) → zstd. Decoding runs the transposed-conv decoder and keeps
-pixels whose validity logit is positive. The payload *is* the latent, so place recognition reads it directly.
+projection (eq. 1) → encoder → latent β (256×64) → per-channel quantization and ANS coding
+with the model's latent prior (:mod:`reccodec.codecs.recnet.prior`, default), or with ``--latent-bits`` float16
+(byte shuffle) / per-channel 8/6/4-bit integers (column deltas) → zstd. Decoding runs the
+transposed-conv decoder and keeps pixels whose validity logit passes the threshold (the prior's
+calibrated per-row thresholds; 0 for frames without a prior). The payload *is* the latent, so
+place recognition reads it directly.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import numpy as np
 from .engine import load_model, model_for_sensor
 from ...errors import CodecError
 from .pack import pack_latent, unpack_latent
+from .prior import RATES, pack_prior_latent, params_prior, prior_for_model
 from ...projection import RangeImage
 from .quantize import LATENT_BITS
 from ...sensor import Sensor
@@ -19,18 +23,25 @@ from .. import register_codec
 from ..base import ImageCodec
 
 
-# 8-bit per-channel latents decode indistinguishably from float16 at well under half the size.
-DEFAULT_LATENT_BITS = 8
+# Default: the latent prior (factorized entropy model) at rate 3, Δ = σ/2 per channel; with
+# --latent-bits the latent is packed as before (float16 or per-channel integers + zstd).
+DEFAULT_RATE = 3
+DEFAULT_LATENT_BITS = 8  # when the model has no prior
 
 
 @register_codec("recnet")
 class RecNetCodec(ImageCodec):
-    options = ("latent_bits", "level")
+    options = ("latent_bits", "rate", "level")
 
-    def __init__(self, latent_bits: int = DEFAULT_LATENT_BITS, level: int = 19, model=None):
-        self.latent_bits = int(latent_bits)
-        if self.latent_bits not in LATENT_BITS:
+    def __init__(self, latent_bits: int | None = None, rate: int | None = None, level: int = 19, model=None):
+        if latent_bits is not None and rate is not None:
+            raise CodecError("--latent-bits and --rate cannot be combined (--rate codes the latent with the prior)")
+        self.latent_bits = None if latent_bits is None else int(latent_bits)
+        if self.latent_bits is not None and self.latent_bits not in LATENT_BITS:
             raise CodecError(f"--latent-bits must be one of {', '.join(map(str, LATENT_BITS))}, got {latent_bits}")
+        self.rate = None if rate is None else int(rate)
+        if self.rate is not None and self.rate not in RATES:
+            raise CodecError(f"--rate must be one of {', '.join(map(str, RATES))}, got {rate}")
         self.level = int(level)
         self.model = model
         self._empty = False
@@ -41,8 +52,12 @@ class RecNetCodec(ImageCodec):
         if self._empty:
             return {"empty": True}, b""  # nothing to rebuild: never let the decoder invent points
         latent = self.model.encode(image.range)
-        params, payload = pack_latent(latent, self.latent_bits, self.level)
-        return params, payload
+        prior = prior_for_model(self.model) if self.latent_bits is None else None
+        if prior is not None:
+            return pack_prior_latent(latent, prior, self.rate or DEFAULT_RATE)
+        if self.rate is not None:
+            raise CodecError(f"RecNet model {self.model.id} has no latent prior installed; use --latent-bits")
+        return pack_latent(latent, self.latent_bits or DEFAULT_LATENT_BITS, self.level)
 
     def header_extras(self) -> dict:
         extras = {"model": {"id": self.model.id, "sha256": self.model.sha256}}
@@ -67,4 +82,10 @@ class RecNetCodec(ImageCodec):
         latent = unpack_latent(params, payload)
         if latent.shape != self.model.latent_shape:
             raise CodecError("corrupt latent (shape does not match the model)")
-        return self.model.decode(latent)
+        thr = None
+        if params.get("coding") == "prior":
+            prior = params_prior(params)
+            if prior.model_sha256 != self.model.sha256:
+                raise CodecError("recnet frame's latent prior belongs to another model")
+            thr = prior.valid_logit  # calibrated per-row validity thresholds
+        return self.model.decode(latent, thr)

@@ -99,10 +99,12 @@ class NumpyRecNet:
         x = (np.log1p(r) / np.float32(_LOG_RMAX)).astype(np.float32)[None]
         return self._run("encoder", x)[:, 0, :]
 
-    def decode(self, latent: np.ndarray) -> np.ndarray:
+    def decode(self, latent: np.ndarray, valid_logit=None) -> np.ndarray:
+        """``valid_logit``: validity threshold, scalar or one per row (default 0)."""
         y = self._run("decoder", np.asarray(latent, dtype=np.float32)[:, None, :])
         r = np.expm1(np.clip(y[0], 0.0, 1.0) * np.float32(_LOG_RMAX))
-        return np.where(y[1] > 0, r, 0.0).astype(np.float32)
+        t = np.float32(0) if valid_logit is None else np.asarray(valid_logit, np.float32).reshape(-1, 1)
+        return np.where(y[1] > t, r, 0.0).astype(np.float32)
 
 
 def layer_specs(net) -> dict:
@@ -169,10 +171,11 @@ class ShippedModel:
         with _blas_one_thread():
             return self.engine.encode(image)
 
-    def decode(self, latent: np.ndarray) -> np.ndarray:
-        """Latent C×W' → H×W range image in metres (0 where the validity logit is negative)."""
+    def decode(self, latent: np.ndarray, valid_logit=None) -> np.ndarray:
+        """Latent C×W' → H×W range image in metres (0 where the validity logit is at most
+        ``valid_logit``: 0, or calibrated per-row thresholds)."""
         with _blas_one_thread():
-            return self.engine.decode(latent)
+            return self.engine.decode(latent, valid_logit)
 
     def similarity(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Tail score ĉ ∈ [0, 1] for latents a (N×C×W or C×W) against b (broadcast)."""

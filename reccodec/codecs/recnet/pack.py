@@ -63,8 +63,13 @@ def pack_latent(latent: np.ndarray, bits: int, level: int = 19) -> tuple[dict, b
 
 
 def unpack_latent(params: dict, data: bytes) -> np.ndarray:
-    """Inverse of :func:`pack_latent`: C×W float32."""
+    """Inverse of :func:`pack_latent` (or of :func:`reccodec.codecs.recnet.prior.pack_prior_latent`): C×W float32."""
     from .quantize import dequantize_latent
+
+    if isinstance(params, dict) and params.get("coding") == "prior":
+        from .prior import unpack_prior_latent
+
+        return unpack_prior_latent(params, data)
 
     try:
         dt = np.dtype(_LATENT_DTYPES[params["dtype"]])
