@@ -48,6 +48,7 @@ DRACO_BITS = (8, 11, 14)
 DRACO_LEVEL = 7
 ZSTD_LEVEL = 19
 RECNET_BITS = {16: "recnet-f16", 8: "recnet-int8", 4: "recnet-int4"}
+RECNET_RATES = (1, 2, 3, 4, 5)  # latent-prior rates (recnet-r<rate>)
 
 
 class BenchCodec:
@@ -187,6 +188,20 @@ def _recnet(sensor, want, note):
     if not _reccodec_available("recnet", "recnet", note, latent_bits=16):
         return []
     return [ApiCodec("recnet", n, "recnet", sensor, latent_bits=b) for b, n in RECNET_BITS.items() if n in want]
+
+
+@register_family("recnet-prior", tuple(f"recnet-r{r}" for r in RECNET_RATES))
+def _recnet_prior(sensor, want, note):
+    """The default recnet file: the latent coded with the model's prior at each rate."""
+    from .codecs import codec_class, codec_ids
+
+    if "recnet" not in codec_ids() or "rate" not in codec_class("recnet").options:
+        note("recnet-prior: skipped (the recnet codec takes no --rate)")
+        return []
+    if not _reccodec_available("recnet", "recnet-prior", note, rate=RECNET_RATES[0]):
+        return []
+    return [ApiCodec("recnet-prior", f"recnet-r{r}", "recnet", sensor, rate=r) for r in RECNET_RATES
+            if f"recnet-r{r}" in want]
 
 
 def recnet_loss_variants() -> dict | None:

@@ -99,7 +99,7 @@ SCHEMA = {
         "scan": "input path as given (normalised)",
         "scan_index": "0-based index of the scan in the sorted input list",
         "codec": "codec setting name, e.g. range-e0.01, voxel-0.75, draco-q11",
-        "family": "codec family (one plot curve): recnet, recnet-loss, range, voxel, png16, jpegxl, zstd19, coldelta-zstd, draco, raw-zstd",
+        "family": "codec family (one plot curve): recnet, recnet-prior, recnet-loss, range, voxel, png16, jpegxl, zstd19, coldelta-zstd, draco, raw-zstd",
         "setting": "human-readable params",
         "params": "codec parameters (dict)",
         "n_input": "finite input points",
