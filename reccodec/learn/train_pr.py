@@ -60,11 +60,11 @@ def cache_drive(spec: str, model, cache_dir: str, rolls: int = 8, rate: int = 3,
     import torch
 
     from .datasets import KittiSequence
-    from .encode import _one_thread
+    from ..codecs.recnet.engine import _one_thread
     from .model import normalize_range
-    from .pack import unpack_latent
-    from .prior import pack_prior_latent, prior_for_model
-    from .projection import project
+    from ..codecs.recnet.pack import unpack_latent
+    from ..codecs.recnet.prior import pack_prior_latent, prior_for_model
+    from ..projection import project
 
     root, _, seq = spec.rpartition(":")
     tag = f"{os.path.basename(os.path.normpath(root))}-{seq}-{model.sha256[:8]}-r{rolls}-q{rate}-s{seed}"
@@ -100,7 +100,7 @@ def cache_drive(spec: str, model, cache_dir: str, rolls: int = 8, rate: int = 3,
 
 def _aligned(db, q, idx, per):
     """Query latents aligned to database entries ``idx`` as :meth:`LatentDB._align_and_tail` does."""
-    from .retrieve import best_shift
+    from ..search.retrieve import best_shift
 
     R = len(q.latents)
     step = q.width / (R * q.col_px)
@@ -118,7 +118,7 @@ def _aligned(db, q, idx, per):
 
 def mine(drive: dict, model, k: int = 48, min_gap: float = 10.0, add_positives: bool = True) -> tuple:
     """Per query: (candidate indices, distances, aligned query latents, database latents)."""
-    from .retrieve import LatentDB, Query, col_px
+    from ..search.retrieve import LatentDB, Query, col_px
 
     db = LatentDB.from_latents(model, drive["db"])
     pos, t = drive["pos"], drive["times"]
@@ -256,7 +256,7 @@ def main(argv=None) -> None:
 
     import torch
 
-    from .encode import load_model
+    from ..codecs.recnet.engine import load_model
 
     ap = argparse.ArgumentParser(description="Train the RecNet tail for retrieval on cached latents (frozen encoder).")
     ap.add_argument("--model", default="recnet-kitti-v1")
