@@ -142,3 +142,35 @@ def test_cli_rate(tmp_path):
     assert sizes["1"] < sizes["5"]
     r = CliRunner().invoke(main, ["compress", str(src), "--rate", "2", "--latent-bits", "8", "-o", str(tmp_path / "x.rec")])
     assert r.exit_code != 0 and "cannot be combined" in r.stderr and "Traceback" not in r.stderr
+
+
+def _golden_prior_frame(prior) -> bytes:
+    """A recnet frame whose latent is a fixed synthetic array: pins the prior coding's bytes
+    without depending on the float encoder."""
+    from reccodec.codecs.recnet.prior import pack_prior_latent
+
+    rng = np.random.default_rng(12)
+    z = (np.cumsum(rng.normal(size=(256, 64)), axis=1) * 0.3).astype(np.float32)
+    z[5, 7] = 40.0  # one escape
+    params, payload = pack_prior_latent(z, prior, 3)
+    sens = {"name": "kitti-hdl64", "fov_up": 3.0, "fov_down": -25.0, "height": 64, "width": 900}
+    from reccodec.codecs.recnet.engine import load_model
+
+    m = load_model("recnet-kitti-v1")
+    header = {"codec": "recnet", "codec_params": params, "sensor": sens, "points": 0,
+              "model": {"id": m.id, "sha256": m.sha256}, "latent": {"in_payload": True}}
+    return container.pack_frame(header, payload), z
+
+
+def test_prior_golden_vector(regen_golden):
+    prior = load_prior("prior-recnet-kitti-v1-a")
+    data, z = _golden_prior_frame(prior)
+    path = GOLDEN / "recnet_prior_v1.rec"
+    if regen_golden:
+        path.write_bytes(data)
+    assert path.read_bytes() == data, "prior coding changed; add a new prior id or regenerate"
+    frame, _ = container.unpack_frame(path.read_bytes())
+    from reccodec.codecs.recnet.pack import unpack_latent
+
+    got = unpack_latent(frame.header["codec_params"], frame.payload)
+    assert np.array_equal(got, prior.dequantize(prior.quantize(z, 3), 3))
