@@ -32,26 +32,53 @@ _LOG_RMAX = float(np.log1p(120.0))  # reccodec.learn.model.R_MAX
 
 
 def _conv(x: np.ndarray, w: np.ndarray, b: np.ndarray, stride) -> np.ndarray:
-    """Conv2d without padding, C×H×W → Cout×Ho×Wo, as one im2col matmul."""
+    """Conv2d without padding, C×H×W → Cout×Ho×Wo, as one im2col matmul.
+
+    The im2col matrix is gathered from the stride phases x[:, a::sh, c::sw] (each copied once,
+    contiguous), so every kernel tap copies contiguous rows; the matrix and the matmul are the
+    same as a direct strided gather, bit for bit.
+    """
     cout, cin, kh, kw = w.shape
-    win = np.lib.stride_tricks.sliding_window_view(x, (kh, kw), axis=(1, 2))[:, :: stride[0], :: stride[1]]
-    ho, wo = win.shape[1], win.shape[2]
-    cols = np.ascontiguousarray(win.transpose(0, 3, 4, 1, 2)).reshape(cin * kh * kw, ho * wo)
-    return (w.reshape(cout, -1) @ cols + b[:, None]).reshape(cout, ho, wo)
+    sh, sw = stride
+    _, H, W = x.shape
+    ho, wo = (H - kh) // sh + 1, (W - kw) // sw + 1
+    cols = np.empty((cin, kh, kw, ho, wo), dtype=np.float32)
+    phases: dict = {}
+    for i in range(kh):
+        for j in range(kw):
+            key = (i % sh, j % sw)
+            p = phases.get(key)
+            if p is None:
+                p = phases[key] = np.ascontiguousarray(x[:, key[0] :: sh, key[1] :: sw])
+            cols[:, i, j] = p[:, i // sh : i // sh + ho, j // sw : j // sw + wo]
+    return (w.reshape(cout, -1) @ cols.reshape(cin * kh * kw, ho * wo) + b[:, None]).reshape(cout, ho, wo)
 
 
 def _conv_t(x: np.ndarray, w: np.ndarray, b: np.ndarray, stride, out_pad) -> np.ndarray:
-    """ConvTranspose2d: one matmul, then an overlap-add per kernel tap."""
+    """ConvTranspose2d: one matmul, then an overlap-add per kernel tap.
+
+    Taps are summed per output stride phase into a contiguous buffer (in the same tap order
+    as a direct strided overlap-add, so the sums are bit-identical), then interleaved.
+    """
     cin, cout, kh, kw = w.shape
     _, h, wd = x.shape
     sh, sw = stride
     ho, wo = (h - 1) * sh + kh + out_pad[0], (wd - 1) * sw + kw + out_pad[1]
     cols = (w.reshape(cin, -1).T @ x.reshape(cin, -1)).reshape(cout, kh, kw, h, wd)
     y = np.zeros((cout, ho, wo), dtype=np.float32)
-    for i in range(kh):
-        for j in range(kw):
-            y[:, i : i + sh * (h - 1) + 1 : sh, j : j + sw * (wd - 1) + 1 : sw] += cols[:, i, j]
+    for a in range(sh):
+        for c in range(sw):
+            acc = np.zeros((cout, len(range(a, ho, sh)), len(range(c, wo, sw))), dtype=np.float32)
+            for i in range(a, kh, sh):
+                for j in range(c, kw, sw):
+                    acc[:, i // sh : i // sh + h, j // sw : j // sw + wd] += cols[:, i, j]
+            y[:, a::sh, c::sw] = acc
     return y + b[:, None, None]
+
+
+def _prelu(x: np.ndarray, slope: np.ndarray) -> np.ndarray:
+    """PReLU in place: x·a where x < 0 (the same products as np.where(x >= 0, x, x·a))."""
+    return np.multiply(x, slope, out=x, where=x < 0)
 
 
 class NumpyRecNet:
@@ -91,7 +118,7 @@ class NumpyRecNet:
             elif op[0] == "conv_t":
                 x = _conv_t(x, op[1], op[2], op[3], op[4])
             else:
-                x = np.where(x >= 0, x, x * op[1])
+                x = _prelu(x, op[1])
         return x
 
     def encode(self, image: np.ndarray) -> np.ndarray:
