@@ -28,6 +28,8 @@ def _fmt(v, nd=3):
               help="Database latent precision (6: the descriptor stored in .rec headers).")
 @click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None,
               help="Database latents coded with the latent prior at this rate (as in recnet payloads) instead of --latent-bits.")
+@click.option("--tail", type=click.Choice(["latest", "model"]), default="latest", show_default=True,
+              help="Similarity tail: the newest retrained tail shipped for the model, or the model's own.")
 @click.option("--map-seconds", type=float, default=170.0, show_default=True, help="paper: length of the map.")
 @click.option("--exclude-seconds", type=float, default=30.0, show_default=True,
               help="logg3d: candidates must be this much older than the query.")
@@ -40,7 +42,7 @@ def _fmt(v, nd=3):
               help="Latent cache directory (default OUT/cache; none without --out).")
 @click.option("--json", "as_json", is_flag=True, help="Print the JSON report on stdout.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress messages.")
-def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits, rate, map_seconds, exclude_seconds,
+def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits, rate, tail, map_seconds, exclude_seconds,
                exclude_frames, threshold, no_pairs, cache_dir, as_json, quiet):
     """Evaluate place recognition on DIR_KITTI_LAYOUT (real or simulated, with poses).
 
@@ -68,7 +70,7 @@ def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits
     try:
         with tqdm(unit="scan", disable=quiet, file=sys.stderr, leave=False, desc="encode") as bar:
             rep = run_eval(root, sequence, protos, out_dir, prefilter=prefilter or None, rolls=rolls,
-                           bits=int(latent_bits), rate=int(rate) if rate else None, map_seconds=map_seconds, exclude_seconds=exclude_seconds,
+                           bits=int(latent_bits), rate=int(rate) if rate else None, tail=None if tail == "model" else "latest", map_seconds=map_seconds, exclude_seconds=exclude_seconds,
                            exclude_frames=exclude_frames, threshold=threshold, cache_dir=cache_dir,
                            pairs=not no_pairs, progress=bar.update, log=log)
     except RecError as exc:

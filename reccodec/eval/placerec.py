@@ -386,7 +386,8 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
              prefilter: int | None = 48, rolls: int = 8, bits: int = 6, rate: int | None = None,
              map_seconds: float = 170.0,
              exclude_seconds: float = 30.0, exclude_frames: int = 100, threshold: float = 0.75,
-             cache_dir: str | None = None, pairs: bool = True, model=None, progress=None, log=None) -> dict:
+             cache_dir: str | None = None, pairs: bool = True, model=None, progress=None, log=None,
+             tail: str | None = "latest") -> dict:
     """Encode (cached) and evaluate RecNet and Scan Context on one sequence; writes
     ``placerec.json`` and PR / pair PNGs to ``out_dir`` when given."""
     from .scancontext import sc_distance_matrix, shift_to_yaw
@@ -396,6 +397,7 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
         from ..sensor import get_sensor
 
         model = model_for_sensor(get_sensor("kitti-hdl64"))
+    model.use_tail(tail)
     log = log or (lambda msg: None)
     if cache_dir is None and out_dir:
         cache_dir = os.path.join(out_dir, "cache")
@@ -418,7 +420,7 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
     report = {
         "dataset": os.path.abspath(root), "sequence": sequence, "scans": n,
         "duration_s": float(enc.times.max() - enc.times.min()) if n else 0.0,
-        "model": {"id": model.id, "sha256": model.sha256},
+        "model": {"id": model.id, "sha256": model.sha256, "tail": model.tail_id},
         "settings": {"prefilter": prefilter, "rolls": rolls, "latent_bits": None if rate else bits, "rate": rate,
                      "map_seconds": map_seconds,
                      "exclude_seconds": exclude_seconds, "exclude_frames": exclude_frames,

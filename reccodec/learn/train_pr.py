@@ -162,6 +162,7 @@ def train_tail(cfg: PRConfig, model, progress=print) -> str:
     import torch
 
     torch.manual_seed(cfg.seed)
+    model.use_tail(None)  # start from the model's own tail
     net = copy.deepcopy(model.net)
     for p in net.parameters():
         p.requires_grad_(False)
@@ -249,6 +250,22 @@ def train_tail(cfg: PRConfig, model, progress=print) -> str:
                         "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "config": asdict(cfg)}, tmp)
             os.replace(tmp, cfg.out)
     return cfg.out
+
+
+def export_tail(ckpt: str, model, tail_id: str, out_dir=None):
+    """Ship a checkpoint's tail as float16 ``<tail id>-<sha256[:12]>.npz`` next to the model."""
+    import copy
+
+    import torch
+
+    from ..codecs.recnet.engine import WEIGHTS_DIR, save_tail
+
+    ck = torch.load(ckpt, weights_only=False)
+    model.use_tail(None)
+    tail = copy.deepcopy(model.net.tail)
+    tail.load_state_dict(ck["tail"])
+    meta = {"steps": ck["step"], "log": ck["log"], "config": ck["config"]}
+    return save_tail(tail, model, tail_id, meta, WEIGHTS_DIR if out_dir is None else out_dir)
 
 
 def main(argv=None) -> None:

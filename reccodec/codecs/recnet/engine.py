@@ -167,6 +167,8 @@ class ShippedModel:
     meta: dict
     engine: NumpyRecNet
     _net: object = None
+    tail: str | None = "latest"  # similarity tail: the newest shipped tail file for this model, or None (its own)
+    _tail_id: str | None = None
 
     @property
     def latent_shape(self) -> tuple[int, int]:
@@ -185,8 +187,25 @@ class ShippedModel:
             net = build_model(self.variant)
             net.load_state_dict({k: torch.from_numpy(v.astype(np.float32) if v.dtype.kind == "f" else v)
                                  for k, v in self.arrays.items()})
+            if self.tail is not None:
+                found = shipped_tail(self)
+                if found is not None:
+                    self._tail_id, arrays = found
+                    net.tail.load_state_dict({k: torch.from_numpy(v.astype(np.float32) if v.dtype.kind == "f" else v)
+                                              for k, v in arrays.items()})
             self._net = net.eval()
         return self._net
+
+    def use_tail(self, tail: str | None) -> None:
+        """Pick the similarity tail ("latest" shipped for this model, or None: the model's own)."""
+        if tail != self.tail:
+            self.tail, self._net, self._tail_id = tail, None, None
+
+    @property
+    def tail_id(self) -> str:
+        """Id of the similarity tail in use (the model id when it is the model's own)."""
+        _ = self.net
+        return self._tail_id or self.id
 
     def matches(self, sensor: Sensor) -> bool:
         s = self.sensor
@@ -285,6 +304,51 @@ def load_model(model_id: str | None = None, sha256: str | None = None) -> Shippe
             f"{sm.sha256[:12]}…; decode it with the reccodec release that made it"
         )
     return sm
+
+
+_TAIL = re.compile(r"^(?P<id>tail-[a-z0-9-]+?)-(?P<sha>[0-9a-f]{12})\.npz$")
+
+
+def shipped_tail(model: ShippedModel):
+    """(tail id, tail arrays) of the newest retrained similarity tail shipped for ``model``, or None.
+
+    A tail file (``tail-<name>-<sha256 prefix>.npz``, float16) holds only ``tail.*`` weights and
+    the model it was trained on (by sha256); the encoder, the latents and every file stay the same.
+    """
+    import json
+
+    found = None
+    for p in sorted(WEIGHTS_DIR.iterdir()) if WEIGHTS_DIR.is_dir() else []:
+        m = _TAIL.match(p.name)
+        if not m:
+            continue
+        digest = _sha256(p)
+        if not digest.startswith(m.group("sha")):
+            raise CodecError(f"{p.name}: tail weights file is corrupt (sha256 {digest[:12]} != {m.group('sha')})")
+        with np.load(p, allow_pickle=False) as z:
+            meta = json.loads(str(z["__meta__"]))
+            if meta.get("model", {}).get("sha256") == model.sha256:
+                found = (m.group("id"), {k[len("tail."):]: z[k] for k in z.files if k.startswith("tail.")})
+    return found
+
+
+def save_tail(tail, model: ShippedModel, tail_id: str, meta: dict, out_dir: Path = WEIGHTS_DIR) -> Path:
+    """Write a retrained tail as ``<tail id>-<sha256[:12]>.npz`` (float16)."""
+    import io
+    import json
+
+    if not _TAIL.match(f"{tail_id}-{'0' * 12}.npz"):
+        raise ValueError(f"tail id must look like tail-<name>, got {tail_id!r}")
+    arrays = {f"tail.{k}": (v.detach().cpu().numpy().astype(np.float16) if v.is_floating_point() else v.cpu().numpy())
+              for k, v in tail.state_dict().items()}
+    arrays["__meta__"] = np.array(json.dumps(dict(meta, id=tail_id, model={"id": model.id, "sha256": model.sha256}),
+                                             sort_keys=True))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    data = buf.getvalue()
+    path = Path(out_dir) / f"{tail_id}-{hashlib.sha256(data).hexdigest()[:12]}.npz"
+    path.write_bytes(data)
+    return path
 
 
 def model_for_sensor(sensor: Sensor) -> ShippedModel:
