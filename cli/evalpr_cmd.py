@@ -24,10 +24,10 @@ def _fmt(v, nd=3):
 @click.option("--prefilter", type=int, default=48, show_default=True,
               help="Candidates per query reranked by the tail (0: score every candidate).")
 @click.option("--rolls", type=int, default=8, show_default=True, help="Yaw rolls per query (1: no yaw search).")
-@click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default="6", show_default=True,
-              help="Database latent precision (6: the descriptor stored in .rec headers).")
+@click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None,
+              help="Database latents packed at this precision (float16 or per-channel integers) instead of the prior.")
 @click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None,
-              help="Database latents coded with the latent prior at this rate (as in recnet payloads) instead of --latent-bits.")
+              help="Database latents coded with the latent prior at this rate (default 3: what .rec files store).")
 @click.option("--tail", type=click.Choice(["latest", "model"]), default="latest", show_default=True,
               help="Similarity tail: the newest retrained tail shipped for the model, or the model's own.")
 @click.option("--map-seconds", type=float, default=170.0, show_default=True, help="paper: length of the map.")
@@ -51,9 +51,13 @@ def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits
     distributions and AUC of known pairs (consecutive scans ≤ 3 m vs scans > 20 m apart).
     """
     from reccodec.errors import RecError
+    from reccodec.api import DESCRIPTOR_RATE
     from reccodec.eval.placerec import PROTOCOLS, run_eval
 
     protos = PROTOCOLS if "all" in protocols else tuple(dict.fromkeys(protocols))
+    if latent_bits and rate:
+        click.echo("reccodec: --latent-bits and --rate cannot be combined", err=True)
+        sys.exit(EXIT_ERROR)
     if prefilter < 0 or not 1 <= rolls <= 64:
         click.echo("reccodec: --prefilter must be >= 0 and --rolls between 1 and 64", err=True)
         sys.exit(EXIT_ERROR)
@@ -70,7 +74,8 @@ def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits
     try:
         with tqdm(unit="scan", disable=quiet, file=sys.stderr, leave=False, desc="encode") as bar:
             rep = run_eval(root, sequence, protos, out_dir, prefilter=prefilter or None, rolls=rolls,
-                           bits=int(latent_bits), rate=int(rate) if rate else None, tail=None if tail == "model" else "latest", map_seconds=map_seconds, exclude_seconds=exclude_seconds,
+                           bits=int(latent_bits) if latent_bits else 6,
+                           rate=int(rate) if rate else (None if latent_bits else DESCRIPTOR_RATE), tail=None if tail == "model" else "latest", map_seconds=map_seconds, exclude_seconds=exclude_seconds,
                            exclude_frames=exclude_frames, threshold=threshold, cache_dir=cache_dir,
                            pairs=not no_pairs, progress=bar.update, log=log)
     except RecError as exc:

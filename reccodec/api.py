@@ -26,7 +26,8 @@ __all__ = ["CompressResult", "compress", "decompress", "decompress_cloud", "deco
 DEFAULT_CODEC = "auto"
 #: The codec ``auto`` falls back to: every point back, any sensor (``range`` until it is registered).
 AUTO_FALLBACK = "points"
-DESCRIPTOR_BITS = 6  # latent precision embedded in non-recnet frames for place recognition
+DESCRIPTOR_BITS = 6  # latent precision of the descriptor when the model has no latent prior
+DESCRIPTOR_RATE = 3  # latent-prior rate of the descriptor embedded in non-recnet frames
 
 
 @dataclass
@@ -144,9 +145,11 @@ def compress(
 
 
 def latent_descriptor(image) -> dict:
-    """Header keys ``latent`` (6-bit latent, zstd) and ``model`` for a range image, or {}."""
+    """Header keys ``latent`` and ``model`` for a range image, or {}: the latent coded with the
+    model's latent prior at rate 3 (as recnet payloads), or 6-bit + zstd without a prior."""
     from .codecs.recnet.engine import model_for_sensor
     from .codecs.recnet.pack import pack_latent
+    from .codecs.recnet.prior import pack_prior_latent, prior_for_model
 
     if not image.mask.any():
         return {}  # an empty scan has nothing to recognise
@@ -154,8 +157,15 @@ def latent_descriptor(image) -> dict:
         model = model_for_sensor(image.sensor)
     except CodecError:
         return {}  # no model for this sensor: the frame simply has no descriptor
-    params, blob = pack_latent(model.encode(image.range), DESCRIPTOR_BITS)
-    return {"latent": dict(params, encoding="zstd", data=blob), "model": {"id": model.id, "sha256": model.sha256}}
+    z = model.encode(image.range)
+    prior = prior_for_model(model)
+    if prior is not None:
+        params, blob = pack_prior_latent(z, prior, DESCRIPTOR_RATE)
+        latent = dict(params, encoding="ans", data=blob)
+    else:
+        params, blob = pack_latent(z, DESCRIPTOR_BITS)
+        latent = dict(params, encoding="zstd", data=blob)
+    return {"latent": latent, "model": {"id": model.id, "sha256": model.sha256}}
 
 
 def decode_frame_cloud(frame: container.Frame) -> Cloud:

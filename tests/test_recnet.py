@@ -90,7 +90,7 @@ def test_latent_bits_sizes(held_out):
 def test_every_rec_carries_latent(held_out):
     _, pts = held_out
     hdr = api.compress(pts[:, :3], codec="range", sensor=K).header
-    assert hdr["latent"]["dtype"] == "i1" and len(hdr["latent"]["data"]) > 1000
+    assert hdr["latent"]["coding"] == "prior" and hdr["latent"]["rate"] == 3 and len(hdr["latent"]["data"]) > 1000
     assert hdr["model"]["id"] == model_for_sensor(K).id
     assert "latent" not in api.compress(pts[:, :3], codec="range", sensor=K, latent=False).header
 

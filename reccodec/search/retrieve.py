@@ -1,7 +1,7 @@
 """Place recognition on RecNet latents: ĉ = T(β_query, β_map), the tail of Sec. III-D of the paper.
 
 A :class:`LatentDB` holds the latents of `.rec` files, directories and archives, read from the
-frame headers (``range`` frames carry a 6-bit descriptor there) or from ``recnet`` payloads (the
+frame headers (``range`` frames carry a descriptor there) or from ``recnet`` payloads (the
 payload *is* the latent); geometry is never decoded. A query is scored against the whole
 database by a cheap prefilter and a batched tail call on the best candidates.
 
