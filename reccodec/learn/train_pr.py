@@ -43,6 +43,8 @@ class PRConfig:
     queries: int = 4  # queries per step
     k: int = 48  # hard negatives per query (the prefilter's top candidates)
     min_gap: float = 10.0  # seconds between a query and its candidates
+    near_frac: float = 0.0  # share of steps' queries mined with every other scan as a candidate (neighbours too)
+    scale_aug: float = 0.0  # per-pair, per-channel latent scale jitter exp(U(−a, a)) (domain robustness)
     lr: float = 3e-4
     m: float = 10.0
     rank_weight: float = 0.1
@@ -125,7 +127,7 @@ def mine(drive: dict, model, k: int = 48, min_gap: float = 10.0, add_positives: 
     W = model.net.input_hw[1]
     out = []
     for i in range(len(t)):
-        cand = np.flatnonzero(np.abs(t - t[i]) >= min_gap)
+        cand = np.flatnonzero((np.abs(t - t[i]) >= min_gap) & (np.arange(len(t)) != i))
         if not len(cand):
             continue
         q = Query(drive["rolls"][i], drive["offs"][i], W, col_px(model.net))
@@ -180,11 +182,14 @@ def train_tail(cfg: PRConfig, model, progress=print) -> str:
         torch.set_rng_state(ck["torch_rng"])
         progress(f"resumed at step {step}")
     t0 = time.perf_counter()
-    train = []
+    train, near = [], []
     for spec in cfg.drives:
         drive = cache_drive(spec, model, cfg.cache, cfg.rolls, cfg.rate, cfg.seed)
         db, mined = mine(drive, model, cfg.k, cfg.min_gap)
         train += [(db, m) for m in mined]
+        if cfg.near_frac > 0:
+            db, mined = mine(drive, model, cfg.k, 0.0)
+            near += [(db, m) for m in mined]
     vals = []
     for spec in cfg.val:
         drive = cache_drive(spec, model, cfg.cache, cfg.rolls, cfg.rate, cfg.seed)
@@ -210,12 +215,15 @@ def train_tail(cfg: PRConfig, model, progress=print) -> str:
         for g in opt.param_groups:
             g["lr"] = sched(step)
         # half the queries have a revisit, half are drawn from all (mostly negatives only)
-        picks = [with_pos[int(rng.integers(len(with_pos)))] if j % 2 == 0 else int(rng.integers(len(train)))
+        picks = [train[with_pos[int(rng.integers(len(with_pos)))]] if j % 2 == 0 else train[int(rng.integers(len(train)))]
                  for j in range(cfg.queries)]
+        picks = [near[int(rng.integers(len(near)))] if near and rng.random() < cfg.near_frac else p for p in picks]
         A, B, D, seg = [], [], [], []
-        for j in picks:
-            db, (i, idx, d, q, per) = train[j]
+        for db, (i, idx, d, q, per) in picks:
             a, b = _aligned(db, q, idx, per)
+            if cfg.scale_aug > 0:
+                sc = np.exp(rng.uniform(-cfg.scale_aug, cfg.scale_aug, size=(len(a), a.shape[1], 1))).astype(np.float32)
+                a, b = a * sc, b * sc
             A.append(a)
             B.append(b)
             D.append(d)
@@ -285,9 +293,13 @@ def main(argv=None) -> None:
     ap.add_argument("--rank-weight", type=float, default=0.1)
     ap.add_argument("--lr", type=float, default=3e-4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--near-frac", type=float, default=0.0)
+    ap.add_argument("--scale-aug", type=float, default=0.0)
+    ap.add_argument("--min-gap", type=float, default=10.0)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = PRConfig(a.drive, a.val, a.out, a.cache, steps=a.steps, rank_weight=a.rank_weight, lr=a.lr, seed=a.seed)
+    cfg = PRConfig(a.drive, a.val, a.out, a.cache, steps=a.steps, rank_weight=a.rank_weight, lr=a.lr, seed=a.seed,
+                   near_frac=a.near_frac, scale_aug=a.scale_aug, min_gap=a.min_gap)
     train_tail(cfg, load_model(a.model), progress=lambda s: print(s, flush=True))
 
 
