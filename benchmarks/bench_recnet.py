@@ -35,6 +35,10 @@ def median_ms(fn, n=15):
     return 1e3 * float(np.median(ts))
 
 
+def _label(bits) -> str:
+    return "prior r3" if bits == "prior" else f"{bits:2d}-bit"
+
+
 def main(paths):
     import torch
 
@@ -52,14 +56,15 @@ def main(paths):
     for p in paths:
         pts = np.fromfile(p, np.float32).reshape(-1, 4)[:, :3]
         proj = unproject(project(pts, sensor).range, sensor)
-        for bits in (16, 8):
-            res = api.compress(pts, codec="recnet", sensor=sensor, latent_bits=bits)
+        for bits in (16, 8, "prior"):  # "prior": the default file (latent prior, rate 3)
+            opts = {} if bits == "prior" else {"latent_bits": bits}
+            res = api.compress(pts, codec="recnet", sensor=sensor, **opts)
             dec, hdr = api.decompress(res.data)
             m_orig = evaluate(pts, dec)
             m_proj = evaluate(proj, dec)
             rows.append((Path(p).name, bits, res.data, m_orig, m_proj))
             print(
-                f"{Path(p).name} {bits:2d}-bit: file {len(res.data):6d} B  "
+                f"{Path(p).name} {_label(bits)}: file {len(res.data):6d} B  "
                 f"vs original: Corr@0.5 {m_orig['corr_ref_to_test']:.3f}/{m_orig['corr_test_to_ref']:.3f} "
                 f"Geom {m_orig['geom_sim']:.3f} Norm {m_orig['norm_sim']:.3f} Curv {m_orig['curv_sim']:.3f} "
                 f"Chamfer {m_orig['chamfer']:.3f} D1 {m_orig['d1_psnr']:.1f} dB | "
@@ -74,9 +79,9 @@ def main(paths):
     t_unproj = median_ms(lambda: unproject(img, sensor))
     print(f"\nsingle thread, median: projection {t_proj:.2f} ms, encoder {t_enc:.2f} ms, decoder {t_dec:.2f} ms, "
           f"inverse projection {t_unproj:.2f} ms")
-    for bits in (16, 8):
+    for bits in (16, 8, "prior"):
         sel = [r for r in rows if r[1] == bits]
-        print(f"mean over {len(sel)} scans, {bits}-bit: file {np.mean([len(r[2]) for r in sel]):.0f} B, "
+        print(f"mean over {len(sel)} scans, {_label(bits)}: file {np.mean([len(r[2]) for r in sel]):.0f} B, "
               f"Corr@0.5 (orig→rec) {np.mean([r[3]['corr_ref_to_test'] for r in sel]):.3f}, "
               f"(rec→orig) {np.mean([r[3]['corr_test_to_ref'] for r in sel]):.3f}, "
               f"GeomSim {np.mean([r[3]['geom_sim'] for r in sel]):.3f}, "
