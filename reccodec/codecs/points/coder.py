@@ -1,0 +1,213 @@
+"""Entropy-coding primitives of the ``points`` codec: integer tokens, static context tables, ANS.
+
+An integer residual is zigzagged and split into a token (0..15 literal, then exponent and one
+mantissa bit) plus uniform low bits. Tokens of each context class use one static table, sent in
+the stream as quantised levels (level L >= 1 weighs 2^-(L-1)/2, as in the range coder), so the
+decoder builds exactly the encoder's models from integers.
+"""
+
+from __future__ import annotations
+
+import constriction
+import numpy as np
+
+SPLIT = 16  # zigzag values below this are literal tokens
+NBITS = 40  # zigzag values stay below 2^40
+NTOK = SPLIT + 2 * (NBITS - 4)
+RAWCHUNK = 16  # low bits are pushed in chunks of at most 16 bits
+
+
+def _token_tables():
+    base = np.zeros(NTOK, dtype=np.int64)
+    nraw = np.zeros(NTOK, dtype=np.int64)
+    base[:SPLIT] = np.arange(SPLIT)
+    for n in range(4, NBITS):
+        for mant in range(2):
+            t = SPLIT + 2 * (n - 4) + mant
+            base[t] = (1 << n) | (mant << (n - 1))
+            nraw[t] = n - 1
+    return base, nraw
+
+
+TBASE, TNRAW = _token_tables()
+UNIFORM = constriction.stream.model.Uniform()
+LEVEL_P = np.array(
+    [0.0] + [np.ldexp(1.0 if (L - 1) % 2 == 0 else 0.7071067811865476, -((L - 1) // 2)) for L in range(1, 64)]
+)
+_QT = np.array([2.0 ** (k // 2) * (1.4142135623730951 if k % 2 else 1.0) for k in range(64)]) / np.sqrt(np.sqrt(2.0))
+
+
+class CodingError(Exception):
+    """Internal: malformed stream."""
+
+
+def zigzag(e: np.ndarray) -> np.ndarray:
+    e = e.astype(np.int64)
+    return (e << 1) ^ (e >> 63)
+
+
+def unzigzag(u: np.ndarray) -> np.ndarray:
+    u = u.astype(np.int64)
+    return (u >> 1) ^ -(u & 1)
+
+
+def tokenize(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """0 <= u < 2^40 -> (token, raw low bits)."""
+    tok = u.astype(np.int64)
+    raw = np.zeros(len(tok), dtype=np.int64)
+    big = np.flatnonzero(tok >= SPLIT)
+    if len(big):
+        ub = tok[big]
+        n = np.frexp(ub.astype(np.float64))[1].astype(np.int64) - 1  # floor(log2 u), exact below 2^53
+        sh = n - 1
+        tok[big] = SPLIT + 2 * (n - 4) + ((ub >> sh) & 1)
+        raw[big] = ub & ((np.int64(1) << sh) - 1)
+    return tok, raw
+
+
+def quantize_table(hist: np.ndarray) -> np.ndarray:
+    """Counts -> levels (0 = absent); at least 2 entries."""
+    nz = np.flatnonzero(hist)
+    T = max(int(nz[-1]) + 1 if len(nz) else 0, 2)
+    h = hist[:T].astype(np.float64)
+    lv = np.zeros(T, dtype=np.int64)
+    pos = h > 0
+    if pos.any():
+        lv[pos] = np.minimum(np.searchsorted(_QT, h.max() / h[pos], side="right"), 63)
+    else:
+        lv[0] = 1
+    return lv
+
+
+def table_model(lv: np.ndarray):
+    return constriction.stream.model.Categorical(LEVEL_P[lv], perfect=False)
+
+
+class Tables:
+    """A set of static token tables (one per context class) and their models."""
+
+    def __init__(self, levels: list[np.ndarray]):
+        self.levels = levels
+        self.models = [table_model(lv) for lv in levels]
+
+    @classmethod
+    def fit(cls, tok: np.ndarray, ctx: np.ndarray, K: int) -> "Tables":
+        hist = np.bincount(ctx * NTOK + tok, minlength=K * NTOK).reshape(K, NTOK)
+        return cls([quantize_table(h) for h in hist])
+
+    def to_bytes(self) -> bytes:
+        out = bytearray([len(self.levels)])
+        for lv in self.levels:
+            out.append(len(lv))
+            out += lv.astype(np.uint8).tobytes()
+        return bytes(out)
+
+    @classmethod
+    def read(cls, buf: bytes, pos: int, K: int) -> tuple["Tables", int]:
+        if pos >= len(buf) or buf[pos] != K:
+            raise CodingError("bad table count")
+        pos += 1
+        lvs = []
+        for _ in range(K):
+            if pos >= len(buf):
+                raise CodingError("table section truncated")
+            T = buf[pos]
+            if not 2 <= T <= NTOK or pos + 1 + T > len(buf):
+                raise CodingError("bad token table")
+            lv = np.frombuffer(buf, dtype=np.uint8, count=T, offset=pos + 1).astype(np.int64)
+            if lv.max() > 63 or not lv.any():
+                raise CodingError("bad token table")
+            lvs.append(lv)
+            pos += 1 + T
+        return cls(lvs), pos
+
+
+class Encoder:
+    """Collects (symbols, model) chunks in decoding order; ``finish`` pushes them reversed (ANS is a stack)."""
+
+    def __init__(self):
+        self.chunks: list[tuple] = []
+
+    def tokens(self, tok: np.ndarray, ctx: np.ndarray, tables: Tables) -> None:
+        """Tokens grouped by class (stable), in class order, as the decoder reads them."""
+        if len(tok) == 0:
+            return
+        K = len(tables.models)
+        if K == 1:
+            self.chunks.append((tok.astype(np.int32), tables.models[0], None))
+            return
+        order = np.argsort(ctx, kind="stable")
+        t = tok[order].astype(np.int32)
+        cnt = np.bincount(ctx, minlength=K)
+        end = np.cumsum(cnt)
+        for k in np.flatnonzero(cnt).tolist():
+            self.chunks.append((t[end[k] - cnt[k] : end[k]], tables.models[k], None))
+
+    def raw(self, tok: np.ndarray, raw: np.ndarray) -> None:
+        big = tok >= SPLIT
+        if not big.any():
+            return
+        nb = TNRAW[tok[big]]
+        r = raw[big]
+        lo = np.minimum(nb, RAWCHUNK)
+        self.chunks.append(((r & ((1 << lo) - 1)).astype(np.int32), UNIFORM, (1 << lo).astype(np.int32)))
+        hi = nb > RAWCHUNK
+        if hi.any():
+            self.chunks.append(((r[hi] >> RAWCHUNK).astype(np.int32), UNIFORM, (1 << (nb[hi] - RAWCHUNK)).astype(np.int32)))
+
+    def values(self, e: np.ndarray, ctx: np.ndarray | None, tables: Tables) -> None:
+        tok, raw = tokenize(zigzag(e))
+        self.tokens(tok, np.zeros(len(tok), np.int64) if ctx is None else ctx, tables)
+        self.raw(tok, raw)
+
+    def finish(self) -> np.ndarray:
+        enc = constriction.stream.stack.AnsCoder()
+        for sym, model, sizes in reversed(self.chunks):
+            if sizes is None:
+                enc.encode_reverse(sym, model)
+            else:
+                enc.encode_reverse(sym, model, sizes)
+        return enc.get_compressed()
+
+
+class Decoder:
+    def __init__(self, words: np.ndarray):
+        self.ans = constriction.stream.stack.AnsCoder(words)
+
+    def tokens(self, ctx: np.ndarray, tables: Tables) -> np.ndarray:
+        n = len(ctx)
+        K = len(tables.models)
+        if n == 0:
+            return np.zeros(0, dtype=np.int64)
+        if K == 1:
+            return self.ans.decode(tables.models[0], n).astype(np.int64)
+        cnt = np.bincount(ctx, minlength=K)
+        nz = np.flatnonzero(cnt).tolist()
+        if len(nz) == 1:
+            return self.ans.decode(tables.models[nz[0]], n).astype(np.int64)
+        tok = np.empty(n, dtype=np.int64)
+        tok[np.argsort(ctx, kind="stable")] = np.concatenate([self.ans.decode(tables.models[k], int(cnt[k])) for k in nz])
+        return tok
+
+    def raw(self, tok: np.ndarray) -> np.ndarray:
+        if len(tok) and tok.max() >= NTOK:
+            raise CodingError("bad token")
+        u = TBASE[tok]
+        big = np.flatnonzero(tok >= SPLIT)
+        if len(big):
+            nb = TNRAW[tok[big]]
+            lo = np.minimum(nb, RAWCHUNK)
+            r = self.ans.decode(UNIFORM, (1 << lo).astype(np.int32)).astype(np.int64)
+            hi = nb > RAWCHUNK
+            if hi.any():
+                r[hi] |= self.ans.decode(UNIFORM, (1 << (nb[hi] - RAWCHUNK)).astype(np.int32)).astype(np.int64) << RAWCHUNK
+            u[big] += r
+        return u
+
+    def values(self, ctx: np.ndarray | int, tables: Tables) -> np.ndarray:
+        if isinstance(ctx, (int, np.integer)):
+            ctx = np.zeros(int(ctx), dtype=np.int64)
+        return unzigzag(self.raw(self.tokens(ctx, tables)))
+
+    def done(self) -> bool:
+        return self.ans.is_empty()

@@ -1,0 +1,127 @@
+"""Ring-wise predictive geometry: each point as (ring, column, range, elevation and azimuth offsets).
+
+Per point of laser k (origin lifted by the offset o_k):
+
+- column c = round((φ - φ0_k) / Δ) on the laser's azimuth grid (phase φ0_k);
+- range R = round(r / s_r), so |r - R·s_r| ≤ s_r / 2;
+- azimuth offset Y = round((φ - φ0_k - c·Δ) · ρ·cos θ_k / s_t) and elevation offset
+  X = round((θ - θ_k - a·cos φ̂ - b·sin φ̂) · ρ / s_t), with ρ = (R + ½)·s_r ≥ r: tangential
+  distances in steps of s_t, so each is off by at most s_t / 2.
+
+With s_r² + 2·s_t² ≤ (2e)², every point lies within e of its input (checked per point by the
+encoder after float32 rounding; a point that misses goes to the fallback).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def lg(v: np.ndarray) -> np.ndarray:
+    """floor(log2(1 + |v|)), exact integer arithmetic below 2^53."""
+    return np.frexp(np.abs(v).astype(np.float64) + 1.0)[1].astype(np.int64) - 1
+
+
+class Frame:
+    """The geometric constants both sides share."""
+
+    def __init__(self, el_deg, off, phase, tilt, s_r: float, s_t: float, daz: float):
+        self.el = np.radians(np.asarray(el_deg, dtype=np.float64))
+        self.off = np.asarray(off, dtype=np.float64)
+        self.phase = np.asarray(phase, dtype=np.float64)
+        self.tilt = np.asarray(tilt, dtype=np.float64)
+        self.s_r, self.s_t, self.daz = float(s_r), float(s_t), float(daz)
+        self.ncol = int(np.ceil(2 * np.pi / self.daz))
+        self.cos_el = np.cos(self.el)
+
+    def quantize(self, p: np.ndarray, ring: np.ndarray):
+        """(c, R, X, Y) int64 for points p (N×3 float64) of the given rings."""
+        x, y = p[:, 0], p[:, 1]
+        zz = p[:, 2] - self.off[ring]
+        rxy = np.hypot(x, y)
+        r = np.sqrt(rxy * rxy + zz * zz)
+        R = np.round(r / self.s_r)
+        rho = (R + 0.5) * self.s_r
+        u = np.mod(np.arctan2(y, x) - self.phase[ring] + self.daz / 2, 2 * np.pi) - self.daz / 2
+        c = np.clip(np.floor(u / self.daz + 0.5), 0, self.ncol - 1)
+        sy = rho * self.cos_el[ring] / self.s_t
+        Y = np.round((u - c * self.daz) * sy)
+        phi_hat = self.phase[ring] + c * self.daz + Y / sy
+        th_m = self.el[ring] + self.tilt[0] * np.cos(phi_hat) + self.tilt[1] * np.sin(phi_hat)
+        X = np.round((np.arctan2(zz, rxy) - th_m) * rho / self.s_t)
+        return c.astype(np.int64), R.astype(np.int64), X.astype(np.int64), Y.astype(np.int64)
+
+    def xyz(self, ring, c, R, X, Y) -> np.ndarray:
+        """The decoded points (float64)."""
+        R = R.astype(np.float64)
+        rho = (R + 0.5) * self.s_r
+        sy = rho * self.cos_el[ring] / self.s_t
+        phi = self.phase[ring] + c.astype(np.float64) * self.daz + Y.astype(np.float64) / sy
+        th = self.el[ring] + self.tilt[0] * np.cos(phi) + self.tilt[1] * np.sin(phi) + X.astype(np.float64) * self.s_t / rho
+        r = R * self.s_r
+        rxy = r * np.cos(th)
+        out = np.empty((len(R), 3))
+        out[:, 0] = rxy * np.cos(phi)
+        out[:, 1] = rxy * np.sin(phi)
+        out[:, 2] = self.off[ring] + r * np.sin(th)
+        return out
+
+
+def phases(p: np.ndarray, ring: np.ndarray, L: int, daz: float) -> np.ndarray:
+    """Per ring, the grid phase that centres the points' azimuths on the columns (circular mean)."""
+    a = np.arctan2(p[:, 1], p[:, 0]) * (2 * np.pi / daz)  # azimuth in turns of the grid, as an angle
+    cs = np.bincount(ring, weights=np.cos(a), minlength=L)
+    sn = np.bincount(ring, weights=np.sin(a), minlength=L)
+    ph = np.arctan2(sn, cs) * (daz / (2 * np.pi))
+    return np.where((cs != 0) | (sn != 0), ph, 0.0).astype(np.float32).astype(np.float64)
+
+
+# --------------------------------------------------------------------------- contexts
+
+
+class RingLayout:
+    """Ring order, point ranges per ring and the ring above (previous non-empty ring in order)."""
+
+    def __init__(self, counts: np.ndarray):
+        self.counts = counts.astype(np.int64)
+        self.start = np.concatenate([[0], np.cumsum(self.counts)])
+        self.n = int(self.start[-1])
+        nz = np.flatnonzero(self.counts)
+        self.rings = nz.tolist()  # coding positions with points
+        self.above = {}
+        prev = -1
+        for k in self.rings:
+            self.above[k] = prev
+            prev = k
+
+
+def above_index(ca: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Index in the ring above of the column nearest each column c (ties: the left one)."""
+    j = np.searchsorted(ca, c)
+    jl = np.maximum(j - 1, 0)
+    jr = np.minimum(j, len(ca) - 1)
+    return np.where(np.abs(ca[jl] - c) <= np.abs(ca[jr] - c), jl, jr)
+
+
+def range_contexts(dc: np.ndarray, B: np.ndarray | None, first: np.ndarray, treset: int, dtyp: int):
+    """(reset mask, context class) of the range residuals of one ring; B = ring-above ranges."""
+    reset = first | (dc > treset)
+    if B is None:
+        return reset, np.full(len(dc), N_RCTX - 1, dtype=np.int64)
+    Bp = np.empty_like(B)
+    Bp[1:] = B[:-1]
+    Bp[:1] = B[:1]
+    act = np.minimum(lg(B - Bp), 7)
+    dcb = np.where(reset, 2, dc > dtyp)
+    rb = (B >= 512).astype(np.int64) + (B >= 2048)
+    return reset, act * 9 + dcb * 3 + rb
+
+
+N_RCTX = 8 * 9 + 1
+
+
+def offset_contexts(eR: np.ndarray, reset: np.ndarray) -> np.ndarray:
+    return np.minimum(lg(eR), 3) + 4 * reset
+
+
+N_OCTX = 8

@@ -1,0 +1,396 @@
+"""The ``points`` payload: ring-coded points, fallback grid points, raw points, intensity.
+
+See docs/FORMAT.md ("points payload") for the byte layout. Decoded order: ring points (rings by
+decreasing elevation, each in azimuth order), then fallback points sorted by grid cell, then raw
+points in input order.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import zstandard
+
+from ...errors import CodecError
+from . import fallback, intensity as inten
+from .coder import CodingError, Decoder, Encoder, Tables, tokenize, zigzag
+from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, above_index, lg, offset_contexts, phases, range_contexts
+from .laser import LaserTable
+from .ring import assign
+
+MAGIC = b"RPT"
+VERSION = 1
+MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm differences use the rest
+MAX_POINTS = 1 << 28
+R_LIMIT = 1 << 31
+F_ICTX = 8  # intensity context of fallback and raw points
+_HEAD = struct.Struct("<7d3d")
+_DEBUG = bool(__import__("os").environ.get("RECCODEC_POINTS_DEBUG"))
+
+
+def _varint(v: int) -> bytes:
+    out = bytearray()
+    while True:
+        b, v = v & 0x7F, v >> 7
+        out.append(b | 0x80 if v else b)
+        if not v:
+            return bytes(out)
+
+
+def _read_varint(buf: bytes, pos: int) -> tuple[int, int]:
+    v = 0
+    for k in range(10):
+        if pos >= len(buf):
+            raise CodingError("truncated")
+        b = buf[pos]
+        pos += 1
+        v |= (b & 0x7F) << (7 * k)
+        if not b & 0x80:
+            return v, pos
+    raise CodingError("varint too long")
+
+
+def steps(e: float, split: float = 1.25) -> tuple[float, float, float]:
+    """(s_r, s_t, s_f) with s_r = split·s_t and s_r² + 2 s_t² = (2·MARGIN·e)²; s_f for the grid."""
+    b = 2 * MARGIN * e
+    s_t = b / np.sqrt(split * split + 2)
+    return float(split * s_t), float(s_t), float(b / np.sqrt(3))
+
+
+def _slack(p32: np.ndarray) -> float:
+    """Room for float32 rounding flips of a decoded coordinate (two ulps at the largest magnitude)."""
+    m = float(np.abs(p32).max()) if len(p32) else 0.0
+    return 2.0 * float(np.spacing(np.float32(m))) * np.sqrt(3)
+
+
+def _dist(a, b):
+    return np.sqrt(((a - b) ** 2).sum(axis=1))
+
+
+def _segcumsum(v: np.ndarray, reset: np.ndarray) -> np.ndarray:
+    cs = np.cumsum(v)
+    lr = np.maximum.accumulate(np.where(reset, np.arange(len(v)), 0))
+    return cs - (cs[lr] - v[lr])
+
+
+# =========================================================================== encoder
+
+
+def encode(
+    xyz: np.ndarray,
+    intensity: np.ndarray | None,
+    max_error: float,
+    table: LaserTable | None,
+    ring_attr=None,
+    intensity_bits: int | None = None,
+    split: float = 1.25,
+    half_grid: bool | None = None,
+) -> tuple[bytes, dict]:
+    """Encode finite points; returns (payload, stats)."""
+    p = np.asarray(xyz, dtype=np.float64)
+    n = len(p)
+    if n > MAX_POINTS:
+        raise CodecError(f"too many points ({n}) for one frame")
+    out32 = np.asarray(xyz).dtype != np.float64
+    s_r, s_t, s_f = steps(max_error, split)
+    pout = p.astype(np.float32).astype(np.float64) if out32 else p
+    lim = max_error - _slack(p)
+
+    # ---- rings
+    L = 0
+    ring = np.full(n, -1, dtype=np.int64)
+    fr = None
+    if table is not None and n >= 16:
+        ring, tab, tilt = assign(p, table, ring_attr)
+        L = len(tab)
+        daz = np.radians(tab.azimuth_step)
+        ph = phases(p, np.maximum(ring, 0), L, daz)
+        fr = Frame(tab.elevations, tab.offsets_or_zero, ph, tilt, s_r, s_t, daz)
+    rp = np.flatnonzero(ring >= 0)
+    if fr is not None and len(rp):
+        c, R, X, Y = fr.quantize(p[rp], ring[rp])
+        ok = (R < R_LIMIT) & (np.abs(X) < R_LIMIT) & (np.abs(Y) < R_LIMIT)
+        q = fr.xyz(ring[rp], c, R, X, Y)
+        if out32:
+            q = q.astype(np.float32).astype(np.float64)
+        ok &= _dist(q, pout[rp]) <= lim
+        keep = np.flatnonzero(ok)
+        rp, c, R, X, Y = rp[keep], c[keep], R[keep], X[keep], Y[keep]
+    else:
+        rp = np.zeros(0, np.int64)
+        c = R = X = Y = np.zeros(0, np.int64)
+    rest = np.setdiff1d(np.arange(n), rp, assume_unique=True)
+
+    # ---- fallback grid and raw
+    origin = p[rest].min(axis=0) if len(rest) else np.zeros(3)
+    gq, gok = fallback.grid(p[rest], s_f, origin)
+    if len(rest):
+        q = fallback.cells_xyz(gq, s_f, origin)
+        if out32:
+            q = q.astype(np.float32).astype(np.float64)
+        gok &= _dist(q, pout[rest]) <= lim
+    gp, rawp = rest[gok], rest[~gok]
+    gq = gq[gok]
+    go = fallback.sort_order(gq)
+    gp, gq = gp[go], gq[go]
+
+    # ---- ring order
+    if len(rp):
+        el = np.asarray(fr.el)
+        rank = np.empty(L, np.int64)
+        rank[np.argsort(-el, kind="stable")] = np.arange(L)
+        rk = rank[ring[rp]]
+        key = (rk << 44) | (c << 24) | np.clip(Y + (1 << 23), 0, (1 << 24) - 1)
+        o = np.argsort(key, kind="stable")
+        rp, c, R, X, Y, rk = rp[o], c[o], R[o], X[o], Y[o], rk[o]
+        counts = np.bincount(rk, minlength=L)
+    else:
+        counts = np.zeros(L, np.int64)
+    lay = RingLayout(counts)
+    first = np.zeros(len(rp), bool)
+    first[lay.start[:-1][counts > 0]] = True
+    dc = c - np.concatenate([[0], c[:-1]])
+    dc[first] = c[first]
+    pos_dc = dc[~first]
+    dtyp = int(np.median(pos_dc)) if len(pos_dc) else 1
+    dtyp = max(dtyp, 1)
+    treset = 4 * dtyp
+
+    # range residuals and contexts, ring by ring
+    eR = np.zeros(len(rp), np.int64)
+    rctx = np.zeros(len(rp), np.int64)
+    reset = np.zeros(len(rp), bool)
+    for k in lay.rings:
+        lo, hi = lay.start[k], lay.start[k + 1]
+        a = lay.above[k]
+        B = None
+        if a >= 0:
+            alo, ahi = lay.start[a], lay.start[a + 1]
+            B = R[alo:ahi][above_index(c[alo:ahi], c[lo:hi])]
+        rs, cx = range_contexts(dc[lo:hi], B, first[lo:hi], treset, dtyp)
+        prev = np.concatenate([[0], R[lo : hi - 1]])
+        base = B if B is not None else np.zeros(hi - lo, np.int64)
+        eR[lo:hi] = R[lo:hi] - np.where(rs, base, prev)
+        rctx[lo:hi] = cx
+        reset[lo:hi] = rs
+    octx = offset_contexts(eR, reset)
+    eX = X - np.where(reset, 0, np.concatenate([[0], X[:-1]]))
+    eY = Y - np.where(reset, 0, np.concatenate([[0], Y[:-1]]))
+
+    # ---- intensity (output order: ring, grid, raw)
+    order = np.concatenate([rp, gp, rawp])
+    has_i = intensity is not None
+    if has_i:
+        imode, iscale, ioff, K = inten.to_ints(np.asarray(intensity)[order] if n else np.zeros(0), intensity_bits)
+        eI = np.diff(K, prepend=0)
+        ictx = np.concatenate([np.minimum(lg(eR), 3) + 4 * reset, np.full(len(gp) + len(rawp), F_ICTX)])
+    # ---- tables
+    def tt(e):
+        return tokenize(zigzag(e))[0]
+
+    t_dc = Tables.fit(tt(dc), np.zeros(len(dc), np.int64), 1)
+    t_R = Tables.fit(tt(eR), rctx, N_RCTX)
+    t_X = Tables.fit(tt(eX), octx, N_OCTX)
+    t_Y = Tables.fit(tt(eY), octx, N_OCTX)
+    t_F = fallback.fit_tables(gq)
+    t_I = Tables.fit(tt(eI), ictx, F_ICTX + 1) if has_i else None
+    tabs = [t_dc, t_R, t_X, t_Y] + t_F + ([t_I] if has_i else [])
+
+    if _DEBUG:
+        from .coder import LEVEL_P, TNRAW
+        def bits(e, ctx, t):
+            tok = tt(e)
+            ctx = np.zeros(len(e), np.int64) if ctx is None else ctx
+            tot = 0.0
+            for k, lv in enumerate(t.levels):
+                m = ctx == k
+                if m.any():
+                    pr = LEVEL_P[lv] / LEVEL_P[lv].sum()
+                    tot += -np.log2(pr[tok[m]]).sum()
+            return (tot + TNRAW[tok].sum()) / max(n, 1)
+        print("bpp dc %.3f R %.3f X %.3f Y %.3f I %.3f | side %d B, ring %d grid %d" % (
+            bits(dc, None, t_dc), bits(eR, rctx, t_R), bits(eX, octx, t_X), bits(eY, octx, t_Y),
+            bits(eI, ictx, t_I) if has_i else 0, len(zstandard.ZstdCompressor(level=19).compress(b"".join(t.to_bytes() for t in tabs))), len(rp), len(gp)))
+    enc = Encoder()
+    enc.values(dc, None, t_dc)
+    for k in lay.rings:
+        lo, hi = lay.start[k], lay.start[k + 1]
+        enc.values(eR[lo:hi], rctx[lo:hi], t_R)
+    enc.values(eX, octx, t_X)
+    enc.values(eY, octx, t_Y)
+    fallback.encode(enc, gq, t_F)
+    if has_i:
+        enc.values(eI, ictx, t_I)
+    words = enc.finish().astype("<u4").tobytes()
+
+    # ---- side section (zstd): laser table, phases, model tables
+    side = bytearray()
+    if L:
+        side += np.asarray(tab.elevations, dtype="<f4").tobytes()
+        side += np.asarray(fr.off, dtype="<f4").tobytes()
+        side += np.asarray(fr.phase, dtype="<f4").tobytes()
+        side += np.asarray(counts, dtype="<u4").tobytes()
+    for t in tabs:
+        side += t.to_bytes()
+    zside = zstandard.ZstdCompressor(level=19).compress(bytes(side))
+
+    raw = p[rawp].astype("<f4" if out32 else "<f8").tobytes()
+    flags = (1 if has_i else 0) | (0 if out32 else 2)
+    head = bytearray(MAGIC + bytes([VERSION, flags]))
+    for v in (n, len(rp), len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4):
+        head += _varint(int(v))
+    tilt = fr.tilt if fr is not None else np.zeros(2)
+    daz = fr.daz if fr is not None else 0.0
+    head += _HEAD.pack(max_error, s_r, s_t, s_f, daz, float(tilt[0]), float(tilt[1]), *[float(v) for v in origin])
+    if has_i:
+        head += struct.pack("<Bdd", imode, iscale, ioff)
+    body = bytes(head) + zside + words + raw
+    blob = body + struct.pack("<I", zlib.crc32(body))
+    stats = {"points": n, "ring_coded": int(len(rp)), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L}
+    return blob, stats
+
+
+# =========================================================================== decoder
+
+
+def decode(blob: bytes) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """(xyz N×3 float32 or float64, intensity float32 or None, info)."""
+    try:
+        return _decode(bytes(blob))
+    except (KeyboardInterrupt, SystemExit, MemoryError):
+        raise
+    except CodecError:
+        raise
+    except CodingError as exc:
+        raise CodecError(f"corrupt points payload: {exc}") from None
+    except BaseException as exc:  # constriction, zstd or numpy choking on garbage
+        raise CodecError(f"corrupt points payload ({type(exc).__name__})") from None
+
+
+def _decode(buf: bytes):
+    if len(buf) < 9 or buf[:3] != MAGIC:
+        raise CodingError("bad magic")
+    if buf[3] != VERSION:
+        raise CodingError(f"unsupported version {buf[3]}")
+    if zlib.crc32(buf[:-4]) != struct.unpack_from("<I", buf, len(buf) - 4)[0]:
+        raise CodingError("checksum mismatch")
+    flags = buf[4]
+    if flags & ~3:
+        raise CodingError("reserved flag bits set")
+    has_i, out32 = bool(flags & 1), not flags & 2
+    pos = 5
+    vals = []
+    for _ in range(9):
+        v, pos = _read_varint(buf, pos)
+        vals.append(v)
+    n, nr, ng, nraw, L, dtyp, treset, nside, nwords = vals
+    if n > MAX_POINTS or nr + ng + nraw != n or L > 1024 or treset > 1 << 20:
+        raise CodingError("inconsistent header")
+    if pos + _HEAD.size > len(buf):
+        raise CodingError("truncated header")
+    e, s_r, s_t, s_f, daz, ta, tb, ox, oy, oz = _HEAD.unpack_from(buf, pos)
+    pos += _HEAD.size
+    if not all(np.isfinite([e, s_r, s_t, s_f, daz, ta, tb, ox, oy, oz])) or min(s_r, s_t, s_f) <= 0:
+        raise CodingError("bad geometry constants")
+    if L and not (1e-6 < daz <= 0.2):
+        raise CodingError("bad azimuth step")
+    if has_i:
+        if pos + 17 > len(buf):
+            raise CodingError("truncated header")
+        imode, iscale, ioff = struct.unpack_from("<Bdd", buf, pos)
+        pos += 17
+        if imode not in (1, 2, 3) or not (np.isfinite(iscale) and np.isfinite(ioff)):
+            raise CodingError("bad intensity mode")
+    rawsize = nraw * 3 * (4 if out32 else 8)
+    if pos + nside + 4 * nwords + rawsize + 4 != len(buf):
+        raise CodingError("payload length does not match its header")
+    side = zstandard.ZstdDecompressor().decompress(buf[pos : pos + nside], max_output_size=1 << 22)
+    pos += nside
+    words = np.frombuffer(buf, dtype="<u4", count=nwords, offset=pos).astype(np.uint32)
+    pos += 4 * nwords
+    raw = np.frombuffer(buf, dtype="<f4" if out32 else "<f8", count=nraw * 3, offset=pos).reshape(-1, 3)
+
+    sp = 0
+    if L:
+        if len(side) < 16 * L:
+            raise CodingError("side section truncated")
+        el = np.frombuffer(side, "<f4", L, 0).astype(np.float64)
+        off = np.frombuffer(side, "<f4", L, 4 * L).astype(np.float64)
+        ph = np.frombuffer(side, "<f4", L, 8 * L).astype(np.float64)
+        counts = np.frombuffer(side, "<u4", L, 12 * L).astype(np.int64)
+        if not (np.isfinite(el).all() and np.isfinite(off).all() and np.isfinite(ph).all()):
+            raise CodingError("bad laser table")
+        if np.abs(el).max() >= 90 or counts.sum() != nr:
+            raise CodingError("bad laser table")
+        sp = 16 * L
+    elif nr:
+        raise CodingError("ring points without lasers")
+    else:
+        counts = np.zeros(0, np.int64)
+    tabs = []
+    for K in (1, N_RCTX, N_OCTX, N_OCTX, 1, 2, 3) + ((F_ICTX + 1,) if has_i else ()):
+        t, sp = Tables.read(side, sp, K)
+        tabs.append(t)
+    if sp != len(side):
+        raise CodingError("trailing bytes in side section")
+    t_dc, t_R, t_X, t_Y = tabs[:4]
+    t_F = tabs[4:7]
+    dec = Decoder(words)
+
+    # ---- rings
+    lay = RingLayout(counts)
+    first = np.zeros(nr, bool)
+    first[lay.start[:-1][counts > 0]] = True
+    dc = dec.values(nr, t_dc)
+    if nr and dc.min() < 0:
+        raise CodingError("negative column step")
+    reset_c = first
+    c = _segcumsum(dc, reset_c) if nr else dc
+    R = np.zeros(nr, np.int64)
+    eR = np.zeros(nr, np.int64)
+    reset = np.zeros(nr, bool)
+    for k in lay.rings:
+        lo, hi = lay.start[k], lay.start[k + 1]
+        a = lay.above[k]
+        B = None
+        if a >= 0:
+            alo, ahi = lay.start[a], lay.start[a + 1]
+            B = R[alo:ahi][above_index(c[alo:ahi], c[lo:hi])]
+        rs, cx = range_contexts(dc[lo:hi], B, first[lo:hi], treset, dtyp)
+        e_ = dec.values(cx, t_R)
+        base = B if B is not None else 0
+        R[lo:hi] = _segcumsum(e_ + np.where(rs, base, 0), rs)
+        eR[lo:hi] = e_
+        reset[lo:hi] = rs
+    octx = offset_contexts(eR, reset)
+    X = _segcumsum(dec.values(octx, t_X), reset) if nr else np.zeros(0, np.int64)
+    Y = _segcumsum(dec.values(octx, t_Y), reset) if nr else np.zeros(0, np.int64)
+    gq = fallback.decode(dec, ng, t_F) if ng else np.zeros((0, 3), np.int64)
+    I = None
+    if has_i:
+        ictx = np.concatenate([np.minimum(lg(eR), 3) + 4 * reset, np.full(ng + nraw, F_ICTX)])
+        K = np.cumsum(dec.values(ictx, tabs[-1]))
+        I = inten.from_ints(imode, iscale, ioff, K)
+    if not dec.done():
+        raise CodingError("trailing data in the entropy stream")
+
+    out = np.empty((n, 3), dtype=np.float32 if out32 else np.float64)
+    if nr:
+        if c.max() >= np.ceil(2 * np.pi / daz) or R.min() < 0 or R.max() >= R_LIMIT or np.abs(X).max() >= R_LIMIT or np.abs(Y).max() >= R_LIMIT:
+            raise CodingError("decoded ring value out of range")
+        fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
+        ringid = np.repeat(np.argsort(-fr.el, kind="stable"), counts)
+        out[:nr] = fr.xyz(ringid, c, R, X, Y)
+    if ng:
+        if gq.min() < 0 or gq.max() >= fallback.LIMIT:
+            raise CodingError("decoded grid cell out of range")
+        out[nr : nr + ng] = fallback.cells_xyz(gq, s_f, np.array([ox, oy, oz]))
+    out[nr + ng :] = raw
+    if not np.isfinite(out).all():
+        raise CodingError("decoded point not finite")
+    info = {"ring_coded": nr, "fallback": ng, "raw": nraw, "lasers": L, "max_error": e}
+    if nr:
+        info["ring"] = np.concatenate([ringid, np.full(ng + nraw, -1)])
+    return out, I, info

@@ -1,0 +1,154 @@
+"""Assigning points to the lasers of a :class:`LaserTable` and refining the table on the cloud.
+
+A valid ``ring`` field (integers within the table, elevations consistent with it) is used as
+given. Otherwise each point goes to the laser whose elevation, seen from that laser's origin
+(vertical offset), is nearest. Both ways the per-laser elevation and offset are then refitted by
+least squares (z = ρ·tan θ + o per ring) and a common head tilt (θ + a·cos φ + b·sin φ) is
+fitted, so the residuals the codec sees are small. Points too far from every laser get ring -1
+(the general fallback).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .laser import MAX_LASERS, LaserTable
+
+
+def _model_elev(el, off, tilt, k, rxy, z, phi):
+    th = np.arctan2(z - off[k], rxy)
+    return th - el[k] - tilt[0] * np.cos(phi) - tilt[1] * np.sin(phi)
+
+
+def _nearest(el, off, tilt, rxy, z, phi):
+    """Index of the nearest laser and the residual (radians), searched per group of similar offsets."""
+    t = tilt[0] * np.cos(phi) + tilt[1] * np.sin(phi)
+    best_k = np.zeros(len(z), np.int64)
+    best_e = np.full(len(z), np.inf)
+    grp = np.round(off / 0.05).astype(np.int64)
+    for g in np.unique(grp).tolist():
+        ks = np.flatnonzero(grp == g)
+        ks = ks[np.argsort(el[ks])]
+        es = el[ks]
+        th0 = np.arctan2(z - off[ks].mean(), rxy) - t
+        j = np.searchsorted(es, th0)
+        for dj in (-2, -1, 0, 1):
+            k = ks[np.clip(j + dj, 0, len(ks) - 1)]
+            e = _model_elev(el, off, tilt, k, rxy, z, phi)
+            better = np.abs(e) < np.abs(best_e)
+            best_k = np.where(better, k, best_k)
+            best_e = np.where(better, e, best_e)
+    return best_k, best_e
+
+
+def _refit(ring, L, rxy, z, w):
+    """Per-ring least squares z = rxy·t + o (weights w 0/1); rings with too few points keep NaN."""
+    n = np.bincount(ring, weights=w, minlength=L)
+    sx = np.bincount(ring, weights=w * rxy, minlength=L)
+    sxx = np.bincount(ring, weights=w * rxy * rxy, minlength=L)
+    sz = np.bincount(ring, weights=w * z, minlength=L)
+    sxz = np.bincount(ring, weights=w * rxy * z, minlength=L)
+    det = n * sxx - sx * sx
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (n * sxz - sx * sz) / det
+        o = (sz - t * sx) / n
+        ok = (n >= 8) & (det > 1e-9 * np.maximum(n * sxx, 1e-30))
+    return np.where(ok, np.degrees(np.arctan(t)), np.nan), np.where(ok, o, np.nan)
+
+
+def _fit_tilt(res, phi, w):
+    c, s = np.cos(phi), np.sin(phi)
+    A = np.array([[np.sum(w * c * c), np.sum(w * c * s)], [np.sum(w * c * s), np.sum(w * s * s)]])
+    y = np.array([np.sum(w * c * res), np.sum(w * s * res)])
+    if np.linalg.det(A) <= 1e-9 * max(np.trace(A) ** 2, 1e-30):
+        return np.zeros(2)
+    return np.linalg.solve(A, y)
+
+
+def _spacing(el: np.ndarray) -> np.ndarray:
+    """Per laser: the angle to its nearest neighbour (radians), for the fallback threshold."""
+    if len(el) < 2:
+        return np.full(len(el), np.radians(2.0))
+    o = np.argsort(el)
+    d = np.diff(el[o])
+    near = np.minimum(np.concatenate([[d[0]], d]), np.concatenate([d, [d[-1]]]))
+    out = np.empty(len(el))
+    out[o] = np.maximum(near, np.radians(0.05))
+    return out
+
+
+def assign(xyz: np.ndarray, table: LaserTable, ring_attr=None, iterations: int = 2):
+    """(ring id per point, -1 = fallback; refined table; tilt (a, b) radians)."""
+    p = np.asarray(xyz, dtype=np.float64)
+    L = len(table)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    rxy = np.hypot(x, y)
+    phi = np.arctan2(y, x)
+    el = np.radians(np.asarray(table.elevations, dtype=np.float64))
+    off = table.offsets_or_zero.copy()
+    tilt = np.zeros(2)
+    given = _valid_ring(ring_attr, len(p))
+    if given is not None and given.max() >= L:  # the field knows more lasers than the table: start from it
+        L = int(given.max()) + 1
+        el = _ring_medians(given, L, rxy, z)
+        off = np.zeros(L)
+    for it in range(iterations + 1):
+        if given is None:
+            ring, res = _nearest(el, off, tilt, rxy, z, phi)
+        else:
+            res = _model_elev(el, off, tilt, ring, rxy, z, phi)
+        if it == iterations:
+            break
+        if it == iterations - 1 and given is not None:
+            bad = np.abs(res) > 0.75 * _spacing(el)[ring]
+            if bad.mean() > 0.2:  # a ring field that disagrees with the elevations: assign afresh
+                given = None
+                L = len(table)
+                el = np.radians(np.asarray(table.elevations, dtype=np.float64))
+                off = table.offsets_or_zero.copy()
+                ring, res = _nearest(el, off, tilt, rxy, z, phi)
+        sp = _spacing(el)
+        w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)
+        if it == 0 and w.sum() > 1000:
+            tilt = tilt + _fit_tilt(res, phi, w)
+            res = res - tilt[0] * np.cos(phi) - tilt[1] * np.sin(phi)
+        # refit on tilt-corrected heights
+        zc = z - rxy * np.tan(tilt[0] * np.cos(phi) + tilt[1] * np.sin(phi))
+        e2, o2 = _refit(ring, L, rxy, zc, w)
+        good = np.isfinite(e2) & (np.abs(o2) < 2.0)
+        el = np.where(good, np.radians(np.where(good, e2, 0)), el)
+        off = np.where(good, o2, off)
+    sp = _spacing(el)
+    ring = np.where((np.abs(res) <= np.maximum(0.75 * sp[ring], np.radians(0.02))) & (rxy > 1e-3), ring, -1)
+    refined = LaserTable(
+        tuple(np.degrees(el).astype(np.float32).astype(np.float64).tolist()),
+        tuple(off.astype(np.float32).astype(np.float64).tolist()),
+        table.azimuth_step,
+    )
+    return ring.astype(np.int64), refined, tilt
+
+
+def _ring_medians(ring, L, rxy, z):
+    th = np.arctan2(z, rxy)
+    o = np.argsort(ring, kind="stable")
+    cnt = np.bincount(ring, minlength=L)
+    st = np.cumsum(cnt) - cnt
+    ths = th[o]
+    med = np.array([np.median(ths[a : a + c]) if c else 0.0 for a, c in zip(st.tolist(), cnt.tolist())])
+    return np.clip(med, -1.5, 1.5)
+
+
+def _valid_ring(ring_attr, n: int):
+    """The ring field as int64 when it is usable (integers within 0..MAX_LASERS-1), else None."""
+    if ring_attr is None:
+        return None
+    r = np.asarray(ring_attr)
+    if r.shape != (n,) or n == 0:
+        return None
+    if not np.issubdtype(r.dtype, np.integer):
+        if not np.isfinite(r).all() or not np.all(r == np.round(r)):
+            return None
+    r = r.astype(np.int64)
+    if r.min() < 0 or r.max() >= MAX_LASERS:
+        return None
+    return r
