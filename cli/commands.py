@@ -60,7 +60,9 @@ def _guard(run: Run, label: str, fn, *args) -> None:
               "else the every-point codec), recnet (learned, KITTI HDL-64E) or range (error-bounded range image).")
 @click.option("--sensor", default="auto", show_default=True,
               help="Sensor preset, or 'auto' to fit the laser table (ring field, firing order or elevations).")
-@click.option("--max-error", type=float, default=None, help="range codec: max range error in metres (default 0.01).")
+@click.option("--max-error", type=float, default=None, help="range: max range error; points: max point error, Euclidean (metres, default 0.01).")
+@click.option("--intensity-bits", type=int, default=None, help="points: keep intensity at N bits (lossy; default lossless).")
+@click.option("--no-intensity", is_flag=True, help="points: leave intensity out.")
 @click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
 @click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: pack the latent as float16 or per-channel integers + zstd instead of the prior.")
 @click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None, help="recnet: latent prior rate, 1 (smallest) to 5 (default 3).")
@@ -80,7 +82,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--scheduler", default=None, help="Archive, --engine dask: scheduler address (default: a LocalCluster).")
 @click.option("--resume", is_flag=True, help="Archive: continue the partial OUTPUT.part of an interrupted run.")
 @_common
-def compress_cmd(files, codec, sensor, max_error, level, latent_bits, rate, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
+def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, level, latent_bits, rate, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
                  as_archive, poses, calib, threads, engine, scheduler, resume, quiet, verbose):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
 
@@ -102,8 +104,8 @@ def compress_cmd(files, codec, sensor, max_error, level, latent_bits, rate, no_l
             return False
 
     opts = {"max_error": max_error, "level": level, "latent_bits": int(latent_bits) if latent_bits else None,
-            "rate": int(rate) if rate else None,
-            "latent": not no_latent}
+            "rate": int(rate) if rate else None, "intensity_bits": intensity_bits,
+            "no_intensity": True if no_intensity else None, "latent": not no_latent}
     archive_mode = bool(output) and output.endswith(REC_SUFFIX) and (
         as_archive or any(p != "-" and os.path.isdir(p) for p in files))
     if archive_mode:
@@ -159,7 +161,7 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
         source["suffix"] = os.path.splitext(path)[1].lower()
     if src_bytes is not None:
         source["bytes"] = int(src_bytes)
-    res = api.compress(cloud.xyz, codec=codec, sensor=sensor, source=source, attrs=cloud.attrs, **opts)
+    res = api.compress(cloud, codec=codec, sensor=sensor, source=source, **opts)
     st = res.stats
     if sensor.strip().lower() == "auto" and len(cloud):
         run.info(f"{path}: sensor auto -> {res.sensor.summary()} ({res.sensor.description})")
@@ -262,7 +264,8 @@ def _decompress_one(run, path, output, fmt, to_stdout, force, remove):
     from reccodec.formats import PointCloud, format_for_path, write_points
 
     data = read_input_bytes(path)
-    points, header = api.decompress(data)
+    cloud, header = api.decompress_cloud(data)
+    points = cloud.xyz
     src = header.get("source") if isinstance(header.get("source"), dict) else {}
     if to_stdout:
         out_fmt = fmt or str(src.get("format") or "bin")
@@ -274,7 +277,7 @@ def _decompress_one(run, path, output, fmt, to_stdout, force, remove):
             output = _restored_name(path, src, fmt)
         out_fmt = format_for_path(output, fmt)
         check_target(output, force)
-    cloud = PointCloud(points, None)
+    cloud = PointCloud(points, cloud.intensity)
     if to_stdout:
         with tempfile.TemporaryDirectory() as d:
             tmp = os.path.join(d, "out." + out_fmt)

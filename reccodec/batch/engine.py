@@ -71,8 +71,8 @@ def encode_item(item: Item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
     if item.timestamp is not None:
         meta["timestamp"] = float(item.timestamp)
     opts = {k: v for k, v in cfg.options.items() if v is not None}
-    res = api.compress(cloud.xyz, codec=cfg.codec, sensor=cfg.sensor, source=source, meta=meta,
-                       latent=cfg.latent, attrs=cloud.attrs, **opts)
+    res = api.compress(cloud, codec=cfg.codec, sensor=cfg.sensor, source=source, meta=meta,
+                       latent=cfg.latent, **opts)
     frame, _ = container.unpack_frame(res.data)
     data = container.pack_frame(frame.header, frame.payload, FLAG_ARCHIVE_MEMBER)
     hlen = int.from_bytes(data[8:12], "little")

@@ -66,7 +66,7 @@ def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None =
     """Write the selected frames as point files in ``outdir``; (written, bad frame indices)."""
     from tqdm import tqdm
 
-    from ..api import decode_frame
+    from ..api import decode_frame_cloud
     from ..formats import PointCloud, format_for_path, write_points
 
     report = report or _Quiet()
@@ -93,10 +93,10 @@ def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None =
                 if os.path.lexists(target) and not force:
                     raise RecError(f"{target}: already exists; use -f to overwrite")
                 try:
-                    pts = decode_frame(frame)
+                    cloud = decode_frame_cloud(frame)
                 except RecError as exc:
                     raise type(exc)(f"frame {i}: {one_line(exc)}") from None
-                write_points(target, PointCloud(pts, None), fmt)
+                write_points(target, PointCloud(cloud.xyz, cloud.intensity), fmt)
                 written += 1
             except RecError as exc:
                 bad.append(i)

@@ -13,7 +13,7 @@ from .base import Codec
 __all__ = ["Codec", "register_codec", "get_codec", "codec_class", "codec_ids"]
 
 _REGISTRY: dict[str, type[Codec]] = {}
-_BUILTIN = {"range": "reccodec.codecs.range", "recnet": "reccodec.codecs.recnet"}
+_BUILTIN = {"range": "reccodec.codecs.range", "recnet": "reccodec.codecs.recnet", "points": "reccodec.codecs.points"}
 
 
 def register_codec(codec_id: str):

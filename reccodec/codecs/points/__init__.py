@@ -1,0 +1,75 @@
+"""The ``points`` codec: every finite input point back once, within ``max_error`` (Euclidean), with intensity.
+
+Points are assigned to the lasers of a table (:mod:`.laser`, :mod:`.ring`) and coded ring by
+ring in azimuth order (:mod:`.geometry`): column steps on the azimuth grid, ranges predicted
+from the previous point of the ring (contexts from the ring above at the same azimuth),
+elevation and azimuth offsets as tangential distances scaled by the decoded range. Points no
+laser takes go through a uniform-grid fallback (:mod:`.fallback`); points the grid cannot hold
+within the bound (float32 rounding far from the origin) are stored raw. Intensity is integer
+coded, lossless on a detected grid (:mod:`.intensity`). Byte layout: docs/FORMAT.md.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ...cloud import Cloud
+from ...errors import CodecError
+from ...projection import ProjectionStats
+from ...sensor import Sensor
+from .. import register_codec
+from ..base import Codec
+from .laser import LaserTable, table_for
+from .payload import decode as decode_payload, encode as encode_payload
+
+__all__ = ["PointsCodec", "LaserTable", "table_for", "DEFAULT_MAX_ERROR", "MAX_ERROR_LIMIT"]
+
+DEFAULT_MAX_ERROR = 0.01
+MAX_ERROR_LIMIT = 10.0  # metres; coarser bounds are not a point cloud any more
+MIN_ERROR = 1e-5
+
+
+@register_codec("points")
+class PointsCodec(Codec):
+    options = ("max_error", "intensity_bits", "intensity", "table")
+
+    def __init__(self, max_error: float = DEFAULT_MAX_ERROR, intensity_bits: int | None = None,
+                 intensity: bool = True, table=None):
+        try:
+            e = float(max_error)
+        except (TypeError, ValueError):
+            raise CodecError(f"--max-error must be a number of metres, got {max_error!r}") from None
+        if not math.isfinite(e) or e <= 0:
+            raise CodecError(f"--max-error must be a positive number of metres, got {max_error}")
+        if not MIN_ERROR <= e <= MAX_ERROR_LIMIT:
+            raise CodecError(f"--max-error must lie in [{MIN_ERROR:g}, {MAX_ERROR_LIMIT:g}] m, got {max_error}")
+        self.max_error = e
+        if intensity_bits is not None:
+            if isinstance(intensity_bits, bool) or int(intensity_bits) != intensity_bits or not 1 <= int(intensity_bits) <= 16:
+                raise CodecError(f"--intensity-bits must be an integer 1..16, got {intensity_bits}")
+            intensity_bits = int(intensity_bits)
+        self.intensity_bits = intensity_bits
+        self.keep_intensity = bool(intensity)
+        self.table = None if table is None else LaserTable.coerce(table)
+
+    def encode(self, cloud: Cloud) -> tuple[dict, bytes]:
+        xyz = cloud.xyz
+        table = self.table if self.table is not None else table_for(cloud, cloud.sensor)
+        inten = cloud.intensity if self.keep_intensity else None
+        payload, st = encode_payload(xyz, inten, self.max_error, table, cloud.attrs.get("ring"),
+                                     intensity_bits=self.intensity_bits)
+        self.stats = ProjectionStats(input=len(xyz), kept=len(xyz))
+        params = {"max_error": self.max_error, "ring_coded": st["ring_coded"], "fallback": st["fallback"],
+                  "raw": st["raw"], "lasers": st["lasers"], "intensity": inten is not None}
+        if self.intensity_bits is not None and inten is not None:
+            params["intensity_bits"] = self.intensity_bits
+        return params, payload
+
+    def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
+        xyz, inten, info = decode_payload(payload)
+        attrs = {}
+        if "ring" in info:
+            attrs["ring"] = info["ring"].astype(np.int16)
+        return Cloud(xyz, inten, attrs, sensor)
