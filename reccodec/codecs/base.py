@@ -30,6 +30,7 @@ class Codec(ABC):
 
     codec_id: ClassVar[str] = ""
     options: ClassVar[tuple[str, ...]] = ()
+    needs_sensor: ClassVar[bool] = True  # False: codes any cloud, so --sensor auto may fall back to a preset
 
     stats: ProjectionStats | None = None
     image: RangeImage | None = None

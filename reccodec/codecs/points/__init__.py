@@ -33,10 +33,11 @@ MIN_ERROR = 1e-5
 
 @register_codec("points")
 class PointsCodec(Codec):
-    options = ("max_error", "intensity_bits", "intensity", "table")
+    options = ("max_error", "intensity_bits", "no_intensity", "table")
+    needs_sensor = False
 
     def __init__(self, max_error: float = DEFAULT_MAX_ERROR, intensity_bits: int | None = None,
-                 intensity: bool = True, table=None):
+                 no_intensity: bool = False, table=None):
         try:
             e = float(max_error)
         except (TypeError, ValueError):
@@ -51,7 +52,7 @@ class PointsCodec(Codec):
                 raise CodecError(f"--intensity-bits must be an integer 1..16, got {intensity_bits}")
             intensity_bits = int(intensity_bits)
         self.intensity_bits = intensity_bits
-        self.keep_intensity = bool(intensity)
+        self.keep_intensity = not no_intensity
         self.table = None if table is None else LaserTable.coerce(table)
 
     def encode(self, cloud: Cloud) -> tuple[dict, bytes]:

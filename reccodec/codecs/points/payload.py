@@ -18,7 +18,7 @@ from . import fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, tokenize, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, above_index, lg, offset_contexts, phases, range_contexts
 from .laser import LaserTable
-from .ring import assign
+from .ring import assign, azimuth_step
 
 MAGIC = b"RPT"
 VERSION = 1
@@ -52,7 +52,7 @@ def _read_varint(buf: bytes, pos: int) -> tuple[int, int]:
     raise CodingError("varint too long")
 
 
-def steps(e: float, split: float = 1.25) -> tuple[float, float, float]:
+def steps(e: float, split: float = 1.5) -> tuple[float, float, float]:
     """(s_r, s_t, s_f) with s_r = split·s_t and s_r² + 2 s_t² = (2·MARGIN·e)²; s_f for the grid."""
     b = 2 * MARGIN * e
     s_t = b / np.sqrt(split * split + 2)
@@ -85,7 +85,7 @@ def encode(
     table: LaserTable | None,
     ring_attr=None,
     intensity_bits: int | None = None,
-    split: float = 1.25,
+    split: float = 1.5,
     half_grid: bool | None = None,
 ) -> tuple[bytes, dict]:
     """Encode finite points; returns (payload, stats)."""
@@ -105,7 +105,7 @@ def encode(
     if table is not None and n >= 16:
         ring, tab, tilt = assign(p, table, ring_attr)
         L = len(tab)
-        daz = np.radians(tab.azimuth_step)
+        daz = np.radians(azimuth_step(p, ring, tab.azimuth_step))
         ph = phases(p, np.maximum(ring, 0), L, daz)
         fr = Frame(tab.elevations, tab.offsets_or_zero, ph, tilt, s_r, s_t, daz)
     rp = np.flatnonzero(ring >= 0)
@@ -258,7 +258,8 @@ def encode(
 def decode(blob: bytes) -> tuple[np.ndarray, np.ndarray | None, dict]:
     """(xyz N×3 float32 or float64, intensity float32 or None, info)."""
     try:
-        return _decode(bytes(blob))
+        with np.errstate(all="ignore"):
+            return _decode(bytes(blob))
     except (KeyboardInterrupt, SystemExit, MemoryError):
         raise
     except CodecError:

@@ -77,8 +77,41 @@ def _spacing(el: np.ndarray) -> np.ndarray:
     return out
 
 
+GIVEN_TOL = np.radians(3.0)  # a given ring may stray this far from its laser's fitted elevation
+
+
+def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS) -> np.ndarray | None:
+    """Ring ids from firing order: a file written laser by laser (KITTI .bin) wraps its azimuth once
+    per laser. None unless the azimuth runs one way between 2..max_rings wraps."""
+    p = np.asarray(xyz, dtype=np.float64)
+    if len(p) < 256:
+        return None
+    phi = np.arctan2(p[:, 1], p[:, 0])
+    d = np.diff(phi)
+    up = np.count_nonzero((d > 0) & (d < 0.1))
+    down = np.count_nonzero((d < 0) & (d > -0.1))
+    if max(up, down) < 0.9 * len(d):
+        return None
+    wrap = d < -np.pi if up >= down else d > np.pi
+    starts = np.concatenate([[0], np.flatnonzero(wrap) + 1, [len(p)]])
+    seg = np.diff(starts)
+    if len(seg) < 2:
+        return None
+    med = np.median(seg)
+    # a wrap that ends a run of a few points is jitter at ±180°, not a new laser
+    keep = np.concatenate([[True], seg[1:] >= max(8, med / 8)])
+    ids = np.cumsum(keep) - 1
+    if not 2 <= ids[-1] + 1 <= max_rings:
+        return None
+    return np.repeat(ids, seg).astype(np.int64)
+
+
 def assign(xyz: np.ndarray, table: LaserTable, ring_attr=None, iterations: int = 2):
-    """(ring id per point, -1 = fallback; refined table; tilt (a, b) radians)."""
+    """(ring id per point, -1 = fallback; refined table; tilt (a, b) radians).
+
+    Ring ids come from ``ring_attr`` when usable, else from firing order, else from the
+    nearest elevation.
+    """
     p = np.asarray(xyz, dtype=np.float64)
     L = len(table)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
@@ -88,10 +121,15 @@ def assign(xyz: np.ndarray, table: LaserTable, ring_attr=None, iterations: int =
     off = table.offsets_or_zero.copy()
     tilt = np.zeros(2)
     given = _valid_ring(ring_attr, len(p))
-    if given is not None and given.max() >= L:  # the field knows more lasers than the table: start from it
+    fired = given is None
+    if fired:
+        given = firing_rings(p)
+    if given is not None and (fired or given.max() >= L):  # lasers numbered by the data: start from its rings
         L = int(given.max()) + 1
         el = _ring_medians(given, L, rxy, z)
         off = np.zeros(L)
+    if given is not None:
+        ring = given
     for it in range(iterations + 1):
         if given is None:
             ring, res = _nearest(el, off, tilt, rxy, z, phi)
@@ -100,7 +138,7 @@ def assign(xyz: np.ndarray, table: LaserTable, ring_attr=None, iterations: int =
         if it == iterations:
             break
         if it == iterations - 1 and given is not None:
-            bad = np.abs(res) > 0.75 * _spacing(el)[ring]
+            bad = np.abs(res) > GIVEN_TOL
             if bad.mean() > 0.2:  # a ring field that disagrees with the elevations: assign afresh
                 given = None
                 L = len(table)
@@ -108,7 +146,7 @@ def assign(xyz: np.ndarray, table: LaserTable, ring_attr=None, iterations: int =
                 off = table.offsets_or_zero.copy()
                 ring, res = _nearest(el, off, tilt, rxy, z, phi)
         sp = _spacing(el)
-        w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)
+        w = (np.abs(res) < (GIVEN_TOL if given is not None else 0.5 * sp[ring])).astype(np.float64) * (rxy > 1.0)
         if it == 0 and w.sum() > 1000:
             tilt = tilt + _fit_tilt(res, phi, w)
             res = res - tilt[0] * np.cos(phi) - tilt[1] * np.sin(phi)
@@ -118,8 +156,8 @@ def assign(xyz: np.ndarray, table: LaserTable, ring_attr=None, iterations: int =
         good = np.isfinite(e2) & (np.abs(o2) < 2.0)
         el = np.where(good, np.radians(np.where(good, e2, 0)), el)
         off = np.where(good, o2, off)
-    sp = _spacing(el)
-    ring = np.where((np.abs(res) <= np.maximum(0.75 * sp[ring], np.radians(0.02))) & (rxy > 1e-3), ring, -1)
+    tol = GIVEN_TOL if given is not None else np.maximum(0.75 * _spacing(el)[ring], np.radians(0.02))
+    ring = np.where((np.abs(res) <= tol) & (rxy > 1e-3), ring, -1)
     refined = LaserTable(
         tuple(np.degrees(el).astype(np.float32).astype(np.float64).tolist()),
         tuple(off.astype(np.float32).astype(np.float64).tolist()),
@@ -152,3 +190,33 @@ def _valid_ring(ring_attr, n: int):
     if r.min() < 0 or r.max() >= MAX_LASERS:
         return None
     return r
+
+
+def azimuth_step(xyz: np.ndarray, ring: np.ndarray, default_deg: float) -> float:
+    """The azimuth grid step (degrees) seen in the data: the median step between neighbours of the
+    fullest rings, halved when a share of the steps is half as long (HDL-64E's short firing steps)."""
+    L = int(ring.max()) + 1 if len(ring) and ring.max() >= 0 else 0
+    if L == 0:
+        return default_deg
+    cnt = np.bincount(ring[ring >= 0], minlength=L)
+    top = np.argsort(cnt)[::-1][:8]
+    top = top[cnt[top] >= 64]
+    if len(top) == 0:
+        return default_deg
+    sel = np.flatnonzero(np.isin(ring, top))
+    phi = np.arctan2(xyz[sel, 1], xyz[sel, 0])
+    o = np.lexsort((phi, ring[sel]))
+    d = np.diff(phi[o])
+    same = np.diff(ring[sel][o]) == 0
+    d = d[same & (d > 1e-6)]
+    if len(d) < 64:
+        return default_deg
+    m = float(np.median(d))
+    if not 1e-5 < m < 0.2:
+        return default_deg
+    near = d[(d > 0.7 * m) & (d < 1.3 * m)]
+    m = float(np.mean(near)) if len(near) else m
+    half = np.count_nonzero((d > 0.35 * m) & (d < 0.65 * m))
+    if half > 0.05 * len(d):
+        m /= 2
+    return float(np.float32(np.degrees(m)))
