@@ -136,7 +136,7 @@ class Encoder:
         if K == 1:
             self.chunks.append((tok.astype(np.int32), tables.models[0], None))
             return
-        order = np.argsort(ctx, kind="stable")
+        order = np.argsort(ctx.astype(np.int16), kind="stable")  # radix sort
         t = tok[order].astype(np.int32)
         cnt = np.bincount(ctx, minlength=K)
         end = np.cumsum(cnt)
@@ -159,6 +159,23 @@ class Encoder:
         tok, raw = tokenize(zigzag(e))
         self.tokens(tok, np.zeros(len(tok), np.int64) if ctx is None else ctx, tables)
         self.raw(tok, raw)
+
+    def values_steps(self, e: np.ndarray, ctx: np.ndarray, tables: Tables, bounds: list[int]) -> None:
+        """Values decoded step by step (point ranges ``bounds``): per step its class chunks, then its low bits."""
+        tok, raw = tokenize(zigzag(e))
+        K = len(tables.models)
+        ns = len(bounds) - 1
+        step = np.repeat(np.arange(ns), np.diff(bounds))
+        key = step * K + ctx
+        order = np.argsort(key.astype(np.int16 if ns * K < 32768 else np.int32), kind="stable")
+        cnt = np.bincount(key, minlength=ns * K)
+        ends = np.cumsum(cnt)
+        t = tok[order].astype(np.int32)
+        for s in range(ns):
+            for k in np.flatnonzero(cnt[s * K : (s + 1) * K]).tolist():
+                j = s * K + k
+                self.chunks.append((t[ends[j] - cnt[j] : ends[j]], tables.models[k], None))
+            self.raw(tok[bounds[s] : bounds[s + 1]], raw[bounds[s] : bounds[s + 1]])
 
     def finish(self) -> np.ndarray:
         enc = constriction.stream.stack.AnsCoder()
@@ -186,7 +203,7 @@ class Decoder:
         if len(nz) == 1:
             return self.ans.decode(tables.models[nz[0]], n).astype(np.int64)
         tok = np.empty(n, dtype=np.int64)
-        tok[np.argsort(ctx, kind="stable")] = np.concatenate([self.ans.decode(tables.models[k], int(cnt[k])) for k in nz])
+        tok[np.argsort(ctx.astype(np.int16), kind="stable")] = np.concatenate([self.ans.decode(tables.models[k], int(cnt[k])) for k in nz])
         return tok
 
     def raw(self, tok: np.ndarray) -> np.ndarray:

@@ -35,21 +35,31 @@ class Frame:
         self.cos_el = np.cos(self.el)
 
     def quantize(self, p: np.ndarray, ring: np.ndarray):
-        """(c, R, X, Y) int64 for points p (N×3 float64) of the given rings."""
+        """(c, R, X, Y, err) for points p (N×3 float64) of the given rings; err bounds each
+        point's distance to its decoded position (before float32 rounding)."""
         x, y = p[:, 0], p[:, 1]
         zz = p[:, 2] - self.off[ring]
-        rxy = np.hypot(x, y)
+        rxy = np.sqrt(x * x + y * y)
         r = np.sqrt(rxy * rxy + zz * zz)
+        cphi, sphi = x / rxy, y / rxy
         R = np.round(r / self.s_r)
         rho = (R + 0.5) * self.s_r
         u = np.mod(np.arctan2(y, x) - self.phase[ring] + self.daz / 2, 2 * np.pi) - self.daz / 2
         c = np.clip(np.floor(u / self.daz + 0.5), 0, self.ncol - 1)
         sy = rho * self.cos_el[ring] / self.s_t
-        Y = np.round((u - c * self.daz) * sy)
-        phi_hat = self.phase[ring] + c * self.daz + Y / sy
-        th_m = self.el[ring] + self.tilt[0] * np.cos(phi_hat) + self.tilt[1] * np.sin(phi_hat)
-        X = np.round((np.arctan2(zz, rxy) - th_m) * rho / self.s_t)
-        return c.astype(np.int64), R.astype(np.int64), X.astype(np.int64), Y.astype(np.int64)
+        du = u - c * self.daz
+        Y = np.round(du * sy)
+        dphi = du - Y / sy  # azimuth error
+        th_m = self.el[ring] + self.tilt[0] * cphi + self.tilt[1] * sphi
+        dth = np.arctan2(zz, rxy) - th_m
+        X = np.round(dth * rho / self.s_t)
+        # elevation error: quantisation plus the tilt model seen at the decoded azimuth
+        eth = np.abs(dth - X * self.s_t / rho) + np.hypot(self.tilt[0], self.tilt[1]) * np.abs(dphi)
+        # |p - p^|^2 = dr^2 + 2 r r^ (1 - cos g) <= dr^2 + r r^ (dth^2 + cos th cos th^ dphi^2)
+        rh = R * self.s_r
+        cth = rxy / np.maximum(r, 1e-300)
+        err2 = (r - rh) ** 2 + r * rh * (eth * eth + cth * np.minimum(cth + eth, 1.0) * dphi * dphi)
+        return c.astype(np.int64), R.astype(np.int64), X.astype(np.int64), Y.astype(np.int64), np.sqrt(err2)
 
     def xyz(self, ring, c, R, X, Y) -> np.ndarray:
         """The decoded points (float64)."""
@@ -69,6 +79,7 @@ class Frame:
 
 def phases(p: np.ndarray, ring: np.ndarray, L: int, daz: float) -> np.ndarray:
     """Per ring, the grid phase that centres the points' azimuths on the columns (circular mean)."""
+    p, ring = p[::4], ring[::4]
     a = np.arctan2(p[:, 1], p[:, 0]) * (2 * np.pi / daz)  # azimuth in turns of the grid, as an angle
     cs = np.bincount(ring, weights=np.cos(a), minlength=L)
     sn = np.bincount(ring, weights=np.sin(a), minlength=L)
@@ -80,19 +91,30 @@ def phases(p: np.ndarray, ring: np.ndarray, L: int, daz: float) -> np.ndarray:
 
 
 class RingLayout:
-    """Ring order, point ranges per ring and the ring above (previous non-empty ring in order)."""
+    """Rings in coding order, their point ranges, references and decoding steps.
+
+    Ring 0 is decoded first on its own; then steps of ``lanes`` consecutive rings, each ring
+    referring to the ring ``lanes`` places before it (rings 1..lanes to ring 0), or further up
+    when that one is empty. A step depends only on earlier steps, so it decodes as one batch.
+    """
 
     def __init__(self, counts: np.ndarray):
         self.counts = counts.astype(np.int64)
-        self.start = np.concatenate([[0], np.cumsum(self.counts)])
+        L = len(self.counts)
+        self.start = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
         self.n = int(self.start[-1])
-        nz = np.flatnonzero(self.counts)
-        self.rings = nz.tolist()  # coding positions with points
-        self.above = {}
-        prev = -1
-        for k in self.rings:
-            self.above[k] = prev
-            prev = k
+        self.rings = np.flatnonzero(self.counts).tolist()
+        self.lanes = G = max(1, -(-L // 16))
+        ref = []
+        for i in range(L):
+            j = -1 if i == 0 else (0 if i <= G else i - G)
+            while j > 0 and self.counts[j] == 0:
+                j = j - G if j > G else 0
+            ref.append(j if j >= 0 and self.counts[j] > 0 else -1)
+        self.ref = ref
+        bounds = [0, 1] + list(range(1 + G, L, G)) + [L] if L > 1 else [0, L]
+        bounds = sorted(set(min(b, L) for b in bounds))
+        self.steps = [(bounds[k], bounds[k + 1]) for k in range(len(bounds) - 1)]
 
 
 def above_index(ca: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -103,18 +125,26 @@ def above_index(ca: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.where(np.abs(ca[jl] - c) <= np.abs(ca[jr] - c), jl, jr)
 
 
-def range_contexts(dc: np.ndarray, B: np.ndarray | None, first: np.ndarray, treset: int, dtyp: int):
-    """(reset mask, context class) of the range residuals of one ring; B = ring-above ranges."""
+def range_contexts(dc, B, hasB, first, treset: int, dtyp: int):
+    """(reset mask, context class) of range residuals over whole rings; B = reference-ring ranges."""
     reset = first | (dc > treset)
-    if B is None:
-        return reset, np.full(len(dc), N_RCTX - 1, dtype=np.int64)
     Bp = np.empty_like(B)
     Bp[1:] = B[:-1]
-    Bp[:1] = B[:1]
+    Bp[first] = B[first]
     act = np.minimum(lg(B - Bp), 7)
     dcb = np.where(reset, 2, dc > dtyp)
     rb = (B >= 512).astype(np.int64) + (B >= 2048)
-    return reset, act * 9 + dcb * 3 + rb
+    return reset, np.where(hasB, act * 9 + dcb * 3 + rb, N_RCTX - 1)
+
+
+def reference_ranges(lay, i: int, c: np.ndarray, R: np.ndarray) -> np.ndarray | None:
+    """Ranges of ring i's reference ring at the columns nearest to ring i's columns."""
+    a = lay.ref[i]
+    if a < 0:
+        return None
+    lo, hi = lay.start[i], lay.start[i + 1]
+    alo, ahi = lay.start[a], lay.start[a + 1]
+    return R[alo:ahi][above_index(c[alo:ahi], c[lo:hi])]
 
 
 N_RCTX = 8 * 9 + 1

@@ -16,7 +16,7 @@ import zstandard
 from ...errors import CodecError
 from . import fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, tokenize, zigzag
-from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, above_index, lg, offset_contexts, phases, range_contexts
+from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_ranges
 from .laser import LaserTable
 from .ring import assign, azimuth_step
 
@@ -100,27 +100,23 @@ def encode(
 
     # ---- rings
     L = 0
-    ring = np.full(n, -1, dtype=np.int64)
     fr = None
-    if table is not None and n >= 16:
+    rp = np.zeros(0, np.int64)
+    c = R = X = Y = np.zeros(0, np.int64)
+    if n >= 16:
         ring, tab, tilt = assign(p, table, ring_attr)
-        L = len(tab)
-        daz = np.radians(azimuth_step(p, ring, tab.azimuth_step))
-        ph = phases(p, np.maximum(ring, 0), L, daz)
-        fr = Frame(tab.elevations, tab.offsets_or_zero, ph, tilt, s_r, s_t, daz)
-    rp = np.flatnonzero(ring >= 0)
-    if fr is not None and len(rp):
-        c, R, X, Y = fr.quantize(p[rp], ring[rp])
-        ok = (R < R_LIMIT) & (np.abs(X) < R_LIMIT) & (np.abs(Y) < R_LIMIT)
-        q = fr.xyz(ring[rp], c, R, X, Y)
-        if out32:
-            q = q.astype(np.float32).astype(np.float64)
-        ok &= _dist(q, pout[rp]) <= lim
-        keep = np.flatnonzero(ok)
-        rp, c, R, X, Y = rp[keep], c[keep], R[keep], X[keep], Y[keep]
-    else:
-        rp = np.zeros(0, np.int64)
-        c = R = X = Y = np.zeros(0, np.int64)
+        if tab is not None:
+            L = len(tab)
+            daz = np.radians(azimuth_step(p, ring, tab.azimuth_step))
+            ph = phases(p, np.maximum(ring, 0), L, daz)
+            fr = Frame(tab.elevations, tab.offsets_or_zero, ph, tilt, s_r, s_t, daz)
+            rp = np.flatnonzero(ring >= 0)
+    if len(rp):
+        c, R, X, Y, err = fr.quantize(p[rp], ring[rp])
+        ok = (R < R_LIMIT) & (np.abs(X) < R_LIMIT) & (np.abs(Y) < R_LIMIT) & (err <= lim)
+        if not ok.all():
+            keep = np.flatnonzero(ok)
+            rp, c, R, X, Y = rp[keep], c[keep], R[keep], X[keep], Y[keep]
     rest = np.setdiff1d(np.arange(n), rp, assume_unique=True)
 
     # ---- fallback grid and raw
@@ -158,23 +154,17 @@ def encode(
     dtyp = max(dtyp, 1)
     treset = 4 * dtyp
 
-    # range residuals and contexts, ring by ring
-    eR = np.zeros(len(rp), np.int64)
-    rctx = np.zeros(len(rp), np.int64)
-    reset = np.zeros(len(rp), bool)
-    for k in lay.rings:
-        lo, hi = lay.start[k], lay.start[k + 1]
-        a = lay.above[k]
-        B = None
-        if a >= 0:
-            alo, ahi = lay.start[a], lay.start[a + 1]
-            B = R[alo:ahi][above_index(c[alo:ahi], c[lo:hi])]
-        rs, cx = range_contexts(dc[lo:hi], B, first[lo:hi], treset, dtyp)
-        prev = np.concatenate([[0], R[lo : hi - 1]])
-        base = B if B is not None else np.zeros(hi - lo, np.int64)
-        eR[lo:hi] = R[lo:hi] - np.where(rs, base, prev)
-        rctx[lo:hi] = cx
-        reset[lo:hi] = rs
+    # range residuals and contexts
+    B = np.zeros(len(rp), np.int64)
+    hasB = np.zeros(len(rp), bool)
+    for i in lay.rings:
+        Bi = reference_ranges(lay, i, c, R)
+        if Bi is not None:
+            B[lay.start[i] : lay.start[i + 1]] = Bi
+            hasB[lay.start[i] : lay.start[i + 1]] = True
+    reset, rctx = range_contexts(dc, B, hasB, first, treset, dtyp)
+    prev = np.concatenate([[0], R[:-1]])
+    eR = R - np.where(reset, B, prev)
     octx = offset_contexts(eR, reset)
     eX = X - np.where(reset, 0, np.concatenate([[0], X[:-1]]))
     eY = Y - np.where(reset, 0, np.concatenate([[0], Y[:-1]]))
@@ -215,9 +205,7 @@ def encode(
             bits(eI, ictx, t_I) if has_i else 0, len(zstandard.ZstdCompressor(level=19).compress(b"".join(t.to_bytes() for t in tabs))), len(rp), len(gp)))
     enc = Encoder()
     enc.values(dc, None, t_dc)
-    for k in lay.rings:
-        lo, hi = lay.start[k], lay.start[k + 1]
-        enc.values(eR[lo:hi], rctx[lo:hi], t_R)
+    enc.values_steps(eR, rctx, t_R, [int(lay.start[a]) for a, _ in lay.steps] + [len(rp)])
     enc.values(eX, octx, t_X)
     enc.values(eY, octx, t_Y)
     fallback.encode(enc, gq, t_F)
@@ -351,18 +339,21 @@ def _decode(buf: bytes):
     c = _segcumsum(dc, reset_c) if nr else dc
     R = np.zeros(nr, np.int64)
     eR = np.zeros(nr, np.int64)
+    B = np.zeros(nr, np.int64)
+    hasB = np.zeros(nr, bool)
     reset = np.zeros(nr, bool)
-    for k in lay.rings:
-        lo, hi = lay.start[k], lay.start[k + 1]
-        a = lay.above[k]
-        B = None
-        if a >= 0:
-            alo, ahi = lay.start[a], lay.start[a + 1]
-            B = R[alo:ahi][above_index(c[alo:ahi], c[lo:hi])]
-        rs, cx = range_contexts(dc[lo:hi], B, first[lo:hi], treset, dtyp)
+    for s0, s1 in lay.steps:
+        lo, hi = lay.start[s0], lay.start[s1]
+        if lo == hi:
+            continue
+        for i in range(s0, s1):
+            Bi = reference_ranges(lay, i, c, R) if counts[i] else None
+            if Bi is not None:
+                B[lay.start[i] : lay.start[i + 1]] = Bi
+                hasB[lay.start[i] : lay.start[i + 1]] = True
+        rs, cx = range_contexts(dc[lo:hi], B[lo:hi], hasB[lo:hi], first[lo:hi], treset, dtyp)
         e_ = dec.values(cx, t_R)
-        base = B if B is not None else 0
-        R[lo:hi] = _segcumsum(e_ + np.where(rs, base, 0), rs)
+        R[lo:hi] = _segcumsum(e_ + np.where(rs, B[lo:hi], 0), rs)
         eR[lo:hi] = e_
         reset[lo:hi] = rs
     octx = offset_contexts(eR, reset)

@@ -56,15 +56,6 @@ def _refit(ring, L, rxy, z, w):
     return np.where(ok, np.degrees(np.arctan(t)), np.nan), np.where(ok, o, np.nan)
 
 
-def _fit_tilt(res, phi, w):
-    c, s = np.cos(phi), np.sin(phi)
-    A = np.array([[np.sum(w * c * c), np.sum(w * c * s)], [np.sum(w * c * s), np.sum(w * s * s)]])
-    y = np.array([np.sum(w * c * res), np.sum(w * s * res)])
-    if np.linalg.det(A) <= 1e-9 * max(np.trace(A) ** 2, 1e-30):
-        return np.zeros(2)
-    return np.linalg.solve(A, y)
-
-
 def _spacing(el: np.ndarray) -> np.ndarray:
     """Per laser: the angle to its nearest neighbour (radians), for the fallback threshold."""
     if len(el) < 2:
@@ -106,74 +97,109 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS) -> np.ndarray | N
     return np.repeat(ids, seg).astype(np.int64)
 
 
-def assign(xyz: np.ndarray, table: LaserTable, ring_attr=None, iterations: int = 2):
+def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations: int = 2):
     """(ring id per point, -1 = fallback; refined table; tilt (a, b) radians).
 
     Ring ids come from ``ring_attr`` when usable, else from firing order, else from the
-    nearest elevation.
+    nearest elevation of ``table`` (None: no table, no rings).
     """
     p = np.asarray(xyz, dtype=np.float64)
-    L = len(table)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    rxy = np.hypot(x, y)
-    phi = np.arctan2(y, x)
+    rxy = np.sqrt(x * x + y * y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cphi, sphi = np.where(rxy > 0, x / rxy, 1.0), np.where(rxy > 0, y / rxy, 0.0)
+    given = _valid_ring(ring_attr, len(p))
+    if given is None:
+        given = firing_rings(p)
+    if given is not None:
+        out = _fit_given(given, rxy, z, cphi, sphi)
+        if out is not None:
+            ring, el, off, tilt = out
+            step = table.azimuth_step if table is not None else 0.1
+            return ring, _table(el, off, step), tilt
+    if table is None:
+        return np.full(len(p), -1, np.int64), None, np.zeros(2)
+    return _assign_nearest(table, rxy, z, cphi, sphi, iterations)
+
+
+def _table(el, off, step) -> LaserTable:
+    return LaserTable(
+        tuple(np.degrees(el).astype(np.float32).astype(np.float64).tolist()),
+        tuple(off.astype(np.float32).astype(np.float64).tolist()),
+        step,
+    )
+
+
+def _res(el, off, tilt, ring, rxy, z, cphi, sphi):
+    return np.arctan2(z - off[ring], rxy) - el[ring] - tilt[0] * cphi - tilt[1] * sphi
+
+
+def _fit_given(ring, rxy, z, cphi, sphi):
+    """Lasers fitted to given ring ids (on every 4th point); None when the ids disagree with the elevations."""
+    L = int(ring.max()) + 1
+    sub = slice(None, None, 4) if len(ring) >= 4096 else slice(None)
+    rg, rx, zs, cs, ss = ring[sub], rxy[sub], z[sub], cphi[sub], sphi[sub]
+    w = (rx > 1.0).astype(np.float64)
+    el, off = _refit(rg, L, rx, zs, w)
+    el = np.radians(el)
+    bad = ~np.isfinite(el) | ~(np.abs(off) < 2.0)
+    if bad.any():  # too few points for a line: mean elevation from the sensor origin
+        th = np.arctan2(z, np.maximum(rxy, 1e-9))
+        n = np.maximum(np.bincount(ring, minlength=L), 1)
+        el = np.where(bad, np.clip(np.bincount(ring, weights=th, minlength=L) / n, -1.5, 1.5), el)
+        off = np.where(bad, 0.0, off)
+    tilt = np.zeros(2)
+    res = _res(el, off, tilt, rg, rx, zs, cs, ss)
+    w = w * (np.abs(res) < GIVEN_TOL)
+    if w.sum() > 250:
+        tilt = _fit_tilt_cs(res, cs, ss, w)
+        zc = zs - rx * np.tan(tilt[0] * cs + tilt[1] * ss)
+        e2, o2 = _refit(rg, L, rx, zc, w)
+        good = np.isfinite(e2) & (np.abs(o2) < 2.0)
+        el = np.where(good, np.radians(np.where(good, e2, 0.0)), el)
+        off = np.where(good, o2, off)
+        el = np.clip(el, -1.55, 1.55)
+    el = np.radians(np.degrees(el).astype(np.float32).astype(np.float64))
+    off = off.astype(np.float32).astype(np.float64)
+    res = _res(el, off, tilt, ring, rxy, z, cphi, sphi)
+    ok = (np.abs(res) <= GIVEN_TOL) & (rxy > 1e-3)
+    if ok.mean() < 0.8:
+        return None
+    return np.where(ok, ring, -1).astype(np.int64), el, off, tilt
+
+
+def _fit_tilt_cs(res, c, s, w):
+    A = np.array([[np.sum(w * c * c), np.sum(w * c * s)], [np.sum(w * c * s), np.sum(w * s * s)]])
+    y = np.array([np.sum(w * c * res), np.sum(w * s * res)])
+    if np.linalg.det(A) <= 1e-9 * max(np.trace(A) ** 2, 1e-30):
+        return np.zeros(2)
+    t = np.linalg.solve(A, y)
+    return t if np.all(np.abs(t) < 0.2) else np.zeros(2)
+
+
+def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
+    phi = np.arctan2(sphi, cphi)
+    L = len(table)
     el = np.radians(np.asarray(table.elevations, dtype=np.float64))
     off = table.offsets_or_zero.copy()
     tilt = np.zeros(2)
-    given = _valid_ring(ring_attr, len(p))
-    fired = given is None
-    if fired:
-        given = firing_rings(p)
-    if given is not None and (fired or given.max() >= L):  # lasers numbered by the data: start from its rings
-        L = int(given.max()) + 1
-        el = _ring_medians(given, L, rxy, z)
-        off = np.zeros(L)
-    if given is not None:
-        ring = given
     for it in range(iterations + 1):
-        if given is None:
-            ring, res = _nearest(el, off, tilt, rxy, z, phi)
-        else:
-            res = _model_elev(el, off, tilt, ring, rxy, z, phi)
+        ring, res = _nearest(el, off, tilt, rxy, z, phi)
         if it == iterations:
             break
-        if it == iterations - 1 and given is not None:
-            bad = np.abs(res) > GIVEN_TOL
-            if bad.mean() > 0.2:  # a ring field that disagrees with the elevations: assign afresh
-                given = None
-                L = len(table)
-                el = np.radians(np.asarray(table.elevations, dtype=np.float64))
-                off = table.offsets_or_zero.copy()
-                ring, res = _nearest(el, off, tilt, rxy, z, phi)
         sp = _spacing(el)
-        w = (np.abs(res) < (GIVEN_TOL if given is not None else 0.5 * sp[ring])).astype(np.float64) * (rxy > 1.0)
+        w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)
         if it == 0 and w.sum() > 1000:
-            tilt = tilt + _fit_tilt(res, phi, w)
-            res = res - tilt[0] * np.cos(phi) - tilt[1] * np.sin(phi)
-        # refit on tilt-corrected heights
-        zc = z - rxy * np.tan(tilt[0] * np.cos(phi) + tilt[1] * np.sin(phi))
+            tilt = tilt + _fit_tilt_cs(res, cphi, sphi, w)
+            res = res - tilt[0] * cphi - tilt[1] * sphi
+        zc = z - rxy * np.tan(tilt[0] * cphi + tilt[1] * sphi)
         e2, o2 = _refit(ring, L, rxy, zc, w)
         good = np.isfinite(e2) & (np.abs(o2) < 2.0)
         el = np.where(good, np.radians(np.where(good, e2, 0)), el)
         off = np.where(good, o2, off)
-    tol = GIVEN_TOL if given is not None else np.maximum(0.75 * _spacing(el)[ring], np.radians(0.02))
+    tol = np.maximum(0.75 * _spacing(el)[ring], np.radians(0.02))
     ring = np.where((np.abs(res) <= tol) & (rxy > 1e-3), ring, -1)
-    refined = LaserTable(
-        tuple(np.degrees(el).astype(np.float32).astype(np.float64).tolist()),
-        tuple(off.astype(np.float32).astype(np.float64).tolist()),
-        table.azimuth_step,
-    )
-    return ring.astype(np.int64), refined, tilt
-
-
-def _ring_medians(ring, L, rxy, z):
-    th = np.arctan2(z, rxy)
-    o = np.argsort(ring, kind="stable")
-    cnt = np.bincount(ring, minlength=L)
-    st = np.cumsum(cnt) - cnt
-    ths = th[o]
-    med = np.array([np.median(ths[a : a + c]) if c else 0.0 for a, c in zip(st.tolist(), cnt.tolist())])
-    return np.clip(med, -1.5, 1.5)
+    return ring.astype(np.int64), _table(el, off, table.azimuth_step), tilt
 
 
 def _valid_ring(ring_attr, n: int):
