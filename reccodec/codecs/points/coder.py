@@ -13,7 +13,8 @@ import numpy as np
 
 SPLIT = 16  # zigzag values below this are literal tokens
 NBITS = 40  # zigzag values stay below 2^40
-NTOK = SPLIT + 2 * (NBITS - 4)
+MB = 1  # mantissa bits in a token
+NTOK = SPLIT + ((NBITS - 4) << MB)
 RAWCHUNK = 16  # low bits are pushed in chunks of at most 16 bits
 
 
@@ -22,10 +23,10 @@ def _token_tables():
     nraw = np.zeros(NTOK, dtype=np.int64)
     base[:SPLIT] = np.arange(SPLIT)
     for n in range(4, NBITS):
-        for mant in range(2):
-            t = SPLIT + 2 * (n - 4) + mant
-            base[t] = (1 << n) | (mant << (n - 1))
-            nraw[t] = n - 1
+        for mant in range(1 << MB):
+            t = SPLIT + ((n - 4) << MB) + mant
+            base[t] = (1 << n) | (mant << (n - MB))
+            nraw[t] = n - MB
     return base, nraw
 
 
@@ -59,8 +60,8 @@ def tokenize(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if len(big):
         ub = tok[big]
         n = np.frexp(ub.astype(np.float64))[1].astype(np.int64) - 1  # floor(log2 u), exact below 2^53
-        sh = n - 1
-        tok[big] = SPLIT + 2 * (n - 4) + ((ub >> sh) & 1)
+        sh = n - MB
+        tok[big] = SPLIT + ((n - 4) << MB) + ((ub >> sh) & ((1 << MB) - 1))
         raw[big] = ub & ((np.int64(1) << sh) - 1)
     return tok, raw
 

@@ -25,7 +25,6 @@ VERSION = 1
 MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm differences use the rest
 MAX_POINTS = 1 << 28
 R_LIMIT = 1 << 31
-F_ICTX = 8  # intensity context of fallback and raw points
 _HEAD = struct.Struct("<7d3d")
 _DEBUG = bool(__import__("os").environ.get("RECCODEC_POINTS_DEBUG"))
 
@@ -174,8 +173,10 @@ def encode(
     has_i = intensity is not None
     if has_i:
         imode, iscale, ioff, K = inten.to_ints(np.asarray(intensity)[order] if n else np.zeros(0), intensity_bits)
-        eI = np.diff(K, prepend=0)
-        ictx = np.concatenate([np.minimum(lg(eR), 3) + 4 * reset, np.full(len(gp) + len(rawp), F_ICTX)])
+        lift = inten.Lifting(first, len(gp) + len(rawp))
+        ist = lift.encode_streams(K, (np.minimum(lg(eR), 3) + 4 * reset)[lift.even])
+        eI = np.concatenate([v for v, _, _ in ist])
+        ictx = np.concatenate([cx for _, cx, _ in ist])
     # ---- tables
     def tt(e):
         return tokenize(zigzag(e))[0]
@@ -185,7 +186,7 @@ def encode(
     t_X = Tables.fit(tt(eX), octx, N_OCTX)
     t_Y = Tables.fit(tt(eY), octx, N_OCTX)
     t_F = fallback.fit_tables(gq)
-    t_I = Tables.fit(tt(eI), ictx, F_ICTX + 1) if has_i else None
+    t_I = Tables.fit(tt(eI), ictx, inten.N_ICTX) if has_i else None
     tabs = [t_dc, t_R, t_X, t_Y] + t_F + ([t_I] if has_i else [])
 
     if _DEBUG:
@@ -210,7 +211,8 @@ def encode(
     enc.values(eY, octx, t_Y)
     fallback.encode(enc, gq, t_F)
     if has_i:
-        enc.values(eI, ictx, t_I)
+        for v, cx, _ in ist:
+            enc.values(v, cx, t_I)
     words = enc.finish().astype("<u4").tobytes()
 
     # ---- side section (zstd): laser table, phases, model tables
@@ -319,7 +321,7 @@ def _decode(buf: bytes):
     else:
         counts = np.zeros(0, np.int64)
     tabs = []
-    for K in (1, N_RCTX, N_OCTX, N_OCTX, 1, 2, 3) + ((F_ICTX + 1,) if has_i else ()):
+    for K in (1, N_RCTX, N_OCTX, N_OCTX, 1, 2, 3) + ((inten.N_ICTX,) if has_i else ()):
         t, sp = Tables.read(side, sp, K)
         tabs.append(t)
     if sp != len(side):
@@ -362,8 +364,8 @@ def _decode(buf: bytes):
     gq = fallback.decode(dec, ng, t_F) if ng else np.zeros((0, 3), np.int64)
     I = None
     if has_i:
-        ictx = np.concatenate([np.minimum(lg(eR), 3) + 4 * reset, np.full(ng + nraw, F_ICTX)])
-        K = np.cumsum(dec.values(ictx, tabs[-1]))
+        lift = inten.Lifting(first, ng + nraw)
+        K = lift.decode(lambda cx: dec.values(cx, tabs[-1]), (np.minimum(lg(eR), 3) + 4 * reset)[lift.even])
         I = inten.from_ints(imode, iscale, ioff, K)
     if not dec.done():
         raise CodingError("trailing data in the entropy stream")
