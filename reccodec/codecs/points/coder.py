@@ -157,13 +157,16 @@ class Encoder:
             self.chunks.append(((r[hi] >> RAWCHUNK).astype(np.int32), UNIFORM, (1 << (nb[hi] - RAWCHUNK)).astype(np.int32)))
 
     def values(self, e: np.ndarray, ctx: np.ndarray | None, tables: Tables) -> None:
-        tok, raw = tokenize(zigzag(e))
+        self.tokenized(tokenize(zigzag(e)), ctx, tables)
+
+    def tokenized(self, tr: tuple[np.ndarray, np.ndarray], ctx: np.ndarray | None, tables: Tables) -> None:
+        tok, raw = tr
         self.tokens(tok, np.zeros(len(tok), np.int64) if ctx is None else ctx, tables)
         self.raw(tok, raw)
 
-    def values_steps(self, e: np.ndarray, ctx: np.ndarray, tables: Tables, bounds: list[int]) -> None:
-        """Values decoded step by step (point ranges ``bounds``): per step its class chunks, then its low bits."""
-        tok, raw = tokenize(zigzag(e))
+    def values_steps(self, tr, ctx: np.ndarray, tables: Tables, bounds: list[int]) -> None:
+        """Tokenized values decoded step by step (point ranges ``bounds``): per step its class chunks, then its low bits."""
+        tok, raw = tr
         K = len(tables.models)
         ns = len(bounds) - 1
         step = np.repeat(np.arange(ns), np.diff(bounds))

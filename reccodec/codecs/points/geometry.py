@@ -104,7 +104,7 @@ class RingLayout:
         self.start = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
         self.n = int(self.start[-1])
         self.rings = np.flatnonzero(self.counts).tolist()
-        self.lanes = G = max(1, -(-L // 16))
+        self.lanes = G = max(1, -(-L // 64))
         ref = []
         for i in range(L):
             j = -1 if i == 0 else (0 if i <= G else i - G)
@@ -150,8 +150,10 @@ def reference_ranges(lay, i: int, c: np.ndarray, R: np.ndarray) -> np.ndarray | 
 N_RCTX = 8 * 9 + 1
 
 
-def offset_contexts(eR: np.ndarray, reset: np.ndarray) -> np.ndarray:
-    return np.minimum(lg(eR), 3) + 4 * reset
+def offset_contexts(eR: np.ndarray, reset: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Contexts of the elevation and azimuth offsets: range jump, reset, range octave (4 classes)."""
+    rb = np.clip(lg(R) - 8, 0, 3)
+    return (np.minimum(lg(eR), 3) + 4 * reset) * 4 + rb
 
 
-N_OCTX = 8
+N_OCTX = 32

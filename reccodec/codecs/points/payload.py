@@ -116,7 +116,9 @@ def encode(
         if not ok.all():
             keep = np.flatnonzero(ok)
             rp, c, R, X, Y = rp[keep], c[keep], R[keep], X[keep], Y[keep]
-    rest = np.setdiff1d(np.arange(n), rp, assume_unique=True)
+    taken = np.zeros(n, bool)
+    taken[rp] = True
+    rest = np.flatnonzero(~taken)
 
     # ---- fallback grid and raw
     origin = p[rest].min(axis=0) if len(rest) else np.zeros(3)
@@ -164,7 +166,7 @@ def encode(
     reset, rctx = range_contexts(dc, B, hasB, first, treset, dtyp)
     prev = np.concatenate([[0], R[:-1]])
     eR = R - np.where(reset, B, prev)
-    octx = offset_contexts(eR, reset)
+    octx = offset_contexts(eR, reset, R)
     eX = X - np.where(reset, 0, np.concatenate([[0], X[:-1]]))
     eY = Y - np.where(reset, 0, np.concatenate([[0], Y[:-1]]))
 
@@ -181,12 +183,16 @@ def encode(
     def tt(e):
         return tokenize(zigzag(e))[0]
 
-    t_dc = Tables.fit(tt(dc), np.zeros(len(dc), np.int64), 1)
-    t_R = Tables.fit(tt(eR), rctx, N_RCTX)
-    t_X = Tables.fit(tt(eX), octx, N_OCTX)
-    t_Y = Tables.fit(tt(eY), octx, N_OCTX)
+    k_dc, k_R, k_X, k_Y = (tokenize(zigzag(v)) for v in (dc, eR, eX, eY))
+    zero = np.zeros(len(dc), np.int64)
+    t_dc = Tables.fit(k_dc[0], zero, 1)
+    t_R = Tables.fit(k_R[0], rctx, N_RCTX)
+    t_X = Tables.fit(k_X[0], octx, N_OCTX)
+    t_Y = Tables.fit(k_Y[0], octx, N_OCTX)
     t_F = fallback.fit_tables(gq)
-    t_I = Tables.fit(tt(eI), ictx, inten.N_ICTX) if has_i else None
+    if has_i:
+        k_I = tokenize(zigzag(eI))
+        t_I = Tables.fit(k_I[0], ictx, inten.N_ICTX)
     tabs = [t_dc, t_R, t_X, t_Y] + t_F + ([t_I] if has_i else [])
 
     if _DEBUG:
@@ -205,14 +211,16 @@ def encode(
             bits(dc, None, t_dc), bits(eR, rctx, t_R), bits(eX, octx, t_X), bits(eY, octx, t_Y),
             bits(eI, ictx, t_I) if has_i else 0, len(zstandard.ZstdCompressor(level=19).compress(b"".join(t.to_bytes() for t in tabs))), len(rp), len(gp)))
     enc = Encoder()
-    enc.values(dc, None, t_dc)
-    enc.values_steps(eR, rctx, t_R, [int(lay.start[a]) for a, _ in lay.steps] + [len(rp)])
-    enc.values(eX, octx, t_X)
-    enc.values(eY, octx, t_Y)
+    enc.tokenized(k_dc, zero, t_dc)
+    enc.values_steps(k_R, rctx, t_R, [int(lay.start[a]) for a, _ in lay.steps] + [len(rp)])
+    enc.tokenized(k_X, octx, t_X)
+    enc.tokenized(k_Y, octx, t_Y)
     fallback.encode(enc, gq, t_F)
     if has_i:
-        for v, cx, _ in ist:
-            enc.values(v, cx, t_I)
+        o = 0
+        for _, cx, m in ist:
+            enc.tokenized((k_I[0][o : o + m], k_I[1][o : o + m]), cx, t_I)
+            o += m
     words = enc.finish().astype("<u4").tobytes()
 
     # ---- side section (zstd): laser table, phases, model tables
@@ -224,7 +232,7 @@ def encode(
         side += np.asarray(counts, dtype="<u4").tobytes()
     for t in tabs:
         side += t.to_bytes()
-    zside = zstandard.ZstdCompressor(level=19).compress(bytes(side))
+    zside = zstandard.ZstdCompressor(level=9).compress(bytes(side))
 
     raw = p[rawp].astype("<f4" if out32 else "<f8").tobytes()
     flags = (1 if has_i else 0) | (0 if out32 else 2)
@@ -358,7 +366,7 @@ def _decode(buf: bytes):
         R[lo:hi] = _segcumsum(e_ + np.where(rs, B[lo:hi], 0), rs)
         eR[lo:hi] = e_
         reset[lo:hi] = rs
-    octx = offset_contexts(eR, reset)
+    octx = offset_contexts(eR, reset, R)
     X = _segcumsum(dec.values(octx, t_X), reset) if nr else np.zeros(0, np.int64)
     Y = _segcumsum(dec.values(octx, t_Y), reset) if nr else np.zeros(0, np.int64)
     gq = fallback.decode(dec, ng, t_F) if ng else np.zeros((0, 3), np.int64)
