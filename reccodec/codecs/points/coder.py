@@ -84,12 +84,29 @@ def table_model(lv: np.ndarray):
     return constriction.stream.model.Categorical(LEVEL_P[lv], perfect=False)
 
 
+class _Models:
+    """Entropy models built on first use (most context classes of a small cloud are never used)."""
+
+    def __init__(self, levels):
+        self.levels = levels
+        self.cache: dict = {}
+
+    def __len__(self) -> int:
+        return len(self.levels)
+
+    def __getitem__(self, k: int):
+        m = self.cache.get(k)
+        if m is None:
+            m = self.cache[k] = table_model(self.levels[k])
+        return m
+
+
 class Tables:
     """A set of static token tables (one per context class) and their models."""
 
     def __init__(self, levels: list[np.ndarray]):
         self.levels = levels
-        self.models = [table_model(lv) for lv in levels]
+        self.models = _Models(levels)
 
     @classmethod
     def fit(cls, tok: np.ndarray, ctx: np.ndarray, K: int) -> "Tables":

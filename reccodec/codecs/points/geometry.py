@@ -67,12 +67,15 @@ class Frame:
         rho = (R + 0.5) * self.s_r
         sy = rho * self.cos_el[ring] / self.s_t
         phi = self.phase[ring] + c.astype(np.float64) * self.daz + Y.astype(np.float64) / sy
-        th = self.el[ring] + self.tilt[0] * np.cos(phi) + self.tilt[1] * np.sin(phi) + X.astype(np.float64) * self.s_t / rho
+        cp, sp = np.cos(phi), np.sin(phi)
+        th = self.el[ring] + X.astype(np.float64) * self.s_t / rho
+        if self.tilt[0] or self.tilt[1]:
+            th += self.tilt[0] * cp + self.tilt[1] * sp
         r = R * self.s_r
         rxy = r * np.cos(th)
         out = np.empty((len(R), 3))
-        out[:, 0] = rxy * np.cos(phi)
-        out[:, 1] = rxy * np.sin(phi)
+        out[:, 0] = rxy * cp
+        out[:, 1] = rxy * sp
         out[:, 2] = self.off[ring] + r * np.sin(th)
         return out
 

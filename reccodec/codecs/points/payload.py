@@ -68,9 +68,11 @@ def _dist(a, b):
     return np.sqrt(((a - b) ** 2).sum(axis=1))
 
 
-def _segcumsum(v: np.ndarray, reset: np.ndarray) -> np.ndarray:
+def _segcumsum(v: np.ndarray, reset: np.ndarray, lr: np.ndarray | None = None) -> np.ndarray:
+    """Cumulative sums restarting at every reset; ``lr`` (index of the last reset) may be given."""
     cs = np.cumsum(v)
-    lr = np.maximum.accumulate(np.where(reset, np.arange(len(v)), 0))
+    if lr is None:
+        lr = np.maximum.accumulate(np.where(reset, np.arange(len(v)), 0))
     return cs - (cs[lr] - v[lr])
 
 
@@ -367,8 +369,9 @@ def _decode(buf: bytes):
         eR[lo:hi] = e_
         reset[lo:hi] = rs
     octx = offset_contexts(eR, reset, R)
-    X = _segcumsum(dec.values(octx, t_X), reset) if nr else np.zeros(0, np.int64)
-    Y = _segcumsum(dec.values(octx, t_Y), reset) if nr else np.zeros(0, np.int64)
+    lr = np.maximum.accumulate(np.where(reset, np.arange(nr), 0)) if nr else None
+    X = _segcumsum(dec.values(octx, t_X), reset, lr) if nr else np.zeros(0, np.int64)
+    Y = _segcumsum(dec.values(octx, t_Y), reset, lr) if nr else np.zeros(0, np.int64)
     gq = fallback.decode(dec, ng, t_F) if ng else np.zeros((0, 3), np.int64)
     I = None
     if has_i:
