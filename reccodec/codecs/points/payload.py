@@ -23,7 +23,7 @@ from .ring import assign, azimuth_step
 MAGIC = b"RPT"
 VERSION = 1
 MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm differences use the rest
-MAX_POINTS = 1 << 28
+MAX_POINTS = 1 << 26
 R_LIMIT = 1 << 31
 _HEAD = struct.Struct("<7d3d")
 _DEBUG = bool(__import__("os").environ.get("RECCODEC_POINTS_DEBUG"))
@@ -66,6 +66,14 @@ def _slack(p32: np.ndarray) -> float:
 
 def _dist(a, b):
     return np.sqrt(((a - b) ** 2).sum(axis=1))
+
+
+def _value_crc(c, R, X, Y, gq, K) -> int:
+    """CRC-32 of the decoded integers (int32 little-endian, decoding order): c, R, X, Y, grid cells, intensity."""
+    crc = 0
+    for a in (c, R, X, Y, gq.reshape(-1)) + ((K,) if K is not None else ()):
+        crc = zlib.crc32(np.ascontiguousarray(a, dtype="<i4"), crc)
+    return crc
 
 
 def _segcumsum(v: np.ndarray, reset: np.ndarray, lr: np.ndarray | None = None) -> np.ndarray:
@@ -246,6 +254,7 @@ def encode(
     head += _HEAD.pack(max_error, s_r, s_t, s_f, daz, float(tilt[0]), float(tilt[1]), *[float(v) for v in origin])
     if has_i:
         head += struct.pack("<Bdd", imode, iscale, ioff)
+    head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K if has_i else None))
     body = bytes(head) + zside + words + raw
     blob = body + struct.pack("<I", zlib.crc32(body))
     stats = {"points": n, "ring_coded": int(len(rp)), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L}
@@ -304,6 +313,10 @@ def _decode(buf: bytes):
         pos += 17
         if imode not in (1, 2, 3) or not (np.isfinite(iscale) and np.isfinite(ioff)):
             raise CodingError("bad intensity mode")
+    if pos + 4 > len(buf):
+        raise CodingError("truncated header")
+    (vcrc,) = struct.unpack_from("<I", buf, pos)
+    pos += 4
     rawsize = nraw * 3 * (4 if out32 else 8)
     if pos + nside + 4 * nwords + rawsize + 4 != len(buf):
         raise CodingError("payload length does not match its header")
@@ -380,6 +393,8 @@ def _decode(buf: bytes):
         I = inten.from_ints(imode, iscale, ioff, K)
     if not dec.done():
         raise CodingError("trailing data in the entropy stream")
+    if _value_crc(c, R, X, Y, gq, K if has_i else None) != vcrc:
+        raise CodingError("decoded values fail their checksum")
 
     out = np.empty((n, 3), dtype=np.float32 if out32 else np.float64)
     if nr:
