@@ -62,11 +62,23 @@ def _range_lasers_frame() -> bytes:
     return api.compress(_small_cloud(), codec="range", sensor=_laser_sensor(), max_error=0.01, latent=False).data
 
 
+def _points_frame() -> bytes:
+    pts = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
+    # points no laser takes (fallback grid) and far ones only float32 holds (raw), after the scan
+    extra = np.array([[5.0 + 0.1 * i, -2.0, 20.0 + 0.05 * i, 0.5] for i in range(8)]
+                     + [[1e6, 2e6, 3.0, 0.25], [-1e6, 5.0, 7.0, 0.75]], np.float32)
+    pts = np.concatenate([pts, extra])
+    src = {"format": "bin", "name": "kitti00_000000.bin", "suffix": ".bin", "intensity": True}
+    return api.compress(pts[:, :3].copy(), intensity=pts[:, 3].copy(), codec="points", sensor="kitti-hdl64",
+                        max_error=0.01, source=src, latent=False).data
+
+
 VECTORS = {
     "frame_v1.rec": _container_frame,
     "archive_v1.rec": _archive,
     "range_v1.rec": _range_frame,
     "range_lasers_v1.rec": _range_lasers_frame,
+    "points_v1.rec": _points_frame,
 }
 
 
@@ -98,8 +110,14 @@ def test_reader_decodes_golden(regen_golden):
     lp, lh = api.decompress((GOLDEN / "range_lasers_v1.rec").read_bytes())
     got["range_lasers_v1.rec"] = {"points": len(lp), "sha256": _digest(lp)}
     assert lh["sensor"]["projection"] == "lasers" and lh["sensor"]["lasers"] == _laser_sensor().lasers.to_dict()
+    cloud, pheader = api.decompress_cloud((GOLDEN / "points_v1.rec").read_bytes())
+    got["points_v1.rec"] = {"points": len(cloud), "sha256": _digest(cloud.xyz),
+                            "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
     if regen_golden:
         manifest_path.write_text(json.dumps(got, indent=2) + "\n")
     manifest = json.loads(manifest_path.read_text())
     assert manifest == got
     assert header["codec"] == "range" and header["codec_params"]["max_error"] == 0.01
+    p = pheader["codec_params"]
+    assert pheader["codec"] == "points" and p["ring_coded"] + p["fallback"] + p["raw"] == len(cloud)
+    assert p["ring_coded"] > 0 and p["fallback"] > 0 and p["raw"] > 0  # all three sections

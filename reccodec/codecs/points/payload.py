@@ -58,10 +58,10 @@ def steps(e: float, split: float = 1.5) -> tuple[float, float, float]:
     return float(split * s_t), float(s_t), float(b / np.sqrt(3))
 
 
-def _slack(p32: np.ndarray) -> float:
-    """Room for float32 rounding flips of a decoded coordinate (two ulps at the largest magnitude)."""
-    m = float(np.abs(p32).max()) if len(p32) else 0.0
-    return 2.0 * float(np.spacing(np.float32(m))) * np.sqrt(3)
+def _slack(p: np.ndarray, e: float) -> np.ndarray:
+    """Per point: room for float32 rounding flips of its decoded coordinates (two ulps each)."""
+    m = (np.abs(p).max(axis=1) if len(p) else np.zeros(0)) + e
+    return 2.0 * np.sqrt(3) * np.spacing(m.astype(np.float32)).astype(np.float64)
 
 
 def _dist(a, b):
@@ -95,7 +95,6 @@ def encode(
     ring_attr=None,
     intensity_bits: int | None = None,
     split: float = 1.5,
-    half_grid: bool | None = None,
 ) -> tuple[bytes, dict]:
     """Encode finite points; returns (payload, stats)."""
     p = np.asarray(xyz, dtype=np.float64)
@@ -105,7 +104,7 @@ def encode(
     out32 = np.asarray(xyz).dtype != np.float64
     s_r, s_t, s_f = steps(max_error, split)
     pout = p.astype(np.float32).astype(np.float64) if out32 else p
-    lim = max_error - _slack(p)
+    lim = max_error - _slack(p, max_error) if out32 else np.full(n, max_error * (1 - 1e-9))
 
     # ---- rings
     L = 0
@@ -122,7 +121,7 @@ def encode(
             rp = np.flatnonzero(ring >= 0)
     if len(rp):
         c, R, X, Y, err = fr.quantize(p[rp], ring[rp])
-        ok = (R < R_LIMIT) & (np.abs(X) < R_LIMIT) & (np.abs(Y) < R_LIMIT) & (err <= lim)
+        ok = (R < R_LIMIT) & (np.abs(X) < R_LIMIT) & (np.abs(Y) < R_LIMIT) & (err <= lim[rp])
         if not ok.all():
             keep = np.flatnonzero(ok)
             rp, c, R, X, Y = rp[keep], c[keep], R[keep], X[keep], Y[keep]
@@ -137,7 +136,7 @@ def encode(
         q = fallback.cells_xyz(gq, s_f, origin)
         if out32:
             q = q.astype(np.float32).astype(np.float64)
-        gok &= _dist(q, pout[rest]) <= lim
+        gok &= _dist(q, pout[rest]) <= lim[rest]
     gp, rawp = rest[gok], rest[~gok]
     gq = gq[gok]
     go = fallback.sort_order(gq)
