@@ -13,7 +13,7 @@ from reccodec.container import RecFile
 from reccodec.errors import RecError
 
 
-@pytest.fixture(scope="module", params=["range", "recnet"])
+@pytest.fixture(scope="module", params=["range", "recnet", "points"])
 def rec_bytes(request, kitti_points):
     pts = kitti_points[::4, :3].copy()
     return api.compress(pts, codec=request.param, sensor="kitti-hdl64").data

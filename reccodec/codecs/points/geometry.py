@@ -140,14 +140,25 @@ def range_contexts(dc, B, hasB, first, treset: int, dtyp: int):
     return reset, np.where(hasB, act * 9 + dcb * 3 + rb, N_RCTX - 1)
 
 
-def reference_ranges(lay, i: int, c: np.ndarray, R: np.ndarray) -> np.ndarray | None:
-    """Ranges of ring i's reference ring at the columns nearest to ring i's columns."""
-    a = lay.ref[i]
-    if a < 0:
-        return None
-    lo, hi = lay.start[i], lay.start[i + 1]
-    alo, ahi = lay.start[a], lay.start[a + 1]
-    return R[alo:ahi][above_index(c[alo:ahi], c[lo:hi])]
+def reference_index(lay, c: np.ndarray) -> np.ndarray:
+    """Per ring point: the index of the point of its reference ring whose column is nearest
+    (ties: the left one), or -1 without a reference. Points are sorted by ring, then column."""
+    L = len(lay.counts)
+    pos = np.repeat(np.arange(L, dtype=np.int64), lay.counts)
+    ref = np.asarray(lay.ref + [-1], dtype=np.int64)[pos] if L else pos
+    jref = np.full(len(c), -1, dtype=np.int64)
+    has = np.flatnonzero(ref >= 0)
+    if len(has) == 0:
+        return jref
+    key = (pos << 32) | c
+    a = ref[has]
+    cq = c[has]
+    j = np.searchsorted(key, (a << 32) | cq)
+    lo, hi = lay.start[a], lay.start[a + 1] - 1
+    jl = np.clip(j - 1, lo, hi)
+    jr = np.clip(j, lo, hi)
+    jref[has] = np.where(np.abs(c[jl] - cq) <= np.abs(c[jr] - cq), jl, jr)
+    return jref
 
 
 N_RCTX = 8 * 9 + 1

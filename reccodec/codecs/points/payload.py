@@ -16,7 +16,7 @@ import zstandard
 from ...errors import CodecError
 from . import fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, tokenize, zigzag
-from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_ranges
+from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
 from .laser import LaserTable
 from .ring import assign, azimuth_step
 
@@ -165,13 +165,9 @@ def encode(
     treset = 4 * dtyp
 
     # range residuals and contexts
-    B = np.zeros(len(rp), np.int64)
-    hasB = np.zeros(len(rp), bool)
-    for i in lay.rings:
-        Bi = reference_ranges(lay, i, c, R)
-        if Bi is not None:
-            B[lay.start[i] : lay.start[i + 1]] = Bi
-            hasB[lay.start[i] : lay.start[i + 1]] = True
+    jref = reference_index(lay, c)
+    hasB = jref >= 0
+    B = np.where(hasB, R[np.maximum(jref, 0)], 0) if len(rp) else np.zeros(0, np.int64)
     reset, rctx = range_contexts(dc, B, hasB, first, treset, dtyp)
     prev = np.concatenate([[0], R[:-1]])
     eR = R - np.where(reset, B, prev)
@@ -363,18 +359,18 @@ def _decode(buf: bytes):
     c = _segcumsum(dc, reset_c) if nr else dc
     R = np.zeros(nr, np.int64)
     eR = np.zeros(nr, np.int64)
+    if nr and c.max() >= (1 << 31):
+        raise CodingError("decoded column out of range")
+    jref = reference_index(lay, c) if nr else np.zeros(0, np.int64)
+    hasB = jref >= 0
+    jr0 = np.maximum(jref, 0)
     B = np.zeros(nr, np.int64)
-    hasB = np.zeros(nr, bool)
     reset = np.zeros(nr, bool)
     for s0, s1 in lay.steps:
         lo, hi = lay.start[s0], lay.start[s1]
         if lo == hi:
             continue
-        for i in range(s0, s1):
-            Bi = reference_ranges(lay, i, c, R) if counts[i] else None
-            if Bi is not None:
-                B[lay.start[i] : lay.start[i + 1]] = Bi
-                hasB[lay.start[i] : lay.start[i + 1]] = True
+        B[lo:hi] = np.where(hasB[lo:hi], R[jr0[lo:hi]], 0)
         rs, cx = range_contexts(dc[lo:hi], B[lo:hi], hasB[lo:hi], first[lo:hi], treset, dtyp)
         e_ = dec.values(cx, t_R)
         R[lo:hi] = _segcumsum(e_ + np.where(rs, B[lo:hi], 0), rs)
