@@ -289,3 +289,18 @@ def test_decoder_fuzz_only_recerror():
         except RecError:
             pass
     assert time.perf_counter() - t0 < 120
+
+
+@pytest.mark.parametrize("suffix", [".pcd", ".ply"])
+def test_decoded_files_carry_intensity(tmp_path, suffix):
+    from reccodec.formats import read_points
+
+    src = tmp_path / "scan.bin"
+    load(SCAN90)[::6].tofile(src)
+    assert run("compress", src, "--codec", "points", "--no-latent", "-q").exit_code == 0
+    out = tmp_path / f"back{suffix}"
+    res = run("decompress", tmp_path / "scan.rec", "-o", out, "-q")
+    assert res.exit_code == 0, res.stderr
+    a, back = load(src), read_points(out)
+    assert back.intensity is not None
+    assert_matched(a[:, :3], back.xyz, 0.01, a[:, 3], back.intensity)
