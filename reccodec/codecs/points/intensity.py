@@ -62,9 +62,12 @@ def from_ints(mode: int, scale: float, offset: float, k: np.ndarray) -> np.ndarr
 
 
 # --------------------------------------------------------------------------- prediction
-# Ring points are coded in two passes (lifting): the even points of each ring (ring-local index
-# 0, 2, 4, ...) as deltas along the ring, then the odd points from the mean of their two even
-# neighbours, with a context of how much those neighbours differ. Other points: deltas.
+# Ring points are coded by lifting over LEVELS levels: the base points of each ring (ring-local
+# index divisible by 2^LEVELS) as deltas along the ring, then, level by level, the points halfway
+# between known ones (index ≡ 2^l mod 2^(l+1)) from the mean of their two neighbours at distance
+# 2^l (the left one twice past the ring's end), with a context of how much those differ.
+# Other points: deltas.
+LEVELS = 3
 N_EVEN_CTX = 8
 N_ODD_CTX = 6 * 8
 N_ICTX = N_EVEN_CTX + N_ODD_CTX + 1
@@ -75,46 +78,55 @@ def _lg(v):
 
 
 class Lifting:
-    """Index sets of the two passes for ring points with ring starts ``first`` (mask), n_rest others."""
+    """Index sets of the lifting passes for ring points with ring starts ``first`` (mask), n_rest others."""
 
     def __init__(self, first: np.ndarray, n_rest: int):
         nr = len(first)
         idx = np.arange(nr)
         start = np.maximum.accumulate(np.where(first, idx, 0)) if nr else idx
         local = idx - start
-        self.even = np.flatnonzero(local % 2 == 0)
-        self.odd = np.flatnonzero(local % 2 == 1)
+        cnt = np.diff(np.concatenate([np.flatnonzero(first), [nr]])) if nr else np.zeros(0, np.int64)
+        end = np.repeat(start[first] + cnt, cnt) if nr else idx  # one past each point's ring
+        top = 1 << LEVELS
+        self.even = np.flatnonzero(local % top == 0)
         self.even_first = first[self.even]
-        nxt = self.odd + 1
-        ok = nxt < nr
-        ok[ok] &= ~first[nxt[ok]]
-        self.next = np.where(ok, nxt, self.odd - 1)  # no next even point: the previous one twice
+        self.levels = []
+        for lvl in range(LEVELS - 1, -1, -1):
+            h = 1 << lvl
+            sel = np.flatnonzero(local % (2 * h) == h)
+            nxt = sel + h
+            self.levels.append((sel, sel - h, np.where(nxt < end[sel], nxt, sel - h)))
         self.nr, self.n_rest = nr, n_rest
 
-    def predict_odd(self, K):
-        a, b = K[self.odd - 1], K[self.next]
-        return (a + b) >> 1, np.minimum(_lg(a - b), 5) * 8 + np.minimum(_lg((a + b) >> 1), 7)
+    @staticmethod
+    def _pred(K, a, b):
+        ka, kb = K[a], K[b]
+        return (ka + kb) >> 1, np.minimum(_lg(ka - kb), 5) * 8 + np.minimum(_lg((ka + kb) >> 1), 7)
 
     def encode_streams(self, K, even_ctx):
         """[(values, contexts, count)] in decoding order."""
         Ke = K[self.even]
         de = Ke - np.where(self.even_first, 0, np.concatenate([[0], Ke[:-1]]))
-        pred, oc = self.predict_odd(K)
-        do = K[self.odd] - pred
+        out = [(de, even_ctx, len(de))]
+        for sel, a, b in self.levels:
+            pred, oc = self._pred(K, a, b)
+            out.append((K[sel] - pred, oc + N_EVEN_CTX, len(sel)))
         rest = K[self.nr :]
-        dr = np.diff(rest, prepend=0)
-        return [(de, even_ctx, len(de)), (do, oc + N_EVEN_CTX, len(do)), (dr, np.full(len(dr), N_ICTX - 1), len(dr))]
+        out.append((np.diff(rest, prepend=0), np.full(len(rest), N_ICTX - 1), len(rest)))
+        return out
 
     def decode(self, read, even_ctx) -> np.ndarray:
         """``read(ctx)`` returns residuals for the contexts."""
         K = np.zeros(self.nr + self.n_rest, np.int64)
         de = read(even_ctx)
-        cs = np.cumsum(de)
-        lr = np.maximum.accumulate(np.where(self.even_first, np.arange(len(de)), 0)) if len(de) else np.zeros(0, np.int64)
-        K[self.even] = cs - (cs[lr] - de[lr]) if len(de) else de
-        if len(self.odd):
-            pred, oc = self.predict_odd(K)
-            K[self.odd] = pred + read(oc + N_EVEN_CTX)
+        if len(de):
+            cs = np.cumsum(de)
+            lr = np.maximum.accumulate(np.where(self.even_first, np.arange(len(de)), 0))
+            K[self.even] = cs - (cs[lr] - de[lr])
+        for sel, a, b in self.levels:
+            if len(sel):
+                pred, oc = self._pred(K, a, b)
+                K[sel] = pred + read(oc + N_EVEN_CTX)
         if self.n_rest:
             K[self.nr :] = np.cumsum(read(np.full(self.n_rest, N_ICTX - 1)))
         return K
