@@ -15,26 +15,24 @@ import numpy as np
 from .laser import MAX_LASERS, LaserTable
 
 
-def _model_elev(el, off, tilt, k, rxy, z, phi):
-    th = np.arctan2(z - off[k], rxy)
-    return th - el[k] - tilt[0] * np.cos(phi) - tilt[1] * np.sin(phi)
-
-
-def _nearest(el, off, tilt, rxy, z, phi):
-    """Index of the nearest laser and the residual (radians), searched per group of similar offsets."""
-    t = tilt[0] * np.cos(phi) + tilt[1] * np.sin(phi)
+def _nearest(el, off, t, rxy, z, r):
+    """Index of the nearest laser and the residual (radians) for tilt term t, searched per group
+    of similar offsets: one arctan per group, each candidate's own offset to first order."""
     best_k = np.zeros(len(z), np.int64)
     best_e = np.full(len(z), np.inf)
     grp = np.round(off / 0.05).astype(np.int64)
+    cr = rxy / np.maximum(r, 1e-9)  # cos(elevation) / range, times range
+    inv = cr / np.maximum(r, 1e-9)
     for g in np.unique(grp).tolist():
         ks = np.flatnonzero(grp == g)
         ks = ks[np.argsort(el[ks])]
         es = el[ks]
-        th0 = np.arctan2(z - off[ks].mean(), rxy) - t
+        og = float(off[ks].mean())
+        th0 = np.arctan2(z - og, rxy) - t
         j = np.searchsorted(es, th0)
-        for dj in (-2, -1, 0, 1):
+        for dj in (-1, 0):
             k = ks[np.clip(j + dj, 0, len(ks) - 1)]
-            e = _model_elev(el, off, tilt, k, rxy, z, phi)
+            e = th0 - el[k] - (off[k] - og) * inv
             better = np.abs(e) < np.abs(best_e)
             best_k = np.where(better, k, best_k)
             best_e = np.where(better, e, best_e)
@@ -178,14 +176,15 @@ def _fit_tilt_cs(res, c, s, w):
 
 
 def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
-    phi = np.arctan2(sphi, cphi)
     L = len(table)
+    r = np.sqrt(rxy * rxy + z * z)
     el = np.radians(np.asarray(table.elevations, dtype=np.float64))
     off = table.offsets_or_zero.copy()
     tilt = np.zeros(2)
     for it in range(iterations + 1):
-        ring, res = _nearest(el, off, tilt, rxy, z, phi)
+        ring, res = _nearest(el, off, tilt[0] * cphi + tilt[1] * sphi, rxy, z, r)
         if it == iterations:
+            res = _res(el, off, tilt, ring, rxy, z, cphi, sphi)
             break
         sp = _spacing(el)
         w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)
