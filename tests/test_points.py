@@ -304,3 +304,12 @@ def test_decoded_files_carry_intensity(tmp_path, suffix):
     a, back = load(src), read_points(out)
     assert back.intensity is not None
     assert_matched(a[:, :3], back.xyz, 0.01, a[:, 3], back.intensity)
+
+
+def test_non_finite_intensity_is_kept_bit_exact():
+    a = load(SCAN90)[::30].copy()
+    inten = a[:, 3].copy()
+    inten[::9] = np.nan
+    inten[1] = np.inf
+    cloud, _, _ = roundtrip(a[:, :3], inten)
+    assert np.array_equal(np.sort(cloud.intensity.view(np.uint32)), np.sort(inten.view(np.uint32)))

@@ -28,12 +28,15 @@ def _unsortable(k: np.ndarray) -> np.ndarray:
 
 def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndarray]:
     """(mode, scale, offset, integers k >= 0) for the intensity of every point."""
-    v = np.asarray(values)
-    v32 = v.astype(np.float32)
-    if not np.isfinite(v32).all():
-        v32 = np.nan_to_num(v32, nan=0.0, posinf=np.finfo(np.float32).max, neginf=np.finfo(np.float32).min)
+    v32 = np.ascontiguousarray(np.asarray(values), dtype=np.float32)
     if len(v32) == 0:
         return GRID, 1.0, 0.0, np.zeros(0, np.int64)
+    fin = np.isfinite(v32)
+    if not fin.all():
+        if bits is None:  # NaN or inf values: their bit patterns, losslessly
+            k = _sortable(v32)
+            return FLOAT, 1.0, float(k.min()), k - int(k.min())
+        v32 = np.where(fin, v32, v32[fin].min() if fin.any() else 0.0).astype(np.float32)
     lo, hi = float(v32.min()), float(v32.max())
     if bits is not None:
         bits = int(bits)
