@@ -120,14 +120,6 @@ class RingLayout:
         self.steps = [(bounds[k], bounds[k + 1]) for k in range(len(bounds) - 1)]
 
 
-def above_index(ca: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Index in the ring above of the column nearest each column c (ties: the left one)."""
-    j = np.searchsorted(ca, c)
-    jl = np.maximum(j - 1, 0)
-    jr = np.minimum(j, len(ca) - 1)
-    return np.where(np.abs(ca[jl] - c) <= np.abs(ca[jr] - c), jl, jr)
-
-
 def range_contexts(dc, B, hasB, first, treset: int, dtyp: int):
     """(reset mask, context class) of range residuals over whole rings; B = reference-ring ranges."""
     reset = first | (dc > treset)

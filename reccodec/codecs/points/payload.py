@@ -26,7 +26,6 @@ MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm d
 MAX_POINTS = 1 << 26
 R_LIMIT = 1 << 31
 _HEAD = struct.Struct("<7d3d")
-_DEBUG = bool(__import__("os").environ.get("RECCODEC_POINTS_DEBUG"))
 
 
 def _varint(v: int) -> bytes:
@@ -185,9 +184,6 @@ def encode(
         eI = np.concatenate([v for v, _, _ in ist])
         ictx = np.concatenate([cx for _, cx, _ in ist])
     # ---- tables
-    def tt(e):
-        return tokenize(zigzag(e))[0]
-
     k_dc, k_R, k_X, k_Y = (tokenize(zigzag(v)) for v in (dc, eR, eX, eY))
     zero = np.zeros(len(dc), np.int64)
     t_dc = Tables.fit(k_dc[0], zero, 1)
@@ -200,21 +196,6 @@ def encode(
         t_I = Tables.fit(k_I[0], ictx, inten.N_ICTX)
     tabs = [t_dc, t_R, t_X, t_Y] + t_F + ([t_I] if has_i else [])
 
-    if _DEBUG:
-        from .coder import LEVEL_P, TNRAW
-        def bits(e, ctx, t):
-            tok = tt(e)
-            ctx = np.zeros(len(e), np.int64) if ctx is None else ctx
-            tot = 0.0
-            for k, lv in enumerate(t.levels):
-                m = ctx == k
-                if m.any():
-                    pr = LEVEL_P[lv] / LEVEL_P[lv].sum()
-                    tot += -np.log2(pr[tok[m]]).sum()
-            return (tot + TNRAW[tok].sum()) / max(n, 1)
-        print("bpp dc %.3f R %.3f X %.3f Y %.3f I %.3f | side %d B, ring %d grid %d" % (
-            bits(dc, None, t_dc), bits(eR, rctx, t_R), bits(eX, octx, t_X), bits(eY, octx, t_Y),
-            bits(eI, ictx, t_I) if has_i else 0, len(zstandard.ZstdCompressor(level=19).compress(b"".join(t.to_bytes() for t in tabs))), len(rp), len(gp)))
     enc = Encoder()
     enc.tokenized(k_dc, zero, t_dc)
     enc.values_steps(k_R, rctx, t_R, [int(lay.start[a]) for a, _ in lay.steps] + [len(rp)])
