@@ -39,7 +39,7 @@ from reccodec.sensor import get_sensor  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path("/work/shared/data/kitti/sequences/00/velodyne")
 ERRORS = (0.002, 0.005, 0.01, 0.02)
-D1_SWEEP = (0.012, 0.014, 0.016, 0.018)  # extra bounds for the geometry-at-D1 target
+D1_SWEEP = (0.012, 0.014, 0.0145, 0.015, 0.016, 0.018)  # extra bounds for the geometry-at-D1 target
 DRACO_BITS = range(9, 21)
 # Published means on KITTI (RENO's per-frame CSVs; G-PCC v23 octree, angular off): (G-PCC bpp, D1, RENO bpp)
 PUBLISHED = [("16-bit", 14.71, 93.8, 12.67), ("15-bit", 11.74, 88.1, None), ("14-bit", 8.73, 82.2, 7.31),

@@ -67,6 +67,40 @@ def _dist(a, b):
     return np.sqrt(((a - b) ** 2).sum(axis=1))
 
 
+EL_Q, OFF_Q, PH_Q = 1e-4, 1e-4, 1 << 16  # laser table units: degrees, metres, azimuth steps
+
+
+def _quantize_lasers(el_deg, off, ph, daz):
+    return (np.round(np.asarray(el_deg) / EL_Q).astype(np.int64), np.round(np.asarray(off) / OFF_Q).astype(np.int64),
+            np.round(np.asarray(ph) / daz * PH_Q).astype(np.int64))
+
+
+def _dequantize_lasers(eq, oq, pq, daz):
+    return eq * EL_Q, oq * OFF_Q, pq * (daz / PH_Q)
+
+
+def _pack_lasers(eq, oq, pq, counts) -> bytes:
+    """Per laser: zigzag varints of the elevation and offset steps from the laser before, the phase, then the count."""
+    out = bytearray()
+    de, do = np.diff(eq, prepend=0), np.diff(oq, prepend=0)
+    for a, b, c, k in zip(de.tolist(), do.tolist(), pq.tolist(), np.asarray(counts).tolist()):
+        for v in (a, b, c):
+            out += _varint((v << 1) ^ (v >> 63) if v >= 0 else ((-v) << 1) - 1)
+        out += _varint(k)
+    return bytes(out)
+
+
+def _unpack_lasers(buf: bytes, pos: int, L: int):
+    vals = np.zeros((L, 4), np.int64)
+    for i in range(L):
+        for j in range(4):
+            v, pos = _read_varint(buf, pos)
+            if v >= 1 << 40:
+                raise CodingError("bad laser table")
+            vals[i, j] = (v >> 1) ^ -(v & 1) if j < 3 else v
+    return np.cumsum(vals[:, 0]), np.cumsum(vals[:, 1]), vals[:, 2], vals[:, 3], pos
+
+
 def _value_crc(c, R, X, Y, gq, K) -> int:
     """CRC-32 of the decoded integers (int32 little-endian, decoding order): c, R, X, Y, grid cells, intensity."""
     crc = 0
@@ -116,7 +150,8 @@ def encode(
             L = len(tab)
             daz = np.radians(azimuth_step(p, ring, tab.azimuth_step))
             ph = phases(p, np.maximum(ring, 0), L, daz)
-            fr = Frame(tab.elevations, tab.offsets_or_zero, ph, tilt, s_r, s_t, daz)
+            lq = _quantize_lasers(np.asarray(tab.elevations), tab.offsets_or_zero, ph, daz)
+            fr = Frame(*_dequantize_lasers(*lq, daz), tilt, s_r, s_t, daz)
             rp = np.flatnonzero(ring >= 0)
     if len(rp):
         c, R, X, Y, err = fr.quantize(p[rp], ring[rp])
@@ -212,13 +247,10 @@ def encode(
     # ---- side section (zstd): laser table, phases, model tables
     side = bytearray()
     if L:
-        side += np.asarray(tab.elevations, dtype="<f4").tobytes()
-        side += np.asarray(fr.off, dtype="<f4").tobytes()
-        side += np.asarray(fr.phase, dtype="<f4").tobytes()
-        side += np.asarray(counts, dtype="<u4").tobytes()
+        side += _pack_lasers(*lq, np.bincount(ring[rp], minlength=L))  # counts per laser, table order
     for t in tabs:
         side += t.to_bytes()
-    zside = zstandard.ZstdCompressor(level=9).compress(bytes(side))
+    zside = zstandard.ZstdCompressor(level=19).compress(bytes(side))
 
     raw = p[rawp].astype("<f4" if out32 else "<f8").tobytes()
     flags = (1 if has_i else 0) | (0 if out32 else 2)
@@ -304,17 +336,11 @@ def _decode(buf: bytes):
 
     sp = 0
     if L:
-        if len(side) < 16 * L:
-            raise CodingError("side section truncated")
-        el = np.frombuffer(side, "<f4", L, 0).astype(np.float64)
-        off = np.frombuffer(side, "<f4", L, 4 * L).astype(np.float64)
-        ph = np.frombuffer(side, "<f4", L, 8 * L).astype(np.float64)
-        counts = np.frombuffer(side, "<u4", L, 12 * L).astype(np.int64)
-        if not (np.isfinite(el).all() and np.isfinite(off).all() and np.isfinite(ph).all()):
+        eq, oq, pq, per_laser, sp = _unpack_lasers(side, 0, L)
+        el, off, ph = _dequantize_lasers(eq, oq, pq, daz)
+        if np.abs(el).max() >= 90 or per_laser.sum() != nr:
             raise CodingError("bad laser table")
-        if np.abs(el).max() >= 90 or counts.sum() != nr:
-            raise CodingError("bad laser table")
-        sp = 16 * L
+        counts = per_laser[np.argsort(-np.radians(el), kind="stable")]  # coding order
     elif nr:
         raise CodingError("ring points without lasers")
     else:
