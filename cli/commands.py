@@ -412,7 +412,11 @@ def _print_info(d: dict) -> None:
         f"  codec       {d['codec']} {json.dumps(_short(d['codec_params']))}",
         f"  sensor      {s['name']}: {s['fov_up']:+g}/{s['fov_down']:+g} deg, {s['height']}x{s['width']}"
         + (" (a row per laser)" if s.get("projection") == "lasers" else ""),
-        f"  points      {human(d['points'])} in, {human(d['projected_points'] or 0)} kept as range-image pixels",
+        f"  points      {human(d['points'])} in, " + (
+            f"{human(sum(int(d['codec_params'].get(k, 0)) for k in ('ring_coded', 'fallback', 'raw')))} back "
+            f"({human(d['codec_params'].get('ring_coded', 0))} ring-coded, "
+            f"{human(d['codec_params'].get('fallback', 0))} grid, {human(d['codec_params'].get('raw', 0))} raw)"
+            if d["codec"] == "points" else f"{human(d['projected_points'] or 0)} kept as range-image pixels"),
         f"  sizes       header {human(d['header_bytes'])} B, payload {human(d['payload_bytes'])} B, "
         f"file {human(d['file_bytes'])} B" + (f", ratio {d['ratio']:.2f}x" if d.get("ratio") else ""),
         f"  source      {d['source'].get('name', '?')} ({d['source'].get('format', '?')})",
