@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import container
-from .codecs import codec_class, get_codec
+from .codecs import codec_class, codec_ids, get_codec
 from .errors import CodecError, ContainerError, InputError, SensorError
 from .cloud import Cloud
 from .projection import ProjectionStats, project
@@ -112,8 +112,16 @@ def compress(
         extra = {k: v[finite] for k, v in extra.items()}
     if isinstance(sensor, str) and sensor.strip().lower() == "auto" and len(pts) == 0:
         sensor = "kitti-hdl64"  # nothing to estimate from; the frame is empty anyway
-    sens = get_sensor(sensor, points=pts, ring=extra.get("ring"))
     choice = None
+    try:
+        sens = get_sensor(sensor, points=pts, ring=extra.get("ring"))
+    except SensorError:
+        # a cloud no sensor fits (tiny, degenerate) still codes with a codec that needs none
+        cid = AUTO_FALLBACK if str(codec).strip().lower() == "auto" else codec
+        if not (isinstance(sensor, str) and sensor.strip().lower() == "auto") or cid not in codec_ids() \
+                or codec_class(cid).needs_sensor:
+            raise
+        sens, codec, choice = get_sensor("kitti-hdl64"), cid, "no sensor fits the cloud"
     if str(codec).strip().lower() == "auto":
         codec, choice = choose_codec(sens, **codec_options)
     enc = get_codec(codec, **codec_options)

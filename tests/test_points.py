@@ -220,7 +220,7 @@ def test_bad_options_rejected():
     with pytest.raises(CodecError):
         PointsCodec(intensity_bits=17)
     with pytest.raises(CodecError):
-        api.compress(np.zeros((5, 3), np.float32), codec="range", intensity_bits=8)
+        api.compress(np.ones((5, 3), np.float32), codec="range", sensor="kitti-hdl64", intensity_bits=8)
 
 
 def test_laser_table_travels_as_a_dict():
