@@ -74,6 +74,8 @@ def check_target(path: str, force: bool) -> None:
 
 def atomic_write_bytes(path: str, data: bytes, force: bool) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder and a rename."""
+    from reccodec.formats.registry import _umask
+
     check_target(path, force)
     d = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=d)
@@ -82,6 +84,7 @@ def atomic_write_bytes(path: str, data: bytes, force: bool) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a .rec gets the usual mode
         os.replace(tmp, path)
     except BaseException:
         with _ignore_oserror():

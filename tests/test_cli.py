@@ -310,3 +310,12 @@ def test_console_script_real_process(scan, tmp_path):
     assert p.returncode == 1 and "Traceback" not in p.stderr and p.stderr.count("\n") == 1
     p = subprocess.run(cmd + ["compress", str(scan), "-q"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
+
+
+def test_written_rec_gets_the_umask_mode(tmp_path, kitti_path):
+    out = tmp_path / "scan.rec"
+    mask = os.umask(0o022)
+    os.umask(mask)
+    r = run("compress", kitti_path, "-o", str(out), "--codec", "range", "--no-latent", "-q")
+    assert r.exit_code == 0, r.stderr
+    assert (out.stat().st_mode & 0o777) == 0o666 & ~mask  # not mkstemp's 0600
