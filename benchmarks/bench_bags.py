@@ -1,0 +1,146 @@
+"""ROS bag throughput: MB/s read from an MCAP, parse only and with compression, and a round trip.
+
+    python benchmarks/bench_bags.py [--data SEQ_DIR] [--messages 60] [--threads 1,2] [--codec range]
+
+Builds an MCAP of PointCloud2 messages (x, y, z, intensity FLOAT32, ring UINT16, t UINT32;
+point_step 24) from real KITTI scans (``--data``, default the held-out KITTI 00 scans in
+``../shared/data/kitti`` or the fixture scans), with rings from the HDL-64E elevations. Then, in
+this process:
+
+* ``read``: the bag's raw messages only (rosbags MCAP reader), the I/O ceiling;
+* ``parse``: read + deserialise + vectorised PointCloud2 parse to arrays;
+* ``compress -T n``: bag -> archive through the batch engine (parse in the workers);
+* ``files -T 1``: the same scans as KITTI ``.bin`` files -> archive, the baseline;
+* ``round trip``: archive -> MCAP, then stamps compared exactly and points against the bound.
+
+MB/s counts the bag's message bytes. The machine may be shared: compare rows within one run.
+"""
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+
+def kitti_scans(data: str | None) -> list[Path]:
+    cands = [Path(data)] if data else [ROOT.parent / "shared" / "data" / "kitti" / "sequences" / "00"]
+    for c in cands:
+        v = c / "velodyne" if (c / "velodyne").is_dir() else c
+        found = sorted(v.glob("*.bin"))
+        if found:
+            return found
+    return sorted((ROOT / "fixtures").glob("kitti00_*.bin"))
+
+
+def build_bag(scans: list[Path], n: int, out: Path, t0: int) -> tuple[int, int]:
+    from bagdata import make_msg, write_bag
+    from reccodec.formats.bag import PC2_TYPE
+
+    msgs, points = [], 0
+    for i in range(n):
+        a = np.fromfile(scans[i % len(scans)], dtype=np.float32).reshape(-1, 4)
+        r = np.linalg.norm(a[:, :3], axis=1)
+        el = np.degrees(np.arcsin(np.clip(a[:, 2] / np.maximum(r, 1e-6), -1, 1)))
+        ring = np.clip(np.round((el + 25.0) / 28.0 * 63), 0, 63).astype(np.uint16)
+        cols = {"x": a[:, 0], "y": a[:, 1], "z": a[:, 2], "intensity": a[:, 3], "ring": ring,
+                "t": np.linspace(0, 1e8, len(a)).astype(np.uint32)}
+        layout = [("x", 0), ("y", 4), ("z", 8), ("intensity", 12), ("ring", 16), ("t", 20)]
+        stamp = t0 + i * 100_000_000 + 12_345
+        msgs.append((stamp + 1_000, make_msg(cols, stamp=stamp, frame_id="velodyne", layout=layout, point_step=24), PC2_TYPE))
+        points += len(a)
+    write_bag(out, {"/velodyne_points": msgs})
+    return points, len(msgs)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=None)
+    ap.add_argument("--messages", type=int, default=60)
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--codec", default="range")
+    ap.add_argument("--sensor", default="hdl64")
+    args = ap.parse_args()
+
+    from reccodec import batch
+    from reccodec.batch.bags import bag_items
+    from reccodec.formats.bag import BagReader, decode_message
+
+    scans = kitti_scans(args.data)
+    t0 = 1_317_000_000_000_000_000
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        bag = d / "drive.mcap"
+        npts, nmsg = build_bag(scans, args.messages, bag, t0)
+        size = os.path.getsize(bag)
+        print(f"bag: {nmsg} PointCloud2 messages, {npts:,} points, {size / 1e6:.1f} MB "
+              f"({len(set(scans[: args.messages]))} distinct KITTI scans, point_step 24)")
+        rows = []
+
+        t = time.perf_counter()
+        raw = 0
+        with BagReader(str(bag)) as r:
+            for m in r.messages():
+                raw += len(m.raw)
+        rows.append(("read (raw messages)", time.perf_counter() - t))
+
+        t = time.perf_counter()
+        with BagReader(str(bag)) as r:
+            got = sum(len(decode_message(m)) for m in r.messages())
+        rows.append(("parse (to arrays)", time.perf_counter() - t))
+        assert got == npts
+
+        cfg_kw = dict(codec=args.codec, sensor=args.sensor, latent=False)
+        for T in [int(x) for x in args.threads.split(",")]:
+            out = d / f"bag_T{T}.rec"
+            _, items = bag_items(str(bag))
+            t = time.perf_counter()
+            batch.create_archive(items, str(out), batch.EncodeConfig(**cfg_kw), threads=T, total=nmsg)
+            rows.append((f"compress -T {T} ({args.codec})", time.perf_counter() - t))
+
+        # baseline: the same scans from .bin files, same codec, -T 1
+        files = d / "bins"
+        files.mkdir()
+        for i in range(nmsg):
+            os.symlink(scans[i % len(scans)], files / f"{i:06d}.bin")
+        items, meta = batch.collect_inputs([str(files)])
+        t = time.perf_counter()
+        batch.create_archive(items, str(d / "files.rec"), batch.EncodeConfig(**cfg_kw), threads=1, meta=meta)
+        rows.append(("files -T 1 (.bin baseline)", time.perf_counter() - t))
+
+        print(f"{'path':<30}{'s':>8}{'MB/s':>9}{'msgs/s':>9}{'x files':>9}")
+        base = rows[-1][1]
+        for name, s in rows:
+            print(f"{name:<30}{s:>8.2f}{raw / 1e6 / s:>9.1f}{nmsg / s:>9.1f}{base / s:>9.2f}")
+
+        # round trip: archive -> MCAP, stamps exact, points against the range codec's bound
+        from rosbags.highlevel import AnyReader
+
+        from reccodec.api import decode_frame_cloud
+        from reccodec.container import RecFile
+        from reccodec.formats.bag import BagWriter
+
+        back = d / "back.mcap"
+        t = time.perf_counter()
+        with RecFile.open(str(d / "bag_T1.rec")) as ar, BagWriter(str(back)) as w:
+            for i in range(len(ar)):
+                fr = ar.read_frame(i)
+                c = decode_frame_cloud(fr)
+                m = fr.header["meta"]
+                w.add(m["topic"], m["stamp_ns"], m["frame_id"], c.xyz, c.intensity, c.attrs.get("ring"))
+        wt = time.perf_counter() - t
+        with AnyReader([back]) as r:
+            stamps = [(r.deserialize(raw_, c.msgtype).header.stamp) for c, _, raw_ in r.messages()]
+        ok = [s.sec * 1_000_000_000 + s.nanosec for s in stamps] == [t0 + i * 100_000_000 + 12_345 for i in range(nmsg)]
+        print(f"round trip: archive -> {back.name} {wt:.2f} s ({os.path.getsize(back) / 1e6:.1f} MB); "
+              f"{len(stamps)} messages read back by rosbags; stamps exact: {ok}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,122 @@
+"""ROS bags on the command line: ``compress BAG -o X.rec`` and ``decompress X.rec -o OUT.mcap|.db3|.bag``."""
+
+from __future__ import annotations
+
+import os
+
+from .common import REC_SUFFIX, Run, human
+
+BAG_OUT_SUFFIXES = (".mcap", ".db3", ".bag")
+
+
+def looks_like_bag(path: str) -> bool:
+    from reccodec.formats.bag import is_bag
+
+    return path != "-" and is_bag(path)
+
+
+def wants_bag_output(output: str | None, fmt: str | None) -> bool:
+    if fmt is not None and fmt.strip().lower() in ("rosbag2", "mcap", "db3", "bag", "rosbag"):
+        return True
+    return bool(output) and os.path.splitext(output)[1].lower() in BAG_OUT_SUFFIXES
+
+
+def _size(path: str) -> int:
+    if os.path.isdir(path):
+        return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
+    return os.path.getsize(path)
+
+
+def compress_bag(run: Run, path, output, codec, sensor, opts, force, topic, pose_topic, frames, threads, engine,
+                 scheduler, resume) -> None:
+    """One bag topic -> one archive; every frame keeps its stamp (ns) and frame_id."""
+    from reccodec import batch
+    from reccodec.batch.bags import bag_items
+    from reccodec.errors import RecError
+    from reccodec.sensor import Sensor
+
+    output = output or (path.rstrip("/").rsplit(".", 1)[0] if not os.path.isdir(path) else path.rstrip("/")) + REC_SUFFIX
+    if os.path.abspath(output) == os.path.abspath(path):
+        raise RecError(f"{output}: would overwrite the bag")
+    if os.path.lexists(output) and not force:
+        raise RecError(f"{output}: already exists; use -f to overwrite")
+    info, items = bag_items(path, topic, pose_topic, frames)
+    if not info.count:
+        raise RecError(f"{path}: topic {info.topic} has no messages; nothing written")
+    cfg = batch.EncodeConfig(codec=codec, sensor=sensor, latent=opts.get("latent", True),
+                             options={k: v for k, v in opts.items() if k != "latent"})
+    auto = isinstance(sensor, str) and sensor.strip().lower() == "auto"
+    run.detail(f"{output}: {info.count} messages on {info.topic}, engine {engine}, -T {threads}")
+    try:
+        res = batch.create_archive(items, output, cfg, threads=threads, engine=engine, scheduler=scheduler,
+                                   resume=resume, force=force, meta=info.meta(), total=info.count,
+                                   progress=not run.quiet, report=run)
+    except KeyboardInterrupt:
+        part = output + batch.PART_SUFFIX
+        kept = f"; partial archive kept in {part} (--resume continues it)" if os.path.exists(part) else ""
+        run.error(f"{output}: interrupted{kept}")
+        raise SystemExit(130)
+    if auto:
+        run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from the first scan, used for every frame)")
+    src = _size(path)
+    rate = (res.frames - res.resumed) / res.seconds if res.seconds > 0 else 0.0
+    resumed = f", {res.resumed} resumed" if res.resumed else ""
+    run.info(f"{output}: {res.frames} frames from {info.topic}{resumed}, {human(src)} -> {human(res.bytes)} bytes "
+             f"({src / res.bytes:.1f}x), {codec}, {rate:.1f} scans/s")
+    if info.pose_report():
+        run.info(f"{output}: {info.pose_report()}")
+    if res.failed:
+        run.error(f"{output}: {len(res.failed)} message(s) left out (see above)")
+
+
+def _stamp(meta: dict, i: int) -> int:
+    s = meta.get("stamp_ns")
+    if isinstance(s, int) and not isinstance(s, bool):
+        return s
+    t = meta.get("timestamp")
+    if isinstance(t, (int, float)) and not isinstance(t, bool):
+        return int(round(float(t) * 1e9))
+    return i * 100_000_000  # no time recorded: 10 Hz from zero
+
+
+def decompress_bag(run: Run, path, output, fmt, force, frames, topic) -> None:
+    """Frames of a `.rec` -> PointCloud2 messages with their stamps, topic and frame_id."""
+    import numpy as np
+
+    from reccodec.api import decode_frame_cloud
+    from reccodec.batch import parse_frames
+    from reccodec.container import RecFile, one_line
+    from reccodec.errors import RecError
+    from reccodec.formats.bag import BagWriter
+
+    directory = fmt is not None and fmt.strip().lower() == "rosbag2"
+    if not output:
+        raise RecError("bag output needs -o OUT.mcap, OUT.db3, OUT.bag (or --format rosbag2 -o DIR)")
+    bad: list[int] = []
+    no_intensity = 0
+    with RecFile.open(path, recover=True) as ar:
+        if ar.problem:
+            run.error(f"{path}: {ar.problem}; {len(ar)} frames recovered by walking the file")
+        sel = parse_frames(frames, len(ar))
+        with BagWriter(output, directory=directory, force=force) as w:
+            for i in sel:
+                try:
+                    frame = ar.read_frame(i)
+                    cloud = decode_frame_cloud(frame)
+                except RecError as exc:
+                    bad.append(i)
+                    run.error(f"{path}: frame {i}: {one_line(exc)}")
+                    continue
+                meta = frame.header.get("meta") if isinstance(frame.header.get("meta"), dict) else {}
+                inten = cloud.intensity
+                if inten is None:
+                    no_intensity += 1
+                    inten = np.zeros(len(cloud), np.float32)
+                w.add(topic or str(meta.get("topic") or "/points"), _stamp(meta, i), str(meta.get("frame_id") or "lidar"),
+                      cloud.xyz, inten, cloud.attrs.get("ring"),
+                      log_ns=meta["log_ns"] if isinstance(meta.get("log_ns"), int) else None)
+            if not w.count:
+                raise RecError(f"{path}: no frame could be decoded; nothing written")
+    note = f"; intensity not kept by the codec in {no_intensity}, written as 0" if no_intensity else ""
+    run.info(f"{path}: {w.count} frame(s) -> {output} (PointCloud2){note}"
+             + (f" ({len(bad)} bad frame(s) skipped)" if bad else ""))
