@@ -35,7 +35,9 @@ def compress_bag(run: Run, path, output, codec, sensor, opts, force, topic, pose
     from reccodec.errors import RecError
     from reccodec.sensor import Sensor
 
-    output = output or (path.rstrip("/").rsplit(".", 1)[0] if not os.path.isdir(path) else path.rstrip("/")) + REC_SUFFIX
+    if not output:
+        stem = path.rstrip("/") if os.path.isdir(path) else os.path.splitext(path)[0]
+        output = stem + REC_SUFFIX
     if os.path.abspath(output) == os.path.abspath(path):
         raise RecError(f"{output}: would overwrite the bag")
     if os.path.lexists(output) and not force:

@@ -81,12 +81,17 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True, help="Archive: process pool or Dask cluster.")
 @click.option("--scheduler", default=None, help="Archive, --engine dask: scheduler address (default: a LocalCluster).")
 @click.option("--resume", is_flag=True, help="Archive: continue the partial OUTPUT.part of an interrupted run.")
+@click.option("--topic", default=None, help="Bag: the PointCloud2 topic (needed when the bag has several).")
+@click.option("--pose-topic", default=None, help="Bag: poses from this nav_msgs/Odometry, PoseStamped or tf topic.")
+@click.option("--frames", "tf_frames", default=None, help="Bag: the tf transform to use as pose, parent:child (topic /tf by default).")
 @_common
 def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, level, latent_bits, rate, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
-                 as_archive, poses, calib, threads, engine, scheduler, resume, quiet, verbose):
+                 as_archive, poses, calib, threads, engine, scheduler, resume, topic, pose_topic, tf_frames, quiet, verbose):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
 
     With -o FILE.rec and a directory (or --archive and several files), writes one archive.
+    A ROS bag (.mcap, .db3, .bag, or a ROS 2 bag directory) becomes one archive of its
+    PointCloud2 messages, each frame keeping its stamp and frame_id.
     """
     from reccodec.api import DEFAULT_CODEC
     from reccodec.formats import format_for_path
@@ -106,6 +111,23 @@ def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, 
     opts = {"max_error": max_error, "level": level, "latent_bits": int(latent_bits) if latent_bits else None,
             "rate": int(rate) if rate else None, "intensity_bits": intensity_bits,
             "no_intensity": True if no_intensity else None, "latent": not no_latent}
+    from .bag_cmd import compress_bag, looks_like_bag
+
+    bags = [p for p in files if looks_like_bag(p)]
+    if bags:
+        if len(files) > 1:
+            raise click.UsageError("a bag is compressed on its own: one bag per command")
+        if output and not output.endswith(REC_SUFFIX) or to_stdout or remove or as_archive or poses or calib:
+            raise click.UsageError("a bag is written as one archive with -o FILE.rec (no -c, --rm, --archive, --poses, --calib)")
+        if scheduler and engine != "dask":
+            raise click.UsageError("--scheduler needs --engine dask")
+        if threads < 0:
+            raise click.UsageError("-T/--threads must be >= 0")
+        _guard(run, files[0], compress_bag, run, files[0], output, codec, sensor, opts, force, topic, pose_topic,
+               tf_frames, threads, engine, scheduler, resume)
+        run.exit()
+    if topic or pose_topic or tf_frames:
+        raise click.UsageError("--topic, --pose-topic and --frames read ROS bags: give a .mcap, .db3, .bag or bag directory")
     archive_mode = bool(output) and output.endswith(REC_SUFFIX) and (
         as_archive or any(p != "-" and os.path.isdir(p) for p in files))
     if archive_mode:
@@ -233,14 +255,25 @@ def _verify_written(target: str, data: bytes) -> None:
 @click.option("--voxel", type=float, default=None, help="--merge: voxel size in metres for downsampling.")
 @click.option("--poses", default=None, help="--merge: KITTI poses file instead of the archive's poses.")
 @click.option("--calib", default=None, help="--merge: calib.txt with Tr for --poses ('identity': sensor poses).")
+@click.option("--topic", default=None, help="Bag output: topic for every message (default: each frame's own).")
 @_common
-def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, frames, merge, voxel, poses, calib, quiet, verbose):
+def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, frames, merge, voxel, poses, calib, topic, quiet, verbose):
     """Decompress .rec files back to point files (the original format by default).
 
     An archive extracts to a directory (-o DIR, default: its name without .rec), or with
-    --merge to one world map.
+    --merge to one world map. -o OUT.mcap, OUT.db3 or OUT.bag (or --format rosbag2 -o DIR)
+    writes the frames as PointCloud2 messages with their stamps, topic and frame_id.
     """
     run = Run(quiet, verbose)
+    from .bag_cmd import decompress_bag, wants_bag_output
+
+    if wants_bag_output(output, fmt):
+        if len(files) != 1 or to_stdout or remove or merge or recursive:
+            raise click.UsageError("bag output takes one .rec and -o OUT (no -c, --rm, --merge, -r)")
+        _guard(run, files[0], decompress_bag, run, files[0], output, fmt, force, frames, topic)
+        run.exit()
+    if topic:
+        raise click.UsageError("--topic goes with bag output (-o OUT.mcap, .db3 or .bag)")
     if (voxel is not None or poses or calib) and not merge:
         raise click.UsageError("--voxel, --poses and --calib go with --merge")
     inputs = expand_inputs(files, recursive, lambda p: p.endswith(REC_SUFFIX), run)

@@ -98,7 +98,6 @@ def bag_items(path: str, topic: str | None = None, pose_topic: str | None = None
     a bag that turns out corrupt part-way raises :class:`~reccodec.errors.FormatError` from the
     iterator.
     """
-    from ..errors import FormatError
     from ..formats.bag import BagReader, typestore
     from ..formats.bagpose import parse_frames_pair, read_pose_track
 
@@ -131,8 +130,6 @@ def bag_items(path: str, topic: str | None = None, pose_topic: str | None = None
                     it.pose, it.pose_dt_ns = [float(v) for v in pose.reshape(16)], dt
                     info.offsets_ns.append(dt)
                 yield it
-        except FormatError:
-            raise
         finally:
             reader.close()
 

@@ -6,15 +6,15 @@ from __future__ import annotations
 import os
 import sys
 from dataclasses import dataclass, field
-from typing import Callable
+from itertools import chain
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
 from .. import container
 from ..container import entry_for, walk_frames
-from ..errors import RecError
+from ..errors import FormatError, RecError
 from .engine import EncodeConfig, _cores, _dask_stream, _local_stream, encode_item
-from .inputs import Item
 
 PART_SUFFIX = ".part"
 
@@ -42,16 +42,16 @@ class _Quiet:
         pass
 
 
-def resolve_sensor(items: list[Item], cfg: EncodeConfig) -> dict:
-    """The sensor every frame uses: ``auto`` is estimated once, from the first readable scan."""
-    from ..formats import read_points
+def resolve_sensor(items: Iterable, cfg: EncodeConfig) -> dict:
+    """The sensor every frame uses: ``auto`` is estimated once, from the first readable scan
+    (of a list; give a stream through :func:`_peek_sensor`)."""
     from ..sensor import get_sensor
 
     if not (isinstance(cfg.sensor, str) and cfg.sensor.strip().lower() == "auto"):
         return get_sensor(cfg.sensor).to_dict()
     for it in items:
         try:
-            cloud = read_points(it.path, cfg.fmt)
+            cloud = it.load(cfg.fmt)[0]
         except RecError:
             continue
         ok = np.isfinite(cloud.xyz).all(axis=1)
@@ -61,41 +61,57 @@ def resolve_sensor(items: list[Item], cfg: EncodeConfig) -> dict:
     return get_sensor("kitti-hdl64").to_dict()
 
 
-def _recover(part: str, items: list[Item], cfg: EncodeConfig) -> tuple[list[dict], int, int]:
-    """Keep a partial archive's valid prefix: (entries, byte end, inputs done); truncates the rest."""
+def _peek_sensor(items: Iterator, cfg: EncodeConfig) -> tuple[dict, Iterator]:
+    """resolve_sensor over a stream: the scans looked at are put back in front of it."""
+    seen: list = []
+
+    def looked():
+        for it in items:
+            seen.append(it)
+            yield it
+
+    sensor = resolve_sensor(looked(), cfg)
+    return sensor, chain(seen, items)
+
+
+def _recover(part: str, items: Iterator, cfg: EncodeConfig) -> tuple[list[dict], int, int, Iterator]:
+    """Keep a partial archive's valid prefix: (entries, byte end, inputs done, the inputs left);
+    truncates the rest."""
     entries: list[dict] = []
     end = 0
     pos = 0
-    first: tuple[int, dict] | None = None
+    first: tuple[object, dict] | None = None
     with open(part, "r+b") as f:
         size = os.fstat(f.fileno()).st_size
         for off, frame, hlen in walk_frames(f, size):
             h = frame.header
             src = h.get("source") if isinstance(h.get("source"), dict) else {}
             fno = (h.get("meta") or {}).get("frame") if isinstance(h.get("meta"), dict) else None
-            while pos < len(items) and not (items[pos].name == src.get("name") and items[pos].frame == fno):
+            while True:
+                cand = next(items, None)
+                if cand is None:
+                    raise RecError(f"{part}: frame {len(entries)} ({src.get('name')}) is not among these inputs; "
+                                   "remove the partial archive or resume with the same inputs")
                 pos += 1
-            if pos >= len(items):
-                raise RecError(f"{part}: frame {len(entries)} ({src.get('name')}) is not among these inputs; "
-                               "remove the partial archive or resume with the same inputs")
+                if cand.name == src.get("name") and cand.frame == fno:
+                    break
             if h["codec"] != cfg.codec or (isinstance(cfg.sensor, dict) and h["sensor"] != cfg.sensor):
                 raise RecError(f"{part}: was written with another codec or sensor ({h['codec']}, {h['sensor'].get('name')})")
             if first is None:
-                first = (pos, h)
+                first = (cand, h)
             length = 28 + hlen + len(frame.payload)
             e = entry_for(h, hlen, length)
             e["offset"] = off
             entries.append(e)
             end = off + length
-            pos += 1
-        if first is not None and _settings(first[1]) != _settings(_probe_header(items[first[0]], cfg)):
+        if first is not None and _settings(first[1]) != _settings(_probe_header(first[0], cfg)):
             raise RecError(f"{part}: was written with other codec options (e.g. --max-error, --no-latent); "
                            "resume with the same options, or -f to start over")
         f.truncate(end)
-    return entries, end, pos
+    return entries, end, pos, items
 
 
-def _probe_header(item: Item, cfg: EncodeConfig) -> dict:
+def _probe_header(item, cfg: EncodeConfig) -> dict:
     data, _, _ = encode_item(item, cfg)
     return container.unpack_frame(data)[0].header
 
@@ -108,7 +124,7 @@ def _settings(h: dict) -> tuple:
 
 
 def create_archive(
-    items: list[Item],
+    items: Iterable,
     output: str,
     cfg: EncodeConfig,
     *,
@@ -121,13 +137,16 @@ def create_archive(
     progress: bool = False,
     report=None,
     on_frame: Callable[[int, dict], None] | None = None,
+    total: int | None = None,
 ) -> CreateResult:
     """Encode ``items`` into one archive at ``output``, in order, streaming.
 
     Frames go to ``output + ".part"`` as they arrive and the file is renamed once index and
     footer are written, so ``output`` is either absent or complete. ``resume`` continues an
     existing ``.part``. Inputs that fail are reported and left out. ``on_frame(i, entry)``
-    is called after frame i is written.
+    is called after frame i is written. ``items`` (:class:`Item` s, bag messages: anything with
+    ``load``, ``name``, ``frame`` and ``path``) may be a stream; ``total`` sizes the progress bar.
+    A stream that fails as a whole (a corrupt bag: :class:`FormatError`) leaves no ``.part``.
     """
     import time
 
@@ -139,33 +158,36 @@ def create_archive(
         raise RecError(f"unknown engine {engine!r} (local or dask)")
     threads = _cores() if threads <= 0 else int(threads)
     part = output + PART_SUFFIX
-    cfg.sensor = resolve_sensor(items, cfg)
+    if total is None and hasattr(items, "__len__"):
+        total = len(items)
+    items = iter(items)
+    cfg.sensor, items = _peek_sensor(items, cfg)
     entries, offset, done = [], 0, 0
     if os.path.exists(part):
         if resume:
-            entries, offset, done = _recover(part, items, cfg)
+            entries, offset, done, items = _recover(part, items, cfg)
             report.info(f"{part}: resuming after {len(entries)} valid frames ({offset:,} bytes)")
         elif not force:
             raise RecError(f"{part}: a partial archive exists; --resume continues it, -f starts over")
     elif resume:
         report.info(f"{output}: no partial archive to resume; starting")
-    todo = items[done:]
     meta = dict(meta or {}, codec=cfg.codec, sensor=cfg.sensor.get("name"))
     failed: list = []
     from tqdm import tqdm
 
+    broken = False
     mode = "r+b" if entries else "wb"
     with open(part, mode) as f:
         f.seek(offset)
         if not entries:
             f.truncate(0)
         w = container.ArchiveWriter(f, meta, entries, offset)
-        stream = (_dask_stream(todo, cfg, threads, scheduler) if engine == "dask"
-                  else _local_stream(todo, cfg, threads))
-        bar = tqdm(total=len(items), initial=done, unit="scan", disable=not progress, file=sys.stderr,
+        stream = (_dask_stream(items, cfg, threads, scheduler) if engine == "dask"
+                  else _local_stream(items, cfg, threads))
+        bar = tqdm(total=total, initial=done, unit="scan", disable=not progress, file=sys.stderr,
                    dynamic_ncols=True, leave=False)
         try:
-            for it, res in zip(todo, stream):
+            for it, res in stream:
                 if isinstance(res, str):
                     failed.append((it.path, res))
                     report.error(f"{it.path}: {res}" if it.path not in res else res)
@@ -178,9 +200,15 @@ def create_archive(
                     for n in notes:
                         report.warn(f"{it.path}: {n}")
                 bar.update(1)
+        except FormatError:
+            broken = True  # the input stream itself failed: resuming would fail the same way
+            raise
         finally:
             stream.close()
             bar.close()
+            if broken:
+                f.close()
+                os.unlink(part)
         empty = not len(w)
         if not empty:
             w.close()

@@ -7,7 +7,8 @@ import sys
 import threading
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterator
+from itertools import islice
+from typing import Iterable, Iterator
 
 from .. import container
 from ..container import FLAG_ARCHIVE_MEMBER, entry_for, one_line
@@ -55,21 +56,13 @@ def _prepare_worker(cfg: EncodeConfig) -> None:
         _WORKER_READY.add(key)
 
 
-def encode_item(item: Item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
-    """Read and encode one scan: (archive-member frame bytes, index entry, warnings)."""
+def encode_item(item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
+    """Load and encode one scan (an :class:`Item`, a bag message: anything with ``load(fmt)``
+    giving (cloud, source, meta)): (archive-member frame bytes, index entry, warnings)."""
     from .. import api
-    from ..formats import format_for_path, read_points
 
     _prepare_worker(cfg)
-    fmt_name = format_for_path(item.path, cfg.fmt)
-    cloud = read_points(item.path, cfg.fmt)
-    source = {"format": fmt_name, "name": item.name, "suffix": os.path.splitext(item.path)[1].lower(),
-              "bytes": int(os.path.getsize(item.path)), "intensity": cloud.intensity is not None}
-    meta = {"frame": int(item.frame)}
-    if item.pose is not None:
-        meta["pose"] = list(item.pose)
-    if item.timestamp is not None:
-        meta["timestamp"] = float(item.timestamp)
+    cloud, source, meta = item.load(cfg.fmt)
     opts = {k: v for k, v in cfg.options.items() if v is not None}
     res = api.compress(cloud, codec=cfg.codec, sensor=cfg.sensor, source=source, meta=meta,
                        latent=cfg.latent, **opts)
@@ -107,11 +100,12 @@ def _cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _local_stream(items: list[Item], cfg: EncodeConfig, threads: int) -> Iterator:
-    """Results in input order; at most ``2·T + 2`` frames in flight."""
+def _local_stream(items: Iterable, cfg: EncodeConfig, threads: int) -> Iterator[tuple]:
+    """(item, result) in input order; at most ``2·T + 2`` items in flight, so ``items`` may be
+    a stream (a bag's messages) that is never held whole."""
     if threads <= 1:
         for it in items:
-            yield _encode_safe(it, cfg)
+            yield it, _encode_safe(it, cfg)
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -133,26 +127,36 @@ def _local_stream(items: list[Item], cfg: EncodeConfig, threads: int) -> Iterato
         window = 2 * threads + 2
         try:
             for x in it:
-                pending.append(ex.submit(_encode_safe, x, cfg))
+                pending.append((x, ex.submit(_encode_safe, x, cfg)))
                 if len(pending) >= window:
                     break
             while pending:
+                x, fut = pending.popleft()
                 try:
-                    res = pending.popleft().result()
+                    res = fut.result()
                 except BrokenProcessPool:
                     raise RecError("a worker process died (out of memory, or killed)") from None
                 nxt = next(it, None)
                 if nxt is not None:
-                    pending.append(ex.submit(_encode_safe, nxt, cfg))
-                yield res
+                    pending.append((nxt, ex.submit(_encode_safe, nxt, cfg)))
+                yield x, res
         finally:
-            for f in pending:
+            for _, f in pending:
                 f.cancel()
 
 
-def _dask_stream(items: list[Item], cfg: EncodeConfig, workers: int, scheduler: str | None,
-                 batch: int = 4) -> Iterator:
-    """Results in input order from a Dask cluster (a LocalCluster without ``scheduler``);
+def _chunks(items: Iterable, n: int) -> Iterator[list]:
+    it = iter(items)
+    while True:
+        b = list(islice(it, n))
+        if not b:
+            return
+        yield b
+
+
+def _dask_stream(items: Iterable, cfg: EncodeConfig, workers: int, scheduler: str | None,
+                 batch: int = 4) -> Iterator[tuple]:
+    """(item, result) in input order from a Dask cluster (a LocalCluster without ``scheduler``);
     batches of ``batch`` frames, two batches per worker in flight."""
     try:
         from distributed import Client, LocalCluster
@@ -172,22 +176,21 @@ def _dask_stream(items: list[Item], cfg: EncodeConfig, workers: int, scheduler: 
         client = Client(cluster)
     try:
         nworkers = max(1, len(client.scheduler_info().get("workers", {})) or workers)
-        batches = [items[i : i + batch] for i in range(0, len(items), batch)]
         window = 2 * nworkers
         pending: deque = deque()
-        it = iter(batches)
+        it = _chunks(items, batch)
         for b in it:
-            pending.append(client.submit(_encode_batch, b, cfg, pure=False))
+            pending.append((b, client.submit(_encode_batch, b, cfg, pure=False)))
             if len(pending) >= window:
                 break
         while pending:
-            fut = pending.popleft()
+            b, fut = pending.popleft()
             res = fut.result()
             fut.release()
             nxt = next(it, None)
             if nxt is not None:
-                pending.append(client.submit(_encode_batch, nxt, cfg, pure=False))
-            yield from res
+                pending.append((nxt, client.submit(_encode_batch, nxt, cfg, pure=False)))
+            yield from zip(b, res)
     finally:
         client.close()
         if cluster is not None:

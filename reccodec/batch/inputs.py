@@ -27,6 +27,21 @@ class Item:
     pose: list[float] | None = None  # T_world_sensor, 16 floats row-major
     timestamp: float | None = None
 
+    def load(self, fmt: str | None = None):
+        """(cloud, header source, header meta) of this scan, read from its file."""
+        from ..formats import format_for_path, read_points
+
+        fmt_name = format_for_path(self.path, fmt)
+        cloud = read_points(self.path, fmt)
+        source = {"format": fmt_name, "name": self.name, "suffix": os.path.splitext(self.path)[1].lower(),
+                  "bytes": int(os.path.getsize(self.path)), "intensity": cloud.intensity is not None}
+        meta = {"frame": int(self.frame)}
+        if self.pose is not None:
+            meta["pose"] = list(self.pose)
+        if self.timestamp is not None:
+            meta["timestamp"] = float(self.timestamp)
+        return cloud, source, meta
+
 
 def _pose_list(m) -> list[float] | None:
     if m is None:

@@ -41,7 +41,7 @@ def entry_for(header: dict, header_length: int, length: int) -> dict:
     if isinstance(lat, dict):
         e["latent_in"] = "payload" if lat.get("in_payload") else "header"
     meta = header.get("meta") if isinstance(header.get("meta"), dict) else {}
-    for k in ("frame", "timestamp", "pose"):
+    for k in ("frame", "timestamp", "stamp_ns", "frame_id", "topic", "pose"):
         if meta.get(k) is not None:
             e[k] = meta[k]
     src = header.get("source") if isinstance(header.get("source"), dict) else {}
