@@ -59,6 +59,21 @@ def build_bag(scans: list[Path], n: int, out: Path, t0: int) -> tuple[int, int]:
     return points, len(msgs)
 
 
+def peak_rss_kb(cli_args: list[str]) -> int:
+    """VmHWM of a fresh process running ``reccodec CLI_ARGS``."""
+    import subprocess
+
+    code = ("import atexit, resource, sys\n"
+            "atexit.register(lambda: print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr))\n"
+            "from reccodec.cli import main\n"
+            f"sys.argv = ['reccodec'] + {cli_args!r}\n"
+            "main()\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(res.stderr)
+    return int(res.stderr.strip().splitlines()[-1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=None)
@@ -118,6 +133,14 @@ def main() -> None:
         base = rows[-1][1]
         for name, s in rows:
             print(f"{name:<30}{s:>8.2f}{raw / 1e6 / s:>9.1f}{nmsg / s:>9.1f}{base / s:>9.2f}")
+
+        # memory: peak RSS of `reccodec compress` (a fresh process) for a third of the bag and all of it
+        small = d / "small.mcap"
+        build_bag(scans, max(1, nmsg // 3), small, t0)
+        for b, n in ((small, max(1, nmsg // 3)), (bag, nmsg)):
+            kb = peak_rss_kb(["compress", str(b), "-o", str(d / f"rss_{n}.rec"), "--codec", args.codec,
+                              "--sensor", args.sensor, "--no-latent", "-q"])
+            print(f"peak RSS, compress {n:>4} messages ({os.path.getsize(b) / 1e6:6.1f} MB bag): {kb / 1024:7.1f} MB")
 
         # round trip: archive -> MCAP, stamps exact, points against the range codec's bound
         from rosbags.highlevel import AnyReader

@@ -273,3 +273,24 @@ def test_decompress_bag_errors(tmp_path):
     res = run("decompress", garbage, "-o", tmp_path / "g.mcap")
     assert res.exit_code == 1 and not (tmp_path / "g.mcap").exists()
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".")]
+
+
+def test_bag_archive_golden(tmp_path, regen_golden):
+    """``fixtures/golden/archive_bag_v1.rec`` pins a bag archive: exact stamps, frame_id and topic
+    in frames and index (regenerate with --regen-golden after a deliberate change)."""
+    from conftest import GOLDEN
+
+    bag = write_bag(tmp_path / "g.mcap", {"/points": drive_msgs(3, points=100)})
+    out = tmp_path / "g.rec"
+    res = run("compress", bag, "-o", out, *FAST)
+    assert res.exit_code == 0, res.stderr
+    path = GOLDEN / "archive_bag_v1.rec"
+    if regen_golden:
+        path.write_bytes(out.read_bytes())
+    assert path.read_bytes() == out.read_bytes(), "bag archive output changed; bump the format version or regenerate"
+    with RecFile.open(path) as ar:
+        assert [(e["stamp_ns"], e["frame_id"], e["topic"], e["name"]) for e in ar.entries] == [
+            (T0 + i * DT + i, "velodyne", "/points", f"{i:06d}") for i in range(3)]
+        m = ar.read_frame(2).header["meta"]
+        assert (m["stamp_ns"], m["log_ns"], m["frame"]) == (T0 + 2 * DT + 2, T0 + 2 * DT + 999, 2)
+        assert all(len(ar.decode(i)) == 100 for i in range(3))
