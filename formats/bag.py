@@ -153,7 +153,7 @@ class BagReader:
             try:
                 conn, t, raw = next(it)
             except StopIteration:
-                if self.count and i != self.count:
+                if i < self.count:  # the bag's own summary promised more
                     raise FormatError(f"{self.path}: corrupt bag: {i} of {self.count} messages on {self.topic} readable") from None
                 return
             except Exception as exc:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bagdata import lidar_points, make_msg, odometry, tf_message, write_bag
+from bagdata import make_msg, odometry, tf_message, write_bag
 from reccodec.cli import main
 from reccodec.container import RecFile
 from reccodec.formats.bag import PC2_TYPE
