@@ -158,11 +158,25 @@ def main() -> None:
                 m = fr.header["meta"]
                 w.add(m["topic"], m["stamp_ns"], m["frame_id"], c.xyz, c.intensity, c.attrs.get("ring"))
         wt = time.perf_counter() - t
+        from scipy.spatial import cKDTree
+
+        from reccodec.formats.pointcloud2 import parse_pointcloud2
+
+        stamps, n_in, n_out, fwd, bwd = [], 0, 0, 0.0, 0.0
         with AnyReader([back]) as r:
-            stamps = [(r.deserialize(raw_, c.msgtype).header.stamp) for c, _, raw_ in r.messages()]
-        ok = [s.sec * 1_000_000_000 + s.nanosec for s in stamps] == [t0 + i * 100_000_000 + 12_345 for i in range(nmsg)]
+            for i, (c, _, raw_) in enumerate(r.messages()):
+                msg = r.deserialize(raw_, c.msgtype)
+                stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+                got = parse_pointcloud2(msg).xyz
+                orig = np.fromfile(scans[i % len(scans)], dtype=np.float32).reshape(-1, 4)[:, :3]
+                n_in, n_out = n_in + len(orig), n_out + len(got)
+                fwd = max(fwd, float(cKDTree(orig).query(got)[0].max()))  # decoded -> nearest source point
+                bwd = max(bwd, float(cKDTree(got).query(orig)[0].max()))  # source -> nearest decoded point
+        ok = stamps == [t0 + i * 100_000_000 + 12_345 for i in range(nmsg)]
         print(f"round trip: archive -> {back.name} {wt:.2f} s ({os.path.getsize(back) / 1e6:.1f} MB); "
               f"{len(stamps)} messages read back by rosbags; stamps exact: {ok}")
+        print(f"round trip points: {n_out:,} of {n_in:,} back ({100 * n_out / n_in:.1f}%); max distance decoded->source "
+              f"{1000 * fwd:.1f} mm, source->decoded {1000 * bwd:.1f} mm")
 
 
 if __name__ == "__main__":
