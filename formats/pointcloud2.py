@@ -24,6 +24,7 @@ __all__ = ["DATATYPES", "PC2Cloud", "cloud_dtype", "parse_pointcloud2", "pack_po
 #: PointField datatype constants -> numpy base type codes.
 DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
+NO_RING = 0xFFFF
 
 INTENSITY_FIELDS = ("intensity", "reflectance", "reflectivity", "i")
 #: Per-point fields passed to the codec as cloud attributes, under these names.
@@ -141,7 +142,8 @@ def parse_pointcloud2(msg) -> PC2Cloud:
 
 def pack_pointcloud2(xyz, intensity=None, ring=None) -> tuple[list[tuple[str, int, int, int]], int, np.ndarray]:
     """Point bytes for an unorganised little-endian cloud: (fields as (name, offset, datatype,
-    count), point_step, data as uint8). x, y, z, intensity are FLOAT32; ring is UINT16."""
+    count), point_step, data as uint8). x, y, z, intensity are FLOAT32; ring is UINT16, with
+    :data:`NO_RING` (65535) for points without one (a negative ring, e.g. a codec's fallback)."""
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     n = xyz.shape[0]
     fields = [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1)]
@@ -159,8 +161,8 @@ def pack_pointcloud2(xyz, intensity=None, ring=None) -> tuple[list[tuple[str, in
     if intensity is not None:
         out["intensity"] = np.asarray(intensity, dtype=np.float32).reshape(n)
     if ring is not None:
-        r = np.asarray(ring).reshape(n)
-        if r.size and (r.min() < 0 or r.max() > 0xFFFF):
+        r = np.asarray(ring).reshape(n).astype(np.int64)
+        if r.size and r.max() > 0xFFFF:
             raise FormatError("ring values do not fit UINT16")
-        out["ring"] = r.astype(np.uint16)
+        out["ring"] = np.where(r < 0, NO_RING, r).astype(np.uint16)
     return fields, step, out.view(np.uint8).reshape(-1)

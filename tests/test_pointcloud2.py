@@ -118,6 +118,9 @@ def test_pack_roundtrip_layout():
     np.testing.assert_array_equal(p.attrs["ring"], c["ring"])
     with pytest.raises(FormatError, match="UINT16"):
         pack_pointcloud2(_xyz(c), None, np.full(100, 70000))
+    ring = np.arange(100, dtype=np.int16) - 3  # a codec's "no ring" (-1) is written as 65535
+    msg.data = pack_pointcloud2(_xyz(c), c["intensity"], ring)[2]
+    assert list(parse_pointcloud2(msg).attrs["ring"][:4]) == [65535, 65535, 65535, 0]
 
 
 def test_stamp_split_is_exact():
