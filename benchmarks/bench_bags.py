@@ -2,10 +2,9 @@
 
     python benchmarks/bench_bags.py [--data SEQ_DIR] [--messages 60] [--threads 1,2] [--codec range]
 
-Builds an MCAP of PointCloud2 messages (x, y, z, intensity FLOAT32, ring UINT16, t UINT32;
+Builds an MCAP of PointCloud2 messages (x, y, z, intensity FLOAT32, padding, t UINT32;
 point_step 24) from real KITTI scans (``--data``, default the held-out KITTI 00 scans in
-``../shared/data/kitti`` or the fixture scans), with rings from the HDL-64E elevations. Then, in
-this process:
+``../shared/data/kitti`` or the fixture scans; KITTI has no ring field). Then, in this process:
 
 * ``read``: the bag's raw messages only (rosbags MCAP reader), the I/O ceiling;
 * ``parse``: read + deserialise + vectorised PointCloud2 parse to arrays;
@@ -46,12 +45,9 @@ def build_bag(scans: list[Path], n: int, out: Path, t0: int) -> tuple[int, int]:
     msgs, points = [], 0
     for i in range(n):
         a = np.fromfile(scans[i % len(scans)], dtype=np.float32).reshape(-1, 4)
-        r = np.linalg.norm(a[:, :3], axis=1)
-        el = np.degrees(np.arcsin(np.clip(a[:, 2] / np.maximum(r, 1e-6), -1, 1)))
-        ring = np.clip(np.round((el + 25.0) / 28.0 * 63), 0, 63).astype(np.uint16)
-        cols = {"x": a[:, 0], "y": a[:, 1], "z": a[:, 2], "intensity": a[:, 3], "ring": ring,
+        cols = {"x": a[:, 0], "y": a[:, 1], "z": a[:, 2], "intensity": a[:, 3],
                 "t": np.linspace(0, 1e8, len(a)).astype(np.uint32)}
-        layout = [("x", 0), ("y", 4), ("z", 8), ("intensity", 12), ("ring", 16), ("t", 20)]
+        layout = [("x", 0), ("y", 4), ("z", 8), ("intensity", 12), ("t", 20)]  # 4 padding bytes before t
         stamp = t0 + i * 100_000_000 + 12_345
         msgs.append((stamp + 1_000, make_msg(cols, stamp=stamp, frame_id="velodyne", layout=layout, point_step=24), PC2_TYPE))
         points += len(a)

@@ -125,6 +125,9 @@ def _row(i: int, e: dict, status: str | None) -> dict:
          "translation": t, "codec": e.get("codec"), "points": e.get("points"), "kept": e.get("kept"),
          "frame": e.get("frame"), "name": e.get("name"), "header_bytes": e.get("header_length"),
          "latent_in": e.get("latent_in")}
+    for k in ("stamp_ns", "frame_id", "topic"):  # frames from a ROS bag
+        if e.get(k) is not None:
+            r[k] = e[k]
     if status is not None:
         r["checksum"] = status
     return r

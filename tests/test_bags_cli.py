@@ -264,6 +264,10 @@ def test_decompress_bag_errors(tmp_path):
     res = run("decompress", rec, "-o", tmp_path / "taken.mcap")
     assert res.exit_code == 1 and "already exists" in one_error_line(res)
     assert (tmp_path / "taken.mcap").read_bytes() == b"x"
+    import json
+
+    rows = json.loads(run("list", rec, "--json").stdout)["frames"]
+    assert [(r["stamp_ns"], r["frame_id"], r["topic"]) for r in rows] == [(T0 + i * DT + i, "velodyne", "/points") for i in range(3)]
     res = run("decompress", rec, "-o", tmp_path / "slice.bag", "--frames", "1:", "--topic", "/renamed", "-q")
     assert res.exit_code == 0, res.stderr
     got = read_back(tmp_path / "slice.bag")
