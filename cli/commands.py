@@ -82,7 +82,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--scheduler", default=None, help="Archive, --engine dask: scheduler address (default: a LocalCluster).")
 @click.option("--resume", is_flag=True, help="Archive: continue the partial OUTPUT.part of an interrupted run.")
 @click.option("--topic", default=None, help="Bag: the PointCloud2 topic (needed when the bag has several).")
-@click.option("--pose-topic", default=None, help="Bag: poses from this nav_msgs/Odometry, PoseStamped or tf topic.")
+@click.option("--pose-topic", default=None, help="Bag: poses from this nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped or tf topic.")
 @click.option("--frames", "tf_frames", default=None, help="Bag: the tf transform to use as pose, parent:child (topic /tf by default).")
 @_common
 def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, level, latent_bits, rate, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,

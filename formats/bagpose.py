@@ -1,7 +1,7 @@
 """Poses from a bag topic, matched to scans by time.
 
-``nav_msgs/Odometry`` and ``geometry_msgs/PoseStamped`` give one pose per message; a tf topic
-(``tf2_msgs/TFMessage``) gives the transforms from ``parent`` to ``child`` (one direct edge,
+``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` and ``PoseWithCovarianceStamped`` give one
+pose per message; a tf topic (``tf2_msgs/TFMessage``) gives the transforms from ``parent`` to ``child`` (one direct edge,
 ``--frames parent:child``). A scan takes the pose nearest its stamp; the offsets are kept so
 the caller can say how far off the match was.
 """
@@ -20,7 +20,9 @@ __all__ = ["PoseTrack", "read_pose_track", "pose_matrix", "parse_frames_pair"]
 
 ODOM = "nav_msgs/msg/Odometry"
 POSE = "geometry_msgs/msg/PoseStamped"
+POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TF = "tf2_msgs/msg/TFMessage"
+TF_TYPES = (TF, "tf/msg/tfMessage")  # the second: old ROS 1 bags
 
 
 def pose_matrix(t, q) -> np.ndarray:
@@ -70,23 +72,24 @@ def read_pose_track(reader, topic: str, frames: tuple[str, str] | None = None) -
     if topic not in types:
         raise FormatError(f"{reader.path}: no pose topic {topic}")
     ty = types[topic]
-    if ty == TF and frames is None:
+    is_tf = ty in TF_TYPES
+    if is_tf and frames is None:
         raise FormatError(f"{reader.path}: {topic} is tf; say which transform with --frames parent:child")
-    if ty not in (ODOM, POSE, TF):
-        raise FormatError(f"{reader.path}: pose topic {topic} carries {ty} (use {ODOM}, {POSE} or tf with --frames)")
+    if not is_tf and ty not in (ODOM, POSE, POSE_COV):
+        raise FormatError(f"{reader.path}: pose topic {topic} carries {ty} (use {ODOM}, {POSE}, {POSE_COV} or tf with --frames)")
     stamps, mats = [], []
     for _, msg in reader.raw_topic(topic):
-        if ty == TF:
+        if is_tf:
             for tr in msg.transforms:
                 if (tr.header.frame_id.strip("/"), tr.child_frame_id.strip("/")) == frames:
                     stamps.append(stamp_ns(tr.header.stamp))
                     mats.append(pose_matrix(_vec(tr.transform.translation), _vec(tr.transform.rotation, "xyzw")))
         else:
-            p = msg.pose.pose if ty == ODOM else msg.pose
+            p = msg.pose if ty == POSE else msg.pose.pose
             stamps.append(stamp_ns(msg.header.stamp))
             mats.append(pose_matrix(_vec(p.position), _vec(p.orientation, "xyzw")))
     if not stamps:
-        what = f" from {frames[0]} to {frames[1]}" if ty == TF else ""
+        what = f" from {frames[0]} to {frames[1]}" if is_tf else ""
         raise FormatError(f"{reader.path}: no poses{what} on {topic}")
     s = np.asarray(stamps, dtype=np.int64)
     order = np.argsort(s, kind="stable")

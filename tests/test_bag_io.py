@@ -146,3 +146,28 @@ def test_pose_tracks_odometry_and_tf(tmp_path, ros1):
             read_pose_track(r, "/gps")
     with pytest.raises(FormatError, match="parent:child"):
         parse_frames_pair("odom")
+
+
+def test_pose_stamped_and_covariance_topics(tmp_path):
+    from bagdata import typestore
+
+    T = typestore(False).types
+
+    def pose_msg(k, cov):
+        sec, nsec = divmod(T0 + k * 50_000_000, 10**9)
+        hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id="map")
+        pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(k), y=0.0, z=0.0),
+                                           orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0))
+        if cov:
+            return T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+                header=hdr, pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)))
+        return T["geometry_msgs/msg/PoseStamped"](header=hdr, pose=pose)
+
+    bag = write_bag(tmp_path / "p.mcap", {
+        "/points": _clouds(1),
+        "/pose": [(T0 + k * 50_000_000, pose_msg(k, False), "geometry_msgs/msg/PoseStamped") for k in range(5)],
+        "/amcl": [(T0 + k * 50_000_000, pose_msg(k, True), "geometry_msgs/msg/PoseWithCovarianceStamped") for k in range(5)]})
+    with BagReader(str(bag)) as r:
+        for topic in ("/pose", "/amcl"):
+            pose, off = read_pose_track(r, topic).nearest(T0 + 160_000_000)
+            assert pose[0, 3] == 3.0 and off == 10_000_000
