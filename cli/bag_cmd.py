@@ -47,7 +47,15 @@ def compress_bag(run: Run, path, output, codec, sensor, opts, force, topic, pose
         raise RecError(f"{path}: topic {info.topic} has no messages; nothing written")
     cfg = batch.EncodeConfig(codec=codec, sensor=sensor, latent=opts.get("latent", True),
                              options={k: v for k, v in opts.items() if k != "latent"})
-    auto = isinstance(sensor, str) and sensor.strip().lower() == "auto"
+    cfg.sensor, items = batch.peek_sensor(items, cfg)
+    if isinstance(sensor, str) and sensor.strip().lower() == "auto":
+        run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from the first scan, used for every frame)")
+    if str(codec).strip().lower() == "auto":
+        from reccodec.api import choose_codec
+
+        cfg.codec, why = choose_codec(Sensor.from_dict(cfg.sensor), **cfg.options)
+        codec = cfg.codec
+        run.info(f"{output}: codec auto -> {cfg.codec} ({why})")
     run.detail(f"{output}: {info.count} messages on {info.topic}, engine {engine}, -T {threads}")
     try:
         res = batch.create_archive(items, output, cfg, threads=threads, engine=engine, scheduler=scheduler,
@@ -58,8 +66,6 @@ def compress_bag(run: Run, path, output, codec, sensor, opts, force, topic, pose
         kept = f"; partial archive kept in {part} (--resume continues it)" if os.path.exists(part) else ""
         run.error(f"{output}: interrupted{kept}")
         raise SystemExit(130)
-    if auto:
-        run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from the first scan, used for every frame)")
     src = _size(path)
     rate = (res.frames - res.resumed) / res.seconds if res.seconds > 0 else 0.0
     resumed = f", {res.resumed} resumed" if res.resumed else ""

@@ -18,7 +18,7 @@ from .engine import EncodeConfig, _cores, _dask_stream, _local_stream, encode_it
 
 PART_SUFFIX = ".part"
 
-__all__ = ['create_archive', 'CreateResult', 'resolve_sensor', 'PART_SUFFIX']
+__all__ = ['create_archive', 'CreateResult', 'resolve_sensor', 'peek_sensor', 'PART_SUFFIX']
 
 
 @dataclass
@@ -44,7 +44,7 @@ class _Quiet:
 
 def resolve_sensor(items: Iterable, cfg: EncodeConfig) -> dict:
     """The sensor every frame uses: ``auto`` is estimated once, from the first readable scan
-    (of a list; give a stream through :func:`_peek_sensor`)."""
+    (of a list; give a stream through :func:`peek_sensor`)."""
     from ..sensor import get_sensor
 
     if not (isinstance(cfg.sensor, str) and cfg.sensor.strip().lower() == "auto"):
@@ -61,7 +61,7 @@ def resolve_sensor(items: Iterable, cfg: EncodeConfig) -> dict:
     return get_sensor("kitti-hdl64").to_dict()
 
 
-def _peek_sensor(items: Iterator, cfg: EncodeConfig) -> tuple[dict, Iterator]:
+def peek_sensor(items: Iterator, cfg: EncodeConfig) -> tuple[dict, Iterator]:
     """resolve_sensor over a stream: the scans looked at are put back in front of it."""
     seen: list = []
 
@@ -161,7 +161,7 @@ def create_archive(
     if total is None and hasattr(items, "__len__"):
         total = len(items)
     items = iter(items)
-    cfg.sensor, items = _peek_sensor(items, cfg)
+    cfg.sensor, items = peek_sensor(items, cfg)
     entries, offset, done = [], 0, 0
     if os.path.exists(part):
         if resume:
