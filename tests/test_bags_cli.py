@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bagdata import make_msg, odometry, tf_message, write_bag
+from bagdata import lidar_points, make_msg, odometry, tf_message, write_bag
 from reccodec.cli import main
 from reccodec.container import RecFile
 from reccodec.formats.bag import PC2_TYPE
@@ -67,28 +67,61 @@ def xyz_of(msg) -> np.ndarray:
     return parse_pointcloud2(msg).xyz
 
 
-def test_500_message_mcap_round_trip(tmp_path):
-    """The target: 500 messages through an archive and back, stamps exact, every point within
-    the range codec's bound (points on pixel centres: the projection keeps each one)."""
-    bag = write_bag(tmp_path / "drive.mcap", {"/velodyne_points": drive_msgs(500)})
+def test_500_message_mcap_round_trip_every_point(tmp_path):
+    """The target: 500 messages through an archive (points codec) and back, stamps exact, every
+    point back once within the bound, intensity and ring exact."""
+    from scipy.spatial import cKDTree
+
+    from reccodec.formats.pointcloud2 import parse_pointcloud2
+
+    msgs = [(T0 + i * DT + 999, make_msg(lidar_points(200, i, rings=32), stamp=T0 + i * DT + i, frame_id="velodyne"),
+             PC2_TYPE) for i in range(500)]
+    bag = write_bag(tmp_path / "drive.mcap", {"/velodyne_points": msgs})
+    res = run("compress", bag, "--codec", "points", "--max-error", MAX_ERROR, "--no-latent", "-q")
+    assert res.exit_code == 0, res.stderr
+    out = tmp_path / "back.mcap"
+    res = run("decompress", tmp_path / "drive.rec", "-o", out, "-q")
+    assert res.exit_code == 0, res.stderr
+    got = read_back(out)
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, _, m in got] == [T0 + i * DT + i for i in range(500)]
+    assert [t for _, t, _ in got] == [T0 + i * DT + 999 for i in range(500)]
+    assert {(tp, m.header.frame_id) for tp, _, m in got} == {("/velodyne_points", "velodyne")}
+    assert [(f.name, f.datatype) for f in got[0][2].fields] == [("x", 7), ("y", 7), ("z", 7), ("intensity", 7), ("ring", 4)]
+    worst = 0.0
+    for i, (_, _, m) in enumerate(got):
+        c = lidar_points(200, i, rings=32)
+        orig = np.stack([c["x"], c["y"], c["z"]], axis=1)
+        back = parse_pointcloud2(m)
+        dist, j = cKDTree(orig).query(back.xyz)
+        assert len(back) == len(orig) and len(set(j.tolist())) == len(orig)  # every point, once
+        worst = max(worst, dist.max())
+        np.testing.assert_array_equal(back.intensity, c["intensity"][j])
+        np.testing.assert_array_equal(back.attrs["ring"], c["ring"][j])
+    assert worst <= MAX_ERROR, worst
+
+
+def test_mcap_round_trip_range_codec_bound(tmp_path):
+    """The range codec through a bag: points on pixel centres (the projection keeps each one)
+    come back within max_error."""
+    bag = write_bag(tmp_path / "drive.mcap", {"/velodyne_points": drive_msgs(100)})
     res = run("compress", bag, *FAST, "--max-error", MAX_ERROR)
     assert res.exit_code == 0, res.stderr
     rec = tmp_path / "drive.rec"
     with RecFile.open(rec) as ar:
-        assert len(ar) == 500
-        e = ar.entries[123]
-        assert e["stamp_ns"] == T0 + 123 * DT + 123 and e["frame_id"] == "velodyne" and e["topic"] == "/velodyne_points"
+        assert len(ar) == 100
+        e = ar.entries[73]
+        assert e["stamp_ns"] == T0 + 73 * DT + 73 and e["frame_id"] == "velodyne" and e["topic"] == "/velodyne_points"
         assert ar.meta["topic"] == "/velodyne_points"
     out = tmp_path / "back.mcap"
     res = run("decompress", rec, "-o", out, "-q")
     assert res.exit_code == 0, res.stderr
     got = read_back(out)
-    assert len(got) == 500
-    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, _, m in got] == [T0 + i * DT + i for i in range(500)]
-    assert [t for _, t, _ in got] == [T0 + i * DT + 999 for i in range(500)]  # the bag's record times too
+    assert len(got) == 100
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, _, m in got] == [T0 + i * DT + i for i in range(100)]
+    assert [t for _, t, _ in got] == [T0 + i * DT + 999 for i in range(100)]  # the bag's record times too
     assert {(tp, m.header.frame_id) for tp, _, m in got} == {("/velodyne_points", "velodyne")}
     worst = 0.0
-    for i in range(0, 500, 7):
+    for i in range(0, 100, 3):
         cols, pix = grid_cloud(i)
         orig = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)[np.argsort(pix)]
         back = xyz_of(got[i][2])
