@@ -121,24 +121,39 @@ async def _serve(db, host, port, token, limit, want, want_score, decode, quiet) 
               help="Seconds to keep retrying a lost connection before giving up.")
 @click.option("--window", type=click.IntRange(1, 64), default=4, show_default=True,
               help="Requests in flight at once (hides the link's round trip).")
+@click.option("--topic", default=None, help="Bags: the PointCloud2 topic (needed when there are several).")
+@click.option("--codec", default="auto", show_default=True, help="Bags: codec for the messages (as for compress).")
+@click.option("--sensor", default="auto", show_default=True, help="Bags: sensor preset or auto.")
 @click.option("-q", "--quiet", is_flag=True, help="Only print errors.")
 @click.option("-v", "--verbose", count=True, help="Print the peer's reply per frame.")
-def send_cmd(files, url, header_only, token, retry_for, window, quiet, verbose):
-    """Stream the frames of .rec FILES (single scans or archives) to a peer.
+def send_cmd(files, url, header_only, token, retry_for, window, topic, codec, sensor, quiet, verbose):
+    """Stream the frames of .rec FILES (single scans or archives) or ROS bags to a peer.
 
-    A lost connection is retried; resending is safe (the peer keys frames by content hash).
+    Bag messages are compressed on the fly, one frame each. A lost connection is retried;
+    resending is safe (the peer keys frames by content hash).
     """
     from reccodec.errors import RecError
     from reccodec.serve.client import Peer, send_frames
 
+    from .bag_cmd import looks_like_bag
+
+    sources = []
     for f in files:
+        if looks_like_bag(f):
+            try:
+                sources.append(_bag_frames(f, topic, codec, sensor, quiet))
+            except RecError as exc:
+                _err(one_line(exc))
+                sys.exit(EXIT_ERROR)
+            continue
         if not os.path.isfile(f):
             _err(f"{f}: no such file")
             sys.exit(EXIT_ERROR)
         with open(f, "rb") as fh:
             if fh.read(4) != b"\x89REC":
-                _err(f"{f}: not a .rec file (compress it first: reccodec compress {f})")
+                _err(f"{f}: not a .rec file or a bag (compress it first: reccodec compress {f})")
                 sys.exit(EXIT_ERROR)
+        sources.append([f])
 
     def on_reply(label, r):
         if verbose:
@@ -149,7 +164,8 @@ def send_cmd(files, url, header_only, token, retry_for, window, quiet, verbose):
 
     try:
         with Peer(url, token, retry_s=retry_for) as peer:
-            st = send_frames(peer, list(files), header_only=header_only, on_reply=on_reply, window=window)
+            st = send_frames(peer, (x for src in sources for x in src), header_only=header_only,
+                             on_reply=on_reply, window=window)
     except RecError as exc:
         _err(one_line(exc))
         sys.exit(EXIT_ERROR)
@@ -168,3 +184,26 @@ def send_cmd(files, url, header_only, token, retry_for, window, quiet, verbose):
             parts.append(f"{st.retries} reconnects")
         click.echo(f"sent {st.frames} frames to {url}: {', '.join(parts)} ({st.seconds:.1f} s)", err=True)
     sys.exit(EXIT_ERROR if st.failed else EXIT_OK)
+
+
+def _bag_frames(path, topic, codec, sensor, quiet):
+    """(label, frame bytes) of every message of a bag topic, encoded as it streams past."""
+    from reccodec import batch
+    from reccodec.api import choose_codec
+    from reccodec.batch.bags import bag_items
+    from reccodec.sensor import Sensor
+
+    info, items = bag_items(path, topic)
+    cfg = batch.EncodeConfig(codec=codec, sensor=sensor)
+    cfg.sensor, items = batch.peek_sensor(items, cfg)
+    if str(codec).strip().lower() == "auto":
+        cfg.codec, why = choose_codec(Sensor.from_dict(cfg.sensor))
+        if not quiet:
+            click.echo(f"{path}: {info.count} messages on {info.topic}, codec auto -> {cfg.codec} ({why})", err=True)
+
+    def gen():
+        for it in items:
+            data, _, _ = batch.encode_item(it, cfg)
+            yield f"{path}#{it.frame}", data
+
+    return gen()

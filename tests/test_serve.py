@@ -20,6 +20,8 @@ from reccodec.serve.app import PeerConfig, ThreadedPeer
 from reccodec.serve.client import Peer, PeerError, frame_hash, header_part, send_frames
 from reccodec.serve.store import MapStore
 
+from pathlib import Path
+
 from conftest import KITTI_SCANS
 
 POSE = np.eye(4)
@@ -394,3 +396,33 @@ def test_failed_write_appends_nothing(peer_at, frames, monkeypatch):
     _stop(p)
     with RecFile.open(p.path) as rf:
         assert len(rf) == 2 and rf.read_frame(1).payload == container.unpack_frame(frames[2])[0].payload
+
+
+def test_send_streams_a_bag(peer_at, tmp_path):
+    """`send drive.mcap`: every PointCloud2 message goes to the peer as one frame, stamps kept."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bagdata import lidar_points, make_msg, write_bag
+
+    from reccodec.formats.bag import PC2_TYPE
+
+    t0 = 1_700_000_000_123_456_789
+    msgs = [(t0 + i * 100_000_000 + 7, make_msg(lidar_points(300, i, rings=16), stamp=t0 + i * 100_000_000 + i),
+             PC2_TYPE) for i in range(4)]
+    bag = write_bag(tmp_path / "drive.mcap", {"/points": msgs})
+    p = peer_at()
+    r = CliRunner().invoke(_cli(), ["send", str(bag), "--to", p.url, "--codec", "range"])
+    assert r.exit_code == 0, r.output
+    assert "4 new, 0 already there" in r.output
+    r = CliRunner().invoke(_cli(), ["send", str(bag), "--to", p.url, "--codec", "range"])
+    assert r.exit_code == 0 and "0 new, 4 already there" in r.output  # re-encoding is deterministic
+    st = json.loads(_raw(p.url, "GET", "/status")[1])
+    assert st["frames"] == 4
+    stamps = []
+    for i in range(4):
+        status, data = _raw(p.url, "GET", f"/frames/{i}")
+        assert status == 200
+        stamps.append(container.unpack_frame(data)[0].header["meta"]["stamp_ns"])
+    stamps.sort()
+    assert stamps == [t0 + i * 100_000_000 + i for i in range(4)]
+    r = CliRunner().invoke(_cli(), ["send", str(bag), "--to", p.url, "--topic", "/nope"])
+    assert r.exit_code == 1 and "Traceback" not in r.output and "/nope" in r.output
