@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import math
 import os
+import threading
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +35,7 @@ from ..errors import CodecError, InputError, RecError
 __all__ = [
     "Entry", "Match", "Query", "Scores", "LatentDB", "col_px", "encode_query", "query_from_latent",
     "query_from_points", "query_from_rec", "read_rec_latents", "pooled_descriptor", "DEFAULT_ROLLS",
-    "DEFAULT_PREFILTER",
+    "DEFAULT_PREFILTER", "best_shift", "dot_int8", "quantize_rows", "search_threads",
 ]
 
 DEFAULT_ROLLS = 8
@@ -105,6 +107,17 @@ class Query:
     label: str = ""
     path: str | None = None
     frame: int = 0
+    _feat: tuple | None = field(default=None, repr=False, compare=False)
+
+    def features(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-roll alignment features, computed once: the centred latents transposed to
+        R×W×C (contiguous, for the cross-correlation matmul) and their cumulative column
+        energies R×(W+1)."""
+        if self._feat is None:
+            q = np.asarray(self.latents, dtype=np.float32)
+            qc = q - q.mean(axis=2, keepdims=True)
+            self._feat = (np.ascontiguousarray(qc.transpose(0, 2, 1)), _cum_energy(qc))
+        return self._feat
 
 
 @dataclass
@@ -251,6 +264,7 @@ def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
     from ..codecs.recnet.pack import unpack_latent
 
     idx = (rf.index or {}).get("frames", []) if rf.archive else []
+    memo: dict = {}
     for i in frames:
         info = rf.frames[i]
         h = info.header
@@ -264,7 +278,10 @@ def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
             skipped.append((label, "latent without a model id"))
             continue
         try:
-            m = load_model(mod["id"], mod["sha256"])
+            key = (mod["id"], mod["sha256"])
+            m = memo.get(key)
+            if m is None:
+                m = memo[key] = load_model(*key)  # lists the weights directory: once per file
             if lat.get("in_payload") is True:
                 fr = rf.read_frame(i)  # the payload is the packed latent
                 z = unpack_latent(h.get("codec_params", {}), fr.payload)
@@ -325,6 +342,8 @@ class LatentDB:
     _desc: np.ndarray | None = field(default=None, repr=False)
     _mu: np.ndarray | None = field(default=None, repr=False)
     _sd: np.ndarray | None = field(default=None, repr=False)
+    _dscale: np.ndarray | None = field(default=None, repr=False)
+    _raw: np.ndarray | None = field(default=None, repr=False)
 
     # ---- building
     @classmethod
@@ -383,7 +402,9 @@ class LatentDB:
         self._mu = d.mean(axis=0)
         sd = d.std(axis=0)
         self._sd = np.where(sd > 1e-6 * max(float(sd.max()), 1e-12), sd, max(float(sd.max()), 1.0))
-        self._desc = self._standardize(d)
+        q8, sc = zip(*(quantize_rows(self._standardize(d[i : i + 2048])) for i in range(0, len(d), 2048)))
+        self._desc, self._dscale = np.concatenate(q8), np.concatenate(sc)
+        self._raw = d  # float32 pooled descriptors: exact rescoring of the prefilter's cut
 
     def _standardize(self, d: np.ndarray) -> np.ndarray:
         return _normalize_rows((d - self._mu) / self._sd).astype(np.float32)
@@ -404,15 +425,23 @@ class LatentDB:
 
     # ---- scoring
     def prefilter(self, query: Query, candidates=None) -> tuple[np.ndarray, np.ndarray]:
-        """Cosine of pooled descriptors, max over the query's rolls: (similarity N, per-roll N×R)."""
+        """Cosine of pooled descriptors, max over the query's rolls: (similarity N, per-roll N×R).
+
+        The database side is held as int8 rows with a float32 scale each (:func:`quantize_rows`),
+        the dot products are exact integer sums (:func:`dot_int8`)."""
         self._finalize()
         n = len(self)
         qd = self._standardize(pooled_descriptor(query.latents))
-        if candidates is None:
-            per = self._desc @ qd.T
-        else:
-            per = np.full((n, len(qd)), np.nan, np.float32)
-            per[candidates] = self._desc[candidates] @ qd.T
+        with search_threads():
+            if candidates is None or len(candidates) > n // 4:
+                per = dot_int8(self._desc, self._dscale, qd)
+                if candidates is not None:
+                    keep = np.zeros(n, bool)
+                    keep[candidates] = True
+                    per[~keep] = np.nan
+            else:
+                per = np.full((n, len(qd)), np.nan, np.float32)
+                per[candidates] = dot_int8(self._desc[candidates], self._dscale[candidates], qd)
         with np.errstate(invalid="ignore"):
             best = np.max(per, axis=1) if len(qd) > 1 else per[:, 0]
         return best, per
@@ -426,6 +455,10 @@ class LatentDB:
         """
         if self.model is None or len(self) == 0:
             raise InputError("the database is empty")
+        with search_threads():
+            return self._score(query, candidates, prefilter, rolls_per_candidate, max_shift)
+
+    def _score(self, query, candidates, prefilter, rolls_per_candidate, max_shift) -> Scores:
         n = len(self)
         cand = np.arange(n) if candidates is None else np.asarray(candidates)
         if cand.dtype == bool:
@@ -435,14 +468,53 @@ class LatentDB:
                      np.zeros(n, np.int64), np.zeros(n, np.int64))
         if len(cand) == 0:
             return out
-        if prefilter:
-            k = min(int(prefilter), len(cand))
-            sel = cand[np.argpartition(-pf[cand], k - 1)[:k]] if k < len(cand) else cand
+        if prefilter and int(prefilter) < len(cand):
+            sel = self._refine(query, cand, int(prefilter), pf, per)
+            out.prefilter[sel] = pf[sel]
         else:
             sel = cand
         sc, yaw, rp, sh = self.tail_scores(query, sel, per[sel], rolls_per_candidate, max_shift)
         out.score[sel], out.yaw_deg[sel], out.roll_px[sel], out.shift_cols[sel] = sc, yaw, rp, sh
         return out
+
+    def prefilter_error(self, query: Query) -> np.ndarray:
+        """Per-entry bound (8 σ) of |int8 prefilter − float32 prefilter|: a unit row rounded to
+        a step Δ errs by Δ/√12 per value against the unit query (whose int8 split keeps ~15 bits)."""
+        self._finalize()
+        return 8.0 * (self._dscale.astype(np.float64) / math.sqrt(12.0) + 1e-5)
+
+    def raw_descriptors(self, idx) -> np.ndarray:
+        """float32 pooled descriptors (:func:`pooled_descriptor`) of entries ``idx``."""
+        self._finalize()
+        return self._raw[np.asarray(idx, dtype=np.int64)]
+
+    def exact_prefilter(self, query: Query, idx) -> tuple[np.ndarray, np.ndarray]:
+        """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R)."""
+        self._finalize()
+        qd = self._standardize(pooled_descriptor(query.latents))
+        idx = np.asarray(idx, dtype=np.int64)
+        per = np.empty((len(idx), len(qd)), np.float32)
+        for s in range(0, len(idx), 1024):
+            per[s : s + 1024] = self._standardize(self.raw_descriptors(idx[s : s + 1024])) @ qd.T
+        return (per.max(axis=1) if len(idx) else np.zeros(0, np.float32)), per
+
+    def _refine(self, query: Query, cand: np.ndarray, k: int, pf: np.ndarray, per: np.ndarray) -> np.ndarray:
+        """The ``k`` best of ``cand`` by the float32 prefilter: the int8 top 2k are rescored
+        exactly, which bounds the k-th best value from below; every other entry whose int8
+        value (+ its error bound) reaches that bound is rescored too. ``pf``/``per`` are updated."""
+        err = self.prefilter_error(query)
+        first = cand[np.argpartition(-pf[cand], 2 * k - 1)[: 2 * k]] if 2 * k < len(cand) else cand
+        best, exact = self.exact_prefilter(query, first)
+        floor = float(np.partition(best, len(best) - k)[len(best) - k])  # k exact values reach it
+        done = np.zeros(len(pf), bool)
+        done[first] = True
+        pf[first], per[first] = best, exact
+        more = cand[~done[cand] & (pf[cand] + err[cand] >= floor)]
+        if len(more):
+            best, exact = self.exact_prefilter(query, more)
+            pf[more], per[more] = best, exact
+        near = np.concatenate([first, more])
+        return near[np.argpartition(-pf[near], k - 1)[:k]] if k < len(near) else near
 
     def tail_scores(self, query: Query, idx, per: np.ndarray | None = None, rolls_per_candidate: int = 1,
                     max_shift: int | None = None):
@@ -472,17 +544,15 @@ class LatentDB:
     def _align_and_tail(self, query: Query, idx: np.ndarray, roll: np.ndarray, T: int):
         import torch
 
-        from ..codecs.recnet.engine import _one_thread
-
-        d = self.latents[idx].astype(np.float32)  # n×C×W
-        q = query.latents[roll]  # n×C×W
-        t = best_shift(q, d, T)
+        d = np.asarray(self.latents[idx], dtype=np.float32)  # n×C×W
+        qT, nq = query.features()
+        t = _best_shift(qT, nq, roll, d, T)
         W = d.shape[2]
         cols = np.arange(W)[None, :] + t[:, None]  # aligned[:, i] = q[:, i + t]
         ok = (cols >= 0) & (cols < W)
-        a = np.take_along_axis(q, np.clip(cols, 0, W - 1)[:, None, :].repeat(q.shape[1], 1), axis=2)
+        a = np.asarray(query.latents, np.float32)[roll[:, None], :, np.clip(cols, 0, W - 1)].transpose(0, 2, 1)
         a = np.where(ok[:, None, :], a, d)  # uncovered columns: zero delta
-        with _one_thread(), torch.inference_mode():
+        with search_threads(), torch.inference_mode():
             sc = self.model.net.tail(torch.from_numpy(a)[:, :, None, :], torch.from_numpy(d)[:, :, None, :]).numpy()
         rp = query.rolls_px[roll]
         yaw = _wrap_deg((query.col_px * t - rp) * 360.0 / query.width)
@@ -506,24 +576,141 @@ class LatentDB:
         return res
 
 
+def _cum_energy(xc: np.ndarray) -> np.ndarray:
+    """n×(W+1) cumulative per-column energies of centred n×C×W latents (float64)."""
+    e = np.einsum("ncw,ncw->nw", xc, xc, dtype=np.float64)
+    return np.concatenate([np.zeros((len(xc), 1)), np.cumsum(e, axis=1)], axis=1)
+
+
+_SHIFT_TABLES: dict = {}
+
+
+def _shift_table(W: int, T: int):
+    """Shifts in tie-break order (smaller |t| first, then the negative one) with, per shift,
+    the flat indices j·W + (j − t) of the overlap's diagonal of a W×W Gram matrix."""
+    key = (W, T)
+    if key not in _SHIFT_TABLES:
+        ts = np.array(sorted(range(-T, T + 1), key=lambda v: (abs(v), v)), np.int64)
+        flat = np.zeros((len(ts), W), np.int64)
+        mask = np.zeros((len(ts), W), np.float32)
+        for k, t in enumerate(ts):
+            j = np.arange(max(0, t), min(W, W + t))
+            flat[k, : len(j)] = j * W + j - t
+            mask[k, : len(j)] = 1.0
+        lo, hi = np.maximum(0, ts), np.minimum(W, W + ts)
+        _SHIFT_TABLES[key] = (ts, flat, mask, lo, hi)
+    return _SHIFT_TABLES[key]
+
+
+def _best_shift(qT: np.ndarray, nq: np.ndarray, roll: np.ndarray, d: np.ndarray, T: int) -> np.ndarray:
+    """:func:`best_shift` of d against query rolls ``roll``, from the query's precomputed
+    features (R×W×C centred, transposed; R×(W+1) cumulative energies)."""
+    n, _, W = d.shape
+    dc = d - d.mean(axis=2, keepdims=True)
+    G = np.empty((n, W, W), np.float32)  # G[j, i] = q_j · d_i
+    for r in np.unique(roll):
+        sel = np.flatnonzero(roll == r)
+        G[sel] = np.matmul(qT[r], dc[sel])
+    nd = _cum_energy(dc)
+    ts, flat, mask, lo, hi = _shift_table(W, int(min(T, W - 8)))
+    num = np.einsum("nkw,kw->nk", G.reshape(n, -1)[:, flat], mask)
+    nqr = nq[roll]
+    den = np.sqrt((nqr[:, hi] - nqr[:, lo]) * (nd[:, hi - ts] - nd[:, lo - ts]))
+    c = num / np.maximum(den, 1e-12)
+    return ts[np.argmax(c, axis=1)]  # first maximum: ties keep the smaller shift
+
+
 def best_shift(q: np.ndarray, d: np.ndarray, T: int) -> np.ndarray:
     """Linear column shift t ∈ [−T, T] maximising the normalised cross-correlation of
     q[:, j] and d[:, j − t] over their overlap (per-channel centred), for n×C×W batches."""
+    q = np.asarray(q, np.float32)
     qc = q - q.mean(axis=2, keepdims=True)
-    dc = d - d.mean(axis=2, keepdims=True)
-    G = np.matmul(qc.transpose(0, 2, 1), dc)  # n×W×W, G[j, i] = q_j · d_i
-    W = q.shape[2]
-    nq = np.concatenate([np.zeros((len(q), 1)), np.cumsum((qc * qc).sum(axis=1), axis=1)], axis=1)
-    nd = np.concatenate([np.zeros((len(d), 1)), np.cumsum((dc * dc).sum(axis=1), axis=1)], axis=1)
-    T = int(min(T, W - 8))
-    best = np.full(len(q), -np.inf)
-    arg = np.zeros(len(q), np.int64)
-    for t in sorted(range(-T, T + 1), key=lambda v: (abs(v), v)):  # ties keep the smaller shift
-        lo, hi = max(0, t), min(W, W + t)  # q columns j with 0 <= j - t < W
-        num = np.trace(G, offset=-t, axis1=1, axis2=2)
-        den = np.sqrt((nq[:, hi] - nq[:, lo]) * (nd[:, hi - t] - nd[:, lo - t]))
-        c = num / np.maximum(den, 1e-12)
-        upd = c > best
-        best[upd] = c[upd]
-        arg[upd] = t
-    return arg
+    qT = np.ascontiguousarray(qc.transpose(0, 2, 1))
+    return _best_shift(qT, _cum_energy(qc), np.arange(len(q)), np.asarray(d, np.float32), T)
+
+
+# --------------------------------------------------------------------------- compact descriptors
+def quantize_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric int8 rows: x ≈ q · scale[:, None] (|q| ≤ 127, one float32 scale per row)."""
+    x = np.asarray(x, np.float32)
+    scale = np.maximum(np.abs(x).max(axis=1) if x.size else np.zeros(len(x), np.float32), 1e-30) / 127.0
+    q = np.clip(np.rint(x / scale[:, None]), -127, 127).astype(np.int8)
+    return q, scale.astype(np.float32)
+
+
+def _split_query(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A D×R float matrix as int8 D×2R columns [hi, lo] and scales: w ≈ s·(hi + lo/254), so the
+    query side keeps ~15 bits while the products stay int8 × int8."""
+    w = np.asarray(w, np.float64)
+    s = np.maximum(np.abs(w).max(axis=0), 1e-30) / 127.0
+    hi = np.clip(np.rint(w / s), -127, 127)
+    lo = np.clip(np.rint((w / s - hi) * 254.0), -127, 127)
+    return np.concatenate([hi, lo], axis=1).astype(np.int8), s
+
+
+def _int_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Exact int32 a @ b of int8 matrices (torch's int8 kernel where it has one)."""
+    import torch
+
+    if len(a) > 16:
+        try:
+            return torch._int_mm(torch.from_numpy(a), torch.from_numpy(np.ascontiguousarray(b))).numpy()
+        except (RuntimeError, AttributeError, TypeError):
+            pass
+    out = np.empty((len(a), b.shape[1]), np.int32)
+    bf = b.astype(np.float64)
+    for s in range(0, len(a), 1024):  # exact: |sums| < 2^53
+        out[s : s + 1024] = (a[s : s + 1024].astype(np.float64) @ bf).astype(np.int32)
+    return out
+
+
+def dot_int8(rows: np.ndarray, scale: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(rows · scale) @ w.T for int8 ``rows`` (N×D, per-row ``scale``) and float w (R×D), float32 N×R."""
+    R = len(w)
+    if len(rows) == 0:
+        return np.zeros((0, R), np.float32)
+    q8, s = _split_query(np.asarray(w).T)
+    pad = -q8.shape[1] % 8
+    if pad:
+        q8 = np.concatenate([q8, np.zeros((q8.shape[0], pad), np.int8)], axis=1)
+    acc = _int_mm(np.ascontiguousarray(rows), q8)
+    dots = (acc[:, :R] + acc[:, R : 2 * R] / 254.0) * s[None, :]
+    return (dots * scale[:, None]).astype(np.float32)
+
+
+_POOLS = threading.local()
+
+
+@contextmanager
+def search_threads(n: int = 1):
+    """BLAS and torch limited to ``n`` threads around a search: the batches are small, and
+    oversubscribed pools cost far more than they give (and the sums stay in one order).
+    Re-entrant; the BLAS libraries are looked up once per process."""
+    global _CONTROLLER
+    if getattr(_POOLS, "depth", 0):
+        _POOLS.depth += 1
+        try:
+            yield
+        finally:
+            _POOLS.depth -= 1
+        return
+    import torch
+
+    if _CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()
+    prev = torch.get_num_threads()
+    _POOLS.depth = 1
+    try:
+        if prev != n:
+            torch.set_num_threads(n)
+        with _CONTROLLER.limit(limits=n, user_api="blas"):
+            yield
+    finally:
+        _POOLS.depth = 0
+        if prev != n:
+            torch.set_num_threads(prev)
+
+
+_CONTROLLER = None

@@ -179,6 +179,8 @@ class MapStore:
         self._jend = off
 
     def close(self) -> None:
+        if self.db is not None:
+            self.db.close()
         for name in ("_fd", "_jfd", "_lockfd"):
             fd = getattr(self, name)
             if fd is not None:
@@ -204,7 +206,7 @@ class MapStore:
         m, z = got
         if self.db is None:
             self.model = m
-            self.db = LiveLatentDB(m, self._latent)
+            self.db = LiveLatentDB(m, self._latent, spill_dir=os.path.dirname(os.path.abspath(self.path)) or None)
         elif m.sha256 != self.model.sha256:
             self.recovered["unsearchable"] += 1
             return
