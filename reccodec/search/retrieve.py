@@ -544,14 +544,15 @@ class LatentDB:
     def _align_and_tail(self, query: Query, idx: np.ndarray, roll: np.ndarray, T: int):
         import torch
 
-        d = np.asarray(self.latents[idx], dtype=np.float32)  # n×C×W
+        d = torch.from_numpy(np.ascontiguousarray(self.latents[idx])).float().numpy()  # n×C×W
         qT, nq = query.features()
         t = _best_shift(qT, nq, roll, d, T)
         W = d.shape[2]
-        cols = np.arange(W)[None, :] + t[:, None]  # aligned[:, i] = q[:, i + t]
-        ok = (cols >= 0) & (cols < W)
-        a = np.asarray(query.latents, np.float32)[roll[:, None], :, np.clip(cols, 0, W - 1)].transpose(0, 2, 1)
-        a = np.where(ok[:, None, :], a, d)  # uncovered columns: zero delta
+        q = np.asarray(query.latents, np.float32)
+        a = d.copy()  # uncovered columns: zero delta
+        for s in np.unique(t):  # aligned[:, i] = q[:, i + t] where 0 <= i + t < W
+            g = np.flatnonzero(t == s)
+            a[g, :, max(0, -s) : min(W, W - s)] = q[roll[g], :, max(0, s) : min(W, W + s)]
         with search_threads(), torch.inference_mode():
             sc = self.model.net.tail(torch.from_numpy(a)[:, :, None, :], torch.from_numpy(d)[:, :, None, :]).numpy()
         rp = query.rolls_px[roll]
@@ -578,8 +579,8 @@ class LatentDB:
 
 def _cum_energy(xc: np.ndarray) -> np.ndarray:
     """n×(W+1) cumulative per-column energies of centred n×C×W latents (float64)."""
-    e = np.einsum("ncw,ncw->nw", xc, xc, dtype=np.float64)
-    return np.concatenate([np.zeros((len(xc), 1)), np.cumsum(e, axis=1)], axis=1)
+    e = np.einsum("ncw,ncw->nw", xc, xc)
+    return np.concatenate([np.zeros((len(xc), 1)), np.cumsum(e, axis=1, dtype=np.float64)], axis=1)
 
 
 _SHIFT_TABLES: dict = {}

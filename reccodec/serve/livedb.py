@@ -210,12 +210,12 @@ class LiveLatentDB(LatentDB):
         n = len(self)
         w, _ = self._weights(query)
         _, steps = self._stacked()
-        err = np.zeros(n, np.float64)
+        err = np.full(n, 1e-6)  # float rounding of either formulation
         if len(steps):
             sig = np.sqrt((steps.astype(np.float64) ** 2) @ (w**2).T / 12.0)  # nb×R
             sig += np.abs(w).max(axis=1)[None, :] * steps.max(axis=1)[:, None] / 254.0 * np.sqrt(self._dim)
             blk = np.repeat(_SIGMAS * sig.max(axis=1), _BLOCK)[: len(self._q8) * _BLOCK]
-            err[: len(blk)] = blk / self._norm[: len(blk)]
+            err[: len(blk)] += blk / self._norm[: len(blk)]
         return err
 
     def memory_bytes(self) -> int:

@@ -1,0 +1,164 @@
+"""The compact search (int8 prefilter, exact rescoring at the cut, vectorised alignment) returns
+what the float32 formulation of the prefilter and the per-shift trace of the alignment return."""
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import FIXTURES
+
+from reccodec.codecs.recnet.engine import model_for_sensor  # noqa: E402
+from reccodec.projection import project  # noqa: E402
+from reccodec.search import retrieve  # noqa: E402
+from reccodec.search.retrieve import LatentDB, Query, encode_query, pooled_descriptor  # noqa: E402
+from reccodec.sensor import get_sensor  # noqa: E402
+from reccodec.serve.livedb import LiveLatentDB  # noqa: E402
+
+N = 700  # more than two sealed blocks of the live database, and an open one
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = model_for_sensor(get_sensor("kitti-hdl64"))
+    qs = []
+    for p in sorted(FIXTURES.glob("kitti00_*.bin")):
+        pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)[:, :3]
+        qs.append(encode_query(model, project(pts, model.sensor).range, 8))
+    rng = np.random.default_rng(0)
+    base = np.concatenate([q.latents for q in qs])  # every roll of every scan: many near-ties
+    idx = rng.integers(0, len(base), N)
+    lat = base[idx] * rng.uniform(0.8, 1.2, (N, base.shape[1], 1)).astype(np.float32)
+    lat += rng.normal(0, 0.3 * base.std(), lat.shape).astype(np.float32)
+    db = LatentDB.from_latents(model, lat)
+    live = LiveLatentDB(model)
+    for z in lat:
+        live.add(z)
+    one = [Query(q.latents[:1], q.rolls_px[:1], q.width, q.col_px) for q in qs]
+    return model, db, live, qs + one
+
+
+def _ref_shift(q, d, T):
+    """The alignment as first written: one trace of the Gram matrix per shift."""
+    qc, dc = q - q.mean(axis=2, keepdims=True), d - d.mean(axis=2, keepdims=True)
+    G = np.matmul(qc.transpose(0, 2, 1), dc)
+    W = q.shape[2]
+    nq = np.concatenate([np.zeros((len(q), 1)), np.cumsum((qc * qc).sum(axis=1), axis=1)], axis=1)
+    nd = np.concatenate([np.zeros((len(d), 1)), np.cumsum((dc * dc).sum(axis=1), axis=1)], axis=1)
+    T = int(min(T, W - 8))
+    best, arg = np.full(len(q), -np.inf), np.zeros(len(q), np.int64)
+    for t in sorted(range(-T, T + 1), key=lambda v: (abs(v), v)):
+        lo, hi = max(0, t), min(W, W + t)
+        c = np.trace(G, offset=-t, axis1=1, axis2=2) / np.maximum(
+            np.sqrt((nq[:, hi] - nq[:, lo]) * (nd[:, hi - t] - nd[:, lo - t])), 1e-12)
+        upd = c > best
+        best[upd], arg[upd] = c[upd], t
+    return arg
+
+
+def _reference(model, lat16, q, k, prefilter=48):
+    """float32 prefilter over every entry, then the tail on its top ``prefilter`` (one roll each)."""
+    import torch
+
+    d = pooled_descriptor(lat16)
+    mu, sd = d.mean(axis=0), d.std(axis=0)
+    sd = np.where(sd > 1e-6 * max(float(sd.max()), 1e-12), sd, max(float(sd.max()), 1.0))
+
+    def unit(x):
+        x = (x - mu) / sd
+        return (x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+    per = unit(d) @ unit(pooled_descriptor(q.latents)).T
+    pf = per.max(axis=1)
+    sel = np.argsort(-pf, kind="stable")[:prefilter]
+    R = len(q.latents)
+    T = int(math.ceil(q.width / (R * q.col_px) / 2)) + 1 if R > 1 else 12
+    roll = np.argmax(per[sel], axis=1)
+    dl = lat16[sel].astype(np.float32)
+    ql = q.latents[roll]
+    t = _ref_shift(ql, dl, T)
+    W = dl.shape[2]
+    cols = np.arange(W)[None] + t[:, None]
+    a = np.take_along_axis(ql, np.clip(cols, 0, W - 1)[:, None, :].repeat(ql.shape[1], 1), axis=2)
+    a = np.where(((cols >= 0) & (cols < W))[:, None, :], a, dl)
+    with torch.inference_mode():
+        sc = model.net.tail(torch.from_numpy(a)[:, :, None, :], torch.from_numpy(dl)[:, :, None, :]).numpy()
+    yaw = retrieve._wrap_deg((q.col_px * t - q.rolls_px[roll]) * 360.0 / q.width)
+    order = np.argsort(-sc, kind="stable")[:k]
+    return sel[order], sc[order], yaw[order], pf[sel[order]]
+
+
+@pytest.mark.parametrize("which", ["db", "live"])
+def test_top_k_as_float32_reference(setup, which):
+    model, db, live, queries = setup
+    store = db if which == "db" else live
+    lat16 = db.latents
+    for q in queries:
+        idx, sc, yaw, pf = _reference(model, lat16, q, k=10)
+        got = store.search(q, k=10)
+        assert [m.index for m in got] == idx.tolist()
+        np.testing.assert_allclose([m.score for m in got], sc, atol=1e-5)
+        np.testing.assert_allclose([m.yaw_deg for m in got], yaw, atol=1e-6)
+        np.testing.assert_allclose([m.prefilter for m in got], pf, atol=1e-5)
+
+
+@pytest.mark.parametrize("which", ["db", "live"])
+def test_int8_prefilter_within_its_error_bound(setup, which):
+    model, db, live, queries = setup
+    store = db if which == "db" else live
+    for q in queries:
+        approx = store.prefilter(q)[1]
+        exact = store.exact_prefilter(q, np.arange(N))[1]
+        err = store.prefilter_error(q)
+        gap = np.abs(approx - exact).max(axis=1)
+        assert gap.max() > 0  # really quantised
+        assert (gap <= err).all()  # the 8σ bound holds
+        q8 = err > 1e-5  # the int8 rows (the live database's open block is float32)
+        assert np.median(gap[q8]) < err[q8].min() / 4 and err.max() < 5e-3  # and is not a vacuous one
+
+
+def test_vectorised_shift_as_trace(setup):
+    _, db, _, queries = setup
+    rng = np.random.default_rng(1)
+    d = db.latents[rng.integers(0, N, 40)].astype(np.float32)
+    for q in queries[:3]:
+        qq = q.latents[rng.integers(0, len(q.latents), 40)]
+        assert retrieve.best_shift(qq, d, 12).tolist() == _ref_shift(qq, d, 12).tolist()
+
+
+def test_int8_products_exact_without_the_torch_kernel(setup, monkeypatch):
+    _, db, _, queries = setup
+    before = db.prefilter(queries[0])[1]
+    import torch
+
+    def broken(*a, **k):
+        raise RuntimeError("no int8 kernel")
+
+    monkeypatch.setattr(torch, "_int_mm", broken)
+    assert np.array_equal(db.prefilter(queries[0])[1], before)
+
+
+def test_live_search_excluding_an_entry(setup):
+    model, db, live, queries = setup
+    cand = np.ones(N, bool)
+    q = queries[0]
+    top = live.search(q, k=1)[0].index
+    cand[top] = False
+    a = [m.index for m in live.search(q, k=5, candidates=cand)]
+    b = [m.index for m in db.search(q, k=5, candidates=cand)]
+    assert top not in a and a == b
+
+
+def test_live_memory_per_entry_is_int8(setup):
+    model, db, _, _ = setup
+    live = LiveLatentDB(model)
+    lat = db.latents
+    for z in lat[:256]:
+        live.add(z)
+    m0 = live.memory_bytes()
+    for z in lat[256:]:
+        live.add(z)
+    m1 = live.memory_bytes()
+    assert (m1 - m0) / (len(lat) - 256) <= live._dim * 1.05  # one byte per descriptor value
+    np.testing.assert_array_equal(live.latents[[3, 600]], lat[[3, 600]])  # the scratch file gives them back
+    live.close()
