@@ -5,6 +5,11 @@ frame headers (``range`` frames carry a descriptor there) or from ``recnet`` pay
 payload *is* the latent); geometry is never decoded. A query is scored against the whole
 database by a cheap prefilter and a batched tail call on the best candidates.
 
+Prefilter. The standardised pooled descriptors are held as int8 rows (one scale per row) and
+dotted with the query in exact integer sums; the entries that the int8 values, within their
+error bound, cannot place on either side of the cut are rescored from the float32 descriptors,
+so the reranked set and its prefilter values are those of the float32 formulation.
+
 Yaw. The encoder's convolutions are not circular: its width stride is 8, so rolling the range
 image by 8 columns shifts the 64 latent columns *linearly* by one (exactly, away from the
 ends), and a latent column summarises a ~158° window of the front ~200° of the scan. A circular
