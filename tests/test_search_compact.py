@@ -162,3 +162,11 @@ def test_live_memory_per_entry_is_int8(setup):
     assert (m1 - m0) / (len(lat) - 256) <= live._dim * 1.05  # one byte per descriptor value
     np.testing.assert_array_equal(live.latents[[3, 600]], lat[[3, 600]])  # the scratch file gives them back
     live.close()
+
+
+def test_full_scoring_ranks_rolls_by_float32(setup):
+    _, db, _, queries = setup
+    q = queries[0]
+    s = db.score(q, prefilter=0)
+    exact = db.exact_prefilter(q, np.arange(N))[0]
+    np.testing.assert_allclose(s.prefilter, exact, atol=1e-6)

@@ -478,6 +478,9 @@ class LatentDB:
             out.prefilter[sel] = pf[sel]
         else:
             sel = cand
+            if len(query.latents) > 1:  # the rolls are ranked by the float32 values
+                pf[sel], per[sel] = self.exact_prefilter(query, sel)
+                out.prefilter[sel] = pf[sel]
         sc, yaw, rp, sh = self.tail_scores(query, sel, per[sel], rolls_per_candidate, max_shift)
         out.score[sel], out.yaw_deg[sel], out.roll_px[sel], out.shift_cols[sel] = sc, yaw, rp, sh
         return out
