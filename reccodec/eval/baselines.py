@@ -193,7 +193,7 @@ def _recnet(sensor, want, note):
 @register_family("recnet-prior", tuple(f"recnet-r{r}" for r in RECNET_RATES))
 def _recnet_prior(sensor, want, note):
     """The default recnet file: the latent coded with the model's prior at each rate."""
-    from .codecs import codec_class, codec_ids
+    from ..codecs import codec_class, codec_ids
 
     if "recnet" not in codec_ids() or "rate" not in codec_class("recnet").options:
         note("recnet-prior: skipped (the recnet codec takes no --rate)")
