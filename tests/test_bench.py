@@ -251,3 +251,11 @@ def test_recnet_without_model_is_skipped(tmp_path, kitti_path, monkeypatch):
     doc = json.loads((tmp_path / "results.json").read_text())
     assert [r["codec"] for r in doc["records"]] == ["zstd19"]
     assert [c["codec"] for c in doc["config"]["codecs"]] == ["zstd19"]
+
+
+def test_recnet_prior_family_builds_the_default_file_codec(xyz):
+    notes = []
+    (c,) = bench_codecs(["recnet-r3"], sensor=SENSOR, note=notes.append)
+    assert notes == [] and c.family == "recnet-prior" and c.options == {"rate": 3}
+    pts = c.decode(c.encode(xyz))
+    assert pts.ndim == 2 and pts.shape[1] == 3 and len(pts) > 0.3 * len(xyz)
