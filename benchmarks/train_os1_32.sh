@@ -2,7 +2,7 @@
 # Train, export and benchmark the 32-row RecNet (`mini` variant, the paper's LTU OS1-32 model,
 # 32x450 -> 128x32) on simulated OS1-32 drives. Resumable: re-running a stage with
 # `--resume $RUNS/<stage>.pt` in place of `--init` continues it. See docs/MODEL_CARD.md.
-#   RUNS=/path/to/runs scripts/train_os1_32.sh [sim|train|export|bench]...
+#   RUNS=/path/to/runs benchmarks/train_os1_32.sh [sim|train|export|bench]...
 set -euo pipefail
 RUNS=${RUNS:-runs/os1-32}
 THREADS=${THREADS:-1}
