@@ -2,7 +2,7 @@
 
 An integer residual is zigzagged and split into a token (0..15 literal, then exponent and one
 mantissa bit) plus uniform low bits. Tokens of each context class use one static table, sent in
-the stream as quantised levels (level L >= 1 weighs 2^-(L-1)/2, as in the range coder), so the
+the stream as quantised levels (:mod:`reccodec.codecs.tables`, shared with the range coder), so the
 decoder builds exactly the encoder's models from integers.
 """
 
@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import constriction
 import numpy as np
+
+from ..tables import quantize_table, table_model
 
 SPLIT = 16  # zigzag values below this are literal tokens
 NBITS = 40  # zigzag values stay below 2^40
@@ -32,10 +34,6 @@ def _token_tables():
 
 TBASE, TNRAW = _token_tables()
 UNIFORM = constriction.stream.model.Uniform()
-LEVEL_P = np.array(
-    [0.0] + [np.ldexp(1.0 if (L - 1) % 2 == 0 else 0.7071067811865476, -((L - 1) // 2)) for L in range(1, 64)]
-)
-_QT = np.array([2.0 ** (k // 2) * (1.4142135623730951 if k % 2 else 1.0) for k in range(64)]) / np.sqrt(np.sqrt(2.0))
 
 
 class CodingError(Exception):
@@ -64,24 +62,6 @@ def tokenize(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tok[big] = SPLIT + ((n - 4) << MB) + ((ub >> sh) & ((1 << MB) - 1))
         raw[big] = ub & ((np.int64(1) << sh) - 1)
     return tok, raw
-
-
-def quantize_table(hist: np.ndarray) -> np.ndarray:
-    """Counts -> levels (0 = absent); at least 2 entries."""
-    nz = np.flatnonzero(hist)
-    T = max(int(nz[-1]) + 1 if len(nz) else 0, 2)
-    h = hist[:T].astype(np.float64)
-    lv = np.zeros(T, dtype=np.int64)
-    pos = h > 0
-    if pos.any():
-        lv[pos] = np.minimum(np.searchsorted(_QT, h.max() / h[pos], side="right"), 63)
-    else:
-        lv[0] = 1
-    return lv
-
-
-def table_model(lv: np.ndarray):
-    return constriction.stream.model.Categorical(LEVEL_P[lv], perfect=False)
 
 
 class _Models:

@@ -39,6 +39,9 @@ import numpy as np
 import zstandard
 
 from ...errors import CodecError
+from ..tables import LEVEL_P as _LEVEL_P
+from ..tables import quantize_table as _quantize_table
+from ..tables import table_model as _model
 
 __all__ = ["encode_image", "decode_image", "QMAX"]
 
@@ -82,9 +85,6 @@ _TSIZE = (1 << _TNRAW).astype(np.int32)  # raw-bit alphabet sizes (2^3 .. 2^23)
 _TBASE32 = _TBASE.astype(np.int32)
 _TZIG = np.where(np.arange(_NTOK) < _SPLIT, (_TBASE >> 1) ^ -(_TBASE & 1), 0).astype(np.int32)
 # probability weight of table level L >= 1 is 2^(-(L-1)/2); exact on any IEEE platform
-_LEVEL_P = np.array(
-    [0.0] + [np.ldexp(1.0 if (L - 1) % 2 == 0 else 0.7071067811865476, -((L - 1) // 2)) for L in range(1, 64)]
-)
 _UNIFORM = constriction.stream.model.Uniform()
 # window sums are packed: the three selection errors in bits 0-4, 5-9, 10-14, activity from bit 15;
 # _SEL maps the low 15 bits to the candidate with the smallest sum (the first on ties)
@@ -140,28 +140,6 @@ def _tokenize(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tok[big] = _SPLIT + 2 * (n - 4) + 2 * np.maximum(n - 24, 0) + ((ub >> sh) & ((1 << mb) - 1))
         raw[big] = ub & ((np.int64(1) << sh) - 1)
     return tok, raw
-
-
-# level L - 1 = round(2 * log2(max / count)), from IEEE-exact constants (no libm calls)
-_QT = np.array([2.0 ** (k // 2) * (1.4142135623730951 if k % 2 else 1.0) for k in range(64)]) / np.sqrt(np.sqrt(2.0))
-
-
-def _quantize_table(hist: np.ndarray) -> np.ndarray:
-    """Counts -> levels (0 = absent, L >= 1 weighs 2^(-(L-1)/2)); at least 2 entries."""
-    nz = np.flatnonzero(hist)
-    T = max(int(nz[-1]) + 1 if len(nz) else 0, 2)
-    h = hist[:T].astype(np.float64)
-    lv = np.zeros(T, dtype=np.int64)
-    pos = h > 0
-    if pos.any():
-        lv[pos] = np.minimum(np.searchsorted(_QT, h.max() / h[pos], side="right"), 63)
-    else:
-        lv[0] = 1
-    return lv
-
-
-def _model(lv: np.ndarray):
-    return constriction.stream.model.Categorical(_LEVEL_P[lv], perfect=False)
 
 
 def _table_bits(hist: np.ndarray, lv: np.ndarray) -> float:
