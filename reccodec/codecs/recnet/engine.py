@@ -265,15 +265,22 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def available_models() -> list[tuple[str, str, Path]]:
-    """(model id, sha256 prefix, path) of every weights file shipped."""
+def shipped_files(pattern: re.Pattern, directory: Path | None = None) -> list[tuple[str, str, Path]]:
+    """(id, sha256 prefix, path) of every file in ``directory`` (the weights folder) whose name
+    matches ``pattern`` (named groups ``id`` and ``sha``), in name order."""
+    d = WEIGHTS_DIR if directory is None else Path(directory)
     out = []
-    if WEIGHTS_DIR.is_dir():
-        for p in sorted(WEIGHTS_DIR.iterdir()):
-            m = _NAME.match(p.name)
+    if d.is_dir():
+        for p in sorted(d.iterdir()):
+            m = pattern.match(p.name)
             if m:
                 out.append((m.group("id"), m.group("sha"), p))
     return out
+
+
+def available_models() -> list[tuple[str, str, Path]]:
+    """(model id, sha256 prefix, path) of every weights file shipped."""
+    return shipped_files(_NAME)
 
 
 def load_model(model_id: str | None = None, sha256: str | None = None) -> ShippedModel:
@@ -318,17 +325,14 @@ def shipped_tail(model: ShippedModel):
     import json
 
     found = None
-    for p in sorted(WEIGHTS_DIR.iterdir()) if WEIGHTS_DIR.is_dir() else []:
-        m = _TAIL.match(p.name)
-        if not m:
-            continue
+    for tail_id, sha, p in shipped_files(_TAIL):
         digest = _sha256(p)
-        if not digest.startswith(m.group("sha")):
-            raise CodecError(f"{p.name}: tail weights file is corrupt (sha256 {digest[:12]} != {m.group('sha')})")
+        if not digest.startswith(sha):
+            raise CodecError(f"{p.name}: tail weights file is corrupt (sha256 {digest[:12]} != {sha})")
         with np.load(p, allow_pickle=False) as z:
             meta = json.loads(str(z["__meta__"]))
             if meta.get("model", {}).get("sha256") == model.sha256:
-                found = (m.group("id"), {k[len("tail."):]: z[k] for k in z.files if k.startswith("tail.")})
+                found = (tail_id, {k[len("tail."):]: z[k] for k in z.files if k.startswith("tail.")})
     return found
 
 

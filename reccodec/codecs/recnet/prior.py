@@ -196,14 +196,9 @@ def _weights_dir() -> Path:
 
 def available_priors(directory: Path | None = None) -> list[tuple[str, str, Path]]:
     """(prior id, sha256 prefix, path) of every prior shipped."""
-    d = Path(directory) if directory is not None else _weights_dir()
-    out = []
-    if d.is_dir():
-        for p in sorted(d.iterdir()):
-            m = _NAME.match(p.name)
-            if m:
-                out.append((m.group("id"), m.group("sha"), p))
-    return out
+    from .engine import shipped_files
+
+    return shipped_files(_NAME, directory if directory is not None else _weights_dir())
 
 
 def _from_bytes(data: bytes, pid: str, digest: str, path: Path | None) -> LatentPrior:
