@@ -8,6 +8,9 @@ does not change the cost). Times are reported in ms and as a ratio to a fixed ba
 measured in the same process (a 1024³ float32 matmul), so runs on loaded machines compare.
 With ``--data`` the prefilter's recall cost is measured on that drive's revisits (LoGG3D-Net
 split: candidates at least 30 s older, top-1 within 3 m), full tail scoring vs prefiltered.
+With ``--distractors DIR...`` as well, those drives' scans join the database (never a true
+match) and the coarse pass's recall cost is measured: R@1 with the coarse pass keeping
+``--coarse-keep`` entries (comma-separated) against the prefilter over every candidate.
 """
 
 import os
@@ -99,6 +102,45 @@ def _recall_cost(model, data, sequence, prefilter, rolls):
           f"same top-1 {agree / n:.3f}")
 
 
+def _coarse_cost(model, data, sequence, distractors, keeps, prefilter, rolls):
+    from reccodec.eval.placerec import encode_sequence, protocol_mask
+
+    cache = os.path.join("/tmp", "reccodec-bench-cache")
+    enc = encode_sequence(data, sequence, model, rolls, 6, cache_dir=cache)
+    extra = [encode_sequence(d, sequence, model, rolls, 6, cache_dir=cache).latents for d in distractors]
+    n0 = len(enc.latents)
+    db = LatentDB.from_latents(model, np.concatenate([enc.latents, *extra]))
+    pos = enc.poses[:, :3, 3]
+    D = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    V = protocol_mask("logg3d", enc.times, enc.frames)
+    qs = [i for i in range(n0) if (V[i] & (D[i] <= 3.0)).any()]
+    n = len(db)
+    print(f"coarse-pass cost on {data} + {len(distractors)} distractor drive(s): {n} entries, {len(qs)} revisit "
+          f"queries, top {prefilter} reranked")
+    ref: list[int] = []
+    for keep in [n] + list(keeps):
+        db.coarse_keep = keep
+        hits = same = 0
+        tops = []
+        t = time.perf_counter()
+        for k, i in enumerate(qs):
+            z = enc.rolls[i].astype(np.float32)
+            z[0] = enc.latents[i]
+            q = Query(z, enc.rolls_px, model.net.input_hw[1], col_px(model.net))
+            cand = np.concatenate([V[i], np.ones(n - n0, bool)])
+            top = db.search(q, k=1, candidates=cand, prefilter=prefilter)[0].index
+            tops.append(top)
+            hits += top < n0 and D[i, top] <= 3.0
+            same += keep < n and top == ref[k]
+        dt = (time.perf_counter() - t) / max(len(qs), 1)
+        if keep == n:
+            ref = tops
+            print(f"  prefilter over every candidate : R@1 {hits / len(qs):.3f} ({dt * 1e3:.0f} ms/query)")
+        else:
+            print(f"  coarse pass keeping {keep:5d} ({keep / n:4.0%}): R@1 {hits / len(qs):.3f}, same top-1 "
+                  f"{same / len(qs):.3f} ({dt * 1e3:.0f} ms/query)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--entries", type=int, default=10000)
@@ -108,10 +150,18 @@ def main() -> None:
     ap.add_argument("--full-queries", type=int, default=1, help="queries timed with full tail scoring")
     ap.add_argument("--data", default=None, help="KITTI-layout drive for the recall cost")
     ap.add_argument("--sequence", default="00")
+    ap.add_argument("--distractors", nargs="*", default=[], help="KITTI-layout drives added to --data's database")
+    ap.add_argument("--coarse-keep", default="", help="coarse-pass sizes to compare (comma-separated)")
+    ap.add_argument("--skip-timing", action="store_true", help="only the recall measurements")
     args = ap.parse_args()
 
     model = model_for_sensor(get_sensor("kitti-hdl64"))
     model.net  # build the torch tail outside the timings
+    if args.skip_timing:
+        if args.data and args.distractors:
+            keeps = [int(v) for v in args.coarse_keep.split(",") if v]
+            _coarse_cost(model, args.data, args.sequence, args.distractors, keeps, args.prefilter, args.rolls)
+        return
     qs = _fixture_queries(model, args.rolls)
     t = time.perf_counter()
     db = _synthetic_db(model, qs, args.entries)
@@ -144,6 +194,9 @@ def main() -> None:
     print(f"speed-up {fmed / med:.0f}x")
     if args.data:
         _recall_cost(model, args.data, args.sequence, args.prefilter, args.rolls)
+        if args.distractors:
+            keeps = [int(v) for v in args.coarse_keep.split(",") if v]
+            _coarse_cost(model, args.data, args.sequence, args.distractors, keeps, args.prefilter, args.rolls)
 
 
 if __name__ == "__main__":

@@ -40,8 +40,11 @@ def _size(text: str) -> int:
 @click.option("--want-score", type=float, default=0.7, show_default=True,
               help="Tail score from which a header-only frame counts as a loop-closure match.")
 @click.option("--no-decode-check", is_flag=True, help="Check CRCs, header, codec and model only; do not decode payloads.")
+@click.option("--decoders", type=click.IntRange(0, 64), default=None,
+              help="Worker processes that decode uploaded payloads (default: one per core, at most 2; 0: none, "
+                   "decode in the server process).")
 @click.option("-q", "--quiet", is_flag=True, help="Only print errors.")
-def serve_cmd(db, host, port, token, max_body, want, want_score, no_decode_check, quiet):
+def serve_cmd(db, host, port, token, max_body, want, want_score, no_decode_check, decoders, quiet):
     """Hold a map archive and share it over HTTP (API: docs/PROTOCOL.md).
 
     Robots POST frames (whole, or header first), query it by latent, and read frames back.
@@ -62,7 +65,7 @@ def serve_cmd(db, host, port, token, max_body, want, want_score, no_decode_check
         click.echo(f"reccodec: warning: serving on {host} without --token: anyone who can reach this port can "
                    "read and add frames", err=True)
     try:
-        asyncio.run(_serve(db, host, port, token, limit, want, want_score, not no_decode_check, quiet))
+        asyncio.run(_serve(db, host, port, token, limit, want, want_score, not no_decode_check, decoders, quiet))
     except RecError as exc:
         _err(one_line(exc))
         sys.exit(EXIT_ERROR)
@@ -74,7 +77,7 @@ def serve_cmd(db, host, port, token, max_body, want, want_score, no_decode_check
     sys.exit(EXIT_OK)
 
 
-async def _serve(db, host, port, token, limit, want, want_score, decode, quiet) -> None:
+async def _serve(db, host, port, token, limit, want, want_score, decode, decoders, quiet) -> None:
     import asyncio
     import signal
 
@@ -88,7 +91,7 @@ async def _serve(db, host, port, token, limit, want, want_score, decode, quiet) 
             click.echo(msg, err=True)
 
     store = MapStore(db, log=log).open()
-    app = make_app(store, PeerConfig(token, limit, want, want_score, verify_decode=decode))
+    app = make_app(store, PeerConfig(token, limit, want, want_score, verify_decode=decode, verify_workers=decoders))
     runner = web.AppRunner(app, access_log=None, handle_signals=False)
     await runner.setup()
     try:

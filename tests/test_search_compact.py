@@ -56,8 +56,9 @@ def _ref_shift(q, d, T):
     return arg
 
 
-def _reference(model, lat16, q, k, prefilter=48):
-    """float32 prefilter over every entry, then the tail on its top ``prefilter`` (one roll each)."""
+def _reference(model, lat16, q, k, prefilter=48, subset=None):
+    """float32 prefilter over every entry (or only ``subset``, standardised over all), then the
+    tail on its top ``prefilter`` (one roll each)."""
     import torch
 
     d = pooled_descriptor(lat16)
@@ -70,6 +71,8 @@ def _reference(model, lat16, q, k, prefilter=48):
 
     per = unit(d) @ unit(pooled_descriptor(q.latents)).T
     pf = per.max(axis=1)
+    if subset is not None:
+        pf = np.where(np.isin(np.arange(len(pf)), subset), pf, -np.inf)
     sel = np.argsort(-pf, kind="stable")[:prefilter]
     R = len(q.latents)
     T = int(math.ceil(q.width / (R * q.col_px) / 2)) + 1 if R > 1 else 12
@@ -102,19 +105,71 @@ def test_top_k_as_float32_reference(setup, which):
         np.testing.assert_allclose([m.prefilter for m in got], pf, atol=1e-5)
 
 
-@pytest.mark.parametrize("which", ["db", "live"])
-def test_int8_prefilter_within_its_error_bound(setup, which):
+def test_int8_prefilter_within_its_error_bound(setup):
     model, db, live, queries = setup
-    store = db if which == "db" else live
     for q in queries:
-        approx = store.prefilter(q)[1]
-        exact = store.exact_prefilter(q, np.arange(N))[1]
-        err = store.prefilter_error(q)
+        approx = db.prefilter(q)[1]
+        exact = db.exact_prefilter(q, np.arange(N))[1]
+        err = db.prefilter_error(q)
         gap = np.abs(approx - exact).max(axis=1)
         assert gap.max() > 0  # really quantised
         assert (gap <= err).all()  # the 8σ bound holds
-        q8 = err > 1e-5  # the int8 rows (the live database's open block is float32)
-        assert np.median(gap[q8]) < err[q8].min() / 4 and err.max() < 5e-3  # and is not a vacuous one
+        assert np.median(gap) < err.min() / 4 and err.max() < 5e-3  # and is not a vacuous one
+
+
+def test_live_prefilter_is_the_float32_one(setup):
+    model, db, live, queries = setup
+    for q in queries[:4]:
+        np.testing.assert_allclose(live.prefilter(q)[1], db.exact_prefilter(q, np.arange(N))[1], atol=2e-6)
+        sub = np.array([5, 77, 300, 699])
+        got = live.prefilter(q, sub)[0]
+        assert np.isnan(np.delete(got, sub)).all() and np.isfinite(got[sub]).all()
+
+
+def _coarse_reference(lat16, q, keep):
+    """Channel means, standardised over the database, cosine with the query's rolls (max)."""
+    c = lat16.astype(np.float32).mean(axis=2).astype(np.float64)
+    mu, sd = c.mean(axis=0), c.std(axis=0)
+    u = (c - mu) / sd
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = (q.latents.mean(axis=2) - mu) / sd
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    s = (u @ v.T).max(axis=1)
+    return np.sort(np.argsort(-s, kind="stable")[:keep])
+
+
+@pytest.mark.parametrize("which", ["db", "live"])
+def test_coarse_pass_keeps_the_nearest_channel_means(setup, which):
+    model, db, live, queries = setup
+    store = db if which == "db" else live
+    lat16 = db.latents
+    for q in queries[:6]:
+        got = store.coarse_top(q, np.arange(N), 150)
+        ref = _coarse_reference(lat16, q, 150)
+        assert len(got) == 150 and len(np.intersect1d(got, ref)) >= 149  # float32 near-ties at the cut
+
+
+def test_coarse_pass_on_a_large_map(setup, monkeypatch):
+    """Past ``coarse_keep`` candidates only the coarse pass's best go on: both databases agree,
+    and the result is the float32 reference run on that subset."""
+    model, db, live, queries = setup
+    db.coarse_keep = live.coarse_keep = 400
+    try:
+        lat16 = db.latents
+        changed = 0
+        for q in queries:
+            a = db.search(q, k=10)
+            b = live.search(q, k=10)
+            assert [m.index for m in a] == [m.index for m in b]
+            keep = db.coarse_top(q, np.arange(N), 400)
+            idx, sc, _, _ = _reference(model, lat16, q, k=10, subset=keep)
+            assert [m.index for m in a] == idx.tolist()
+            np.testing.assert_allclose([m.score for m in a], sc, atol=1e-5)
+            full = _reference(model, lat16, q, k=10)[0]
+            changed += int(idx.tolist() != full.tolist())
+        assert changed < len(queries)  # the cut rarely reaches the top ten
+    finally:
+        db.coarse_keep = live.coarse_keep = retrieve.COARSE_KEEP
 
 
 def test_vectorised_shift_as_trace(setup):
@@ -149,7 +204,7 @@ def test_live_search_excluding_an_entry(setup):
     assert top not in a and a == b
 
 
-def test_live_memory_per_entry_is_int8(setup):
+def test_live_memory_per_entry_is_the_coarse_descriptor(setup):
     model, db, _, _ = setup
     live = LiveLatentDB(model)
     lat = db.latents
@@ -159,7 +214,7 @@ def test_live_memory_per_entry_is_int8(setup):
     for z in lat[256:]:
         live.add(z)
     m1 = live.memory_bytes()
-    assert (m1 - m0) / (len(lat) - 256) <= live._dim * 1.05  # one byte per descriptor value
+    assert (m1 - m0) / (len(lat) - 256) == 4 * lat.shape[1]  # C float32 values per entry
     np.testing.assert_array_equal(live.latents[[3, 600]], lat[[3, 600]])  # the scratch file gives them back
     live.close()
 

@@ -160,6 +160,22 @@ def test_bad_input_is_refused_and_nothing_is_appended(peer_at, frames):
     assert r.exit_code == 0 and "OK (1 frame" in r.output
 
 
+@pytest.mark.parametrize("workers", [0, 1])
+def test_payload_decode_check_in_and_out_of_process(peer_at, frames, workers):
+    """Decoding in the server process or in a worker: an undecodable payload is a 422 and is
+    not stored; a good frame is stored, and its resend is a duplicate."""
+    p = peer_at(verify_workers=workers)
+    with Peer(p.url) as c:
+        assert c.post_frame(frames[2])["index"] == 0
+        st, data = _raw(p.url, "POST", "/frames", _garbage_payload(frames[3]))
+        assert st == 422 and "payload does not decode" in _reason(data)
+        assert c.post_frame(frames[2])["duplicate"] is True
+        assert c.status()["frames"] == 1
+    from reccodec.serve import app as appmod
+
+    assert (1 in appmod._DECODERS) == (workers == 1)
+
+
 def _garbage_payload(frame: bytes) -> bytes:
     """Valid CRCs and header, a payload the codec cannot decode."""
     f = container.unpack_frame(frame)[0]

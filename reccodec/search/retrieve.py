@@ -10,6 +10,12 @@ dotted with the query in exact integer sums; the entries that the int8 values, w
 error bound, cannot place on either side of the cut are rescored from the float32 descriptors,
 so the reranked set and its prefilter values are those of the float32 formulation.
 
+Coarse pass. On a large map (more than ``coarse_keep`` candidates, 1024 by default) a cheaper,
+yaw-invariant pass runs first: the per-channel means of the latent (C values, float16; the
+pooled descriptor at one block), standardised and compared by cosine like the prefilter. Only
+its best ``coarse_keep`` candidates go on to the prefilter, so a query's cost stops growing
+with the map beyond C values per entry. A map no larger than ``coarse_keep`` is unaffected.
+
 Yaw. The encoder's convolutions are not circular: its width stride is 8, so rolling the range
 image by 8 columns shifts the 64 latent columns *linearly* by one (exactly, away from the
 ends), and a latent column summarises a ~158° window of the front ~200° of the scan. A circular
@@ -36,6 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
+from .descriptors import (CoarseIndex, _guard_sd, _int_mm, _normalize_rows, _split_query, dot_int8,  # noqa: F401
+                          pooled_descriptor, quantize_rows)
 
 __all__ = [
     "Entry", "Match", "Query", "Scores", "LatentDB", "col_px", "encode_query", "query_from_latent",
@@ -45,7 +53,7 @@ __all__ = [
 
 DEFAULT_ROLLS = 8
 DEFAULT_PREFILTER = 48  # candidates reranked by the tail
-_BLOCKS = 16  # coarse column pooling of the prefilter descriptor (4 latent columns each)
+COARSE_KEEP = 1024  # candidates the coarse pass hands to the prefilter on larger maps
 _CHUNK = 512
 
 
@@ -62,7 +70,7 @@ def _wrap_deg(a):
 
 
 # --------------------------------------------------------------------------- records
-@dataclass
+@dataclass(slots=True)
 class Entry:
     """Where a database latent came from."""
 
@@ -143,23 +151,6 @@ class Scores:
     def rank_key(self) -> np.ndarray:
         k = np.where(np.isnan(self.score), self.prefilter - 4.0, self.score)
         return np.where(np.isnan(self.prefilter) & np.isnan(self.score), -np.inf, k)
-
-
-# --------------------------------------------------------------------------- descriptors
-def pooled_descriptor(latents: np.ndarray, blocks: int = _BLOCKS) -> np.ndarray:
-    """Prefilter descriptor of N×C×W latents: per-channel means of ``blocks`` groups of
-    adjacent columns (coarse column pooling), N×C·blocks float32."""
-    z = np.asarray(latents, dtype=np.float32)
-    if z.ndim == 2:
-        z = z[None]
-    n, c, w = z.shape
-    blocks = max(1, min(int(blocks), w))
-    return z[:, :, : w - w % blocks].reshape(n, c, blocks, -1).mean(axis=3).reshape(n, c * blocks)
-
-
-def _normalize_rows(x: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(x, axis=1, keepdims=True)
-    return x / np.maximum(n, 1e-12)
 
 
 # --------------------------------------------------------------------------- queries
@@ -349,6 +340,8 @@ class LatentDB:
     _sd: np.ndarray | None = field(default=None, repr=False)
     _dscale: np.ndarray | None = field(default=None, repr=False)
     _raw: np.ndarray | None = field(default=None, repr=False)
+    _coarse: CoarseIndex | None = field(default=None, repr=False)
+    coarse_keep: int = COARSE_KEEP
 
     # ---- building
     @classmethod
@@ -404,9 +397,12 @@ class LatentDB:
         self._lat = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
         self._parts = []
         d = np.concatenate([pooled_descriptor(self._lat[i : i + 2048]) for i in range(0, len(self._lat), 2048)])
+        if self._coarse is None:
+            self._coarse = CoarseIndex(self._lat.shape[1])
+        for i in range(len(self._coarse), len(self._lat), 2048):
+            self._coarse.add(self._lat[i : i + 2048])
         self._mu = d.mean(axis=0)
-        sd = d.std(axis=0)
-        self._sd = np.where(sd > 1e-6 * max(float(sd.max()), 1e-12), sd, max(float(sd.max()), 1.0))
+        self._sd = _guard_sd(d.std(axis=0))
         q8, sc = zip(*(quantize_rows(self._standardize(d[i : i + 2048])) for i in range(0, len(d), 2048)))
         self._desc, self._dscale = np.concatenate(q8), np.concatenate(sc)
         self._raw = d  # float32 pooled descriptors: exact rescoring of the prefilter's cut
@@ -468,6 +464,9 @@ class LatentDB:
         cand = np.arange(n) if candidates is None else np.asarray(candidates)
         if cand.dtype == bool:
             cand = np.flatnonzero(cand)
+        keep = max(int(self.coarse_keep), 8 * int(prefilter or 0))
+        if prefilter and len(cand) > keep:
+            cand, candidates = self.coarse_top(query, cand, keep), True
         pf, per = self.prefilter(query, cand if candidates is not None else None)
         out = Scores(np.full(n, np.nan, np.float32), pf.astype(np.float32), np.full(n, np.nan),
                      np.zeros(n, np.int64), np.zeros(n, np.int64))
@@ -484,6 +483,12 @@ class LatentDB:
         sc, yaw, rp, sh = self.tail_scores(query, sel, per[sel], rolls_per_candidate, max_shift)
         out.score[sel], out.yaw_deg[sel], out.roll_px[sel], out.shift_cols[sel] = sc, yaw, rp, sh
         return out
+
+    def coarse_top(self, query: Query, cand: np.ndarray, keep: int) -> np.ndarray:
+        """The coarse pass: the ``keep`` candidates nearest the query by channel means."""
+        self._finalize()
+        with search_threads():
+            return self._coarse.top(query.latents, np.asarray(cand, dtype=np.int64), keep)
 
     def prefilter_error(self, query: Query) -> np.ndarray:
         """Per-entry bound (8 σ) of |int8 prefilter − float32 prefilter|: a unit row rounded to
@@ -562,7 +567,8 @@ class LatentDB:
             g = np.flatnonzero(t == s)
             a[g, :, max(0, -s) : min(W, W - s)] = q[roll[g], :, max(0, s) : min(W, W + s)]
         with search_threads(), torch.inference_mode():
-            sc = self.model.net.tail(torch.from_numpy(a)[:, :, None, :], torch.from_numpy(d)[:, :, None, :]).numpy()
+            sc = _tail_nhwc(self.model.net.tail)(torch.from_numpy(a)[:, :, None, :],
+                                                 torch.from_numpy(d)[:, :, None, :]).numpy()
         rp = query.rolls_px[roll]
         yaw = _wrap_deg((query.col_px * t - rp) * 360.0 / query.width)
         return sc.astype(np.float64), yaw, rp, t
@@ -583,6 +589,28 @@ class LatentDB:
             res.append(Match(int(i), float(s.score[i]), float(s.yaw_deg[i]), e, float(s.prefilter[i]),
                              int(s.roll_px[i]), int(s.shift_cols[i]), dist))
         return res
+
+
+_TAILS: dict = {}
+
+
+def _tail_nhwc(tail):
+    """An inference copy of ``tail`` with channels-last weights (its convolutions run ~25 %
+    faster on the CPU); rebuilt when the tail's parameters change."""
+    import copy
+
+    import torch
+
+    if tail.training:
+        return tail
+    key = (id(tail), tuple(p._version for p in tail.parameters()))
+    hit = _TAILS.get(id(tail))
+    if hit is None or hit[0] != key or hit[1] is not tail:
+        fast = copy.deepcopy(tail).eval().to(memory_format=torch.channels_last)
+        fast.requires_grad_(False)
+        _TAILS.clear()  # one tail in use at a time
+        _TAILS[id(tail)] = hit = (key, tail, fast)
+    return hit[2]
 
 
 def _cum_energy(xc: np.ndarray) -> np.ndarray:
@@ -636,55 +664,6 @@ def best_shift(q: np.ndarray, d: np.ndarray, T: int) -> np.ndarray:
     qc = q - q.mean(axis=2, keepdims=True)
     qT = np.ascontiguousarray(qc.transpose(0, 2, 1))
     return _best_shift(qT, _cum_energy(qc), np.arange(len(q)), np.asarray(d, np.float32), T)
-
-
-# --------------------------------------------------------------------------- compact descriptors
-def quantize_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric int8 rows: x ≈ q · scale[:, None] (|q| ≤ 127, one float32 scale per row)."""
-    x = np.asarray(x, np.float32)
-    scale = np.maximum(np.abs(x).max(axis=1) if x.size else np.zeros(len(x), np.float32), 1e-30) / 127.0
-    q = np.clip(np.rint(x / scale[:, None]), -127, 127).astype(np.int8)
-    return q, scale.astype(np.float32)
-
-
-def _split_query(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A D×R float matrix as int8 D×2R columns [hi, lo] and scales: w ≈ s·(hi + lo/254), so the
-    query side keeps ~15 bits while the products stay int8 × int8."""
-    w = np.asarray(w, np.float64)
-    s = np.maximum(np.abs(w).max(axis=0), 1e-30) / 127.0
-    hi = np.clip(np.rint(w / s), -127, 127)
-    lo = np.clip(np.rint((w / s - hi) * 254.0), -127, 127)
-    return np.concatenate([hi, lo], axis=1).astype(np.int8), s
-
-
-def _int_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Exact int32 a @ b of int8 matrices (torch's int8 kernel where it has one)."""
-    import torch
-
-    if len(a) > 16:
-        try:
-            return torch._int_mm(torch.from_numpy(a), torch.from_numpy(np.ascontiguousarray(b))).numpy()
-        except (RuntimeError, AttributeError, TypeError):
-            pass
-    out = np.empty((len(a), b.shape[1]), np.int32)
-    bf = b.astype(np.float64)
-    for s in range(0, len(a), 1024):  # exact: |sums| < 2^53
-        out[s : s + 1024] = (a[s : s + 1024].astype(np.float64) @ bf).astype(np.int32)
-    return out
-
-
-def dot_int8(rows: np.ndarray, scale: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(rows · scale) @ w.T for int8 ``rows`` (N×D, per-row ``scale``) and float w (R×D), float32 N×R."""
-    R = len(w)
-    if len(rows) == 0:
-        return np.zeros((0, R), np.float32)
-    q8, s = _split_query(np.asarray(w).T)
-    pad = -q8.shape[1] % 8
-    if pad:
-        q8 = np.concatenate([q8, np.zeros((q8.shape[0], pad), np.int8)], axis=1)
-    acc = _int_mm(np.ascontiguousarray(rows), q8)
-    dots = (acc[:, :R] + acc[:, R : 2 * R] / 254.0) * s[None, :]
-    return (dots * scale[:, None]).astype(np.float32)
 
 
 _POOLS = threading.local()

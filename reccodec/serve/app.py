@@ -1,6 +1,7 @@
 """HTTP routes of the peer (aiohttp); the API is specified in docs/PROTOCOL.md.
 
-Uploads are verified off the event loop, then appended by one committer task in batches
+Uploads are verified off the event loop (payload decoding in worker processes, so it runs
+beside the event loop rather than under its interpreter lock), then appended by one committer task in batches
 (group commit: one ``fdatasync`` for every frame that arrived meanwhile), and acknowledged
 only once durable. The committer also writes the archive index when appends pause.
 """
@@ -9,13 +10,16 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import multiprocessing
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 from aiohttp import web
 
+from .. import container
 from ..errors import RecError
 from .frames import Rejected, check_decodes, frame_latent, parse_upload
 from .store import MapStore
@@ -31,11 +35,14 @@ _STATE = web.AppKey("state", object)
 
 class PeerConfig:
     def __init__(self, token: str | None = None, max_body: int = 32 << 20, want: str = "match",
-                 want_score: float = 0.7, index_delay: float = 0.5, verify_decode: bool = True):
+                 want_score: float = 0.7, index_delay: float = 0.5, verify_decode: bool = True,
+                 verify_workers: int | None = None):
         if want not in ("match", "all", "none"):
             raise RecError(f"--want must be match, all or none, not {want!r}")
         self.token, self.max_body, self.want, self.want_score = token, int(max_body), want, float(want_score)
         self.index_delay, self.verify_decode = float(index_delay), bool(verify_decode)
+        # decoding workers (0: decode on the event loop's thread pool); default one per core, at most 2
+        self.verify_workers = min(2, os.cpu_count() or 1) if verify_workers is None else max(0, int(verify_workers))
 
 
 def _error(status: int, reason: str) -> web.Response:
@@ -188,11 +195,52 @@ def _verify(data: bytes, claimed: str | None, decode: bool):
     return up
 
 
+def _decodes(data: bytes) -> tuple[int, str] | None:
+    """In a decoding worker: None when the (already verified) frame's payload decodes, else
+    the rejection's (status, reason)."""
+    try:
+        frame, _ = container.unpack_frame(data, 0)  # no latent unpacking: that needs the model
+        check_decodes(frame)
+    except Rejected as exc:
+        return exc.status, str(exc)
+    except RecError as exc:
+        return 400, (str(exc).splitlines() or [type(exc).__name__])[0]
+    return None
+
+
+_DECODERS: dict[int, ProcessPoolExecutor] = {}  # one pool per process and size, shared by its apps
+
+
+def _decoders(n: int) -> ProcessPoolExecutor:
+    pool = _DECODERS.get(n)
+    if pool is None:
+        pool = _DECODERS[n] = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"))
+    return pool
+
+
+async def _check_decodes(st: "_State", data: bytes) -> None:
+    loop = asyncio.get_running_loop()
+    n = st.cfg.verify_workers
+    if n:
+        try:
+            bad = await loop.run_in_executor(_decoders(n), _decodes, data)
+        except BrokenProcessPool:  # a worker died (killed, out of memory): decode here, new pool next time
+            _DECODERS.pop(n).shutdown(wait=False, cancel_futures=True)
+            bad = await loop.run_in_executor(st.cpu, _decodes, data)
+    else:
+        bad = await loop.run_in_executor(st.cpu, _decodes, data)
+    if bad is not None:
+        raise Rejected(*bad)
+
+
 async def post_frame(request: web.Request) -> web.Response:
     store, st = request.app[_STORE], request.app[_STATE]
     data = await _body(request)
     loop = asyncio.get_running_loop()
-    up = await loop.run_in_executor(st.cpu, _verify, data, request.headers.get(HASH_HEADER), st.cfg.verify_decode)
+    up = await loop.run_in_executor(st.cpu, _verify, data, request.headers.get(HASH_HEADER), False)
+    rec = store.by_hash.get(up.hash)
+    if st.cfg.verify_decode and not up.header_only and (rec is None or rec.index is None):
+        await _check_decodes(st, data)  # a frame already stored whole was checked when it came
     store.check_model(up)
     reply = await st.committer.submit(up)
     reply["payload_wanted"] = False
