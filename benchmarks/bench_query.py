@@ -103,42 +103,47 @@ def _recall_cost(model, data, sequence, prefilter, rolls):
 
 
 def _coarse_cost(model, data, sequence, distractors, keeps, prefilter, rolls):
+    """Every drive in turn queries a database of all of them (the others are distractors)."""
     from reccodec.eval.placerec import encode_sequence, protocol_mask
 
     cache = os.path.join("/tmp", "reccodec-bench-cache")
-    enc = encode_sequence(data, sequence, model, rolls, 6, cache_dir=cache)
-    extra = [encode_sequence(d, sequence, model, rolls, 6, cache_dir=cache).latents for d in distractors]
-    n0 = len(enc.latents)
-    db = LatentDB.from_latents(model, np.concatenate([enc.latents, *extra]))
-    pos = enc.poses[:, :3, 3]
-    D = np.linalg.norm(pos[:, None] - pos[None], axis=2)
-    V = protocol_mask("logg3d", enc.times, enc.frames)
-    qs = [i for i in range(n0) if (V[i] & (D[i] <= 3.0)).any()]
+    encs = [encode_sequence(d, sequence, model, rolls, 6, cache_dir=cache) for d in [data, *distractors]]
+    sizes = [len(e.latents) for e in encs]
+    starts = np.cumsum([0] + sizes)
+    db = LatentDB.from_latents(model, np.concatenate([e.latents for e in encs]))
     n = len(db)
-    print(f"coarse-pass cost on {data} + {len(distractors)} distractor drive(s): {n} entries, {len(qs)} revisit "
-          f"queries, top {prefilter} reranked")
-    ref: list[int] = []
+    work = []
+    for d, enc in enumerate(encs):
+        pos = enc.poses[:, :3, 3]
+        D = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+        V = protocol_mask("logg3d", enc.times, enc.frames)
+        for i in range(len(enc.latents)):
+            if (V[i] & (D[i] <= 3.0)).any():
+                cand = np.ones(n, bool)
+                cand[starts[d] : starts[d + 1]] = V[i]
+                pos_ok = np.zeros(n, bool)
+                pos_ok[starts[d] : starts[d + 1]] = V[i] & (D[i] <= 3.0)
+                work.append((d, i, cand, pos_ok))
+    print(f"coarse-pass cost: {len(encs)} drives, {n} entries, {len(work)} revisit queries (LoGG3D split within "
+          f"each drive, every other drive a distractor), top {prefilter} reranked")
     for keep in [n] + list(keeps):
         db.coarse_keep = keep
-        hits = same = 0
-        tops = []
+        hits = found = 0
         t = time.perf_counter()
-        for k, i in enumerate(qs):
+        for d, i, cand, pos_ok in work:
+            enc = encs[d]
             z = enc.rolls[i].astype(np.float32)
             z[0] = enc.latents[i]
             q = Query(z, enc.rolls_px, model.net.input_hw[1], col_px(model.net))
-            cand = np.concatenate([V[i], np.ones(n - n0, bool)])
-            top = db.search(q, k=1, candidates=cand, prefilter=prefilter)[0].index
-            tops.append(top)
-            hits += top < n0 and D[i, top] <= 3.0
-            same += keep < n and top == ref[k]
-        dt = (time.perf_counter() - t) / max(len(qs), 1)
-        if keep == n:
-            ref = tops
-            print(f"  prefilter over every candidate : R@1 {hits / len(qs):.3f} ({dt * 1e3:.0f} ms/query)")
-        else:
-            print(f"  coarse pass keeping {keep:5d} ({keep / n:4.0%}): R@1 {hits / len(qs):.3f}, same top-1 "
-                  f"{same / len(qs):.3f} ({dt * 1e3:.0f} ms/query)")
+            s = db.score(q, candidates=cand, prefilter=prefilter)
+            key = np.where(cand, s.rank_key, -np.inf)
+            hits += bool(pos_ok[int(np.argmax(key))])
+            found += bool((pos_ok & ~np.isnan(s.score)).any())  # a true match was reranked
+        dt = (time.perf_counter() - t) / max(len(work), 1)
+        eff = max(keep, 8 * prefilter)
+        what = "prefilter over every candidate" if keep == n else f"coarse pass keeping {eff:5d} ({eff / n:4.0%})"
+        print(f"  {what:34s}: R@1 {hits / len(work):.3f}, a true match reranked {found / len(work):.3f} "
+              f"({dt * 1e3:.0f} ms/query)")
 
 
 def main() -> None:

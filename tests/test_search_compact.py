@@ -181,16 +181,27 @@ def test_vectorised_shift_as_trace(setup):
         assert retrieve.best_shift(qq, d, 12).tolist() == _ref_shift(qq, d, 12).tolist()
 
 
-def test_int8_products_exact_without_the_torch_kernel(setup, monkeypatch):
+def test_int8_products_exact_without_the_quantized_kernel(setup, monkeypatch):
     _, db, _, queries = setup
+    from reccodec.search import descriptors
+
     before = db.prefilter(queries[0])[1]
-    import torch
-
-    def broken(*a, **k):
-        raise RuntimeError("no int8 kernel")
-
-    monkeypatch.setattr(torch, "_int_mm", broken)
+    monkeypatch.setattr(descriptors, "_FAST", [False])
     assert np.array_equal(db.prefilter(queries[0])[1], before)
+
+
+def test_split_query_products_are_exact_integer_sums():
+    from reccodec.search import descriptors
+
+    rng = np.random.default_rng(3)
+    rows = rng.integers(-127, 128, (700, 4096)).astype(np.int8)
+    w = rng.normal(size=(4096, 3))
+    q, s = descriptors._split_query(w)
+    assert np.abs(q).max() <= 63
+    back = (q[:, :3] + q[:, 3:6] / 127 + q[:, 6:] / 127**2) * s
+    assert np.abs(back - w).max() <= np.abs(w).max() / 63 * 0.5 / 127**2 * 1.001  # ~20 bits
+    exact = (rows.astype(np.float64) @ q.astype(np.float64)).astype(np.float32)
+    np.testing.assert_array_equal(descriptors.PackedRows(rows).mm(q), exact)
 
 
 def test_live_search_excluding_an_entry(setup):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pooled_descriptor", "CoarseIndex", "quantize_rows", "dot_int8"]
+__all__ = ["pooled_descriptor", "CoarseIndex", "PackedRows", "quantize_rows", "dot_int8"]
 
 _BLOCKS = 16  # coarse column pooling of the prefilter descriptor (4 latent columns each)
 
@@ -112,41 +112,115 @@ def quantize_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q, scale.astype(np.float32)
 
 
+_QSTEP = 127  # query split: w ≈ s·(a0 + a1/127 + a2/127²), every |a| ≤ 63 (the int8 GEMM's 7-bit activations)
+
+
 def _split_query(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A D×R float matrix as int8 D×2R columns [hi, lo] and scales: w ≈ s·(hi + lo/254), so the
-    query side keeps ~15 bits while the products stay int8 × int8."""
+    """A D×R float matrix as int8 D×3R columns [a0, a1, a2] (|a| ≤ 63) and scales s (R):
+    w ≈ s·(a0 + a1/127 + a2/127²), ~20 bits of the query against int8 database rows."""
     w = np.asarray(w, np.float64)
-    s = np.maximum(np.abs(w).max(axis=0), 1e-30) / 127.0
-    hi = np.clip(np.rint(w / s), -127, 127)
-    lo = np.clip(np.rint((w / s - hi) * 254.0), -127, 127)
-    return np.concatenate([hi, lo], axis=1).astype(np.int8), s
+    s = np.maximum(np.abs(w).max(axis=0), 1e-30) / 63.0
+    r, parts = w / s, []
+    for _ in range(3):
+        a = np.clip(np.rint(r), -63, 63)
+        parts.append(a)
+        r = (r - a) * _QSTEP
+    return np.concatenate(parts, axis=1).astype(np.int8), s
 
 
-def _int_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Exact int32 a @ b of int8 matrices (torch's int8 kernel where it has one)."""
+_FAST: list = []  # [bool]: torch's quantized int8 GEMM gives exact products here (checked once)
+
+
+def _quantized_ops():
+    """torch's dynamic int8 linear (FBGEMM / oneDNN), or None where missing or not exact."""
+    if not _FAST:
+        _FAST.append(False)
+        try:
+            import torch
+
+            rng = np.random.default_rng(0)
+            a = rng.integers(-127, 128, (64, 512)).astype(np.int8)
+            b = rng.integers(-63, 64, (512, 5)).astype(np.int8)
+            b[:3, 0] = (63, -63, 63)
+            got = _packed_mm(_pack(a), b)
+            _FAST[0] = bool(np.array_equal(got, _exact_mm(a, b)))
+        except Exception:  # no quantized engine, an API change: the exact float64 path serves
+            _FAST[0] = False
+    return _FAST[0]
+
+
+def _pack(q8: np.ndarray):
+    """int8 rows (N×D) prepacked as the weight of an int8 linear (per-row scale 1, zero point 0)."""
+    import warnings
+
     import torch
 
-    if len(a) > 16:
-        try:
-            return torch._int_mm(torch.from_numpy(a), torch.from_numpy(np.ascontiguousarray(b))).numpy()
-        except (RuntimeError, AttributeError, TypeError):
-            pass
-    out = np.empty((len(a), b.shape[1]), np.int32)
+    n = len(q8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the quantized tensor API is deprecated; without it the float64 path serves
+        w = torch._make_per_channel_quantized_tensor(torch.from_numpy(np.ascontiguousarray(q8)),
+                                                     torch.ones(n, dtype=torch.float64),
+                                                     torch.zeros(n, dtype=torch.long), 0)
+        return torch.ops.quantized.linear_prepack(w, None)
+
+
+def _packed_mm(packed, b: np.ndarray) -> np.ndarray:
+    """rows @ b (N×K float32) for prepacked int8 rows and int8 b (D×K, |b| ≤ 63). A sentinel
+    input row spanning ±63.5 pins the activation scale to 1 (7-bit range, zero point 64), so
+    every product is an exact integer sum, rounded once to float32."""
+    import torch
+
+    x = np.zeros((b.shape[1] + 1, b.shape[0]), np.float32)
+    x[:-1] = b.T
+    x[-1, :2] = (-63.5, 63.5)
+    with torch.inference_mode():
+        out = torch.ops.quantized.linear_dynamic(torch.from_numpy(x), packed, True)
+    return np.ascontiguousarray(out.numpy()[:-1].T)
+
+
+def _exact_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b of int8 matrices as exact float64 sums (|sums| < 2^53), rounded once to float32."""
+    out = np.empty((len(a), b.shape[1]), np.float32)
     bf = b.astype(np.float64)
-    for s in range(0, len(a), 1024):  # exact: |sums| < 2^53
-        out[s : s + 1024] = (a[s : s + 1024].astype(np.float64) @ bf).astype(np.int32)
+    for s in range(0, len(a), 1024):
+        out[s : s + 1024] = a[s : s + 1024].astype(np.float64) @ bf
     return out
 
 
-def dot_int8(rows: np.ndarray, scale: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(rows · scale) @ w.T for int8 ``rows`` (N×D, per-row ``scale``) and float w (R×D), float32 N×R."""
+class PackedRows:
+    """int8 rows kept for fast exact products with split queries (prepacked once when the
+    quantized kernel is exact here, else multiplied in float64)."""
+
+    def __init__(self, q8: np.ndarray):
+        self.q8 = np.ascontiguousarray(q8)
+        self._packed = None
+
+    def __len__(self) -> int:
+        return len(self.q8)
+
+    def mm(self, b: np.ndarray) -> np.ndarray:
+        if len(self.q8) > 16 and _quantized_ops():
+            if self._packed is None:
+                self._packed = _pack(self.q8)
+            return _packed_mm(self._packed, b)
+        return _exact_mm(self.q8, b)
+
+
+def _int_mm(a, b: np.ndarray) -> np.ndarray:
+    """a @ b (float32 of the exact integer sums) for int8 rows ``a`` (array or :class:`PackedRows`)
+    and a split query ``b``."""
+    if isinstance(a, PackedRows):
+        return a.mm(b)
+    return PackedRows(a).mm(b) if len(a) >= 256 else _exact_mm(a, b)
+
+
+def dot_int8(rows, scale: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """(rows · scale) @ w.T for int8 ``rows`` (N×D array or :class:`PackedRows`, per-row
+    ``scale``) and float w (R×D): float32 N×R."""
     R = len(w)
     if len(rows) == 0:
         return np.zeros((0, R), np.float32)
     q8, s = _split_query(np.asarray(w).T)
-    pad = -q8.shape[1] % 8
-    if pad:
-        q8 = np.concatenate([q8, np.zeros((q8.shape[0], pad), np.int8)], axis=1)
-    acc = _int_mm(np.ascontiguousarray(rows), q8)
-    dots = (acc[:, :R] + acc[:, R : 2 * R] / 254.0) * s[None, :]
+    acc = _int_mm(rows, q8).astype(np.float64)
+    dots = (acc[:, :R] + acc[:, R : 2 * R] / _QSTEP + acc[:, 2 * R :] / _QSTEP**2) * s[None, :]
     return (dots * scale[:, None]).astype(np.float32)

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
-from .descriptors import (CoarseIndex, _guard_sd, _int_mm, _normalize_rows, _split_query, dot_int8,  # noqa: F401
+from .descriptors import (CoarseIndex, PackedRows, _guard_sd, _int_mm, _normalize_rows, _split_query, dot_int8,  # noqa: F401
                           pooled_descriptor, quantize_rows)
 
 __all__ = [
@@ -336,6 +336,7 @@ class LatentDB:
     _parts: list[np.ndarray] = field(default_factory=list, repr=False)
     _lat: np.ndarray | None = field(default=None, repr=False)
     _desc: np.ndarray | None = field(default=None, repr=False)
+    _packed: PackedRows | None = field(default=None, repr=False)
     _mu: np.ndarray | None = field(default=None, repr=False)
     _sd: np.ndarray | None = field(default=None, repr=False)
     _dscale: np.ndarray | None = field(default=None, repr=False)
@@ -405,6 +406,7 @@ class LatentDB:
         self._sd = _guard_sd(d.std(axis=0))
         q8, sc = zip(*(quantize_rows(self._standardize(d[i : i + 2048])) for i in range(0, len(d), 2048)))
         self._desc, self._dscale = np.concatenate(q8), np.concatenate(sc)
+        self._packed = PackedRows(self._desc)
         self._raw = d  # float32 pooled descriptors: exact rescoring of the prefilter's cut
 
     def _standardize(self, d: np.ndarray) -> np.ndarray:
@@ -435,7 +437,7 @@ class LatentDB:
         qd = self._standardize(pooled_descriptor(query.latents))
         with search_threads():
             if candidates is None or len(candidates) > n // 4:
-                per = dot_int8(self._desc, self._dscale, qd)
+                per = dot_int8(self._packed, self._dscale, qd)
                 if candidates is not None:
                     keep = np.zeros(n, bool)
                     keep[candidates] = True
@@ -492,7 +494,7 @@ class LatentDB:
 
     def prefilter_error(self, query: Query) -> np.ndarray:
         """Per-entry bound (8 σ) of |int8 prefilter − float32 prefilter|: a unit row rounded to
-        a step Δ errs by Δ/√12 per value against the unit query (whose int8 split keeps ~15 bits)."""
+        a step Δ errs by Δ/√12 per value against the unit query (whose split keeps ~20 bits)."""
         self._finalize()
         return 8.0 * (self._dscale.astype(np.float64) / math.sqrt(12.0) + 1e-5)
 
