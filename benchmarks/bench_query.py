@@ -102,7 +102,7 @@ def _recall_cost(model, data, sequence, prefilter, rolls):
           f"same top-1 {agree / n:.3f}")
 
 
-def _coarse_cost(model, data, sequence, distractors, keeps, prefilter, rolls):
+def _coarse_cost(model, data, sequence, distractors, keeps, prefilter, rolls, skip_full=False):
     """Every drive in turn queries a database of all of them (the others are distractors)."""
     from reccodec.eval.placerec import encode_sequence, protocol_mask
 
@@ -126,7 +126,7 @@ def _coarse_cost(model, data, sequence, distractors, keeps, prefilter, rolls):
                 work.append((d, i, cand, pos_ok))
     print(f"coarse-pass cost: {len(encs)} drives, {n} entries, {len(work)} revisit queries (LoGG3D split within "
           f"each drive, every other drive a distractor), top {prefilter} reranked")
-    for keep in [n] + list(keeps):
+    for keep in ([] if skip_full else [n]) + list(keeps):
         db.coarse_keep = keep
         hits = found = 0
         t = time.perf_counter()

@@ -87,7 +87,7 @@ class CoarseIndex:
                 u = (self._rows[s : min(s + 4096, self._n)] - mu) / sd
                 norm[s : s + len(u)] = np.sqrt(np.einsum("ij,ij->i", u, u))
             self._norm = np.maximum(norm, 1e-12)
-        q = (pooled_descriptor(latents, blocks=1) - mu) / sd
+        q = (self.describe(latents).astype(np.float32) - mu) / sd
         q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
         w = (q / sd).astype(np.float32)  # R×C: u·q = x·w − μ·w
         whole = len(idx) == self._n and (self._n == 0 or (idx[0] == 0 and idx[-1] == self._n - 1))
