@@ -78,7 +78,10 @@ VECTORS = {
     "archive_v1.rec": _archive,
     "range_v1.rec": _range_frame,
     "range_lasers_v1.rec": _range_lasers_frame,
-    "points_v1.rec": _points_frame,
+    # points_v1.rec (the same cloud) was written before the encoder rounded its fitted tilt and
+    # azimuth step to float32, so its header's last bits depended on the maths library: it stays
+    # a reader vector, and this one pins the writer.
+    "points_writer_v1.rec": _points_frame,
 }
 
 
@@ -113,6 +116,9 @@ def test_reader_decodes_golden(regen_golden):
     cloud, pheader = api.decompress_cloud((GOLDEN / "points_v1.rec").read_bytes())
     got["points_v1.rec"] = {"points": len(cloud), "sha256": _digest(cloud.xyz),
                             "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
+    wcloud, _ = api.decompress_cloud((GOLDEN / "points_writer_v1.rec").read_bytes())
+    got["points_writer_v1.rec"] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
+                                   "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
     if regen_golden:
         manifest_path.write_text(json.dumps(got, indent=2) + "\n")
     manifest = json.loads(manifest_path.read_text())

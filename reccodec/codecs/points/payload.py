@@ -148,7 +148,10 @@ def encode(
         ring, tab, tilt = assign(p, table, ring_attr)
         if tab is not None:
             L = len(tab)
-            daz = np.radians(azimuth_step(p, ring, tab.azimuth_step))
+            # fitted floats the header carries are rounded to float32: their last float64 bits
+            # differ between maths libraries, and the bitstream must not
+            tilt = np.asarray(tilt, np.float64).astype(np.float32).astype(np.float64)
+            daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step))))
             ph = phases(p, np.maximum(ring, 0), L, daz)
             lq = _quantize_lasers(np.asarray(tab.elevations), tab.offsets_or_zero, ph, daz)
             fr = Frame(*_dequantize_lasers(*lq, daz), tilt, s_r, s_t, daz)
