@@ -19,7 +19,7 @@ from .cloud import Cloud
 from .projection import ProjectionStats, project
 from .sensor import Sensor, get_sensor
 
-__all__ = ["CompressResult", "compress", "decompress", "decompress_cloud", "decode_frame", "decode_frame_cloud",
+__all__ = ["CompressResult", "compress", "decompress", "decompress_cloud", "decode_frame", "decode_frame_cloud", "verify_frame",
            "latent_descriptor", "choose_codec", "DEFAULT_CODEC", "AUTO_FALLBACK"]
 
 #: ``auto`` picks ``recnet`` where a shipped model fits the sensor, else :data:`AUTO_FALLBACK`.
@@ -176,8 +176,8 @@ def latent_descriptor(image) -> dict:
     return {"latent": latent, "model": {"id": model.id, "sha256": model.sha256}}
 
 
-def decode_frame_cloud(frame: container.Frame) -> Cloud:
-    """The decoded :class:`Cloud` of a verified frame (attributes the codec keeps included)."""
+def _frame_codec(frame: container.Frame):
+    """(decoder, codec_params, sensor) of a verified frame."""
     header = frame.header
     try:
         sens = Sensor.from_dict(header["sensor"])
@@ -186,10 +186,22 @@ def decode_frame_cloud(frame: container.Frame) -> Cloud:
     params = header.get("codec_params", {})
     if not isinstance(params, dict):
         raise ContainerError("corrupt header (codec_params)")
-    dec = codec_class(header["codec"]).for_header(header)
+    return codec_class(header["codec"]).for_header(header), params, sens
+
+
+def decode_frame_cloud(frame: container.Frame) -> Cloud:
+    """The decoded :class:`Cloud` of a verified frame (attributes the codec keeps included)."""
+    dec, params, sens = _frame_codec(frame)
     cloud = dec.decode(params, frame.payload, sens)
     cloud.sensor = sens
     return cloud
+
+
+def verify_frame(frame: container.Frame) -> None:
+    """Raise a RecError unless a verified frame's payload decodes (cheaper than decoding it:
+    an image codec stops at the range image)."""
+    dec, params, sens = _frame_codec(frame)
+    dec.verify(params, frame.payload, sens)
 
 
 def decode_frame(frame: container.Frame) -> np.ndarray:

@@ -44,6 +44,10 @@ class Codec(ABC):
     def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
         """Rebuild the cloud of a frame."""
 
+    def verify(self, params: dict, payload: bytes, sensor: Sensor) -> None:
+        """Raise a RecError unless the payload decodes (by default: decode it)."""
+        self.decode(params, payload, sensor)
+
     @classmethod
     def for_header(cls, header: dict) -> "Codec":
         """A decoder for a frame with this header (a learned codec checks its model here)."""
@@ -63,12 +67,18 @@ class ImageCodec(Codec):
         return self.encode_image(self.image)
 
     def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
+        return Cloud(unproject(self._image(params, payload, sensor), sensor), sensor=sensor)
+
+    def verify(self, params: dict, payload: bytes, sensor: Sensor) -> None:
+        self._image(params, payload, sensor)  # the points follow from the image by eq. (1)
+
+    def _image(self, params: dict, payload: bytes, sensor: Sensor) -> np.ndarray:
         img = self.decode_image(params, payload, sensor)
         if img.shape != sensor.shape:
             from ..errors import CodecError
 
             raise CodecError("decoded image does not match the sensor resolution")
-        return Cloud(unproject(img, sensor), sensor=sensor)
+        return img
 
     @abstractmethod
     def encode_image(self, image: RangeImage) -> tuple[dict, bytes]:
