@@ -21,7 +21,7 @@ import tempfile
 
 import numpy as np
 
-from ..search.retrieve import CoarseIndex, Entry, LatentDB, _guard_sd, pooled_descriptor
+from ..search.retrieve import CoarseIndex, Entry, LatentDB, _guard_sd, pooled_descriptor, search_threads
 
 __all__ = ["LiveLatentDB"]
 
@@ -100,13 +100,15 @@ class LiveLatentDB(LatentDB):
     def exact_prefilter(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
         """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R), standardised in place."""
         self._finalize()
+        import torch
+
         qd = self._standardize(pooled_descriptor(query.latents))
-        u = self.raw_descriptors(idx)
-        u -= self._mu
-        u /= self._sd
-        norm = np.sqrt(np.einsum("ij,ij->i", u, u))
-        per = (u @ qd.T) / np.maximum(norm, 1e-12)[:, None]
-        return (per.max(axis=1) if len(u) else np.zeros(0, np.float32)), per.astype(np.float32)
+        u = torch.from_numpy(self.raw_descriptors(idx))
+        with search_threads(), torch.inference_mode():
+            u.sub_(torch.from_numpy(self._mu)).mul_(torch.from_numpy((1.0 / self._sd).astype(np.float32)))
+            norm = torch.linalg.vector_norm(u, dim=1).clamp_min_(1e-12)
+            per = ((u @ torch.from_numpy(qd).T) / norm[:, None]).numpy()
+        return (per.max(axis=1) if len(per) else np.zeros(0, np.float32)), per
 
     def _finalize(self) -> None:
         """Standardisation (mean, std over the database, as LatentDB), when stale."""
