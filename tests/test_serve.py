@@ -339,9 +339,15 @@ def test_kill9_mid_stream_then_restart(tmp_path, frames):
     t.start()
     while len(acked) < 12 and t.is_alive():
         time.sleep(0.005)
+    workers = _children(proc.pid)
+    assert workers  # the payload decoders
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     before_kill = list(acked)
+    deadline = time.time() + 5
+    while any(os.path.exists(f"/proc/{w}") and _alive(w) for w in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not any(os.path.exists(f"/proc/{w}") and _alive(w) for w in workers)  # they do not outlive the server
     time.sleep(0.3)  # the sender is retrying now
     with MapStore(db) as s:  # what the killed peer left: every acknowledged frame, whole
         kept = set(s.by_hash)
@@ -366,6 +372,27 @@ def test_kill9_mid_stream_then_restart(tmp_path, frames):
     assert r.exit_code == 0 and f"OK ({len(stream)} frames" in r.output
     with RecFile.open(db) as rf:
         assert rf.indexed and len(rf) == len(stream)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(d))
+            except (OSError, ValueError, IndexError):
+                pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 def _renumber(frame: bytes, i: int) -> bytes:

@@ -211,10 +211,24 @@ def _decodes(data: bytes) -> tuple[int, str] | None:
 _DECODERS: dict[int, ProcessPoolExecutor] = {}  # one pool per process and size, shared by its apps
 
 
+def _watch_parent(parent: int) -> None:
+    """In a decoding worker: exit as soon as the server that started it is gone (killed, even
+    with SIGKILL), instead of lingering."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="rec-parent-watch", daemon=True).start()
+
+
 def _decoders(n: int) -> ProcessPoolExecutor:
     pool = _DECODERS.get(n)
     if pool is None:
-        pool = _DECODERS[n] = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"))
+        pool = _DECODERS[n] = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_watch_parent, initargs=(os.getpid(),))
     return pool
 
 
