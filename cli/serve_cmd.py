@@ -54,6 +54,10 @@ def serve_cmd(db, host, port, token, max_body, want, want_score, no_decode_check
         os.environ.setdefault(var, "1")  # one BLAS thread per request: no oversubscribed spinning
     import asyncio
 
+    import torch
+
+    torch.set_num_threads(min(2, os.cpu_count() or 1))  # a search's tail (search_threads) takes up to 2
+
     from reccodec.errors import RecError
 
     try:

@@ -671,11 +671,16 @@ def best_shift(q: np.ndarray, d: np.ndarray, T: int) -> np.ndarray:
 _POOLS = threading.local()
 
 
+TORCH_SEARCH_THREADS = 2  # torch's share of a search: the tail's batched convolutions gain from a second thread
+
+
 @contextmanager
 def search_threads(n: int = 1):
-    """BLAS and torch limited to ``n`` threads around a search: the batches are small, and
-    oversubscribed pools cost far more than they give (and the sums stay in one order).
-    Re-entrant; the BLAS libraries are looked up once per process."""
+    """BLAS limited to ``n`` threads around a search, torch to at most TORCH_SEARCH_THREADS
+    (never raised, so a process that runs searches back to back never resizes its pool): the
+    batches are small, and oversubscribed pools cost far more than they give. The tail's
+    scores do not depend on torch's thread count. Re-entrant; the BLAS libraries are looked
+    up once per process."""
     global _CONTROLLER
     if getattr(_POOLS, "depth", 0):
         _POOLS.depth += 1
@@ -691,15 +696,16 @@ def search_threads(n: int = 1):
 
         _CONTROLLER = ThreadpoolController()
     prev = torch.get_num_threads()
+    want = min(prev, max(int(n), TORCH_SEARCH_THREADS))
     _POOLS.depth = 1
     try:
-        if prev != n:
-            torch.set_num_threads(n)
+        if prev != want:
+            torch.set_num_threads(want)
         with _CONTROLLER.limit(limits=n, user_api="blas"):
             yield
     finally:
         _POOLS.depth = 0
-        if prev != n:
+        if prev != want:
             torch.set_num_threads(prev)
 
 

@@ -9,6 +9,7 @@ only once durable. The committer also writes the archive index when appends paus
 from __future__ import annotations
 
 import asyncio
+import gc
 import hmac
 import multiprocessing
 import os
@@ -76,6 +77,7 @@ class _Committer:
                     except asyncio.TimeoutError:
                         snap = self.store.index_block()
                         await loop.run_in_executor(self.io, self.store.write_index, snap)
+                        gc.freeze()  # the map's records live as long as the server: keep them out of collections
                         continue
                 else:
                     await self.wake.wait()
@@ -134,6 +136,7 @@ def make_app(store: MapStore, cfg: PeerConfig | None = None) -> web.Application:
 
 
 async def _start(app: web.Application) -> None:
+    gc.freeze()  # the opened map's records: long-lived, never garbage
     app[_STATE].committer = _Committer(app[_STORE], app[_STATE].cfg.index_delay)
 
 
