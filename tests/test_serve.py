@@ -176,6 +176,24 @@ def test_payload_decode_check_in_and_out_of_process(peer_at, frames, workers):
     assert (1 in appmod._DECODERS) == (workers == 1)
 
 
+def test_a_decoder_that_dies_is_a_422_and_the_peer_stays_up(peer_at, frames, monkeypatch):
+    from reccodec.serve import app as appmod
+
+    p = peer_at(verify_workers=1)
+    with Peer(p.url) as c:
+        assert c.post_frame(frames[0])["index"] == 0
+        monkeypatch.setattr(appmod, "_decodes", _die)  # the next upload kills its worker
+        st, data = _raw(p.url, "POST", "/frames", frames[1])
+        assert st == 422 and "decoder died" in _reason(data)
+        monkeypatch.undo()
+        assert c.post_frame(frames[1])["index"] == 1  # a fresh pool decodes the resend
+        assert c.status()["frames"] == 2
+
+
+def _die(data: bytes):
+    os._exit(3)
+
+
 def _garbage_payload(frame: bytes) -> bytes:
     """Valid CRCs and header, a payload the codec cannot decode."""
     f = container.unpack_frame(frame)[0]

@@ -241,9 +241,11 @@ async def _check_decodes(st: "_State", data: bytes) -> None:
     if n:
         try:
             bad = await loop.run_in_executor(_decoders(n), _decodes, data)
-        except BrokenProcessPool:  # a worker died (killed, out of memory): decode here, new pool next time
-            _DECODERS.pop(n).shutdown(wait=False, cancel_futures=True)
-            bad = await loop.run_in_executor(st.cpu, _decodes, data)
+        except BrokenProcessPool:  # a worker died (killed, out of memory): refuse, new pool next time
+            pool = _DECODERS.pop(n, None)
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
+            bad = (422, "the payload decoder died on this frame (out of memory?); not stored")
     else:
         bad = await loop.run_in_executor(st.cpu, _decodes, data)
     if bad is not None:
