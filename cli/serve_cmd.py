@@ -95,7 +95,8 @@ async def _serve(db, host, port, token, limit, want, want_score, decode, decoder
             click.echo(msg, err=True)
 
     store = MapStore(db, log=log).open()
-    app = make_app(store, PeerConfig(token, limit, want, want_score, verify_decode=decode, verify_workers=decoders))
+    app = make_app(store, PeerConfig(token, limit, want, want_score, verify_decode=decode, verify_workers=decoders,
+                                      freeze_gc=True))
     runner = web.AppRunner(app, access_log=None, handle_signals=False)
     await runner.setup()
     try:

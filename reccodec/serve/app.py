@@ -37,13 +37,16 @@ _STATE = web.AppKey("state", object)
 class PeerConfig:
     def __init__(self, token: str | None = None, max_body: int = 32 << 20, want: str = "match",
                  want_score: float = 0.7, index_delay: float = 0.5, verify_decode: bool = True,
-                 verify_workers: int | None = None):
+                 verify_workers: int | None = None, freeze_gc: bool = False):
         if want not in ("match", "all", "none"):
             raise RecError(f"--want must be match, all or none, not {want!r}")
         self.token, self.max_body, self.want, self.want_score = token, int(max_body), want, float(want_score)
         self.index_delay, self.verify_decode = float(index_delay), bool(verify_decode)
         # decoding workers (0: decode on the event loop's thread pool); default one per core, at most 2
         self.verify_workers = min(2, os.cpu_count() or 1) if verify_workers is None else max(0, int(verify_workers))
+        # a server process (not an embedding program) keeps the map's long-lived records out of
+        # garbage collections: gc.freeze() at start and whenever appends pause
+        self.freeze_gc = bool(freeze_gc)
 
 
 def _error(status: int, reason: str) -> web.Response:
@@ -53,8 +56,8 @@ def _error(status: int, reason: str) -> web.Response:
 class _Committer:
     """The only writer: batches of verified uploads → store.plan / write (thread) / apply."""
 
-    def __init__(self, store: MapStore, index_delay: float):
-        self.store, self.index_delay = store, index_delay
+    def __init__(self, store: MapStore, index_delay: float, freeze_gc: bool = False):
+        self.store, self.index_delay, self.freeze_gc = store, index_delay, freeze_gc
         self.queue: list = []
         self.wake = asyncio.Event()
         self.io = ThreadPoolExecutor(1, thread_name_prefix="rec-io")
@@ -77,7 +80,8 @@ class _Committer:
                     except asyncio.TimeoutError:
                         snap = self.store.index_block()
                         await loop.run_in_executor(self.io, self.store.write_index, snap)
-                        gc.freeze()  # the map's records live as long as the server: keep them out of collections
+                        if self.freeze_gc:
+                            gc.freeze()
                         continue
                 else:
                     await self.wake.wait()
@@ -136,8 +140,10 @@ def make_app(store: MapStore, cfg: PeerConfig | None = None) -> web.Application:
 
 
 async def _start(app: web.Application) -> None:
-    gc.freeze()  # the opened map's records: long-lived, never garbage
-    app[_STATE].committer = _Committer(app[_STORE], app[_STATE].cfg.index_delay)
+    cfg = app[_STATE].cfg
+    if cfg.freeze_gc:
+        gc.freeze()
+    app[_STATE].committer = _Committer(app[_STORE], cfg.index_delay, cfg.freeze_gc)
 
 
 async def _stop(app: web.Application) -> None:
@@ -189,13 +195,6 @@ async def _body(request: web.Request) -> bytes:
     if not data:
         raise Rejected(400, "empty body (send a .rec frame)")
     return data
-
-
-def _verify(data: bytes, claimed: str | None, decode: bool):
-    up = parse_upload(data, claimed)
-    if decode and not up.header_only:
-        check_decodes(up)
-    return up
 
 
 def _decodes(data: bytes) -> tuple[int, str] | None:
@@ -256,11 +255,11 @@ async def post_frame(request: web.Request) -> web.Response:
     store, st = request.app[_STORE], request.app[_STATE]
     data = await _body(request)
     loop = asyncio.get_running_loop()
-    up = await loop.run_in_executor(st.cpu, _verify, data, request.headers.get(HASH_HEADER), False)
+    up = await loop.run_in_executor(st.cpu, parse_upload, data, request.headers.get(HASH_HEADER))
+    store.check_model(up)
     rec = store.by_hash.get(up.hash)
     if st.cfg.verify_decode and not up.header_only and (rec is None or rec.index is None):
         await _check_decodes(st, data)  # a frame already stored whole was checked when it came
-    store.check_model(up)
     reply = await st.committer.submit(up)
     reply["payload_wanted"] = False
     if not reply["payload"]:
