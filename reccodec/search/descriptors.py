@@ -198,8 +198,13 @@ class PackedRows:
     def __len__(self) -> int:
         return len(self.q8)
 
+    @property
+    def fast(self) -> bool:
+        """Whether products go through the prepacked int8 kernel."""
+        return len(self.q8) > 16 and _quantized_ops()
+
     def mm(self, b: np.ndarray) -> np.ndarray:
-        if len(self.q8) > 16 and _quantized_ops():
+        if self.fast:
             if self._packed is None:
                 self._packed = _pack(self.q8)
             return _packed_mm(self._packed, b)
@@ -209,9 +214,7 @@ class PackedRows:
 def _int_mm(a, b: np.ndarray) -> np.ndarray:
     """a @ b (float32 of the exact integer sums) for int8 rows ``a`` (array or :class:`PackedRows`)
     and a split query ``b``."""
-    if isinstance(a, PackedRows):
-        return a.mm(b)
-    return PackedRows(a).mm(b) if len(a) >= 256 else _exact_mm(a, b)
+    return a.mm(b) if isinstance(a, PackedRows) else _exact_mm(a, b)  # packing costs more than one product
 
 
 def dot_int8(rows, scale: np.ndarray, w: np.ndarray) -> np.ndarray:

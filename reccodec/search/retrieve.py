@@ -436,7 +436,8 @@ class LatentDB:
         n = len(self)
         qd = self._standardize(pooled_descriptor(query.latents))
         with search_threads():
-            if candidates is None or len(candidates) > n // 4:
+            # the prepacked whole database beats multiplying a gathered subset, where the int8 kernel serves
+            if candidates is None or len(candidates) > n // 4 or self._packed.fast:
                 per = dot_int8(self._packed, self._dscale, qd)
                 if candidates is not None:
                     keep = np.zeros(n, bool)
