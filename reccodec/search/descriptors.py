@@ -132,7 +132,7 @@ _FAST: list = []  # [bool]: torch's quantized int8 GEMM gives exact products her
 
 
 def _quantized_ops():
-    """torch's dynamic int8 linear (FBGEMM / oneDNN), or None where missing or not exact."""
+    """Whether torch's dynamic int8 linear (FBGEMM / oneDNN) is here and gives exact products."""
     if not _FAST:
         _FAST.append(False)
         try:
