@@ -33,6 +33,13 @@ def _guard_sd(sd: np.ndarray) -> np.ndarray:
     return np.where(sd > 1e-6 * max(top, 1e-12), sd, max(top, 1.0))
 
 
+def running_stats(total: np.ndarray, sq: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and (guarded) standard deviation, float32, from running float64 sums of n rows."""
+    mu = total / max(n, 1)
+    sd = _guard_sd(np.sqrt(np.maximum(sq / max(n, 1) - mu * mu, 0.0)))
+    return mu.astype(np.float32), sd.astype(np.float32)
+
+
 class CoarseIndex:
     """Per-channel latent means of every entry (N×C float32): the yaw-invariant first pass.
 
@@ -73,21 +80,16 @@ class CoarseIndex:
     def nbytes(self) -> int:
         return self._n * self._rows.shape[1] * 4
 
-    def _stats(self) -> tuple[np.ndarray, np.ndarray]:
-        mu = self._sum / max(self._n, 1)
-        sd = _guard_sd(np.sqrt(np.maximum(self._sq / max(self._n, 1) - mu * mu, 0.0)))
-        return mu.astype(np.float32), sd.astype(np.float32)
-
     def scores(self, latents: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """Cosine similarity (max over the query's rolls) of entries ``idx`` to the query latents."""
-        mu, sd = self._stats()
+        mu, sd = running_stats(self._sum, self._sq, self._n)
         if self._norm is None:
             norm = np.empty(self._n, np.float32)
             for s in range(0, self._n, 4096):
                 u = (self._rows[s : min(s + 4096, self._n)] - mu) / sd
                 norm[s : s + len(u)] = np.sqrt(np.einsum("ij,ij->i", u, u))
             self._norm = np.maximum(norm, 1e-12)
-        q = (self.describe(latents).astype(np.float32) - mu) / sd
+        q = (self.describe(latents) - mu) / sd
         q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
         w = (q / sd).astype(np.float32)  # R×C: u·q = x·w − μ·w
         whole = len(idx) == self._n and (self._n == 0 or (idx[0] == 0 and idx[-1] == self._n - 1))
@@ -136,8 +138,6 @@ def _quantized_ops():
     if not _FAST:
         _FAST.append(False)
         try:
-            import torch
-
             rng = np.random.default_rng(0)
             a = rng.integers(-127, 128, (64, 512)).astype(np.int8)
             b = rng.integers(-63, 64, (512, 5)).astype(np.int8)

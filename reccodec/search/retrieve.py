@@ -11,7 +11,7 @@ error bound, cannot place on either side of the cut are rescored from the float3
 so the reranked set and its prefilter values are those of the float32 formulation.
 
 Coarse pass. On a large map (more than ``coarse_keep`` candidates, 1024 by default) a cheaper,
-yaw-invariant pass runs first: the per-channel means of the latent (C values, float16; the
+yaw-invariant pass runs first: the per-channel means of the latent (C values, float32; the
 pooled descriptor at one block), standardised and compared by cosine like the prefilter. Only
 its best ``coarse_keep`` candidates go on to the prefilter, so a query's cost stops growing
 with the map beyond C values per entry. A map no larger than ``coarse_keep`` is unaffected.
@@ -42,8 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
-from .descriptors import (CoarseIndex, PackedRows, _guard_sd, _int_mm, _normalize_rows, _split_query, dot_int8,  # noqa: F401
-                          pooled_descriptor, quantize_rows)
+from .descriptors import CoarseIndex, PackedRows, _guard_sd, _normalize_rows, dot_int8, pooled_descriptor, quantize_rows
 
 __all__ = [
     "Entry", "Match", "Query", "Scores", "LatentDB", "col_px", "encode_query", "query_from_latent",

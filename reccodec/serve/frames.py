@@ -194,12 +194,12 @@ def _plain(exc: BaseException) -> str:
 
 
 
-def check_decodes(up: Upload) -> None:
-    """Decode a whole frame's payload, so every stored frame passes ``reccodec test``."""
+def check_decodes(frame: container.Frame) -> None:
+    """Check that a whole frame's payload decodes, so every stored frame passes ``reccodec test``."""
     from ..api import verify_frame
 
     try:
-        verify_frame(container.Frame(up.header, up.payload, up.flags))
+        verify_frame(frame)
     except RecError as exc:
         raise Rejected(422, f"payload does not decode ({_plain(exc)})") from None
     except (ValueError, TypeError, IndexError, MemoryError) as exc:

@@ -21,7 +21,8 @@ import tempfile
 
 import numpy as np
 
-from ..search.retrieve import CoarseIndex, Entry, LatentDB, _guard_sd, pooled_descriptor, search_threads
+from ..search.descriptors import CoarseIndex, running_stats
+from ..search.retrieve import Entry, LatentDB, pooled_descriptor, search_threads
 
 __all__ = ["LiveLatentDB"]
 
@@ -115,9 +116,7 @@ class LiveLatentDB(LatentDB):
         n = len(self.entries)
         if not self._dirty or n == 0:
             return
-        mu = self._sum / n
-        sd = _guard_sd(np.sqrt(np.maximum(self._sq / n - mu * mu, 0.0)))
-        self._mu, self._sd = mu.astype(np.float32), sd.astype(np.float32)
+        self._mu, self._sd = running_stats(self._sum, self._sq, n)
         self._dirty = False
 
     @property
