@@ -8,6 +8,7 @@ from __future__ import annotations
 import click
 
 from reccodec import __version__
+from reccodec.runtime import keep_freed_memory
 
 from .commands import compress_cmd, decompress_cmd, info_cmd, test_cmd
 from .train_cmd import train_cmd
@@ -23,6 +24,7 @@ from .serve_cmd import send_cmd, serve_cmd
 @click.version_option(__version__, prog_name="reccodec")
 def main() -> None:
     """reccodec: compress LiDAR scans into small, searchable .rec files."""
+    keep_freed_memory()  # codec temporaries stay in the heap between calls (reccodec.runtime)
 
 
 main.add_command(compress_cmd)

@@ -214,9 +214,13 @@ _DECODERS: dict[int, ProcessPoolExecutor] = {}  # one pool per process and size,
 
 
 def _watch_parent(parent: int) -> None:
-    """In a decoding worker: exit as soon as the server that started it is gone (killed, even
-    with SIGKILL), instead of lingering."""
+    """In a decoding worker: keep freed memory in the heap (decodes page-fault far less), and
+    exit as soon as the server that started it is gone (killed, even with SIGKILL)."""
     import threading
+
+    from ..runtime import keep_freed_memory
+
+    keep_freed_memory()
 
     def watch():
         while os.getppid() == parent:

@@ -26,6 +26,7 @@ __all__ = ["ShippedModel", "WEIGHTS_DIR", "available_models", "load_model", "mod
 WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
 _NAME = re.compile(r"^(?P<id>recnet-[a-z0-9-]+?)-(?P<sha>[0-9a-f]{12})\.npz$")
 _CACHE: dict[str, "ShippedModel"] = {}
+_BY_ID: dict[tuple[str, str, str], "ShippedModel"] = {}  # (weights folder, id, sha256) found before
 
 
 _LOG_RMAX = float(np.log1p(120.0))  # reccodec.learn.model.R_MAX
@@ -285,6 +286,10 @@ def available_models() -> list[tuple[str, str, Path]]:
 
 def load_model(model_id: str | None = None, sha256: str | None = None) -> ShippedModel:
     """Load a shipped model by id (and optionally check its full sha256)."""
+    if model_id is not None and sha256 is not None:  # a frame's model: no folder listing per frame
+        sm = _BY_ID.get((str(WEIGHTS_DIR), model_id, sha256))
+        if sm is not None and sm.path.is_file():
+            return sm
     cands = [c for c in available_models() if model_id is None or c[0] == model_id]
     if not cands:
         have = ", ".join(c[0] for c in available_models()) or "none"
@@ -310,6 +315,8 @@ def load_model(model_id: str | None = None, sha256: str | None = None) -> Shippe
             f"this file was made with RecNet model {mid} sha256 {sha256[:12]}…, but the installed one is "
             f"{sm.sha256[:12]}…; decode it with the reccodec release that made it"
         )
+    if model_id is not None and sha256 is not None:
+        _BY_ID[(str(WEIGHTS_DIR), model_id, sha256)] = sm
     return sm
 
 
