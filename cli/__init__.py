@@ -22,9 +22,11 @@ from .serve_cmd import send_cmd, serve_cmd
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="reccodec")
-def main() -> None:
+@click.pass_context
+def main(ctx: click.Context) -> None:
     """reccodec: compress LiDAR scans into small, searchable .rec files."""
-    keep_freed_memory()  # codec temporaries stay in the heap between calls (reccodec.runtime)
+    if ctx.invoked_subcommand != "serve":  # the peer keeps its RSS flat; its decoding workers do this
+        keep_freed_memory()  # codec temporaries stay in the heap between calls (reccodec.runtime)
 
 
 main.add_command(compress_cmd)

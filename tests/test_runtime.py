@@ -49,8 +49,10 @@ def test_decoding_reuses_freed_buffers_instead_of_faulting_them_in(tmp_path):
     assert keep < plain / 10
 
 
-def test_the_command_line_keeps_freed_memory():
-    probe = ("import sys\nfrom reccodec.cli import main\nsys.argv = ['reccodec', 'info', '--help']\n"
+@pytest.mark.parametrize("command, kept", [("info", "True"), ("serve", "None")])
+def test_the_command_line_keeps_freed_memory_except_in_the_peer(command, kept):
+    # the peer's own process keeps glibc's defaults (RSS flat in frames); its decoding workers tune theirs
+    probe = (f"import sys\nfrom reccodec.cli import main\nsys.argv = ['reccodec', {command!r}, '--help']\n"
              "try:\n    main()\nexcept SystemExit:\n    pass\nfrom reccodec import runtime\nprint(runtime._done)")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
-    assert out.stdout.strip().splitlines()[-1] == "True"
+    assert out.stdout.strip().splitlines()[-1] == kept
