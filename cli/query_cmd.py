@@ -32,7 +32,7 @@ def _is_rec(path: str) -> bool:
 @click.option("--frame", type=int, default=0, show_default=True, help="Query frame of a .rec archive.")
 @click.option("--format", "fmt", default=None, help="Point format of the query (overrides the suffix).")
 @click.option("--prefilter", type=int, default=None,
-              help="Candidates reranked by the tail after the pooled-latent prefilter (0: score all; default 48).")
+              help="Candidates reranked by the tail after the pooled-latent prefilter (0: score all; default 32).")
 @click.option("--rolls", type=int, default=None,
               help="Yaw rolls the query is encoded at (default 8; 1: no yaw search).")
 @click.option("--peer", default=None, metavar="URL", help="Query a peer (reccodec serve) instead of local files.")

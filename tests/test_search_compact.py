@@ -56,7 +56,7 @@ def _ref_shift(q, d, T):
     return arg
 
 
-def _reference(model, lat16, q, k, prefilter=48, subset=None):
+def _reference(model, lat16, q, k, prefilter=retrieve.DEFAULT_PREFILTER, subset=None):
     """float32 prefilter over every entry (or only ``subset``, standardised over all), then the
     tail on its top ``prefilter`` (one roll each)."""
     import torch
@@ -225,7 +225,7 @@ def test_live_memory_per_entry_is_the_coarse_descriptor(setup):
     for z in lat[256:]:
         live.add(z)
     m1 = live.memory_bytes()
-    assert (m1 - m0) / (len(lat) - 256) == 4 * lat.shape[1]  # C float32 values per entry
+    assert (m1 - m0) / (len(lat) - 256) == 2 * lat.shape[1]  # C float16 values per entry
     np.testing.assert_array_equal(live.latents[[3, 600]], lat[[3, 600]])  # the scratch file gives them back
     live.close()
 
@@ -236,3 +236,12 @@ def test_full_scoring_ranks_rolls_by_float32(setup):
     s = db.score(q, prefilter=0)
     exact = db.exact_prefilter(q, np.arange(N))[0]
     np.testing.assert_allclose(s.prefilter, exact, atol=1e-6)
+
+
+def test_prefilter_descriptors_are_float16_values_so_half_storage_is_lossless(setup):
+    _, db, live, _ = setup
+    d = pooled_descriptor(db.latents[:64])
+    assert d.dtype == np.float32 and np.array_equal(d.astype(np.float16).astype(np.float32), d)
+    np.testing.assert_array_equal(live.raw_descriptors(np.arange(64)), d)  # the scratch file's float16 copy
+    coarse = retrieve.CoarseIndex.describe(db.latents[:64])
+    assert np.array_equal(coarse.astype(np.float16).astype(np.float32), coarse)

@@ -13,13 +13,29 @@ _BLOCKS = 16  # coarse column pooling of the prefilter descriptor (4 latent colu
 # --------------------------------------------------------------------------- descriptors
 def pooled_descriptor(latents: np.ndarray, blocks: int = _BLOCKS) -> np.ndarray:
     """Prefilter descriptor of N×C×W latents: per-channel means of ``blocks`` groups of
-    adjacent columns (coarse column pooling), N×C·blocks float32."""
+    adjacent columns (coarse column pooling), N×C·blocks float32 holding float16 values (the
+    precision the latents are kept at), so a database may store them in half the bytes."""
     z = np.asarray(latents, dtype=np.float32)
     if z.ndim == 2:
         z = z[None]
     n, c, w = z.shape
     blocks = max(1, min(int(blocks), w))
-    return z[:, :, : w - w % blocks].reshape(n, c, blocks, -1).mean(axis=3).reshape(n, c * blocks)
+    d = z[:, :, : w - w % blocks].reshape(n, c, blocks, -1).mean(axis=3).reshape(n, c * blocks)
+    return _single(_half(d))
+
+
+def _half(x: np.ndarray) -> np.ndarray:
+    """float32 → float16 (torch converts as numpy does, many times faster)."""
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).half().numpy()
+
+
+def _single(x: np.ndarray) -> np.ndarray:
+    """float16 → float32, exact."""
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(x)).float().numpy()
 
 
 def _normalize_rows(x: np.ndarray) -> np.ndarray:
@@ -41,14 +57,15 @@ def running_stats(total: np.ndarray, sq: np.ndarray, n: int) -> tuple[np.ndarray
 
 
 class CoarseIndex:
-    """Per-channel latent means of every entry (N×C float32): the yaw-invariant first pass.
+    """Per-channel latent means of every entry (N×C, float16 values held as float16): the
+    yaw-invariant first pass.
 
     Standardised over the database (running float64 sums, so appends cost O(C)), compared with
     the query's rolls by cosine, max over rolls; the row norms are cached until the next append.
     """
 
     def __init__(self, dim: int):
-        self._rows = np.zeros((64, dim), np.float32)
+        self._rows = np.zeros((64, dim), np.float16)  # lossless: pooled_descriptor gives float16 values
         self._n = 0
         self._sum = np.zeros(dim, np.float64)
         self._sq = np.zeros(dim, np.float64)
@@ -66,10 +83,10 @@ class CoarseIndex:
         rows = self.describe(latents)
         k = len(rows)
         if self._n + k > len(self._rows):
-            grown = np.zeros((max(2 * len(self._rows), self._n + k), self._rows.shape[1]), np.float32)
+            grown = np.zeros((max(2 * len(self._rows), self._n + k), self._rows.shape[1]), np.float16)
             grown[: self._n] = self._rows[: self._n]
             self._rows = grown
-        self._rows[self._n : self._n + k] = rows
+        self._rows[self._n : self._n + k] = _half(rows)
         self._n += k
         r = rows.astype(np.float64)
         self._sum += r.sum(axis=0)
@@ -78,7 +95,7 @@ class CoarseIndex:
 
     @property
     def nbytes(self) -> int:
-        return self._n * self._rows.shape[1] * 4
+        return self._n * self._rows.shape[1] * 2
 
     def scores(self, latents: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """Cosine similarity (max over the query's rolls) of entries ``idx`` to the query latents."""
@@ -86,14 +103,14 @@ class CoarseIndex:
         if self._norm is None:
             norm = np.empty(self._n, np.float32)
             for s in range(0, self._n, 4096):
-                u = (self._rows[s : min(s + 4096, self._n)] - mu) / sd
+                u = (_single(self._rows[s : min(s + 4096, self._n)]) - mu) / sd
                 norm[s : s + len(u)] = np.sqrt(np.einsum("ij,ij->i", u, u))
             self._norm = np.maximum(norm, 1e-12)
         q = (self.describe(latents) - mu) / sd
         q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
         w = (q / sd).astype(np.float32)  # R×C: u·q = x·w − μ·w
         whole = len(idx) == self._n and (self._n == 0 or (idx[0] == 0 and idx[-1] == self._n - 1))
-        x = self._rows[: self._n] if whole else self._rows[idx]  # idx ascending and unique
+        x = _single(self._rows[: self._n] if whole else self._rows[idx])  # idx ascending and unique
         dots = x @ w.T - (w @ mu)[None, :]
         return (dots / self._norm[idx, None]).max(axis=1)
 

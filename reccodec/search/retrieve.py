@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 DEFAULT_ROLLS = 8
-DEFAULT_PREFILTER = 48  # candidates reranked by the tail
+DEFAULT_PREFILTER = 32  # candidates reranked by the tail (bench_query.py: recall against latency)
 COARSE_KEEP = 1024  # candidates the coarse pass hands to the prefilter on larger maps
 _CHUNK = 512
 

@@ -22,6 +22,7 @@ from aiohttp import web
 
 from .. import container
 from ..errors import RecError
+from ..search.retrieve import DEFAULT_PREFILTER
 from .frames import Rejected, check_decodes, frame_latent, parse_upload
 from .store import MapStore
 
@@ -343,7 +344,7 @@ def _build_query(store: MapStore, data: bytes, rolls: int | None):
 async def query(request: web.Request) -> web.Response:
     store, st = request.app[_STORE], request.app[_STATE]
     k = _int_param(request, "k", 5, 1, MAX_K)
-    pre = _int_param(request, "prefilter", 48, 0, 1_000_000)
+    pre = _int_param(request, "prefilter", DEFAULT_PREFILTER, 0, 1_000_000)
     rolls = _int_param(request, "rolls", -1, 1, 64) if "rolls" in request.query else None
     data = await _body(request)
     if store.db is None or len(store.db) == 0:

@@ -3,14 +3,14 @@
 :class:`LiveLatentDB` scores exactly like :class:`reccodec.search.retrieve.LatentDB` (the coarse
 pass on large maps, the pooled-latent prefilter, then the tail ĉ = T(β_query, β_map) of
 Sec. III-D on the best candidates) but ``add`` costs O(1) and the process holds only the coarse
-descriptors (C float32 values per entry):
+descriptors (C float16 values per entry):
 
-- the full latents (float16, the precision the tail scores at) and the float32 prefilter
-  descriptors go to an unlinked scratch file next to the map, read back by ``pread`` for the
+- the full latents and the prefilter descriptors (both float16, the precision they are
+  computed at) go to an unlinked scratch file next to the map, read back by ``pread`` for the
   candidates that need them, so they cost page cache, not process memory;
 - running sums give the database-wide standardisation of both descriptors.
 
-The prefilter is computed from the float32 descriptors, so it is exact (the in-memory
+The prefilter is computed in float32 from those descriptors, so it is exact (the in-memory
 :class:`LatentDB` reaches the same values through its int8 rows and exact rescoring at the cut).
 """
 
@@ -26,7 +26,7 @@ from ..search.retrieve import Entry, LatentDB, pooled_descriptor, search_threads
 
 __all__ = ["LiveLatentDB"]
 
-_READ = 1024  # descriptors read per chunk
+_READ = 256  # descriptors read and scored per chunk (reused buffers: 6 MiB)
 
 
 class _Rows:
@@ -59,11 +59,12 @@ class LiveLatentDB(LatentDB):
         self._file = tempfile.TemporaryFile(prefix="reccodec-latents-", dir=spill_dir)
         self._fd = self._file.fileno()
         self._dim = pooled_descriptor(np.zeros((1, c, w), np.float32)).shape[1]
-        self._row_bytes = self._lat_bytes + self._dim * 4  # scratch row: latent, then descriptor
+        self._row_bytes = self._lat_bytes + self._dim * 2  # scratch row: latent, then descriptor (float16)
         self._coarse = CoarseIndex(c)
         self._sum = np.zeros(self._dim, np.float64)
         self._sq = np.zeros(self._dim, np.float64)
         self._dirty = True
+        self._bufs = None
 
     def close(self) -> None:
         self._file.close()
@@ -72,8 +73,8 @@ class LiveLatentDB(LatentDB):
         """Append one latent (C×W); as :meth:`LatentDB.add`, stored at float16 precision."""
         z = np.asarray(latent, dtype=np.float32).astype(np.float16)
         n = len(self.entries)
-        d = pooled_descriptor(z[None].astype(np.float32))[0]
-        os.pwrite(self._fd, z.tobytes() + d.tobytes(), n * self._row_bytes)
+        d = pooled_descriptor(z[None].astype(np.float32))[0]  # float16 values
+        os.pwrite(self._fd, z.tobytes() + d.astype(np.float16).tobytes(), n * self._row_bytes)
         self._coarse.add(z[None])
         self._sum += d
         self._sq += np.square(d, dtype=np.float64)
@@ -88,15 +89,34 @@ class LiveLatentDB(LatentDB):
             out[k] = np.frombuffer(buf, np.float16).reshape(self._lat_shape)
         return out
 
-    def raw_descriptors(self, idx) -> np.ndarray:
-        """float32 pooled descriptors of entries ``idx``, read from the scratch file."""
-        idx = np.asarray(idx, dtype=np.int64)
-        out = np.empty((len(idx), self._dim), np.float32)
-        nb = self._dim * 4
-        for k, i in enumerate(idx):
-            if os.preadv(self._fd, [memoryview(out[k]).cast("B")], int(i) * self._row_bytes + self._lat_bytes) != nb:
+    def _buffers(self, k: int):
+        """Reused read (float16) and work (float32) buffers for ``k`` descriptors: fresh ones
+        would page-fault on every query."""
+        if self._bufs is None or len(self._bufs[0]) < k:
+            import torch
+
+            size = max(k, _READ)
+            self._bufs = (np.empty((size, self._dim), np.float16), torch.empty((size, self._dim), dtype=torch.float32))
+        return self._bufs[0][:k], self._bufs[1][:k]
+
+    def _read_descriptors(self, idx, out: np.ndarray) -> np.ndarray:
+        """float16 pooled descriptors of entries ``idx`` into ``out`` (len(idx)×D), from the
+        scratch file (one thread: a second one fights torch's spinning workers for the cores)."""
+        nb, preadv, fd = self._dim * 2, os.preadv, self._fd
+        mv = memoryview(out).cast("B")
+        offs = (np.asarray(idx, dtype=np.int64) * self._row_bytes + self._lat_bytes).tolist()
+        for k, o in enumerate(offs):
+            if preadv(fd, [mv[k * nb : (k + 1) * nb]], o) != nb:
                 raise OSError("short read from the latent scratch file")
         return out
+
+    def raw_descriptors(self, idx) -> np.ndarray:
+        """float32 pooled descriptors of entries ``idx``, read from the scratch file."""
+        import torch
+
+        idx = np.asarray(idx, dtype=np.int64)
+        raw = self._read_descriptors(idx, np.empty((len(idx), self._dim), np.float16))
+        return torch.from_numpy(raw).float().numpy()
 
     def exact_prefilter(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
         """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R), standardised in place."""
@@ -104,9 +124,13 @@ class LiveLatentDB(LatentDB):
         import torch
 
         qd = self._standardize(pooled_descriptor(query.latents))
-        u = torch.from_numpy(self.raw_descriptors(idx))
+        idx = np.asarray(idx, dtype=np.int64)
+        raw, u = self._buffers(len(idx))
+        self._read_descriptors(idx, raw)
         with search_threads(), torch.inference_mode():
-            u.sub_(torch.from_numpy(self._mu)).mul_(torch.from_numpy((1.0 / self._sd).astype(np.float32)))
+            u.copy_(torch.from_numpy(raw))
+            isd = (1.0 / self._sd).astype(np.float32)
+            torch.addcmul(torch.from_numpy(-self._mu * isd), u, torch.from_numpy(isd), out=u)  # (u − μ)/σ
             norm = torch.linalg.vector_norm(u, dim=1).clamp_min_(1e-12)
             per = ((u @ torch.from_numpy(qd).T) / norm[:, None]).numpy()
         return (per.max(axis=1) if len(per) else np.zeros(0, np.float32)), per
