@@ -121,26 +121,35 @@ class LiveLatentDB(LatentDB):
     def exact_prefilter(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
         """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R), standardised in place."""
         self._finalize()
-        import torch
-
         qd = self._standardize(pooled_descriptor(query.latents))
         idx = np.asarray(idx, dtype=np.int64)
+        per = np.empty((len(idx), len(qd)), np.float32)
+        for s in range(0, len(idx), _READ):
+            per[s : s + _READ] = self._chunk_prefilter(qd, idx[s : s + _READ])
+        return (per.max(axis=1) if len(per) else np.zeros(0, np.float32)), per
+
+    def _chunk_prefilter(self, qd: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """len(idx)×R cosines of the standardised descriptors of entries ``idx`` to unit rows ``qd``."""
+        import torch
+
         raw, u = self._buffers(len(idx))
         self._read_descriptors(idx, raw)
         with search_threads(), torch.inference_mode():
             u.copy_(torch.from_numpy(raw))
-            isd = (1.0 / self._sd).astype(np.float32)
-            torch.addcmul(torch.from_numpy(-self._mu * isd), u, torch.from_numpy(isd), out=u)  # (u − μ)/σ
+            torch.addcmul(self._shift, u, self._isd, out=u)  # (u − μ)/σ
             norm = torch.linalg.vector_norm(u, dim=1).clamp_min_(1e-12)
-            per = ((u @ torch.from_numpy(qd).T) / norm[:, None]).numpy()
-        return (per.max(axis=1) if len(per) else np.zeros(0, np.float32)), per
+            return ((u @ torch.from_numpy(qd).T) / norm[:, None]).numpy()
 
     def _finalize(self) -> None:
         """Standardisation (mean, std over the database, as LatentDB), when stale."""
         n = len(self.entries)
         if not self._dirty or n == 0:
             return
+        import torch
+
         self._mu, self._sd = running_stats(self._sum, self._sq, n)
+        isd = (1.0 / self._sd).astype(np.float32)
+        self._isd, self._shift = torch.from_numpy(isd), torch.from_numpy(-self._mu * isd)
         self._dirty = False
 
     @property
@@ -157,8 +166,7 @@ class LiveLatentDB(LatentDB):
             c = np.asarray(candidates)
             idx = np.flatnonzero(c) if c.dtype == bool else np.unique(c.astype(np.int64))
         per = np.full((n, len(query.latents)), np.nan, np.float32)
-        for s in range(0, len(idx), _READ):
-            per[idx[s : s + _READ]] = self.exact_prefilter(query, idx[s : s + _READ])[1]
+        per[idx] = self.exact_prefilter(query, idx)[1]
         with np.errstate(invalid="ignore"):
             best = np.max(per, axis=1) if per.shape[1] > 1 else per[:, 0]
         return best, per
