@@ -1,6 +1,6 @@
 """Query speed of :class:`reccodec.search.retrieve.LatentDB` on a 10k-entry database, single-threaded.
 
-    python benchmarks/bench_query.py [--entries 10000] [--queries 10] [--prefilter 48]
+    python benchmarks/bench_query.py [--entries 10000] [--queries 10] [--prefilter 32]
                                      [--data DIR_KITTI_LAYOUT [--sequence 00]]
 
 The database is made of the fixture scans' latents at random yaw rolls plus noise (content
@@ -29,7 +29,7 @@ torch.set_num_threads(1)
 
 from reccodec.codecs.recnet.engine import model_for_sensor  # noqa: E402
 from reccodec.projection import project  # noqa: E402
-from reccodec.search.retrieve import LatentDB, Query, col_px, encode_query  # noqa: E402
+from reccodec.search.retrieve import DEFAULT_PREFILTER, LatentDB, Query, col_px, encode_query  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,7 +150,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--entries", type=int, default=10000)
     ap.add_argument("--queries", type=int, default=10)
-    ap.add_argument("--prefilter", type=int, default=48)
+    ap.add_argument("--prefilter", type=int, default=DEFAULT_PREFILTER)
     ap.add_argument("--rolls", type=int, default=8)
     ap.add_argument("--full-queries", type=int, default=1, help="queries timed with full tail scoring")
     ap.add_argument("--data", default=None, help="KITTI-layout drive for the recall cost")
