@@ -59,8 +59,13 @@ def peak_rss_kb(cli_args: list[str]) -> int:
     """VmHWM of a fresh process running ``reccodec CLI_ARGS``."""
     import subprocess
 
-    code = ("import atexit, resource, sys\n"
-            "atexit.register(lambda: print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr))\n"
+    # VmHWM of the new image: ru_maxrss would report this (large) process's peak, inherited through exec
+    code = ("import atexit, sys\n"
+            "def hwm():\n"
+            "    for line in open('/proc/self/status'):\n"
+            "        if line.startswith('VmHWM:'):\n"
+            "            print(int(line.split()[1]), file=sys.stderr)\n"
+            "atexit.register(hwm)\n"
             "from reccodec.cli import main\n"
             f"sys.argv = ['reccodec'] + {cli_args!r}\n"
             "main()\n")
@@ -108,7 +113,9 @@ def main() -> None:
         assert got == npts
 
         cfg_kw = dict(codec=args.codec, sensor=args.sensor, latent=False)
-        for T in [int(x) for x in args.threads.split(",")]:
+        threads = [int(x) for x in args.threads.split(",")]
+        first_T = threads[0]
+        for T in threads:
             out = d / f"bag_T{T}.rec"
             _, items = bag_items(str(bag))
             t = time.perf_counter()
@@ -147,7 +154,7 @@ def main() -> None:
 
         back = d / "back.mcap"
         t = time.perf_counter()
-        with RecFile.open(str(d / "bag_T1.rec")) as ar, BagWriter(str(back)) as w:
+        with RecFile.open(str(d / f"bag_T{first_T}.rec")) as ar, BagWriter(str(back)) as w:
             for i in range(len(ar)):
                 fr = ar.read_frame(i)
                 c = decode_frame_cloud(fr)
