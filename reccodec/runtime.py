@@ -36,5 +36,6 @@ def keep_freed_memory() -> bool:
             except (OSError, AttributeError):  # musl, or no libc found: leave malloc alone
                 return False
             mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-            _done = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+            ok = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+            _done = bool(ok) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     return _done

@@ -91,7 +91,8 @@ class LiveLatentDB(LatentDB):
 
     def _buffers(self, k: int):
         """Reused read (float16) and work (float32) buffers for ``k`` descriptors: fresh ones
-        would page-fault on every query."""
+        would page-fault on every query. Searches of one database run one at a time (the peer
+        runs them on its event loop)."""
         if self._bufs is None or len(self._bufs[0]) < k:
             import torch
 
