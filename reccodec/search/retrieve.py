@@ -11,7 +11,7 @@ error bound, cannot place on either side of the cut are rescored from the float3
 so the reranked set and its prefilter values are those of the float32 formulation.
 
 Coarse pass. On a large map (more than ``coarse_keep`` candidates, 1024 by default) a cheaper,
-yaw-invariant pass runs first: the per-channel means of the latent (C values, float32; the
+yaw-invariant pass runs first: the per-channel means of the latent (C values, float16; the
 pooled descriptor at one block), standardised and compared by cosine like the prefilter. Only
 its best ``coarse_keep`` candidates go on to the prefilter, so a query's cost stops growing
 with the map beyond C values per entry. A map no larger than ``coarse_keep`` is unaffected.

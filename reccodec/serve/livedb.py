@@ -21,7 +21,7 @@ import tempfile
 
 import numpy as np
 
-from ..search.descriptors import CoarseIndex, running_stats
+from ..search.descriptors import CoarseIndex, _half, _single, running_stats
 from ..search.retrieve import Entry, LatentDB, pooled_descriptor, search_threads
 
 __all__ = ["LiveLatentDB"]
@@ -74,7 +74,7 @@ class LiveLatentDB(LatentDB):
         z = np.asarray(latent, dtype=np.float32).astype(np.float16)
         n = len(self.entries)
         d = pooled_descriptor(z[None].astype(np.float32))[0]  # float16 values
-        os.pwrite(self._fd, z.tobytes() + d.astype(np.float16).tobytes(), n * self._row_bytes)
+        os.pwrite(self._fd, z.tobytes() + _half(d).tobytes(), n * self._row_bytes)
         self._coarse.add(z[None])
         self._sum += d
         self._sq += np.square(d, dtype=np.float64)
@@ -90,14 +90,14 @@ class LiveLatentDB(LatentDB):
         return out
 
     def _buffers(self, k: int):
-        """Reused read (float16) and work (float32) buffers for ``k`` descriptors: fresh ones
-        would page-fault on every query. Searches of one database run one at a time (the peer
-        runs them on its event loop)."""
-        if self._bufs is None or len(self._bufs[0]) < k:
+        """Reused read (float16) and work (float32) buffers for a chunk of ``k`` ≤ ``_READ``
+        descriptors: fresh ones would page-fault on every query. Searches of one database run
+        one at a time (the peer runs them on its event loop)."""
+        if self._bufs is None:
             import torch
 
-            size = max(k, _READ)
-            self._bufs = (np.empty((size, self._dim), np.float16), torch.empty((size, self._dim), dtype=torch.float32))
+            shape = (_READ, self._dim)
+            self._bufs = np.empty(shape, np.float16), torch.empty(shape, dtype=torch.float32)
         return self._bufs[0][:k], self._bufs[1][:k]
 
     def _read_descriptors(self, idx, out: np.ndarray) -> np.ndarray:
@@ -113,11 +113,8 @@ class LiveLatentDB(LatentDB):
 
     def raw_descriptors(self, idx) -> np.ndarray:
         """float32 pooled descriptors of entries ``idx``, read from the scratch file."""
-        import torch
-
         idx = np.asarray(idx, dtype=np.int64)
-        raw = self._read_descriptors(idx, np.empty((len(idx), self._dim), np.float16))
-        return torch.from_numpy(raw).float().numpy()
+        return _single(self._read_descriptors(idx, np.empty((len(idx), self._dim), np.float16)))
 
     def exact_prefilter(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
         """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R), standardised in place."""
