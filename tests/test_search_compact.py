@@ -215,18 +215,20 @@ def test_live_search_excluding_an_entry(setup):
     assert top not in a and a == b
 
 
-def test_live_memory_per_entry_is_the_coarse_descriptor(setup):
-    model, db, _, _ = setup
-    live = LiveLatentDB(model)
+def test_live_database_holds_no_descriptors_in_memory(setup):
+    model, db, _, queries = setup
+    built = []
+    live = LiveLatentDB(model, entry_of=lambda i: built.append(i) or retrieve.Entry(f"e{i}", i))
     lat = db.latents
-    for z in lat[:256]:
+    for z in lat:
         live.add(z)
-    m0 = live.memory_bytes()
-    for z in lat[256:]:
-        live.add(z)
-    m1 = live.memory_bytes()
-    assert (m1 - m0) / (len(lat) - 256) == 2 * lat.shape[1]  # C float16 values per entry
+    assert live.memory_bytes() == 0 and len(live.entries) == len(lat) and built == []  # nothing held per entry
     np.testing.assert_array_equal(live.latents[[3, 600]], lat[[3, 600]])  # the scratch file gives them back
+    ref = db.coarse_top(queries[0], np.arange(N), 150)  # coarse rows read back from their own scratch file
+    assert len(np.intersect1d(live.coarse_top(queries[0], np.arange(N), 150), ref)) >= 149
+    got = live.search(queries[0], k=3)
+    assert [m.entry.path for m in got] == [f"e{m.index}" for m in got] and sorted(built) == sorted(m.index for m in got)
+    assert live.memory_bytes() == 4 * len(lat)  # once searched: the coarse rows' cached norms
     live.close()
 
 

@@ -61,15 +61,21 @@ class CoarseIndex:
     yaw-invariant first pass.
 
     Standardised over the database (running float64 sums, so appends cost O(C)), compared with
-    the query's rolls by cosine, max over rolls; the row norms are cached until the next append.
+    the query's rolls by cosine, max over rolls. Rows are scored in blocks of ``BLOCK`` through
+    reused buffers, so a query's working memory does not grow with the map; the standardised
+    rows' norms (one float32 per entry) are cached until the next append.
     """
+
+    BLOCK = 4096
 
     def __init__(self, dim: int):
         self._rows = np.zeros((64, dim), np.float16)  # lossless: pooled_descriptor gives float16 values
+        self._dim = dim
         self._n = 0
         self._sum = np.zeros(dim, np.float64)
         self._sq = np.zeros(dim, np.float64)
         self._norm: np.ndarray | None = None
+        self._work = None
 
     def __len__(self) -> int:
         return self._n
@@ -81,38 +87,56 @@ class CoarseIndex:
     def add(self, latents: np.ndarray) -> None:
         """Append the coarse descriptors of k×C×W latents."""
         rows = self.describe(latents)
-        k = len(rows)
-        if self._n + k > len(self._rows):
-            grown = np.zeros((max(2 * len(self._rows), self._n + k), self._rows.shape[1]), np.float16)
-            grown[: self._n] = self._rows[: self._n]
-            self._rows = grown
-        self._rows[self._n : self._n + k] = _half(rows)
-        self._n += k
+        self._store(_half(rows))
+        self._n += len(rows)
         r = rows.astype(np.float64)
         self._sum += r.sum(axis=0)
         self._sq += np.square(r).sum(axis=0)
         self._norm = None
 
+    def _store(self, rows: np.ndarray) -> None:
+        k = len(rows)
+        if self._n + k > len(self._rows):
+            grown = np.zeros((max(2 * len(self._rows), self._n + k), self._dim), np.float16)
+            grown[: self._n] = self._rows[: self._n]
+            self._rows = grown
+        self._rows[self._n : self._n + k] = rows
+
+    def _block(self, s: int, k: int) -> np.ndarray:
+        """Rows s … s+k−1 (float16)."""
+        return self._rows[s : s + k]
+
     @property
     def nbytes(self) -> int:
-        return self._n * self._rows.shape[1] * 2
+        """Bytes of rows held in memory."""
+        return self._n * self._dim * 2
 
     def scores(self, latents: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """Cosine similarity (max over the query's rolls) of entries ``idx`` to the query latents."""
+        import torch
+
         mu, sd = running_stats(self._sum, self._sq, self._n)
-        if self._norm is None:
-            norm = np.empty(self._n, np.float32)
-            for s in range(0, self._n, 4096):
-                u = (_single(self._rows[s : min(s + 4096, self._n)]) - mu) / sd
-                norm[s : s + len(u)] = np.sqrt(np.einsum("ij,ij->i", u, u))
-            self._norm = np.maximum(norm, 1e-12)
         q = (self.describe(latents) - mu) / sd
         q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
-        w = (q / sd).astype(np.float32)  # R×C: u·q = x·w − μ·w
-        whole = len(idx) == self._n and (self._n == 0 or (idx[0] == 0 and idx[-1] == self._n - 1))
-        x = _single(self._rows[: self._n] if whole else self._rows[idx])  # idx ascending and unique
-        dots = x @ w.T - (w @ mu)[None, :]
-        return (dots / self._norm[idx, None]).max(axis=1)
+        w = torch.from_numpy((q / sd).astype(np.float32).T.copy())  # C×R: u·q = x·w − μ·w
+        wmu = torch.from_numpy(mu) @ w
+        mu_t, isd = torch.from_numpy(mu), torch.from_numpy((1.0 / sd).astype(np.float32))
+        if self._work is None:  # reused: fresh multi-MB buffers would page-fault on every query
+            self._work = tuple(torch.empty((self.BLOCK, self._dim), dtype=torch.float32) for _ in range(2))
+        out = np.empty(self._n, np.float32)
+        norm = self._norm if self._norm is not None else np.empty(self._n, np.float32)
+        with torch.inference_mode():
+            for s in range(0, self._n, self.BLOCK):
+                k = min(self.BLOCK, self._n - s)
+                x, u = self._work[0][:k], self._work[1][:k]
+                x.copy_(torch.from_numpy(self._block(s, k)))
+                if self._norm is None:
+                    torch.sub(x, mu_t, out=u).mul_(isd)
+                    norm[s : s + k] = torch.linalg.vector_norm(u, dim=1).clamp_min_(1e-12).numpy()
+                dots = (x @ w - wmu).amax(dim=1).numpy()
+                out[s : s + k] = dots / norm[s : s + k]
+        self._norm = norm
+        return out[np.asarray(idx, dtype=np.int64)]
 
     def top(self, latents: np.ndarray, cand: np.ndarray, keep: int) -> np.ndarray:
         """The ``keep`` best of ``cand`` (ascending indices)."""

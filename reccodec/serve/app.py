@@ -326,10 +326,10 @@ def _build_query(store: MapStore, data: bytes, rolls: int | None):
     if store.model is not None and m.sha256 != store.model.sha256:
         raise Rejected(422, f"query made with model {m.id} {m.sha256[:12]}; this map uses "
                             f"{store.model.id} {store.model.sha256[:12]}")
-    from .store import Record
+    from .store import header_meta
 
-    info = Record(up.hash, None, False, 0, up.header)
-    kw = dict(pose=info.pose, timestamp=info.timestamp, label=info.name or "query")
+    name, pose, ts, _ = header_meta(up.header)
+    kw = dict(pose=pose, timestamp=ts, label=name or "query")
     if rolls is None:
         rolls = 1 if up.header_only else 8
     if up.header_only or rolls <= 1:
@@ -405,14 +405,16 @@ async def get_frame(request: web.Request) -> web.Response:
 
 
 async def list_frames(request: web.Request) -> web.Response:
-    store = request.app[_STORE]
+    store, st = request.app[_STORE], request.app[_STATE]
     since = _int_param(request, "since", 0, 0, 1 << 62)
     limit = _int_param(request, "limit", 1000, 1, 100_000)
     n = len(store.frames)
     idx = range(min(since, n), min(n, since + limit))
     nxt = str(idx.stop)
     if request.query.get("json") in ("1", "true", "yes"):
-        return web.json_response({"frames": [store.frames[i].summary() for i in idx], "next": idx.stop, "total": n})
+        rows = await asyncio.get_running_loop().run_in_executor(  # each summary reads its header from disk
+            st.cpu, lambda: [store.frames[i].summary() for i in idx])
+        return web.json_response({"frames": rows, "next": idx.stop, "total": n})
     body = b"".join(store.header_bytes(i) for i in idx)
     return web.Response(body=body, content_type="application/x-rec-headers",
                         headers={"X-Rec-Count": str(len(idx)), "X-Rec-Next": nxt})

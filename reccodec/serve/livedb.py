@@ -2,13 +2,18 @@
 
 :class:`LiveLatentDB` scores exactly like :class:`reccodec.search.retrieve.LatentDB` (the coarse
 pass on large maps, the pooled-latent prefilter, then the tail ĉ = T(β_query, β_map) of
-Sec. III-D on the best candidates) but ``add`` costs O(1) and the process holds only the coarse
-descriptors (C float16 values per entry):
+Sec. III-D on the best candidates) but ``add`` costs O(1) and the process holds no per-entry
+descriptors:
 
 - the full latents and the prefilter descriptors (both float16, the precision they are
   computed at) go to an unlinked scratch file next to the map, read back by ``pread`` for the
   candidates that need them, so they cost page cache, not process memory;
-- running sums give the database-wide standardisation of both descriptors.
+- the coarse descriptors (C float16 values per entry) go to a second scratch file, read in
+  blocks of 4,096 rows into reused buffers by each coarse pass (only their norms, one float32
+  per entry, stay in memory);
+- running sums give the database-wide standardisation of all three;
+- the entries (where each latent came from) may be built on demand by the caller's
+  ``entry_of(position)``, so the map's own records are the only per-frame memory.
 
 The prefilter is computed in float32 from those descriptors, so it is exact (the in-memory
 :class:`LatentDB` reaches the same values through its int8 rows and exact rescoring at the cut).
@@ -46,13 +51,64 @@ class _Rows:
         return self._db._read_latents(np.atleast_1d(np.asarray(idx, dtype=np.int64)))
 
 
-class LiveLatentDB(LatentDB):
-    """LatentDB with O(1) appends. ``spill_dir``: where the latents' scratch file goes (default:
-    the system's temporary directory); the file is unlinked at once and rebuilt on each open."""
+class _SpilledCoarse(CoarseIndex):
+    """:class:`CoarseIndex` whose rows live in an unlinked scratch file (in memory: one cached
+    float32 norm per entry)."""
 
-    def __init__(self, model, loader=None, spill_dir: str | None = None):
+    def __init__(self, dim: int, spill_dir: str | None):
+        super().__init__(dim)
+        self._rows = None
+        self._file = tempfile.TemporaryFile(prefix="reccodec-coarse-", dir=spill_dir)
+        self._raw = np.empty((self.BLOCK, dim), np.float16)
+
+    def _store(self, rows: np.ndarray) -> None:
+        os.pwrite(self._file.fileno(), np.ascontiguousarray(rows, np.float16).tobytes(), self._n * self._dim * 2)
+
+    def _block(self, s: int, k: int) -> np.ndarray:
+        out = self._raw[:k]
+        nb = k * self._dim * 2
+        if os.preadv(self._file.fileno(), [memoryview(out).cast("B")], s * self._dim * 2) != nb:
+            raise OSError("short read from the coarse scratch file")
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        return 0 if self._norm is None else self._norm.nbytes
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class _EntryView:
+    """``entries`` built on demand by ``entry_of(position)``: nothing held per entry."""
+
+    def __init__(self, entry_of):
+        self._of, self._n = entry_of, 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> Entry:
+        if not -self._n <= i < self._n:
+            raise IndexError(i)
+        return self._of(i % self._n)
+
+    def __iter__(self):
+        return (self._of(i) for i in range(self._n))
+
+    def append(self, _entry) -> None:
+        self._n += 1
+
+
+class LiveLatentDB(LatentDB):
+    """LatentDB with O(1) appends. ``spill_dir``: where the scratch files go (default: the
+    system's temporary directory); they are unlinked at once and rebuilt on each open.
+    ``entry_of(position)``: build entries on demand instead of holding the ones given to ``add``."""
+
+    def __init__(self, model, spill_dir: str | None = None, entry_of=None):
         super().__init__(model)
-        self._loader = loader  # kept for callers that read a latent by position
+        if entry_of is not None:
+            self.entries = _EntryView(entry_of)
         c, _, w = model.net.latent_shape
         self._lat_shape = (c, w)
         self._lat_bytes = c * w * 2
@@ -60,7 +116,7 @@ class LiveLatentDB(LatentDB):
         self._fd = self._file.fileno()
         self._dim = pooled_descriptor(np.zeros((1, c, w), np.float32)).shape[1]
         self._row_bytes = self._lat_bytes + self._dim * 2  # scratch row: latent, then descriptor (float16)
-        self._coarse = CoarseIndex(c)
+        self._coarse = _SpilledCoarse(c, spill_dir)
         self._sum = np.zeros(self._dim, np.float64)
         self._sq = np.zeros(self._dim, np.float64)
         self._dirty = True
@@ -68,6 +124,7 @@ class LiveLatentDB(LatentDB):
 
     def close(self) -> None:
         self._file.close()
+        self._coarse.close()
 
     def add(self, latent: np.ndarray, entry: Entry | None = None) -> int:
         """Append one latent (C×W); as :meth:`LatentDB.add`, stored at float16 precision."""
@@ -78,7 +135,7 @@ class LiveLatentDB(LatentDB):
         self._coarse.add(z[None])
         self._sum += d
         self._sq += np.square(d, dtype=np.float64)
-        self.entries.append(entry or Entry(f"#{n}", n))
+        self.entries.append(entry if entry is not None or isinstance(self.entries, _EntryView) else Entry(f"#{n}", n))
         self._dirty = True
         return n
 
@@ -178,5 +235,5 @@ class LiveLatentDB(LatentDB):
         return cand[np.argpartition(-pf[cand], k - 1)[:k]]
 
     def memory_bytes(self) -> int:
-        """Bytes of descriptors held for search: the coarse descriptors."""
+        """Bytes held in memory per entry for search: the coarse rows' cached norms (4 per entry)."""
         return self._coarse.nbytes

@@ -17,6 +17,7 @@ from __future__ import annotations
 import fcntl
 import os
 import struct
+import tempfile
 from array import array
 from dataclasses import dataclass, field
 
@@ -38,30 +39,148 @@ LOCK_SUFFIX = ".lock"
 _CRC = struct.Struct("<I")
 
 
+def header_meta(header: dict) -> tuple[str | None, np.ndarray | None, float | None, str]:
+    """(source name, 4×4 pose, timestamp, codec) of a frame header, each None (codec "") when absent or invalid."""
+    meta = header.get("meta") if isinstance(header.get("meta"), dict) else {}
+    src = header.get("source") if isinstance(header.get("source"), dict) else {}
+    name = src.get("name") if isinstance(src.get("name"), str) else None
+    pose = meta.get("pose")
+    try:
+        p = np.asarray(pose, dtype=np.float64).reshape(4, 4) if pose is not None else None
+        pose = p if p is not None and np.isfinite(p).all() else None
+    except (TypeError, ValueError):
+        pose = None
+    ts = meta.get("timestamp")
+    ts = float(ts) if isinstance(ts, (int, float)) and np.isfinite(ts) else None
+    return name, pose, ts, str(header.get("codec", ""))
+
+
 class Record:
-    """One frame the map knows: whole (``index`` is its archive position) or header-only."""
+    """One frame the map knows, a view of the store's columns: whole (``index`` is its archive
+    position) or header-only. Name, pose, timestamp and codec are read from its stored header."""
 
-    __slots__ = ("hash", "index", "journal", "offset", "pos", "name", "pose", "timestamp", "codec")
+    __slots__ = ("_store", "rid", "_meta")
 
-    def __init__(self, hash_, index, journal, offset, header):
-        self.hash, self.index, self.journal, self.offset, self.pos = hash_, index, journal, offset, -1
-        meta = header.get("meta") if isinstance(header.get("meta"), dict) else {}
-        src = header.get("source") if isinstance(header.get("source"), dict) else {}
-        self.name = src.get("name") if isinstance(src.get("name"), str) else None
-        pose = meta.get("pose")
-        try:
-            p = np.asarray(pose, dtype=np.float64).reshape(4, 4) if pose is not None else None
-            self.pose = p if p is not None and np.isfinite(p).all() else None
-        except (TypeError, ValueError):
-            self.pose = None
-        ts = meta.get("timestamp")
-        self.timestamp = float(ts) if isinstance(ts, (int, float)) and np.isfinite(ts) else None
-        self.codec = str(header.get("codec", ""))
+    def __init__(self, store: "MapStore", rid: int):
+        self._store, self.rid, self._meta = store, rid, None
+
+    @property
+    def hash(self) -> str:
+        return bytes(self._store._hash[32 * self.rid : 32 * self.rid + 32]).hex()
+
+    @property
+    def index(self) -> int | None:
+        i = self._store._index[self.rid]
+        return None if i < 0 else i
+
+    @property
+    def journal(self) -> bool:
+        return bool(self._store._journal[self.rid])
+
+    @property
+    def offset(self) -> int:
+        return self._store._offset[self.rid]
+
+    @property
+    def pos(self) -> int:
+        return self._store._pos[self.rid]
+
+    def meta(self) -> tuple:
+        if self._meta is None:
+            self._meta = header_meta(self._store.header_of(self))
+        return self._meta
+
+    @property
+    def name(self) -> str | None:
+        return self.meta()[0]
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        return self.meta()[1]
+
+    @property
+    def timestamp(self) -> float | None:
+        return self.meta()[2]
+
+    @property
+    def codec(self) -> str:
+        return self.meta()[3]
 
     def summary(self) -> dict:
-        return {"index": self.index, "hash": self.hash, "payload": self.index is not None, "name": self.name,
-                "pose": None if self.pose is None else [float(v) for v in self.pose.ravel()],
-                "timestamp": self.timestamp, "codec": self.codec}
+        name, pose, ts, codec = self.meta()
+        i = self.index
+        return {"index": i, "hash": self.hash, "payload": i is not None, "name": name,
+                "pose": None if pose is None else [float(v) for v in pose.ravel()],
+                "timestamp": ts, "codec": codec}
+
+
+class _HashTable:
+    """Content hash → record id: open addressing on the hash's first 8 bytes (load ≤ ½, ~24
+    bytes per record), the full 32 bytes compared in the store's hash column."""
+
+    def __init__(self, hashes: bytearray):
+        self._hashes = hashes
+        self._keys = array("Q", bytes(8 * 64))
+        self._vals = array("i", [-1]) * 64
+        self._n = 0
+
+    def _slot(self, h: bytes) -> tuple[int, int]:
+        key = int.from_bytes(h[:8], "little")
+        mask = len(self._keys) - 1
+        i = key & mask
+        keys, vals, hs = self._keys, self._vals, self._hashes
+        while True:
+            v = vals[i]
+            if v < 0 or (keys[i] == key and hs[32 * v : 32 * v + 32] == h):
+                return i, v
+            i = (i + 1) & mask
+
+    def get(self, h: bytes) -> int:
+        return self._slot(h)[1]
+
+    def add(self, h: bytes, rid: int) -> None:
+        if 2 * (self._n + 1) > len(self._keys):
+            old = [(v, bytes(self._hashes[32 * v : 32 * v + 32])) for v in self._vals if v >= 0]
+            size = 2 * len(self._keys)
+            self._keys, self._vals, self._n = array("Q", bytes(8 * size)), array("i", [-1]) * size, 0
+            for v, oh in old:
+                self.add(oh, v)
+        i, v = self._slot(h)
+        if v < 0:
+            self._keys[i], self._vals[i] = int.from_bytes(h[:8], "little"), rid
+            self._n += 1
+
+
+class _View:
+    """A read-only sequence of records (or a mapping hash → record) over the store's columns."""
+
+    def __init__(self, n, get, keys=None):
+        self._n, self._get, self._keys = n, get, keys
+
+    def __len__(self) -> int:
+        return self._n()
+
+    def __getitem__(self, i):
+        if self._keys is not None:  # by hash
+            rec = self.get(i)
+            if rec is None:
+                raise KeyError(i)
+            return rec
+        if not 0 <= i < self._n():
+            raise IndexError(i)
+        return self._get(i)
+
+    def get(self, key, default=None):
+        rec = self._get(key)
+        return default if rec is None else rec
+
+    def __contains__(self, key) -> bool:
+        return self.get(key) is not None
+
+    def __iter__(self):
+        if self._keys is not None:
+            return iter(self._keys())
+        return (self._get(i) for i in range(self._n()))
 
 
 @dataclass
@@ -81,22 +200,43 @@ class MapStore:
         self.path = os.path.abspath(os.fspath(path))
         self.journal_path = self.path + JOURNAL_SUFFIX
         self._log = log or (lambda msg: None)
-        self.records: list[Record] = []
-        self.by_hash: dict[str, Record] = {}
-        self.frames: list[Record] = []  # by archive index
+        # per-record columns (a record id per frame the map knows, whole or header-only)
+        self._hash = bytearray()  # 32 bytes each
+        self._index = array("i")  # archive position, -1 while header-only
+        self._journal = bytearray()  # 1 while the record lives in the journal
+        self._offset = array("q")  # byte offset in the archive or the journal
+        self._pos = array("i")  # latent-database position, -1 when not searchable
+        self._table = _HashTable(self._hash)
+        # per archive frame
+        self._frame_rid = array("i")
         self._offsets = array("q")
         self._lengths = array("q")
-        self._entries: list[bytes] = []  # packed index entries
+        self._ix = None  # scratch file of the packed index entries, in frame order
+        self._ix_end = 0
         self.db: LiveLatentDB | None = None
         self.model = None
         self.wanted: set[str] = set()
-        self._by_pos: list[Record] = []  # by latent-database position
+        self._by_pos = array("i")  # record id by latent-database position
+        self.records = _View(lambda: len(self._index), lambda rid: Record(self, rid))
+        self.frames = _View(lambda: len(self._frame_rid), lambda i: Record(self, self._frame_rid[i]))
+        self.by_hash = _View(lambda: len(self._index), self._lookup,
+                             keys=lambda: (bytes(self._hash[i : i + 32]).hex() for i in range(0, len(self._hash), 32)))
         self.frames_end = 0
         self._size = 0
         self._indexed = False
         self._jend = 0
         self._fd = self._jfd = self._lockfd = None
         self.recovered = {"frames": 0, "headers": 0, "dropped_bytes": 0, "unsearchable": 0}
+
+    def _lookup(self, h: str) -> Record | None:
+        try:
+            raw = bytes.fromhex(h)
+        except (TypeError, ValueError):
+            return None
+        if len(raw) != 32:
+            return None
+        rid = self._table.get(raw)
+        return None if rid < 0 else Record(self, rid)
 
     # ------------------------------------------------------------------ open / recover
     def open(self) -> "MapStore":
@@ -115,6 +255,7 @@ class MapStore:
         try:
             created = not os.path.exists(self.path)
             self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            self._ix = tempfile.TemporaryFile(prefix="reccodec-index-", dir=d)
             self._jfd = os.open(self.journal_path, os.O_RDWR | os.O_CREAT, 0o644)
             if created:
                 _fsync_dir(d)
@@ -168,7 +309,7 @@ class MapStore:
                 up, length = _read_journal(self._jfd, off, size)
             except Rejected:
                 break
-            if up.hash not in self.by_hash:
+            if self._table.get(bytes.fromhex(up.hash)) < 0:
                 self._register_header(up, off)
                 self.recovered["headers"] += 1
             off += length
@@ -181,6 +322,9 @@ class MapStore:
     def close(self) -> None:
         if self.db is not None:
             self.db.close()
+        if self._ix is not None:
+            self._ix.close()
+            self._ix = None
         for name in ("_fd", "_jfd", "_lockfd"):
             fd = getattr(self, name)
             if fd is not None:
@@ -195,7 +339,7 @@ class MapStore:
         self.close()
 
     # ------------------------------------------------------------------ in-memory registration
-    def _searchable(self, up: Upload, rec: Record) -> None:
+    def _searchable(self, up: Upload, rid: int) -> None:
         try:
             got = frame_latent(up)
         except Rejected:
@@ -206,56 +350,66 @@ class MapStore:
         m, z = got
         if self.db is None:
             self.model = m
-            self.db = LiveLatentDB(m, self._latent, spill_dir=os.path.dirname(os.path.abspath(self.path)) or None)
+            self.db = LiveLatentDB(m, spill_dir=os.path.dirname(os.path.abspath(self.path)) or None,
+                                   entry_of=self._entry_of)
         elif m.sha256 != self.model.sha256:
             self.recovered["unsearchable"] += 1
             return
-        rec.pos = self.db.add(z, Entry(self.path, -1 if rec.index is None else rec.index, rec.pose, rec.timestamp,
-                                       rec.codec, True))
-        self._by_pos.append(rec)
+        self._pos[rid] = self.db.add(z)
+        self._by_pos.append(rid)
+
+    def _entry_of(self, pos: int) -> Entry:
+        rec = self.record_at(pos)
+        _, pose, ts, codec = rec.meta()
+        i = rec.index
+        return Entry(self.path, -1 if i is None else i, pose, ts, codec, True)
 
     def record_at(self, pos: int) -> Record:
-        return self._by_pos[pos]
+        return Record(self, self._by_pos[pos])
 
-    def _register_frame(self, up: Upload, offset: int, length: int) -> Record:
-        rec = self.by_hash.get(up.hash)
-        k = len(self.frames)
-        if rec is not None and rec.index is None:  # header-only frame upgraded
-            rec.index, rec.journal, rec.offset = k, False, offset
-            if rec.pos >= 0:
-                self.db.entries[rec.pos].frame = k
+    def _new_record(self, up: Upload, index: int, journal: bool, offset: int) -> int:
+        rid = len(self._index)
+        raw = bytes.fromhex(up.hash)
+        self._hash += raw
+        self._index.append(index)
+        self._journal.append(journal)
+        self._offset.append(offset)
+        self._pos.append(-1)
+        self._table.add(raw, rid)
+        self._searchable(up, rid)
+        return rid
+
+    def _register_frame(self, up: Upload, offset: int, length: int) -> int:
+        rid = self._table.get(bytes.fromhex(up.hash))
+        k = len(self._frame_rid)
+        if rid >= 0 and self._index[rid] < 0:  # header-only frame upgraded
+            self._index[rid], self._journal[rid], self._offset[rid] = k, False, offset
             self.wanted.discard(up.hash)
         else:
-            rec = Record(up.hash, k, False, offset, up.header)
-            self.by_hash[up.hash] = rec
-            self.records.append(rec)
-            self._searchable(up, rec)
-        self.frames.append(rec)
+            rid = self._new_record(up, k, False, offset)
+        self._frame_rid.append(rid)
         self._offsets.append(offset)
         self._lengths.append(length)
-        hlen = len(up.raw_header)
-        e = entry_for(up.header, hlen, length)
+        e = entry_for(up.header, len(up.raw_header), length)
         e.update(offset=offset, sha256=up.hash)
-        self._entries.append(msgpack.packb(fmt._canonical(e), use_bin_type=True))
-        return rec
+        packed = msgpack.packb(fmt._canonical(e), use_bin_type=True)
+        _pwrite_all(self._ix.fileno(), packed, self._ix_end)
+        self._ix_end += len(packed)
+        return rid
 
-    def _register_header(self, up: Upload, offset: int) -> Record:
-        rec = Record(up.hash, None, True, offset, up.header)
-        self.by_hash[up.hash] = rec
-        self.records.append(rec)
-        self._searchable(up, rec)
-        return rec
+    def _register_header(self, up: Upload, offset: int) -> int:
+        return self._new_record(up, -1, True, offset)
 
     def _latent(self, pos: int) -> np.ndarray:
-        rec = self._by_pos[pos]
-        fd = self._jfd if rec.journal else self._fd
-        head = _pread(fd, rec.offset, PREFIX_SIZE)
+        rid = self._by_pos[pos]
+        fd, off = (self._jfd if self._journal[rid] else self._fd), self._offset[rid]
+        head = _pread(fd, off, PREFIX_SIZE)
         hlen, plen = struct.unpack_from("<IQ", head, 8)
-        data = _pread(fd, rec.offset, PREFIX_SIZE + hlen + 4)
+        data = _pread(fd, off, PREFIX_SIZE + hlen + 4)
         header = split_frame(data)[0]
         payload = None
         if isinstance(header.get("latent"), dict) and header["latent"].get("in_payload"):
-            payload = _pread(fd, rec.offset + PREFIX_SIZE + hlen + 4, plen)
+            payload = _pread(fd, off + PREFIX_SIZE + hlen + 4, plen)
         return frame_latent(header, payload)[1]
 
     # ------------------------------------------------------------------ model policy
@@ -274,9 +428,9 @@ class MapStore:
         p = Plan(ups)
         seen: dict[str, bool] = {}  # hash -> a whole frame is planned
         for up in ups:
-            rec = self.by_hash.get(up.hash)
-            have_whole = seen.get(up.hash, rec is not None and rec.index is not None)
-            have_any = up.hash in seen or rec is not None
+            rid = self._table.get(bytes.fromhex(up.hash))
+            have_whole = seen.get(up.hash, rid >= 0 and self._index[rid] >= 0)
+            have_any = up.hash in seen or rid >= 0
             if have_whole or (have_any and up.header_only):
                 p.actions.append(("same" if up.hash in seen else "dup", up))
                 continue
@@ -318,19 +472,18 @@ class MapStore:
         for kind, up in p.actions:
             if kind == "frame":
                 data = next(frames)[1]
-                rec = self._register_frame(up, self.frames_end, len(data))
+                rid = self._register_frame(up, self.frames_end, len(data))
                 self.frames_end += len(data)
             elif kind == "header":
                 data = next(headers)[1]
-                rec = self._register_header(up, self._jend)
+                rid = self._register_header(up, self._jend)
                 self._jend += len(data)
             else:
-                rec = self.by_hash[up.hash]
-            out.append(self._reply(rec, duplicate=kind in ("dup", "same")))
+                rid = self._table.get(bytes.fromhex(up.hash))
+            i = self._index[rid]
+            out.append({"index": None if i < 0 else i, "hash": up.hash, "duplicate": kind in ("dup", "same"),
+                        "payload": i >= 0})
         return out
-
-    def _reply(self, rec: Record, duplicate: bool) -> dict:
-        return {"index": rec.index, "hash": rec.hash, "duplicate": duplicate, "payload": rec.index is not None}
 
     def add(self, up: Upload) -> dict:
         """Plan, write and apply one upload (the synchronous path)."""
@@ -341,28 +494,33 @@ class MapStore:
 
     # ------------------------------------------------------------------ index
     def index_stale(self) -> bool:
-        return bool(self.frames) and not self._indexed
+        return bool(self._frame_rid) and not self._indexed
 
-    def index_block(self) -> tuple[int, int, bytes]:
-        """(frames end, frame count, index block + footer) for the frames registered now."""
+    def index_block(self) -> tuple[int, int, int]:
+        """A snapshot of the frames registered now, for :meth:`write_index` (which may run on
+        another thread while frames are appended): (frames end, frame count, index entries' bytes)."""
+        return self.frames_end, len(self._frame_rid), self._ix_end
+
+    def _index_bytes(self, n: int, ix_end: int) -> bytes:
+        """Index block + footer of the first ``n`` frames (their packed entries from the scratch file)."""
         pk = msgpack.Packer(use_bin_type=True)
-        body = (pk.pack_map_header(2) + pk.pack("frames") + pk.pack_array_header(len(self._entries))
-                + b"".join(self._entries) + pk.pack("meta") + pk.pack({"writer": "reccodec serve"}))
+        body = (pk.pack_map_header(2) + pk.pack("frames") + pk.pack_array_header(n)
+                + _pread(self._ix.fileno(), 0, ix_end) + pk.pack("meta") + pk.pack({"writer": "reccodec serve"}))
         block = fmt._INDEX_PREFIX.pack(container.INDEX_MAGIC, len(body)) + body
         block += _CRC.pack(fmt._crc(block))
-        foot = fmt._FOOTER.pack(self.frames_end, len(block), container.MAJOR, container.MINOR, 0,
-                                      container.FOOTER_MAGIC)
-        return self.frames_end, len(self._entries), block + foot
+        return block
 
-    def write_index(self, snapshot: tuple[int, int, bytes] | None = None) -> None:
+    def write_index(self, snapshot: tuple[int, int, int] | None = None) -> None:
         """Write the index and footer after the frames (the archive is then complete at rest)."""
-        end, n, blob = snapshot or self.index_block()
-        if end != self.frames_end or n != len(self.frames):
+        end, n, ix_end = snapshot or self.index_block()
+        if end != self.frames_end or n != len(self._frame_rid):
             return  # frames arrived meanwhile; the next pause writes it
+        block = self._index_bytes(n, ix_end)
+        foot = fmt._FOOTER.pack(end, len(block), container.MAJOR, container.MINOR, 0, container.FOOTER_MAGIC)
         os.ftruncate(self._fd, end)
-        _pwrite_all(self._fd, blob, end)
+        _pwrite_all(self._fd, block + foot, end)
         os.fsync(self._fd)
-        self._size = end + len(blob)
+        self._size = end + len(block) + len(foot)
         self._indexed = True
 
     def flush(self) -> None:
@@ -380,14 +538,14 @@ class MapStore:
         return _pread(self._fd, self._offsets[i], PREFIX_SIZE + hlen + 4)
 
     def header_of(self, rec: Record) -> dict:
-        fd = self._jfd if rec.journal else self._fd
-        head = _pread(fd, rec.offset, PREFIX_SIZE)
+        fd, off = (self._jfd if rec.journal else self._fd), rec.offset
+        head = _pread(fd, off, PREFIX_SIZE)
         hlen = struct.unpack_from("<I", head, 8)[0]
-        return split_frame(_pread(fd, rec.offset, PREFIX_SIZE + hlen + 4))[0]
+        return split_frame(_pread(fd, off, PREFIX_SIZE + hlen + 4))[0]
 
     def status(self) -> dict:
         return {
-            "frames": len(self.frames), "headers_only": len(self.records) - len(self.frames),
+            "frames": len(self._frame_rid), "headers_only": len(self._index) - len(self._frame_rid),
             "searchable": 0 if self.db is None else len(self.db),
             "model": None if self.model is None else {"id": self.model.id, "sha256": self.model.sha256},
             "bytes": int(self._size if self._size >= 0 else os.fstat(self._fd).st_size),
