@@ -25,8 +25,7 @@ from .serve_cmd import send_cmd, serve_cmd
 @click.pass_context
 def main(ctx: click.Context) -> None:
     """reccodec: compress LiDAR scans into small, searchable .rec files."""
-    if ctx.invoked_subcommand != "serve":  # the peer keeps its RSS flat; its decoding workers do this
-        keep_freed_memory()  # codec temporaries stay in the heap between calls (reccodec.runtime)
+    keep_freed_memory()  # codec and search temporaries stay in the heap between calls (reccodec.runtime)
 
 
 main.add_command(compress_cmd)

@@ -8,8 +8,8 @@ keeps such blocks in the heap instead (up to ``MMAP_THRESHOLD`` per block, ``TRI
 of free memory kept before returning any to the system). The cost is resident memory of the
 order of the largest working set, which a codec process reuses on its next call anyway.
 
-Library users decide for their own process; the ``reccodec`` command and the peer's decoding
-workers call it. Elsewhere than glibc it does nothing.
+Library users decide for their own process; the ``reccodec`` command (the peer included) and
+the peer's decoding workers call it. Elsewhere than glibc it does nothing.
 """
 
 from __future__ import annotations

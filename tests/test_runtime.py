@@ -49,9 +49,9 @@ def test_decoding_reuses_freed_buffers_instead_of_faulting_them_in(tmp_path):
     assert keep < plain / 10
 
 
-@pytest.mark.parametrize("command, kept", [("info", "True"), ("serve", "None")])
-def test_the_command_line_keeps_freed_memory_except_in_the_peer(command, kept):
-    # the peer's own process keeps glibc's defaults (RSS flat in frames); its decoding workers tune theirs
+@pytest.mark.parametrize("command", ["info", "serve"])
+def test_every_command_keeps_freed_memory(command):
+    kept = "True"
     probe = (f"import sys\nfrom reccodec.cli import main\nsys.argv = ['reccodec', {command!r}, '--help']\n"
              "try:\n    main()\nexcept SystemExit:\n    pass\nfrom reccodec import runtime\nprint(runtime._done)")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)

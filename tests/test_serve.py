@@ -487,3 +487,34 @@ def test_send_streams_a_bag(peer_at, tmp_path):
     assert stamps == [t0 + i * 100_000_000 + i for i in range(4)]
     r = CliRunner().invoke(_cli(), ["send", str(bag), "--to", p.url, "--topic", "/nope"])
     assert r.exit_code == 1 and "Traceback" not in r.output and "/nope" in r.output
+
+
+def test_the_map_holds_no_objects_per_frame(tmp_path, frames):
+    """Records are columns, names and poses stay on disk, descriptors in scratch files: the
+    store's allocations grow by ~0.2 KiB per frame, growth slack included (~1.6 KiB as objects)."""
+    import tracemalloc
+
+    from reccodec.serve.frames import parse_upload
+
+    base = container.unpack_frame(frames[0])[0]
+    ups = [parse_upload(container.pack_frame(dict(base.header, meta=dict(base.header["meta"], frame=i)), base.payload))
+           for i in range(700)]
+    with MapStore(str(tmp_path / "big.rec")) as s:
+        for up in ups[:200]:
+            s.add(up)
+        s.flush()
+        tracemalloc.start()
+        try:
+            m0 = tracemalloc.get_traced_memory()[0]
+            for up in ups[200:]:
+                s.add(up)
+            s.flush()
+            grown = (tracemalloc.get_traced_memory()[0] - m0) / 500
+        finally:
+            tracemalloc.stop()
+        assert grown < 300, f"{grown:.0f} bytes per frame"
+        assert len(s.frames) == 700 and s.frames[650].name == "scan000.bin" and s.frames[650].pose is not None
+        hit = s.by_hash[ups[640].hash]
+        assert hit.index == 640 and s.frames[640].hash == ups[640].hash and ups[3].hash in s.by_hash
+    with RecFile.open(str(tmp_path / "big.rec")) as rf:  # the index written from the scratch file
+        assert rf.indexed and len(rf) == 700 and rf.entries[640]["sha256"] == ups[640].hash
