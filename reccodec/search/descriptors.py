@@ -66,7 +66,7 @@ class CoarseIndex:
     rows' norms (one float32 per entry) are cached until the next append.
     """
 
-    BLOCK = 4096
+    BLOCK = 2048
 
     def __init__(self, dim: int):
         self._rows = np.zeros((64, dim), np.float16)  # lossless: pooled_descriptor gives float16 values

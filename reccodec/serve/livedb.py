@@ -9,7 +9,7 @@ descriptors:
   computed at) go to an unlinked scratch file next to the map, read back by ``pread`` for the
   candidates that need them, so they cost page cache, not process memory;
 - the coarse descriptors (C float16 values per entry) go to a second scratch file, read in
-  blocks of 4,096 rows into reused buffers by each coarse pass (only their norms, one float32
+  blocks of 2,048 rows into reused buffers by each coarse pass (only their norms, one float32
   per entry, stay in memory);
 - running sums give the database-wide standardisation of all three;
 - the entries (where each latent came from) may be built on demand by the caller's
