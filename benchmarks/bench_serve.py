@@ -216,6 +216,7 @@ def main() -> None:
     with Peer(url) as c:
         c.query(qheads[0])
         c.query(qframes[0])  # warm: first search standardises the descriptors
+        base_q = _baseline()  # the machine's speed now (it drifts on shared hosts)
         lat_h, srv_h = [], []
         for i in range(args.queries):
             t = time.perf_counter()
@@ -227,9 +228,11 @@ def main() -> None:
             t = time.perf_counter()
             c.query(qframes[i % len(qframes)], k=5)
             lat_f.append(time.perf_counter() - t)
+    base_q = min(base_q, _baseline())
     print(f"\n[query] {len(lat_h)} distinct header-only queries (stored latent, 1 roll), k=5, against {N} frames: "
           f"p50 {pct(lat_h, 50):.1f} ms, p99 {pct(lat_h, 99):.1f} ms (search alone p99 {pct(srv_h, 99):.1f} ms) "
-          f"[target p99 <= 50 ms] [p99 {pct(lat_h, 99) / 1e3 / base:.1f} baselines]")
+          f"[target p99 <= 50 ms] [p99 {pct(lat_h, 99) / 1e3 / base_q:.1f} baselines; baseline around the queries "
+          f"{base_q * 1e3:.1f} ms]")
     print(f"[query] {len(lat_f)} whole-frame queries (KITTI fixture scans, decoded, 8 yaw rolls), k=5: p50 {pct(lat_f, 50):.1f} ms, "
           f"p99 {pct(lat_f, 99):.1f} ms")
     stop(proc)
