@@ -8,7 +8,7 @@
 2. Map of ``--map`` latent-bearing frames: small range frames whose header latents are the
    fixture scans' latents plus noise (synthetic, written through the real frame format and
    sent over HTTP by 2 senders); the server's RSS is printed at 1k / 5k / 10k frames, with the
-   bytes it holds for search (the prefilter descriptors).
+   bytes it holds in memory for search (per-frame search data).
 3. Query latency (round trip) against that map: header-only queries (the stored latent
    alone) and whole-frame queries (decoded, 8 yaw rolls), p50 / p99.
 4. Faults: kill -9 the peer mid-stream (2 senders), restart it on the same map; every
@@ -199,11 +199,11 @@ def main() -> None:
     print(f"[rss] empty peer: {rss[0] / 2**20:.0f} MiB")
     for m in marks:
         r, ib, b = rss[m]
-        print(f"[rss] {m:>6} frames: {r / 2**20:7.1f} MiB  (search descriptors {ib / 2**20:6.1f} MiB; "
-              f"RSS minus descriptors {(r - ib) / 2**20:7.1f} MiB; map file {b / 2**20:.0f} MiB)")
+        print(f"[rss] {m:>6} frames: {r / 2**20:7.1f} MiB  (search data {ib / 2**20:6.1f} MiB; "
+              f"RSS minus search data {(r - ib) / 2**20:7.1f} MiB; map file {b / 2**20:.0f} MiB)")
     if len(marks) >= 2:
         (m0, (r0, i0, _)), (m1, (r1, i1, _)) = (marks[0], rss[marks[0]]), (marks[-1], rss[marks[-1]])
-        print(f"[rss] growth {m0}->{m1}: {(r1 - r0) / (m1 - m0) / 1024:.1f} KiB/frame, of which descriptors "
+        print(f"[rss] growth {m0}->{m1}: {(r1 - r0) / (m1 - m0) / 1024:.1f} KiB/frame, of which search data "
               f"{(i1 - i0) / (m1 - m0) / 1024:.1f} KiB/frame; frames and latents are not held")
 
     # 3. query latency ------------------------------------------------------------------
