@@ -79,7 +79,7 @@ class _Committer:
                     try:
                         await asyncio.wait_for(self.wake.wait(), self.index_delay)
                     except asyncio.TimeoutError:
-                        snap = self.store.index_block()
+                        snap = self.store.index_snapshot()
                         await loop.run_in_executor(self.io, self.store.write_index, snap)
                         if self.freeze_gc:
                             gc.freeze()

@@ -135,7 +135,7 @@ class LiveLatentDB(LatentDB):
         self._coarse.add(z[None])
         self._sum += d
         self._sq += np.square(d, dtype=np.float64)
-        self.entries.append(entry if entry is not None or isinstance(self.entries, _EntryView) else Entry(f"#{n}", n))
+        self.entries.append(entry or Entry(f"#{n}", n))  # an entry view only counts it
         self._dirty = True
         return n
 

@@ -140,11 +140,11 @@ class _HashTable:
 
     def add(self, h: bytes, rid: int) -> None:
         if 2 * (self._n + 1) > len(self._keys):
-            old = [(v, bytes(self._hashes[32 * v : 32 * v + 32])) for v in self._vals if v >= 0]
+            old = [v for v in self._vals if v >= 0]
             size = 2 * len(self._keys)
             self._keys, self._vals, self._n = array("Q", bytes(8 * size)), array("i", [-1]) * size, 0
-            for v, oh in old:
-                self.add(oh, v)
+            for v in old:
+                self.add(bytes(self._hashes[32 * v : 32 * v + 32]), v)
         i, v = self._slot(h)
         if v < 0:
             self._keys[i], self._vals[i] = int.from_bytes(h[:8], "little"), rid
@@ -228,6 +228,10 @@ class MapStore:
         self._fd = self._jfd = self._lockfd = None
         self.recovered = {"frames": 0, "headers": 0, "dropped_bytes": 0, "unsearchable": 0}
 
+    def _rid(self, h: str) -> int:
+        """Record id of a (valid, hex) content hash, -1 when the map does not know it."""
+        return self._table.get(bytes.fromhex(h))
+
     def _lookup(self, h: str) -> Record | None:
         try:
             raw = bytes.fromhex(h)
@@ -309,7 +313,7 @@ class MapStore:
                 up, length = _read_journal(self._jfd, off, size)
             except Rejected:
                 break
-            if self._table.get(bytes.fromhex(up.hash)) < 0:
+            if self._rid(up.hash) < 0:
                 self._register_header(up, off)
                 self.recovered["headers"] += 1
             off += length
@@ -380,7 +384,7 @@ class MapStore:
         return rid
 
     def _register_frame(self, up: Upload, offset: int, length: int) -> int:
-        rid = self._table.get(bytes.fromhex(up.hash))
+        rid = self._rid(up.hash)
         k = len(self._frame_rid)
         if rid >= 0 and self._index[rid] < 0:  # header-only frame upgraded
             self._index[rid], self._journal[rid], self._offset[rid] = k, False, offset
@@ -400,16 +404,18 @@ class MapStore:
     def _register_header(self, up: Upload, offset: int) -> int:
         return self._new_record(up, -1, True, offset)
 
-    def _latent(self, pos: int) -> np.ndarray:
-        rid = self._by_pos[pos]
+    def _stored_header(self, rid: int) -> tuple[dict, int, int, int]:
+        """(header, file descriptor, payload offset, payload length) of record ``rid`` as stored."""
         fd, off = (self._jfd if self._journal[rid] else self._fd), self._offset[rid]
-        head = _pread(fd, off, PREFIX_SIZE)
-        hlen, plen = struct.unpack_from("<IQ", head, 8)
-        data = _pread(fd, off, PREFIX_SIZE + hlen + 4)
-        header = split_frame(data)[0]
+        hlen, plen = struct.unpack_from("<IQ", _pread(fd, off, PREFIX_SIZE), 8)
+        header = split_frame(_pread(fd, off, PREFIX_SIZE + hlen + 4))[0]
+        return header, fd, off + PREFIX_SIZE + hlen + 4, plen
+
+    def _latent(self, pos: int) -> np.ndarray:
+        header, fd, poff, plen = self._stored_header(self._by_pos[pos])
         payload = None
         if isinstance(header.get("latent"), dict) and header["latent"].get("in_payload"):
-            payload = _pread(fd, off + PREFIX_SIZE + hlen + 4, plen)
+            payload = _pread(fd, poff, plen)
         return frame_latent(header, payload)[1]
 
     # ------------------------------------------------------------------ model policy
@@ -428,7 +434,7 @@ class MapStore:
         p = Plan(ups)
         seen: dict[str, bool] = {}  # hash -> a whole frame is planned
         for up in ups:
-            rid = self._table.get(bytes.fromhex(up.hash))
+            rid = self._rid(up.hash)
             have_whole = seen.get(up.hash, rid >= 0 and self._index[rid] >= 0)
             have_any = up.hash in seen or rid >= 0
             if have_whole or (have_any and up.header_only):
@@ -479,7 +485,7 @@ class MapStore:
                 rid = self._register_header(up, self._jend)
                 self._jend += len(data)
             else:
-                rid = self._table.get(bytes.fromhex(up.hash))
+                rid = self._rid(up.hash)
             i = self._index[rid]
             out.append({"index": None if i < 0 else i, "hash": up.hash, "duplicate": kind in ("dup", "same"),
                         "payload": i >= 0})
@@ -496,13 +502,13 @@ class MapStore:
     def index_stale(self) -> bool:
         return bool(self._frame_rid) and not self._indexed
 
-    def index_block(self) -> tuple[int, int, int]:
+    def index_snapshot(self) -> tuple[int, int, int]:
         """A snapshot of the frames registered now, for :meth:`write_index` (which may run on
         another thread while frames are appended): (frames end, frame count, index entries' bytes)."""
         return self.frames_end, len(self._frame_rid), self._ix_end
 
     def _index_bytes(self, n: int, ix_end: int) -> bytes:
-        """Index block + footer of the first ``n`` frames (their packed entries from the scratch file)."""
+        """Index block of the first ``n`` frames (their packed entries from the scratch file)."""
         pk = msgpack.Packer(use_bin_type=True)
         body = (pk.pack_map_header(2) + pk.pack("frames") + pk.pack_array_header(n)
                 + _pread(self._ix.fileno(), 0, ix_end) + pk.pack("meta") + pk.pack({"writer": "reccodec serve"}))
@@ -512,7 +518,7 @@ class MapStore:
 
     def write_index(self, snapshot: tuple[int, int, int] | None = None) -> None:
         """Write the index and footer after the frames (the archive is then complete at rest)."""
-        end, n, ix_end = snapshot or self.index_block()
+        end, n, ix_end = snapshot or self.index_snapshot()
         if end != self.frames_end or n != len(self._frame_rid):
             return  # frames arrived meanwhile; the next pause writes it
         block = self._index_bytes(n, ix_end)
@@ -538,10 +544,7 @@ class MapStore:
         return _pread(self._fd, self._offsets[i], PREFIX_SIZE + hlen + 4)
 
     def header_of(self, rec: Record) -> dict:
-        fd, off = (self._jfd if rec.journal else self._fd), rec.offset
-        head = _pread(fd, off, PREFIX_SIZE)
-        hlen = struct.unpack_from("<I", head, 8)[0]
-        return split_frame(_pread(fd, off, PREFIX_SIZE + hlen + 4))[0]
+        return self._stored_header(rec.rid)[0]
 
     def status(self) -> dict:
         return {
