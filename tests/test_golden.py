@@ -78,10 +78,9 @@ VECTORS = {
     "archive_v1.rec": _archive,
     "range_v1.rec": _range_frame,
     "range_lasers_v1.rec": _range_lasers_frame,
-    # points_v1.rec (the same cloud) was written before the encoder rounded its fitted tilt and
-    # azimuth step to float32, so its header's last bits depended on the maths library: it stays
-    # a reader vector, and this one pins the writer.
-    "points_writer_v1.rec": _points_frame,
+    # points_v1.rec and points_writer_v1.rec (the same cloud, points payload version 1) stay
+    # reader vectors; this one pins the writer's payload version 2.
+    "points_writer_v2.rec": _points_frame,
 }
 
 
@@ -116,9 +115,10 @@ def test_reader_decodes_golden(regen_golden):
     cloud, pheader = api.decompress_cloud((GOLDEN / "points_v1.rec").read_bytes())
     got["points_v1.rec"] = {"points": len(cloud), "sha256": _digest(cloud.xyz),
                             "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
-    wcloud, _ = api.decompress_cloud((GOLDEN / "points_writer_v1.rec").read_bytes())
-    got["points_writer_v1.rec"] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
-                                   "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
+    for name in ("points_writer_v1.rec", "points_writer_v2.rec"):
+        wcloud, _ = api.decompress_cloud((GOLDEN / name).read_bytes())
+        got[name] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
+                     "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
     if regen_golden:
         manifest_path.write_text(json.dumps(got, indent=2) + "\n")
     manifest = json.loads(manifest_path.read_text())

@@ -6,7 +6,10 @@ from the previous point of the ring (contexts from the ring above at the same az
 elevation and azimuth offsets as tangential distances scaled by the decoded range. Points no
 laser takes go through a uniform-grid fallback (:mod:`.fallback`); points the grid cannot hold
 within the bound (float32 rounding far from the origin) are stored raw. Intensity is integer
-coded, lossless on a detected grid (:mod:`.intensity`). Byte layout: docs/FORMAT.md.
+coded, lossless on a detected grid (:mod:`.intensity`). Ring points and intensity are entropy
+coded by an adaptive binary range coder (:mod:`.core`: a compiled core with a pure-Python
+reference); the fallback grid by static token tables and ANS (:mod:`.coder`). Byte layout:
+docs/FORMAT.md.
 """
 
 from __future__ import annotations

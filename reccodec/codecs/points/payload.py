@@ -14,14 +14,14 @@ import numpy as np
 import zstandard
 
 from ...errors import CodecError
-from . import fallback, intensity as inten
+from . import core, fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, tokenize, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
 from .laser import LaserTable
-from .ring import assign, azimuth_step
+from .ring import assign, azimuth_step, median
 
 MAGIC = b"RPT"
-VERSION = 1
+VERSION = 2  # the writer's; version 1 payloads still decode
 MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm differences use the rest
 MAX_POINTS = 1 << 26
 R_LIMIT = 1 << 31
@@ -59,7 +59,8 @@ def steps(e: float, split: float = 1.5) -> tuple[float, float, float]:
 
 def _slack(p: np.ndarray, e: float) -> np.ndarray:
     """Per point: room for float32 rounding flips of its decoded coordinates (two ulps each)."""
-    m = (np.abs(p).max(axis=1) if len(p) else np.zeros(0)) + e
+    a = np.abs(p)
+    m = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2]) + e
     return 2.0 * np.sqrt(3) * np.spacing(m.astype(np.float32)).astype(np.float64)
 
 
@@ -136,8 +137,8 @@ def encode(
         raise CodecError(f"too many points ({n}) for one frame")
     out32 = np.asarray(xyz).dtype != np.float64
     s_r, s_t, s_f = steps(max_error, split)
-    pout = p.astype(np.float32).astype(np.float64) if out32 else p
     lim = max_error - _slack(p, max_error) if out32 else np.full(n, max_error * (1 - 1e-9))
+    phi = np.arctan2(p[:, 1], p[:, 0])
 
     # ---- rings
     L = 0
@@ -145,19 +146,22 @@ def encode(
     rp = np.zeros(0, np.int64)
     c = R = X = Y = np.zeros(0, np.int64)
     if n >= 16:
-        ring, tab, tilt = assign(p, table, ring_attr)
+        ring, tab, tilt = assign(p, table, ring_attr, phi=phi)
         if tab is not None:
             L = len(tab)
             # fitted floats the header carries are rounded to float32: their last float64 bits
             # differ between maths libraries, and the bitstream must not
             tilt = np.asarray(tilt, np.float64).astype(np.float32).astype(np.float64)
-            daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step))))
-            ph = phases(p, np.maximum(ring, 0), L, daz)
+            daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step, phi))))
+            ph = phases(p, np.maximum(ring, 0), L, daz, phi)
             lq = _quantize_lasers(np.asarray(tab.elevations), tab.offsets_or_zero, ph, daz)
             fr = Frame(*_dequantize_lasers(*lq, daz), tilt, s_r, s_t, daz)
             rp = np.flatnonzero(ring >= 0)
     if len(rp):
-        c, R, X, Y, err = fr.quantize(p[rp], ring[rp])
+        if core.compiled():
+            c, R, X, Y, err = core.quantize(fr, p, rp, ring, phi)
+        else:
+            c, R, X, Y, err = fr.quantize(p[rp], ring[rp])
         ok = (R < R_LIMIT) & (np.abs(X) < R_LIMIT) & (np.abs(Y) < R_LIMIT) & (err <= lim[rp])
         if not ok.all():
             keep = np.flatnonzero(ok)
@@ -173,7 +177,7 @@ def encode(
         q = fallback.cells_xyz(gq, s_f, origin)
         if out32:
             q = q.astype(np.float32).astype(np.float64)
-        gok &= _dist(q, pout[rest]) <= lim[rest]
+        gok &= _dist(q, p[rest].astype(np.float32).astype(np.float64) if out32 else p[rest]) <= lim[rest]
     gp, rawp = rest[gok], rest[~gok]
     gq = gq[gok]
     go = fallback.sort_order(gq)
@@ -197,78 +201,46 @@ def encode(
     dc = c - np.concatenate([[0], c[:-1]])
     dc[first] = c[first]
     pos_dc = dc[~first]
-    dtyp = int(np.median(pos_dc)) if len(pos_dc) else 1
+    dtyp = int(median(pos_dc)) if len(pos_dc) else 1
     dtyp = max(dtyp, 1)
     treset = 4 * dtyp
-
-    # range residuals and contexts
-    jref = reference_index(lay, c)
-    hasB = jref >= 0
-    B = np.where(hasB, R[np.maximum(jref, 0)], 0) if len(rp) else np.zeros(0, np.int64)
-    reset, rctx = range_contexts(dc, B, hasB, first, treset, dtyp)
-    prev = np.concatenate([[0], R[:-1]])
-    eR = R - np.where(reset, B, prev)
-    octx = offset_contexts(eR, reset, R)
-    eX = X - np.where(reset, 0, np.concatenate([[0], X[:-1]]))
-    eY = Y - np.where(reset, 0, np.concatenate([[0], Y[:-1]]))
 
     # ---- intensity (output order: ring, grid, raw)
     order = np.concatenate([rp, gp, rawp])
     has_i = intensity is not None
+    K = None
     if has_i:
         imode, iscale, ioff, K = inten.to_ints(np.asarray(intensity)[order] if n else np.zeros(0), intensity_bits)
-        lift = inten.Lifting(first, len(gp) + len(rawp))
-        ist = lift.encode_streams(K, (np.minimum(lg(eR), 3) + 4 * reset)[lift.even])
-        eI = np.concatenate([v for v, _, _ in ist])
-        ictx = np.concatenate([cx for _, cx, _ in ist])
-    # ---- tables
-    k_dc, k_R, k_X, k_Y = (tokenize(zigzag(v)) for v in (dc, eR, eX, eY))
-    zero = np.zeros(len(dc), np.int64)
-    t_dc = Tables.fit(k_dc[0], zero, 1)
-    t_R = Tables.fit(k_R[0], rctx, N_RCTX)
-    t_X = Tables.fit(k_X[0], octx, N_OCTX)
-    t_Y = Tables.fit(k_Y[0], octx, N_OCTX)
+    nr = len(rp)
+    stream = core.encode(counts, dtyp, treset, c, R, X, Y, K[:nr] if has_i else None, K[nr:] if has_i else None)
+
     t_F = fallback.fit_tables(gq)
-    if has_i:
-        k_I = tokenize(zigzag(eI))
-        t_I = Tables.fit(k_I[0], ictx, inten.N_ICTX)
-    tabs = [t_dc, t_R, t_X, t_Y] + t_F + ([t_I] if has_i else [])
-
     enc = Encoder()
-    enc.tokenized(k_dc, zero, t_dc)
-    enc.values_steps(k_R, rctx, t_R, [int(lay.start[a]) for a, _ in lay.steps] + [len(rp)])
-    enc.tokenized(k_X, octx, t_X)
-    enc.tokenized(k_Y, octx, t_Y)
     fallback.encode(enc, gq, t_F)
-    if has_i:
-        o = 0
-        for _, cx, m in ist:
-            enc.tokenized((k_I[0][o : o + m], k_I[1][o : o + m]), cx, t_I)
-            o += m
-    words = enc.finish().astype("<u4").tobytes()
+    words = enc.finish().astype("<u4").tobytes() if len(gq) else b""
 
-    # ---- side section (zstd): laser table, phases, model tables
+    # ---- side section (zstd): laser table, fallback model tables
     side = bytearray()
     if L:
         side += _pack_lasers(*lq, np.bincount(ring[rp], minlength=L))  # counts per laser, table order
-    for t in tabs:
+    for t in t_F:
         side += t.to_bytes()
     zside = zstandard.ZstdCompressor(level=19).compress(bytes(side))
 
     raw = p[rawp].astype("<f4" if out32 else "<f8").tobytes()
     flags = (1 if has_i else 0) | (0 if out32 else 2)
     head = bytearray(MAGIC + bytes([VERSION, flags]))
-    for v in (n, len(rp), len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4):
+    for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(stream)):
         head += _varint(int(v))
     tilt = fr.tilt if fr is not None else np.zeros(2)
     daz = fr.daz if fr is not None else 0.0
     head += _HEAD.pack(max_error, s_r, s_t, s_f, daz, float(tilt[0]), float(tilt[1]), *[float(v) for v in origin])
     if has_i:
         head += struct.pack("<Bdd", imode, iscale, ioff)
-    head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K if has_i else None))
-    body = bytes(head) + zside + words + raw
+    head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K))
+    body = bytes(head) + zside + words + stream + raw
     blob = body + struct.pack("<I", zlib.crc32(body))
-    stats = {"points": n, "ring_coded": int(len(rp)), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L}
+    stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L}
     return blob, stats
 
 
@@ -293,8 +265,9 @@ def decode(blob: bytes) -> tuple[np.ndarray, np.ndarray | None, dict]:
 def _decode(buf: bytes):
     if len(buf) < 9 or buf[:3] != MAGIC:
         raise CodingError("bad magic")
-    if buf[3] != VERSION:
-        raise CodingError(f"unsupported version {buf[3]}")
+    ver = buf[3]
+    if ver not in (1, 2):
+        raise CodingError(f"unsupported version {ver}")
     if zlib.crc32(buf[:-4]) != struct.unpack_from("<I", buf, len(buf) - 4)[0]:
         raise CodingError("checksum mismatch")
     flags = buf[4]
@@ -303,10 +276,11 @@ def _decode(buf: bytes):
     has_i, out32 = bool(flags & 1), not flags & 2
     pos = 5
     vals = []
-    for _ in range(9):
+    for _ in range(9 if ver == 1 else 10):
         v, pos = _read_varint(buf, pos)
         vals.append(v)
-    n, nr, ng, nraw, L, dtyp, treset, nside, nwords = vals
+    n, nr, ng, nraw, L, dtyp, treset, nside, nwords = vals[:9]
+    ncore = vals[9] if ver == 2 else 0
     if n > MAX_POINTS or nr + ng + nraw != n or L > 1024 or treset > 1 << 20:
         raise CodingError("inconsistent header")
     if pos + _HEAD.size > len(buf):
@@ -329,12 +303,14 @@ def _decode(buf: bytes):
     (vcrc,) = struct.unpack_from("<I", buf, pos)
     pos += 4
     rawsize = nraw * 3 * (4 if out32 else 8)
-    if pos + nside + 4 * nwords + rawsize + 4 != len(buf):
+    if pos + nside + 4 * nwords + ncore + rawsize + 4 != len(buf):
         raise CodingError("payload length does not match its header")
     side = zstandard.ZstdDecompressor().decompress(buf[pos : pos + nside], max_output_size=1 << 22)
     pos += nside
     words = np.frombuffer(buf, dtype="<u4", count=nwords, offset=pos).astype(np.uint32)
     pos += 4 * nwords
+    stream = buf[pos : pos + ncore]
+    pos += ncore
     raw = np.frombuffer(buf, dtype="<f4" if out32 else "<f8", count=nraw * 3, offset=pos).reshape(-1, 3)
 
     sp = 0
@@ -348,6 +324,62 @@ def _decode(buf: bytes):
         raise CodingError("ring points without lasers")
     else:
         counts = np.zeros(0, np.int64)
+    if ver == 1:
+        c, R, X, Y, gq, K = _decode_v1(side, sp, words, counts, dtyp, treset, ng, nraw, has_i)
+    else:
+        t_F = []
+        for k in (1, 2, 3):
+            t, sp = Tables.read(side, sp, k)
+            t_F.append(t)
+        if sp != len(side):
+            raise CodingError("trailing bytes in side section")
+        if dtyp < 1 or treset < dtyp:
+            raise CodingError("inconsistent header")
+        try:
+            c, R, X, Y, K, Kr = core.decode(stream, counts, dtyp, treset, has_i, ng + nraw)
+        except core.CoreError as exc:
+            raise CodingError(str(exc)) from None
+        if has_i:
+            K = np.concatenate([K, Kr])
+        gq = np.zeros((0, 3), np.int64)
+        if ng:
+            dec = Decoder(words)
+            gq = fallback.decode(dec, ng, t_F)
+            if not dec.done():
+                raise CodingError("trailing data in the entropy stream")
+        elif nwords:
+            raise CodingError("entropy stream without fallback points")
+    if _value_crc(c, R, X, Y, gq, K if has_i else None) != vcrc:
+        raise CodingError("decoded values fail their checksum")
+    I = inten.from_ints(imode, iscale, ioff, K) if has_i else None
+    nr = len(c)
+    out = np.empty((n, 3), dtype=np.float32 if out32 else np.float64)
+    if nr:
+        if c.max() >= np.ceil(2 * np.pi / daz) or R.min() < 0 or R.max() >= R_LIMIT or np.abs(X).max() >= R_LIMIT or np.abs(Y).max() >= R_LIMIT:
+            raise CodingError("decoded ring value out of range")
+        fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
+        lasers = np.argsort(-fr.el, kind="stable")
+        ringid = np.repeat(lasers, counts)
+        if core.compiled():
+            core.xyz(fr, counts, lasers, c, R, X, Y, out[:nr])
+        else:
+            out[:nr] = fr.xyz(ringid, c, R, X, Y)
+    if ng:
+        if gq.min() < 0 or gq.max() >= fallback.LIMIT:
+            raise CodingError("decoded grid cell out of range")
+        out[nr : nr + ng] = fallback.cells_xyz(gq, s_f, np.array([ox, oy, oz]))
+    out[nr + ng :] = raw
+    if not np.isfinite(out).all():
+        raise CodingError("decoded point not finite")
+    info = {"ring_coded": nr, "fallback": ng, "raw": nraw, "lasers": L, "max_error": e}
+    if nr:
+        info["ring"] = np.concatenate([ringid, np.full(ng + nraw, -1)])
+    return out, I, info
+
+
+def _decode_v1(side, sp, words, counts, dtyp, treset, ng, nraw, has_i):
+    """Version 1 payloads: static token tables per context class and one ANS stream."""
+    nr = int(counts.sum())
     tabs = []
     for K in (1, N_RCTX, N_OCTX, N_OCTX, 1, 2, 3) + ((inten.N_ICTX,) if has_i else ()):
         t, sp = Tables.read(side, sp, K)
@@ -391,31 +423,10 @@ def _decode(buf: bytes):
     X = _segcumsum(dec.values(octx, t_X), reset, lr) if nr else np.zeros(0, np.int64)
     Y = _segcumsum(dec.values(octx, t_Y), reset, lr) if nr else np.zeros(0, np.int64)
     gq = fallback.decode(dec, ng, t_F) if ng else np.zeros((0, 3), np.int64)
-    I = None
+    K = None
     if has_i:
         lift = inten.Lifting(first, ng + nraw)
         K = lift.decode(lambda cx: dec.values(cx, tabs[-1]), (np.minimum(lg(eR), 3) + 4 * reset)[lift.even])
-        I = inten.from_ints(imode, iscale, ioff, K)
     if not dec.done():
         raise CodingError("trailing data in the entropy stream")
-    if _value_crc(c, R, X, Y, gq, K if has_i else None) != vcrc:
-        raise CodingError("decoded values fail their checksum")
-
-    out = np.empty((n, 3), dtype=np.float32 if out32 else np.float64)
-    if nr:
-        if c.max() >= np.ceil(2 * np.pi / daz) or R.min() < 0 or R.max() >= R_LIMIT or np.abs(X).max() >= R_LIMIT or np.abs(Y).max() >= R_LIMIT:
-            raise CodingError("decoded ring value out of range")
-        fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
-        ringid = np.repeat(np.argsort(-fr.el, kind="stable"), counts)
-        out[:nr] = fr.xyz(ringid, c, R, X, Y)
-    if ng:
-        if gq.min() < 0 or gq.max() >= fallback.LIMIT:
-            raise CodingError("decoded grid cell out of range")
-        out[nr : nr + ng] = fallback.cells_xyz(gq, s_f, np.array([ox, oy, oz]))
-    out[nr + ng :] = raw
-    if not np.isfinite(out).all():
-        raise CodingError("decoded point not finite")
-    info = {"ring_coded": nr, "fallback": ng, "raw": nraw, "lasers": L, "max_error": e}
-    if nr:
-        info["ring"] = np.concatenate([ringid, np.full(ng + nraw, -1)])
-    return out, I, info
+    return c, R, X, Y, gq, K

@@ -66,16 +66,28 @@ def _spacing(el: np.ndarray) -> np.ndarray:
     return out
 
 
+def median(v: np.ndarray) -> float:
+    """np.median of a non-empty 1-d array, by partition (np.median itself is ~10x slower here)."""
+    v = np.asarray(v)
+    k = len(v) // 2
+    if len(v) % 2:
+        return float(np.partition(v, k)[k])
+    part = np.partition(v, (k - 1, k))
+    return (float(part[k - 1]) + float(part[k])) / 2
+
+
 GIVEN_TOL = np.radians(3.0)  # a given ring may stray this far from its laser's fitted elevation
 
 
-def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS) -> np.ndarray | None:
+def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS, phi: np.ndarray | None = None) -> np.ndarray | None:
     """Ring ids from firing order: a file written laser by laser (KITTI .bin) wraps its azimuth once
-    per laser. None unless the azimuth runs one way between 2..max_rings wraps."""
+    per laser. None unless the azimuth runs one way between 2..max_rings wraps. ``phi``: the
+    points' azimuths, when known."""
     p = np.asarray(xyz, dtype=np.float64)
     if len(p) < 256:
         return None
-    phi = np.arctan2(p[:, 1], p[:, 0])
+    if phi is None:
+        phi = np.arctan2(p[:, 1], p[:, 0])
     d = np.diff(phi)
     up = np.count_nonzero((d > 0) & (d < 0.5))
     down = np.count_nonzero((d < 0) & (d > -0.5))
@@ -86,7 +98,7 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS) -> np.ndarray | N
     seg = np.diff(starts)
     if len(seg) < 2:
         return None
-    med = np.median(seg)
+    med = median(seg)
     # a wrap that ends a run of a few points is jitter at ±180°, not a new laser
     keep = np.concatenate([[True], seg[1:] >= max(8, med / 8)])
     ids = np.cumsum(keep) - 1
@@ -95,11 +107,11 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS) -> np.ndarray | N
     return np.repeat(ids, seg).astype(np.int64)
 
 
-def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations: int = 2):
+def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations: int = 2, phi=None):
     """(ring id per point, -1 = fallback; refined table; tilt (a, b) radians).
 
     Ring ids come from ``ring_attr`` when usable, else from firing order, else from the
-    nearest elevation of ``table`` (None: no table, no rings).
+    nearest elevation of ``table`` (None: no table, no rings). ``phi``: the points' azimuths.
     """
     p = np.asarray(xyz, dtype=np.float64)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
@@ -108,7 +120,7 @@ def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations
         cphi, sphi = np.where(rxy > 0, x / rxy, 1.0), np.where(rxy > 0, y / rxy, 0.0)
     given = _valid_ring(ring_attr, len(p))
     if given is None:
-        given = firing_rings(p)
+        given = firing_rings(p, phi=phi)
     if given is not None:
         out = _fit_given(given, rxy, z, cphi, sphi)
         if out is not None:
@@ -217,9 +229,10 @@ def _valid_ring(ring_attr, n: int):
     return r
 
 
-def azimuth_step(xyz: np.ndarray, ring: np.ndarray, default_deg: float) -> float:
+def azimuth_step(xyz: np.ndarray, ring: np.ndarray, default_deg: float, phi: np.ndarray | None = None) -> float:
     """The azimuth grid step (degrees) seen in the data: the median step between neighbours of the
-    fullest rings, halved when a share of the steps is half as long (HDL-64E's short firing steps)."""
+    fullest rings, halved when a share of the steps is half as long (HDL-64E's short firing steps).
+    ``phi`` is the azimuth of every point, when known."""
     L = int(ring.max()) + 1 if len(ring) and ring.max() >= 0 else 0
     if L == 0:
         return default_deg
@@ -228,15 +241,18 @@ def azimuth_step(xyz: np.ndarray, ring: np.ndarray, default_deg: float) -> float
     top = top[cnt[top] >= 64]
     if len(top) == 0:
         return default_deg
-    sel = np.flatnonzero(np.isin(ring, top))
-    phi = np.arctan2(xyz[sel, 1], xyz[sel, 0])
-    o = np.lexsort((phi, ring[sel]))
-    d = np.diff(phi[o])
-    same = np.diff(ring[sel][o]) == 0
-    d = d[same & (d > 1e-6)]
+    slot = np.full(L + 1, -1, np.int64)
+    slot[top] = np.arange(len(top))
+    rs = slot[ring]  # ring -1 maps to the last slot, -1
+    sel = np.flatnonzero(rs >= 0)
+    ph = np.arctan2(xyz[sel, 1], xyz[sel, 0]) if phi is None else phi[sel]
+    key = rs[sel] * 8.0 + (ph + 4.0)  # rings apart, azimuth in order within each
+    ks = np.sort(key)
+    d = np.diff(ks)
+    d = d[(d > 1e-6) & (d < 1.0)]  # steps within one ring (rings lie 1.7 or more apart)
     if len(d) < 64:
         return default_deg
-    m = float(np.median(d))
+    m = median(d)
     if not 1e-5 < m < 0.2:
         return default_deg
     near = d[(d > 0.7 * m) & (d < 1.3 * m)]

@@ -1,0 +1,417 @@
+/* Adaptive context coding of ring-ordered points (points payload v2), see docs/FORMAT.md.
+ *
+ * The same algorithm lives in ``core.py`` (pure Python, the reference); the two must produce
+ * the same bytes. Only integer arithmetic decides anything. Called through ctypes.
+ */
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <math.h>
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#define NEXP 41          /* integers coded below 2^41 - 1 */
+#define HALF 32768
+#define TOP (1u << 24)
+
+typedef struct { uint16_t a, b; } Bit; /* two adaptation rates, probability of a 0 in 1/65536 */
+typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
+
+/* context counts (core.py mirrors these) */
+#define N_DC 5
+#define N_R (8 * 3 * 3 * 6 + 6)
+#define N_O (8 * 4 * 3)
+#define N_IB (6 * 8 * 4)
+#define N_I (N_IB + 8 * 4)
+#define N_IR 8
+
+static void init_models(Model *m, int n) {
+    uint16_t *p = (uint16_t *)m;
+    size_t k = (size_t)n * sizeof(Model) / sizeof(uint16_t);
+    for (size_t i = 0; i < k; i++) p[i] = HALF;
+}
+
+static inline int lg(int64_t v) { /* floor(log2(1 + |v|)) */
+    uint64_t u = (uint64_t)(v < 0 ? -v : v) + 1;
+    return 63 - __builtin_clzll(u);
+}
+static inline int imin(int a, int b) { return a < b ? a : b; }
+static inline int64_t i64abs(int64_t v) { return v < 0 ? -v : v; }
+
+static inline uint32_t prob(const Bit *b) { return ((uint32_t)b->a + b->b) >> 1; }
+static inline void adapt(Bit *b, int bit) {
+    if (bit) { b->a -= b->a >> 4; b->b -= b->b >> 7; }
+    else { b->a += (65536 - b->a) >> 4; b->b += (65536 - b->b) >> 7; }
+}
+
+/* ------------------------------------------------------------------ encoder */
+typedef struct { uint64_t low; uint32_t range; uint8_t cache; int64_t csize; uint8_t *out; int64_t pos, cap; int over; } Enc;
+
+static inline void put_byte(Enc *e, uint8_t v) {
+    if (e->pos < e->cap) e->out[e->pos] = v; else e->over = 1;
+    e->pos++;
+}
+static void shift_low(Enc *e) {
+    if ((uint32_t)e->low < 0xFF000000u || (e->low >> 32) != 0) {
+        uint8_t carry = (uint8_t)(e->low >> 32);
+        uint8_t t = e->cache;
+        do { put_byte(e, (uint8_t)(t + carry)); t = 0xFF; } while (--e->csize != 0);
+        e->cache = (uint8_t)(e->low >> 24);
+    }
+    e->csize++;
+    e->low = (e->low & 0x00FFFFFFu) << 8;
+}
+static inline void ebit(Enc *e, Bit *b, int bit) {
+    uint32_t bound = (e->range >> 16) * prob(b);
+    if (!bit) e->range = bound;
+    else { e->low += bound; e->range -= bound; }
+    adapt(b, bit);
+    while (e->range < TOP) { e->range <<= 8; shift_low(e); }
+}
+static inline void edirect(Enc *e, uint64_t v, int n) {
+    for (int k = n - 1; k >= 0; k--) {
+        e->range >>= 1;
+        if ((v >> k) & 1) e->low += e->range;
+        while (e->range < TOP) { e->range <<= 8; shift_low(e); }
+    }
+}
+static void euint(Enc *e, Model *m, uint64_t v) { /* v < 2^41 - 1 */
+    uint64_t w = v + 1;
+    int n = 63 - __builtin_clzll(w);
+    for (int k = 0; k < n; k++) ebit(e, &m->exp[k], 1);
+    ebit(e, &m->exp[n], 0);
+    if (n >= 1) {
+        int b1 = (int)((w >> (n - 1)) & 1);
+        ebit(e, &m->mant[n][0], b1);
+        if (n >= 2) {
+            ebit(e, &m->mant[n][1 + b1], (int)((w >> (n - 2)) & 1));
+            edirect(e, w, n - 2);
+        }
+    }
+}
+static void esint(Enc *e, Model *m, int64_t v) {
+    ebit(e, &m->zero, v != 0);
+    if (!v) return;
+    ebit(e, &m->sign, v < 0);
+    euint(e, m, (uint64_t)i64abs(v) - 1);
+}
+
+/* ------------------------------------------------------------------ decoder */
+typedef struct { uint32_t code, range; const uint8_t *in; int64_t pos, len; } Dec;
+
+static inline uint8_t get_byte(Dec *d) { return d->pos < d->len ? d->in[d->pos++] : (d->pos++, 0); }
+static inline int dbit(Dec *d, Bit *b) {
+    uint32_t bound = (d->range >> 16) * prob(b);
+    int bit;
+    if (d->code < bound) { d->range = bound; bit = 0; }
+    else { d->code -= bound; d->range -= bound; bit = 1; }
+    adapt(b, bit);
+    while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
+    return bit;
+}
+static inline uint64_t ddirect(Dec *d, int n) {
+    uint64_t v = 0;
+    for (int k = 0; k < n; k++) {
+        d->range >>= 1;
+        int bit = d->code >= d->range;
+        if (bit) d->code -= d->range;
+        v = (v << 1) | (uint64_t)bit;
+        while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
+    }
+    return v;
+}
+static int duint(Dec *d, Model *m, uint64_t *out) {
+    int n = 0;
+    while (dbit(d, &m->exp[n])) { if (++n >= NEXP) return -1; }
+    uint64_t w = 1;
+    if (n >= 1) {
+        int b1 = dbit(d, &m->mant[n][0]);
+        w = (w << 1) | (uint64_t)b1;
+        if (n >= 2) {
+            w = (w << 1) | (uint64_t)dbit(d, &m->mant[n][1 + b1]);
+            w = (w << (n - 2)) | ddirect(d, n - 2);
+        }
+    }
+    *out = w - 1;
+    return 0;
+}
+static int dsint(Dec *d, Model *m, int64_t *out) {
+    if (!dbit(d, &m->zero)) { *out = 0; return 0; }
+    int neg = dbit(d, &m->sign);
+    uint64_t u;
+    if (duint(d, m, &u)) return -1;
+    *out = neg ? -(int64_t)(u + 1) : (int64_t)(u + 1);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ shared context logic */
+typedef struct { Model *dc, *r, *x, *y, *i, *ir; } Models;
+
+static int alloc_models(Models *M) {
+    size_t n = N_DC + N_R + 2 * N_O + N_I + N_IR;
+    Model *all = (Model *)malloc(n * sizeof(Model));
+    if (!all) return -1;
+    init_models(all, (int)n);
+    M->dc = all; M->r = M->dc + N_DC; M->x = M->r + N_R; M->y = M->x + N_O;
+    M->i = M->y + N_O; M->ir = M->i + N_I;
+    return 0;
+}
+
+static inline int dc_ctx(int t, int64_t pdc, int64_t dtyp, int64_t treset) {
+    if (t == 0) return 4;
+    if (pdc == dtyp) return 0;
+    if (pdc < dtyp) return 1;
+    return pdc <= treset ? 2 : 3;
+}
+static inline int r_ctx(int hasB, int64_t B, int64_t Bp, int reset, int64_t dc, int64_t dtyp, int64_t peR) {
+    int q = imin(lg(peR), 5);
+    if (!hasB) return 8 * 3 * 3 * 6 + q;
+    int act = imin(lg(B - Bp), 7);
+    int dcb = reset ? 2 : (dc > dtyp);
+    int rb = (B >= 512) + (B >= 2048);
+    return ((act * 3 + dcb) * 3 + rb) * 6 + q;
+}
+static inline int o_ctx(int64_t eR, int reset, int64_t R, int64_t prev) {
+    int rb = lg(R) - 8;
+    rb = rb < 0 ? 0 : (rb > 3 ? 3 : rb);
+    return ((imin(lg(eR), 3) + 4 * reset) * 4 + rb) * 3 + imin(lg(prev), 2);
+}
+/* Reference point of ring b nearest to column cc (ties: the left one); *j walks forward. */
+static inline int64_t nearest(const int64_t *c, int64_t hi, int64_t *j, int64_t cc) {
+    while (*j + 1 < hi && c[*j + 1] <= cc) (*j)++;
+    if (*j + 1 < hi && i64abs(c[*j + 1] - cc) < i64abs(c[*j] - cc)) return *j + 1;
+    return *j;
+}
+
+/* Intensity of ring points, after the geometry: per ring, the points at ring-local index
+ * t = 0 mod 8 as steps along the ring, then levels h = 4, 2, 1: t = h mod 2h from the mean of the
+ * neighbours at t - h and t + h (t - h alone past the ring's end). */
+static int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const int64_t *counts, int64_t *K, const uint8_t *g) {
+    int64_t start = 0;
+    for (int64_t a = 0; a < L; a++) {
+        int64_t n = counts[a], prev = 0, pd = 0;
+        for (int64_t t = 0; t < n; t += 8) {
+            int64_t i = start + t, e;
+            Model *m = &M->i[N_IB + g[i] * 4 + imin(lg(pd), 3)];
+            if (enc) { e = K[i] - prev; esint(enc, m, e); }
+            else {
+                if (dsint(dec, m, &e)) return -1;
+                K[i] = prev + e;
+                if (K[i] < 0 || K[i] >= ((int64_t)1 << 33)) return -1;
+            }
+            prev = K[i]; pd = e;
+        }
+        for (int h = 4; h >= 1; h >>= 1) {
+            for (int64_t t = h; t < n; t += 2 * h) {
+                int64_t i = start + t, ka = K[i - h], kb = t + h < n ? K[i + h] : ka, pk = (ka + kb) >> 1, e;
+                Model *m = &M->i[(imin(lg(ka - kb), 5) * 8 + imin(lg(pk), 7)) * 4 + (g[i] >> 2) * 2 + ((g[i] & 3) != 0)];
+                if (enc) { e = K[i] - pk; esint(enc, m, e); }
+                else {
+                    if (dsint(dec, m, &e)) return -1;
+                    K[i] = pk + e;
+                    if (K[i] < 0 || K[i] >= ((int64_t)1 << 33)) return -1;
+                }
+            }
+        }
+        start += n;
+    }
+    return 0;
+}
+
+/* One routine for both directions: enc != NULL encodes the given arrays, else decodes into them. */
+static int64_t run(Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset,
+                   int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest) {
+    Models M;
+    if (alloc_models(&M)) return -2;
+    int64_t nr = 0;
+    for (int64_t a = 0; a < L; a++) nr += counts[a];
+    uint8_t *gcls = K ? (uint8_t *)malloc((size_t)(nr ? nr : 1)) : NULL;
+    if (K && !gcls) { free(M.dc); return -2; }
+    int64_t rc = 0, start = 0, pstart = -1, pend = -1;
+    for (int64_t a = 0; a < L && !rc; a++) {
+        int64_t n = counts[a], end = start + n, j = pstart;
+        int hasref = pstart >= 0;
+        int64_t pdc = dtyp, Bp = 0, peR = 0, peX = 0;
+        for (int64_t i = start; i < end; i++) {
+            int t = (int)(i - start);
+            int64_t dc, eR, eX, eY;
+            Model *md = &M.dc[dc_ctx(t, pdc, dtyp, treset)];
+            if (enc) { dc = t ? c[i] - c[i - 1] : c[i]; euint(enc, md, (uint64_t)dc); }
+            else {
+                uint64_t u;
+                if (duint(dec, md, &u)) { rc = -1; break; }
+                dc = (int64_t)u;
+                c[i] = t ? c[i - 1] + dc : dc;
+                if (c[i] >= ((int64_t)1 << 31)) { rc = -1; break; }
+            }
+            int reset = t == 0 || dc > treset;
+            int64_t jr = hasref ? nearest(c, pend, &j, c[i]) : -1;
+            int64_t B = hasref ? R[jr] : 0;
+            if (t == 0) Bp = B;
+            int64_t pred = reset ? B : R[i - 1];
+            Model *mr = &M.r[r_ctx(hasref, B, Bp, reset, dc, dtyp, peR)];
+            if (enc) { eR = R[i] - pred; esint(enc, mr, eR); }
+            else {
+                if (dsint(dec, mr, &eR)) { rc = -1; break; }
+                R[i] = pred + eR;
+                if (R[i] < 0 || R[i] >= ((int64_t)1 << 31)) { rc = -1; break; }
+            }
+            int64_t px = reset ? 0 : X[i - 1], py = reset ? 0 : Y[i - 1];
+            Model *mx = &M.x[o_ctx(eR, reset, R[i], peX)];
+            if (enc) { eX = X[i] - px; esint(enc, mx, eX); }
+            else {
+                if (dsint(dec, mx, &eX)) { rc = -1; break; }
+                X[i] = px + eX;
+                if (i64abs(X[i]) >= ((int64_t)1 << 31)) { rc = -1; break; }
+            }
+            Model *my = &M.y[o_ctx(eR, reset, R[i], eX)];
+            if (enc) { eY = Y[i] - py; esint(enc, my, eY); }
+            else {
+                if (dsint(dec, my, &eY)) { rc = -1; break; }
+                Y[i] = py + eY;
+                if (i64abs(Y[i]) >= ((int64_t)1 << 31)) { rc = -1; break; }
+            }
+            if (gcls) gcls[i] = (uint8_t)(imin(lg(eR), 3) + 4 * reset);
+            pdc = t ? dc : dtyp; Bp = B; peR = eR; peX = eX;
+        }
+        if (n) { pstart = start; pend = end; }
+        start = end;
+    }
+    if (!rc && K) rc = intensity(enc, dec, &M, L, counts, K, gcls);
+    free(gcls);
+    if (!rc && Krest) {
+        int64_t prev = 0, pd = 0;
+        for (int64_t i = 0; i < nrest; i++) {
+            Model *m = &M.ir[imin(lg(pd), N_IR - 1)];
+            int64_t d;
+            if (enc) { d = Krest[i] - prev; esint(enc, m, d); }
+            else {
+                if (dsint(dec, m, &d)) { rc = -1; break; }
+                Krest[i] = prev + d;
+                if (Krest[i] < 0 || Krest[i] >= ((int64_t)1 << 33)) { rc = -1; break; }
+            }
+            prev = Krest[i]; pd = d;
+        }
+    }
+    free(M.dc);
+    return rc;
+}
+
+/* Returns the number of bytes written, -3 when cap is too small, -2 out of memory. */
+int64_t rpt_encode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
+                   int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
+    Enc e = {0, 0xFFFFFFFFu, 0, 1, out, 0, cap, 0};
+    int64_t rc = run(&e, NULL, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
+    if (rc) return rc;
+    for (int k = 0; k < 5; k++) shift_low(&e);
+    return e.over ? -3 : e.pos;
+}
+
+/* Returns the number of bytes consumed, -1 for a malformed stream, -2 out of memory. */
+int64_t rpt_decode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
+                   int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
+    Dec d = {0, 0xFFFFFFFFu, in, 0, len};
+    for (int k = 0; k < 5; k++) d.code = (d.code << 8) | get_byte(&d);
+    int64_t rc = run(NULL, &d, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
+    if (rc) return rc;
+    return d.pos;
+}
+
+
+/* ------------------------------------------------------------------ geometry (geometry.py's Frame) */
+typedef struct { const double *el, *off, *phase, *cos_el; double ta, tb, s_r, s_t, daz; int64_t ncol; } Frame;
+
+/* sin and cos of a small angle |d| <= 0.25 by Taylor series (error below 1e-17), else libm. */
+static inline void sincos_small(double d, double *sn, double *cs) {
+    if (fabs(d) > 0.25) { *sn = sin(d); *cs = cos(d); return; }
+    double d2 = d * d;
+    *sn = d * (1 - d2 * (1.0 / 6) * (1 - d2 * (1.0 / 20) * (1 - d2 * (1.0 / 42) * (1 - d2 * (1.0 / 72) * (1 - d2 * (1.0 / 110) * (1 - d2 * (1.0 / 156)))))));
+    *cs = 1 - d2 * 0.5 * (1 - d2 * (1.0 / 12) * (1 - d2 * (1.0 / 30) * (1 - d2 * (1.0 / 56) * (1 - d2 * (1.0 / 90) * (1 - d2 * (1.0 / 132) * (1 - d2 * (1.0 / 182)))))));
+}
+/* atan(num / den) for den > 0 and a small ratio by series, else atan2. */
+static inline double atan_small(double num, double den) {
+    if (den > 0 && fabs(num) < 0.08 * den) {
+        double t = num / den, t2 = t * t;
+        return t * (1 - t2 * (1.0 / 3 - t2 * (1.0 / 5 - t2 * (1.0 / 7 - t2 * (1.0 / 9 - t2 * (1.0 / 11 - t2 * (1.0 / 13 - t2 * (1.0 / 15))))))));
+    }
+    return atan2(num, den);
+}
+static inline int64_t to_i64(double v) { return (int64_t)(v > 9.2e18 ? 9.2e18 : (v < -9.2e18 ? -9.2e18 : (v == v ? v : 0))); }
+
+static inline double rint_fast(double v) { /* round half to even; default rounding mode */
+    const double m = 6755399441055744.0; /* 1.5 * 2^52 */
+    return fabs(v) < 1e15 ? (v + m) - m : nearbyint(v);
+}
+
+/* quantize: (c, R, X, Y, err) for the points idx[i] of p (N x 3), as Frame.quantize; phi is the
+ * azimuth atan2(y, x) of every point of p. The elevation residual is taken in the laser's
+ * rotated frame, so no other inverse trigonometry is needed. */
+void rpt_quantize(int64_t n, const double *p, const int64_t *idx, const double *phi, const int64_t *ring,
+                  const double *el, const double *off, const double *phase, const double *cos_el, double ta,
+                  double tb, double s_r, double s_t, double daz, int64_t ncol, int64_t *c, int64_t *R, int64_t *X,
+                  int64_t *Y, double *err) {
+    const double two_pi = 2 * M_PI, tilt = hypot(ta, tb), isr = 1 / s_r, ist = 1 / s_t, idaz = 1 / daz;
+    double sin_el[1024], ice[1024];
+    uint8_t have[1024] = {0};
+    for (int64_t i = 0; i < n; i++) {
+        int64_t j = idx[i], k = ring[j]; /* 0 <= k < L <= 1024 */
+        if (!have[k]) { sin_el[k] = sin(el[k]); ice[k] = 1 / cos_el[k]; have[k] = 1; }
+        double x = p[3 * j], y = p[3 * j + 1], zz = p[3 * j + 2] - off[k];
+        double rxy2 = x * x + y * y, rxy = sqrt(rxy2), r = sqrt(rxy2 + zz * zz), irxy = 1 / rxy;
+        double cphi = x * irxy, sphi = y * irxy;
+        double Rq = rint_fast(r * isr), rho = (Rq + 0.5) * s_r, irho = 1 / rho;
+        double u = phi[j] - phase[k] + daz / 2;
+        if (u < 0) u += two_pi;
+        if (u >= two_pi) u -= two_pi;
+        u -= daz / 2;
+        double cq = rint_fast(u * idaz);
+        if (!(cq >= 0)) cq = 0; /* NaN too */
+        if (cq > (double)(ncol - 1)) cq = (double)(ncol - 1);
+        double sy = rho * cos_el[k] * ist, du = u - cq * daz;
+        double Yq = rint_fast(du * sy), dphi = du - Yq * s_t * irho * ice[k];
+        double sd, cd;
+        sincos_small(ta * cphi + tb * sphi, &sd, &cd);
+        double se = sin_el[k], ce = cos_el[k];
+        double sm = se * cd + ce * sd, cm = ce * cd - se * sd; /* the laser's elevation at this azimuth */
+        double dth = atan_small(zz * cm - rxy * sm, rxy * cm + zz * sm);
+        double Xq = rint_fast(dth * rho * ist);
+        double eth = fabs(dth - Xq * s_t * irho) + tilt * fabs(dphi);
+        double rh = Rq * s_r, cth = r > 1e-300 ? rxy / r : 0, m = cth + eth;
+        double e2 = (r - rh) * (r - rh) + r * rh * (eth * eth + cth * (m < 1.0 ? m : 1.0) * dphi * dphi);
+        c[i] = (int64_t)cq; R[i] = to_i64(Rq); X[i] = to_i64(Xq); Y[i] = to_i64(Yq);
+        err[i] = isfinite(e2) && isfinite(Rq) && isfinite(Xq) && isfinite(Yq) ? sqrt(e2) : INFINITY;
+    }
+}
+
+/* Decoded points, as Frame.xyz; rings in coding order (counts points each, laser ids ringid). */
+void rpt_xyz(int64_t L, const int64_t *counts, const int64_t *ringid, const double *el, const double *off,
+             const double *phase, const double *cos_el, double ta, double tb, double s_r, double s_t, double daz,
+             const int64_t *c, const int64_t *R, const int64_t *X, const int64_t *Y, double *out64, float *out32) {
+    int64_t i = 0;
+    int tilted = ta != 0 || tb != 0;
+    for (int64_t a = 0; a < L; a++) {
+        int64_t k = ringid[a];
+        double se = sin(el[k]), ce = cos_el[k];
+        int64_t pc = -1;
+        double sa = 0, ca = 1;
+        for (int64_t e = i + counts[a]; i < e; i++) {
+            double Rd = (double)R[i], rho = (Rd + 0.5) * s_r, sy = rho * ce / s_t;
+            if (c[i] != pc) { pc = c[i]; double al = phase[k] + (double)pc * daz; sa = sin(al); ca = cos(al); }
+            double sdp, cdp;
+            sincos_small((double)Y[i] / sy, &sdp, &cdp);
+            double cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
+            double dt = (double)X[i] * s_t / rho;
+            if (tilted) dt += ta * cp + tb * sp;
+            double sdt, cdt;
+            sincos_small(dt, &sdt, &cdt);
+            double r = Rd * s_r, rxy = r * (ce * cdt - se * sdt);
+            double x = rxy * cp, y = rxy * sp, z = off[k] + r * (se * cdt + ce * sdt);
+            if (out64) { out64[3 * i] = x; out64[3 * i + 1] = y; out64[3 * i + 2] = z; }
+            else { out32[3 * i] = (float)x; out32[3 * i + 1] = (float)y; out32[3 * i + 2] = (float)z; }
+        }
+    }
+}
+
+/* A Python extension module only so that setuptools builds and installs it; ctypes calls the functions above. */
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_core", "points payload v2 coding core (ctypes)", -1, NULL};
+PyMODINIT_FUNC PyInit__core(void) { return PyModule_Create(&moddef); }

@@ -1,0 +1,448 @@
+"""Adaptive context coding of ring-ordered points and their intensity (``points`` payload v2).
+
+One pass over the rings in coding order codes, per point: the column step, the range residual,
+the elevation and azimuth offset residuals, then the intensity residual, each with an adaptive
+binary range coder (LZMA-style carry handling, two-rate probabilities) under contexts built from
+already coded neighbours: the previous point of the ring and the nearest-column point of the ring
+coded before it. Integers are binarised as zero flag, sign, unary exponent and two modelled
+mantissa bits; the other mantissa bits are sent raw. docs/FORMAT.md specifies it bit for bit.
+
+The compiled core (``_core.c``, built at install time) and the pure-Python reference below give the
+same bytes; the reference runs when the compiled core is missing (about 100× slower).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+
+import numpy as np
+
+NEXP = 41
+HALF = 32768
+TOP = 1 << 24
+NBITS = 2 + (NEXP + 1) + 3 * (NEXP + 1)  # zero, sign, exponent, mantissa nodes per model
+N_DC, N_R, N_O, N_IB, N_IR = 5, 8 * 3 * 3 * 6 + 6, 8 * 4 * 3, 6 * 8 * 4, 8
+N_I = N_IB + 8 * 4
+LIMIT = 1 << 31  # columns, ranges and offsets
+K_LIMIT = 1 << 33
+
+
+class CoreError(Exception):
+    """Internal: malformed stream."""
+
+
+# --------------------------------------------------------------------------- compiled core
+def _load():
+    try:
+        spec = importlib.util.find_spec("reccodec.codecs.points._core")
+        if spec is None or not spec.origin:
+            return None
+        lib = ctypes.CDLL(spec.origin)
+    except (OSError, ImportError):
+        return None
+    P, I = ctypes.c_void_p, ctypes.c_int64
+    D = ctypes.c_double
+    for name, last in (("rpt_encode", [P, I]), ("rpt_decode", [P, I])):
+        f = getattr(lib, name)
+        f.argtypes = [I, P, I, I, P, P, P, P, P, I, P] + last
+        f.restype = I
+    lib.rpt_quantize.argtypes = [I, P, P, P, P, P, P, P, P, D, D, D, D, D, I, P, P, P, P, P]
+    lib.rpt_quantize.restype = None
+    lib.rpt_xyz.argtypes = [I, P, P, P, P, P, P, D, D, D, D, D, P, P, P, P, P, P]
+    lib.rpt_xyz.restype = None
+    return lib
+
+
+_LIB = _load()
+
+
+def compiled() -> bool:
+    """Whether the compiled core is loaded (else the pure-Python reference runs)."""
+    return _LIB is not None
+
+
+def _ptr(a):
+    return None if a is None else a.ctypes.data
+
+
+def _i64(a):
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, python: bool = False) -> bytes:
+    """The coded stream of ring points (coding order, rings of ``counts`` points) and intensities."""
+    counts, c, R, X, Y = map(_i64, (counts, c, R, X, Y))
+    K = None if K is None else _i64(K)
+    Krest = None if Krest is None else _i64(Krest)
+    if _LIB is None or python:
+        return _py_run(True, counts, dtyp, treset, c, R, X, Y, K, Krest)
+    nv = len(c) * (5 if K is not None else 4) + (0 if Krest is None else len(Krest))
+    for cap in (4 * nv + 4096, 100 * nv + 4096):
+        out = np.empty(cap, np.uint8)
+        n = _LIB.rpt_encode(len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
+                            _ptr(K), 0 if Krest is None else len(Krest), _ptr(Krest), _ptr(out), cap)
+        if n >= 0:
+            return out[:n].tobytes()
+        if n != -3:
+            raise MemoryError("points coder")
+    raise AssertionError("points coder output bound")
+
+
+def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, python: bool = False):
+    """(c, R, X, Y, K or None, Krest or None) from a stream of :func:`encode`."""
+    counts = _i64(counts)
+    nr = int(counts.sum())
+    c, R, X, Y = (np.zeros(nr, np.int64) for _ in range(4))
+    K = np.zeros(nr, np.int64) if has_k else None
+    Kr = np.zeros(nrest, np.int64) if has_k else None
+    if _LIB is None or python:
+        _py_run(False, counts, dtyp, treset, c, R, X, Y, K, Kr, buf)
+    else:
+        src = np.frombuffer(buf, np.uint8) if len(buf) else np.zeros(1, np.uint8)
+        n = _LIB.rpt_decode(len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
+                            _ptr(K), nrest if has_k else 0, _ptr(Kr), _ptr(src), len(buf))
+        if n == -2:
+            raise MemoryError("points coder")
+        if n < 0:
+            raise CoreError("malformed ring stream")
+        if n != len(buf):
+            raise CoreError("ring stream length does not match")
+    return c, R, X, Y, K, Kr
+
+
+def _f64(a):
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def quantize(fr, p, idx, ring, phi=None):
+    """Frame.quantize in the compiled core for the points ``p[idx]`` (rings ``ring[idx]``):
+    (c, R, X, Y, err). ``phi`` is the azimuth of every point of ``p``."""
+    p, idx, ring = _f64(p), _i64(idx), _i64(ring)
+    phi = _f64(np.arctan2(p[:, 1], p[:, 0]) if phi is None else phi)
+    n = len(idx)
+    c, R, X, Y = (np.empty(n, np.int64) for _ in range(4))
+    err = np.empty(n, np.float64)
+    consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
+    _LIB.rpt_quantize(n, _ptr(p), _ptr(idx), _ptr(phi), _ptr(ring), *map(_ptr, consts), float(fr.tilt[0]),
+                      float(fr.tilt[1]), fr.s_r, fr.s_t, fr.daz, fr.ncol, _ptr(c), _ptr(R), _ptr(X), _ptr(Y), _ptr(err))
+    return c, R, X, Y, err
+
+
+def xyz(fr, counts, ringid, c, R, X, Y, out):
+    """Frame.xyz in the compiled core, written into ``out`` (N×3 float32 or float64); rings in
+    coding order, ``ringid`` the laser of each."""
+    counts, ringid, c, R, X, Y = map(_i64, (counts, ringid, c, R, X, Y))
+    consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
+    o64 = out if out.dtype == np.float64 else None
+    o32 = out if out.dtype == np.float32 else None
+    _LIB.rpt_xyz(len(counts), _ptr(counts), _ptr(ringid), *map(_ptr, consts), float(fr.tilt[0]), float(fr.tilt[1]),
+                 fr.s_r, fr.s_t, fr.daz, _ptr(c), _ptr(R), _ptr(X), _ptr(Y), _ptr(o64), _ptr(o32))
+
+
+# --------------------------------------------------------------------------- reference
+def _lg(v: int) -> int:
+    return (abs(v) + 1).bit_length() - 1
+
+
+class _Enc:
+    def __init__(self):
+        self.low, self.range, self.cache, self.csize = 0, 0xFFFFFFFF, 0, 1
+        self.out = bytearray()
+
+    def shift_low(self):
+        if (self.low & 0xFFFFFFFF) < 0xFF000000 or (self.low >> 32) != 0:
+            carry = self.low >> 32
+            t = self.cache
+            while True:
+                self.out.append((t + carry) & 0xFF)
+                t = 0xFF
+                self.csize -= 1
+                if self.csize == 0:
+                    break
+            self.cache = (self.low >> 24) & 0xFF
+        self.csize += 1
+        self.low = (self.low & 0x00FFFFFF) << 8
+
+    def finish(self) -> bytes:
+        for _ in range(5):
+            self.shift_low()
+        return bytes(self.out)
+
+
+class _Dec:
+    def __init__(self, buf: bytes):
+        self.buf, self.pos, self.range, self.code = buf, 0, 0xFFFFFFFF, 0
+        for _ in range(5):
+            self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+
+    def byte(self) -> int:
+        p = self.pos
+        self.pos += 1
+        return self.buf[p] if p < len(self.buf) else 0
+
+
+class _Coder:
+    """Bit and integer coding over flat probability arrays (model k's bits at k·NBITS)."""
+
+    def __init__(self, enc: _Enc | None, dec: _Dec | None, nmodels: int):
+        self.e, self.d = enc, dec
+        self.pa = [HALF] * (nmodels * NBITS)
+        self.pb = [HALF] * (nmodels * NBITS)
+
+    def bit(self, k: int, bit: int = 0) -> int:
+        pa, pb = self.pa, self.pb
+        a, b = pa[k], pb[k]
+        p = (a + b) >> 1
+        s = self.e if self.e is not None else self.d
+        bound = (s.range >> 16) * p
+        if self.e is not None:
+            e = self.e
+            if not bit:
+                e.range = bound
+            else:
+                e.low += bound
+                e.range -= bound
+            while e.range < TOP:
+                e.range = (e.range << 8) & 0xFFFFFFFF
+                e.shift_low()
+        else:
+            d = self.d
+            if d.code < bound:
+                d.range, bit = bound, 0
+            else:
+                d.code -= bound
+                d.range -= bound
+                bit = 1
+            while d.range < TOP:
+                d.range = (d.range << 8) & 0xFFFFFFFF
+                d.code = ((d.code << 8) | d.byte()) & 0xFFFFFFFF
+        if bit:
+            pa[k], pb[k] = a - (a >> 4), b - (b >> 7)
+        else:
+            pa[k], pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
+        return bit
+
+    def direct(self, v: int, n: int) -> int:
+        out = 0
+        for k in range(n - 1, -1, -1):
+            if self.e is not None:
+                e = self.e
+                e.range >>= 1
+                bit = (v >> k) & 1
+                if bit:
+                    e.low += e.range
+                while e.range < TOP:
+                    e.range = (e.range << 8) & 0xFFFFFFFF
+                    e.shift_low()
+            else:
+                d = self.d
+                d.range >>= 1
+                bit = int(d.code >= d.range)
+                if bit:
+                    d.code -= d.range
+                while d.range < TOP:
+                    d.range = (d.range << 8) & 0xFFFFFFFF
+                    d.code = ((d.code << 8) | d.byte()) & 0xFFFFFFFF
+            out = (out << 1) | bit
+        return out
+
+    def uint(self, m: int, v: int = 0) -> int:
+        base = m * NBITS
+        ex, mt = base + 2, base + 2 + NEXP + 1
+        if self.e is not None:
+            w = v + 1
+            n = w.bit_length() - 1
+            for k in range(n):
+                self.bit(ex + k, 1)
+            self.bit(ex + n, 0)
+            if n >= 1:
+                b1 = (w >> (n - 1)) & 1
+                self.bit(mt + 3 * n, b1)
+                if n >= 2:
+                    self.bit(mt + 3 * n + 1 + b1, (w >> (n - 2)) & 1)
+                    self.direct(w, n - 2)
+            return v
+        n = 0
+        while self.bit(ex + n):
+            n += 1
+            if n >= NEXP:
+                raise CoreError("integer too long")
+        w = 1
+        if n >= 1:
+            b1 = self.bit(mt + 3 * n)
+            w = (w << 1) | b1
+            if n >= 2:
+                w = (w << 1) | self.bit(mt + 3 * n + 1 + b1)
+                w = (w << (n - 2)) | self.direct(0, n - 2)
+        return w - 1
+
+    def sint(self, m: int, v: int = 0) -> int:
+        base = m * NBITS
+        if self.e is not None:
+            self.bit(base, int(v != 0))
+            if v:
+                self.bit(base + 1, int(v < 0))
+                self.uint(m, abs(v) - 1)
+            return v
+        if not self.bit(base):
+            return 0
+        neg = self.bit(base + 1)
+        u = self.uint(m) + 1
+        return -u if neg else u
+
+
+def _dc_ctx(t, pdc, dtyp, treset):
+    if t == 0:
+        return 4
+    if pdc == dtyp:
+        return 0
+    if pdc < dtyp:
+        return 1
+    return 2 if pdc <= treset else 3
+
+
+def _r_ctx(hasB, B, Bp, reset, dc, dtyp, peR):
+    q = min(_lg(peR), 5)
+    if not hasB:
+        return 8 * 3 * 3 * 6 + q
+    act = min(_lg(B - Bp), 7)
+    dcb = 2 if reset else int(dc > dtyp)
+    rb = int(B >= 512) + int(B >= 2048)
+    return ((act * 3 + dcb) * 3 + rb) * 6 + q
+
+
+def _o_ctx(eR, reset, R, prev):
+    rb = min(max(_lg(R) - 8, 0), 3)
+    return ((min(_lg(eR), 3) + 4 * reset) * 4 + rb) * 3 + min(_lg(prev), 2)
+
+
+def _py_intensity(cd, enc_mode, counts, Kl, g, oI):
+    """Mirrors ``intensity`` in _core.c: base points along the ring, then three lifting levels."""
+    start = 0
+    for n in counts.tolist():
+        prev = pd = 0
+        for t in range(0, n, 8):
+            i = start + t
+            m = oI + N_IB + g[i] * 4 + min(_lg(pd), 3)
+            if enc_mode:
+                e = Kl[i] - prev
+                cd.sint(m, e)
+            else:
+                e = cd.sint(m)
+                Kl[i] = prev + e
+                if not 0 <= Kl[i] < K_LIMIT:
+                    raise CoreError("intensity out of range")
+            prev, pd = Kl[i], e
+        for h in (4, 2, 1):
+            for t in range(h, n, 2 * h):
+                i = start + t
+                ka = Kl[i - h]
+                kb = Kl[i + h] if t + h < n else ka
+                pk = (ka + kb) >> 1
+                m = oI + (min(_lg(ka - kb), 5) * 8 + min(_lg(pk), 7)) * 4 + (g[i] >> 2) * 2 + int((g[i] & 3) != 0)
+                if enc_mode:
+                    cd.sint(m, Kl[i] - pk)
+                else:
+                    Kl[i] = pk + cd.sint(m)
+                    if not 0 <= Kl[i] < K_LIMIT:
+                        raise CoreError("intensity out of range")
+        start += n
+
+
+def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
+    """The reference: mirrors ``run`` in _core.c. Encodes from, or decodes into, the arrays."""
+    dtyp, treset = int(dtyp), int(treset)
+    e = _Enc() if enc_mode else None
+    d = None if enc_mode else _Dec(bytes(buf))
+    cd = _Coder(e, d, N_DC + N_R + 2 * N_O + N_I + N_IR)
+    oR, oX = N_DC, N_DC + N_R
+    oY, oI = oX + N_O, oX + 2 * N_O
+    oIR = oI + N_I
+    cl, Rl, Xl, Yl = (a.tolist() for a in (c, R, X, Y))
+    Kl = K.tolist() if K is not None else None
+    g = [0] * len(cl)
+    start, pstart, pend = 0, -1, -1
+    for n in counts.tolist():
+        end, j = start + n, pstart
+        hasref = pstart >= 0
+        pdc, Bp, peR, peX = dtyp, 0, 0, 0
+        for i in range(start, end):
+            t = i - start
+            md = _dc_ctx(t, pdc, dtyp, treset)
+            if enc_mode:
+                dc = cl[i] - cl[i - 1] if t else cl[i]
+                cd.uint(md, dc)
+            else:
+                dc = cd.uint(md)
+                cl[i] = cl[i - 1] + dc if t else dc
+                if cl[i] >= LIMIT:
+                    raise CoreError("column out of range")
+            reset = int(t == 0 or dc > treset)
+            jr = -1
+            if hasref:
+                ci = cl[i]
+                while j + 1 < pend and cl[j + 1] <= ci:
+                    j += 1
+                jr = j + 1 if j + 1 < pend and abs(cl[j + 1] - ci) < abs(cl[j] - ci) else j
+            B = Rl[jr] if hasref else 0
+            if t == 0:
+                Bp = B
+            pred = B if reset else Rl[i - 1]
+            mr = oR + _r_ctx(hasref, B, Bp, reset, dc, dtyp, peR)
+            if enc_mode:
+                eR = Rl[i] - pred
+                cd.sint(mr, eR)
+            else:
+                eR = cd.sint(mr)
+                Rl[i] = pred + eR
+                if not 0 <= Rl[i] < LIMIT:
+                    raise CoreError("range out of range")
+            px, py = (0, 0) if reset else (Xl[i - 1], Yl[i - 1])
+            mx = oX + _o_ctx(eR, reset, Rl[i], peX)
+            if enc_mode:
+                eX = Xl[i] - px
+                cd.sint(mx, eX)
+            else:
+                eX = cd.sint(mx)
+                Xl[i] = px + eX
+                if abs(Xl[i]) >= LIMIT:
+                    raise CoreError("offset out of range")
+            my = oY + _o_ctx(eR, reset, Rl[i], eX)
+            if enc_mode:
+                cd.sint(my, Yl[i] - py)
+            else:
+                Yl[i] = py + cd.sint(my)
+                if abs(Yl[i]) >= LIMIT:
+                    raise CoreError("offset out of range")
+            if Kl is not None:
+                g[i] = min(_lg(eR), 3) + 4 * reset
+            pdc, Bp, peR, peX = (dc if t else dtyp), B, eR, eX
+        if n:
+            pstart, pend = start, end
+        start = end
+    if Kl is not None:
+        _py_intensity(cd, enc_mode, counts, Kl, g, oI)
+    if Krest is not None:
+        kr = Krest.tolist()
+        prev = pd = 0
+        for i in range(len(kr)):
+            m = oIR + min(_lg(pd), N_IR - 1)
+            if enc_mode:
+                dd = kr[i] - prev
+                cd.sint(m, dd)
+            else:
+                dd = cd.sint(m)
+                kr[i] = prev + dd
+                if not 0 <= kr[i] < K_LIMIT:
+                    raise CoreError("intensity out of range")
+            prev, pd = kr[i], dd
+        if not enc_mode:
+            Krest[:] = kr
+    if enc_mode:
+        return e.finish()
+    for a, lst in ((c, cl), (R, Rl), (X, Xl), (Y, Yl)) + (((K, Kl),) if K is not None else ()):
+        a[:] = lst
+    if d.pos != len(d.buf):
+        raise CoreError("ring stream length does not match")
+    return None

@@ -1,0 +1,141 @@
+"""The ``points`` coding core: compiled and pure-Python reference agree bit for bit; v1 payloads still decode."""
+
+from __future__ import annotations
+
+import random
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reccodec.codecs.points import LaserTable, core, geometry, payload
+from reccodec.codecs.points.ring import assign, azimuth_step
+from reccodec.container import RecFile
+from reccodec.errors import RecError
+
+ROOT = Path(__file__).resolve().parents[1]
+SCAN90 = ROOT / "fixtures" / "kitti00_000090.bin"
+GOLDEN = ROOT / "fixtures" / "golden"
+
+
+def load(path):
+    return np.fromfile(path, np.float32).reshape(-1, 4)
+
+
+def test_compiled_core_is_built():
+    # the install builds it (a C compiler is part of the supported set-up); without it every
+    # points frame takes the pure-Python reference, ~100x slower
+    assert core.compiled()
+
+
+def _streams(stride=16):
+    """Ring arrays in coding order, captured from the payload encoder on a KITTI scan."""
+    a = load(SCAN90)[::stride]
+    got = {}
+    real = core.encode
+
+    def capture(*args, **kw):
+        got["args"] = args
+        return real(*args, **kw)
+
+    core.encode, saved = capture, core.encode
+    try:
+        payload.encode(a[:, :3], a[:, 3], 0.01, None)
+    finally:
+        core.encode = saved
+    return got["args"]
+
+
+@pytest.mark.skipif(not core.compiled(), reason="needs the compiled core to compare against")
+@pytest.mark.parametrize("with_intensity", [True, False])
+def test_reference_and_compiled_core_agree(with_intensity):
+    counts, dtyp, treset, c, R, X, Y, K, Kr = _streams()
+    if not with_intensity:
+        K = Kr = None
+    fast = core.encode(counts, dtyp, treset, c, R, X, Y, K, Kr)
+    slow = core.encode(counts, dtyp, treset, c, R, X, Y, K, Kr, python=True)
+    assert fast == slow and len(fast) > 100
+    nrest = 0 if Kr is None else len(Kr)
+    for py in (False, True):
+        out = core.decode(fast, counts, dtyp, treset, K is not None, nrest, python=py)
+        for got, want in zip(out, (c, R, X, Y, K, Kr)):
+            assert (got is None and want is None) or np.array_equal(got, want)
+
+
+def test_reference_rejects_what_the_core_rejects():
+    counts, dtyp, treset, c, R, X, Y, K, Kr = _streams(32)
+    blob = core.encode(counts, dtyp, treset, c, R, X, Y, K, Kr)
+    rng = random.Random(3)
+    for _ in range(20):
+        b = bytearray(blob)
+        b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+        res = []
+        for py in (False, True):
+            try:
+                res.append([a.tolist() for a in core.decode(bytes(b), counts, dtyp, treset, True, len(Kr), python=py)])
+            except core.CoreError:
+                res.append("error")
+        assert res[0] == res[1]
+
+
+def test_payload_decodes_without_the_compiled_core(monkeypatch):
+    a = load(SCAN90)[::24]
+    blob, _ = payload.encode(a[:, :3], a[:, 3], 0.01, None)
+    xyz, inten, _ = payload.decode(blob)
+    monkeypatch.setattr(core, "_LIB", None)
+    xyz2, inten2, _ = payload.decode(blob)
+    assert np.array_equal(inten, inten2)
+    assert np.abs(xyz.astype(np.float64) - xyz2).max() < 1e-5  # float32 rounding of one ulp at most
+    assert payload.encode(a[:, :3], a[:, 3], 0.01, None)[0] == blob
+
+
+def test_compiled_geometry_matches_the_numpy_frame():
+    if not core.compiled():
+        pytest.skip("needs the compiled core")
+    p = load(SCAN90)[:, :3].astype(np.float64)
+    ring, tab, tilt = assign(p, None)
+    L = len(tab)
+    daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step))))
+    ph = geometry.phases(p, np.maximum(ring, 0), L, daz)
+    fr = geometry.Frame(np.asarray(tab.elevations), tab.offsets_or_zero, ph, np.float32(tilt).astype(np.float64),
+                        0.0143, 0.0095, daz)
+    rp = np.flatnonzero(ring >= 0)
+    want = fr.quantize(p[rp], ring[rp])
+    got = core.quantize(fr, p, rp, ring)
+    for a, b in zip(got[:4], want[:4]):
+        assert np.mean(a == b) > 0.9999
+    assert np.abs(got[4] - want[4]).max() < 1e-9
+    c, R, X, Y = want[:4]
+    o = np.lexsort((c, ring[rp]))
+    counts = np.bincount(ring[rp], minlength=L)
+    out = np.empty((len(rp), 3))
+    core.xyz(fr, counts, np.arange(L), c[o], R[o], X[o], Y[o], out)
+    assert np.abs(out - fr.xyz(ring[rp][o], c[o], R[o], X[o], Y[o])).max() < 1e-9
+
+
+def test_version_1_payloads_still_decode_and_fuzz_clean():
+    with RecFile.open(GOLDEN / "points_writer_v1.rec") as rf:
+        blob = rf.read_frame(0).payload
+    assert blob[3] == 1
+    xyz, inten, info = payload.decode(blob)
+    assert len(xyz) == info["ring_coded"] + info["fallback"] + info["raw"] > 3000
+    rng = random.Random(11)
+    for _ in range(150):
+        b = bytearray(blob)
+        for _ in range(rng.randint(1, 4)):
+            b[rng.randrange(len(b) - 4)] = rng.randrange(256)
+        struct.pack_into("<I", b, len(b) - 4, zlib.crc32(bytes(b[:-4])))
+        try:
+            out, _, _ = payload.decode(bytes(b))
+            assert np.isfinite(out).all()
+        except RecError:
+            pass
+
+
+def test_writer_emits_version_2_with_any_table():
+    a = load(SCAN90)[::30]
+    table = LaserTable.coerce({"elevations": list(np.linspace(2, -24, 64)), "azimuth_step": 0.09})
+    blob, st = payload.encode(a[:, :3], a[:, 3], 0.01, table)
+    assert blob[:4] == b"RPT\x02" and st["ring_coded"] > 0.9 * len(a)
