@@ -13,8 +13,13 @@ For every scan (float32 x, y, z, reflectance) and every bound e (2 mm, 5 mm, 1 c
 - raw float32 xyz (+ intensity) with zstd-19.
 
 Times are the minimum thread-CPU time of ``--repeat`` runs per scan (BLAS/OpenMP pinned to one
-thread), then the median over scans; Draco is timed in the same process. The closing block
-prints the targets with the measured figures, and the published G-PCC and RENO anchors.
+thread), then the median over scans; Draco is timed in the same process, which keeps freed
+memory as the ``reccodec`` command does. The closing block prints the targets with the measured
+figures, and the published G-PCC and RENO anchors.
+
+``--cli N`` also times whole commands on N scans against one: ``reccodec compress --codec points``
+(which embeds the latent descriptor on KITTI) and the same loop over DracoPy (read, encode at the
+matched bits, write), each as one process; the marginal wall time per scan is (t_N − t_1)/(N − 1).
 """
 
 import os
@@ -32,7 +37,8 @@ import zstandard  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from reccodec.cloud import Cloud  # noqa: E402
-from reccodec.codecs.points import PointsCodec  # noqa: E402
+from reccodec.codecs.points import PointsCodec, core  # noqa: E402
+from reccodec.runtime import keep_freed_memory  # noqa: E402
 from reccodec.eval.metrics import KITTI_PEAK  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 
@@ -84,7 +90,9 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=60)
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per scan (minimum kept)")
     ap.add_argument("--no-draco", action="store_true")
+    ap.add_argument("--cli", type=int, default=0, metavar="N", help="also time whole commands on N scans")
     args = ap.parse_args()
+    keep_freed_memory()
     files = sorted(Path(args.data).glob("*.bin"))[: args.limit]
     if not files:
         sys.exit(f"no .bin scans in {args.data}")
@@ -149,7 +157,7 @@ def main() -> None:
     mean = lambda key, k: float(np.mean(rows[key][k]))  # noqa: E731
     med = lambda key, k: float(np.median(rows[key][k]))  # noqa: E731
     print(f"\n{len(files)} KITTI scans from {args.data}, mean {N:.0f} points; one thread; "
-          f"times: median over scans of the per-scan min thread-CPU ms")
+          f"times: median over scans of the per-scan min thread-CPU ms; compiled core: {core.compiled()}")
     print(f"{'codec':<30} {'bytes':>9} {'bpp':>6} {'D1 dB':>6} {'max err':>8} {'enc ms':>7} {'dec ms':>7}  note")
     for e in ERRORS:
         for with_i in (False, True):
@@ -194,6 +202,48 @@ def main() -> None:
           f"{'PASS' if te <= 20 else 'MISS'}/{'PASS' if td <= 20 else 'MISS'}")
     rc = min(rows[k1]["ring"])
     print(f"  ring-coded share: min {100 * rc:.2f}% over scans (target >= 99%) {'PASS' if rc >= 0.99 else 'MISS'}")
+    if args.cli and draco is not None and ("draco", 0.01) in rows:
+        bits = int(np.median(rows[("draco", 0.01)]["bits"]))
+        ours, theirs = cli_marginal(files[: args.cli], bits)
+        print(f"  whole compress command, marginal wall time per scan over {min(args.cli, len(files))} scans: "
+              f"reccodec --codec points (with latent) {ours:.1f} ms, DracoPy q{bits} {theirs:.1f} ms: "
+              f"{theirs / ours:.2f}x (target >= 3) {'PASS' if theirs / ours >= 3 else 'MISS'}")
+
+
+DRACO_LOOP = """
+import sys, numpy as np, DracoPy
+bits = int(sys.argv[1])
+for f in sys.argv[2:]:
+    a = np.fromfile(f, np.float32).reshape(-1, 4)
+    open(f + ".drc", "wb").write(bytes(DracoPy.encode(np.ascontiguousarray(a[:, :3]), quantization_bits=bits, compression_level=7)))
+    np.save(f + ".i.npy", a[:, 3])
+"""
+
+
+def cli_marginal(files, bits):
+    """Marginal wall ms per scan of one ``reccodec compress`` process and one DracoPy loop."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    def wall(cmd):
+        best = float("inf")
+        for _ in range(2):
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    with tempfile.TemporaryDirectory() as d:
+        paths = []
+        for f in files:
+            paths.append(str(Path(d) / f.name))
+            shutil.copy(f, paths[-1])
+        exe = shutil.which("reccodec") or "reccodec"
+        ours = [wall([exe, "compress", "-q", "-f", "--codec", "points", *ps]) for ps in (paths[:1], paths)]
+        theirs = [wall([sys.executable, "-c", DRACO_LOOP, str(bits), *ps]) for ps in (paths[:1], paths)]
+    k = max(len(paths) - 1, 1)
+    return 1e3 * (ours[1] - ours[0]) / k, 1e3 * (theirs[1] - theirs[0]) / k
 
 
 if __name__ == "__main__":

@@ -78,7 +78,7 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
     if _LIB is None or python:
         return _py_run(True, counts, dtyp, treset, c, R, X, Y, K, Krest)
     nv = len(c) * (5 if K is not None else 4) + (0 if Krest is None else len(Krest))
-    for cap in (4 * nv + 4096, 100 * nv + 4096):
+    for cap in (2 * nv + 4096, 100 * nv + 4096):
         out = np.empty(cap, np.uint8)
         n = _LIB.rpt_encode(len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
                             _ptr(K), 0 if Krest is None else len(Krest), _ptr(Krest), _ptr(out), cap)
