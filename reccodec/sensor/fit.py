@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import SensorError
+from ..numeric import median
 from .core import Sensor
 from .lasers import MAX_LASERS, LaserTable, rotate, tilt_matrix
 
@@ -166,7 +167,7 @@ def _labels_from_order(p, idx) -> tuple[np.ndarray | None, str]:
     d = np.diff(phi)
     cont = np.abs(d) < 5.0
     if len(d) and np.mean(cont) > 0.8:
-        s = 1.0 if np.median(d[cont]) >= 0 else -1.0
+        s = 1.0 if median(d[cont]) >= 0 else -1.0
         sd = s * d
         # unwrapped azimuth along the file: one turn per ring
         u = s * phi + 360.0 * np.concatenate([[0], np.cumsum((sd < -180.0).astype(np.int64) - (sd > 180.0))])
@@ -264,7 +265,7 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         n = int(lab.max()) + 1
         ll = np.where(has, lab, n)
         cnt = np.bincount(ll, minlength=n + 1)[:n]
-        floor = min_pts if min_pts is not None else max(8, int(0.02 * np.median(cnt[cnt > 0])))
+        floor = min_pts if min_pts is not None else max(8, int(0.02 * median(cnt[cnt > 0])))
         live = cnt >= floor
         if np.count_nonzero(live) < need:
             return None
@@ -418,7 +419,7 @@ def _azimuth_step(q, row, order_lab=None) -> float:
         same = on[1:] & on[:-1] & (order_lab[1:] == order_lab[:-1]) & (d > 1e-4) & (d < 5.0)
         if np.count_nonzero(same) >= 10:
             d = d[same]
-            d = d[d < 1.5 * np.median(d)]  # mean over single steps (KITTI: six long, one half)
+            d = d[d < 1.5 * median(d)]  # mean over single steps (KITTI: six long, one half)
             return float(min(max(np.mean(d), 0.001), 10.0))
     cnt = np.bincount(row[on])
     full = np.argsort(-cnt, kind="stable")[:6]
@@ -430,5 +431,5 @@ def _azimuth_step(q, row, order_lab=None) -> float:
     same = (r[o][1:] == r[o][:-1]) & (d > 1e-4)
     if not same.any():
         return 0.2
-    step = float(np.median(d[same]))
+    step = median(d[same])
     return float(min(max(step, 0.001), 10.0))

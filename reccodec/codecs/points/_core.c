@@ -323,8 +323,13 @@ typedef struct { const double *el, *off, *phase, *cos_el; double ta, tb, s_r, s_
 
 /* sin and cos of a small angle |d| <= 0.25 by Taylor series (error below 1e-17), else libm. */
 static inline void sincos_small(double d, double *sn, double *cs) {
-    if (fabs(d) > 0.25) { *sn = sin(d); *cs = cos(d); return; }
     double d2 = d * d;
+    if (d2 < 1e-4) { /* |d| < 0.01: four terms (error below 1e-18) */
+        *sn = d * (1 - d2 * (1.0 / 6) * (1 - d2 * (1.0 / 20) * (1 - d2 * (1.0 / 42))));
+        *cs = 1 - d2 * 0.5 * (1 - d2 * (1.0 / 12) * (1 - d2 * (1.0 / 30)));
+        return;
+    }
+    if (d2 > 0.0625) { *sn = sin(d); *cs = cos(d); return; }
     *sn = d * (1 - d2 * (1.0 / 6) * (1 - d2 * (1.0 / 20) * (1 - d2 * (1.0 / 42) * (1 - d2 * (1.0 / 72) * (1 - d2 * (1.0 / 110) * (1 - d2 * (1.0 / 156)))))));
     *cs = 1 - d2 * 0.5 * (1 - d2 * (1.0 / 12) * (1 - d2 * (1.0 / 30) * (1 - d2 * (1.0 / 56) * (1 - d2 * (1.0 / 90) * (1 - d2 * (1.0 / 132) * (1 - d2 * (1.0 / 182)))))));
 }
@@ -379,7 +384,7 @@ void rpt_quantize(int64_t n, const double *p, const int64_t *idx, const double *
         double rh = Rq * s_r, cth = r > 1e-300 ? rxy / r : 0, m = cth + eth;
         double e2 = (r - rh) * (r - rh) + r * rh * (eth * eth + cth * (m < 1.0 ? m : 1.0) * dphi * dphi);
         c[i] = (int64_t)cq; R[i] = to_i64(Rq); X[i] = to_i64(Xq); Y[i] = to_i64(Yq);
-        err[i] = isfinite(e2) && isfinite(Rq) && isfinite(Xq) && isfinite(Yq) ? sqrt(e2) : INFINITY;
+        err[i] = sqrt(e2); /* NaN or infinite for points that cannot be ring coded: the caller rejects them */
     }
 }
 

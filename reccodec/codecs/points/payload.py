@@ -18,7 +18,8 @@ from . import core, fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, tokenize, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
 from .laser import LaserTable
-from .ring import assign, azimuth_step, median
+from ...numeric import median
+from .ring import assign, azimuth_step
 
 MAGIC = b"RPT"
 VERSION = 2  # the writer's; version 1 payloads still decode

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...numeric import median
 from .laser import MAX_LASERS, LaserTable
 
 
@@ -64,16 +65,6 @@ def _spacing(el: np.ndarray) -> np.ndarray:
     out = np.empty(len(el))
     out[o] = np.maximum(near, np.radians(0.05))
     return out
-
-
-def median(v: np.ndarray) -> float:
-    """np.median of a non-empty 1-d array, by partition (np.median itself is ~10x slower here)."""
-    v = np.asarray(v)
-    k = len(v) // 2
-    if len(v) % 2:
-        return float(np.partition(v, k)[k])
-    part = np.partition(v, (k - 1, k))
-    return (float(part[k - 1]) + float(part[k])) / 2
 
 
 GIVEN_TOL = np.radians(3.0)  # a given ring may stray this far from its laser's fitted elevation
