@@ -1,7 +1,10 @@
-/* Adaptive context coding of ring-ordered points (points payload v2), see docs/FORMAT.md.
+/* The points payload v2 core, see docs/FORMAT.md. Called through ctypes (core.py).
  *
- * The same algorithm lives in ``core.py`` (pure Python, the reference); the two must produce
- * the same bytes. Only integer arithmetic decides anything. Called through ctypes.
+ * rpt_encode / rpt_decode: adaptive context coding of ring-ordered points and intensity. The
+ * same algorithm lives in core.py (pure Python, the reference); the two produce the same bytes,
+ * and only integer arithmetic decides anything.
+ * rpt_quantize / rpt_xyz: the per-point geometry of geometry.py's Frame (floating point; the
+ * error budget's margin covers rounding differences against the numpy version).
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -319,7 +322,6 @@ int64_t rpt_decode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t trese
 
 
 /* ------------------------------------------------------------------ geometry (geometry.py's Frame) */
-typedef struct { const double *el, *off, *phase, *cos_el; double ta, tb, s_r, s_t, daz; int64_t ncol; } Frame;
 
 /* sin and cos of a small angle |d| <= 0.25 by Taylor series (error below 1e-17), else libm. */
 static inline void sincos_small(double d, double *sn, double *cs) {

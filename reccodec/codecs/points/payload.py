@@ -1,8 +1,9 @@
 """The ``points`` payload: ring-coded points, fallback grid points, raw points, intensity.
 
-See docs/FORMAT.md ("points payload") for the byte layout. Decoded order: ring points (rings by
-decreasing elevation, each in azimuth order), then fallback points sorted by grid cell, then raw
-points in input order.
+See docs/FORMAT.md ("points payload") for the byte layout. The writer emits version 2 (rings
+and intensity through :mod:`.core`); version 1 (static tables and ANS for everything) still
+decodes. Decoded order: ring points (rings by decreasing elevation, each in azimuth order), then
+fallback points sorted by grid cell, then raw points in input order.
 """
 
 from __future__ import annotations
@@ -14,11 +15,11 @@ import numpy as np
 import zstandard
 
 from ...errors import CodecError
+from ...numeric import median
 from . import core, fallback, intensity as inten
-from .coder import CodingError, Decoder, Encoder, Tables, tokenize, zigzag
+from .coder import CodingError, Decoder, Encoder, Tables
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
 from .laser import LaserTable
-from ...numeric import median
 from .ring import assign, azimuth_step
 
 MAGIC = b"RPT"
