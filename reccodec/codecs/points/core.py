@@ -133,6 +133,8 @@ def xyz(fr, counts, ringid, c, R, X, Y, out):
     """Frame.xyz in the compiled core, written into ``out`` (N×3 float32 or float64); rings in
     coding order, ``ringid`` the laser of each."""
     counts, ringid, c, R, X, Y = map(_i64, (counts, ringid, c, R, X, Y))
+    if not out.flags.c_contiguous or out.shape != (len(c), 3) or out.dtype not in (np.float32, np.float64):
+        raise ValueError("xyz needs a C-contiguous N x 3 float32 or float64 output")
     consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
     o64 = out if out.dtype == np.float64 else None
     o32 = out if out.dtype == np.float32 else None
