@@ -19,7 +19,8 @@ figures, and the published G-PCC and RENO anchors.
 
 ``--cli N`` also times whole commands on N scans against one: ``reccodec compress --codec points``
 (which embeds the latent descriptor on KITTI) and the same loop over DracoPy (read, encode at the
-matched bits, write), each as one process; the marginal wall time per scan is (t_N − t_1)/(N − 1).
+matched bits, write; intensity written raw beside it), each as one single-threaded process; the
+marginal wall time per scan is (t_N − t_1)/(N − 1).
 """
 
 import os
