@@ -179,6 +179,18 @@ static inline int o_ctx(int64_t eR, int reset, int64_t R, int64_t prev) {
     rb = rb < 0 ? 0 : (rb > 3 ? 3 : rb);
     return ((imin(lg(eR), 3) + 4 * reset) * 4 + rb) * 3 + imin(lg(prev), 2);
 }
+#define LIM31 ((int64_t)1 << 31) /* columns, ranges and offsets */
+#define LIM33 ((int64_t)1 << 33) /* intensity integers */
+
+/* *v = pred + e with e signed under model m: encoding reads *v, decoding writes it and requires
+ * lo <= *v < hi. Returns 0, or -1 for a malformed stream. */
+static inline int code_value(Enc *enc, Dec *dec, Model *m, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
+    if (enc) { *e = *v - pred; esint(enc, m, *e); return 0; }
+    if (dsint(dec, m, e)) return -1;
+    *v = pred + *e;
+    return *v >= lo && *v < hi ? 0 : -1;
+}
+
 /* Reference point of ring b nearest to column cc (ties: the left one); *j walks forward. */
 static inline int64_t nearest(const int64_t *c, int64_t hi, int64_t *j, int64_t cc) {
     while (*j + 1 < hi && c[*j + 1] <= cc) (*j)++;
@@ -195,25 +207,14 @@ static int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const int64_t
         int64_t n = counts[a], prev = 0, pd = 0;
         for (int64_t t = 0; t < n; t += 8) {
             int64_t i = start + t, e;
-            Model *m = &M->i[N_IB + g[i] * 4 + imin(lg(pd), 3)];
-            if (enc) { e = K[i] - prev; esint(enc, m, e); }
-            else {
-                if (dsint(dec, m, &e)) return -1;
-                K[i] = prev + e;
-                if (K[i] < 0 || K[i] >= ((int64_t)1 << 33)) return -1;
-            }
+            if (code_value(enc, dec, &M->i[N_IB + g[i] * 4 + imin(lg(pd), 3)], &K[i], prev, 0, LIM33, &e)) return -1;
             prev = K[i]; pd = e;
         }
         for (int h = 4; h >= 1; h >>= 1) {
             for (int64_t t = h; t < n; t += 2 * h) {
                 int64_t i = start + t, ka = K[i - h], kb = t + h < n ? K[i + h] : ka, pk = (ka + kb) >> 1, e;
                 Model *m = &M->i[(imin(lg(ka - kb), 5) * 8 + imin(lg(pk), 7)) * 4 + (g[i] >> 2) * 2 + ((g[i] & 3) != 0)];
-                if (enc) { e = K[i] - pk; esint(enc, m, e); }
-                else {
-                    if (dsint(dec, m, &e)) return -1;
-                    K[i] = pk + e;
-                    if (K[i] < 0 || K[i] >= ((int64_t)1 << 33)) return -1;
-                }
+                if (code_value(enc, dec, m, &K[i], pk, 0, LIM33, &e)) return -1;
             }
         }
         start += n;
@@ -245,35 +246,17 @@ static int64_t run(Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t
                 if (duint(dec, md, &u)) { rc = -1; break; }
                 dc = (int64_t)u;
                 c[i] = t ? c[i - 1] + dc : dc;
-                if (c[i] >= ((int64_t)1 << 31)) { rc = -1; break; }
+                if (c[i] >= LIM31) { rc = -1; break; }
             }
             int reset = t == 0 || dc > treset;
             int64_t jr = hasref ? nearest(c, pend, &j, c[i]) : -1;
             int64_t B = hasref ? R[jr] : 0;
             if (t == 0) Bp = B;
             int64_t pred = reset ? B : R[i - 1];
-            Model *mr = &M.r[r_ctx(hasref, B, Bp, reset, dc, dtyp, peR)];
-            if (enc) { eR = R[i] - pred; esint(enc, mr, eR); }
-            else {
-                if (dsint(dec, mr, &eR)) { rc = -1; break; }
-                R[i] = pred + eR;
-                if (R[i] < 0 || R[i] >= ((int64_t)1 << 31)) { rc = -1; break; }
-            }
+            if (code_value(enc, dec, &M.r[r_ctx(hasref, B, Bp, reset, dc, dtyp, peR)], &R[i], pred, 0, LIM31, &eR)) { rc = -1; break; }
             int64_t px = reset ? 0 : X[i - 1], py = reset ? 0 : Y[i - 1];
-            Model *mx = &M.x[o_ctx(eR, reset, R[i], peX)];
-            if (enc) { eX = X[i] - px; esint(enc, mx, eX); }
-            else {
-                if (dsint(dec, mx, &eX)) { rc = -1; break; }
-                X[i] = px + eX;
-                if (i64abs(X[i]) >= ((int64_t)1 << 31)) { rc = -1; break; }
-            }
-            Model *my = &M.y[o_ctx(eR, reset, R[i], eX)];
-            if (enc) { eY = Y[i] - py; esint(enc, my, eY); }
-            else {
-                if (dsint(dec, my, &eY)) { rc = -1; break; }
-                Y[i] = py + eY;
-                if (i64abs(Y[i]) >= ((int64_t)1 << 31)) { rc = -1; break; }
-            }
+            if (code_value(enc, dec, &M.x[o_ctx(eR, reset, R[i], peX)], &X[i], px, 1 - LIM31, LIM31, &eX)) { rc = -1; break; }
+            if (code_value(enc, dec, &M.y[o_ctx(eR, reset, R[i], eX)], &Y[i], py, 1 - LIM31, LIM31, &eY)) { rc = -1; break; }
             if (gcls) gcls[i] = (uint8_t)(imin(lg(eR), 3) + 4 * reset);
             pdc = t ? dc : dtyp; Bp = B; peR = eR; peX = eX;
         }
@@ -285,14 +268,8 @@ static int64_t run(Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t
     if (!rc && Krest) {
         int64_t prev = 0, pd = 0;
         for (int64_t i = 0; i < nrest; i++) {
-            Model *m = &M.ir[imin(lg(pd), N_IR - 1)];
             int64_t d;
-            if (enc) { d = Krest[i] - prev; esint(enc, m, d); }
-            else {
-                if (dsint(dec, m, &d)) { rc = -1; break; }
-                Krest[i] = prev + d;
-                if (Krest[i] < 0 || Krest[i] >= ((int64_t)1 << 33)) { rc = -1; break; }
-            }
+            if (code_value(enc, dec, &M.ir[imin(lg(pd), N_IR - 1)], &Krest[i], prev, 0, LIM33, &d)) { rc = -1; break; }
             prev = Krest[i]; pd = d;
         }
     }

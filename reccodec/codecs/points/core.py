@@ -293,6 +293,17 @@ class _Coder:
         u = self.uint(m) + 1
         return -u if neg else u
 
+    def value(self, m: int, arr: list, i: int, pred: int, lo: int, hi: int) -> int:
+        """arr[i] = pred + e with e signed under model m (``code_value`` in _core.c): encoding
+        reads arr[i], decoding writes it and requires lo <= arr[i] < hi. Returns e."""
+        if self.e is not None:
+            return self.sint(m, arr[i] - pred)
+        e = self.sint(m)
+        if not lo <= pred + e < hi:
+            raise CoreError("decoded value out of range")
+        arr[i] = pred + e
+        return e
+
 
 def _dc_ctx(t, pdc, dtyp, treset):
     if t == 0:
@@ -319,23 +330,15 @@ def _o_ctx(eR, reset, R, prev):
     return ((min(_lg(eR), 3) + 4 * reset) * 4 + rb) * 3 + min(_lg(prev), 2)
 
 
-def _py_intensity(cd, enc_mode, counts, Kl, g, oI):
+def _py_intensity(cd, counts, Kl, g, oI):
     """Mirrors ``intensity`` in _core.c: base points along the ring, then three lifting levels."""
     start = 0
     for n in counts.tolist():
         prev = pd = 0
         for t in range(0, n, 8):
             i = start + t
-            m = oI + N_IB + g[i] * 4 + min(_lg(pd), 3)
-            if enc_mode:
-                e = Kl[i] - prev
-                cd.sint(m, e)
-            else:
-                e = cd.sint(m)
-                Kl[i] = prev + e
-                if not 0 <= Kl[i] < K_LIMIT:
-                    raise CoreError("intensity out of range")
-            prev, pd = Kl[i], e
+            pd = cd.value(oI + N_IB + g[i] * 4 + min(_lg(pd), 3), Kl, i, prev, 0, K_LIMIT)
+            prev = Kl[i]
         for h in (4, 2, 1):
             for t in range(h, n, 2 * h):
                 i = start + t
@@ -343,12 +346,7 @@ def _py_intensity(cd, enc_mode, counts, Kl, g, oI):
                 kb = Kl[i + h] if t + h < n else ka
                 pk = (ka + kb) >> 1
                 m = oI + (min(_lg(ka - kb), 5) * 8 + min(_lg(pk), 7)) * 4 + (g[i] >> 2) * 2 + int((g[i] & 3) != 0)
-                if enc_mode:
-                    cd.sint(m, Kl[i] - pk)
-                else:
-                    Kl[i] = pk + cd.sint(m)
-                    if not 0 <= Kl[i] < K_LIMIT:
-                        raise CoreError("intensity out of range")
+                cd.value(m, Kl, i, pk, 0, K_LIMIT)
         start += n
 
 
@@ -391,32 +389,10 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
             if t == 0:
                 Bp = B
             pred = B if reset else Rl[i - 1]
-            mr = oR + _r_ctx(hasref, B, Bp, reset, dc, dtyp, peR)
-            if enc_mode:
-                eR = Rl[i] - pred
-                cd.sint(mr, eR)
-            else:
-                eR = cd.sint(mr)
-                Rl[i] = pred + eR
-                if not 0 <= Rl[i] < LIMIT:
-                    raise CoreError("range out of range")
+            eR = cd.value(oR + _r_ctx(hasref, B, Bp, reset, dc, dtyp, peR), Rl, i, pred, 0, LIMIT)
             px, py = (0, 0) if reset else (Xl[i - 1], Yl[i - 1])
-            mx = oX + _o_ctx(eR, reset, Rl[i], peX)
-            if enc_mode:
-                eX = Xl[i] - px
-                cd.sint(mx, eX)
-            else:
-                eX = cd.sint(mx)
-                Xl[i] = px + eX
-                if abs(Xl[i]) >= LIMIT:
-                    raise CoreError("offset out of range")
-            my = oY + _o_ctx(eR, reset, Rl[i], eX)
-            if enc_mode:
-                cd.sint(my, Yl[i] - py)
-            else:
-                Yl[i] = py + cd.sint(my)
-                if abs(Yl[i]) >= LIMIT:
-                    raise CoreError("offset out of range")
+            eX = cd.value(oX + _o_ctx(eR, reset, Rl[i], peX), Xl, i, px, 1 - LIMIT, LIMIT)
+            cd.value(oY + _o_ctx(eR, reset, Rl[i], eX), Yl, i, py, 1 - LIMIT, LIMIT)
             if Kl is not None:
                 g[i] = min(_lg(eR), 3) + 4 * reset
             pdc, Bp, peR, peX = (dc if t else dtyp), B, eR, eX
@@ -424,21 +400,13 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
             pstart, pend = start, end
         start = end
     if Kl is not None:
-        _py_intensity(cd, enc_mode, counts, Kl, g, oI)
+        _py_intensity(cd, counts, Kl, g, oI)
     if Krest is not None:
         kr = Krest.tolist()
         prev = pd = 0
         for i in range(len(kr)):
-            m = oIR + min(_lg(pd), N_IR - 1)
-            if enc_mode:
-                dd = kr[i] - prev
-                cd.sint(m, dd)
-            else:
-                dd = cd.sint(m)
-                kr[i] = prev + dd
-                if not 0 <= kr[i] < K_LIMIT:
-                    raise CoreError("intensity out of range")
-            prev, pd = kr[i], dd
+            pd = cd.value(oIR + min(_lg(pd), N_IR - 1), kr, i, prev, 0, K_LIMIT)
+            prev = kr[i]
         if not enc_mode:
             Krest[:] = kr
     if enc_mode:

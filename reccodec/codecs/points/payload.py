@@ -197,9 +197,8 @@ def encode(
         counts = np.bincount(rk, minlength=L)
     else:
         counts = np.zeros(L, np.int64)
-    lay = RingLayout(counts)
     first = np.zeros(len(rp), bool)
-    first[lay.start[:-1][counts > 0]] = True
+    first[(np.cumsum(counts) - counts)[counts > 0]] = True  # ring starts
     dc = c - np.concatenate([[0], c[:-1]])
     dc[first] = c[first]
     pos_dc = dc[~first]
