@@ -262,10 +262,20 @@ def test_archive_and_merge(tmp_path):
 
 
 # --------------------------------------------------------------------------- fuzz
-def test_decoder_fuzz_only_recerror():
+def _fuzz_blob(version):
+    if version == 1:  # the released reader vector: the decoder keeps version 1 payloads
+        with RecFile.open(ROOT / "fixtures" / "golden" / "points_writer_v1.rec") as rf:
+            return rf.read_frame(0).payload
     a = load(SCAN90)[::8]
     blob, _ = payload.encode(a[:, :3], a[:, 3], 0.01, LaserTable.coerce(
         {"elevations": list(np.linspace(2, -24, 64)), "azimuth_step": 0.09}))
+    return blob
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_decoder_fuzz_only_recerror(version):
+    blob = _fuzz_blob(version)
+    assert blob[3] == version
     rng = random.Random(7)
     import struct, zlib
 
