@@ -20,7 +20,10 @@ N = 700  # more than two sealed blocks of the live database, and an open one
 
 @pytest.fixture(scope="module")
 def setup():
+    """The pooled prefilter and the paper's tail: the model's own tail, not a shipped descriptor
+    tail (tests/test_descriptor_tail.py covers that path)."""
     model = model_for_sensor(get_sensor("kitti-hdl64"))
+    model.use_tail(None)
     qs = []
     for p in sorted(FIXTURES.glob("kitti00_*.bin")):
         pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)[:, :3]
@@ -35,7 +38,8 @@ def setup():
     for z in lat:
         live.add(z)
     one = [Query(q.latents[:1], q.rolls_px[:1], q.width, q.col_px) for q in qs]
-    return model, db, live, qs + one
+    yield model, db, live, qs + one
+    model.use_tail("latest")
 
 
 def _ref_shift(q, d, T):

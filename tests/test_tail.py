@@ -49,7 +49,7 @@ def test_newest_tail_for_the_model_is_used(model, weights):
     assert model.tail_id == model.id
     model.use_tail("latest")
     assert model.tail_id == "tail-test-zz" and weights.name.startswith("tail-test-zz-")
-    tid, arrays = shipped_tail(model)
+    tid, arrays, _ = shipped_tail(model)
     ref = model.net.tail.state_dict()
     assert tid == "tail-test-zz" and set(arrays) == set(ref)
     assert all(arrays[k].dtype == np.float16 and arrays[k].shape == tuple(ref[k].shape) for k in ref if ref[k].is_floating_point())

@@ -24,7 +24,7 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["RecNet", "Encoder", "Decoder", "Tail", "VARIANTS", "build_model", "normalize_range", "denormalize_range"]
+__all__ = ["RecNet", "Encoder", "Decoder", "Tail", "DescriptorHead", "DescriptorTail", "VARIANTS", "build_model", "normalize_range", "denormalize_range"]
 
 # (stride, features, kernel) per encoder layer.
 VARIANTS: dict[str, dict] = {
@@ -153,6 +153,60 @@ class Tail(nn.Module):
     def forward(self, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
         d = (b1 - b2).abs().flatten(1, 2).unsqueeze(1)  # B×1×C×W
         return torch.sigmoid(self.dense(self.net(d).flatten(1))).squeeze(1)
+
+
+class DescriptorHead(nn.Module):
+    """Global place descriptor H(β) of a latent β (C×W): the unit vector that the learned
+    prefilter compares by cosine.
+
+    Channels standardised by fixed training statistics → per-column Conv1d (1, k, k, 1; ReLU
+    between) → generalized-mean (learned p) and mean over the W columns → dense → L2 norm.
+    Pooling over columns makes it insensitive to small yaw changes (column shifts); larger
+    ones are covered by the query's yaw rolls, the maximum over rolls being taken.
+    """
+
+    def __init__(self, channels: int, hidden: int = 256, dim: int = 256, kernel: int = 3):
+        super().__init__()
+        self.register_buffer("mu", torch.zeros(channels))
+        self.register_buffer("sd", torch.ones(channels))
+        pad = kernel // 2
+        self.f = nn.Sequential(
+            nn.Conv1d(channels, hidden, 1), nn.ReLU(),
+            nn.Conv1d(hidden, hidden, kernel, padding=pad), nn.ReLU(),
+            nn.Conv1d(hidden, hidden, kernel, padding=pad), nn.ReLU(),
+            nn.Conv1d(hidden, dim, 1),
+        )
+        self.p = nn.Parameter(torch.tensor(3.0))
+        self.fc = nn.Linear(2 * dim, dim)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """B×C×W (or B×C×1×W) latents → B×D unit descriptors."""
+        if z.dim() == 4:
+            z = z[:, :, 0]
+        x = self.f((z - self.mu[:, None]) / self.sd[:, None])
+        gem = x.clamp_min(1e-6).pow(self.p).mean(-1).pow(1.0 / self.p)
+        return nn.functional.normalize(self.fc(torch.cat([gem, x.mean(-1)], 1)), dim=1)
+
+
+class DescriptorTail(nn.Module):
+    """Siamese tail on learned descriptors: ĉ = σ(a·⟨H(β1), H(β2)⟩ + b), a drop-in for
+    :class:`Tail` (Sec. III-D scores two latents). ``a``, ``b`` are calibrated so that ĉ
+    tracks exp(−d/m) of the place loss (ĉ = 0.75 ≈ 3 m at m = 10 m)."""
+
+    def __init__(self, head: DescriptorHead, a: float = 10.0, b: float = -5.0):
+        super().__init__()
+        self.head = head
+        self.register_buffer("calib", torch.tensor([float(a), float(b)]))
+
+    def embed(self, z: torch.Tensor) -> torch.Tensor:
+        return self.head(z)
+
+    def score(self, cos: torch.Tensor) -> torch.Tensor:
+        """ĉ of descriptor cosines."""
+        return torch.sigmoid(self.calib[0] * cos + self.calib[1])
+
+    def forward(self, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+        return self.score((self.embed(b1) * self.embed(b2)).sum(1))
 
 
 class RecNet(nn.Module):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pooled_descriptor", "CoarseIndex", "PackedRows", "quantize_rows", "dot_int8"]
+__all__ = ["pooled_descriptor", "learned_descriptor", "CoarseIndex", "PackedRows", "quantize_rows", "dot_int8"]
 
 _BLOCKS = 16  # coarse column pooling of the prefilter descriptor (4 latent columns each)
 
@@ -21,6 +21,22 @@ def pooled_descriptor(latents: np.ndarray, blocks: int = _BLOCKS) -> np.ndarray:
     n, c, w = z.shape
     blocks = max(1, min(int(blocks), w))
     d = z[:, :, : w - w % blocks].reshape(n, c, blocks, -1).mean(axis=3).reshape(n, c * blocks)
+    return _single(_half(d))
+
+
+def learned_descriptor(tail, latents: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """Learned prefilter descriptor H(β) (:class:`~reccodec.learn.model.DescriptorHead`) of N×C×W
+    latents: N×D unit rows, float32 holding float16 values like :func:`pooled_descriptor`."""
+    import torch
+
+    z = np.asarray(latents)
+    if z.ndim == 2:
+        z = z[None]
+    out = []
+    with torch.inference_mode():
+        for s in range(0, len(z), chunk):
+            out.append(tail.embed(torch.from_numpy(np.ascontiguousarray(z[s : s + chunk], np.float32))).numpy())
+    d = np.concatenate(out) if out else np.zeros((0, tail.head.fc.out_features), np.float32)
     return _single(_half(d))
 
 

@@ -42,7 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
-from .descriptors import CoarseIndex, PackedRows, _guard_sd, _normalize_rows, dot_int8, pooled_descriptor, quantize_rows
+from .descriptors import (CoarseIndex, PackedRows, _guard_sd, _normalize_rows, dot_int8, learned_descriptor,
+                          pooled_descriptor, quantize_rows)
 
 __all__ = [
     "Entry", "Match", "Query", "Scores", "LatentDB", "col_px", "encode_query", "query_from_latent",
@@ -120,6 +121,14 @@ class Query:
     path: str | None = None
     frame: int = 0
     _feat: tuple | None = field(default=None, repr=False, compare=False)
+    _desc: tuple | None = field(default=None, repr=False, compare=False)
+
+    def descriptors(self, db: "LatentDB") -> np.ndarray:
+        """R×D prefilter descriptors of the rolls for ``db`` (:meth:`LatentDB.describe`), computed once."""
+        key = db.descriptor_key
+        if self._desc is None or self._desc[0] != key:
+            self._desc = (key, db.describe(self.latents))
+        return self._desc[1]
 
     def features(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-roll alignment features, computed once: the centred latents transposed to
@@ -396,17 +405,37 @@ class LatentDB:
         parts = ([self._lat] if self._lat is not None else []) + self._parts
         self._lat = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
         self._parts = []
-        d = np.concatenate([pooled_descriptor(self._lat[i : i + 2048]) for i in range(0, len(self._lat), 2048)])
-        if self._coarse is None:
-            self._coarse = CoarseIndex(self._lat.shape[1])
-        for i in range(len(self._coarse), len(self._lat), 2048):
-            self._coarse.add(self._lat[i : i + 2048])
-        self._mu = d.mean(axis=0)
-        self._sd = _guard_sd(d.std(axis=0))
+        d = np.concatenate([self.describe(self._lat[i : i + 2048]) for i in range(0, len(self._lat), 2048)])
+        if self.learned:  # unit descriptors, compared as they are
+            self._mu, self._sd = np.zeros(d.shape[1], np.float32), np.ones(d.shape[1], np.float32)
+        else:
+            if self._coarse is None:
+                self._coarse = CoarseIndex(self._lat.shape[1])
+            for i in range(len(self._coarse), len(self._lat), 2048):
+                self._coarse.add(self._lat[i : i + 2048])
+            self._mu = d.mean(axis=0)
+            self._sd = _guard_sd(d.std(axis=0))
         q8, sc = zip(*(quantize_rows(self._standardize(d[i : i + 2048])) for i in range(0, len(d), 2048)))
         self._desc, self._dscale = np.concatenate(q8), np.concatenate(sc)
         self._packed = PackedRows(self._desc)
         self._raw = d  # float32 pooled descriptors: exact rescoring of the prefilter's cut
+
+    @property
+    def learned(self) -> bool:
+        """Whether the model's tail is a learned descriptor tail (:class:`~reccodec.learn.model.DescriptorTail`):
+        the prefilter then compares H(β) by cosine, and ĉ is its calibrated value."""
+        return self.model is not None and hasattr(self.model.net.tail, "embed")
+
+    @property
+    def descriptor_key(self):
+        return id(self.model.net.tail) if self.learned else "pooled"
+
+    def describe(self, latents: np.ndarray) -> np.ndarray:
+        """Prefilter descriptors (float32 holding float16 values) of n×C×W latents: the learned
+        H(β) of a descriptor tail, else the pooled latent (:func:`pooled_descriptor`)."""
+        if self.learned:
+            return learned_descriptor(self.model.net.tail, latents)
+        return pooled_descriptor(latents)
 
     def _standardize(self, d: np.ndarray) -> np.ndarray:
         return _normalize_rows((d - self._mu) / self._sd).astype(np.float32)
@@ -433,7 +462,7 @@ class LatentDB:
         the dot products are exact integer sums (:func:`dot_int8`)."""
         self._finalize()
         n = len(self)
-        qd = self._standardize(pooled_descriptor(query.latents))
+        qd = self._standardize(query.descriptors(self))
         with search_threads():
             # the prepacked whole database beats multiplying a gathered subset, where the int8 kernel serves
             if candidates is None or len(candidates) > n // 4 or self._packed.fast:
@@ -467,7 +496,7 @@ class LatentDB:
         if cand.dtype == bool:
             cand = np.flatnonzero(cand)
         keep = max(int(self.coarse_keep), 8 * int(prefilter or 0))
-        if prefilter and len(cand) > keep:
+        if prefilter and len(cand) > keep and not self.learned:  # a learned descriptor is compact already
             cand, candidates = self.coarse_top(query, cand, keep), True
         pf, per = self.prefilter(query, cand if candidates is not None else None)
         out = Scores(np.full(n, np.nan, np.float32), pf.astype(np.float32), np.full(n, np.nan),
@@ -499,14 +528,14 @@ class LatentDB:
         return 8.0 * (self._dscale.astype(np.float64) / math.sqrt(12.0) + 1e-5)
 
     def raw_descriptors(self, idx) -> np.ndarray:
-        """float32 pooled descriptors (:func:`pooled_descriptor`) of entries ``idx``."""
+        """float32 prefilter descriptors (:meth:`describe`) of entries ``idx``."""
         self._finalize()
         return self._raw[np.asarray(idx, dtype=np.int64)]
 
     def exact_prefilter(self, query: Query, idx) -> tuple[np.ndarray, np.ndarray]:
         """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R)."""
         self._finalize()
-        qd = self._standardize(pooled_descriptor(query.latents))
+        qd = self._standardize(query.descriptors(self))
         idx = np.asarray(idx, dtype=np.int64)
         per = np.empty((len(idx), len(qd)), np.float32)
         for s in range(0, len(idx), 1024):
@@ -544,6 +573,8 @@ class LatentDB:
             step = query.width / (R * query.col_px)  # latent columns between rolls
             max_shift = int(math.ceil(step / 2)) + 1 if R > 1 else 12
         n = len(idx)
+        if self.learned:
+            return self._learned_scores(query, idx, max_shift)
         score, yaw = np.full(n, -np.inf), np.full(n, np.nan)
         roll, shift = np.zeros(n, np.int64), np.zeros(n, np.int64)
         for s in range(0, n, _CHUNK):
@@ -556,12 +587,34 @@ class LatentDB:
                     arr[sl][upd] = v[upd]
         return score, yaw, roll, shift
 
-    def _align_and_tail(self, query: Query, idx: np.ndarray, roll: np.ndarray, T: int):
+    def _learned_scores(self, query: Query, idx: np.ndarray, T: int):
+        """ĉ = σ(a·cos + b) of the exact descriptor cosine (max over rolls); the yaw from the best
+        roll and its residual column shift, as for the paper's tail."""
+        import torch
+
+        pf, per = self.exact_prefilter(query, idx)
+        roll = np.argmax(per, axis=1) if len(idx) else np.zeros(0, np.int64)
+        t = np.zeros(len(idx), np.int64)
+        for s in range(0, len(idx), _CHUNK):
+            t[s : s + _CHUNK] = self._column_shift(query, idx[s : s + _CHUNK], roll[s : s + _CHUNK], T)[1]
+        with torch.inference_mode():
+            sc = self.model.net.tail.score(torch.from_numpy(pf.astype(np.float32))).numpy()
+        rp = query.rolls_px[roll]
+        yaw = _wrap_deg((query.col_px * t - rp) * 360.0 / query.width)
+        return sc.astype(np.float64), yaw, rp, t
+
+    def _column_shift(self, query: Query, idx: np.ndarray, roll: np.ndarray, T: int):
+        """(database latents n×C×W float32, residual column shift of each against its query roll)."""
         import torch
 
         d = torch.from_numpy(np.ascontiguousarray(self.latents[idx])).float().numpy()  # n×C×W
         qT, nq = query.features()
-        t = _best_shift(qT, nq, roll, d, T)
+        return d, _best_shift(qT, nq, roll, d, T)
+
+    def _align_and_tail(self, query: Query, idx: np.ndarray, roll: np.ndarray, T: int):
+        import torch
+
+        d, t = self._column_shift(query, idx, roll, T)
         W = d.shape[2]
         q = np.asarray(query.latents, np.float32)
         a = d.copy()  # uncovered columns: zero delta

@@ -27,7 +27,7 @@ import tempfile
 import numpy as np
 
 from ..search.descriptors import CoarseIndex, _half, _single, running_stats
-from ..search.retrieve import Entry, LatentDB, pooled_descriptor, search_threads
+from ..search.retrieve import Entry, LatentDB, search_threads
 
 __all__ = ["LiveLatentDB"]
 
@@ -114,7 +114,7 @@ class LiveLatentDB(LatentDB):
         self._lat_bytes = c * w * 2
         self._file = tempfile.TemporaryFile(prefix="reccodec-latents-", dir=spill_dir)
         self._fd = self._file.fileno()
-        self._dim = pooled_descriptor(np.zeros((1, c, w), np.float32)).shape[1]
+        self._dim = self.describe(np.zeros((1, c, w), np.float32)).shape[1]
         self._row_bytes = self._lat_bytes + self._dim * 2  # scratch row: latent, then descriptor (float16)
         self._coarse = _SpilledCoarse(c, spill_dir)
         self._sum = np.zeros(self._dim, np.float64)
@@ -130,9 +130,10 @@ class LiveLatentDB(LatentDB):
         """Append one latent (C×W); as :meth:`LatentDB.add`, stored at float16 precision."""
         z = np.asarray(latent, dtype=np.float32).astype(np.float16)
         n = len(self.entries)
-        d = pooled_descriptor(z[None].astype(np.float32))[0]  # float16 values
+        d = self.describe(z[None].astype(np.float32))[0]  # float16 values
         os.pwrite(self._fd, z.tobytes() + _half(d).tobytes(), n * self._row_bytes)
-        self._coarse.add(z[None])
+        if not self.learned:  # a learned descriptor needs no coarse pass
+            self._coarse.add(z[None])
         self._sum += d
         self._sq += np.square(d, dtype=np.float64)
         self.entries.append(entry or Entry(f"#{n}", n))  # an entry view only counts it
@@ -176,7 +177,7 @@ class LiveLatentDB(LatentDB):
     def exact_prefilter(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
         """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R), standardised in place."""
         self._finalize()
-        qd = self._standardize(pooled_descriptor(query.latents))
+        qd = self._standardize(query.descriptors(self))
         idx = np.asarray(idx, dtype=np.int64)
         per = np.empty((len(idx), len(qd)), np.float32)
         for s in range(0, len(idx), _READ):
@@ -202,7 +203,10 @@ class LiveLatentDB(LatentDB):
             return
         import torch
 
-        self._mu, self._sd = running_stats(self._sum, self._sq, n)
+        if self.learned:  # unit descriptors, compared as they are
+            self._mu, self._sd = np.zeros(self._dim, np.float32), np.ones(self._dim, np.float32)
+        else:
+            self._mu, self._sd = running_stats(self._sum, self._sq, n)
         isd = (1.0 / self._sd).astype(np.float32)
         self._isd, self._shift = torch.from_numpy(isd), torch.from_numpy(-self._mu * isd)
         self._dirty = False

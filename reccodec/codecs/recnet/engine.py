@@ -191,7 +191,11 @@ class ShippedModel:
             if self.tail is not None:
                 found = shipped_tail(self)
                 if found is not None:
-                    self._tail_id, arrays = found
+                    self._tail_id, arrays, meta = found
+                    if meta.get("kind") == "descriptor":
+                        from ...learn.model import DescriptorHead, DescriptorTail
+
+                        net.tail = DescriptorTail(DescriptorHead(net.latent_shape[0], **meta["head"]))
                     net.tail.load_state_dict({k: torch.from_numpy(v.astype(np.float32) if v.dtype.kind == "f" else v)
                                               for k, v in arrays.items()})
             self._net = net.eval()
@@ -324,10 +328,12 @@ _TAIL = re.compile(r"^(?P<id>tail-[a-z0-9-]+?)-(?P<sha>[0-9a-f]{12})\.npz$")
 
 
 def shipped_tail(model: ShippedModel):
-    """(tail id, tail arrays) of the newest retrained similarity tail shipped for ``model``, or None.
+    """(tail id, tail arrays, meta) of the newest retrained similarity tail shipped for ``model``, or None.
 
     A tail file (``tail-<name>-<sha256 prefix>.npz``, float16) holds only ``tail.*`` weights and
     the model it was trained on (by sha256); the encoder, the latents and every file stay the same.
+    Its meta ``kind`` is absent for the paper's tail (:class:`~reccodec.learn.model.Tail`) and
+    ``"descriptor"`` for a :class:`~reccodec.learn.model.DescriptorTail` built from meta ``head``.
     """
     import json
 
@@ -339,7 +345,7 @@ def shipped_tail(model: ShippedModel):
         with np.load(p, allow_pickle=False) as z:
             meta = json.loads(str(z["__meta__"]))
             if meta.get("model", {}).get("sha256") == model.sha256:
-                found = (tail_id, {k[len("tail."):]: z[k] for k in z.files if k.startswith("tail.")})
+                found = (tail_id, {k[len("tail."):]: z[k] for k in z.files if k.startswith("tail.")}, meta)
     return found
 
 
