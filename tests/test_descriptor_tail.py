@@ -1,5 +1,6 @@
 """Learned descriptor tails: ĉ = σ(a·⟨H(β1), H(β2)⟩ + b), shipped next to a RecNet model."""
 
+import json
 import shutil
 
 import numpy as np
@@ -147,3 +148,48 @@ def test_shipped_descriptor_tail_on_real_scans():
             assert s.score[i] >= 0.75
             assert np.delete(s.score, i).max() <= 0.25
             assert _yaw_err(s.yaw_deg[i], -deg) <= 12.0
+
+
+def test_train_head_resumes_exports_and_scores_as_queries(tmp_path):
+    """A few steps on a tiny drive (three places, each revisited turned): the checkpoint resumes,
+    the export loads as the model's descriptor tail, and the training scores are the query's."""
+    from test_placerec import _pose, _pts, _rot, _write_kitti
+
+    from reccodec.learn.train_head import HeadConfig, drive_scores, export_head, load_drive, train_head
+
+    base = [_pts(n) for n in (0, 90, 199)]
+    scans = base + [np.hstack([_rot(p, -deg), p[:, 3:]]) for p, deg in zip(base, (180, 0, 90))]
+    poses = [_pose(0, 0), _pose(200, 0), _pose(400, 0), _pose(0.5, 180), _pose(200.5, 0), _pose(400.5, 90)]
+    _write_kitti(tmp_path / "drive", scans, poses, [0, 1, 2, 40, 41, 42])
+    m = model_for_sensor(get_sensor("kitti-hdl64"))
+    m.use_tail(None)
+    try:
+        root, cache, out = str(tmp_path / "drive"), str(tmp_path / "cache"), str(tmp_path / "h.pt")
+        cfg = dict(steps=4, batch=4, rand=2, hidden=16, dim=16, mine_every=2, val_every=2)
+        logs = []
+        train_head(HeadConfig([root], [root], out, cache, **cfg), m, progress=logs.append)
+        ck = torch.load(out, weights_only=False)
+        assert ck["step"] == 4 and [e["step"] for e in ck["log"]] == [2, 4]
+        cfg["steps"] = 6
+        train_head(HeadConfig([root], [root], out, cache, **cfg), m, progress=logs.append)
+        assert "resumed at step 4" in logs and torch.load(out, weights_only=False)["step"] == 6
+        path = export_head(out, m, "tail-test-head", [root], cache, tmp_path)
+        assert path.parent == tmp_path and path.name.startswith("tail-test-head-")
+        meta = json.loads(str(np.load(path)["__meta__"]))
+        assert meta["kind"] == "descriptor" and meta["config"]["drives"] == ["drive"] and str(tmp_path) not in str(meta)
+        assert all(np.isfinite(meta["calib"]))
+        # training scores = the database's learned prefilter of each scan's rolls
+        head = DescriptorHead(256, 16, 16)
+        head.load_state_dict(torch.load(out, weights_only=False)["head"])
+        head.eval()
+        d = load_drive(root, m, cache)
+        S = drive_scores(head, d)
+        tail = DescriptorTail(head).eval()
+        m.net.tail = tail
+        db = LatentDB.from_latents(m, d["db"])
+        for i in range(len(S)):
+            q = Query(d["rolls"][i].astype(np.float32), np.rint(np.arange(8) * 112.5).astype(np.int64), 900, col_px(m.net))
+            np.testing.assert_allclose(db.exact_prefilter(q, np.arange(len(S)))[0], S[i], atol=2e-3)
+    finally:
+        m.use_tail(None)
+        m.use_tail("latest")

@@ -147,7 +147,7 @@ def train_head(cfg: HeadConfig, model, progress=print) -> str:
 
     def validate():
         head.eval()
-        r = {os.path.basename(os.path.normpath(d["root"])): evaluate_drive(drive_scores(head, d), d) for d in vals}
+        r = {_name(d["root"]): evaluate_drive(drive_scores(head, d), d) for d in vals}
         head.train()
         return {"step": step, "val": r}
 
@@ -162,7 +162,8 @@ def train_head(cfg: HeadConfig, model, progress=print) -> str:
             hard[k] = drive_scores(head, d)
             head.train()
         n, B = len(d["db"]), cfg.batch
-        anchors = np.concatenate([rng.choice(rev[k], B // 2), rng.integers(0, n, B - B // 2)])
+        pool = rev[k] if len(rev[k]) else np.arange(n)  # a drive without revisits: neighbours are the positives
+        anchors = np.concatenate([rng.choice(pool, B // 2), rng.integers(0, n, B - B // 2)])
         bank = set(rng.integers(0, n, cfg.rand).tolist())
         for i in anchors:
             far = np.flatnonzero((T[i] >= cfg.gap) & (D[i] <= POS_M))
@@ -234,6 +235,11 @@ def calibrate(head, drives: list[dict], m: float = 10.0, k: int = 48, gap: float
     return float(ab[0].detach()), float(ab[1].detach())
 
 
+def _name(root: str) -> str:
+    """A drive's folder name (files record no paths of the machine that trained them)."""
+    return os.path.basename(os.path.normpath(root))
+
+
 def export_head(ckpt: str, model, tail_id: str, calib_drives: list[str], cache: str, out_dir=None):
     """Ship a checkpoint as a descriptor tail file ``<tail id>-<sha256[:12]>.npz`` next to the model."""
     import torch
@@ -249,9 +255,10 @@ def export_head(ckpt: str, model, tail_id: str, calib_drives: list[str], cache: 
     a, b = calibrate(head, [load_drive(r, model, cache) for r in calib_drives], cfg.m)
     tail = DescriptorTail(head, a, b)
     meta = {"kind": "descriptor", "head": {"hidden": cfg.hidden, "dim": cfg.dim, "kernel": cfg.kernel},
-            "calib": [a, b], "calib_drives": [os.path.basename(os.path.normpath(r)) for r in calib_drives],
+            "calib": [a, b], "calib_drives": [_name(r) for r in calib_drives],
             "steps": ck["step"], "log": ck["log"],
-            "config": {k: v for k, v in ck["config"].items() if k not in ("log", "out", "cache")}}
+            "config": {k: ([_name(r) for r in v] if k in ("drives", "val") else v)
+                       for k, v in ck["config"].items() if k not in ("log", "out", "cache")}}
     return save_tail(tail, model, tail_id, meta, WEIGHTS_DIR if out_dir is None else out_dir)
 
 
