@@ -10,6 +10,11 @@ dotted with the query in exact integer sums; the entries that the int8 values, w
 error bound, cannot place on either side of the cut are rescored from the float32 descriptors,
 so the reranked set and its prefilter values are those of the float32 formulation.
 
+Descriptor tails. When the model's tail is a learned :class:`~reccodec.learn.model.DescriptorTail`
+(a shipped ``tail-*.npz`` of kind ``descriptor``), its unit descriptors H(β) replace the pooled
+ones (compared as they are, without the database standardisation), ĉ of the reranked entries is
+its calibrated exact cosine, and the coarse pass is skipped (H already has C values).
+
 Coarse pass. On a large map (more than ``coarse_keep`` candidates, 1024 by default) a cheaper,
 yaw-invariant pass runs first: the per-channel means of the latent (C values, float16; the
 pooled descriptor at one block), standardised and compared by cosine like the prefilter. Only

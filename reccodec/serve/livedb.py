@@ -1,8 +1,8 @@
 """A latent database that grows frame by frame, for the peer.
 
 :class:`LiveLatentDB` scores exactly like :class:`reccodec.search.retrieve.LatentDB` (the coarse
-pass on large maps, the pooled-latent prefilter, then the tail ĉ = T(β_query, β_map) of
-Sec. III-D on the best candidates) but ``add`` costs O(1) and the process holds no per-entry
+pass on large maps, the pooled-latent or learned-descriptor prefilter, then the tail
+ĉ = T(β_query, β_map) of Sec. III-D on the best candidates) but ``add`` costs O(1) and the process holds no per-entry
 descriptors:
 
 - the full latents and the prefilter descriptors (both float16, the precision they are
