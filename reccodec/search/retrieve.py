@@ -411,8 +411,8 @@ class LatentDB:
         self._lat = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
         self._parts = []
         d = np.concatenate([self.describe(self._lat[i : i + 2048]) for i in range(0, len(self._lat), 2048)])
-        if self.learned:  # unit descriptors, compared as they are
-            self._mu, self._sd = np.zeros(d.shape[1], np.float32), np.ones(d.shape[1], np.float32)
+        if self.learned:
+            self._mu, self._sd = self._unit_stats(d.shape[1])
         else:
             if self._coarse is None:
                 self._coarse = CoarseIndex(self._lat.shape[1])
@@ -423,13 +423,18 @@ class LatentDB:
         q8, sc = zip(*(quantize_rows(self._standardize(d[i : i + 2048])) for i in range(0, len(d), 2048)))
         self._desc, self._dscale = np.concatenate(q8), np.concatenate(sc)
         self._packed = PackedRows(self._desc)
-        self._raw = d  # float32 pooled descriptors: exact rescoring of the prefilter's cut
+        self._raw = d  # float32 prefilter descriptors: exact rescoring of the prefilter's cut
 
     @property
     def learned(self) -> bool:
         """Whether the model's tail is a learned descriptor tail (:class:`~reccodec.learn.model.DescriptorTail`):
         the prefilter then compares H(β) by cosine, and ĉ is its calibrated value."""
         return self.model is not None and hasattr(self.model.net.tail, "embed")
+
+    @staticmethod
+    def _unit_stats(dim: int) -> tuple[np.ndarray, np.ndarray]:
+        """(μ, σ) that leave learned unit descriptors as they are: no database standardisation."""
+        return np.zeros(dim, np.float32), np.ones(dim, np.float32)
 
     @property
     def descriptor_key(self):

@@ -203,8 +203,8 @@ class LiveLatentDB(LatentDB):
             return
         import torch
 
-        if self.learned:  # unit descriptors, compared as they are
-            self._mu, self._sd = np.zeros(self._dim, np.float32), np.ones(self._dim, np.float32)
+        if self.learned:
+            self._mu, self._sd = self._unit_stats(self._dim)
         else:
             self._mu, self._sd = running_stats(self._sum, self._sq, n)
         isd = (1.0 / self._sd).astype(np.float32)
