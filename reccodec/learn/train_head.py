@@ -56,6 +56,7 @@ class HeadConfig:
     drop: float = 0.1  # input dropout (training only)
     dbroll: float = 0.5  # share of bank entries taken at another roll
     noise: float = 0.02  # latent noise on the bank, in channel standard deviations
+    sparse: float = 0.0  # share of bank entries taken from the thinned scans (:func:`sparse_latents`)
     mine_every: int = 50
     val_every: int = 150
     m: float = 10.0
@@ -70,6 +71,32 @@ def load_drive(root: str, model, cache: str) -> dict:
     e = encode_sequence(root, "00", model, 8, 6, cache, None, 3)
     return {"db": e.latents.astype(np.float32), "rolls": e.rolls, "pos": e.poses[:, :3, 3].astype(np.float64),
             "times": np.asarray(e.times, np.float64), "frames": np.asarray(e.frames), "sc": e.sc, "root": root}
+
+
+def sparse_latents(root: str, model, cache: str) -> np.ndarray:
+    """Database latents (prior-coded at rate 3) of every scan of a drive thinned to every k-th
+    point, k = 2..6 by scan index (cached): the density augmentation of the bank."""
+    from ..codecs.recnet.pack import unpack_latent
+    from ..codecs.recnet.prior import pack_prior_latent, prior_for_model
+    from ..projection import project
+    from ..search.retrieve import encode_query
+    from .datasets import KittiSequence
+
+    path = os.path.join(cache, f"sparse-{_name(root)}-{model.sha256[:8]}.npz")
+    if os.path.exists(path):
+        with np.load(path) as z:
+            return z["db"]
+    prior = prior_for_model(model)
+    out = []
+    for i, scan in enumerate(KittiSequence(root, "00")):
+        k = 2 + (7 * i) % 5
+        z = encode_query(model, project(scan.points[i % k :: k, :3], model.sensor).range, 1).latents[0]
+        out.append(unpack_latent(*pack_prior_latent(z, prior, 3)))
+    db = np.stack(out).astype(np.float32)
+    os.makedirs(cache, exist_ok=True)
+    np.savez(path + ".tmp.npz", db=db)
+    os.replace(path + ".tmp.npz", path)
+    return db
 
 
 def _embed(head, z, chunk: int = 512) -> np.ndarray:
@@ -118,6 +145,9 @@ def train_head(cfg: HeadConfig, model, progress=print) -> str:
     rng = np.random.default_rng(cfg.seed)
     drives = [load_drive(r, model, cfg.cache) for r in cfg.drives]
     vals = [load_drive(r, model, cfg.cache) for r in cfg.val]
+    if cfg.sparse > 0:
+        for d in drives:
+            d["sparse"] = sparse_latents(d["root"], model, cfg.cache)
     head = _new_head(cfg, drives[0]["db"].shape[1])
     allz = np.concatenate([d["db"] for d in drives])
     head.mu.copy_(torch.from_numpy(allz.mean(axis=(0, 2))))
@@ -178,6 +208,8 @@ def train_head(cfg: HeadConfig, model, progress=print) -> str:
         other = rng.random(len(bank)) < cfg.dbroll
         zb = np.where(other[:, None, None], d["rolls"][bank, rng.integers(0, R, len(bank))].astype(np.float32),
                       d["db"][bank])
+        if cfg.sparse > 0:
+            zb = np.where((rng.random(len(bank)) < cfg.sparse)[:, None, None], d["sparse"][bank], zb)
         zb = (zb + cfg.noise * rng.standard_normal(zb.shape) * sd).astype(np.float32)
         zq = d["rolls"][anchors].astype(np.float32).reshape(B * R, *zb.shape[1:])
         eb, eq = forward(zb), forward(zq).reshape(B, R, -1)
@@ -279,6 +311,7 @@ def main(argv=None) -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--hidden", type=int, default=256)
     ap.add_argument("--drop", type=float, default=0.1)
+    ap.add_argument("--sparse", type=float, default=0.0, help="share of bank entries from thinned scans")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--export", metavar="TAIL_ID", help="export --out as a shipped tail (calibrated on --drive)")
@@ -289,7 +322,8 @@ def main(argv=None) -> None:
     if a.export:
         print(export_head(a.out, model, a.export, a.drive, a.cache))
         return
-    cfg = HeadConfig(a.drive, a.val, a.out, a.cache, steps=a.steps, lr=a.lr, hidden=a.hidden, drop=a.drop, seed=a.seed)
+    cfg = HeadConfig(a.drive, a.val, a.out, a.cache, steps=a.steps, lr=a.lr, hidden=a.hidden, drop=a.drop, seed=a.seed,
+                     sparse=a.sparse)
     train_head(cfg, model, progress=lambda s: print(s, flush=True))
 
 

@@ -602,7 +602,9 @@ class LatentDB:
         roll and its residual column shift, as for the paper's tail."""
         import torch
 
-        pf, per = self.exact_prefilter(query, idx)
+        # from the stored float16 descriptors by one formula, so every database class gives the same ĉ
+        per = _normalize_rows(self.raw_descriptors(idx)) @ _normalize_rows(query.descriptors(self)).T
+        pf = per.max(axis=1) if len(idx) else np.zeros(0, np.float32)
         roll = np.argmax(per, axis=1) if len(idx) else np.zeros(0, np.int64)
         t = np.zeros(len(idx), np.int64)
         for s in range(0, len(idx), _CHUNK):
