@@ -219,7 +219,7 @@ def test_token(peer_at, frames):
 
 def test_header_first_exchange(peer_at, frames):
     """Headers travel first; the peer asks for the payloads of loop-closure candidates."""
-    p = peer_at(want_score=0.9)
+    p = peer_at(want_score=0.75)  # the paper's operating point, ĉ ≈ 3 m
     same_place = _frame(10, 0, 6, start=3)  # scan 0 again, other points: a revisit of frame 0
     elsewhere = frames[2]
     with Peer(p.url) as c:

@@ -13,7 +13,8 @@ the shipped tail scores two latents by ĉ = σ(a·⟨H(β1), H(β2)⟩ + b)
 * per step, anchors (half of them with a revisit: a scan ≥ ``gap`` s away within 3 m) are
   scored against a bank of the drive's scans: their positives, hard negatives (the nearest
   beyond ``neg`` m by the current descriptors, refreshed every ``mine_every`` steps) and
-  random ones; the database side is the stored latent or, as augmentation, another roll;
+  random ones; the database side is the stored latent or, as augmentation, another roll or
+  the latent of the scan thinned to every k-th point (:func:`sparse_latents`);
 * loss: multi-positive InfoNCE at temperature τ, positives ≤ 3 m, entries between 3 m and
   ``neg`` m ignored.
 
