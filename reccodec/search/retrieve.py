@@ -602,9 +602,8 @@ class LatentDB:
         roll and its residual column shift, as for the paper's tail."""
         import torch
 
-        # from the stored float16 descriptors by one formula, so every database class gives the same ĉ
-        per = _normalize_rows(self.raw_descriptors(idx)) @ _normalize_rows(query.descriptors(self)).T
-        pf = per.max(axis=1) if len(idx) else np.zeros(0, np.float32)
+        # the base formula over the stored float16 descriptors, so every database class gives the same ĉ
+        pf, per = LatentDB.exact_prefilter(self, query, idx)
         roll = np.argmax(per, axis=1) if len(idx) else np.zeros(0, np.int64)
         t = np.zeros(len(idx), np.int64)
         for s in range(0, len(idx), _CHUNK):
