@@ -75,12 +75,13 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
         raise SensorError("--sensor auto needs an N×3 point array")
     xyz = xyz[:, :3].astype(np.float64, copy=False)
     with np.errstate(invalid="ignore", over="ignore"):
-        r = np.sqrt((xyz * xyz).sum(axis=1))
-    ok = np.isfinite(r) & (r > 1e-3)
+        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        r2 = x * x + y * y + z * z
+    ok = np.isfinite(r2) & (r2 > 1e-6)
     idx = np.flatnonzero(ok)
     if len(idx) < MIN_POINTS:
         raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
-    p = xyz[idx]
+    p = xyz if len(idx) == len(xyz) else xyz[idx]
     notes: list[str] = []
     fit = None
     if ring is not None:
@@ -201,18 +202,22 @@ def _cut_rings(p, u) -> np.ndarray:
     fit the rings best within 90 degrees before and 30 after the file's first point (the first
     firing starts a ring; a de-skewed cloud has a second jump where its sweep starts)."""
     sub = slice(None, None, max(1, len(p) // 12000))
-    rho, z, uu = np.hypot(p[sub, 0], p[sub, 1]), p[sub, 2], u[sub]
+    rho, z, uu = np.hypot(p[sub, 0], p[sub, 1]), p[sub, 2], u[sub] / 360.0
+    irho = 1.0 / np.maximum(rho, 1e-9)
+    prods = (rho, z, rho * rho, rho * z)
 
-    def cost(c):
-        lab = np.floor((uu - c) / 360.0).astype(np.int64)
+    def cost(c, k=1):  # k: every k-th point of the subsample
+        uk, zk, ik = uu[::k], z[::k], irho[::k]
+        lab = np.floor(uk - c / 360.0).astype(np.int64)
         lab -= lab.min()
         n = int(lab.max()) + 1
-        t, o, _ = _cones(rho, z, lab, n)
-        res = np.arctan2(z - o[lab], rho) - np.arctan(t[lab])
+        t, o, _ = _cones(rho[::k], zk, lab, n, sums=[v[::k] for v in prods])
+        tl = t[lab]
+        res = ((zk - o[lab]) * ik - tl) / (1.0 + tl * tl)  # elevation residual, to first order
         return float(np.mean(np.minimum(res * res, 1e-3)))
 
     start = float(u.min())
-    best = min(np.arange(-90.0, 31.0, 10.0), key=lambda c: cost(start + c))
+    best = min(np.arange(-90.0, 31.0, 10.0), key=lambda c: cost(start + c, 2))
     best = min(best + np.arange(-8.0, 9.0, 2.0), key=lambda c: cost(start + c))
     best = min(best + np.arange(-1.0, 2.0, 1.0), key=lambda c: cost(start + c))
     lab = np.floor((u - start - best) / 360.0).astype(np.int64)
@@ -223,18 +228,22 @@ def _cut_rings(p, u) -> np.ndarray:
 # fitting rings to labels
 
 
-def _cones(rho, z, lab, n, w=None, prior=0.05):
+def _cones(rho, z, lab, n, w=None, prior=0.05, sums=None):
     """Per label, least squares z = t·ρ + o (closed form); returns (t, o, count).
 
     ``prior`` adds that share of the ring's weight as pseudo-points z = 0 at ρ = 0, pulling
     the offset towards 0 where the ring's ranges do not tell elevation and offset apart (a
-    ground ring seen at one range)."""
-    w = np.ones(len(rho)) if w is None else w
-    S = np.bincount(lab, w, n)
-    Sr = np.bincount(lab, w * rho, n)
-    Sz = np.bincount(lab, w * z, n)
-    Srr = np.bincount(lab, w * rho * rho, n)
-    Srz = np.bincount(lab, w * rho * z, n)
+    ground ring seen at one range). ``sums``: (ρ, z, ρ², ρz) precomputed, for unit weights."""
+    if sums is not None:
+        S = np.bincount(lab, minlength=n).astype(np.float64)
+        Sr, Sz, Srr, Srz = (np.bincount(lab, v, n) for v in sums)
+    else:
+        w = np.ones(len(rho)) if w is None else w
+        S = np.bincount(lab, w, n)
+        Sr = np.bincount(lab, w * rho, n)
+        Sz = np.bincount(lab, w * z, n)
+        Srr = np.bincount(lab, w * rho * rho, n)
+        Srz = np.bincount(lab, w * rho * z, n)
     S0 = S * (1.0 + prior)
     den = S0 * Srr - Sr * Sr
     good = den > 1e-9 * np.maximum(S0 * Srr, 1e-300)
@@ -338,9 +347,8 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         with np.errstate(invalid="ignore"):
             near = (row >= 0) & (np.abs(resid) <= np.maximum(thr, 2.0)[np.maximum(row, 0)])
         if it < 9 and np.count_nonzero(near) > 50:
-            phi = np.arctan2(q[near, 1], q[near, 0])
-            ab, *_ = np.linalg.lstsq(np.stack([np.sin(phi), np.cos(phi)], axis=1), resid[near], rcond=None)
-            if math.hypot(*ab) > 0.01:
+            ab = _sinusoid(q[near], resid[near])
+            if ab is not None and math.hypot(*ab) > 0.01:
                 roll, pitch = tilt if tilt is not None else (0.0, 0.0)
                 tilt = (roll - float(ab[0]), pitch + float(ab[1]))
                 continue
@@ -377,6 +385,19 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         has_r = last > first
         ranges[has_r] = rr[((first + last - 1) // 2)[has_r]]
     return LaserFit(table, row, method, len(full_p), int(np.count_nonzero(on)), ranges=ranges)
+
+
+def _sinusoid(q, v):
+    """Least squares v ≈ α sin φ + β cos φ over the azimuths φ of the points q (normal equations)."""
+    h = np.hypot(q[:, 0], q[:, 1])
+    ok = h > 0
+    s, c, v = q[ok, 1] / h[ok], q[ok, 0] / h[ok], v[ok]
+    ss, sc, cc = float(s @ s), float(s @ c), float(c @ c)
+    det = ss * cc - sc * sc
+    if not det > 1e-9 * max(ss + cc, 1e-30) ** 2:
+        return None
+    bs, bc = float(s @ v), float(c @ v)
+    return ((cc * bs - sc * bc) / det, (ss * bc - sc * bs) / det)
 
 
 def _resid(rho, z, t, o):
