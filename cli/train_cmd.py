@@ -16,6 +16,8 @@ import click
 @click.option("--lr", type=float, default=1e-3, show_default=True)
 @click.option("--alpha", type=float, default=0.5, show_default=True, help="Weight of the place-recognition loss.")
 @click.option("--m", "m", type=float, default=10.0, show_default=True, help="Distance scale of C = exp(-d/m), metres.")
+@click.option("--grad-weight", type=click.FloatRange(min=0), default=1.0, show_default=True,
+              help="Weight of the range-gradient term L_d in L_rec (0: L_MSE only, the paper's Table II variant).")
 @click.option("--sensor", default="kitti-hdl64", show_default=True)
 @click.option("--variant", type=click.Choice(["kitti", "mini"]), default=None, help="Model variant (default from sensor rows).")
 @click.option("--holdout", default="00:80-100,198,199", show_default=True, help="Frames never trained on, SEQ:a-b,c;...")
@@ -25,7 +27,7 @@ import click
 @click.option("--resume", default=None, help="Continue from this checkpoint.")
 @click.option("--init", "init", default=None, help="Start from this checkpoint's weights (fresh optimizer).")
 @click.option("--val-every", type=int, default=500, show_default=True)
-def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, sensor, variant, holdout, seed, threads, device, resume, init, val_every):
+def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, grad_weight, sensor, variant, holdout, seed, threads, device, resume, init, val_every):
     """Train RecNet; progress with tqdm, validation on held-out frames, checkpoints to --out."""
     from tqdm import tqdm
 
@@ -40,7 +42,7 @@ def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, sensor, variant, ho
         if epochs is not None:
             steps = -1  # resolved after the pool is loaded
     cfg = TrainConfig(data=list(data), out=out, sensor=sensor, variant=variant, steps=steps, batch=batch, lr=lr,
-                      alpha=alpha, m=m, seed=seed, threads=threads, holdout=holdout, device=device,
+                      alpha=alpha, m=m, grad_weight=grad_weight, seed=seed, threads=threads, holdout=holdout, device=device,
                       resume=resume, init=init, val_every=val_every, epochs=epochs)
     bar = tqdm(total=None, unit="step", dynamic_ncols=True)
 

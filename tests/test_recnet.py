@@ -119,6 +119,35 @@ def test_wrong_model_is_a_clear_error(held_out):
         api.decompress(container.pack_frame(frame.header, frame.payload))
 
 
+def test_model_option_and_model_path(tmp_path, held_out, monkeypatch):
+    """A model on $RECCODEC_MODEL_PATH is found by id (``model=``), files made with it decode while
+    it is installed, and the shipped model stays the default; the Table II hook needs both variants."""
+    from reccodec.codecs.recnet import codec as rc
+    from reccodec.codecs.recnet.engine import MODEL_PATH_ENV
+
+    _, pts = held_out
+    assert rc.loss_variants() is None  # not shipped
+    _, sha, path = available_models()[0]
+    shutil.copy(path, tmp_path / f"{rc.TABLE2_MODELS['mse']}-{sha}.npz")
+    monkeypatch.setenv(MODEL_PATH_ENV, str(tmp_path))
+    assert rc.loss_variants() is None  # one of the two
+    shutil.copy(path, tmp_path / f"{rc.TABLE2_MODELS['mse_grad']}-{sha}.npz")
+    v = rc.loss_variants()
+    assert v == {k: {"model": mid, "latent_bits": 8} for k, mid in rc.TABLE2_MODELS.items()}
+    assert model_for_sensor(K).id == "recnet-kitti-v1"
+    res = api.compress(pts[:, :3], codec="recnet", sensor=K, **v["mse"])
+    assert res.header["model"]["id"] == rc.TABLE2_MODELS["mse"]
+    back, _ = api.decompress(res.data)
+    assert len(back) > 30000
+    monkeypatch.delenv(MODEL_PATH_ENV)
+    with pytest.raises(CodecError, match="not installed"):
+        api.decompress(res.data)
+    with pytest.raises(CodecError, match="not installed"):
+        api.compress(pts[:, :3], codec="recnet", sensor=K, model="recnet-nope-v9")
+    with pytest.raises(CodecError, match="not trained for sensor"):
+        api.compress(pts[:, :3], codec="recnet", sensor="os1-64", model="recnet-kitti-v1")
+
+
 def test_cli_default_flow(tmp_path, held_out):
     path, _ = held_out
     src = tmp_path / "scan.bin"

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .engine import load_model, model_for_sensor
+from .engine import available_models, load_model, model_for_sensor
 from ...errors import CodecError
 from .pack import pack_latent, unpack_latent
 from .prior import RATES, pack_prior_latent, params_prior, prior_for_model
@@ -29,11 +29,25 @@ DEFAULT_RATE = 3
 DEFAULT_LATENT_BITS = 8  # when the model has no prior
 
 
+# The paper's Table II pair (L_MSE only, L_MSE + L_∂; same data and budget), when installed on
+# the model path: ``reccodec bench --codecs recnet-loss`` compares them (docs/MODEL_CARD.md).
+TABLE2_MODELS = {"mse": "recnet-kitti-t2-mse", "mse_grad": "recnet-kitti-t2-grad"}
+
+
+def loss_variants() -> dict | None:
+    """The bench's Table II hook: codec options of the two loss variants, or None unless both are installed."""
+    have = {mid for mid, _, _ in available_models()}
+    if not set(TABLE2_MODELS.values()) <= have:
+        return None
+    return {k: {"model": mid, "latent_bits": 8} for k, mid in TABLE2_MODELS.items()}
+
+
 @register_codec("recnet")
 class RecNetCodec(ImageCodec):
-    options = ("latent_bits", "rate", "level")
+    options = ("latent_bits", "rate", "level", "model")
 
     def __init__(self, latent_bits: int | None = None, rate: int | None = None, level: int = 19, model=None):
+        """``model``: a model id (default: the shipped model that fits the sensor) or a loaded model."""
         if latent_bits is not None and rate is not None:
             raise CodecError("--latent-bits and --rate cannot be combined (--rate codes the latent with the prior)")
         self.latent_bits = None if latent_bits is None else int(latent_bits)
@@ -43,11 +57,19 @@ class RecNetCodec(ImageCodec):
         if self.rate is not None and self.rate not in RATES:
             raise CodecError(f"--rate must be one of {', '.join(map(str, RATES))}, got {rate}")
         self.level = int(level)
-        self.model = model
+        if model is not None and not isinstance(model, str) and not hasattr(model, "encode"):
+            raise CodecError(f"model must be a RecNet model id, got {model!r}")
+        self.model_id = model if isinstance(model, str) else None
+        self.model = None if isinstance(model, str) else model
         self._empty = False
 
     def encode_image(self, image: RangeImage) -> tuple[dict, bytes]:
-        self.model = model_for_sensor(image.sensor)
+        if self.model_id is None:
+            self.model = model_for_sensor(image.sensor)
+        else:
+            self.model = load_model(self.model_id)
+            if not self.model.matches(image.sensor):
+                raise CodecError(f"RecNet model {self.model_id} was not trained for sensor {image.sensor.name}")
         self._empty = not image.mask.any()
         if self._empty:
             return {"empty": True}, b""  # nothing to rebuild: never let the decoder invent points

@@ -21,12 +21,12 @@ import numpy as np
 from ...errors import CodecError
 from ...sensor import Sensor
 
-__all__ = ["ShippedModel", "WEIGHTS_DIR", "available_models", "load_model", "model_for_sensor", "save_weights"]
+__all__ = ["ShippedModel", "WEIGHTS_DIR", "MODEL_PATH_ENV", "available_models", "load_model", "model_for_sensor", "save_weights"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
 _NAME = re.compile(r"^(?P<id>recnet-[a-z0-9-]+?)-(?P<sha>[0-9a-f]{12})\.npz$")
 _CACHE: dict[str, "ShippedModel"] = {}
-_BY_ID: dict[tuple[str, str, str], "ShippedModel"] = {}  # (weights folder, id, sha256) found before
+_BY_ID: dict[tuple, "ShippedModel"] = {}  # (model folders, id, sha256) found before
 
 
 _LOG_RMAX = float(np.log1p(120.0))  # reccodec.learn.model.R_MAX
@@ -283,15 +283,28 @@ def shipped_files(pattern: re.Pattern, directory: Path | None = None) -> list[tu
     return out
 
 
+MODEL_PATH_ENV = "RECCODEC_MODEL_PATH"
+
+
+def model_dirs() -> list[Path]:
+    """The weights folder, then the folders in ``$RECCODEC_MODEL_PATH`` (``os.pathsep``-separated):
+    models trained elsewhere, found by id like the shipped ones (which come first)."""
+    import os
+
+    extra = [Path(d) for d in os.environ.get(MODEL_PATH_ENV, "").split(os.pathsep) if d]
+    return [WEIGHTS_DIR] + [d for d in extra if d.resolve() != WEIGHTS_DIR.resolve()]
+
+
 def available_models() -> list[tuple[str, str, Path]]:
-    """(model id, sha256 prefix, path) of every weights file shipped."""
-    return shipped_files(_NAME)
+    """(model id, sha256 prefix, path) of every weights file shipped or on the model path."""
+    return [m for d in model_dirs() for m in shipped_files(_NAME, d)]
 
 
 def load_model(model_id: str | None = None, sha256: str | None = None) -> ShippedModel:
     """Load a shipped model by id (and optionally check its full sha256)."""
+    dirs = tuple(map(str, model_dirs()))
     if model_id is not None and sha256 is not None:  # a frame's model: no folder listing per frame
-        sm = _BY_ID.get((str(WEIGHTS_DIR), model_id, sha256))
+        sm = _BY_ID.get((dirs, model_id, sha256))
         if sm is not None and sm.path.is_file():
             return sm
     cands = [c for c in available_models() if model_id is None or c[0] == model_id]
@@ -320,7 +333,7 @@ def load_model(model_id: str | None = None, sha256: str | None = None) -> Shippe
             f"{sm.sha256[:12]}…; decode it with the reccodec release that made it"
         )
     if model_id is not None and sha256 is not None:
-        _BY_ID[(str(WEIGHTS_DIR), model_id, sha256)] = sm
+        _BY_ID[(dirs, model_id, sha256)] = sm
     return sm
 
 
