@@ -14,3 +14,16 @@ def median(v) -> float:
         return float(np.partition(v, k)[k])
     part = np.partition(v, (k - 1, k))
     return (float(part[k - 1]) + float(part[k])) / 2
+
+
+def median_int(v) -> float:
+    """:func:`median` of non-negative integers (column steps and the like) by counting; the same value."""
+    v = np.asarray(v)
+    if len(v) == 0 or not np.issubdtype(v.dtype, np.integer) or v.min() < 0 or v.max() > max(4 * len(v), 1 << 16):
+        return median(v)
+    cnt = np.cumsum(np.bincount(v))
+    k = len(v) // 2
+    hi = int(np.searchsorted(cnt, k, side="right"))  # the value at sorted index k
+    if len(v) % 2:
+        return float(hi)
+    return (int(np.searchsorted(cnt, k - 1, side="right")) + hi) / 2

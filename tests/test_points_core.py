@@ -126,3 +126,15 @@ def test_writer_emits_version_2_with_any_table():
     table = LaserTable.coerce({"elevations": list(np.linspace(2, -24, 64)), "azimuth_step": 0.09})
     blob, st = payload.encode(a[:, :3], a[:, 3], 0.01, table)
     assert blob[:4] == b"RPT\x02" and st["ring_coded"] > 0.9 * len(a)
+
+
+def test_counting_median_matches_median():
+    from reccodec.numeric import median, median_int
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 4, 7, 10, 1001, 20000):
+        for hi in (1, 3, 60, 5000):
+            v = rng.integers(0, hi, n)
+            assert median_int(v) == median(v), (n, hi)
+    assert median_int(np.array([0, 10**9])) == median(np.array([0, 10**9]))  # too sparse to count: same value
+    assert median_int(np.array([2.5, 1.0, 4.0])) == 2.5  # not integers: plain median

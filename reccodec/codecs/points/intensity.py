@@ -46,10 +46,14 @@ def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndar
         k = np.clip(np.round((v32.astype(np.float64) - lo) / scale), 0, (1 << bits) - 1).astype(np.int64)
         return LOSSY, scale, lo, k
     v64 = v32.astype(np.float64)
+    head = v64[:256]
     for s in _SCALES:
         if (hi - lo) / s > 2**31:
             continue
         base = np.round(lo / s)
+        kh = np.round(head / s) - base
+        if not (from_ints(GRID, s, base * s, kh.astype(np.int64)) == v32[:256]).all():
+            continue  # off the grid already in the first values
         k = np.round(v64 / s) - base
         if (from_ints(GRID, s, base * s, k.astype(np.int64)) == v32).all():
             return GRID, s, float(base * s), k.astype(np.int64)

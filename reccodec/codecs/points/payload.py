@@ -15,7 +15,7 @@ import numpy as np
 import zstandard
 
 from ...errors import CodecError
-from ...numeric import median
+from ...numeric import median_int
 from . import core, fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
@@ -202,7 +202,7 @@ def encode(
     dc = c - np.concatenate([[0], c[:-1]])
     dc[first] = c[first]
     pos_dc = dc[~first]
-    dtyp = int(median(pos_dc)) if len(pos_dc) else 1
+    dtyp = int(median_int(pos_dc)) if len(pos_dc) else 1
     dtyp = max(dtyp, 1)
     treset = 4 * dtyp
 
