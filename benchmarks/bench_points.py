@@ -92,7 +92,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per scan (minimum kept)")
     ap.add_argument("--no-draco", action="store_true")
     ap.add_argument("--cli", type=int, default=0, metavar="N", help="also time whole commands on N scans")
+    ap.add_argument("--breakdown", action="store_true", help="only print where the bits go at e=1cm, then stop")
     args = ap.parse_args()
+    if args.breakdown:
+        return breakdown(sorted(Path(args.data).glob("*.bin"))[: args.limit])
     keep_freed_memory()
     files = sorted(Path(args.data).glob("*.bin"))[: args.limit]
     if not files:
@@ -209,6 +212,64 @@ def main() -> None:
         print(f"  whole compress command, marginal wall time per scan over {min(args.cli, len(files))} scans: "
               f"reccodec --codec points (with latent) {ours:.1f} ms, DracoPy q{bits} {theirs:.1f} ms: "
               f"{theirs / ours:.2f}x (target >= 3) {'PASS' if theirs / ours >= 3 else 'MISS'}")
+
+
+def _ring_streams(xyz, inten, e):
+    """The ring arrays the payload encoder hands to the coding core."""
+    got, real = {}, core.encode
+
+    def capture(*a, **kw):
+        got["a"] = a
+        return real(*a, **kw)
+
+    core.encode = capture
+    try:
+        from reccodec.codecs.points import payload
+
+        payload.encode(xyz, inten, e, None)
+    finally:
+        core.encode = real
+    return got["a"]
+
+
+def _adaptive_bits(sym, ctx, alphabet):
+    """Bits per symbol of an adaptive frequency count per context (additive 1/2 prior)."""
+    counts: dict = {}
+    bits = 0.0
+    for s_, c_ in zip(sym.tolist(), ctx.tolist()):
+        t = counts.setdefault(c_, [np.zeros(alphabet), 0.0])
+        bits -= np.log2((t[0][s_] + 0.5) / (t[1] + 0.5 * alphabet))
+        t[0][s_] += 1
+        t[1] += 1
+    return bits / max(len(sym), 1)
+
+
+def breakdown(files):
+    """Where the bits go at e = 1 cm: geometry by component (each measured as the stream's size
+    minus its size with that component zeroed) and intensity against simple adaptive models."""
+    rows = []
+    for f in files:
+        a = np.fromfile(f, np.float32).reshape(-1, 4)
+        counts, dtyp, treset, c, R, X, Y, K, Kr = _ring_streams(np.ascontiguousarray(a[:, :3]), a[:, 3].copy(), 0.01)
+        n = len(c)
+        size = lambda *v: 8 * len(core.encode(counts, dtyp, treset, *v)) / n  # noqa: E731
+        z = np.zeros_like(X)
+        geo, no_x, no_y, no_r = size(c, R, X, Y), size(c, R, z, Y), size(c, R, X, z), size(c, np.full_like(R, 100), X, Y)
+        full = size(c, R, X, Y, K, Kr[:0] if Kr is not None else None)
+        k = np.asarray(K)
+        first = np.zeros(n, bool)
+        first[(np.cumsum(counts) - counts)[np.asarray(counts) > 0]] = True
+        kp = np.where(first, 0, np.roll(k, 1))
+        alpha = int(k.max()) + 1
+        rows.append((geo, geo - no_r, geo - no_x, geo - no_y, full - geo, _adaptive_bits(k, np.minimum(kp, 255), alpha)
+                     if alpha <= 4096 else float("nan"), 8 * intensity_anchor(a[:, 3]) / len(a)))
+        print(f"[{len(rows)}/{len(files)}] {f.name}", file=sys.stderr, flush=True)
+    m = np.mean(rows, axis=0)
+    print(f"{len(files)} scans, e = 1 cm, ring-coded points, bits per point (means)")
+    print(f"  geometry {m[0]:.2f}: range ~{m[1]:.2f}, elevation offset {m[2]:.2f}, azimuth offset {m[3]:.2f}, "
+          f"column steps and the rest ~{m[0] - m[1] - m[2] - m[3]:.2f}")
+    print(f"  intensity: coded {m[4]:.2f}; adaptive counts in the context of the previous value of the ring "
+          f"{m[5]:.2f}; zstd-19 of the values in file order {m[6]:.2f}")
 
 
 DRACO_LOOP = """

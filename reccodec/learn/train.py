@@ -18,6 +18,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -292,4 +293,4 @@ def export_weights(ckpt_path: str, model_id: str, out_dir=None, meta: dict | Non
     net.load_state_dict(ck["model"])
     info = {"steps": ck["step"], "history": ck.get("history", []), "grad_weight": ck.get("grad_weight", 1.0)}
     info.update(meta or {})
-    return save_weights(net, model_id, get_sensor(ck["sensor"]), info, out_dir or WEIGHTS_DIR)
+    return save_weights(net, model_id, get_sensor(ck["sensor"]), info, Path(out_dir) if out_dir else WEIGHTS_DIR)

@@ -407,18 +407,19 @@ def _resid(rho, z, t, o):
 
 
 def _median_mad(lab, v, n):
-    """Per label, the median of ``v`` and the median absolute deviation from it."""
-    o = np.lexsort((v, lab))
-    ls, vs = lab[o], v[o]
-    first = np.searchsorted(ls, np.arange(n))
-    last = np.searchsorted(ls, np.arange(n), side="right")
-    mid = np.clip((first + last - 1) // 2, 0, max(len(vs) - 1, 0))
-    med = np.where(last > first, vs[mid], 0.0)
+    """Per label, the median of ``v`` (elevations in degrees) and the median absolute deviation
+    from it; one sort of label·512 + value per statistic (exact to ~1e-10 degrees)."""
+    cnt = np.bincount(lab, minlength=n)
+    last = np.cumsum(cnt)
+    first = last - cnt
+    mid = np.clip((first + last - 1) // 2, 0, max(len(v) - 1, 0))
+    base = lab * 512.0
+    ks = np.sort(base + (v + 256.0))
+    med = np.where(cnt > 0, ks[mid] - np.arange(n) * 512.0 - 256.0, 0.0) if len(v) else np.zeros(n)
     dev = np.abs(v - med[lab])
-    o2 = np.lexsort((dev, lab))
-    ds = dev[o2]
-    mad = np.where(last > first, ds[mid], 0.0)
-    return med, mad
+    ds = np.sort(base + dev)
+    mad = np.where(cnt > 0, ds[mid] - np.arange(n) * 512.0, 0.0) if len(v) else np.zeros(n)
+    return med, np.maximum(mad, 0.0)
 
 
 def _no_offset(rho, z, lab, n, w):
