@@ -54,3 +54,19 @@ def test_mini_trains_exports_and_runs_in_the_numpy_engine(drive, tmp_path, monke
     assert out.header["model"]["id"] == "recnet-os1-32-test"
     dec, header = api.decompress(out.data)
     assert header["codec"] == "recnet" and len(dec) == int(np.count_nonzero(r > 0))
+
+
+def test_mse_only_variant_is_recorded(drive, tmp_path):
+    """--grad-weight 0 (the paper's L_MSE-only Table II variant) reaches the checkpoint and the export."""
+    import json
+
+    import torch
+
+    ck = tmp_path / "mse.pt"
+    cfg = TrainConfig(data=[str(drive)], out=str(ck), sensor="os1-32", variant="mini", steps=1, batch=2,
+                      threads=1, holdout="05:2", val_every=1000, grad_weight=0.0)
+    train(cfg)
+    assert torch.load(ck, weights_only=False)["grad_weight"] == 0.0
+    path = export_weights(str(ck), "recnet-os1-32-mse", out_dir=str(tmp_path / "models"))
+    with np.load(path) as z:
+        assert json.loads(str(z["__meta__"]))["grad_weight"] == 0.0
