@@ -233,10 +233,14 @@ def _cones(rho, z, lab, n, w=None, prior=0.05, sums=None):
 
     ``prior`` adds that share of the ring's weight as pseudo-points z = 0 at ρ = 0, pulling
     the offset towards 0 where the ring's ranges do not tell elevation and offset apart (a
-    ground ring seen at one range). ``sums``: (ρ, z, ρ², ρz) precomputed, for unit weights."""
-    if sums is not None:
+    ground ring seen at one range). ``sums``: (ρ, z, ρ², ρz) precomputed, for unit or 0/1 weights
+    (where w·ρ² = w·ρ·ρ exactly)."""
+    if sums is not None and w is None:
         S = np.bincount(lab, minlength=n).astype(np.float64)
         Sr, Sz, Srr, Srz = (np.bincount(lab, v, n) for v in sums)
+    elif sums is not None:
+        S = np.bincount(lab, w, n)
+        Sr, Sz, Srr, Srz = (np.bincount(lab, w * v, n) for v in sums)
     else:
         w = np.ones(len(rho)) if w is None else w
         S = np.bincount(lab, w, n)
@@ -286,8 +290,9 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
             med, mad = _median_mad(ll, el, n + 1)
             near_med = np.abs(el - med[ll]) <= 6.0 * mad[ll] + 0.5
         w *= near_med
+        sums = (rho, z, rho * rho, rho * z)  # w stays 0/1
         for _ in range(3):  # clip outliers at 2.5 sigma of each ring's elevation residual
-            t, o = _cones(rho, z, ll, n + 1, w)[:2] if use_offsets else _no_offset(rho, z, ll, n + 1, w)
+            t, o = _cones(rho, z, ll, n + 1, w, sums=sums)[:2] if use_offsets else _no_offset(rho, z, ll, n + 1, w)
             res = _resid(rho, z, t[ll], o[ll])
             res[~has] = 0.0
             sw = np.bincount(ll, w, n + 1)
@@ -347,7 +352,7 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         with np.errstate(invalid="ignore"):
             near = (row >= 0) & (np.abs(resid) <= np.maximum(thr, 2.0)[np.maximum(row, 0)])
         if it < 9 and np.count_nonzero(near) > 50:
-            ab = _sinusoid(q[near], resid[near])
+            ab = _sinusoid(q[:, 0][near], q[:, 1][near], rho[near], resid[near])
             if ab is not None and math.hypot(*ab) > 0.01:
                 roll, pitch = tilt if tilt is not None else (0.0, 0.0)
                 tilt = (roll - float(ab[0]), pitch + float(ab[1]))
@@ -387,11 +392,11 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
     return LaserFit(table, row, method, len(full_p), int(np.count_nonzero(on)), ranges=ranges)
 
 
-def _sinusoid(q, v):
-    """Least squares v ≈ α sin φ + β cos φ over the azimuths φ of the points q (normal equations)."""
-    h = np.hypot(q[:, 0], q[:, 1])
+def _sinusoid(x, y, h, v):
+    """Least squares v ≈ α sin φ + β cos φ over the azimuths φ of points (x, y), h = hypot(x, y)
+    (normal equations)."""
     ok = h > 0
-    s, c, v = q[ok, 1] / h[ok], q[ok, 0] / h[ok], v[ok]
+    s, c, v = y[ok] / h[ok], x[ok] / h[ok], v[ok]
     ss, sc, cc = float(s @ s), float(s @ c), float(c @ c)
     det = ss * cc - sc * sc
     if not det > 1e-9 * max(ss + cc, 1e-30) ** 2:
