@@ -66,6 +66,8 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
 @click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: pack the latent as float16 or per-channel integers + zstd instead of the prior.")
 @click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None, help="recnet: latent prior rate, 1 (smallest) to 5 (default 3).")
+@click.option("--model", "model_id", default=None, metavar="ID",
+              help="recnet: this model (shipped, or in a folder on $RECCODEC_MODEL_PATH) instead of the one that fits the sensor.")
 @click.option("--no-latent", is_flag=True, help="Do not embed the place-recognition latent (smaller range files).")
 @click.option("--format", "fmt", default=None, help="Input point format (overrides the suffix).")
 @click.option("-o", "--output", default=None, help="Output file (single input only; FILE.rec with a directory: an archive).")
@@ -85,7 +87,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--pose-topic", default=None, help="Bag: poses from this nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped or tf topic.")
 @click.option("--frames", "tf_frames", default=None, help="Bag: the tf transform to use as pose, parent:child (topic /tf by default).")
 @_common
-def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, level, latent_bits, rate, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
+def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, level, latent_bits, rate, model_id, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
                  as_archive, poses, calib, threads, engine, scheduler, resume, topic, pose_topic, tf_frames, quiet, verbose):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
 
@@ -109,7 +111,7 @@ def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, 
             return False
 
     opts = {"max_error": max_error, "level": level, "latent_bits": int(latent_bits) if latent_bits else None,
-            "rate": int(rate) if rate else None, "intensity_bits": intensity_bits,
+            "rate": int(rate) if rate else None, "model": model_id, "intensity_bits": intensity_bits,
             "no_intensity": True if no_intensity else None, "latent": not no_latent}
     from .bag_cmd import compress_bag, looks_like_bag
 

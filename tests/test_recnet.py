@@ -139,6 +139,14 @@ def test_model_option_and_model_path(tmp_path, held_out, monkeypatch):
     assert res.header["model"]["id"] == rc.TABLE2_MODELS["mse"]
     back, _ = api.decompress(res.data)
     assert len(back) > 30000
+    out = tmp_path / "cli.rec"
+    r = CliRunner().invoke(main, ["compress", "-q", "-f", "--codec", "recnet", "--model", rc.TABLE2_MODELS["mse"],
+                                  "--latent-bits", "8", str(held_out[0]), "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert api.decompress(out.read_bytes())[1]["model"]["id"] == rc.TABLE2_MODELS["mse"]
+    r = CliRunner().invoke(main, ["compress", "-q", "-f", "--codec", "points", "--model", "x", str(held_out[0]),
+                                  "-o", str(tmp_path / "p.rec")])
+    assert r.exit_code != 0 and "--model" in r.output
     monkeypatch.delenv(MODEL_PATH_ENV)
     with pytest.raises(CodecError, match="not installed"):
         api.decompress(res.data)
