@@ -211,7 +211,7 @@ def _cut_rings(p, u) -> np.ndarray:
         lab = np.floor(uk - c / 360.0).astype(np.int64)
         lab -= lab.min()
         n = int(lab.max()) + 1
-        t, o, _ = _cones(rho[::k], zk, lab, n, sums=[v[::k] for v in prods])
+        t, o, _ = _cones([v[::k] for v in prods], lab, n)
         tl = t[lab]
         res = ((zk - o[lab]) * ik - tl) / (1.0 + tl * tl)  # elevation residual, to first order
         return float(np.mean(np.minimum(res * res, 1e-3)))
@@ -228,26 +228,19 @@ def _cut_rings(p, u) -> np.ndarray:
 # fitting rings to labels
 
 
-def _cones(rho, z, lab, n, w=None, prior=0.05, sums=None):
-    """Per label, least squares z = t·ρ + o (closed form); returns (t, o, count).
+def _cones(sums, lab, n, w=None, prior=0.05):
+    """Per label, least squares z = t·ρ + o (closed form) from ``sums`` = (ρ, z, ρ², ρz) per
+    point, with unit weights or 0/1 weights ``w`` (so w·ρ² is w·ρ·ρ exactly); returns (t, o, count).
 
     ``prior`` adds that share of the ring's weight as pseudo-points z = 0 at ρ = 0, pulling
     the offset towards 0 where the ring's ranges do not tell elevation and offset apart (a
-    ground ring seen at one range). ``sums``: (ρ, z, ρ², ρz) precomputed, for unit or 0/1 weights
-    (where w·ρ² = w·ρ·ρ exactly)."""
-    if sums is not None and w is None:
+    ground ring seen at one range)."""
+    if w is None:
         S = np.bincount(lab, minlength=n).astype(np.float64)
         Sr, Sz, Srr, Srz = (np.bincount(lab, v, n) for v in sums)
-    elif sums is not None:
+    else:
         S = np.bincount(lab, w, n)
         Sr, Sz, Srr, Srz = (np.bincount(lab, w * v, n) for v in sums)
-    else:
-        w = np.ones(len(rho)) if w is None else w
-        S = np.bincount(lab, w, n)
-        Sr = np.bincount(lab, w * rho, n)
-        Sz = np.bincount(lab, w * z, n)
-        Srr = np.bincount(lab, w * rho * rho, n)
-        Srz = np.bincount(lab, w * rho * z, n)
     S0 = S * (1.0 + prior)
     den = S0 * Srr - Sr * Sr
     good = den > 1e-9 * np.maximum(S0 * Srr, 1e-300)
@@ -292,7 +285,7 @@ def _refine(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> L
         w *= near_med
         sums = (rho, z, rho * rho, rho * z)  # w stays 0/1
         for _ in range(3):  # clip outliers at 2.5 sigma of each ring's elevation residual
-            t, o = _cones(rho, z, ll, n + 1, w, sums=sums)[:2] if use_offsets else _no_offset(rho, z, ll, n + 1, w)
+            t, o = _cones(sums, ll, n + 1, w)[:2] if use_offsets else _no_offset(rho, z, ll, n + 1, w)
             res = _resid(rho, z, t[ll], o[ll])
             res[~has] = 0.0
             sw = np.bincount(ll, w, n + 1)
