@@ -68,7 +68,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None, help="recnet: latent prior rate, 1 (smallest) to 5 (default 3).")
 @click.option("--model", "model_id", default=None, metavar="ID",
               help="recnet: this model (shipped, or in a folder on $RECCODEC_MODEL_PATH) instead of the one that fits the sensor.")
-@click.option("--no-latent", is_flag=True, help="Do not embed the place-recognition latent (smaller range files).")
+@click.option("--no-latent", is_flag=True, help="Do not embed the place-recognition descriptors (latent and place code): smaller files.")
 @click.option("--format", "fmt", default=None, help="Input point format (overrides the suffix).")
 @click.option("-o", "--output", default=None, help="Output file (single input only; FILE.rec with a directory: an archive).")
 @click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")

@@ -96,21 +96,22 @@ def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits
     click.echo(f"{'protocol':8s} {'method':12s} {'queries':>7s} {'revisit':>7s} {'F1max':>6s} {'R@1':>6s} "
                f"{'R@1%':>6s} {'yaw_err':>7s}")
     for p, e in rep["protocols"].items():
-        for name in ("recnet", "scancontext"):
+        for name in [k for k in ("recnet", "recnet+place", "scancontext") if k in e]:
             m = e[name]
             click.echo(f"{p:8s} {name:12s} {m['n_queries']:7d} {m['n_revisit']:7d} {_fmt(m['f1max']):>6s} "
                        f"{_fmt(m['r1']):>6s} {_fmt(m['r1pct']):>6s} {_fmt(m.get('yaw_error_deg_median'), 1):>7s}")
         if not e["n_revisit"]:
             click.echo(f"{'':8s} ({e['recnet'].get('note', 'no revisits')})")
-        thr = e["recnet"].get("at_threshold")
-        if thr and e["n_revisit"]:
-            click.echo(f"{'':8s} recnet at ĉ >= {thr['threshold']:g}: precision {thr['precision']:.3f}, "
-                       f"recall {thr['recall']:.3f}")
+        for name in [k for k in ("recnet", "recnet+place") if k in e]:
+            thr = e[name].get("at_threshold")
+            if thr and e["n_revisit"]:
+                click.echo(f"{'':8s} {name} at ĉ >= {thr['threshold']:g}: precision {thr['precision']:.3f}, "
+                           f"recall {thr['recall']:.3f}")
     pr = rep.get("pairs")
     if pr and "recnet" in pr:
         click.echo(f"pairs: {pr['n_pos']} positives (consecutive, median {pr['pos_distance_m']['median']:.2f} m), "
                    f"{pr['n_neg']} negatives (> 20 m)")
-        for name in ("recnet", "scancontext"):
+        for name in [k for k in ("recnet", "recnet+place", "scancontext") if k in pr]:
             m = pr[name]
             line = (f"  {name:12s} AUC {_fmt(m['auc'])}  positives median {m['pos']['median']:.3f}  "
                     f"negatives median {m['neg']['median']:.3f} (p95 {m['neg']['p95']:.3f})")

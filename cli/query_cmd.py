@@ -37,13 +37,16 @@ def _is_rec(path: str) -> bool:
               help="Yaw rolls the query is encoded at (default 8; 1: no yaw search).")
 @click.option("--peer", default=None, metavar="URL", help="Query a peer (reccodec serve) instead of local files.")
 @click.option("--token", envvar="RECCODEC_TOKEN", default=None, help="Bearer token of the peer (or RECCODEC_TOKEN).")
+@click.option("--latent-only", is_flag=True,
+              help="Rank by the latent alone, without the place codes (as a peer's live index does).")
 @click.option("-q", "--quiet", is_flag=True, help="Only print errors and the ranking.")
-def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, peer, token, quiet):
+def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, peer, token, latent_only, quiet):
     """Find the scans of the database most similar to QUERY (.rec or a point file).
 
     A point file is projected and encoded with the shipped RecNet model; a .rec query uses its
     stored latent (its geometry gives the extra yaw rolls). Database scans are read from
-    headers and latents only. Each candidate gets its tail score ĉ, the estimated yaw of the
+    headers and latents only. When every frame (and the query) has a place code, the ranking
+    fuses it with the latent (docs/MODEL_CARD.md). Each candidate gets its tail score ĉ, the estimated yaw of the
     query relative to it (degrees, counter-clockwise), and its distance to the query when both
     poses are known (header meta.pose or the archive index). With --peer URL the query frame
     goes to a peer (reccodec serve) and is ranked against its map instead.
@@ -81,7 +84,7 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
         err("--prefilter must be >= 0 and --rolls between 1 and 64")
         sys.exit(EXIT_ERROR)
     try:
-        res = _run(query, paths, k, frame, fmt, prefilter, rolls)
+        res = _run(query, paths, k, frame, fmt, prefilter, rolls, latent_only)
     except RecError as exc:
         err(one_line(exc) if query in str(exc) else f"{query}: {one_line(exc)}")
         sys.exit(EXIT_ERROR)
@@ -124,7 +127,7 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
     sys.exit(status)
 
 
-def _run(query, paths, k, frame, fmt, prefilter, rolls):
+def _run(query, paths, k, frame, fmt, prefilter, rolls, latent_only=False):
     from reccodec.errors import InputError
     from reccodec.search.retrieve import LatentDB, query_from_points, query_from_rec
 
@@ -149,6 +152,8 @@ def _run(query, paths, k, frame, fmt, prefilter, rolls):
     if len(db) == 0:
         raise InputError(_empty(paths, db))
     t = time.perf_counter()
+    if latent_only:
+        q.place = None
     matches = db.search(q, k=k, prefilter=prefilter)
     return db, q, matches, time.perf_counter() - t
 

@@ -93,8 +93,9 @@ def compress(
 
     Non-finite points, and points the codec cannot place, are dropped and counted in
     ``result.stats``. An empty cloud gives a valid frame with no points. With ``latent``, the
-    header carries the RecNet latent descriptor for place recognition whatever the codec
-    (when a shipped model fits the sensor), so retrieval never decodes geometry.
+    header carries the place-recognition descriptors whatever the codec: the RecNet latent
+    (when a shipped model fits the sensor) and the place code (:mod:`reccodec.search.place`,
+    every sensor), so retrieval never decodes geometry.
     """
     if isinstance(xyz, Cloud):
         cloud_in = xyz
@@ -148,6 +149,10 @@ def compress(
             image = project(pts, sens)
         if image is not None:
             header.update(latent_descriptor(image))
+    if latent and len(pts):
+        from .search.place import place_header
+
+        header.update(place_header(pts))
     data = container.pack_frame(header, payload)
     return CompressResult(data, header, sens, stats, choice)
 

@@ -13,6 +13,7 @@ import pytest
 from reccodec import api
 from reccodec import container
 from reccodec.container import RecFile
+from reccodec.search.place import place_code, unpack_place
 
 from pathlib import Path
 
@@ -73,6 +74,11 @@ def _points_frame() -> bytes:
                         max_error=0.01, source=src, latent=False).data
 
 
+def _place_frame() -> bytes:
+    """A frame with a place code and no latent (no RecNet model fits a VLP-16): the header's ``place`` map."""
+    return api.compress(_small_cloud(), codec="range", sensor="vlp16", max_error=0.05).data
+
+
 VECTORS = {
     "frame_v1.rec": _container_frame,
     "archive_v1.rec": _archive,
@@ -81,6 +87,7 @@ VECTORS = {
     # points_v1.rec and points_writer_v1.rec (the same cloud, points payload version 1) stay
     # reader vectors; this one pins the writer's payload version 2.
     "points_writer_v2.rec": _points_frame,
+    "place_v1.rec": _place_frame,
 }
 
 
@@ -119,6 +126,10 @@ def test_reader_decodes_golden(regen_golden):
         wcloud, _ = api.decompress_cloud((GOLDEN / name).read_bytes())
         got[name] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
                      "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
+    _, plh = api.decompress((GOLDEN / "place_v1.rec").read_bytes())
+    code = np.rint(unpack_place(plh["place"]) / plh["place"]["step"]).astype(np.int8)
+    got["place_v1.rec"] = {"place_sha256": hashlib.sha256(code.tobytes()).hexdigest()}
+    assert "latent" not in plh and np.array_equal(code, place_code(_small_cloud()))
     if regen_golden:
         manifest_path.write_text(json.dumps(got, indent=2) + "\n")
     manifest = json.loads(manifest_path.read_text())

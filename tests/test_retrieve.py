@@ -150,8 +150,9 @@ def test_single_roll_misses_opposite_revisit(db_dir, model):
     (the latent columns are not circular in yaw)."""
     d, files = db_dir
     db = LatentDB.from_paths([d])
-    rolled = db.search(query_from_points(model, _rot(_pts(0), 180.0), rolls=8), k=1)[0]
-    single = db.search(query_from_points(model, _rot(_pts(0), 180.0), rolls=1), k=7)
+    # the latent alone (place=None): a place code would find it at any roll
+    rolled = db.search(query_from_points(model, _rot(_pts(0), 180.0), rolls=8, place=None), k=1)[0]
+    single = db.search(query_from_points(model, _rot(_pts(0), 180.0), rolls=1, place=None), k=7)
     s_single = {m.entry.label: m.score for m in single}[str(files[0])]
     assert rolled.score > s_single + 0.1
 

@@ -262,7 +262,8 @@ def test_query_matches_local_query(peer_at, frames, tmp_path):
     q = tmp_path / "q.rec"
     q.write_bytes(_frame(20, 1, 5, rot_deg=30.0))
     cli = _cli()
-    local = CliRunner().invoke(cli, ["query", str(q), "--db", p.path, "--json", "-k", "4"])
+    # a peer's live index ranks by the latent alone
+    local = CliRunner().invoke(cli, ["query", str(q), "--db", p.path, "--json", "-k", "4", "--latent-only"])
     assert local.exit_code == 0, local.output
     p2 = peer_at()
     remote = CliRunner().invoke(cli, ["query", str(q), "--peer", p2.url, "--json", "-k", "4"])

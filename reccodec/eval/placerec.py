@@ -318,16 +318,22 @@ def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8,
 
 
 # --------------------------------------------------------------------------- evaluation
-def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, progress=None):
+def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, progress=None, places=None):
     """Per protocol: rank-key matrix (tail ĉ for reranked candidates) and yaw matrix; tail
-    scores are shared between protocols."""
+    scores are shared between protocols. With ``places`` (N×R×S place-code heights) and a
+    learned descriptor tail, also the fused matrices and yaws of a search with place codes
+    (the latent's candidates and the place code's nearest ring keys, :meth:`LatentDB.place_scores`)."""
     from ..search.retrieve import LatentDB, Query, col_px
 
-    db = LatentDB.from_latents(model, enc.latents)
+    db = LatentDB.from_latents(model, enc.latents, places=places)
     n = len(enc.latents)
     tail = np.full((n, n), np.nan, np.float32)
     yaw = np.full((n, n), np.nan, np.float32)
     out = {p: np.full((n, n), -np.inf, np.float32) for p in masks}
+    fuse = places is not None and db.learned
+    fused = {p: np.full((n, n), -np.inf, np.float32) for p in masks} if fuse else None
+    fz = np.full((n, n), np.nan, np.float32)
+    fyaw = np.full((n, n), np.nan, np.float32)
     W = model.net.input_hw[1]
     cp = col_px(model.net)
     for i in range(n):
@@ -338,7 +344,7 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
             continue
         z = enc.rolls[i].astype(np.float32)
         z[0] = enc.latents[i]
-        q = Query(z, enc.rolls_px, W, cp)
+        q = Query(z, enc.rolls_px, W, cp, place=None if places is None else places[i])
         pf, per = db.prefilter(q)
         for p, valid in rows.items():
             cand = np.flatnonzero(valid)
@@ -354,9 +360,24 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
             row = out[p][i]
             row[cand] = pf[cand] - 4.0  # below every tail score
             row[sel] = tail[i, sel]
+            if fuse:
+                sel = np.union1d(sel, db._ring_top(q, cand))
+                todo = sel[np.isnan(fz[i, sel])]
+                if len(todo):
+                    fz[i, todo], fyaw[i, todo] = db.place_scores(q, todo)
+                row = fused[p][i]
+                row[cand] = pf[cand] - 4.0
+                row[sel] = fz[i, sel]
         if progress is not None:
             progress(1)
-    return out, tail, yaw, db
+    return out, tail, yaw, db, (fused, fz, fyaw)
+
+
+def stored_places(sc: np.ndarray) -> np.ndarray:
+    """Scan Context grids as a frame's place code holds them (int8 steps of ``place.STEP``)."""
+    from ..search.place import STEP
+
+    return (np.clip(np.rint(np.asarray(sc, np.float32) / STEP), -127, 127) * np.float32(STEP)).astype(np.float32)
 
 
 def _pair_scores_recnet(enc, db, model, pairs, tail):
@@ -380,6 +401,24 @@ def _pair_scores_recnet(enc, db, model, pairs, tail):
         for j in js:
             res[(i, int(j))] = float(tail[i, j])
     return [res[(int(i), int(j))] for i, j in pairs]
+
+
+def _pair_scores_place(enc, db, model, pairs, fz, places) -> list[float]:
+    """Fused ĉ (place code and latent descriptor) of each (query, entry) pair."""
+    from ..search.retrieve import Query, col_px
+
+    W, cp = model.net.input_hw[1], col_px(model.net)
+    by_q: dict[int, list[int]] = {}
+    for i, j in pairs:
+        by_q.setdefault(int(i), []).append(int(j))
+    for i, js in by_q.items():
+        js = np.array(js)
+        todo = js[np.isnan(fz[i, js])]
+        if len(todo):
+            z = enc.rolls[i].astype(np.float32)
+            z[0] = enc.latents[i]
+            fz[i, todo] = db.place_scores(Query(z, enc.rolls_px, W, cp, place=places[i]), todo)[0]
+    return [float(fz[int(i), int(j)]) for i, j in pairs]
 
 
 def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str | None = None, *,
@@ -411,12 +450,16 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
              for p in protocols}
     log(f"encoded {n} scans in {t_enc:.1f} s{' (cache)' if enc.seconds.get('cached') else ''}; scoring")
     t1 = time.perf_counter()
-    rec_mats, tail, yaw, db = _recnet_matrices(enc, model, masks, prefilter)
+    places = stored_places(enc.sc)
+    rec_mats, tail, yaw, db, (fused, fz, fyaw) = _recnet_matrices(enc, model, masks, prefilter, places=places)
     t_rec = time.perf_counter() - t1
     t2 = time.perf_counter()
     sc_dist, sc_shift = sc_distance_matrix(enc.sc, enc.sc)
     t_sc = time.perf_counter() - t2
     sc_score = 1.0 - sc_dist
+    methods = [("recnet", rec_mats, yaw, threshold)]
+    if fused is not None:  # the files' place codes (quantized Scan Context) fused with the latent descriptor
+        methods.append(("recnet+place", fused, fyaw, threshold))
     report = {
         "dataset": os.path.abspath(root), "sequence": sequence, "scans": n,
         "duration_s": float(enc.times.max() - enc.times.min()) if n else 0.0,
@@ -432,8 +475,8 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
         lg = p == "logg3d"
         neg = NEG_RADIUS if lg else None
         entry = {}
-        for name, S, Y, thr in (("recnet", rec_mats[p], yaw, threshold),
-                                ("scancontext", sc_score, shift_to_yaw(sc_shift), None)):
+        for name, S, Y, thr in [(k, M[p], y, t) for k, M, y, t in methods] + \
+                [("scancontext", sc_score, shift_to_yaw(sc_shift), None)]:
             m = evaluate_matrix(S, D, masks[p], POS_RADIUS, neg, lg, thr)
             top = m.pop("_top", None)
             if top is not None:
@@ -452,10 +495,12 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
         P, N, cross, _ = known_pairs(pos3, enc.frames)
         if P and N:
             allp = P + N
-            rec = _pair_scores_recnet(enc, db, model, allp, tail)
-            scs = [float(sc_score[i, j]) for i, j in allp]
-            report["pairs"] = pairs_report({"recnet": rec, "scancontext": scs}, P, N, D, cross)
-            report["pairs"]["_scores"] = {"recnet": rec, "scancontext": scs, "n_pos": len(P)}
+            scores = {"recnet": _pair_scores_recnet(enc, db, model, allp, tail)}
+            if fused is not None:
+                scores["recnet+place"] = _pair_scores_place(enc, db, model, allp, fz, places)
+            scores["scancontext"] = [float(sc_score[i, j]) for i, j in allp]
+            report["pairs"] = pairs_report(scores, P, N, D, cross)
+            report["pairs"]["_scores"] = dict(scores, n_pos=len(P))
         else:
             report["pairs"] = {"n_pos": len(P), "n_neg": len(N), "note": "no positive or no negative pairs"}
     if out_dir:
@@ -480,8 +525,8 @@ def write_outputs(report: dict, out_dir: str) -> list[str]:
         if plt is None or not entry.get("n_revisit"):
             continue
         fig, ax = plt.subplots(figsize=(5, 4))
-        for name, style in (("recnet", "-"), ("scancontext", "--")):
-            m = entry[name]
+        for name, style in (("recnet", "-"), ("recnet+place", "-."), ("scancontext", "--")):
+            m = entry.get(name, {})
             if m.get("pr") and m.get("f1max") is not None:
                 ax.plot(m["pr"]["recall"], m["pr"]["precision"], style,
                         label=f"{name} (F1max {m['f1max']:.3f}, R@1 {m['r1']:.3f})")
@@ -500,8 +545,9 @@ def write_outputs(report: dict, out_dir: str) -> list[str]:
     ps = report.get("pairs", {}).get("_scores")
     if ps and plt is not None:
         k = ps["n_pos"]
-        fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-        for ax, name in zip(axes, ("recnet", "scancontext")):
+        names = [k for k in ("recnet", "recnet+place", "scancontext") if k in ps]
+        fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.5))
+        for ax, name in zip(axes, names):
             v = np.asarray(ps[name])
             bins = np.linspace(min(0.0, v.min()), 1.0, 31)
             ax.hist(v[:k], bins, alpha=0.6, density=True, label=f"≤ {POS_RADIUS:g} m (consecutive)")

@@ -1,38 +1,37 @@
 """Place recognition on RecNet latents: ĉ = T(β_query, β_map), the tail of Sec. III-D of the paper.
 
-A :class:`LatentDB` holds the latents of `.rec` files, directories and archives, read from the
-frame headers (``range`` frames carry a descriptor there) or from ``recnet`` payloads (the
-payload *is* the latent); geometry is never decoded. A query is scored against the whole
-database by a cheap prefilter and a batched tail call on the best candidates.
+A :class:`LatentDB` holds the latents of `.rec` files, directories and archives, read from the frame headers
+(``range`` frames carry a descriptor there) or from ``recnet`` payloads (the payload *is* the latent);
+geometry is never decoded. A query is scored against the whole database by a cheap prefilter and a batched
+tail call on the best candidates. When every entry and the query have a place code (:mod:`.place`), its
+nearest ring keys join the candidates and ĉ is the fused score of place code and latent descriptor.
 
-Prefilter. The standardised pooled descriptors are held as int8 rows (one scale per row) and
-dotted with the query in exact integer sums; the entries that the int8 values, within their
-error bound, cannot place on either side of the cut are rescored from the float32 descriptors,
-so the reranked set and its prefilter values are those of the float32 formulation.
+Prefilter. The standardised pooled descriptors are held as int8 rows (one scale per row) and dotted with the
+query in exact integer sums; the entries that the int8 values, within their error bound, cannot place on
+either side of the cut are rescored from the float32 descriptors, so the reranked set and its prefilter values
+are those of the float32 formulation.
 
-Descriptor tails. When the model's tail is a learned :class:`~reccodec.learn.model.DescriptorTail`
-(a shipped ``tail-*.npz`` of kind ``descriptor``), its unit descriptors H(β) replace the pooled
-ones (compared as they are, without the database standardisation), ĉ of the reranked entries is
-its calibrated exact cosine, and the coarse pass is skipped (H already has C values).
+Descriptor tails. When the model's tail is a learned :class:`~reccodec.learn.model.DescriptorTail` (a shipped
+``tail-*.npz`` of kind ``descriptor``), its unit descriptors H(β) replace the pooled ones (compared as they
+are, without the database standardisation), ĉ of the reranked entries is its calibrated exact cosine, and the
+coarse pass is skipped (H already has C values).
 
-Coarse pass. On a large map (more than ``coarse_keep`` candidates, 1024 by default) a cheaper,
-yaw-invariant pass runs first: the per-channel means of the latent (C values, float16; the
-pooled descriptor at one block), standardised and compared by cosine like the prefilter. Only
-its best ``coarse_keep`` candidates go on to the prefilter, so a query's cost stops growing
-with the map beyond C values per entry. A map no larger than ``coarse_keep`` is unaffected.
+Coarse pass. On a large map (more than ``coarse_keep`` candidates, 1024 by default) a cheaper, yaw-invariant
+pass runs first: the per-channel means of the latent (C values, float16; the pooled descriptor at one block),
+standardised and compared by cosine like the prefilter. Only its best ``coarse_keep`` candidates go on to the
+prefilter, so a query's cost stops growing with the map beyond C values per entry. A map no larger than
+``coarse_keep`` is unaffected.
 
-Yaw. The encoder's convolutions are not circular: its width stride is 8, so rolling the range
-image by 8 columns shifts the 64 latent columns *linearly* by one (exactly, away from the
-ends), and a latent column summarises a ~158° window of the front ~200° of the scan. A circular
-shift of the latent therefore does not model a large yaw change (a 180° revisit shares only a
-few columns). The query is instead encoded at ``rolls`` evenly spaced yaw rolls of its range
-image (8 by default: 45° apart), and each candidate is aligned to the best roll by a residual
-linear column shift found by normalised cross-correlation.
+Yaw. The encoder's convolutions are not circular: its width stride is 8, so rolling the range image by 8
+columns shifts the 64 latent columns *linearly* by one (exactly, away from the ends), and a latent column
+summarises a ~158° window of the front ~200° of the scan. A circular shift of the latent therefore does not
+model a large yaw change (a 180° revisit shares only a few columns). The query is instead encoded at ``rolls``
+evenly spaced yaw rolls of its range image (8 by default: 45° apart), and each candidate is aligned to the
+best roll by a residual linear column shift found by normalised cross-correlation.
 
-Yaw convention. ``yaw_deg`` is the heading of the query sensor relative to the matched scan,
-counter-clockwise about z, in (−180, 180]: a query taken by the same sensor turned left by ψ
-reports +ψ; rotating the query's points by +α about z reports −α. One latent column is
-8 image columns (3.2° at 900 columns).
+Yaw convention. ``yaw_deg`` is the heading of the query sensor relative to the matched scan, counter-clockwise
+about z, in (−180, 180]: a query taken by the same sensor turned left by ψ reports +ψ; rotating the query's
+points by +α about z reports −α. One latent column is 8 image columns (3.2° at 900 columns).
 """
 
 from __future__ import annotations
@@ -47,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
+from .place import PlaceIndex, header_place, place_heights, place_int8
 from .descriptors import (CoarseIndex, PackedRows, _guard_sd, _normalize_rows, dot_int8, learned_descriptor,
                           pooled_descriptor, quantize_rows)
 
@@ -58,6 +58,7 @@ __all__ = [
 
 DEFAULT_ROLLS = 8
 DEFAULT_PREFILTER = 32  # candidates reranked by the tail (bench_query.py: recall against latency)
+PLACE_CANDIDATES = 100  # nearest place-code ring keys reranked beside the latent prefilter's candidates
 COARSE_KEEP = 1024  # candidates the coarse pass hands to the prefilter on larger maps
 _CHUNK = 512
 
@@ -85,6 +86,7 @@ class Entry:
     timestamp: float | None = None
     codec: str = ""
     archive: bool = False
+    place: np.ndarray | None = field(default=None, repr=False, compare=False)  # R×S heights (m)
 
     @property
     def label(self) -> str:
@@ -125,6 +127,7 @@ class Query:
     label: str = ""
     path: str | None = None
     frame: int = 0
+    place: np.ndarray | None = None  # R×S place code heights (:mod:`.place`), when the query has one
     _feat: tuple | None = field(default=None, repr=False, compare=False)
     _desc: tuple | None = field(default=None, repr=False, compare=False)
 
@@ -204,6 +207,8 @@ def query_from_points(model, xyz: np.ndarray, rolls: int = DEFAULT_ROLLS, **info
     pts = pts[np.isfinite(pts[:, :3]).all(axis=1), :3]
     if not len(pts):
         raise InputError("the query has no finite points")
+    if "place" not in info:
+        info["place"] = place_heights(pts)
     return encode_query(model, project(pts, model.sensor).range, rolls, **info)
 
 
@@ -225,7 +230,8 @@ def query_from_rec(path, frame: int = 0, model=None, rolls: int = DEFAULT_ROLLS,
         if model is not None and model.sha256 != m.sha256:
             raise CodecError(f"{path}: made with model {m.id} {m.sha256[:12]}, not {model.id} {model.sha256[:12]}")
         e = entries[0]
-        info = dict(pose=e.pose, timestamp=e.timestamp, label=e.label, path=os.path.abspath(path), frame=frame)
+        info = dict(pose=e.pose, timestamp=e.timestamp, label=e.label, path=os.path.abspath(path), frame=frame,
+                    place=e.place)
         if not decode or rolls <= 1:
             return query_from_latent(m, lats[0], **info), m
         img = _decode_range(rf.read_frame(frame), m)
@@ -310,7 +316,8 @@ def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
         ts = _as_time(meta.get("timestamp")) if "timestamp" in meta else None
         if ts is None and "timestamp" in ie:
             ts = _as_time(ie["timestamp"])
-        entries.append(Entry(os.path.abspath(rf.path), i, pose, ts, str(h.get("codec", "")), rf.archive))
+        entries.append(Entry(os.path.abspath(rf.path), i, pose, ts, str(h.get("codec", "")), rf.archive,
+                             header_place(h)))
         lats.append(z)
         models.append(m)
 
@@ -339,7 +346,7 @@ def _expand(paths) -> list[str]:
 
 # --------------------------------------------------------------------------- database
 @dataclass
-class LatentDB:
+class LatentDB(PlaceIndex):
     """Latents (float16, N×C×W) of one RecNet model, with their entries and prefilter descriptors."""
 
     model: object
@@ -355,7 +362,11 @@ class LatentDB:
     _dscale: np.ndarray | None = field(default=None, repr=False)
     _raw: np.ndarray | None = field(default=None, repr=False)
     _coarse: CoarseIndex | None = field(default=None, repr=False)
+    _pparts: list = field(default_factory=list, repr=False)  # per-entry int8 place codes (None: none)
+    _pl: np.ndarray | None = field(default=None, repr=False)  # N×R×S int8, when every entry has one
+    _rk: np.ndarray | None = field(default=None, repr=False)  # N×R ring keys of _pl
     coarse_keep: int = COARSE_KEEP
+    place_candidates: int = PLACE_CANDIDATES
 
     # ---- building
     @classmethod
@@ -386,19 +397,26 @@ class LatentDB:
         return db
 
     @classmethod
-    def from_latents(cls, model, latents: np.ndarray, entries: list[Entry] | None = None) -> "LatentDB":
+    def from_latents(cls, model, latents: np.ndarray, entries: list[Entry] | None = None,
+                     places: np.ndarray | None = None) -> "LatentDB":
+        """Database of N×C×W latents (and optionally N×R×S place-code heights)."""
         db = cls(model)
         z = np.asarray(latents)
         db._parts.append(z.astype(np.float16))
         db.entries = list(entries) if entries is not None else [Entry(f"#{i}", i) for i in range(len(z))]
         if len(db.entries) != len(z):
             raise InputError("entries and latents differ in length")
+        src = places if places is not None else [e.place for e in db.entries]
+        if len(src) != len(z):
+            raise InputError("places and latents differ in length")
+        db._pparts.extend(None if p is None else place_int8(p) for p in src)
         return db
 
     def add(self, latent: np.ndarray, entry: Entry | None = None) -> int:
         z = np.asarray(latent, dtype=np.float32)
         self._parts.append(z[None].astype(np.float16))
         self.entries.append(entry or Entry(f"#{len(self.entries)}", len(self.entries)))
+        self._pparts.append(None if self.entries[-1].place is None else place_int8(self.entries[-1].place))
         return len(self.entries) - 1
 
     def __len__(self) -> int:
@@ -407,6 +425,7 @@ class LatentDB:
     def _finalize(self) -> None:
         if not self._parts:
             return
+        self._finalize_places()
         parts = ([self._lat] if self._lat is not None else []) + self._parts
         self._lat = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
         self._parts = []
@@ -521,8 +540,13 @@ class LatentDB:
             if len(query.latents) > 1:  # the rolls are ranked by the float32 values
                 pf[sel], per[sel] = self.exact_prefilter(query, sel)
                 out.prefilter[sel] = pf[sel]
+        if fuse := self.learned and query.place is not None and self.has_places:  # + nearest ring keys
+            sel = np.union1d(sel, self._ring_top(query, cand))
+            out.prefilter[sel] = pf[sel]
         sc, yaw, rp, sh = self.tail_scores(query, sel, per[sel], rolls_per_candidate, max_shift)
         out.score[sel], out.yaw_deg[sel], out.roll_px[sel], out.shift_cols[sel] = sc, yaw, rp, sh
+        if fuse:
+            out.score[sel], out.yaw_deg[sel] = self.place_scores(query, sel)
         return out
 
     def coarse_top(self, query: Query, cand: np.ndarray, keep: int) -> np.ndarray:

@@ -1,0 +1,113 @@
+"""Fit the fused place score of :mod:`reccodec.search.place` on validation drives.
+
+    python -m reccodec.learn.place_fit --drive runs/sim915 [--drive ...]
+
+For every query of the paper, LoGG3D and OT protocols (``eval-pr`` with ``--map-seconds 20``)
+the candidates are those a search with place codes reranks: the latent prefilter's best 48 and
+the place code's 100 nearest ring keys. The latent weight w is chosen by the mean F1max over
+the protocols (grid ``--weights``); then (a, b) of ĉ = σ(a·f + b) by least squares against
+exp(−d / 10 m) (the place loss's target, as for the descriptor tail), and (a₀, b₀) likewise for
+the place similarity alone over its 100 ring-key candidates. Prints the constants to store in
+``reccodec/search/place.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+
+def _collect(root: str, prefilter: int = 48):
+    from ..codecs.recnet.engine import model_for_sensor
+    from ..eval import placerec as P
+    from ..search.retrieve import LatentDB, Query, col_px
+    from ..sensor import get_sensor
+
+    model = model_for_sensor(get_sensor("kitti-hdl64"))
+    model.use_tail("latest")
+    enc = P.encode_sequence(root, "00", model, 8, 6, None, None, 3)
+    places = P.stored_places(enc.sc)
+    db = LatentDB.from_latents(model, enc.latents, places=places)
+    n = len(enc.frames)
+    pos = enc.poses[:, :3, 3]
+    D = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    masks = {p: P.protocol_mask(p, enc.times, enc.frames, 20.0, 30.0, 100) for p in P.PROTOCOLS}
+    W, cp = model.net.input_hw[1], col_px(model.net)
+    fused_c = {p: np.zeros((n, n), bool) for p in masks}
+    place_c = {p: np.zeros((n, n), bool) for p in masks}
+    sim = np.full((n, n), np.nan)
+    cos = np.full((n, n), np.nan)
+    for i in range(n):
+        rows = {p: m[i] for p, m in masks.items() if m[i].any()}
+        if not rows:
+            continue
+        z = enc.rolls[i].astype(np.float32)
+        z[0] = enc.latents[i]
+        q = Query(z, enc.rolls_px, W, cp, place=places[i])
+        pf, _ = db.prefilter(q)
+        for p, valid in rows.items():
+            cand = np.flatnonzero(valid)
+            ring = db._ring_top(q, cand)
+            sel = np.union1d(cand[np.argsort(-pf[cand], kind="stable")[:prefilter]], ring)
+            todo = sel[np.isnan(sim[i, sel])]
+            if len(todo):
+                sim[i, todo], _, cos[i, todo] = db.place_parts(q, todo)
+            fused_c[p][i, sel] = True
+            place_c[p][i, ring] = True
+    return D, masks, sim, cos, fused_c, place_c
+
+
+def _fit_ab(f: np.ndarray, d: np.ndarray) -> tuple[float, float]:
+    import torch
+
+    x, t = torch.tensor(f), torch.tensor(np.exp(-d / 10.0))
+    ab = torch.tensor([8.0, -6.0], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([ab], max_iter=200, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = ((torch.sigmoid(ab[0] * x + ab[1]) - t) ** 2).mean()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return float(ab[0].detach()), float(ab[1].detach())
+
+
+def main(argv=None) -> int:
+    from ..eval import placerec as P
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--drive", action="append", required=True, help="KITTI-layout drive with poses")
+    ap.add_argument("--weights", default="0,0.05,0.1,0.15,0.2,0.3")
+    args = ap.parse_args(argv)
+    runs = [_collect(r) for r in args.drive]
+    best = None
+    for w in [float(v) for v in args.weights.split(",")]:
+        f1 = []
+        for D, masks, sim, cos, fc, _ in runs:
+            for p in P.PROTOCOLS:
+                lg = p == "logg3d"
+                S = np.where(fc[p], sim + w * np.nan_to_num(cos), -10.0)
+                f1.append(P.evaluate_matrix(S, D, masks[p], 3.0, 20.0 if lg else None, lg, None, False)["f1max"] or 0)
+        print(f"w {w:g}: F1max " + " ".join(f"{v:.3f}" for v in f1) + f"  mean {np.mean(f1):.4f}")
+        if best is None or np.mean(f1) > best[1]:
+            best = (w, float(np.mean(f1)))
+    w = best[0]
+    fx, dx, px, pd = [], [], [], []
+    for D, masks, sim, cos, fc, pc in runs:
+        anyf = np.logical_or.reduce([fc[p] for p in P.PROTOCOLS])
+        anyp = np.logical_or.reduce([pc[p] for p in P.PROTOCOLS])
+        fx.append(sim[anyf] + w * cos[anyf])
+        dx.append(D[anyf])
+        px.append(sim[anyp])
+        pd.append(D[anyp])
+    a, b = _fit_ab(np.concatenate(fx), np.concatenate(dx))
+    a0, b0 = _fit_ab(np.concatenate(px), np.concatenate(pd))
+    print(f"LATENT_WEIGHT = {w:g}\nFUSED_AB = ({a:.4f}, {b:.4f})\nPLACE_AB = ({a0:.4f}, {b0:.4f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,183 @@
+"""The place code: a quantized Scan Context stored in every frame's header beside the RecNet latent.
+
+The latent alone does not tell places apart as well as the layout of far structure does (the
+model card measures it), so each frame also carries the polar max-height grid of
+:mod:`.scancontext` (20 rings × 60 sectors over 80 m, heights + 2 m) as int8 steps of 0.1 m,
+zstd-coded: ~0.5 kB. It is computed from the cloud itself, so it exists for every sensor, with
+or without a RecNet model.
+
+Search fuses the two (:func:`fused_score`): f = s_place + w·cos(H), s_place = 1 − the Scan
+Context distance (min over sector shifts), cos(H) the learned descriptor cosine of the latents;
+ĉ = σ(a·f + b) is calibrated like the descriptor tail (ĉ ≈ exp(−d / 10 m)). Where only place
+codes exist, ĉ = σ(a₀·s_place + b₀). ``python -m reccodec.learn.place_fit`` fitted w, (a, b)
+and (a₀, b₀) on a validation drive (docs/MODEL_CARD.md). docs/FORMAT.md specifies the header map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import CodecError, RecError
+from .scancontext import LIDAR_HEIGHT, MAX_RADIUS, RINGS, SECTORS, scan_context, sc_distance_matrix
+
+__all__ = ["KIND", "STEP", "place_code", "place_heights", "pack_place", "place_header", "unpack_place", "place_similarity",
+           "fused_value", "fused_score", "place_score", "PlaceIndex", "header_place", "place_int8", "LATENT_WEIGHT"]
+
+KIND = "scancontext"
+STEP = 0.1  # metres per int8 step of the stored heights
+LATENT_WEIGHT = 0.1  # w: weight of the latent descriptor cosine in the fused score
+FUSED_AB = (22.1587, -13.6906)  # (a, b) of ĉ = σ(a·f + b) for the fused score
+PLACE_AB = (24.0944, -13.6516)  # (a₀, b₀) for place codes alone
+_LEVEL = 19
+
+
+def place_code(xyz: np.ndarray) -> np.ndarray:
+    """RINGS×SECTORS int8 place code of an N×3 cloud (sensor frame): round(height / STEP), clipped to ±127."""
+    d = scan_context(xyz, RINGS, SECTORS, MAX_RADIUS, LIDAR_HEIGHT)
+    return np.clip(np.rint(d / STEP), -127, 127).astype(np.int8)
+
+
+def place_heights(xyz: np.ndarray) -> np.ndarray:
+    """The place code of a cloud as the heights (m) a reader gets back: float32 RINGS×SECTORS."""
+    return place_code(xyz).astype(np.float32) * np.float32(STEP)
+
+
+def pack_place(code: np.ndarray) -> dict:
+    """The header's ``place`` map of an int8 place code."""
+    import zstandard
+
+    code = np.ascontiguousarray(code, dtype=np.int8)
+    return {"kind": KIND, "shape": [int(code.shape[0]), int(code.shape[1])], "max_radius": MAX_RADIUS,
+            "height_offset": LIDAR_HEIGHT, "step": STEP, "encoding": "zstd",
+            "data": zstandard.ZstdCompressor(level=_LEVEL).compress(code.tobytes())}
+
+
+def place_header(xyz: np.ndarray) -> dict:
+    """Header key ``place`` for a cloud."""
+    return {"place": pack_place(place_code(xyz))}
+
+
+def unpack_place(m) -> np.ndarray:
+    """RINGS×SECTORS float32 heights (m) of a header ``place`` map; :class:`CodecError` if malformed
+    or of a kind or grid this reader does not compare."""
+    import zstandard
+
+    if not isinstance(m, dict):
+        raise CodecError("place code: not a map")
+    if m.get("kind") != KIND or m.get("encoding") != "zstd":
+        raise CodecError(f"place code: unknown kind {m.get('kind')!r} / encoding {m.get('encoding')!r}")
+    shape = m.get("shape")
+    if shape != [RINGS, SECTORS] or m.get("max_radius") != MAX_RADIUS or m.get("height_offset") != LIDAR_HEIGHT:
+        raise CodecError("place code: a grid other than 20 rings x 60 sectors over 80 m")
+    step = m.get("step")
+    if not isinstance(step, (int, float)) or not 0 < float(step) < 1e3:
+        raise CodecError("place code: bad step")
+    data = m.get("data")
+    if not isinstance(data, bytes):
+        raise CodecError("place code: no data")
+    try:
+        raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=RINGS * SECTORS)
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"place code: {exc}") from None
+    if len(raw) != RINGS * SECTORS:
+        raise CodecError("place code: wrong length")
+    return (np.frombuffer(raw, np.int8).reshape(RINGS, SECTORS) * np.float32(step)).astype(np.float32)
+
+
+def place_similarity(query: np.ndarray, places: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(1 − Scan Context distance, best sector shift) of one R×S query against n×R×S places."""
+    if not len(places):
+        return np.zeros(0, np.float64), np.zeros(0, np.int64)
+    d, s = sc_distance_matrix(query, places)
+    return 1.0 - d[0].astype(np.float64), s[0]
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-np.asarray(x, dtype=np.float64)))
+
+
+def fused_value(sim: np.ndarray, cos: np.ndarray, weight: float = LATENT_WEIGHT) -> np.ndarray:
+    """f = sim + w·cos: place similarity plus the weighted latent descriptor cosine."""
+    return np.asarray(sim, np.float64) + weight * np.asarray(cos, np.float64)
+
+
+def fused_score(sim: np.ndarray, cos: np.ndarray) -> np.ndarray:
+    """ĉ = σ(a·f + b) of the fused score f (:func:`fused_value`)."""
+    a, b = FUSED_AB
+    return _sigmoid(a * fused_value(sim, cos) + b)
+
+
+def place_score(sim: np.ndarray) -> np.ndarray:
+    """ĉ of a place similarity alone."""
+    a, b = PLACE_AB
+    return _sigmoid(a * np.asarray(sim, np.float64) + b)
+
+
+def header_place(h: dict) -> np.ndarray | None:
+    """The place code of a frame header (float32 heights), or None (absent, or a kind this reader does not compare)."""
+    if "place" not in h:
+        return None
+    try:
+        return unpack_place(h["place"])
+    except RecError:
+        return None
+
+
+def place_int8(h: np.ndarray) -> np.ndarray:
+    """Place-code heights (m) as the int8 steps a frame stores."""
+    return np.clip(np.rint(np.asarray(h, np.float32) / np.float32(STEP)), -127, 127).astype(np.int8)
+
+
+class PlaceIndex:
+    """The place codes of a :class:`~reccodec.search.retrieve.LatentDB` (mixed in): N×R×S int8
+    with their ring keys, and the fused scoring of candidates."""
+
+    def _finalize_places(self) -> None:
+        """Place codes as N×R×S int8 with their ring keys, kept only while every entry has one.
+        Runs before the new latents join ``_lat``."""
+        from .scancontext import ring_key
+
+        if not self._pparts:
+            return
+        old_ok = self._lat is None or self._pl is not None
+        if old_ok and all(p is not None for p in self._pparts):
+            new = np.stack(self._pparts)
+            rk = ring_key(new.astype(np.float32) * np.float32(STEP))
+            self._pl = new if self._pl is None else np.concatenate([self._pl, new])
+            self._rk = rk if self._rk is None else np.concatenate([self._rk, rk])
+        else:
+            self._pl = self._rk = None
+        self._pparts = []
+
+    @property
+    def has_places(self) -> bool:
+        """Whether every entry has a place code (the search then fuses it with the latent)."""
+        self._finalize()
+        return self._pl is not None and len(self._pl) == len(self)
+
+    def _ring_top(self, query, cand: np.ndarray) -> np.ndarray:
+        """The ``place_candidates`` entries of ``cand`` nearest the query by place-code ring key."""
+        from .scancontext import ring_key
+
+        k = int(self.place_candidates)
+        if len(cand) <= k:
+            return cand
+        d = np.linalg.norm(self._rk[cand] - ring_key(query.place)[None], axis=1)
+        return cand[np.argpartition(d, k - 1)[:k]]
+
+    def place_parts(self, query, idx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(place similarity, best sector shift, latent descriptor cosine) of entries ``idx``."""
+        from .retrieve import LatentDB
+
+        idx = np.asarray(idx, dtype=np.int64)
+        cos = LatentDB.exact_prefilter(self, query, idx)[0]  # the base formula, as the learned tail's ĉ
+        sim, shift = place_similarity(query.place, self._pl[idx].astype(np.float32) * np.float32(STEP))
+        return sim, shift, cos
+
+    def place_scores(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
+        """(ĉ, yaw_deg) of entries ``idx`` by the fused score of place codes and latent descriptors
+        (:func:`reccodec.search.place.fused_score`); the yaw is the place code's best sector shift."""
+        from .scancontext import shift_to_yaw
+
+        sim, shift, cos = self.place_parts(query, idx)
+        return fused_score(sim, cos), shift_to_yaw(shift)

@@ -1,0 +1,117 @@
+"""The place code (a quantized Scan Context in every frame's header) and the search that fuses it with the latent."""
+
+import numpy as np
+import pytest
+
+from conftest import FIXTURES
+from test_retrieve import _rot, _yaw_err
+
+from reccodec import api
+from reccodec.codecs.recnet.engine import model_for_sensor
+from reccodec.errors import CodecError
+from reccodec.search import place
+from reccodec.search.retrieve import LatentDB, query_from_points, query_from_rec
+from reccodec.search.scancontext import shift_to_yaw
+from reccodec.sensor import get_sensor
+
+
+def _scan(n):
+    return np.fromfile(FIXTURES / f"kitti00_{n:06d}.bin", np.float32).reshape(-1, 4)[:, :3].copy()
+
+
+def test_place_code_round_trips_and_turns_with_the_scan():
+    p = _scan(90)
+    code = place.place_code(p)
+    assert code.shape == (20, 60) and code.dtype == np.int8 and (code != 0).mean() > 0.3
+    h = place.unpack_place(place.pack_place(code))
+    assert np.array_equal(np.rint(h / place.STEP).astype(np.int8), code)
+    # turning the points by +90° moves them 15 sectors up; the best shift reports the query's yaw as −90°
+    turned = place.place_code(_rot(p, 90.0)).astype(np.float32) * place.STEP
+    sim, shift = place.place_similarity(turned, h[None])
+    assert sim[0] > 0.95 and _yaw_err(float(shift_to_yaw(shift[0])), -90.0) <= 6.0
+    other = place.place_similarity(turned, (place.place_code(_scan(199)).astype(np.float32) * place.STEP)[None])[0]
+    assert other[0] < sim[0] - 0.2
+
+
+def test_place_code_ignores_non_finite_and_far_points():
+    p = _scan(0)
+    junk = np.array([[np.nan, 1, 1], [1, np.inf, 1], [1, 1, np.nan], [500.0, 0, 3], [0, 0, 9]], np.float32)
+    assert np.array_equal(place.place_code(np.concatenate([p, junk])), place.place_code(p))
+    assert not place.place_code(np.zeros((0, 3), np.float32)).any()
+
+
+@pytest.mark.parametrize("bad", [
+    {"kind": "other"},
+    {"encoding": "raw"},
+    {"shape": [10, 60]},
+    {"data": b"\x28\xb5\x2f\xfd garbage"},
+    {"data": None},
+    {"step": -1.0},
+])
+def test_unpack_place_rejects_malformed_maps(bad):
+    m = dict(place.pack_place(place.place_code(_scan(0))), **bad)
+    with pytest.raises(CodecError):
+        place.unpack_place(m)
+
+
+def test_every_frame_carries_a_place_code():
+    p = _scan(0)
+    r = api.compress(p, codec="range", sensor="vlp16", max_error=0.05)  # no RecNet model fits a VLP-16
+    assert "place" in r.header and "latent" not in r.header
+    assert r.data == api.compress(p, codec="range", sensor="vlp16", max_error=0.05).data  # deterministic
+    k = api.compress(p, codec="range", sensor="kitti-hdl64")
+    assert "place" in k.header and "latent" in k.header
+    assert np.array_equal(place.unpack_place(k.header["place"]), place.unpack_place(r.header["place"]))
+    n = api.compress(p, codec="range", sensor="kitti-hdl64", latent=False)
+    assert "place" not in n.header and "latent" not in n.header
+    assert 200 < len(k.data) - len(api.compress(p, codec="range", sensor="kitti-hdl64", latent=False).data)
+
+
+def test_fused_search_finds_turned_revisits_of_real_scans():
+    """Each real fixture scan turned by 0/90/180°, moved 0.5 m and thinned by 20 %: ĉ ≥ 0.75 against
+    itself with the yaw within a sector (6°), below 0.5 against the other two places."""
+    m = model_for_sensor(get_sensor("kitti-hdl64"))
+    m.use_tail("latest")
+    pts = [_scan(n) for n in (0, 90, 199)]
+    lat = np.stack([query_from_points(m, p, rolls=1).latents[0] for p in pts])
+    places = np.stack([place.place_code(p).astype(np.float32) * place.STEP for p in pts])
+    db = LatentDB.from_latents(m, lat, places=places)
+    assert db.has_places and not LatentDB.from_latents(m, lat).has_places
+    for i, p in enumerate(pts):
+        for deg in (0.0, 90.0, 180.0):
+            q = query_from_points(m, _rot(p, deg, t=(0.5, 0.2, 0.0), drop=0.2, seed=1))
+            assert q.place is not None
+            s = db.score(q, prefilter=1)  # the place code's ring keys bring in the rest
+            assert not np.isnan(s.score).any()
+            assert s.score[i] >= 0.75
+            assert np.delete(s.score, i).max() < 0.5
+            assert _yaw_err(s.yaw_deg[i], -deg) <= 6.0
+
+
+def test_search_reads_place_codes_from_files(tmp_path):
+    paths = []
+    for n in (0, 90, 199):
+        f = tmp_path / f"{n}.rec"
+        f.write_bytes(api.compress(_scan(n), codec="range", sensor="kitti-hdl64", max_error=0.05).data)
+        paths.append(f)
+    db = LatentDB.from_paths([tmp_path])
+    assert len(db) == 3 and db.has_places
+    q, _ = query_from_rec(paths[1], rolls=8)
+    assert q.place is not None
+    best = db.search(q, k=1)[0]
+    assert best.entry.path == str(paths[1]) and best.score >= 0.9 and abs(best.yaw_deg) <= 3.0
+    # one entry without a place code: the search falls back to the latent alone
+    (tmp_path / "x.rec").write_bytes(api.compress(_rot(_scan(0), 30.0), codec="range", sensor="kitti-hdl64",
+                                                  max_error=0.05).data)
+    db2 = LatentDB.from_paths([tmp_path])
+    assert db2.has_places
+    from reccodec import container
+
+    hdr = dict(api.decompress((tmp_path / "x.rec").read_bytes())[1])
+    hdr.pop("place")
+    with container.RecFile.open(tmp_path / "x.rec") as rf:
+        payload = rf.read_frame(0).payload
+    (tmp_path / "x.rec").write_bytes(container.pack_frame(hdr, payload))
+    db3 = LatentDB.from_paths([tmp_path])
+    assert len(db3) == 4 and not db3.has_places
+    assert db3.search(q, k=1)[0].entry.path == str(paths[1])
