@@ -28,6 +28,7 @@ STEP = 0.1  # metres per int8 step of the stored heights
 LATENT_WEIGHT = 0.1  # w: weight of the latent descriptor cosine in the fused score
 FUSED_AB = (22.1587, -13.6906)  # (a, b) of ĉ = σ(a·f + b) for the fused score
 PLACE_AB = (24.0944, -13.6516)  # (a₀, b₀) for place codes alone
+PLACE_CANDIDATES = 100  # nearest ring keys a search reranks beside the latent prefilter's candidates
 _LEVEL = 19
 
 

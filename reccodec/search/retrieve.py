@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
-from .place import PlaceIndex, header_place, place_heights, place_int8
+from .place import PLACE_CANDIDATES, PlaceIndex, header_place, place_heights, place_int8
 from .descriptors import (CoarseIndex, PackedRows, _guard_sd, _normalize_rows, dot_int8, learned_descriptor,
                           pooled_descriptor, quantize_rows)
 
@@ -58,7 +58,6 @@ __all__ = [
 
 DEFAULT_ROLLS = 8
 DEFAULT_PREFILTER = 32  # candidates reranked by the tail (bench_query.py: recall against latency)
-PLACE_CANDIDATES = 100  # nearest place-code ring keys reranked beside the latent prefilter's candidates
 COARSE_KEEP = 1024  # candidates the coarse pass hands to the prefilter on larger maps
 _CHUNK = 512
 
@@ -543,10 +542,11 @@ class LatentDB(PlaceIndex):
         if fuse := self.learned and query.place is not None and self.has_places:  # + nearest ring keys
             sel = np.union1d(sel, self._ring_top(query, cand))
             out.prefilter[sel] = pf[sel]
+        if fuse:  # the yaw comes from the place code: no latent alignment
+            out.score[sel], out.yaw_deg[sel] = self.place_scores(query, sel)
+            return out
         sc, yaw, rp, sh = self.tail_scores(query, sel, per[sel], rolls_per_candidate, max_shift)
         out.score[sel], out.yaw_deg[sel], out.roll_px[sel], out.shift_cols[sel] = sc, yaw, rp, sh
-        if fuse:
-            out.score[sel], out.yaw_deg[sel] = self.place_scores(query, sel)
         return out
 
     def coarse_top(self, query: Query, cand: np.ndarray, keep: int) -> np.ndarray:
