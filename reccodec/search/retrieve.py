@@ -41,12 +41,12 @@ import os
 import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
-from .place import PLACE_CANDIDATES, PlaceIndex, header_place, place_heights, place_int8
+from .entries import Entry, Match, expand_paths, frame_entry
+from .place import PLACE_CANDIDATES, PlaceIndex, place_heights, place_int8
 from .descriptors import (CoarseIndex, PackedRows, _guard_sd, _normalize_rows, dot_int8, learned_descriptor,
                           pooled_descriptor, quantize_rows)
 
@@ -75,44 +75,6 @@ def _wrap_deg(a):
 
 
 # --------------------------------------------------------------------------- records
-@dataclass(slots=True)
-class Entry:
-    """Where a database latent came from."""
-
-    path: str
-    frame: int = 0
-    pose: np.ndarray | None = None  # 4×4 T_world_sensor
-    timestamp: float | None = None
-    codec: str = ""
-    archive: bool = False
-    place: np.ndarray | None = field(default=None, repr=False, compare=False)  # R×S heights (m)
-
-    @property
-    def label(self) -> str:
-        return f"{self.path}#{self.frame}" if self.archive else self.path
-
-
-@dataclass
-class Match:
-    index: int
-    score: float
-    yaw_deg: float
-    entry: Entry
-    prefilter: float = float("nan")
-    roll_px: int = 0
-    shift_cols: int = 0
-    distance_m: float | None = None
-
-    def to_dict(self) -> dict:
-        e = self.entry
-        return {
-            "path": e.path, "frame": e.frame, "score": round(float(self.score), 6),
-            "yaw_deg": round(float(self.yaw_deg), 2), "prefilter": round(float(self.prefilter), 6),
-            "distance_m": None if self.distance_m is None else round(float(self.distance_m), 3),
-            "timestamp": e.timestamp, "codec": e.codec,
-        }
-
-
 @dataclass
 class Query:
     """A query's latents at ``rolls_px`` yaw rolls of its range image (R×C×W float32)."""
@@ -256,28 +218,11 @@ def _decode_range(frame, model) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- reading latents
-def _as_pose(v) -> np.ndarray | None:
-    try:
-        a = np.asarray(v, dtype=np.float64).reshape(4, 4)
-    except (TypeError, ValueError):
-        return None
-    return a if np.isfinite(a).all() else None
-
-
-def _as_time(v) -> float | None:
-    try:
-        t = float(v)
-    except (TypeError, ValueError):
-        return None
-    return t if math.isfinite(t) else None
-
-
 def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
     """Latents of ``frames`` of an open RecFile: headers only, except recnet payloads (the latent)."""
     from ..codecs.recnet.engine import load_model
     from ..codecs.recnet.pack import unpack_latent
 
-    idx = (rf.index or {}).get("frames", []) if rf.archive else []
     memo: dict = {}
     for i in frames:
         info = rf.frames[i]
@@ -307,16 +252,7 @@ def _read_frames(rf, frames, entries, lats, models, skipped) -> None:
         if z.shape != (m.net.latent_shape[0], m.net.latent_shape[2]):
             skipped.append((label, "latent shape does not match its model"))
             continue
-        meta = h.get("meta") if isinstance(h.get("meta"), dict) else {}
-        ie = idx[i] if i < len(idx) and isinstance(idx[i], dict) else {}
-        pose = _as_pose(meta.get("pose")) if "pose" in meta else None
-        if pose is None and "pose" in ie:
-            pose = _as_pose(ie["pose"])
-        ts = _as_time(meta.get("timestamp")) if "timestamp" in meta else None
-        if ts is None and "timestamp" in ie:
-            ts = _as_time(ie["timestamp"])
-        entries.append(Entry(os.path.abspath(rf.path), i, pose, ts, str(h.get("codec", "")), rf.archive,
-                             header_place(h)))
+        entries.append(frame_entry(rf, i))
         lats.append(z)
         models.append(m)
 
@@ -329,18 +265,6 @@ def read_rec_latents(path) -> tuple[list[Entry], list[np.ndarray], list, list[tu
     with RecFile.open(path) as rf:
         _read_frames(rf, range(len(rf)), entries, lats, models, skipped)
     return entries, lats, models, skipped
-
-
-def _expand(paths) -> list[str]:
-    out = []
-    for p in paths:
-        p = os.fspath(p)
-        if os.path.isdir(p):
-            found = sorted(str(f) for f in Path(p).rglob("*.rec") if f.is_file())
-            out.extend(found)
-        else:
-            out.append(p)
-    return out
 
 
 # --------------------------------------------------------------------------- database
@@ -375,7 +299,7 @@ class LatentDB(PlaceIndex):
         or made by another model than ``model`` (default: the first frame's), to ``skipped``."""
         db = cls(model)
         exclude = exclude or set()
-        files = _expand(paths)
+        files = expand_paths(paths)
         for p in files:
             try:
                 entries, lats, models, skipped = read_rec_latents(p)
