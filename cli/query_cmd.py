@@ -108,7 +108,7 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
         out = {
             "query": os.path.abspath(query) if os.path.exists(query) else query,
             "query_frame": frame, "query_pose": q.pose is not None,
-            "model": {"id": db.model.id, "sha256": db.model.sha256},
+            "model": None if db.model is None else {"id": db.model.id, "sha256": db.model.sha256},
             "database": {"frames": len(db), "skipped": len(db.skipped), "errors": len(db.errors)},
             "settings": {"prefilter": prefilter, "rolls": int(len(q.latents)),
                          "yaw_convention": "query heading relative to the candidate, degrees, counter-clockwise"},
@@ -118,8 +118,8 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
         click.echo(json.dumps(out, indent=1))
     else:
         if not quiet:
-            click.echo(f"query {query}: {len(q.latents)} yaw roll(s), model {db.model.id}; database {len(db)} scans; "
-                       f"{t_search * 1e3:.0f} ms", err=True)
+            how = f"{len(q.latents)} yaw roll(s), model {db.model.id}" if db.model is not None else "place code"
+            click.echo(f"query {query}: {how}; database {len(db)} scans; {t_search * 1e3:.0f} ms", err=True)
         click.echo(f"{'rank':>4}  {'score':>6}  {'yaw_deg':>7}  {'dist_m':>7}  candidate")
         for r, m in enumerate(matches):
             dist = f"{m.distance_m:7.2f}" if m.distance_m is not None else f"{'-':>7}"
@@ -138,15 +138,20 @@ def _run(query, paths, k, frame, fmt, prefilter, rolls, latent_only=False):
     for p in paths:
         if not os.path.exists(p):
             raise InputError(f"{p}: no such file or directory")
-    if _is_rec(query) and fmt is None:
+    rec = _is_rec(query) and fmt is None
+    if rec and _has_latent(query, frame):
         q, model = query_from_rec(query, frame, rolls=rolls)
         db = LatentDB.from_paths(paths, model, exclude={(q.path, q.frame)})
+        if len(db) == 0 and db.model is None and q.place is not None:
+            return _run_places(query, paths, k, frame, fmt, rec)
     else:
+        db = LatentDB.from_paths(paths)
+        if db.model is None:  # no latents: the place codes alone (sensors without a RecNet model)
+            return _run_places(query, paths, k, frame, fmt, rec)
         from reccodec.formats import read_points
 
-        db = LatentDB.from_paths(paths)
-        if db.model is None:
-            raise InputError(_empty(paths, db))
+        if rec:
+            raise InputError(f"{query}: frame {frame} has no latent descriptor; the database's frames do")
         cloud = read_points(query, fmt)
         q = query_from_points(db.model, cloud.xyz, rolls, label=query)
     if len(db) == 0:
@@ -158,8 +163,45 @@ def _run(query, paths, k, frame, fmt, prefilter, rolls, latent_only=False):
     return db, q, matches, time.perf_counter() - t
 
 
+def _has_latent(path: str, frame: int) -> bool:
+    from reccodec.container import RecFile
+    from reccodec.errors import InputError
+
+    with RecFile.open(path) as rf:
+        if not 0 <= frame < len(rf):
+            raise InputError(f"{path}: no frame {frame} (the file has {len(rf)})")
+        return isinstance(rf.frames[frame].header.get("latent"), dict)
+
+
+def _run_places(query, paths, k, frame, fmt, rec):
+    """Rank by place codes alone: no frame of the database has a usable latent."""
+    from reccodec.errors import InputError
+    from reccodec.search.place import PlaceDB, place_heights, place_query
+
+    if rec:
+        from reccodec.container import RecFile
+        from reccodec.search.entries import frame_entry
+
+        with RecFile.open(query) as rf:
+            e = frame_entry(rf, frame)
+        if e.place is None:
+            raise InputError(f"{query}: frame {frame} has neither a latent descriptor nor a place code")
+        q = place_query(e.place, pose=e.pose, timestamp=e.timestamp, label=e.label, path=e.path, frame=frame)
+        db = PlaceDB.from_paths(paths, exclude={(e.path, frame)})
+    else:
+        from reccodec.formats import read_points
+
+        db = PlaceDB.from_paths(paths)
+        q = place_query(place_heights(read_points(query, fmt).xyz), label=query)
+    if len(db) == 0:
+        raise InputError(_empty(paths, db))
+    t = time.perf_counter()
+    matches = db.search(q, k=k)
+    return db, q, matches, time.perf_counter() - t
+
+
 def _empty(paths, db) -> str:
-    why = f" ({len(db.skipped)} frames without a usable latent)" if db.skipped else ""
+    why = f" ({len(db.skipped)} frames without a usable descriptor)" if db.skipped else ""
     if db.errors and not db.skipped:
         why = f" ({db.errors[0][0]}: {db.errors[0][1]})"
     return f"the database ({', '.join(paths)}) holds no searchable scans{why}"

@@ -115,3 +115,59 @@ def test_search_reads_place_codes_from_files(tmp_path):
     db3 = LatentDB.from_paths([tmp_path])
     assert len(db3) == 4 and not db3.has_places
     assert db3.search(q, k=1)[0].entry.path == str(paths[1])
+
+
+@pytest.fixture(scope="module")
+def vlp16_archive(tmp_path_factory):
+    """A simulated VLP-16 drive (no RecNet model fits the sensor) as one points archive."""
+    from click.testing import CliRunner
+
+    from reccodec.cli import main
+
+    d = tmp_path_factory.mktemp("v16")
+    r = CliRunner().invoke(main, ["sim", "--out", str(d / "sim"), "--scans", "40", "--seed", "5", "--sensor", "vlp16",
+                                  "-q"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    scans = d / "sim" / "sequences" / "00" / "velodyne"
+    r = CliRunner().invoke(main, ["compress", "-r", str(scans), "-o", str(d / "v16.rec"), "-q"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    return d / "v16.rec", scans
+
+
+def test_place_codes_alone_search_a_sensor_without_a_model(vlp16_archive):
+    """Frames without a latent (VLP-16) are searched by their place codes: a turned copy of a scan finds
+    it with its yaw, a frame of the archive finds its neighbour, and the JSON is strict."""
+    import json
+
+    from click.testing import CliRunner
+
+    from reccodec.cli import main
+
+    rec, scans = vlp16_archive
+    pts = np.fromfile(scans / "000020.bin", np.float32).reshape(-1, 4)
+    q = rec.parent / "turned.bin"
+    t = _rot(pts[:, :3], 90.0, t=(0.3, 0.0, 0.0), drop=0.2, seed=2)
+    np.concatenate([t, np.zeros((len(t), 1), np.float32)], axis=1).astype(np.float32).tofile(q)
+    r = CliRunner().invoke(main, ["query", str(q), "--db", str(rec), "--json", "-k", "3"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert out["model"] is None and out["database"]["frames"] == 40
+    best = out["results"][0]
+    assert best["frame"] == 20 and best["score"] >= 0.75 and _yaw_err(best["yaw_deg"], -90.0) <= 6.0
+    r = CliRunner().invoke(main, ["query", str(rec), "--frame", "20", "--db", str(rec), "--json", "-k", "1"],
+                           catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    best = json.loads(r.stdout)["results"][0]
+    assert best["frame"] in (19, 21) and best["distance_m"] < 1.5
+
+
+def test_place_db_skips_frames_without_a_place_code(tmp_path):
+    from reccodec.search.place import PlaceDB
+
+    (tmp_path / "a.rec").write_bytes(api.compress(_scan(0), codec="range", sensor="vlp16", max_error=0.05).data)
+    (tmp_path / "b.rec").write_bytes(api.compress(_scan(90), codec="range", sensor="vlp16", latent=False).data)
+    (tmp_path / "c.rec").write_bytes(b"\x89REC garbage")
+    db = PlaceDB.from_paths([tmp_path])
+    assert len(db) == 1 and len(db.skipped) == 1 and len(db.errors) == 1
+    m = db.search(place.place_query(place.place_heights(_rot(_scan(0), 45.0))), k=3)
+    assert len(m) == 1 and m[0].score >= 0.75 and _yaw_err(m[0].yaw_deg, -45.0) <= 6.0

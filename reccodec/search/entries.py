@@ -47,7 +47,7 @@ class Match:
         e = self.entry
         return {
             "path": e.path, "frame": e.frame, "score": round(float(self.score), 6),
-            "yaw_deg": round(float(self.yaw_deg), 2), "prefilter": round(float(self.prefilter), 6),
+            "yaw_deg": round(float(self.yaw_deg), 2), "prefilter": None if math.isnan(self.prefilter) else round(float(self.prefilter), 6),
             "distance_m": None if self.distance_m is None else round(float(self.distance_m), 3),
             "timestamp": e.timestamp, "codec": e.codec,
         }

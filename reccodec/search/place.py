@@ -20,8 +20,9 @@ import numpy as np
 from ..errors import CodecError, RecError
 from .scancontext import LIDAR_HEIGHT, MAX_RADIUS, RINGS, SECTORS, scan_context, sc_distance_matrix
 
-__all__ = ["KIND", "STEP", "place_code", "place_heights", "pack_place", "place_header", "unpack_place", "place_similarity",
-           "fused_value", "fused_score", "place_score", "PlaceIndex", "header_place", "place_int8", "LATENT_WEIGHT"]
+__all__ = ["KIND", "STEP", "LATENT_WEIGHT", "place_code", "place_heights", "pack_place", "place_header", "unpack_place",
+           "place_similarity", "fused_value", "fused_score", "place_score", "PlaceIndex", "PlaceDB", "header_place",
+           "place_int8", "place_query"]
 
 KIND = "scancontext"
 STEP = 0.1  # metres per int8 step of the stored heights
@@ -182,3 +183,89 @@ class PlaceIndex:
 
         sim, shift, cos = self.place_parts(query, idx)
         return fused_score(sim, cos), shift_to_yaw(shift)
+
+
+def place_query(place: np.ndarray, **info):
+    """A :class:`~reccodec.search.retrieve.Query` with a place code and no latent (for :class:`PlaceDB`)."""
+    from .retrieve import Query
+
+    return Query(np.zeros((0, 0, 0), np.float32), np.zeros(0, np.int64), 0, 1, place=place, **info)
+
+
+class PlaceDB:
+    """Frames with a place code and no usable latent (sensors without a RecNet model): searched
+    by the place code alone. The candidates are the ``place_candidates`` nearest ring keys,
+    scored by 1 − the Scan Context distance; ĉ = σ(a₀·s + b₀), the yaw from the best sector shift."""
+
+    model = None
+
+    def __init__(self):
+        self.entries: list = []
+        self.skipped: list[tuple[str, str]] = []
+        self.errors: list[tuple[str, str]] = []
+        self._codes: list[np.ndarray] = []
+        self._pl: np.ndarray | None = None
+        self._rk: np.ndarray | None = None
+        self.place_candidates = PLACE_CANDIDATES
+
+    @classmethod
+    def from_paths(cls, paths, exclude: set | None = None) -> "PlaceDB":
+        """Every frame of ``paths`` with a place code (unreadable files to ``errors``, frames without one to ``skipped``)."""
+        from ..container import RecFile
+        from .entries import expand_paths, frame_entry
+
+        db, exclude = cls(), exclude or set()
+        for p in expand_paths(paths):
+            try:
+                with RecFile.open(p) as rf:
+                    for i in range(len(rf)):
+                        e = frame_entry(rf, i)
+                        if (e.path, e.frame) in exclude:
+                            continue
+                        if e.place is None:
+                            db.skipped.append((e.label, "no place code (written with --no-latent or an older writer)"))
+                        else:
+                            db.add(e)
+            except (RecError, OSError) as exc:
+                db.errors.append((p, str(exc).splitlines()[0] if str(exc) else type(exc).__name__))
+        return db
+
+    def add(self, entry) -> int:
+        self.entries.append(entry)
+        self._codes.append(place_int8(entry.place))
+        self._pl = None
+        return len(self.entries) - 1
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def _finalize(self) -> None:
+        from .scancontext import ring_key
+
+        if self._pl is None or len(self._pl) != len(self.entries):
+            self._pl = np.stack(self._codes) if self._codes else np.zeros((0, RINGS, SECTORS), np.int8)
+            self._rk = ring_key(self._pl.astype(np.float32) * np.float32(STEP))
+
+    def search(self, query, k: int = 5, **_) -> list:
+        """The ``k`` best matches of a query with a place code (``query.place``, heights in m)."""
+        from .entries import Match
+        from .scancontext import ring_key, shift_to_yaw
+
+        self._finalize()
+        if query.place is None:
+            raise RecError("the query has no place code")
+        n, kk = len(self), int(self.place_candidates)
+        cand = np.arange(n)
+        if n > kk:
+            d = np.linalg.norm(self._rk - ring_key(query.place)[None], axis=1)
+            cand = np.sort(np.argpartition(d, kk - 1)[:kk])
+        sim, shift = place_similarity(query.place, self._pl[cand].astype(np.float32) * np.float32(STEP))
+        score, yaw = place_score(sim), shift_to_yaw(shift)
+        order = np.argsort(-score, kind="stable")[: max(0, int(k))]
+        qpos = query.pose[:3, 3] if query.pose is not None else None
+        out = []
+        for o in order:
+            e = self.entries[int(cand[o])]
+            dist = float(np.linalg.norm(e.pose[:3, 3] - qpos)) if qpos is not None and e.pose is not None else None
+            out.append(Match(int(cand[o]), float(score[o]), float(yaw[o]), e, distance_m=dist))
+        return out
