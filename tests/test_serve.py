@@ -27,8 +27,9 @@ from conftest import KITTI_SCANS
 POSE = np.eye(4)
 
 
-def _frame(i: int, scan: int, step: int, start: int = 0, rot_deg: float = 0.0) -> bytes:
+def _frame(i: int, scan: int, step: int, start: int = 0, rot_deg: float = 0.0, offset=(0.0, 0.0, 0.0)) -> bytes:
     pts = np.fromfile(KITTI_SCANS[scan], dtype=np.float32).reshape(-1, 4)[start::step, :3].astype(np.float64)
+    pts += np.asarray(offset)
     if rot_deg:
         a = np.deg2rad(rot_deg)
         R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
@@ -241,7 +242,7 @@ def test_header_first_exchange(peer_at, frames):
         with pytest.raises(PeerError, match="has only its header"):
             c.frame(frame_hash(elsewhere))
         # the sender's header-only stream delivers exactly the wanted payloads
-        unseen = _frame(30, 2, 1)  # full density: unlike every map frame (ĉ < 0.5)
+        unseen = _frame(30, 2, 1, offset=(40.0, 25.0, 0.0))  # seen from 47 m away: unlike every map frame
         stats = send_frames(c, [("a", same_place), ("b", elsewhere), ("c", unseen)], header_only=True)
         assert (stats.headers, stats.payloads, stats.duplicates) == (3, 2, 0)
         st = c.status()
@@ -262,8 +263,7 @@ def test_query_matches_local_query(peer_at, frames, tmp_path):
     q = tmp_path / "q.rec"
     q.write_bytes(_frame(20, 1, 5, rot_deg=30.0))
     cli = _cli()
-    # a peer's live index ranks by the latent alone
-    local = CliRunner().invoke(cli, ["query", str(q), "--db", p.path, "--json", "-k", "4", "--latent-only"])
+    local = CliRunner().invoke(cli, ["query", str(q), "--db", p.path, "--json", "-k", "4"])
     assert local.exit_code == 0, local.output
     p2 = peer_at()
     remote = CliRunner().invoke(cli, ["query", str(q), "--peer", p2.url, "--json", "-k", "4"])

@@ -22,7 +22,7 @@ from .scancontext import LIDAR_HEIGHT, MAX_RADIUS, RINGS, SECTORS, scan_context,
 
 __all__ = ["KIND", "STEP", "LATENT_WEIGHT", "place_code", "place_heights", "pack_place", "place_header", "unpack_place",
            "place_similarity", "fused_value", "fused_score", "place_score", "PlaceIndex", "PlaceDB", "header_place",
-           "place_int8", "place_query"]
+           "place_int8", "place_query", "ring_sums", "ring_nearest"]
 
 KIND = "scancontext"
 STEP = 0.1  # metres per int8 step of the stored heights
@@ -135,18 +135,15 @@ class PlaceIndex:
     with their ring keys, and the fused scoring of candidates."""
 
     def _finalize_places(self) -> None:
-        """Place codes as N×R×S int8 with their ring keys, kept only while every entry has one.
+        """Place codes as N×R×S int8 with their ring sums, kept only while every entry has one.
         Runs before the new latents join ``_lat``."""
-        from .scancontext import ring_key
-
         if not self._pparts:
             return
         old_ok = self._lat is None or self._pl is not None
         if old_ok and all(p is not None for p in self._pparts):
             new = np.stack(self._pparts)
-            rk = ring_key(new.astype(np.float32) * np.float32(STEP))
             self._pl = new if self._pl is None else np.concatenate([self._pl, new])
-            self._rk = rk if self._rk is None else np.concatenate([self._rk, rk])
+            self._rk = ring_sums(self._pl)
         else:
             self._pl = self._rk = None
         self._pparts = []
@@ -157,15 +154,24 @@ class PlaceIndex:
         self._finalize()
         return self._pl is not None and len(self._pl) == len(self)
 
+    def _place_rows(self, idx: np.ndarray) -> np.ndarray:
+        """int8 place codes of entries ``idx``."""
+        return self._pl[idx]
+
+    def _ring_keys(self) -> np.ndarray:
+        """N×R int16 ring sums (:func:`ring_sums`)."""
+        return self._rk
+
+    def place_of(self, i: int) -> np.ndarray:
+        """Place-code heights (m) of entry ``i``."""
+        return self._place_rows(np.array([int(i)]))[0].astype(np.float32) * np.float32(STEP)
+
     def _ring_top(self, query, cand: np.ndarray) -> np.ndarray:
         """The ``place_candidates`` entries of ``cand`` nearest the query by place-code ring key."""
-        from .scancontext import ring_key
-
         k = int(self.place_candidates)
         if len(cand) <= k:
             return cand
-        d = np.linalg.norm(self._rk[cand] - ring_key(query.place)[None], axis=1)
-        return cand[np.argpartition(d, k - 1)[:k]]
+        return cand[ring_nearest(self._ring_keys()[cand], query.place, k)]
 
     def place_parts(self, query, idx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(place similarity, best sector shift, latent descriptor cosine) of entries ``idx``."""
@@ -173,7 +179,7 @@ class PlaceIndex:
 
         idx = np.asarray(idx, dtype=np.int64)
         cos = LatentDB.exact_prefilter(self, query, idx)[0]  # the base formula, as the learned tail's ĉ
-        sim, shift = place_similarity(query.place, self._pl[idx].astype(np.float32) * np.float32(STEP))
+        sim, shift = place_similarity(query.place, self._place_rows(idx).astype(np.float32) * np.float32(STEP))
         return sim, shift, cos
 
     def place_scores(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
@@ -183,6 +189,21 @@ class PlaceIndex:
 
         sim, shift, cos = self.place_parts(query, idx)
         return fused_score(sim, cos), shift_to_yaw(shift)
+
+
+def ring_sums(codes: np.ndarray) -> np.ndarray:
+    """(…, R) int16 sums over the sectors of int8 place codes: the ring keys (Scan Context's
+    rotation-invariant prefilter) times S/STEP, held exactly in 2 bytes a ring."""
+    return np.asarray(codes, np.int8).sum(axis=-1, dtype=np.int16)
+
+
+def ring_nearest(sums: np.ndarray, place: np.ndarray, k: int) -> np.ndarray:
+    """Positions of the ``k`` rows of ``sums`` whose ring keys are nearest those of ``place`` (heights)."""
+    from .scancontext import ring_key
+
+    rk = sums.astype(np.float32) * np.float32(STEP / SECTORS)
+    d = np.linalg.norm(rk - ring_key(place)[None], axis=1)
+    return np.argpartition(d, k - 1)[:k] if k < len(d) else np.arange(len(d))
 
 
 def place_query(place: np.ndarray, **info):
@@ -240,25 +261,20 @@ class PlaceDB:
         return len(self.entries)
 
     def _finalize(self) -> None:
-        from .scancontext import ring_key
-
         if self._pl is None or len(self._pl) != len(self.entries):
             self._pl = np.stack(self._codes) if self._codes else np.zeros((0, RINGS, SECTORS), np.int8)
-            self._rk = ring_key(self._pl.astype(np.float32) * np.float32(STEP))
+            self._rk = ring_sums(self._pl)
 
     def search(self, query, k: int = 5, **_) -> list:
         """The ``k`` best matches of a query with a place code (``query.place``, heights in m)."""
         from .entries import Match
-        from .scancontext import ring_key, shift_to_yaw
+        from .scancontext import shift_to_yaw
 
         self._finalize()
         if query.place is None:
             raise RecError("the query has no place code")
         n, kk = len(self), int(self.place_candidates)
-        cand = np.arange(n)
-        if n > kk:
-            d = np.linalg.norm(self._rk - ring_key(query.place)[None], axis=1)
-            cand = np.sort(np.argpartition(d, kk - 1)[:kk])
+        cand = np.sort(ring_nearest(self._rk, query.place, kk)) if n > kk else np.arange(n)
         sim, shift = place_similarity(query.place, self._pl[cand].astype(np.float32) * np.float32(STEP))
         score, yaw = place_score(sim), shift_to_yaw(shift)
         order = np.argsort(-score, kind="stable")[: max(0, int(k))]

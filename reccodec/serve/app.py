@@ -288,7 +288,8 @@ def _want_payload(store: MapStore, cfg: PeerConfig, h: str, duplicate: bool) -> 
         return False, None
     from ..search.retrieve import query_from_latent
 
-    q = query_from_latent(store.model, store._latent(rec.pos))
+    q = query_from_latent(store.model, store._latent(rec.pos),
+                          place=store.db.place_of(rec.pos) if store.db.has_places else None)
     mask = np.ones(len(store.db), bool)
     mask[rec.pos] = False
     best = store.db.search(q, k=1, candidates=mask)
@@ -326,10 +327,11 @@ def _build_query(store: MapStore, data: bytes, rolls: int | None):
     if store.model is not None and m.sha256 != store.model.sha256:
         raise Rejected(422, f"query made with model {m.id} {m.sha256[:12]}; this map uses "
                             f"{store.model.id} {store.model.sha256[:12]}")
+    from ..search.place import header_place
     from .store import header_meta
 
     name, pose, ts, _ = header_meta(up.header)
-    kw = dict(pose=pose, timestamp=ts, label=name or "query")
+    kw = dict(pose=pose, timestamp=ts, label=name or "query", place=header_place(up.header))
     if rolls is None:
         rolls = 1 if up.header_only else 8
     if up.header_only or rolls <= 1:

@@ -6,8 +6,9 @@ pass on large maps, the pooled-latent or learned-descriptor prefilter, then the 
 descriptors:
 
 - the full latents and the prefilter descriptors (both float16, the precision they are
-  computed at) go to an unlinked scratch file next to the map, read back by ``pread`` for the
-  candidates that need them, so they cost page cache, not process memory;
+  computed at) and the place codes (int8) go to an unlinked scratch file next to the map, read
+  back by ``pread`` for the candidates that need them, so they cost page cache, not process
+  memory (the place codes' ring sums, R int16 per entry, stay in memory);
 - the coarse descriptors (C float16 values per entry) go to a second scratch file, read in
   blocks of 2,048 rows into reused buffers by each coarse pass (only their norms, one float32
   per entry, stay in memory);
@@ -27,11 +28,14 @@ import tempfile
 import numpy as np
 
 from ..search.descriptors import CoarseIndex, _half, _single, running_stats
+from ..search.place import place_int8, ring_sums
 from ..search.retrieve import Entry, LatentDB, search_threads
+from ..search.scancontext import RINGS, SECTORS
 
 __all__ = ["LiveLatentDB"]
 
 _READ = 256  # descriptors read and scored per chunk (reused buffers: 6 MiB)
+_PLACE_BYTES = RINGS * SECTORS
 
 
 class _Rows:
@@ -115,7 +119,11 @@ class LiveLatentDB(LatentDB):
         self._file = tempfile.TemporaryFile(prefix="reccodec-latents-", dir=spill_dir)
         self._fd = self._file.fileno()
         self._dim = self.describe(np.zeros((1, c, w), np.float32)).shape[1]
-        self._row_bytes = self._lat_bytes + self._dim * 2  # scratch row: latent, then descriptor (float16)
+        self._desc_bytes = self._dim * 2
+        # scratch row: latent, descriptor (float16), place code (int8)
+        self._row_bytes = self._lat_bytes + self._desc_bytes + _PLACE_BYTES
+        self._rkeys = np.zeros((64, RINGS), np.int16)  # ring sums of the place codes
+        self._all_places = True
         self._coarse = _SpilledCoarse(c, spill_dir)
         self._sum = np.zeros(self._dim, np.float64)
         self._sq = np.zeros(self._dim, np.float64)
@@ -126,12 +134,18 @@ class LiveLatentDB(LatentDB):
         self._file.close()
         self._coarse.close()
 
-    def add(self, latent: np.ndarray, entry: Entry | None = None) -> int:
-        """Append one latent (C×W); as :meth:`LatentDB.add`, stored at float16 precision."""
+    def add(self, latent: np.ndarray, entry: Entry | None = None, place: np.ndarray | None = None) -> int:
+        """Append one latent (C×W) and its place-code heights (R×S, m; None: none); as
+        :meth:`LatentDB.add`, the latent is stored at float16 precision."""
         z = np.asarray(latent, dtype=np.float32).astype(np.float16)
         n = len(self.entries)
         d = self.describe(z[None].astype(np.float32))[0]  # float16 values
-        os.pwrite(self._fd, z.tobytes() + _half(d).tobytes(), n * self._row_bytes)
+        code = np.zeros((RINGS, SECTORS), np.int8) if place is None else place_int8(place)
+        os.pwrite(self._fd, z.tobytes() + _half(d).tobytes() + code.tobytes(), n * self._row_bytes)
+        self._all_places &= place is not None
+        if n >= len(self._rkeys):
+            self._rkeys = np.concatenate([self._rkeys, np.zeros_like(self._rkeys)])
+        self._rkeys[n] = ring_sums(code)
         if not self.learned:  # a learned descriptor needs no coarse pass
             self._coarse.add(z[None])
         self._sum += d
@@ -145,6 +159,23 @@ class LiveLatentDB(LatentDB):
         for k, i in enumerate(idx):
             buf = os.pread(self._fd, self._lat_bytes, int(i) * self._row_bytes)
             out[k] = np.frombuffer(buf, np.float16).reshape(self._lat_shape)
+        return out
+
+    @property
+    def has_places(self) -> bool:
+        return self._all_places and len(self.entries) > 0
+
+    def _ring_keys(self) -> np.ndarray:
+        return self._rkeys[: len(self.entries)]
+
+    def _place_rows(self, idx: np.ndarray) -> np.ndarray:
+        out = np.empty((len(idx), RINGS, SECTORS), np.int8)
+        off = self._lat_bytes + self._desc_bytes
+        for k, i in enumerate(np.asarray(idx, dtype=np.int64).tolist()):
+            buf = os.pread(self._fd, _PLACE_BYTES, i * self._row_bytes + off)
+            if len(buf) != _PLACE_BYTES:
+                raise OSError("short read from the latent scratch file")
+            out[k] = np.frombuffer(buf, np.int8).reshape(RINGS, SECTORS)
         return out
 
     def _buffers(self, k: int):

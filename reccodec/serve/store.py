@@ -28,6 +28,7 @@ from .. import container
 from ..container import entry_for
 from ..container import frame as fmt
 from ..errors import RecError
+from ..search.place import header_place
 from ..search.retrieve import Entry
 from .frames import PREFIX_SIZE, Rejected, Upload, content_hash, frame_latent, split_frame
 from .livedb import LiveLatentDB
@@ -359,7 +360,7 @@ class MapStore:
         elif m.sha256 != self.model.sha256:
             self.recovered["unsearchable"] += 1
             return
-        self._pos[rid] = self.db.add(z)
+        self._pos[rid] = self.db.add(z, place=header_place(up.header))
         self._by_pos.append(rid)
 
     def _entry_of(self, pos: int) -> Entry:
