@@ -29,6 +29,7 @@ torch.set_num_threads(1)
 
 from reccodec.codecs.recnet.engine import model_for_sensor  # noqa: E402
 from reccodec.projection import project  # noqa: E402
+from reccodec.search.place import place_heights  # noqa: E402
 from reccodec.search.retrieve import DEFAULT_PREFILTER, LatentDB, Query, col_px, encode_query  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 
@@ -49,17 +50,22 @@ def _fixture_queries(model, rolls):
     out = []
     for p in sorted((ROOT / "fixtures").glob("kitti00_*.bin")):
         pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)[:, :3]
-        out.append(encode_query(model, project(pts, model.sensor).range, rolls))
+        out.append(encode_query(model, project(pts, model.sensor).range, rolls, place=place_heights(pts)))
     return out
 
 
-def _synthetic_db(model, queries, n, seed=0):
+def _synthetic_db(model, queries, n, seed=0, places=False):
+    """n latents near the fixtures' rolls; with ``places``, place codes near the fixtures' too."""
     rng = np.random.default_rng(seed)
     base = np.concatenate([q.latents for q in queries])  # every roll of every fixture
     idx = rng.integers(0, len(base), n)
     lat = base[idx] * rng.uniform(0.8, 1.2, (n, base.shape[1], 1)).astype(np.float32)
     lat += rng.normal(0, 0.3 * base.std(), lat.shape).astype(np.float32)
-    return LatentDB.from_latents(model, lat)
+    pl = None
+    if places:
+        src = np.stack([q.place for q in queries])[idx // len(queries[0].latents)]
+        pl = np.clip(src + rng.normal(0, 1.0, src.shape).astype(np.float32), -12.7, 12.7) * (src != 0)
+    return LatentDB.from_latents(model, lat, places=pl)
 
 
 def _recall_cost(model, data, sequence, prefilter, rolls):
@@ -197,6 +203,17 @@ def main() -> None:
           f"= {med / base:6.1f} x baseline  (prefilter alone {np.median(pf_times) * 1e3:.1f} ms)")
     print(f"full tail on all {len(db)} entries:            {fmed * 1e3:7.1f} ms  = {fmed / base:6.1f} x baseline")
     print(f"speed-up {fmed / med:.0f}x")
+    dbp = _synthetic_db(model, qs, args.entries, places=True)
+    dbp.search(qs[0], k=5, prefilter=args.prefilter)
+    assert dbp.has_places
+    pt = []
+    for i in range(args.queries):
+        t = time.perf_counter()
+        dbp.search(qs[i % len(qs)], k=5, prefilter=args.prefilter)
+        pt.append(time.perf_counter() - t)
+    pmed = float(np.median(pt))
+    print(f"with place codes (fused, + {dbp.place_candidates} ring-key candidates): {pmed * 1e3:7.1f} ms  "
+          f"= {pmed / base:6.1f} x baseline  ({pmed / med:.2f} x the latent alone)")
     if args.data:
         _recall_cost(model, args.data, args.sequence, args.prefilter, args.rolls)
         if args.distractors:
