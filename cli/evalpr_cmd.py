@@ -96,13 +96,13 @@ def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits
     click.echo(f"{'protocol':8s} {'method':12s} {'queries':>7s} {'revisit':>7s} {'F1max':>6s} {'R@1':>6s} "
                f"{'R@1%':>6s} {'yaw_err':>7s}")
     for p, e in rep["protocols"].items():
-        for name in [k for k in ("recnet", "recnet+place", "scancontext") if k in e]:
+        for name in [k for k in ("recnet", "recnet+place", "place", "scancontext") if k in e]:
             m = e[name]
             click.echo(f"{p:8s} {name:12s} {m['n_queries']:7d} {m['n_revisit']:7d} {_fmt(m['f1max']):>6s} "
                        f"{_fmt(m['r1']):>6s} {_fmt(m['r1pct']):>6s} {_fmt(m.get('yaw_error_deg_median'), 1):>7s}")
         if not e["n_revisit"]:
             click.echo(f"{'':8s} ({e['recnet'].get('note', 'no revisits')})")
-        for name in [k for k in ("recnet", "recnet+place") if k in e]:
+        for name in [k for k in ("recnet", "recnet+place", "place") if k in e]:
             thr = e[name].get("at_threshold")
             if thr and e["n_revisit"]:
                 click.echo(f"{'':8s} {name} at ĉ >= {thr['threshold']:g}: precision {thr['precision']:.3f}, "

@@ -373,6 +373,26 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
     return out, tail, yaw, db, (fused, fz, fyaw)
 
 
+def _place_matrices(places: np.ndarray, masks: dict):
+    """Per protocol: ĉ of the place codes alone on the candidates :class:`~reccodec.search.place.PlaceDB`
+    reranks (the nearest ring keys), the others −inf; and the yaw matrix."""
+    from ..search.place import PLACE_CANDIDATES, place_int8, place_score, ring_nearest, ring_sums
+    from .scancontext import sc_distance_matrix, shift_to_yaw
+
+    d, sh = sc_distance_matrix(places, places)
+    score = place_score(1.0 - d).astype(np.float32)
+    sums = ring_sums(place_int8(places))
+    out = {}
+    for p, m in masks.items():
+        S = np.full(m.shape, -np.inf, np.float32)
+        for i in np.flatnonzero(m.any(axis=1)):
+            cand = np.flatnonzero(m[i])
+            sel = cand[ring_nearest(sums[cand], places[i], PLACE_CANDIDATES)]
+            S[i, sel] = score[i, sel]
+        out[p] = S
+    return out, shift_to_yaw(sh)
+
+
 def stored_places(sc: np.ndarray) -> np.ndarray:
     """Scan Context grids as a frame's place code holds them (int8 steps of ``place.STEP``)."""
     from ..search.place import STEP
@@ -460,6 +480,7 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
     methods = [("recnet", rec_mats, yaw, threshold)]
     if fused is not None:  # the files' place codes (quantized Scan Context) fused with the latent descriptor
         methods.append(("recnet+place", fused, fyaw, threshold))
+    methods.append(("place", *_place_matrices(places, masks), threshold))  # as frames without a latent rank
     report = {
         "dataset": os.path.abspath(root), "sequence": sequence, "scans": n,
         "duration_s": float(enc.times.max() - enc.times.min()) if n else 0.0,
@@ -525,7 +546,7 @@ def write_outputs(report: dict, out_dir: str) -> list[str]:
         if plt is None or not entry.get("n_revisit"):
             continue
         fig, ax = plt.subplots(figsize=(5, 4))
-        for name, style in (("recnet", "-"), ("recnet+place", "-."), ("scancontext", "--")):
+        for name, style in (("recnet", "-"), ("recnet+place", "-."), ("place", ":"), ("scancontext", "--")):
             m = entry.get(name, {})
             if m.get("pr") and m.get("f1max") is not None:
                 ax.plot(m["pr"]["recall"], m["pr"]["precision"], style,
