@@ -28,6 +28,7 @@ DEFAULT_CODEC = "auto"
 AUTO_FALLBACK = "points"
 DESCRIPTOR_BITS = 6  # latent precision of the descriptor when the model has no latent prior
 DESCRIPTOR_RATE = 3  # latent-prior rate of the descriptor embedded in non-recnet frames
+REPROJECT_MIN_ROWS = 64  # sensors this tall get a re-projected latent (16 and 32 rows measured not to retrieve)
 
 
 @dataclass
@@ -148,7 +149,7 @@ def compress(
         if image is None and len(pts):
             image = project(pts, sens)
         if image is not None:
-            header.update(latent_descriptor(image))
+            header.update(latent_descriptor(image, pts))
     if latent and len(pts):
         from .search.place import place_header
 
@@ -157,10 +158,14 @@ def compress(
     return CompressResult(data, header, sens, stats, choice)
 
 
-def latent_descriptor(image) -> dict:
+def latent_descriptor(image, points=None) -> dict:
     """Header keys ``latent`` and ``model`` for a range image, or {}: the latent coded with the
-    model's latent prior at rate 3 (as recnet payloads), or 6-bit + zstd without a prior."""
-    from .codecs.recnet.engine import model_for_sensor
+    model's latent prior at rate 3 (as recnet payloads), or 6-bit + zstd without a prior.
+
+    A sensor no model was trained for but with at least ``REPROJECT_MIN_ROWS`` rows gets the
+    latent of ``points`` re-projected into the grid of the model with the most rows up to its
+    own (the measured case: an OS1-128 in the HDL-64E grid retrieves like an HDL-64E scan)."""
+    from .codecs.recnet.engine import model_for_sensor, reprojection_model
     from .codecs.recnet.pack import pack_latent
     from .codecs.recnet.prior import pack_prior_latent, prior_for_model
 
@@ -169,7 +174,12 @@ def latent_descriptor(image) -> dict:
     try:
         model = model_for_sensor(image.sensor)
     except CodecError:
-        return {}  # no model for this sensor: the frame simply has no descriptor
+        model = reprojection_model(image.sensor, REPROJECT_MIN_ROWS) if points is not None else None
+        if model is None:
+            return {}  # no model for this sensor: the frame simply has no latent (its place code serves)
+        image = project(points, model.sensor)
+        if not image.mask.any():
+            return {}
     z = model.encode(image.range)
     prior = prior_for_model(model)
     if prior is not None:

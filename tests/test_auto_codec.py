@@ -60,7 +60,11 @@ def test_auto_picks_the_fallback_on_simulated_scans(sim_scans, name, tmp_path):
     assert f"sensor auto -> {name}:" in r.stderr  # the fit recognises the simulated preset
     assert f"codec auto -> {FALLBACK} (no shipped RecNet model for sensor {name})" in r.stderr
     pts, header = api.decompress((tmp_path / f"{name}.rec").read_bytes())
-    assert header["codec"] == FALLBACK and "latent" not in header and len(pts) > 0.5 * len(sim_scans[name])
+    assert header["codec"] == FALLBACK and len(pts) > 0.5 * len(sim_scans[name]) and "place" in header
+    # 128 rows: the latent of the scan re-projected into the HDL-64E model's grid; 16 and 32 rows: none
+    assert ("latent" in header) == (name == "os1-128")
+    if name == "os1-128":
+        assert header["model"]["id"] == "recnet-kitti-v1"
     r = run("compress", "-f", "--codec", "recnet", path)
     assert r.exit_code == 1 and "no trained RecNet model for sensor" in r.stderr
     assert len([ln for ln in r.stderr.splitlines() if ln.strip()]) == 1 and "Traceback" not in r.stderr

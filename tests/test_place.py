@@ -171,3 +171,26 @@ def test_place_db_skips_frames_without_a_place_code(tmp_path):
     assert len(db) == 1 and len(db.skipped) == 1 and len(db.errors) == 1
     m = db.search(place.place_query(place.place_heights(_rot(_scan(0), 45.0))), k=3)
     assert len(m) == 1 and m[0].score >= 0.75 and _yaw_err(m[0].yaw_deg, -45.0) <= 6.0
+
+
+def test_a_128_row_sensor_carries_a_reprojected_latent_that_retrieves(tmp_path):
+    """No model is trained for an OS1-128, but its scans re-projected into the HDL-64E model's grid
+    retrieve (docs/MODEL_CARD.md), so its frames carry that latent beside the place code."""
+    from reccodec import sim
+
+    scene = sim.build_scene(3)
+    traj = sim.plan_trajectory(scene.layout, 300, 3)
+    s = sim.Simulator(scene, "os1-128", nthreads=2)
+    scans = {}
+    for k in (0, 150, 299):
+        scans[k] = s.scan(traj.poses[k], np.random.default_rng(k))[:, :3]
+        r = api.compress(scans[k], codec="range", sensor="os1-128", max_error=0.05)
+        assert r.header["model"]["id"] == "recnet-kitti-v1" and "place" in r.header
+        (tmp_path / f"{k}.rec").write_bytes(r.data)
+    db = LatentDB.from_paths([tmp_path])
+    assert len(db) == 3 and db.has_places and db.model.id == "recnet-kitti-v1"
+    for k, p in scans.items():
+        q = query_from_points(db.model, _rot(p, 180.0, t=(0.4, 0.0, 0.0), drop=0.2, seed=k))
+        best = db.search(q, k=1)[0]
+        assert best.entry.path == str(tmp_path / f"{k}.rec") and best.score >= 0.75
+        assert _yaw_err(best.yaw_deg, 180.0) <= 6.0

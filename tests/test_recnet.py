@@ -100,8 +100,8 @@ def test_other_sensors_refuse_recnet_clearly():
     for name in ("os1-128", "hdl32", "vlp16"):
         with pytest.raises(CodecError, match="no trained RecNet model.*--codec range"):
             api.compress(pts, codec="recnet", sensor=name)
-        # the range codec still works, simply without a descriptor
-        assert "latent" not in api.compress(pts, codec="range", sensor=name).header
+        # the range codec still works; only the 128-row sensor gets a (re-projected) latent
+        assert ("latent" in api.compress(pts, codec="range", sensor=name).header) == (name == "os1-128")
 
 
 def test_wrong_model_is_a_clear_error(held_out):

@@ -393,6 +393,20 @@ def model_for_sensor(sensor: Sensor) -> ShippedModel:
     )
 
 
+def reprojection_model(sensor: Sensor, min_rows: int) -> ShippedModel | None:
+    """For a sensor without its own model and with at least ``min_rows`` rows: the shipped model
+    with the most rows up to the sensor's (its scans are re-projected into that grid), or None."""
+    if sensor.height < min_rows:
+        return None
+    best = None
+    for mid, _, _ in available_models():
+        sm = load_model(mid)
+        h = sm.sensor.height
+        if h <= sensor.height and (best is None or h > best.sensor.height):
+            best = sm
+    return best
+
+
 def save_weights(net, model_id: str, sensor: Sensor, meta: dict, out_dir: Path = WEIGHTS_DIR) -> Path:
     """Write float16 weights as ``<id>-<sha256[:12]>.npz`` with the layer list for numpy inference."""
     import io
