@@ -26,22 +26,24 @@ LIDAR_HEIGHT = 2.0
 
 def scan_context(points: np.ndarray, rings: int = RINGS, sectors: int = SECTORS, max_radius: float = MAX_RADIUS,
                  lidar_height: float = LIDAR_HEIGHT) -> np.ndarray:
-    """rings×sectors float32 descriptor of an N×≥3 scan (sensor frame); non-finite points are left out."""
+    """rings×sectors float32 descriptor of an N×≥3 scan (sensor frame); non-finite points and points
+    outside (0, max_radius) are left out (binned to a spare cell, so nothing is gathered)."""
     p = np.asarray(points)
     if p.ndim != 2 or p.shape[1] < 3:
         raise ValueError("points must be an N×3 array")
     x, y = p[:, 0].astype(np.float64), p[:, 1].astype(np.float64)
-    r = np.hypot(x, y)
     z = p[:, 2] + np.float64(lidar_height)
-    keep = np.flatnonzero((r < max_radius) & (r > 0) & np.isfinite(z))
-    x, y, z, r = x[keep], y[keep], z[keep], r[keep]
-    ri = np.minimum((r * (rings / max_radius)).astype(np.int64), rings - 1)
-    th = np.arctan2(y, x)
-    th += (th < 0) * (2 * np.pi)
-    si = np.minimum((th * (sectors / (2 * np.pi))).astype(np.int64), sectors - 1)
-    # per-cell maximum (order-independent, so deterministic); empty cells 0
-    desc = np.full(rings * sectors, -np.inf)
-    np.maximum.at(desc, ri * sectors + si, z)
+    r = np.sqrt(x * x + y * y)
+    ok = (r < max_radius) & (r > 0) & np.isfinite(z)
+    with np.errstate(invalid="ignore"):
+        ri = np.minimum((r * (rings / max_radius)).astype(np.int64), rings - 1)
+        th = np.arctan2(y, x)
+        th += (th < 0) * (2 * np.pi)
+        si = np.minimum((th * (sectors / (2 * np.pi))).astype(np.int64), sectors - 1)
+    n = rings * sectors
+    desc = np.full(n + 1, -np.inf)
+    np.maximum.at(desc, np.where(ok, ri * sectors + si, n), np.where(ok, z, -np.inf))
+    desc = desc[:n]
     desc[~np.isfinite(desc)] = 0.0
     return desc.reshape(rings, sectors).astype(np.float32)
 
