@@ -375,6 +375,7 @@ def _describe(path: str) -> dict:
         "source": src,
         "model": h.get("model"),
         "latent": _latent_summary(h.get("latent")),
+        "place": _latent_summary(h.get("place")),
         "meta": h.get("meta", {}),
         "header_bytes": fi.header_length,
         "payload_bytes": fi.payload_length,
@@ -457,6 +458,7 @@ def _print_info(d: dict) -> None:
         f"  source      {d['source'].get('name', '?')} ({d['source'].get('format', '?')})",
         f"  model       {d['model']['id'] if d['model'] else '-'}",
         f"  latent      {'yes' if d['latent'] else 'no'}",
+        f"  place code  " + (f"{d['place'].get('kind')}, {d['place']['bytes']} B" if d["place"] else "no"),
         f"  checksum    {d['checksum']}",
     ]
     click.echo("\n".join(lines))

@@ -96,6 +96,12 @@ def test_search_reads_place_codes_from_files(tmp_path):
         paths.append(f)
     db = LatentDB.from_paths([tmp_path])
     assert len(db) == 3 and db.has_places
+    from click.testing import CliRunner
+
+    from reccodec.cli import main
+
+    info = CliRunner().invoke(main, ["info", str(paths[1])], catch_exceptions=False)
+    assert info.exit_code == 0 and "place code  scancontext, " in info.output
     q, _ = query_from_rec(paths[1], rolls=8)
     assert q.place is not None
     best = db.search(q, k=1)[0]
