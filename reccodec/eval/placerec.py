@@ -400,31 +400,9 @@ def stored_places(sc: np.ndarray) -> np.ndarray:
     return (np.clip(np.rint(np.asarray(sc, np.float32) / STEP), -127, 127) * np.float32(STEP)).astype(np.float32)
 
 
-def _pair_scores_recnet(enc, db, model, pairs, tail):
-    from ..search.retrieve import Query, col_px
-
-    W = model.net.input_hw[1]
-    cp = col_px(model.net)
-    by_q: dict[int, list[int]] = {}
-    for i, j in pairs:
-        by_q.setdefault(int(i), []).append(int(j))
-    res = {}
-    for i, js in by_q.items():
-        js = np.array(js)
-        todo = js[np.isnan(tail[i, js])]
-        if len(todo):
-            z = enc.rolls[i].astype(np.float32)
-            z[0] = enc.latents[i]
-            q = Query(z, enc.rolls_px, W, cp)
-            sc, _, _, _ = db.tail_scores(q, todo)
-            tail[i, todo] = sc
-        for j in js:
-            res[(i, int(j))] = float(tail[i, j])
-    return [res[(int(i), int(j))] for i, j in pairs]
-
-
-def _pair_scores_place(enc, db, model, pairs, fz, places) -> list[float]:
-    """Fused ĉ (place code and latent descriptor) of each (query, entry) pair."""
+def _pair_scores(enc, model, pairs, cache: np.ndarray, score, places=None) -> list[float]:
+    """``score(query, entries)`` of each (query, entry) pair, one call per query, kept in ``cache``
+    (N×N, NaN where not scored yet); the queries carry their place codes when ``places`` is given."""
     from ..search.retrieve import Query, col_px
 
     W, cp = model.net.input_hw[1], col_px(model.net)
@@ -433,12 +411,12 @@ def _pair_scores_place(enc, db, model, pairs, fz, places) -> list[float]:
         by_q.setdefault(int(i), []).append(int(j))
     for i, js in by_q.items():
         js = np.array(js)
-        todo = js[np.isnan(fz[i, js])]
+        todo = js[np.isnan(cache[i, js])]
         if len(todo):
             z = enc.rolls[i].astype(np.float32)
             z[0] = enc.latents[i]
-            fz[i, todo] = db.place_scores(Query(z, enc.rolls_px, W, cp, place=places[i]), todo)[0]
-    return [float(fz[int(i), int(j)]) for i, j in pairs]
+            cache[i, todo] = score(Query(z, enc.rolls_px, W, cp, place=None if places is None else places[i]), todo)
+    return [float(cache[int(i), int(j)]) for i, j in pairs]
 
 
 def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str | None = None, *,
@@ -516,9 +494,10 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
         P, N, cross, _ = known_pairs(pos3, enc.frames)
         if P and N:
             allp = P + N
-            scores = {"recnet": _pair_scores_recnet(enc, db, model, allp, tail)}
+            scores = {"recnet": _pair_scores(enc, model, allp, tail, lambda q, t: db.tail_scores(q, t)[0])}
             if fused is not None:
-                scores["recnet+place"] = _pair_scores_place(enc, db, model, allp, fz, places)
+                scores["recnet+place"] = _pair_scores(enc, model, allp, fz, lambda q, t: db.place_scores(q, t)[0],
+                                                      places)
             scores["scancontext"] = [float(sc_score[i, j]) for i, j in allp]
             report["pairs"] = pairs_report(scores, P, N, D, cross)
             report["pairs"]["_scores"] = dict(scores, n_pos=len(P))

@@ -58,25 +58,9 @@ def _collect(root: str, prefilter: int = 48):
     return D, masks, sim, cos, fused_c, place_c
 
 
-def _fit_ab(f: np.ndarray, d: np.ndarray) -> tuple[float, float]:
-    import torch
-
-    x, t = torch.tensor(f), torch.tensor(np.exp(-d / 10.0))
-    ab = torch.tensor([8.0, -6.0], dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([ab], max_iter=200, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        loss = ((torch.sigmoid(ab[0] * x + ab[1]) - t) ** 2).mean()
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    return float(ab[0].detach()), float(ab[1].detach())
-
-
 def main(argv=None) -> int:
     from ..eval import placerec as P
+    from .train_head import fit_calibration
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--drive", action="append", required=True, help="KITTI-layout drive with poses")
@@ -103,8 +87,8 @@ def main(argv=None) -> int:
         dx.append(D[anyf])
         px.append(sim[anyp])
         pd.append(D[anyp])
-    a, b = _fit_ab(np.concatenate(fx), np.concatenate(dx))
-    a0, b0 = _fit_ab(np.concatenate(px), np.concatenate(pd))
+    a, b = fit_calibration(np.concatenate(fx), np.concatenate(dx))
+    a0, b0 = fit_calibration(np.concatenate(px), np.concatenate(pd))
     print(f"LATENT_WEIGHT = {w:g}\nFUSED_AB = ({a:.4f}, {b:.4f})\nPLACE_AB = ({a0:.4f}, {b0:.4f})")
     return 0
 

@@ -240,8 +240,6 @@ def train_head(cfg: HeadConfig, model, progress=print) -> str:
 def calibrate(head, drives: list[dict], m: float = 10.0, k: int = 48, gap: float = 10.0) -> tuple[float, float]:
     """(a, b) with σ(a·cos + b) ≈ exp(−d/m) in least squares over each query's ``k`` best
     candidates (by cosine, at least ``gap`` s away) on ``drives``."""
-    import torch
-
     cs, ds = [], []
     for d in drives:
         S = drive_scores(head, d)
@@ -253,8 +251,15 @@ def calibrate(head, drives: list[dict], m: float = 10.0, k: int = 48, gap: float
         ok = np.isfinite(S[rows, top])
         cs.append(S[rows, top][ok])
         ds.append(D[rows, top][ok])
-    c = torch.from_numpy(np.concatenate(cs)).double()
-    y = torch.exp(-torch.from_numpy(np.concatenate(ds)).double() / m)
+    return fit_calibration(np.concatenate(cs), np.concatenate(ds), m)
+
+
+def fit_calibration(score: np.ndarray, dist: np.ndarray, m: float = 10.0) -> tuple[float, float]:
+    """(a, b) minimising the mean of (σ(a·score + b) − exp(−dist/m))² (LBFGS, float64)."""
+    import torch
+
+    c = torch.from_numpy(np.asarray(score, np.float64))
+    y = torch.exp(-torch.from_numpy(np.asarray(dist, np.float64)) / m)
     ab = torch.tensor([10.0, -5.0], dtype=torch.float64, requires_grad=True)
     opt = torch.optim.LBFGS([ab], max_iter=200, line_search_fn="strong_wolfe")
 
