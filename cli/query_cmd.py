@@ -46,7 +46,8 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
     A point file is projected and encoded with the shipped RecNet model; a .rec query uses its
     stored latent (its geometry gives the extra yaw rolls). Database scans are read from
     headers and latents only. When every frame (and the query) has a place code, the ranking
-    fuses it with the latent (docs/MODEL_CARD.md). Each candidate gets its tail score ĉ, the estimated yaw of the
+    fuses it with the latent (docs/MODEL_CARD.md). A .rec query without a latent (no model fits
+    its sensor), or a database without latents, is ranked by place codes alone, over every frame. Each candidate gets its tail score ĉ, the estimated yaw of the
     query relative to it (degrees, counter-clockwise), and its distance to the query when both
     poses are known (header meta.pose or the archive index). With --peer URL the query frame
     goes to a peer (reccodec serve) and is ranked against its map instead.
@@ -144,14 +145,14 @@ def _run(query, paths, k, frame, fmt, prefilter, rolls, latent_only=False):
         db = LatentDB.from_paths(paths, model, exclude={(q.path, q.frame)})
         if len(db) == 0 and db.model is None and q.place is not None:
             return _run_places(query, paths, k, frame, fmt, rec)
+    elif rec:  # a query without a latent (no model fits its sensor): every frame's place code
+        return _run_places(query, paths, k, frame, fmt, rec)
     else:
         db = LatentDB.from_paths(paths)
         if db.model is None:  # no latents: the place codes alone (sensors without a RecNet model)
             return _run_places(query, paths, k, frame, fmt, rec)
         from reccodec.formats import read_points
 
-        if rec:
-            raise InputError(f"{query}: frame {frame} has no latent descriptor; the database's frames do")
         cloud = read_points(query, fmt)
         q = query_from_points(db.model, cloud.xyz, rolls, label=query)
     if len(db) == 0:

@@ -200,3 +200,28 @@ def test_a_128_row_sensor_carries_a_reprojected_latent_that_retrieves(tmp_path):
         best = db.search(q, k=1)[0]
         assert best.entry.path == str(tmp_path / f"{k}.rec") and best.score >= 0.75
         assert _yaw_err(best.yaw_deg, 180.0) <= 6.0
+
+
+def test_a_query_without_latent_searches_every_frame_by_place_code(vlp16_archive, tmp_path):
+    """Multi-robot maps: a VLP-16 frame (no latent) queried against a folder that also holds HDL-64E
+    frames (with latents) is ranked by place code against all of them."""
+    import json
+
+    from click.testing import CliRunner
+
+    from reccodec.cli import main
+
+    rec, scans = vlp16_archive
+    d = tmp_path / "map"
+    d.mkdir()
+    (d / "v16.rec").write_bytes(rec.read_bytes())
+    (d / "kitti.rec").write_bytes(api.compress(_scan(0), codec="range", sensor="kitti-hdl64", max_error=0.05).data)
+    q = tmp_path / "q.rec"
+    pts = np.fromfile(scans / "000010.bin", np.float32).reshape(-1, 4)[:, :3]
+    q.write_bytes(api.compress(_rot(pts, 45.0), codec="range", sensor="vlp16", max_error=0.05).data)
+    r = CliRunner().invoke(main, ["query", str(q), "--db", str(d), "--json", "-k", "41"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["database"]["frames"] == 41  # the 40 VLP-16 frames and the HDL-64E one
+    best = out["results"][0]
+    assert best["frame"] == 10 and best["path"].endswith("v16.rec") and _yaw_err(best["yaw_deg"], -45.0) <= 6.0
