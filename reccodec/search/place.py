@@ -27,8 +27,8 @@ __all__ = ["KIND", "STEP", "LATENT_WEIGHT", "place_code", "place_heights", "pack
 KIND = "scancontext"
 STEP = 0.1  # metres per int8 step of the stored heights
 LATENT_WEIGHT = 0.1  # w: weight of the latent descriptor cosine in the fused score
-FUSED_AB = (22.1587, -13.6906)  # (a, b) of ĉ = σ(a·f + b) for the fused score
-PLACE_AB = (24.0944, -13.6516)  # (a₀, b₀) for place codes alone
+FUSED_AB = (22.1041, -13.6592)  # (a, b) of ĉ = σ(a·f + b) for the fused score
+PLACE_AB = (23.9898, -13.5890)  # (a₀, b₀) for place codes alone
 PLACE_CANDIDATES = 100  # nearest ring keys a search reranks beside the latent prefilter's candidates
 _LEVEL = 19
 
@@ -198,11 +198,16 @@ def ring_sums(codes: np.ndarray) -> np.ndarray:
 
 
 def ring_nearest(sums: np.ndarray, place: np.ndarray, k: int) -> np.ndarray:
-    """Positions of the ``k`` rows of ``sums`` whose ring keys are nearest those of ``place`` (heights)."""
+    """Positions of the ``k`` rows of ``sums`` whose ring keys point nearest those of ``place``
+    (heights): by the cosine of the ring keys, so a sensor that sees less or lower structure
+    (another field of view or density) still finds its places."""
     from .scancontext import ring_key
 
-    rk = sums.astype(np.float32) * np.float32(STEP / SECTORS)
-    d = np.linalg.norm(rk - ring_key(place)[None], axis=1)
+    rk = sums.astype(np.float32)
+    rk /= np.maximum(np.linalg.norm(rk, axis=1, keepdims=True), np.float32(1e-6))
+    q = ring_key(place)
+    q = q / max(float(np.linalg.norm(q)), 1e-6)
+    d = -(rk @ q.astype(np.float32))
     return np.argpartition(d, k - 1)[:k] if k < len(d) else np.arange(len(d))
 
 
