@@ -394,7 +394,8 @@ def _describe(path: str) -> dict:
 def _latent_summary(lat) -> dict | None:
     if not isinstance(lat, dict):
         return None
-    return {k: v for k, v in lat.items() if k != "data"} | {"bytes": len(lat.get("data", b"") or b"")}
+    data = lat.get("data")
+    return {k: v for k, v in lat.items() if k != "data"} | {"bytes": len(data) if isinstance(data, bytes) else 0}
 
 
 def _short(obj):

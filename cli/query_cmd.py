@@ -186,7 +186,7 @@ def _run_places(query, paths, k, frame, fmt, rec):
         with RecFile.open(query) as rf:
             e = frame_entry(rf, frame)
         if e.place is None:
-            raise InputError(f"{query}: frame {frame} has neither a latent descriptor nor a place code")
+            raise InputError(f"{query}: frame {frame} has neither a latent descriptor nor a usable place code")
         q = place_query(e.place, pose=e.pose, timestamp=e.timestamp, label=e.label, path=e.path, frame=frame)
         db = PlaceDB.from_paths(paths, exclude={(e.path, frame)})
     else:
