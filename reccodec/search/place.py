@@ -143,7 +143,7 @@ class PlaceIndex:
         if old_ok and all(p is not None for p in self._pparts):
             new = np.stack(self._pparts)
             self._pl = new if self._pl is None else np.concatenate([self._pl, new])
-            self._rk = ring_sums(self._pl)
+            self._rk = ring_sums(new) if self._rk is None else np.concatenate([self._rk, ring_sums(new)])
         else:
             self._pl = self._rk = None
         self._pparts = []
