@@ -103,7 +103,7 @@ def _ignore_oserror():
 def write_stdout(data: bytes, force: bool) -> None:
     from reccodec.errors import RecError
 
-    out = click.get_binary_stream("stdout")
+    out = sys.stdout.buffer  # click.get_binary_stream is deprecated (removed in Click 9)
     if not force and sys.stdout.isatty():
         raise RecError("refusing to write binary data to a terminal (use -f to force, or -o FILE)")
     out.write(data)
@@ -114,7 +114,7 @@ def read_input_bytes(path: str) -> bytes:
     from reccodec.container import open_binary
 
     if path == "-":
-        return click.get_binary_stream("stdin").read()
+        return sys.stdin.buffer.read()
     with open_binary(path) as f:
         return f.read()
 
