@@ -263,10 +263,10 @@ def train(cfg: TrainConfig, progress=None) -> dict:
         lv = float(loss.detach())
         run_loss = lv if run_loss is None else 0.98 * run_loss + 0.02 * lv
         if progress:
-            progress(step, cfg.steps, run_loss, float(l_pr))
+            progress(step, cfg.steps, run_loss, float(l_pr.detach()))
         if step % cfg.val_every == 0 or step == cfg.steps:
             v = evaluate_model(model, val_pool, sensor) if len(val_pool) else {}
-            history.append({"step": step, "loss": run_loss, "l_pr": float(l_pr), **v,
+            history.append({"step": step, "loss": run_loss, "l_pr": float(l_pr.detach()), **v,
                             "train_s": time.time() - t_train})
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             _save_ckpt(cfg, model, opt, sched, step, rng, history)
