@@ -38,7 +38,7 @@ def _is_rec(path: str) -> bool:
 @click.option("--peer", default=None, metavar="URL", help="Query a peer (reccodec serve) instead of local files.")
 @click.option("--token", envvar="RECCODEC_TOKEN", default=None, help="Bearer token of the peer (or RECCODEC_TOKEN).")
 @click.option("--latent-only", is_flag=True,
-              help="Rank by the latent alone, without the place codes (as a peer's live index does).")
+              help="Rank by the latent alone, without the place codes (its ĉ is the better calibrated on real streets).")
 @click.option("-q", "--quiet", is_flag=True, help="Only print errors and the ranking.")
 def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, peer, token, latent_only, quiet):
     """Find the scans of the database most similar to QUERY (.rec or a point file).
@@ -47,8 +47,8 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
     stored latent (its geometry gives the extra yaw rolls). Database scans are read from
     headers and latents only. When every frame (and the query) has a place code, the ranking
     fuses it with the latent (docs/MODEL_CARD.md). A .rec query without a latent (no model fits
-    its sensor), or a database without latents, is ranked by place codes alone, over every frame. Each candidate gets its tail score ĉ, the estimated yaw of the
-    query relative to it (degrees, counter-clockwise), and its distance to the query when both
+    its sensor), or a database without latents, is ranked by place codes alone, over every
+    frame. Each candidate gets its score ĉ, the estimated yaw of the query relative to it (degrees, counter-clockwise), and its distance to the query when both
     poses are known (header meta.pose or the archive index). With --peer URL the query frame
     goes to a peer (reccodec serve) and is ranked against its map instead.
     """
@@ -175,7 +175,7 @@ def _has_latent(path: str, frame: int) -> bool:
 
 
 def _run_places(query, paths, k, frame, fmt, rec):
-    """Rank by place codes alone: no frame of the database has a usable latent."""
+    """Rank by place codes alone: the query or the database has no usable latent."""
     from reccodec.errors import InputError
     from reccodec.search.place import PlaceDB, place_heights, place_query
 
