@@ -322,8 +322,11 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
     """Per protocol: rank-key matrix (tail ĉ for reranked candidates) and yaw matrix; tail
     scores are shared between protocols. With ``places`` (N×R×S place-code heights) and a
     learned descriptor tail, also the fused matrices and yaws of a search with place codes
-    (the latent's candidates and the place code's nearest ring keys, :meth:`LatentDB.place_scores`)."""
+    (the latent's candidates and the place code's nearest ring keys, :meth:`LatentDB.place_scores`),
+    and the place similarity and descriptor cosine behind them (NaN where never reranked)."""
+    from ..search.place import fused_score
     from ..search.retrieve import LatentDB, Query, col_px
+    from ..search.scancontext import shift_to_yaw
 
     db = LatentDB.from_latents(model, enc.latents, places=places)
     n = len(enc.latents)
@@ -334,6 +337,8 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
     fused = {p: np.full((n, n), -np.inf, np.float32) for p in masks} if fuse else None
     fz = np.full((n, n), np.nan, np.float32)
     fyaw = np.full((n, n), np.nan, np.float32)
+    fsim = np.full((n, n), np.nan)
+    fcos = np.full((n, n), np.nan)
     W = model.net.input_hw[1]
     cp = col_px(model.net)
     for i in range(n):
@@ -363,14 +368,16 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
             if fuse:
                 sel = np.union1d(sel, db._ring_top(q, cand))
                 todo = sel[np.isnan(fz[i, sel])]
-                if len(todo):
-                    fz[i, todo], fyaw[i, todo] = db.place_scores(q, todo)
+                if len(todo):  # as LatentDB.place_scores, keeping its parts
+                    sim, shift, c = db.place_parts(q, todo)
+                    fsim[i, todo], fcos[i, todo] = sim, c
+                    fz[i, todo], fyaw[i, todo] = fused_score(sim, c), shift_to_yaw(shift)
                 row = fused[p][i]
                 row[cand] = pf[cand] - 4.0
                 row[sel] = fz[i, sel]
         if progress is not None:
             progress(1)
-    return out, tail, yaw, db, (fused, fz, fyaw)
+    return out, tail, yaw, db, (fused, fz, fyaw, fsim, fcos)
 
 
 def _place_matrices(places: np.ndarray, masks: dict):
@@ -449,7 +456,7 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
     log(f"encoded {n} scans in {t_enc:.1f} s{' (cache)' if enc.seconds.get('cached') else ''}; scoring")
     t1 = time.perf_counter()
     places = stored_places(enc.sc)
-    rec_mats, tail, yaw, db, (fused, fz, fyaw) = _recnet_matrices(enc, model, masks, prefilter, places=places)
+    rec_mats, tail, yaw, db, (fused, fz, fyaw, _, _) = _recnet_matrices(enc, model, masks, prefilter, places=places)
     t_rec = time.perf_counter() - t1
     t2 = time.perf_counter()
     sc_dist, sc_shift = sc_distance_matrix(enc.sc, enc.sc)

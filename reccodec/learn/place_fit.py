@@ -19,42 +19,23 @@ import numpy as np
 
 
 def _collect(root: str, prefilter: int = 48):
+    """Distances, protocol masks, place similarity and descriptor cosine of every reranked pair,
+    and per protocol the fused and the place-only candidates, exactly as ``eval-pr`` ranks them."""
     from ..codecs.recnet.engine import model_for_sensor
     from ..eval import placerec as P
-    from ..search.retrieve import LatentDB, Query, col_px
     from ..sensor import get_sensor
 
     model = model_for_sensor(get_sensor("kitti-hdl64"))
     model.use_tail("latest")
     enc = P.encode_sequence(root, "00", model, 8, 6, None, None, 3)
     places = P.stored_places(enc.sc)
-    db = LatentDB.from_latents(model, enc.latents, places=places)
-    n = len(enc.frames)
     pos = enc.poses[:, :3, 3]
     D = np.linalg.norm(pos[:, None] - pos[None], axis=2)
     masks = {p: P.protocol_mask(p, enc.times, enc.frames, 20.0, 30.0, 100) for p in P.PROTOCOLS}
-    W, cp = model.net.input_hw[1], col_px(model.net)
-    fused_c = {p: np.zeros((n, n), bool) for p in masks}
-    place_c = {p: np.zeros((n, n), bool) for p in masks}
-    sim = np.full((n, n), np.nan)
-    cos = np.full((n, n), np.nan)
-    for i in range(n):
-        rows = {p: m[i] for p, m in masks.items() if m[i].any()}
-        if not rows:
-            continue
-        z = enc.rolls[i].astype(np.float32)
-        z[0] = enc.latents[i]
-        q = Query(z, enc.rolls_px, W, cp, place=places[i])
-        pf, _ = db.prefilter(q)
-        for p, valid in rows.items():
-            cand = np.flatnonzero(valid)
-            ring = db._ring_top(q, cand)
-            sel = np.union1d(cand[np.argsort(-pf[cand], kind="stable")[:prefilter]], ring)
-            todo = sel[np.isnan(sim[i, sel])]
-            if len(todo):
-                sim[i, todo], _, cos[i, todo] = db.place_parts(q, todo)
-            fused_c[p][i, sel] = True
-            place_c[p][i, ring] = True
+    _, _, _, _, (fused, _, _, sim, cos) = P._recnet_matrices(enc, model, masks, prefilter, places=places)
+    place_only, _ = P._place_matrices(places, masks)
+    fused_c = {p: m > -2.0 for p, m in fused.items()}  # reranked: ĉ ∈ [0, 1]; the rest pf − 4 or −inf
+    place_c = {p: np.isfinite(m) for p, m in place_only.items()}
     return D, masks, sim, cos, fused_c, place_c
 
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from .place import header_place
 
-__all__ = ["Entry", "Match", "frame_entry", "expand_paths"]
+__all__ = ["Entry", "Match", "frame_entry", "expand_paths", "pose_distance"]
 
 
 @dataclass(slots=True)
@@ -67,6 +67,13 @@ def _as_time(v) -> float | None:
     except (TypeError, ValueError):
         return None
     return t if math.isfinite(t) else None
+
+
+def pose_distance(entry: Entry, query_pose: np.ndarray | None) -> float | None:
+    """Metres between an entry's and a query's positions, when both poses are known."""
+    if query_pose is None or entry.pose is None:
+        return None
+    return float(np.linalg.norm(entry.pose[:3, 3] - query_pose[:3, 3]))
 
 
 def frame_entry(rf, i: int) -> Entry:

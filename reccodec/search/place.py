@@ -272,7 +272,7 @@ class PlaceDB:
 
     def search(self, query, k: int = 5, **_) -> list:
         """The ``k`` best matches of a query with a place code (``query.place``, heights in m)."""
-        from .entries import Match
+        from .entries import Match, pose_distance
         from .scancontext import shift_to_yaw
 
         self._finalize()
@@ -283,10 +283,8 @@ class PlaceDB:
         sim, shift = place_similarity(query.place, self._pl[cand].astype(np.float32) * np.float32(STEP))
         score, yaw = place_score(sim), shift_to_yaw(shift)
         order = np.argsort(-score, kind="stable")[: max(0, int(k))]
-        qpos = query.pose[:3, 3] if query.pose is not None else None
         out = []
         for o in order:
             e = self.entries[int(cand[o])]
-            dist = float(np.linalg.norm(e.pose[:3, 3] - qpos)) if qpos is not None and e.pose is not None else None
-            out.append(Match(int(cand[o]), float(score[o]), float(yaw[o]), e, distance_m=dist))
+            out.append(Match(int(cand[o]), float(score[o]), float(yaw[o]), e, distance_m=pose_distance(e, query.pose)))
         return out

@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import CodecError, InputError, RecError
-from .entries import Entry, Match, expand_paths, frame_entry
+from .entries import Entry, Match, expand_paths, frame_entry, pose_distance
 from .place import PLACE_CANDIDATES, PlaceIndex, place_heights, place_int8
 from .descriptors import (CoarseIndex, PackedRows, _guard_sd, _normalize_rows, dot_int8, learned_descriptor,
                           pooled_descriptor, quantize_rows)
@@ -595,13 +595,11 @@ class LatentDB(PlaceIndex):
         key = s.rank_key
         valid = np.flatnonzero(~np.isnan(s.score))
         order = valid[np.argsort(-key[valid], kind="stable")][: max(0, int(k))]
-        qpos = query.pose[:3, 3] if query.pose is not None else None
         res = []
         for i in order:
             e = self.entries[i]
-            dist = float(np.linalg.norm(e.pose[:3, 3] - qpos)) if (qpos is not None and e.pose is not None) else None
             res.append(Match(int(i), float(s.score[i]), float(s.yaw_deg[i]), e, float(s.prefilter[i]),
-                             int(s.roll_px[i]), int(s.shift_cols[i]), dist))
+                             int(s.roll_px[i]), int(s.shift_cols[i]), pose_distance(e, query.pose)))
         return res
 
 
