@@ -27,6 +27,7 @@ __all__ = ["LaserFit", "fit_lasers", "estimate_sensor"]
 MIN_POINTS = 100
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
 SUBSAMPLE = 20000  # points the iterations fit on; every point is assigned at the end
+QUICK_POINTS = 8000  # about this many points, in file order, try the presets first
 TOL = 0.3  # a point is on a laser within this share of the laser's neighbour spacing
 _TOL_MIN, _TOL_MAX = 0.02, 0.6  # degrees
 
@@ -68,8 +69,11 @@ class LaserFit:
 # entry points
 
 
-def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
-    """Fit a laser table to an N×3 cloud (``ring``: optional per-point laser ids)."""
+def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int = 1) -> LaserFit:
+    """Fit a laser table to an N×3 cloud (``ring``: optional per-point laser ids).
+
+    ``stride`` > 1 fits every ``stride``-th valid point in file order only (the firing order
+    survives it); rows of the points left out are −1, and the azimuth step is scaled back."""
     xyz = np.asarray(points)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise SensorError("--sensor auto needs an N×3 point array")
@@ -79,6 +83,9 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
         r2 = x * x + y * y + z * z
     ok = np.isfinite(r2) & (r2 > 1e-6)
     idx = np.flatnonzero(ok)
+    stride = max(1, int(stride))
+    if stride > 1:
+        idx = idx[::stride]
     if len(idx) < MIN_POINTS:
         raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
     p = xyz if len(idx) == len(xyz) else xyz[idx]
@@ -111,6 +118,10 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None) -> LaserFit:
     row = np.full(len(xyz), -1, dtype=np.int64)
     row[idx] = fit.row
     fit.row = row
+    if stride > 1:
+        t = fit.table
+        fit.table = LaserTable(t.elevations, t.offsets, t.azimuth_step / stride, t.tilt)
+        notes.append(f"fitted on 1 in {stride} points")
     fit.notes = notes + fit.notes
     return fit
 
@@ -121,6 +132,17 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
     from .presets import PRESETS
     from .snap import matching_preset, uniform_estimate
 
+    # a fit on every k-th point decides most scans (a preset agrees); the full fit runs only
+    # when none does, since then its table becomes the sensor
+    k = len(points) // QUICK_POINTS
+    if k >= 2:
+        try:
+            quick = fit_lasers(points, ring, stride=k)
+        except SensorError:
+            quick = None
+        match = matching_preset(quick) if quick is not None else None
+        if match is not None:
+            return _preset(PRESETS[match], quick.summary())
     try:
         fit = fit_lasers(points, ring)
     except SensorError as exc:
@@ -130,9 +152,7 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
     desc = fit.summary()
     match = matching_preset(fit)
     if match is not None:
-        s = PRESETS[match]
-        return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
-                      description=f"{desc}; matches preset {s.name}", lasers=s.lasers)
+        return _preset(PRESETS[match], desc)
     if fit.share < MIN_SHARE or fit.rings < 4:
         return uniform_estimate(points, desc)
     t = fit.table
@@ -140,6 +160,11 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
     width = int(min(max(t.columns, 256), 4096))
     return Sensor("auto", round(float(top), 4), round(float(bottom), 4), t.lasers, width,
                   description=desc, lasers=t, laser_rows=True)
+
+
+def _preset(s: Sensor, desc: str) -> Sensor:
+    return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
+                  description=f"{desc}; matches preset {s.name}", lasers=s.lasers)
 
 
 # --------------------------------------------------------------------------------------------
