@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from reccodec.errors import FormatError
+from reccodec.numeric import finite_rows
 
 __all__ = ["DATATYPES", "PC2Cloud", "cloud_dtype", "parse_pointcloud2", "pack_pointcloud2",
            "ATTR_FIELDS", "stamp_ns", "split_stamp"]
@@ -120,7 +121,7 @@ def parse_pointcloud2(msg) -> PC2Cloud:
     xyz = np.empty((flat.shape[0], 3), dtype=np.float32)
     for j, a in enumerate("xyz"):
         xyz[:, j] = _column(flat, a)
-    finite = np.isfinite(xyz).all(axis=1)
+    finite = finite_rows(xyz)
     dropped = int(flat.shape[0] - np.count_nonzero(finite))
     keep = slice(None) if not dropped else finite
     lower = {n.lower(): n for n in reversed(names)}

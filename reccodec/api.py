@@ -15,6 +15,7 @@ import numpy as np
 from . import container
 from .codecs import codec_class, codec_ids, get_codec
 from .errors import CodecError, ContainerError, InputError, SensorError
+from .numeric import finite_rows
 from .cloud import Cloud
 from .projection import ProjectionStats, project
 from .sensor import Sensor, get_sensor
@@ -106,7 +107,7 @@ def compress(
     n = len(pts)
     inten = None if intensity is None else _per_point("intensity", intensity, n)
     extra = {k: _per_point(k, v, n) for k, v in (attrs or {}).items()}
-    finite = np.isfinite(pts).all(axis=1)
+    finite = finite_rows(pts)
     n_nonfinite = int(np.count_nonzero(~finite))
     if n_nonfinite:
         pts = pts[finite]

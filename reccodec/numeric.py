@@ -27,3 +27,15 @@ def median_int(v) -> float:
     if len(v) % 2:
         return float(hi)
     return (int(np.searchsorted(cnt, k - 1, side="right")) + hi) / 2
+
+
+def finite_rows(a: np.ndarray) -> np.ndarray:
+    """Per row of an N×k array, whether every value is finite (``np.isfinite(a).all(axis=1)``
+    without the slow reduction over a short axis)."""
+    m = np.isfinite(a)
+    if m.ndim != 2 or m.shape[1] == 0:
+        return m.all(axis=-1) if m.ndim else m
+    out = m[:, 0].copy()
+    for j in range(1, m.shape[1]):
+        out &= m[:, j]
+    return out

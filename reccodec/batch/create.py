@@ -14,6 +14,7 @@ import numpy as np
 from .. import container
 from ..container import entry_for, walk_frames
 from ..errors import FormatError, RecError
+from ..numeric import finite_rows
 from .engine import EncodeConfig, _cores, _dask_stream, _local_stream, encode_item
 
 PART_SUFFIX = ".part"
@@ -54,7 +55,7 @@ def resolve_sensor(items: Iterable, cfg: EncodeConfig) -> dict:
             cloud = it.load(cfg.fmt)[0]
         except RecError:
             continue
-        ok = np.isfinite(cloud.xyz).all(axis=1)
+        ok = finite_rows(cloud.xyz)
         ring = cloud.attrs.get("ring")
         if ok.any():
             return get_sensor("auto", points=cloud.xyz[ok], ring=None if ring is None else ring[ok]).to_dict()

@@ -231,20 +231,22 @@ def _cut_rings(p, u) -> np.ndarray:
     irho = 1.0 / np.maximum(rho, 1e-9)
     prods = (rho, z, rho * rho, rho * z)
 
-    def cost(c, k=1):  # k: every k-th point of the subsample
+    def best_cut(cs, k=1):  # the cut (degrees) of ``cs`` whose rings fit best; k: every k-th point
         uk, zk, ik = uu[::k], z[::k], irho[::k]
-        lab = np.floor(uk - c / 360.0).astype(np.int64)
-        lab -= lab.min()
-        n = int(lab.max()) + 1
-        t, o, _ = _cones([v[::k] for v in prods], lab, n)
+        lab = np.floor(uk[None, :] - (start + cs)[:, None] / 360.0).astype(np.int64)
+        lab -= lab.min(axis=1, keepdims=True)
+        n = lab.max(axis=1) + 1
+        lab += (np.cumsum(n) - n)[:, None]  # one label space for all cuts
+        t, o, _ = _cones([np.tile(v[::k], len(cs)) for v in prods], lab.ravel(), int(n.sum()))
         tl = t[lab]
         res = ((zk - o[lab]) * ik - tl) / (1.0 + tl * tl)  # elevation residual, to first order
-        return float(np.mean(np.minimum(res * res, 1e-3)))
+        cost = np.mean(np.minimum(res * res, 1e-3), axis=1)
+        return float(cs[int(np.argmin(cost))])
 
     start = float(u.min())
-    best = min(np.arange(-90.0, 31.0, 10.0), key=lambda c: cost(start + c, 2))
-    best = min(best + np.arange(-8.0, 9.0, 2.0), key=lambda c: cost(start + c))
-    best = min(best + np.arange(-1.0, 2.0, 1.0), key=lambda c: cost(start + c))
+    best = best_cut(np.arange(-90.0, 31.0, 10.0), 2)
+    best = best_cut(best + np.arange(-8.0, 9.0, 2.0))
+    best = best_cut(best + np.arange(-1.0, 2.0, 1.0))
     lab = np.floor((u - start - best) / 360.0).astype(np.int64)
     return lab - lab.min()
 
