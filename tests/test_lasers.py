@@ -109,6 +109,24 @@ def test_kitti_firing_order(kitti):
     assert "rings from firing order" in s.description and "% of points on a ring" in s.description
 
 
+def test_first_look_on_a_subsample_agrees_with_the_full_fit(kitti):
+    # estimate_sensor tries the presets on every k-th point in file order first; it must pick
+    # what the full fit picks, and leave sensors no preset matches to the full fit
+    first = fit_lasers(kitti, stride=15)
+    full = fit_lasers(kitti)
+    assert "fitted on 1 in 15 points" in first.notes and first.rings == full.rings
+    d = np.abs(np.subtract(first.table.elevations, full.table.elevations))
+    assert np.median(d) < 0.02 and d.max() < 0.2  # degrees; laser spacing ~0.4
+    assert abs(first.table.azimuth_step - full.table.azimuth_step) < 0.01  # scaled back to one firing
+    assert np.count_nonzero(first.row >= 0) < 0.1 * len(kitti)
+    s = estimate_sensor(kitti)
+    assert s.name == "kitti-hdl64" and "fitted on 1 in" in s.description
+    xyz, _ = spin(NONUNIFORM_128, columns=1024)  # 128 beams: the first look must keep its rings apart
+    assert "fitted on 1 in" not in estimate_sensor(xyz).description
+    with pytest.raises(SensorError):  # no clustering on a first look
+        fit_lasers(xyz[np.random.default_rng(0).permutation(len(xyz))], stride=4)
+
+
 @pytest.mark.parametrize("where", ["appended", "interleaved"])
 def test_kitti_with_stray_points_above_the_fan(kitti, where):
     rng = np.random.default_rng(3)

@@ -28,6 +28,7 @@ MIN_POINTS = 100
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
 SUBSAMPLE = 20000  # points the iterations fit on; every point is assigned at the end
 QUICK_POINTS = 8000  # about this many points, in file order, try the presets first
+QUICK_SPAN = 2.0  # degrees of azimuth at most between two of them along a ring
 TOL = 0.3  # a point is on a laser within this share of the laser's neighbour spacing
 _TOL_MIN, _TOL_MAX = 0.02, 0.6  # degrees
 
@@ -72,8 +73,10 @@ class LaserFit:
 def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int = 1) -> LaserFit:
     """Fit a laser table to an N×3 cloud (``ring``: optional per-point laser ids).
 
-    ``stride`` > 1 fits every ``stride``-th valid point in file order only (the firing order
-    survives it); rows of the points left out are −1, and the azimuth step is scaled back."""
+    ``stride`` > 1 is a first look: it fits every ``stride``-th valid point in file order only
+    (the firing order survives it; rows of the points left out are −1, and the azimuth step is
+    scaled back), and gives up (SensorError) where the ring field and the file order do not
+    give the rings, or where the sensor is tilted by more than 0.5 deg."""
     xyz = np.asarray(points)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise SensorError("--sensor auto needs an N×3 point array")
@@ -102,14 +105,17 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int =
         labels, how = _labels_from_order(p, idx)
         if labels is not None:
             fit = _refine(p, labels, how)
-            if fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5:
+            tilted = fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5
+            if tilted and stride > 1:
+                fit = None
+            elif tilted:
                 # a tilted sensor: cut the turns again with the tilt removed
                 tilt = fit.table.tilt
                 labels, how = _labels_from_order(rotate(p, tilt_matrix(tilt)), idx)
                 fit = None if labels is None else _refine(p, labels, how, tilt=tilt)
             if fit is not None and fit.share < 0.5:
                 fit = None
-    if fit is None:
+    if fit is None and stride == 1:
         from .cluster import cluster
 
         fit = cluster(p)
@@ -134,7 +140,7 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
 
     # a fit on every k-th point decides most scans (a preset agrees); the full fit runs only
     # when none does, since then its table becomes the sensor
-    k = len(points) // QUICK_POINTS
+    k = _quick_stride(points)
     if k >= 2:
         try:
             quick = fit_lasers(points, ring, stride=k)
@@ -160,6 +166,23 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
     width = int(min(max(t.columns, 256), 4096))
     return Sensor("auto", round(float(top), 4), round(float(bottom), 4), t.lasers, width,
                   description=desc, lasers=t, laser_rows=True)
+
+
+def _quick_stride(points) -> int:
+    """Every how many points in file order the first fit looks: about QUICK_POINTS of them, but
+    no more than QUICK_SPAN degrees of azimuth apart along a ring; 1 (no first fit) for a file
+    not in firing order."""
+    xyz = np.asarray(points)
+    k = len(xyz) // QUICK_POINTS
+    if k < 2 or xyz.ndim != 2 or xyz.shape[1] < 3:
+        return 1
+    head = xyz[:4096, :2].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        d = np.abs(np.diff(np.degrees(np.arctan2(head[:, 1], head[:, 0]))))
+    d = d[d < 5.0]
+    if len(d) < 0.8 * (len(head) - 1):
+        return 1
+    return max(1, min(k, int(QUICK_SPAN / max(median(d), 1e-6))))
 
 
 def _preset(s: Sensor, desc: str) -> Sensor:
