@@ -84,16 +84,39 @@ def _dequantize_lasers(eq, oq, pq, daz):
 
 def _pack_lasers(eq, oq, pq, counts) -> bytes:
     """Per laser: zigzag varints of the elevation and offset steps from the laser before, the phase, then the count."""
-    out = bytearray()
     de, do = np.diff(eq, prepend=0), np.diff(oq, prepend=0)
-    for a, b, c, k in zip(de.tolist(), do.tolist(), pq.tolist(), np.asarray(counts).tolist()):
-        for v in (a, b, c):
-            out += _varint((v << 1) ^ (v >> 63) if v >= 0 else ((-v) << 1) - 1)
-        out += _varint(k)
-    return bytes(out)
+    v = np.stack([de, do, np.asarray(pq, np.int64), np.asarray(counts, np.int64)], axis=1).astype(np.int64)
+    z = v.copy()
+    z[:, :3] = np.where(v[:, :3] >= 0, v[:, :3] << 1, ((-v[:, :3]) << 1) - 1)  # zigzag
+    z = z.ravel().astype(np.uint64)
+    nb = np.ones(len(z), np.int64)  # 7-bit groups per varint
+    t = z >> np.uint64(7)
+    while t.any():
+        nb += t > 0
+        t >>= np.uint64(7)
+    which = np.repeat(np.arange(len(z)), nb)
+    k = np.arange(len(which)) - np.repeat(np.cumsum(nb) - nb, nb)
+    b = (z[which] >> (7 * k).astype(np.uint64)) & np.uint64(0x7F)
+    b |= np.where(k < nb[which] - 1, np.uint64(0x80), np.uint64(0))
+    return b.astype(np.uint8).tobytes()
 
 
 def _unpack_lasers(buf: bytes, pos: int, L: int):
+    m = 4 * L
+    a = np.frombuffer(buf, np.uint8, count=min(len(buf) - pos, 5 * m), offset=pos) if pos < len(buf) else np.zeros(0, np.uint8)
+    ends = np.flatnonzero(a < 0x80)[:m]
+    starts = np.concatenate([[0], ends[:-1] + 1]) if len(ends) else ends
+    if len(ends) < m or (ends - starts).max(initial=0) >= 5:
+        return _unpack_lasers_slow(buf, pos, L)  # truncated or long (non-canonical) varints
+    k = np.arange(ends[-1] + 1 if m else 0) - np.repeat(starts, ends - starts + 1)
+    g = (a[: len(k)].astype(np.int64) & 0x7F) << (7 * k)
+    u = np.add.reduceat(g, starts) if m else np.zeros(0, np.int64)  # below 2^35
+    vals = u.reshape(L, 4)
+    vals[:, :3] = (vals[:, :3] >> 1) ^ -(vals[:, :3] & 1)
+    return np.cumsum(vals[:, 0]), np.cumsum(vals[:, 1]), vals[:, 2], vals[:, 3], pos + (int(ends[-1]) + 1 if m else 0)
+
+
+def _unpack_lasers_slow(buf: bytes, pos: int, L: int):
     vals = np.zeros((L, 4), np.int64)
     for i in range(L):
         for j in range(4):
