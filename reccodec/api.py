@@ -145,12 +145,8 @@ def compress(
     if meta:
         header["meta"] = dict(meta)
     header.update(enc.header_extras())
-    if latent and "latent" not in header:
-        image = enc.image if enc.image is not None else None
-        if image is None and len(pts):
-            image = project(pts, sens)
-        if image is not None:
-            header.update(latent_descriptor(image, pts))
+    if latent and "latent" not in header and (enc.image is not None or len(pts)):
+        header.update(latent_descriptor(enc.image, pts, sens))
     if latent and len(pts):
         from .search.place import place_header
 
@@ -159,9 +155,11 @@ def compress(
     return CompressResult(data, header, sens, stats, choice)
 
 
-def latent_descriptor(image, points=None) -> dict:
+def latent_descriptor(image, points=None, sensor=None) -> dict:
     """Header keys ``latent`` and ``model`` for a range image, or {}: the latent coded with the
     model's latent prior at rate 3 (as recnet payloads), or 6-bit + zstd without a prior.
+    ``image`` may be None, given ``points`` and their ``sensor``: the scan is then projected
+    only when a model serves the sensor.
 
     A sensor no model was trained for but with at least ``REPROJECT_MIN_ROWS`` rows gets the
     latent of ``points`` re-projected into the grid of the model with the most rows up to its
@@ -170,17 +168,18 @@ def latent_descriptor(image, points=None) -> dict:
     from .codecs.recnet.pack import pack_latent
     from .codecs.recnet.prior import pack_prior_latent, prior_for_model
 
-    if not image.mask.any():
-        return {}  # an empty scan has nothing to recognise
+    sensor = image.sensor if image is not None else sensor
     try:
-        model = model_for_sensor(image.sensor)
+        model = model_for_sensor(sensor)
     except CodecError:
-        model = reprojection_model(image.sensor, REPROJECT_MIN_ROWS) if points is not None else None
+        model = reprojection_model(sensor, REPROJECT_MIN_ROWS) if points is not None else None
         if model is None:
             return {}  # no model for this sensor: the frame simply has no latent (its place code serves)
+        image = None  # the scan goes into the model's grid
+    if image is None:
         image = project(points, model.sensor)
-        if not image.mask.any():
-            return {}
+    if not image.mask.any():
+        return {}  # an empty scan has nothing to recognise
     z = model.encode(image.range)
     prior = prior_for_model(model)
     if prior is not None:
