@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,10 @@ class Entry:
     @property
     def label(self) -> str:
         return f"{self.path}#{self.frame}" if self.archive else self.path
+
+    def without_place(self) -> "Entry":
+        """This entry without its float place heights (a database keeps its own int8 copy)."""
+        return self if self.place is None else replace(self, place=None)
 
 
 @dataclass

@@ -257,8 +257,8 @@ class PlaceDB:
         return db
 
     def add(self, entry) -> int:
-        self.entries.append(entry)
         self._codes.append(place_int8(entry.place))
+        self.entries.append(entry.without_place())
         self._pl = None
         return len(self.entries) - 1
 

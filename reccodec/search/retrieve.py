@@ -333,13 +333,15 @@ class LatentDB(PlaceIndex):
         if len(src) != len(z):
             raise InputError("places and latents differ in length")
         db._pparts.extend(None if p is None else place_int8(p) for p in src)
+        db.entries = [e.without_place() for e in db.entries]
         return db
 
     def add(self, latent: np.ndarray, entry: Entry | None = None) -> int:
         z = np.asarray(latent, dtype=np.float32)
         self._parts.append(z[None].astype(np.float16))
-        self.entries.append(entry or Entry(f"#{len(self.entries)}", len(self.entries)))
-        self._pparts.append(None if self.entries[-1].place is None else place_int8(self.entries[-1].place))
+        entry = entry or Entry(f"#{len(self.entries)}", len(self.entries))
+        self._pparts.append(None if entry.place is None else place_int8(entry.place))
+        self.entries.append(entry.without_place())
         return len(self.entries) - 1
 
     def __len__(self) -> int:
