@@ -26,6 +26,13 @@ for stage in "${stages[@]}"; do
       $TRAIN --out "$RUNS/mini1.pt" --steps 250 --lr 1e-3 --seed 0
       $TRAIN --out "$RUNS/mini2.pt" --init "$RUNS/mini1.pt" --steps 2000 --lr 1e-3 --seed 1
       $TRAIN --out "$RUNS/mini3.pt" --init "$RUNS/mini2.pt" --steps 1500 --lr 5e-4 --seed 2 ;;
+    train2)  # the second run: simulated drives plus the 46 KITTI 00 training frames re-projected to 32x450
+      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini --batch 16 \
+          --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 8000 --lr 1e-3 --seed 0 \
+          --out "$RUNS/mix.pt" ;;
+    proxy)  # the real proxy: the 14 held-out KITTI frames thinned to the OS1-32's beams
+      V="${KITTI:-../shared/data/kitti}/sequences/00/velodyne"
+      $PY benchmarks/os1_32_proxy.py --out "$RUNS/proxy" "$V"/0000{8,9}[02468].bin "$V"/{000095,000100,000198,000199}.bin ;;
     export)  # float16 weights + latent prior into reccodec/weights/ (only ship a model that works)
       $PY -c "from reccodec.learn.train import export_weights; print(export_weights('${CKPT:-$RUNS/mini3.pt}', 'recnet-os1-32-v1'))"
       $PY -m reccodec.learn.prior_fit --model recnet-os1-32-v1 --id prior-recnet-os1-32-v1-a \
@@ -33,6 +40,6 @@ for stage in "${stages[@]}"; do
     bench)  # held-out seed 977, every 4th of 200 scans, against the original cloud
       $RC bench "$RUNS/evalsub" --out "$RUNS/bench" --sensor os1-32 --no-ssim --repeats 1 \
           --codecs recnet-f16,recnet-int8,recnet-r1,recnet-r3,recnet-r5,range-e0.2,range-e0.05 ;;
-    *) echo "unknown stage $stage (sim, train, export, bench)" >&2; exit 2 ;;
+    *) echo "unknown stage $stage (sim, train, train2, proxy, export, bench)" >&2; exit 2 ;;
   esac
 done
