@@ -19,6 +19,7 @@ from .numeric import finite_rows
 from .cloud import Cloud
 from .projection import ProjectionStats, project
 from .sensor import Sensor, get_sensor
+from .threads import blas_one_thread
 
 __all__ = ["CompressResult", "compress", "decompress", "decompress_cloud", "decode_frame", "decode_frame_cloud", "verify_frame",
            "latent_descriptor", "choose_codec", "DEFAULT_CODEC", "AUTO_FALLBACK"]
@@ -77,6 +78,7 @@ def _per_point(name: str, v, n: int) -> np.ndarray:
     return a
 
 
+@blas_one_thread()
 def compress(
     xyz,
     *,
@@ -204,6 +206,7 @@ def _frame_codec(frame: container.Frame):
     return codec_class(header["codec"]).for_header(header), params, sens
 
 
+@blas_one_thread()
 def decode_frame_cloud(frame: container.Frame) -> Cloud:
     """The decoded :class:`Cloud` of a verified frame (attributes the codec keeps included)."""
     dec, params, sens = _frame_codec(frame)

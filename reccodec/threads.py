@@ -1,4 +1,4 @@
-"""One-thread environment for OpenMP/BLAS, importable before numpy (no heavy imports)."""
+"""One-thread environments for OpenMP/BLAS, importable before numpy (no heavy imports)."""
 
 from __future__ import annotations
 
@@ -21,3 +21,21 @@ def one_thread_env():
                 os.environ.pop(v, None)
             else:
                 os.environ[v] = val
+
+
+_BLAS = None
+
+
+@contextmanager
+def blas_one_thread():
+    """One thread for numpy's BLAS (OpenBLAS, MKL) inside the block: the same float summation
+    order on every machine, and no thread hand-offs for the small products a codec makes, which
+    cost more than the products themselves when other processes share the cores. The library
+    scan runs once per process (threadpoolctl's ``threadpool_limits`` repeats it, ~1 ms)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController()
+    with _BLAS.limit(limits=1, user_api="blas"):
+        yield

@@ -20,6 +20,7 @@ import numpy as np
 
 from ...errors import CodecError
 from ...sensor import Sensor
+from ...threads import blas_one_thread
 
 __all__ = ["ShippedModel", "WEIGHTS_DIR", "MODEL_PATH_ENV", "available_models", "load_model", "model_for_sensor", "save_weights"]
 
@@ -219,13 +220,13 @@ class ShippedModel:
 
     def encode(self, image: np.ndarray) -> np.ndarray:
         """H×W range image (metres, 0 = none) → latent C×W' float32 (numpy engine)."""
-        with _blas_one_thread():
+        with blas_one_thread():
             return self.engine.encode(image)
 
     def decode(self, latent: np.ndarray, valid_logit=None) -> np.ndarray:
         """Latent C×W' → H×W range image in metres (0 where the validity logit is at most
         ``valid_logit``: 0, or calibrated per-row thresholds)."""
-        with _blas_one_thread():
+        with blas_one_thread():
             return self.engine.decode(latent, valid_logit)
 
     def similarity(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -239,15 +240,6 @@ class ShippedModel:
             if len(ta) != len(tb):
                 ta, tb = torch.broadcast_tensors(ta, tb)
             return net.similarity(ta, tb).numpy()
-
-
-@contextmanager
-def _blas_one_thread():
-    """One BLAS thread: identical float summation order on every machine and run."""
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
 
 
 @contextmanager
