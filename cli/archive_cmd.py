@@ -51,7 +51,7 @@ def compress_archive(run: Run, files, output, codec, sensor, opts, fmt, force, r
     run.detail(f"{output}: {len(items)} scans, {posed} with poses, engine {engine}, -T {threads}")
     try:
         res = archive.create_archive(items, output, cfg, threads=threads, engine=engine, scheduler=scheduler,
-                                     resume=resume, force=force, meta=meta, progress=not run.quiet, report=run)
+                                     resume=resume, force=force, meta=meta, progress=run.progress, report=run)
     except KeyboardInterrupt:
         part = output + archive.PART_SUFFIX
         kept = f"; partial archive kept in {part} (--resume continues it)" if os.path.exists(part) else ""
@@ -80,17 +80,22 @@ def decompress_archive(run: Run, path, output, fmt, force, frames, merge, voxel,
     if merge:
         out = output or root + ".map.pcd"
         pts, bad = archive.merge(path, out, voxel=voxel, frames=frames, poses=poses, calib=calib, fmt=fmt,
-                                 force=force, progress=not run.quiet, report=run)
+                                 force=force, progress=run.progress, report=run)
         how = f", voxel {voxel:g} m" if voxel else ""
         run.info(f"{path}: merged map of {human(len(pts))} points{how} -> {out}"
                  + (f" ({len(bad)} bad frame(s) left out)" if bad else ""))
     else:
+        from reccodec.errors import RecError
+        from reccodec.formats import FORMATS
+
         outdir = output or root
         if os.path.exists(outdir) and not os.path.isdir(outdir):
-            from reccodec.errors import RecError
-
             raise RecError(f"{outdir}: exists and is not a directory (archives extract to a directory)")
-        n, bad = archive.extract(path, outdir, frames=frames, fmt=fmt, force=force, progress=not run.quiet, report=run)
+        suffixes = {x for f in FORMATS.values() for x in f.suffixes} | {REC_SUFFIX}
+        if not os.path.isdir(outdir) and os.path.splitext(outdir)[1].lower() in suffixes:
+            raise RecError(f"{path}: is an archive; its frames extract to a directory (-o DIR), "
+                           f"or into one map with --merge -o {outdir}")
+        n, bad = archive.extract(path, outdir, frames=frames, fmt=fmt, force=force, progress=run.progress, report=run)
         run.info(f"{path}: {n} frame(s) -> {outdir}/" + (f" ({len(bad)} bad frame(s) skipped)" if bad else ""))
 
 

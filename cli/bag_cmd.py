@@ -60,7 +60,7 @@ def compress_bag(run: Run, path, output, codec, sensor, opts, force, topic, pose
     try:
         res = batch.create_archive(items, output, cfg, threads=threads, engine=engine, scheduler=scheduler,
                                    resume=resume, force=force, meta=info.meta(), total=info.count,
-                                   progress=not run.quiet, report=run)
+                                   progress=run.progress, report=run)
     except KeyboardInterrupt:
         part = output + batch.PART_SUFFIX
         kept = f"; partial archive kept in {part} (--resume continues it)" if os.path.exists(part) else ""

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from .common import show_progress
+
 
 @click.command("bench")
 @click.argument("files", nargs=-1, required=True)
@@ -69,7 +71,7 @@ def _bench(files, out_dir, scans, codecs, no_ssim, sensor, repeats, quiet):
         raise click.UsageError("no codec available to benchmark")
     try:
         records, scans_info, chosen = run_bench(
-            inputs, chosen, sensor=sens, ssim=not no_ssim, repeats=repeats, progress=not quiet, note=note
+            inputs, chosen, sensor=sens, ssim=not no_ssim, repeats=repeats, progress=show_progress(quiet), note=note
         )
     except RecError as exc:
         raise click.ClickException(str(exc)) from None

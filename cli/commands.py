@@ -57,13 +57,14 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.command("compress")
 @click.argument("files", nargs=-1, required=True)
 @click.option("--codec", default=None, help="Codec id: auto (default: recnet where a shipped model fits the sensor, "
-              "else the every-point codec), recnet (learned, KITTI HDL-64E) or range (error-bounded range image).")
+              "else points), recnet (learned, KITTI HDL-64E), range (error-bounded range image) or points "
+              "(every point within --max-error, with intensity).")
 @click.option("--sensor", default="auto", show_default=True,
               help="Sensor preset, or 'auto' to fit the laser table (ring field, firing order or elevations).")
 @click.option("--max-error", type=float, default=None, help="range: max range error; points: max point error, Euclidean (metres, default 0.01).")
 @click.option("--intensity-bits", type=int, default=None, help="points: keep intensity at N bits (lossy; default lossless).")
 @click.option("--no-intensity", is_flag=True, help="points: leave intensity out.")
-@click.option("--level", type=int, default=None, help="zstd/entropy-coder level.")
+@click.option("--level", type=int, default=None, help="range: coder effort 0..9 (default 3); recnet --latent-bits: zstd level 1..22.")
 @click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: pack the latent as float16 or per-channel integers + zstd instead of the prior.")
 @click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None, help="recnet: latent prior rate, 1 (smallest) to 5 (default 3).")
 @click.option("--model", "model_id", default=None, metavar="ID",
@@ -170,7 +171,7 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
         raise RecError("stdin input needs -o FILE or -c")
     target = None if to_stdout else (output or _rec_name(path))
     if target is not None:
-        check_target(target, force)
+        check_target(target, force, source=path)
     fmt_name = format_for_path(path if path != "-" else "stdin", fmt)
     if path == "-":
         cloud = _read_stdin_points(fmt_name)
@@ -195,6 +196,8 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
         run.warn(f"{path}: dropped {human(st.nonfinite)} non-finite (NaN/inf) points")
     if len(cloud) == 0 or st.input == st.nonfinite:
         run.warn(f"{path}: empty cloud; writing an empty .rec")
+    if remove:
+        _check_removable(path, res.header, cloud.intensity is not None)
     if target is None:
         write_stdout(res.data, force)
     else:
@@ -213,6 +216,23 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
         f"{st.zero_range} at zero range, {st.nonfinite} non-finite, {st.beyond_max_range} beyond max range; "
         f"{human(st.occluded)} merged into nearer points"
     )
+
+
+def _check_removable(path: str, header: dict, has_intensity: bool) -> None:
+    """--rm deletes a source only when its .rec gives every point back (within --max-error) with
+    its intensity: the ``points`` codec, intensity lossless. Nothing is written otherwise."""
+    from reccodec.errors import RecError
+
+    codec = header.get("codec")
+    why = None
+    if codec != "points":
+        why = f"{codec} does not give every point back (--codec points does)"
+    elif has_intensity and not (header.get("codec_params") or {}).get("intensity"):
+        why = "the intensity is left out"
+    elif has_intensity and (header.get("codec_params") or {}).get("intensity_bits") is not None:
+        why = "the intensity is kept lossily (--intensity-bits)"
+    if why:
+        raise RecError(f"{path}: --rm would lose data: {why}; nothing written, source kept")
 
 
 def _rec_name(path: str) -> str:
@@ -311,7 +331,7 @@ def _decompress_one(run, path, output, fmt, to_stdout, force, remove):
                 raise RecError("stdin input needs -o FILE or -c")
             output = _restored_name(path, src, fmt)
         out_fmt = format_for_path(output, fmt)
-        check_target(output, force)
+        check_target(output, force, source=path)
     cloud = PointCloud(points, cloud.intensity)
     if to_stdout:
         with tempfile.TemporaryDirectory() as d:
@@ -384,6 +404,15 @@ def _describe(path: str) -> dict:
         "archive": archive,
         "checksum": "ok" if all(s == "ok" for _, s in frames) else "bad",
     }
+    if len(frames) > 1:  # an archive: totals over its frames (the rest describes frame 0)
+        hs = [f.header for f, _ in frames]
+        out["points"] = sum(int(x.get("points") or 0) for x in hs)
+        kept = [(x.get("stats") or {}).get("kept") for x in hs]
+        out["projected_points"] = sum(kept) if all(isinstance(k, int) for k in kept) else None
+        srcs = [x.get("source") if isinstance(x.get("source"), dict) else {} for x in hs]
+        src_bytes = [x.get("bytes") for x in srcs]
+        src = {"bytes": sum(src_bytes)} if all(isinstance(b, int) and b > 0 for b in src_bytes) else {}
+        out["source_bytes"] = src.get("bytes")
     if src.get("bytes"):
         out["ratio"] = round(src["bytes"] / size, 3)
     if archive:
@@ -449,6 +478,9 @@ def _print_info(d: dict) -> None:
         f"  codec       {d['codec']} {json.dumps(_short(d['codec_params']))}",
         f"  sensor      {s['name']}: {s['fov_up']:+g}/{s['fov_down']:+g} deg, {s['height']}x{s['width']}"
         + (" (a row per laser)" if s.get("projection") == "lasers" else ""),
+        f"  points      {human(d['points'])} in over {d['frames']} frames" + (
+            f", {human(d['projected_points'])} kept as range-image pixels" if d["projected_points"] and d["codec"] != "points" else "")
+        if d["frames"] > 1 else
         f"  points      {human(d['points'])} in, " + (
             f"{human(sum(int(d['codec_params'].get(k, 0)) for k in ('ring_coded', 'fallback', 'raw')))} back "
             f"({human(d['codec_params'].get('ring_coded', 0))} ring-coded, "
@@ -456,7 +488,8 @@ def _print_info(d: dict) -> None:
             if d["codec"] == "points" else f"{human(d['projected_points'] or 0)} kept as range-image pixels"),
         f"  sizes       header {human(d['header_bytes'])} B, payload {human(d['payload_bytes'])} B, "
         f"file {human(d['file_bytes'])} B" + (f", ratio {d['ratio']:.2f}x" if d.get("ratio") else ""),
-        f"  source      {d['source'].get('name', '?')} ({d['source'].get('format', '?')})",
+        f"  source      {d['source'].get('name', '?')} ({d['source'].get('format', '?')})" if d["frames"] == 1 else
+        f"  source      {human(d['source_bytes']) + ' B in all frames' if d.get('source_bytes') else '?'}",
         f"  model       {d['model']['id'] if d['model'] else '-'}",
         f"  latent      {'yes' if d['latent'] else 'no'}",
         f"  place code  " + (f"{d['place'].get('kind')}, {d['place']['bytes']} B" if d["place"] else "no"),

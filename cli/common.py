@@ -42,6 +42,15 @@ class Run:
     def exit(self) -> None:
         sys.exit(self.status)
 
+    @property
+    def progress(self) -> bool:
+        """Progress bars: on a terminal only, and never with -q."""
+        return show_progress(self.quiet)
+
+
+def show_progress(quiet: bool) -> bool:
+    return not quiet and sys.stderr.isatty()
+
 
 def one_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
@@ -65,11 +74,25 @@ def expand_inputs(paths, recursive: bool, want, run: Run) -> list[str]:
     return out
 
 
-def check_target(path: str, force: bool) -> None:
+def check_target(path: str, force: bool, source: str | None = None) -> None:
+    """Refuse an output that exists (without -f), is a directory, lies in a missing directory,
+    or is the ``source`` file itself (even with -f: the input would be lost)."""
     from reccodec.errors import RecError
 
+    if source is not None and source != "-" and os.path.exists(path):
+        try:
+            same = os.path.samefile(path, source)
+        except OSError:
+            same = False
+        if same:
+            raise RecError(f"{path}: is the input file; give another output")
+    if os.path.isdir(path):
+        raise RecError(f"{path}: is a directory")
     if os.path.lexists(path) and not force:
         raise RecError(f"{path}: already exists; use -f to overwrite")
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise RecError(f"{path}: cannot write, directory {d} does not exist")
 
 
 def atomic_write_bytes(path: str, data: bytes, force: bool) -> None:

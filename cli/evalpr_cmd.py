@@ -7,7 +7,7 @@ import sys
 
 import click
 
-from .common import EXIT_ERROR, one_line
+from .common import EXIT_ERROR, one_line, show_progress
 
 
 def _fmt(v, nd=3):
@@ -72,7 +72,7 @@ def evalpr_cmd(root, protocols, sequence, out_dir, prefilter, rolls, latent_bits
     from tqdm import tqdm
 
     try:
-        with tqdm(unit="scan", disable=quiet, file=sys.stderr, leave=False, desc="encode") as bar:
+        with tqdm(unit="scan", disable=not show_progress(quiet), file=sys.stderr, leave=False, desc="encode") as bar:
             rep = run_eval(root, sequence, protos, out_dir, prefilter=prefilter or None, rolls=rolls,
                            bits=int(latent_bits) if latent_bits else 6,
                            rate=int(rate) if rate else (None if latent_bits else DESCRIPTOR_RATE), tail=None if tail == "model" else "latest", map_seconds=map_seconds, exclude_seconds=exclude_seconds,

@@ -8,6 +8,8 @@ import sys
 
 import click
 
+from .common import show_progress
+
 _SEQ = re.compile(r"^[0-9A-Za-z_-]{1,16}$")
 
 
@@ -54,7 +56,7 @@ def sim(out, scans, seed, sensor, sequence, min_gap, threads, force, quiet):
     try:
         beams = simmod.beam_model(sensor)
         simmod.check_target(out, sequence, force)
-        with tqdm(total=scans, unit="scan", disable=quiet, file=sys.stderr, leave=False) as bar:
+        with tqdm(total=scans, unit="scan", disable=not show_progress(quiet), file=sys.stderr, leave=False) as bar:
             res = simmod.write_sequence(out, scans, seed=seed, sensor=beams, sequence=sequence, force=force,
                                         nthreads=threads, min_gap=min_gap, progress=bar.update)
     except RecError as exc:

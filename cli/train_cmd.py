@@ -6,6 +6,8 @@ import json
 
 import click
 
+from .common import show_progress
+
 
 @click.command("train")
 @click.option("--data", "data", multiple=True, required=True, help="KITTI-layout root (repeatable).")
@@ -19,7 +21,7 @@ import click
 @click.option("--grad-weight", type=click.FloatRange(min=0), default=1.0, show_default=True,
               help="Weight of the range-gradient term L_d in L_rec (0: L_MSE only, the paper's Table II variant).")
 @click.option("--sensor", default="kitti-hdl64", show_default=True)
-@click.option("--variant", type=click.Choice(["kitti", "mini"]), default=None, help="Model variant (default from sensor rows).")
+@click.option("--variant", type=click.Choice(["kitti", "mini", "mini-wide"]), default=None, help="Model variant (default from sensor rows).")
 @click.option("--holdout", default="00:80-100,198,199", show_default=True, help="Frames never trained on, SEQ:a-b,c;...")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=int, default=2, show_default=True, help="torch CPU threads.")
@@ -44,9 +46,14 @@ def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, grad_weight, sensor
     cfg = TrainConfig(data=list(data), out=out, sensor=sensor, variant=variant, steps=steps, batch=batch, lr=lr,
                       alpha=alpha, m=m, grad_weight=grad_weight, seed=seed, threads=threads, holdout=holdout, device=device,
                       resume=resume, init=init, val_every=val_every, epochs=epochs)
-    bar = tqdm(total=None, unit="step", dynamic_ncols=True)
+    tty = show_progress(False)
+    bar = tqdm(total=None, unit="step", dynamic_ncols=True, disable=not tty)
 
     def progress(step, total, loss, lpr):
+        if not tty:  # a log: one line every 100 steps
+            if step % 100 == 0 or step == total:
+                click.echo(f"step {step}/{total} loss {loss:.4f} l_pr {lpr:.4f}", err=True)
+            return
         if bar.total != total:
             bar.total = total
         bar.n = step

@@ -83,6 +83,24 @@ def drive(kitti, tmp_path_factory):
 
 
 # --------------------------------------------------------------------------- build and read
+def test_info_on_an_archive_gives_totals(drive, kitti):
+    res = run("info", drive, "--json")
+    d = json.loads(res.stdout)
+    with RecFile.open(drive) as ar:
+        pts = sum(ar.read_frame(i).header["points"] for i in range(len(ar)))
+    src = sum(p.stat().st_size for p in (kitti / "velodyne").glob("*.bin"))
+    assert d["frames"] == 3 and d["points"] == pts
+    assert d["ratio"] == pytest.approx(src / drive.stat().st_size, rel=1e-3)
+
+
+def test_an_archive_does_not_extract_into_a_point_file_name(drive, tmp_path):
+    res = run("decompress", drive, "-o", tmp_path / "out.bin")
+    assert res.exit_code == 1 and "extract to a directory" in res.stderr
+    assert not (tmp_path / "out.bin").exists()
+    res = run("decompress", drive, "--frames", "2:1", "-o", tmp_path / "o")
+    assert res.exit_code == 1 and "selects no frames" in res.stderr and not (tmp_path / "o").exists()
+
+
 def test_archive_index_poses_and_random_access(drive, kitti):
     ks = KittiSequence(str(kitti.parent.parent), "00")
     with RecFile.open(drive) as rf:  # the container's own reader accepts it
@@ -177,7 +195,7 @@ def test_parse_frames():
     assert archive.parse_frames("-2:", 10) == [8, 9]
     assert archive.parse_frames("7,0:2,7", 10) == [7, 0, 1]
     assert archive.parse_frames(None, 3) == [0, 1, 2]
-    for bad in ("1:2:0", "x", "1:2:3:4", "10"):
+    for bad in ("1:2:0", "x", "1:2:3:4", "10", "5:2"):
         with pytest.raises(RecError):
             archive.parse_frames(bad, 10)
 
@@ -223,6 +241,23 @@ def test_merge_map(drive, tmp_path):
     np.testing.assert_allclose(got, ref.points(), atol=1e-4)
     # frames were moved apart by their poses (0.8 m a frame along the world z, KITTI's camera 0)
     assert np.ptp(got[:, 2]) > 150
+
+
+def test_merge_keeps_the_intensity_of_points_frames(tmp_path):
+    seq = make_kitti(tmp_path / "k", [0, 90, 199], step=20)
+    arc = tmp_path / "p.rec"
+    assert run("compress", "-r", seq, "-o", arc, "--codec", "points", "--no-latent", "-q").exit_code == 0
+    src = np.concatenate([np.fromfile(f, np.float32).reshape(-1, 4) for f in sorted((seq / "velodyne").glob("*.bin"))])
+    out = tmp_path / "map.bin"
+    assert run("decompress", arc, "--merge", "-o", out, "-q").exit_code == 0
+    got = np.fromfile(out, np.float32).reshape(-1, 4)
+    assert len(got) == len(src)
+    np.testing.assert_array_equal(np.sort(got[:, 3]), np.sort(src[:, 3]))  # lossless, order changes
+    vox = tmp_path / "vox.npy"
+    assert run("decompress", arc, "--merge", "--voxel", "1.0", "-o", vox, "-q").exit_code == 0
+    v = np.load(vox)
+    assert v.shape[1] == 4 and len(v) < len(src) and v[:, 3].min() >= src[:, 3].min() and v[:, 3].max() <= src[:, 3].max()
+    assert np.ptp(v[:, 3]) > 0
 
 
 def test_merge_with_poses_override(drive, kitti, tmp_path):

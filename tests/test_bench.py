@@ -71,6 +71,15 @@ def test_range_baselines_within_bound_of_projected(xyz, decoded):
         assert np.abs(_ranges(pts) - _ranges(proj)).max() <= e + 1e-4
 
 
+def test_points_baselines_keep_every_point_within_bound(xyz, decoded):
+    from scipy.spatial import cKDTree
+
+    for e in baselines.POINTS_MAX_ERRORS:
+        _, _, pts = decoded[f"points-e{e:g}"]
+        assert len(pts) == len(xyz)
+        assert cKDTree(xyz).query(pts)[0].max() <= e and cKDTree(pts).query(xyz)[0].max() <= e
+
+
 def test_lossless_image_codecs_agree(xyz, decoded):
     proj = unproject(project(xyz, SENSOR).range, SENSOR)
     names = [n for n in ("png16", "jpegxl", "zstd19", "coldelta-zstd") if n in decoded]

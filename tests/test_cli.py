@@ -133,9 +133,40 @@ def test_never_overwrite_without_force(scan, rec):
 
 
 def test_rm_deletes_source_after_verified_write(scan):
-    res = run("compress", scan, "--rm", "-q")
+    res = run("compress", scan, "--codec", "points", "--rm", "-q")
     assert res.exit_code == 0
     assert not scan.exists() and scan.with_suffix(".rec").exists()
+
+
+@pytest.mark.parametrize("opts", [[], ["--codec", "range"], ["--codec", "points", "--no-intensity"],
+                                  ["--codec", "points", "--intensity-bits", "4"]])
+def test_rm_refuses_a_codec_that_loses_points_or_intensity(scan, opts):
+    size = scan.stat().st_size
+    res = run("compress", scan, "--rm", "-q", *opts)
+    assert res.exit_code == 1 and "--rm would lose data" in one_error_line(res)
+    assert scan.stat().st_size == size and not scan.with_suffix(".rec").exists()
+
+
+def test_output_that_is_the_input_is_refused_even_with_force(scan, tmp_path):
+    data = scan.read_bytes()
+    link = tmp_path / "link.bin"
+    link.symlink_to(scan)
+    for out in (scan, tmp_path / "." / scan.name, link):
+        res = run("compress", scan, "--codec", "points", "-f", "-o", out)
+        assert res.exit_code == 1 and "is the input file" in one_error_line(res)
+    assert scan.read_bytes() == data
+    rec = tmp_path / "scan.rec"
+    assert run("compress", scan, "--codec", "points", "-q").exit_code == 0
+    res = run("decompress", rec, "-f", "-o", rec, "--format", "bin")
+    assert res.exit_code == 1 and "is the input file" in one_error_line(res)
+
+
+def test_output_errors_name_the_output_before_encoding(scan, tmp_path):
+    res = run("compress", scan, "-o", tmp_path / "nodir" / "x.rec")
+    assert res.exit_code == 1 and "nodir/x.rec: cannot write, directory" in one_error_line(res)
+    (tmp_path / "adir").mkdir()
+    res = run("compress", scan, "-f", "-o", tmp_path / "adir")
+    assert res.exit_code == 1 and "adir: is a directory" in one_error_line(res)
 
 
 def test_stdout_and_stdin(scan, tmp_path):

@@ -126,6 +126,17 @@ def test_intensity_options():
     assert len(r0.data) < len(full)
 
 
+@pytest.mark.parametrize("bits", [7, 8, 16])
+def test_intensity_bits_keep_a_grid_of_no_more_levels_losslessly(bits):
+    a = load(SCAN90)[::4]  # KITTI reflectance: 0.01 steps in [0, 0.99], 100 levels
+    c, h, r = roundtrip(a[:, :3], a[:, 3], intensity_bits=bits)
+    full = api.compress(a[:, :3], intensity=a[:, 3], codec="points", latent=False).data
+    assert len(r.data) <= len(full) and "intensity_bits" not in h["codec_params"]
+    assert_matched(a[:, :3], c.xyz, 0.01, a[:, 3], c.intensity)
+    c6, h6, r6 = roundtrip(a[:, :3], a[:, 3], intensity_bits=6)  # fewer levels than the grid: lossy
+    assert h6["codec_params"]["intensity_bits"] == 6 and len(np.unique(c6.intensity)) <= 64
+
+
 # --------------------------------------------------------------------------- simulated presets
 @pytest.fixture(scope="module")
 def scene_pose():

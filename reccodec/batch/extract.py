@@ -44,6 +44,8 @@ def parse_frames(spec: str | None, n: int) -> list[int]:
             if k not in seen:
                 seen.add(k)
                 out.append(k)
+    if not out and n:
+        raise RecError(f"--frames {spec}: selects no frames (archive has {n} frames)")
     return out
 
 
@@ -107,7 +109,8 @@ def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None =
 
 class VoxelMap:
     """Streaming voxel downsampling: one centroid per occupied voxel of a grid anchored at the
-    world origin, so adding clouds in pieces gives the same map as adding them at once."""
+    world origin, so adding clouds in pieces gives the same map as adding them at once. The
+    intensity of a voxel is the mean of its points' (kept only while every cloud has one)."""
 
     _BITS = 21
     _OFF = 1 << 20
@@ -118,14 +121,20 @@ class VoxelMap:
         self.voxel = float(voxel)
         self.flush_points = flush_points
         self.keys = np.zeros(0, dtype=np.int64)
-        self.sums = np.zeros((0, 3), dtype=np.float64)
+        self.sums = np.zeros((0, 4), dtype=np.float64)
         self.counts = np.zeros(0, dtype=np.int64)
+        self.has_intensity = True
         self._pending: list[np.ndarray] = []
         self._n = 0
 
-    def add(self, pts: np.ndarray) -> None:
+    def add(self, pts: np.ndarray, intensity: np.ndarray | None = None) -> None:
+        if intensity is None:
+            self.has_intensity = False
         if len(pts):
-            self._pending.append(np.asarray(pts, dtype=np.float64))
+            q = np.empty((len(pts), 4))
+            q[:, :3] = pts
+            q[:, 3] = 0.0 if intensity is None else intensity
+            self._pending.append(q)
             self._n += len(pts)
             if self._n >= self.flush_points:
                 self._flush()
@@ -135,15 +144,15 @@ class VoxelMap:
             return
         p = np.concatenate(self._pending)
         self._pending, self._n = [], 0
-        ijk = np.floor(p / self.voxel).astype(np.int64) + self._OFF
+        ijk = np.floor(p[:, :3] / self.voxel).astype(np.int64) + self._OFF
         if ijk.min() < 0 or ijk.max() >= (1 << self._BITS):
             raise RecError(f"map too large for --voxel {self.voxel:g} (over {self._OFF * self.voxel:g} m from the origin)")
         key = (ijk[:, 0] << (2 * self._BITS)) | (ijk[:, 1] << self._BITS) | ijk[:, 2]
         allk = np.concatenate([self.keys, key])
         uk, inv = np.unique(allk, return_inverse=True)
         m = len(self.keys)
-        sums = np.zeros((len(uk), 3))
-        for j in range(3):
+        sums = np.zeros((len(uk), 4))
+        for j in range(4):
             sums[:, j] = np.bincount(inv[m:], weights=p[:, j], minlength=len(uk))
         counts = np.bincount(inv[m:], minlength=len(uk)).astype(np.int64)
         if m:
@@ -153,7 +162,13 @@ class VoxelMap:
 
     def points(self) -> np.ndarray:
         self._flush()
-        return (self.sums / self.counts[:, None]).astype(np.float32) if len(self.keys) else np.zeros((0, 3), np.float32)
+        return (self.sums[:, :3] / self.counts[:, None]).astype(np.float32) if len(self.keys) else np.zeros((0, 3), np.float32)
+
+    def intensity(self) -> np.ndarray | None:
+        if not self.has_intensity:
+            return None
+        self._flush()
+        return (self.sums[:, 3] / self.counts).astype(np.float32) if len(self.keys) else np.zeros(0, np.float32)
 
 
 class _PointList:
@@ -161,13 +176,24 @@ class _PointList:
 
     def __init__(self):
         self._chunks: list[np.ndarray] = []
+        self._inten: list[np.ndarray] = []
+        self.has_intensity = True
 
-    def add(self, pts: np.ndarray) -> None:
+    def add(self, pts: np.ndarray, intensity: np.ndarray | None = None) -> None:
+        if intensity is None:
+            self.has_intensity, self._inten = False, []
         if len(pts):
             self._chunks.append(np.asarray(pts, dtype=np.float32))
+            if self.has_intensity:
+                self._inten.append(np.asarray(intensity, dtype=np.float32))
 
     def points(self) -> np.ndarray:
         return np.concatenate(self._chunks) if self._chunks else np.zeros((0, 3), np.float32)
+
+    def intensity(self) -> np.ndarray | None:
+        if not self.has_intensity:
+            return None
+        return np.concatenate(self._inten) if self._inten else np.zeros(0, np.float32)
 
 
 def transform(pts: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -211,13 +237,13 @@ def merge(path: str, output: str | None, voxel: float | None = None, frames: str
                 if pose is None:
                     raise RecError(f"{path}: frame {i} has no pose; give --poses")
             try:
-                pts = ar.decode(i)
+                cloud = ar.decode_cloud(i)
             except RecError as exc:
                 bad.append(i)
                 report.error(f"{path}: {one_line(exc)}")
                 continue
-            acc.add(transform(pts, pose))
+            acc.add(transform(cloud.xyz, pose), cloud.intensity)
     pts = acc.points()
     if output is not None:
-        write_points(output, PointCloud(pts, None), fmt)
+        write_points(output, PointCloud(pts, acc.intensity()), fmt)
     return pts, bad

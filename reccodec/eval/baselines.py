@@ -4,6 +4,7 @@ Every :class:`BenchCodec` takes an N×3 cloud to bytes and back. Families:
 
 * ``recnet``   — the learned codec (latent float16 / 8-bit), when registered and importable;
 * ``range``    — the error-bounded range codec through :mod:`reccodec.api` (max error e);
+* ``points``   — every point within e (Euclidean), geometry only;
 * ``voxel``    — open3d voxel-grid downsampling (centroids), float32 + zstd-19; 0.75 m is the
   paper's Table II "Downsampled" setting;
 * ``png16``, ``jpegxl``, ``zstd19``, ``coldelta-zstd`` — lossless coders of the *same*
@@ -249,6 +250,17 @@ def _range(sensor, want, note):
         return []
     out = [ApiCodec("range", f"range-e{e:g}", "range", sensor, max_error=e, latent=False) for e in RANGE_MAX_ERRORS]
     return out + [ApiCodec("range", "range-e0.01+latent", "range", sensor, max_error=0.01)]
+
+
+POINTS_MAX_ERRORS = (0.002, 0.005, 0.01, 0.02)
+
+
+@register_family("points", tuple(f"points-e{e:g}" for e in POINTS_MAX_ERRORS))
+def _points(sensor, want, note):
+    """Every point within e, geometry only (the bench clouds carry no intensity)."""
+    if not _reccodec_available("points", "points", note):
+        return []
+    return [ApiCodec("points", f"points-e{e:g}", "points", sensor, max_error=e, latent=False) for e in POINTS_MAX_ERRORS]
 
 
 # ----------------------------------------------------------------------------- voxel grid

@@ -443,7 +443,7 @@ def render_markdown(summary: list[dict], config: dict) -> str:
         "Chamfer is the mean of both directed mean NN distances (not squared); D1 PSNR uses "
         "max(MSE_A, MSE_B) (MPEG pc_error).",
         "",
-        "Bytes: range/recnet = whole `.rec` frame (header included); image, voxel, Draco, raw = bare payload. "
+        "Bytes: range/recnet/points = whole `.rec` frame (header included); image, voxel, Draco, raw = bare payload. "
         "Timings are single-threaded medians (encode = points → bytes including projection; decode = bytes → points) "
         "and are the only non-deterministic columns.",
         "",

@@ -59,6 +59,12 @@ VARIANTS: dict[str, dict] = {
         "latent": (128, 1, 32),
     },
 }
+# the mini's strides and kernels with twice its features (the last layer keeps the 128x32 latent)
+VARIANTS["mini-wide"] = {
+    "input": VARIANTS["mini"]["input"],
+    "layers": [(s, f * 2 if i < 7 else f, k) for i, (s, f, k) in enumerate(VARIANTS["mini"]["layers"])],
+    "latent": VARIANTS["mini"]["latent"],
+}
 
 R_MAX = 120.0
 _LOG_RMAX = math.log1p(R_MAX)

@@ -67,7 +67,7 @@ class PointsCodec(Codec):
         self.stats = ProjectionStats(input=len(xyz), kept=len(xyz))
         params = {"max_error": self.max_error, "ring_coded": st["ring_coded"], "fallback": st["fallback"],
                   "raw": st["raw"], "lasers": st["lasers"], "intensity": inten is not None}
-        if self.intensity_bits is not None and inten is not None:
+        if st["intensity_lossy"]:  # --intensity-bits on values off a grid of that many levels
             params["intensity_bits"] = self.intensity_bits
         return params, payload
 

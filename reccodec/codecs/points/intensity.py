@@ -42,13 +42,28 @@ def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndar
         bits = int(bits)
         if not 1 <= bits <= 16:
             raise CodecError(f"--intensity-bits must lie in 1..16, got {bits}")
+        if fin.all():  # values on a grid of at most 2^bits levels: lossless, and no larger
+            g = _grid(v32, lo, hi, (1 << bits) - 1)
+            if g is not None:
+                return g
         scale = (hi - lo) / ((1 << bits) - 1) if hi > lo else 1.0
         k = np.clip(np.round((v32.astype(np.float64) - lo) / scale), 0, (1 << bits) - 1).astype(np.int64)
         return LOSSY, scale, lo, k
+    g = _grid(v32, lo, hi, 2**31)
+    if g is not None:
+        return g
+    k = _sortable(v32)
+    m = int(k.min())
+    return FLOAT, 1.0, float(m), k - m
+
+
+def _grid(v32: np.ndarray, lo: float, hi: float, max_steps: float):
+    """(GRID, scale, offset, k) for finite values exactly on offset + k·scale (one of _SCALES,
+    at most ``max_steps`` steps from the lowest to the highest value), else None."""
     v64 = v32.astype(np.float64)
     head = v64[:256]
     for s in _SCALES:
-        if (hi - lo) / s > 2**31:
+        if (hi - lo) / s > max_steps:
             continue
         base = np.round(lo / s)
         kh = np.round(head / s) - base
@@ -57,9 +72,7 @@ def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndar
         k = np.round(v64 / s) - base
         if (from_ints(GRID, s, base * s, k.astype(np.int64)) == v32).all():
             return GRID, s, float(base * s), k.astype(np.int64)
-    k = _sortable(v32)
-    m = int(k.min())
-    return FLOAT, 1.0, float(m), k - m
+    return None
 
 
 def from_ints(mode: int, scale: float, offset: float, k: np.ndarray) -> np.ndarray:

@@ -264,7 +264,8 @@ def encode(
     head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K))
     body = bytes(head) + zside + words + stream + raw
     blob = body + struct.pack("<I", zlib.crc32(body))
-    stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L}
+    stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L,
+             "intensity_lossy": bool(has_i and imode == inten.LOSSY)}
     return blob, stats
 
 

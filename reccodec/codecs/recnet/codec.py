@@ -46,7 +46,7 @@ def loss_variants() -> dict | None:
 class RecNetCodec(ImageCodec):
     options = ("latent_bits", "rate", "level", "model")
 
-    def __init__(self, latent_bits: int | None = None, rate: int | None = None, level: int = 19, model=None):
+    def __init__(self, latent_bits: int | None = None, rate: int | None = None, level: int | None = None, model=None):
         """``model``: a model id (default: the shipped model that fits the sensor) or a loaded model."""
         if latent_bits is not None and rate is not None:
             raise CodecError("--latent-bits and --rate cannot be combined (--rate codes the latent with the prior)")
@@ -56,7 +56,10 @@ class RecNetCodec(ImageCodec):
         self.rate = None if rate is None else int(rate)
         if self.rate is not None and self.rate not in RATES:
             raise CodecError(f"--rate must be one of {', '.join(map(str, RATES))}, got {rate}")
-        self.level = int(level)
+        self.level_given = level is not None
+        self.level = 19 if level is None else int(level)
+        if not 1 <= self.level <= 22:
+            raise CodecError(f"--level must lie in 1..22 (zstd, for --latent-bits packing), got {level}")
         if model is not None and not isinstance(model, str) and not hasattr(model, "encode"):
             raise CodecError(f"model must be a RecNet model id, got {model!r}")
         self.model_id = model if isinstance(model, str) else None
@@ -76,6 +79,8 @@ class RecNetCodec(ImageCodec):
         latent = self.model.encode(image.range)
         prior = prior_for_model(self.model) if self.latent_bits is None else None
         if prior is not None:
+            if self.level_given:
+                raise CodecError("--level sets the zstd level of --latent-bits packing; the latent prior has none")
             return pack_prior_latent(latent, prior, self.rate or DEFAULT_RATE)
         if self.rate is not None:
             raise CodecError(f"RecNet model {self.model.id} has no latent prior installed; use --latent-bits")
