@@ -71,7 +71,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
               help="recnet: this model (shipped, or in a folder on $RECCODEC_MODEL_PATH) instead of the one that fits the sensor.")
 @click.option("--no-latent", is_flag=True, help="Do not embed the place-recognition descriptors (latent and place code): smaller files.")
 @click.option("--format", "fmt", default=None, help="Input point format (overrides the suffix).")
-@click.option("-o", "--output", default=None, help="Output file (single input only; FILE.rec with a directory: an archive).")
+@click.option("-o", "--output", default=None, help="Output file (single input only; FILE.rec with -r DIR: an archive).")
 @click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")
 @click.option("-f", "--force", is_flag=True, help="Overwrite existing outputs.")
 @click.option("-k", "--keep", is_flag=True, default=True, help="Keep the source (default).")
@@ -92,7 +92,7 @@ def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, 
                  as_archive, poses, calib, threads, engine, scheduler, resume, topic, pose_topic, tf_frames, quiet, verbose):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
 
-    With -o FILE.rec and a directory (or --archive and several files), writes one archive.
+    With -r DIR -o FILE.rec (or --archive and several files -o FILE.rec), writes one archive.
     A ROS bag (.mcap, .db3, .bag, or a ROS 2 bag directory) becomes one archive of its
     PointCloud2 messages, each frame keeping its stamp and frame_id.
     """
