@@ -74,7 +74,7 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("-o", "--output", default=None, help="Output file (single input only; FILE.rec with -r DIR: an archive).")
 @click.option("-c", "--stdout", "to_stdout", is_flag=True, help="Write to standard output.")
 @click.option("-f", "--force", is_flag=True, help="Overwrite existing outputs.")
-@click.option("-k", "--keep", is_flag=True, default=True, help="Keep the source (default).")
+@click.option("-k", "--keep", is_flag=True, default=False, help="Keep the source (the default; conflicts with --rm).")
 @click.option("--rm", "remove", is_flag=True, help="Delete the source after a verified write.")
 @click.option("-r", "--recursive", is_flag=True, help="Recurse into directories.")
 @click.option("--archive", "as_archive", is_flag=True, help="Pack several input files into one archive (-o FILE.rec).")
@@ -101,6 +101,8 @@ def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, 
 
     run = Run(quiet, verbose)
     codec = codec or DEFAULT_CODEC
+    if keep and remove:
+        raise click.UsageError("-k/--keep and --rm contradict each other")
 
     def wanted(p: str) -> bool:
         if p.endswith(REC_SUFFIX):

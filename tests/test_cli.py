@@ -138,6 +138,12 @@ def test_rm_deletes_source_after_verified_write(scan):
     assert not scan.exists() and scan.with_suffix(".rec").exists()
 
 
+def test_keep_and_rm_conflict(scan):
+    res = run("compress", scan, "-k", "--rm", "--codec", "points")
+    assert res.exit_code == 2 and "contradict" in res.stderr and scan.exists()
+    assert not scan.with_suffix(".rec").exists()
+
+
 @pytest.mark.parametrize("opts", [[], ["--codec", "range"], ["--codec", "points", "--no-intensity"],
                                   ["--codec", "points", "--intensity-bits", "4"]])
 def test_rm_refuses_a_codec_that_loses_points_or_intensity(scan, opts):
