@@ -208,10 +208,13 @@ def main() -> None:
     print(f"  ring-coded share: min {100 * rc:.2f}% over scans (target >= 99%) {'PASS' if rc >= 0.99 else 'MISS'}")
     if args.cli and draco is not None and ("draco", 0.01) in rows:
         bits = int(np.median(rows[("draco", 0.01)]["bits"]))
-        ours, theirs = cli_marginal(files[: args.cli], bits)
+        ours, theirs = cli_marginal(files[: args.cli], bits, ["--codec", "points"])
         print(f"  whole compress command, marginal wall time per scan over {min(args.cli, len(files))} scans: "
               f"reccodec --codec points (with latent) {ours:.1f} ms, DracoPy q{bits} {theirs:.1f} ms: "
               f"{theirs / ours:.2f}x (target >= 3) {'PASS' if theirs / ours >= 3 else 'MISS'}")
+        ours, theirs = cli_marginal(files[: args.cli], 11, [])
+        print(f"  the same for the default codec (auto: recnet on KITTI, with latent and place code) {ours:.1f} ms, "
+              f"DracoPy q11 {theirs:.1f} ms: {theirs / ours:.2f}x (target >= 3) {'PASS' if theirs / ours >= 3 else 'MISS'}")
 
 
 def _ring_streams(xyz, inten, e):
@@ -282,8 +285,8 @@ for f in sys.argv[2:]:
 """
 
 
-def cli_marginal(files, bits):
-    """Marginal wall ms per scan of one ``reccodec compress`` process and one DracoPy loop."""
+def cli_marginal(files, bits, opts):
+    """Marginal wall ms per scan of one ``reccodec compress OPTS`` process and one DracoPy loop."""
     import shutil
     import subprocess
     import tempfile
@@ -302,7 +305,7 @@ def cli_marginal(files, bits):
             paths.append(str(Path(d) / f.name))
             shutil.copy(f, paths[-1])
         exe = shutil.which("reccodec") or "reccodec"
-        ours = [wall([exe, "compress", "-q", "-f", "--codec", "points", *ps]) for ps in (paths[:1], paths)]
+        ours = [wall([exe, "compress", "-q", "-f", *opts, *ps]) for ps in (paths[:1], paths)]
         theirs = [wall([sys.executable, "-c", DRACO_LOOP, str(bits), *ps]) for ps in (paths[:1], paths)]
     k = max(len(paths) - 1, 1)
     return 1e3 * (ours[1] - ours[0]) / k, 1e3 * (theirs[1] - theirs[0]) / k
