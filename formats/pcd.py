@@ -160,7 +160,8 @@ def _read_pcd(path: str) -> PointCloud:
         xyz[:, j] = get(cols[j])
     inten = np.array(get(cols[3]), dtype=np.float32) if cols[3] is not None else None
     attrs = {"ring": np.array(get(cols[4]))} if cols[4] is not None else {}
-    return PointCloud(xyz, inten, attrs)
+    used = {k for k in cols if k is not None}
+    return PointCloud(xyz, inten, attrs, ignored=tuple(f for k, f in enumerate(fields) if k not in used and f != "_"))
 
 
 def _header(cloud: PointCloud, data: str) -> bytes:

@@ -116,7 +116,8 @@ def _read_ply(path: str) -> PointCloud:
         xyz[:, j] = get(c)
     inten = np.array(get(icol), dtype=np.float32) if icol is not None else None
     attrs = {"ring": np.array(get(rcol))} if rcol is not None else {}
-    return PointCloud(xyz, inten, attrs)
+    used = set(cols) | {icol, rcol}
+    return PointCloud(xyz, inten, attrs, ignored=tuple(p for p in pnames if p not in used))
 
 
 @register_format("ply", suffixes=(".ply",), options={"ply_format": ("binary_little_endian", "binary", "ascii")})

@@ -13,7 +13,8 @@ __all__ = ["Cloud"]
 class Cloud:
     """Points ``xyz`` (N×3 float32), optional ``intensity`` (N float32), other per-point
     attributes in ``attrs`` (``ring``, ``time``, …; each of length N) and the ``sensor``
-    the cloud was (or will be) projected with, when known.
+    the cloud was (or will be) projected with, when known; ``ignored`` names the fields of
+    the input file that its reader did not keep (``rgb``, ``time``, …).
 
     Arrays are coerced to C-contiguous (no copy when they already are); shapes are checked
     by the writers and codecs, not here.
@@ -23,6 +24,7 @@ class Cloud:
     intensity: np.ndarray | None = None
     attrs: dict = field(default_factory=dict)
     sensor: object | None = None
+    ignored: tuple = field(default=(), compare=False)  # fields of the input file a reader left out
 
     def __post_init__(self) -> None:
         self.xyz = np.ascontiguousarray(self.xyz, dtype=np.float32)

@@ -356,3 +356,15 @@ def test_written_rec_gets_the_umask_mode(tmp_path, kitti_path):
     r = run("compress", kitti_path, "-o", str(out), "--codec", "range", "--no-latent", "-q")
     assert r.exit_code == 0, r.stderr
     assert (out.stat().st_mode & 0o777) == 0o666 & ~mask  # not mkstemp's 0600
+
+
+def test_fields_a_reader_leaves_out_are_named(tmp_path):
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-20, 20, (500, 3)).astype(np.float32)
+    rows = "\n".join(f"{x:.4f} {y:.4f} {z:.4f} 4.2e6 0.5 {t:.3f}" for (x, y, z), t in zip(pts, np.linspace(0, 0.1, 500)))
+    pcd = tmp_path / "c.pcd"
+    pcd.write_text("VERSION .7\nFIELDS x y z rgb intensity t\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
+                   "WIDTH 500\nHEIGHT 1\nPOINTS 500\nDATA ascii\n" + rows + "\n")
+    res = run("compress", pcd, "--codec", "points", "--sensor", "kitti-hdl64")
+    assert res.exit_code == 0, res.stderr
+    assert "fields rgb, t not kept" in res.stderr
