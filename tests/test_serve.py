@@ -519,3 +519,40 @@ def test_the_map_holds_no_objects_per_frame(tmp_path, frames):
         assert hit.index == 640 and s.frames[640].hash == ups[640].hash and ups[3].hash in s.by_hash
     with RecFile.open(str(tmp_path / "big.rec")) as rf:  # the index written from the scratch file
         assert rf.indexed and len(rf) == 700 and rf.entries[640]["sha256"] == ups[640].hash
+
+
+def test_send_skips_a_corrupt_frame_and_sends_the_rest(peer_at, frames, tmp_path):
+    from reccodec.container import ArchiveWriter
+
+    arc = tmp_path / "a.rec"
+    with open(arc, "wb") as fh:
+        w = ArchiveWriter(fh)
+        for f in frames[:3]:
+            fr = container.unpack_frame(f, 0)[0]
+            w.add(fr.header, fr.payload)
+        w.close()
+    with RecFile.open(str(arc)) as rf:
+        start = rf.entries[1]["offset"]
+        off = start + rf.entries[1]["length"] - 10
+    raw = bytearray(arc.read_bytes())
+    raw[off] ^= 0xFF  # inside frame 1's payload
+    arc.write_bytes(bytes(raw))
+    single = tmp_path / "s.rec"
+    single.write_bytes(frames[4])
+    p = peer_at()
+    with Peer(p.url) as c:
+        st = send_frames(c, [str(arc), str(single)])
+        assert st.frames == 4 and st.new == 3 and len(st.failed) == 1
+        label, why = st.failed[0]
+        assert label == f"{arc}#1" and "checksum" in why and f"at byte {start}" in why
+        assert c.status()["frames"] == 3
+
+
+def test_header_only_send_of_recnet_frames_sends_them_whole(peer_at, kitti_path):
+    a = np.fromfile(kitti_path, np.float32).reshape(-1, 4)
+    data = api.compress(a[:, :3], codec="recnet").data  # its latent is the payload
+    p = peer_at()
+    with Peer(p.url) as c:
+        st = send_frames(c, [("k", data)], header_only=True)
+        assert not st.failed and st.new == 1
+        assert c.status()["frames"] == 1

@@ -136,8 +136,9 @@ class Peer:
         return self._json("GET", f"/frames?since={since}&limit={limit}&json=1")
 
 
-def _raw_frames(path: str, which=None) -> Iterator[tuple[int, bool, bytes]]:
-    """(index, archive?, verified bytes as stored) of the frames of a `.rec` (all, or ``which``)."""
+def _raw_frames(path: str, which=None, bad=None) -> Iterator[tuple[int, bool, bytes]]:
+    """(index, archive?, verified bytes as stored) of the frames of a `.rec` (all, or ``which``).
+    A frame that fails its checks raises, or goes to ``bad(index, archive?, message)``."""
     from ..container import RecFile, open_binary
 
     with RecFile.open(path, recover=True) as rf, open_binary(path) as f:
@@ -148,14 +149,26 @@ def _raw_frames(path: str, which=None) -> Iterator[tuple[int, bool, bytes]]:
             e = rf.entries[i]
             f.seek(e["offset"])
             data = f.read(e["length"])
-            container.unpack_frame(data, 0)  # verify before sending
+            try:
+                container.unpack_frame(data, 0)  # verify before sending
+            except RecError as exc:
+                msg = str(exc).strip().splitlines()[0].replace(" at byte 0", f" at byte {e['offset']}")
+                if bad is None:
+                    raise type(exc)(f"{path}: frame {i}: {msg}") from None
+                bad(i, rf.archive, msg)
+                continue
             yield i, rf.archive, data
 
 
-def iter_rec_frames(path: str) -> Iterator[tuple[str, bytes]]:
-    """(label, frame bytes) of every frame of a `.rec` file or archive, as stored."""
-    for i, archive, data in _raw_frames(path):
-        yield (f"{path}#{i}" if archive else path), data
+def _label(path: str, i: int, archive: bool) -> str:
+    return f"{path}#{i}" if archive else path
+
+
+def iter_rec_frames(path: str, bad=None) -> Iterator[tuple[str, bytes]]:
+    """(label, frame bytes) of every frame of a `.rec` file or archive, as stored; frames that
+    fail their checks raise, or go to ``bad(label, message)``."""
+    for i, archive, data in _raw_frames(path, bad=None if bad is None else lambda i, a, m: bad(_label(path, i, a), m)):
+        yield _label(path, i, archive), data
 
 
 @dataclass
@@ -200,7 +213,7 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
     def one(data: bytes):
         c = conn()
         try:
-            if not header_only:
+            if not header_only or _latent_in_payload(data):  # a recnet frame's header has no latent of its own
                 return "whole", c.post_frame(data), None
             h = frame_hash(data)
             r = c.post_frame(data, header_only=True, hash_=h)
@@ -212,11 +225,20 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
                 raise
             return "failed", str(exc).split(": HTTP ", 1)[-1], None
 
+    def skip(label, msg):  # a frame that fails its checks here: reported, the others still go
+        st.frames += 1
+        st.failed.append((label, msg))
+
     def frames():
         for src in sources:
             if isinstance(src, (str, os.PathLike)):
-                for i, (label, data) in enumerate(iter_rec_frames(os.fspath(src))):
-                    yield label, data, os.fspath(src), i
+                path = os.fspath(src)
+                try:
+                    for i, archive, data in _raw_frames(path, bad=lambda i, a, m: skip(_label(path, i, a), m)):
+                        yield _label(path, i, archive), data, path, i
+                except RecError as exc:
+                    msg = str(exc).strip().splitlines()[0]
+                    skip(path, msg[len(path) + 2:] if msg.startswith(path + ": ") else msg)
             else:
                 yield src[0], src[1], None, -1
 
@@ -278,6 +300,11 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
     st.retries = peer.retries + sum(c.retries for c in conns)
     st.seconds = time.perf_counter() - t0
     return st
+
+
+def _latent_in_payload(frame: bytes) -> bool:
+    lat = split_frame(frame)[0].get("latent")
+    return isinstance(lat, dict) and bool(lat.get("in_payload"))
 
 
 def frame_at(path: str, i: int) -> bytes:
