@@ -261,7 +261,11 @@ def _query_frame(query, frame, fmt, peer) -> bytes:
         raise InputError(f"{peer.url}: the map holds no searchable frames yet")
     model = load_model(mod["id"], mod["sha256"])
     cloud = read_points(query, fmt)
-    res = api.compress(cloud.xyz, codec="range", sensor=model.sensor, source={"name": os.path.basename(query)})
-    if "latent" not in res.header:
-        raise InputError(f"{query}: no latent could be computed for this scan")
+    ring = cloud.attrs.get("ring")
+    res = api.compress(cloud.xyz, codec="range", sensor="auto", attrs=None if ring is None else {"ring": ring},
+                       source={"name": os.path.basename(query)})
+    lat = res.header.get("model")
+    if "latent" not in res.header or not isinstance(lat, dict) or lat.get("sha256") != model.sha256:
+        raise InputError(f"{query}: a scan of this sensor ({res.sensor.summary()}) carries no {model.id} latent, and a "
+                         "peer ranks latents only; query a local map instead (reccodec query SCAN --db MAP.rec)")
     return res.data

@@ -285,6 +285,16 @@ def test_query_matches_local_query(peer_at, frames, tmp_path):
     assert pts.exit_code == 0, pts.output
     got = json.loads(pts.stdout)
     assert got["settings"]["rolls"] == 8 and sorted(r["index"] for r in got["results"]) == list(range(6))
+    # a 16-ring scan carries no latent: refused clearly, not forced into the model's grid
+    el = np.radians(np.linspace(-15, 15, 16))[:, None]
+    az = np.radians(np.arange(1800) * 0.2)[None, :]
+    r = 8.0 + 4.0 * np.abs(np.sin(3 * az)) + 0 * el
+    ring16 = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el) + 0 * az,
+                       np.zeros_like(r)], -1).reshape(-1, 4).astype(np.float32)
+    v = tmp_path / "vlp.bin"
+    ring16.tofile(v)
+    res = CliRunner().invoke(cli, ["query", str(v), "--peer", p2.url])
+    assert res.exit_code == 1 and "carries no" in res.stderr and "--db" in res.stderr
 
 
 def test_store_recovers_torn_tails(tmp_path, frames):

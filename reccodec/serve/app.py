@@ -322,7 +322,8 @@ def _build_query(store: MapStore, data: bytes, rolls: int | None):
     up = parse_upload(data, need_hash=False)
     got = frame_latent(up)
     if got is None:
-        raise Rejected(422, "the query frame carries no latent descriptor")
+        raise Rejected(422, "the query frame carries no latent descriptor (a peer ranks latents only; frames "
+                            "without one, such as 16- and 32-row scans, are searched locally with reccodec query --db)")
     m, z = got
     if store.model is not None and m.sha256 != store.model.sha256:
         raise Rejected(422, f"query made with model {m.id} {m.sha256[:12]}; this map uses "
