@@ -185,7 +185,7 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
         src_bytes = os.path.getsize(path)
     if cloud.ignored:
         run.info(f"{path}: field{'s' if len(cloud.ignored) > 1 else ''} {', '.join(cloud.ignored)} not kept "
-                 "(reccodec keeps x, y, z, intensity and ring)")
+                 "(reccodec reads x, y, z, intensity and ring)")
     source = {"format": fmt_name, "name": os.path.basename(path), "intensity": cloud.intensity is not None}
     if path != "-":
         source["suffix"] = os.path.splitext(path)[1].lower()
