@@ -143,6 +143,10 @@ def test_bad_input_is_refused_and_nothing_is_appended(peer_at, frames):
         (_crafted(frames[1], latent=dict(lat, data=b"\x00" * 40)), 422, "corrupt latent"),
         (frames[1] + b"\x00" * (60 << 10), 413, "exceeds the limit"),
         (_garbage_payload(frames[1]), 422, "payload does not decode"),
+        (_crafted(frames[1], meta={"pose": [float("nan")] * 16}), 400, "meta.pose"),
+        (_crafted(frames[1], meta={"pose": [1.0, 2.0, 3.0]}), 400, "meta.pose"),
+        (_crafted(frames[1], meta={"timestamp": "noon"}), 400, "meta.timestamp"),
+        (_crafted(frames[1], meta=5), 400, "meta is not a map"),
     ]
     for body, status, why in cases:
         st, data = _raw(p.url, "POST", "/frames", body)
@@ -566,3 +570,9 @@ def test_header_only_send_of_recnet_frames_sends_them_whole(peer_at, kitti_path)
         st = send_frames(c, [("k", data)], header_only=True)
         assert not st.failed and st.new == 1
         assert c.status()["frames"] == 1
+
+
+@pytest.mark.parametrize("score", ["nan", "-1", "5"])
+def test_serve_refuses_a_want_score_outside_0_1(tmp_path, score):
+    res = CliRunner().invoke(_cli(), ["serve", "--db", str(tmp_path / "m.rec"), "--want-score", score])
+    assert res.exit_code == 2 and "--want-score" in res.output and not (tmp_path / "m.rec").exists()

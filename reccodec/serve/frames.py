@@ -10,6 +10,7 @@ the frame it was cut from, and the payload that follows later must match it.
 from __future__ import annotations
 
 import hashlib
+import math
 import struct
 from dataclasses import dataclass
 
@@ -143,8 +144,27 @@ def _check_header(h: dict) -> None:
         raise Rejected(400, "corrupt header (sensor)") from None
     if "codec_params" in h and not isinstance(h["codec_params"], dict):
         raise Rejected(400, "corrupt header (codec_params)")
+    _check_meta(h.get("meta"))
     if "latent" in h or "model" in h or h["codec"] == "recnet":
         model_of(h)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_meta(meta) -> None:
+    """``meta`` is a map; its pose 16 finite numbers (4×4, row-major) and its timestamp a finite number."""
+    if meta is None:
+        return
+    if not isinstance(meta, dict):
+        raise Rejected(400, "corrupt header (meta is not a map)")
+    pose = meta.get("pose")
+    if pose is not None and not (isinstance(pose, (list, tuple)) and len(pose) == 16 and all(map(_finite, pose))):
+        raise Rejected(400, "corrupt header (meta.pose must be 16 finite numbers, a 4x4 matrix row by row)")
+    ts = meta.get("timestamp")
+    if ts is not None and not _finite(ts):
+        raise Rejected(400, "corrupt header (meta.timestamp must be a finite number of seconds)")
 
 
 def model_of(h: dict):
