@@ -220,6 +220,10 @@ def test_token(peer_at, frames):
     assert st == 401
     with Peer(p.url, token="s3cret") as c:
         assert c.post_frame(frames[0])["index"] == 0 and c.status()["frames"] == 1
+    st, _ = _raw(p.url, "GET", "/status", None, {"Authorization": "bearer s3cret"})  # the scheme is case-blind
+    assert st == 200
+    st, data = _raw(p.url, "POST", "/frames", frames[1], {"Authorization": "Bearer s3cret", "X-Rec-Hash": "zz"})
+    assert st == 400 and "64 hex digits" in _reason(data)
 
 
 def test_header_first_exchange(peer_at, frames):

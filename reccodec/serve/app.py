@@ -163,7 +163,7 @@ async def _guard(request: web.Request, handler):
     token = st.cfg.token
     if token is not None:
         got = request.headers.get("Authorization", "")
-        if not got.startswith("Bearer ") or not hmac.compare_digest(got[7:].strip().encode(), token.encode()):
+        if got[:7].lower() != "bearer " or not hmac.compare_digest(got[7:].strip().encode(), token.encode()):
             st.rejected += 1
             return _error(401, "missing or bad token (send Authorization: Bearer TOKEN)")
     length = request.content_length

@@ -122,8 +122,12 @@ def parse_upload(data: bytes, claimed_hash: str | None = None, need_hash: bool =
             raise Rejected(400, "frame checksum mismatch")
         payload = bytes(data[poff : end - 4])
         up = Upload(header, raw, flags, plen, payload, content_hash(raw, payload))
-        if claimed_hash and claimed_hash.strip().lower() != up.hash:
-            raise Rejected(409, "X-Rec-Hash does not match the frame")
+        if claimed_hash:
+            h = claimed_hash.strip().lower()
+            if len(h) != 64 or any(c not in "0123456789abcdef" for c in h):
+                raise Rejected(400, "X-Rec-Hash must be 64 hex digits (SHA-256)")
+            if h != up.hash:
+                raise Rejected(409, "X-Rec-Hash does not match the frame")
     _check_header(header)
     if check_latent:
         up.latent = frame_latent(up)
