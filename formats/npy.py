@@ -43,7 +43,8 @@ class Npy:
             attrs = {}
             if rc is not None and not a.dtype[rc].shape and a.dtype[rc].kind in "fiu":
                 attrs["ring"] = np.array(a[rc])
-            return PointCloud(xyz, inten, attrs)
+            used = set(cols) | {ic} | ({rc} if "ring" in attrs else set())
+            return PointCloud(xyz, inten, attrs, ignored=tuple(n for n in names if n not in used))
         if a.ndim != 2 or a.shape[1] not in (3, 4) or a.dtype.kind not in "fiu":
             raise FormatError(f"{path}: expected a numeric (N,3) or (N,4) array, got {a.dtype} {a.shape}")
         xyz = np.ascontiguousarray(a[:, :3], dtype=np.float32)
