@@ -228,13 +228,13 @@ def _check_removable(path: str, header: dict, has_intensity: bool) -> None:
     its intensity: the ``points`` codec, intensity lossless. Nothing is written otherwise."""
     from reccodec.errors import RecError
 
-    codec = header.get("codec")
+    codec, params = header.get("codec"), header.get("codec_params") or {}
     why = None
     if codec != "points":
         why = f"{codec} does not give every point back (--codec points does)"
-    elif has_intensity and not (header.get("codec_params") or {}).get("intensity"):
+    elif has_intensity and not params.get("intensity"):
         why = "the intensity is left out"
-    elif has_intensity and (header.get("codec_params") or {}).get("intensity_bits") is not None:
+    elif has_intensity and params.get("intensity_bits") is not None:
         why = "the intensity is kept lossily (--intensity-bits)"
     if why:
         raise RecError(f"{path}: --rm would lose data: {why}; nothing written, source kept")

@@ -37,7 +37,7 @@ def _size(text: str) -> int:
 @click.option("--max-body", default="32M", show_default=True, help="Largest request body accepted.")
 @click.option("--want", type=click.Choice(["match", "all", "none"]), default="match", show_default=True,
               help="Which header-only frames' payloads to ask for: loop-closure matches, all, or none.")
-@click.option("--want-score", type=click.FloatRange(0.0, 1.0), default=0.7, show_default=True,
+@click.option("--want-score", type=float, default=0.7, show_default=True,
               help="Tail score from which a header-only frame counts as a loop-closure match.")
 @click.option("--no-decode-check", is_flag=True, help="Check CRCs, header, codec and model only; do not decode payloads.")
 @click.option("--decoders", type=click.IntRange(0, 64), default=None,

@@ -16,6 +16,7 @@ from typing import Iterator
 from urllib.parse import urlencode, urlsplit
 
 from .. import container
+from ..container.archive import one_line
 from ..errors import RecError
 from .frames import content_hash, split_frame
 
@@ -152,7 +153,7 @@ def _raw_frames(path: str, which=None, bad=None) -> Iterator[tuple[int, bool, by
             try:
                 container.unpack_frame(data, 0)  # verify before sending
             except RecError as exc:
-                msg = str(exc).strip().splitlines()[0].replace(" at byte 0", f" at byte {e['offset']}")
+                msg = one_line(exc).replace(" at byte 0", f" at byte {e['offset']}")
                 if bad is None:
                     raise type(exc)(f"{path}: frame {i}: {msg}") from None
                 bad(i, rf.archive, msg)
@@ -237,7 +238,7 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
                     for i, archive, data in _raw_frames(path, bad=lambda i, a, m: skip(_label(path, i, a), m)):
                         yield _label(path, i, archive), data, path, i
                 except RecError as exc:
-                    msg = str(exc).strip().splitlines()[0]
+                    msg = one_line(exc)
                     skip(path, msg[len(path) + 2:] if msg.startswith(path + ": ") else msg)
             else:
                 yield src[0], src[1], None, -1

@@ -108,9 +108,7 @@ def parse_upload(data: bytes, claimed_hash: str | None = None, need_hash: bool =
     if len(data) == poff:
         if not claimed_hash:
             raise Rejected(400, "a header-only frame needs the X-Rec-Hash of its whole frame")
-        h = claimed_hash.strip().lower()
-        if len(h) != 64 or any(c not in "0123456789abcdef" for c in h):
-            raise Rejected(400, "X-Rec-Hash must be 64 hex digits (SHA-256)")
+        h = _hash_header(claimed_hash)
         if isinstance(header.get("latent"), dict) and header["latent"].get("in_payload"):
             raise Rejected(422, "this frame keeps its latent in the payload; send the whole frame")
         up = Upload(header, raw, flags, plen, None, h)
@@ -122,16 +120,20 @@ def parse_upload(data: bytes, claimed_hash: str | None = None, need_hash: bool =
             raise Rejected(400, "frame checksum mismatch")
         payload = bytes(data[poff : end - 4])
         up = Upload(header, raw, flags, plen, payload, content_hash(raw, payload))
-        if claimed_hash:
-            h = claimed_hash.strip().lower()
-            if len(h) != 64 or any(c not in "0123456789abcdef" for c in h):
-                raise Rejected(400, "X-Rec-Hash must be 64 hex digits (SHA-256)")
-            if h != up.hash:
-                raise Rejected(409, "X-Rec-Hash does not match the frame")
+        if claimed_hash and _hash_header(claimed_hash) != up.hash:
+            raise Rejected(409, "X-Rec-Hash does not match the frame")
     _check_header(header)
     if check_latent:
         up.latent = frame_latent(up)
     return up
+
+
+def _hash_header(claimed: str) -> str:
+    """An X-Rec-Hash value as 64 lowercase hex digits; 400 when it is not one."""
+    h = claimed.strip().lower()
+    if len(h) != 64 or any(c not in "0123456789abcdef" for c in h):
+        raise Rejected(400, "X-Rec-Hash must be 64 hex digits (SHA-256)")
+    return h
 
 
 def _check_header(h: dict) -> None:

@@ -17,7 +17,7 @@ import zstandard
 from ...errors import CodecError
 from ...numeric import median_int
 from . import core, fallback, intensity as inten
-from .coder import CodingError, Decoder, Encoder, Tables
+from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
 from .laser import LaserTable
 from .ring import assign, azimuth_step
@@ -87,7 +87,7 @@ def _pack_lasers(eq, oq, pq, counts) -> bytes:
     de, do = np.diff(eq, prepend=0), np.diff(oq, prepend=0)
     v = np.stack([de, do, np.asarray(pq, np.int64), np.asarray(counts, np.int64)], axis=1).astype(np.int64)
     z = v.copy()
-    z[:, :3] = np.where(v[:, :3] >= 0, v[:, :3] << 1, ((-v[:, :3]) << 1) - 1)  # zigzag
+    z[:, :3] = zigzag(v[:, :3])
     z = z.ravel().astype(np.uint64)
     nb = np.ones(len(z), np.int64)  # 7-bit groups per varint
     t = z >> np.uint64(7)
@@ -112,7 +112,7 @@ def _unpack_lasers(buf: bytes, pos: int, L: int):
     g = (a[: len(k)].astype(np.int64) & 0x7F) << (7 * k)
     u = np.add.reduceat(g, starts) if m else np.zeros(0, np.int64)  # below 2^35
     vals = u.reshape(L, 4)
-    vals[:, :3] = (vals[:, :3] >> 1) ^ -(vals[:, :3] & 1)
+    vals[:, :3] = unzigzag(vals[:, :3])
     return np.cumsum(vals[:, 0]), np.cumsum(vals[:, 1]), vals[:, 2], vals[:, 3], pos + (int(ends[-1]) + 1 if m else 0)
 
 
