@@ -2,7 +2,7 @@
 # Train, export and benchmark the 32-row RecNet (`mini` variant, the paper's LTU OS1-32 model,
 # 32x450 -> 128x32) on simulated OS1-32 drives. Resumable: re-running a stage with
 # `--resume $RUNS/<stage>.pt` in place of `--init` continues it. See docs/MODEL_CARD.md.
-#   RUNS=/path/to/runs benchmarks/train_os1_32.sh [sim|train|train2|train3|proxy|export|bench]...
+#   RUNS=/path/to/runs benchmarks/train_os1_32.sh [sim|train|train2|train3|train4|train5|train6|proxy|export|bench]...
 set -euo pipefail
 RUNS=${RUNS:-runs/os1-32}
 THREADS=${THREADS:-1}
@@ -34,6 +34,18 @@ for stage in "${stages[@]}"; do
       $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
           --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 4000 --lr 1e-3 --seed 0 \
           --out "$RUNS/wide.pt" ;;
+    train4)  # the fourth run: the mini-fine variant (a 128x64 latent, 5.6 degrees of azimuth a column), same data
+      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-fine --batch 16 \
+          --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 4000 --lr 1e-3 --seed 0 \
+          --out "$RUNS/fine.pt" ;;
+    train5)  # the fifth run: mini-fine with an absolute-error range term (--range-loss l1), same data
+      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-fine --batch 16 \
+          --range-loss l1 --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 4000 \
+          --lr 1e-3 --seed 0 --out "$RUNS/fine-l1.pt" ;;
+    train6)  # the third run's weights fine-tuned with the metric range term (--range-loss metric)
+      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
+          --range-loss metric --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 500 --steps 1500 \
+          --lr 5e-4 --seed 1 --init "$RUNS/wide.pt" --out "$RUNS/wide-metric.pt" ;;
     proxy)  # the real proxy: the 14 held-out KITTI frames thinned to the OS1-32's beams
       V="${KITTI:-../shared/data/kitti}/sequences/00/velodyne"
       $PY benchmarks/os1_32_proxy.py --out "$RUNS/proxy" "$V"/0000{8,9}[02468].bin "$V"/{000095,000100,000198,000199}.bin ;;
@@ -44,6 +56,6 @@ for stage in "${stages[@]}"; do
     bench)  # held-out seed 977, every 4th of 200 scans, against the original cloud
       $RC bench "$RUNS/evalsub" --out "$RUNS/bench" --sensor os1-32 --no-ssim --repeats 1 \
           --codecs recnet-f16,recnet-int8,recnet-r1,recnet-r3,recnet-r5,range-e0.2,range-e0.05 ;;
-    *) echo "unknown stage $stage (sim, train, train2, train3, proxy, export, bench)" >&2; exit 2 ;;
+    *) echo "unknown stage $stage (sim, train, train2, train3, train4, train5, train6, proxy, export, bench)" >&2; exit 2 ;;
   esac
 done

@@ -20,8 +20,10 @@ from .common import show_progress
 @click.option("--m", "m", type=float, default=10.0, show_default=True, help="Distance scale of C = exp(-d/m), metres.")
 @click.option("--grad-weight", type=click.FloatRange(min=0), default=1.0, show_default=True,
               help="Weight of the range-gradient term L_d in L_rec (0: L_MSE only, the paper's Table II variant).")
+@click.option("--range-loss", type=click.Choice(["mse", "l1", "metric"]), default="mse", show_default=True,
+              help="Range term of L_rec: squared log-range error (the paper's), absolute error, or squared plus clipped metres.")
 @click.option("--sensor", default="kitti-hdl64", show_default=True)
-@click.option("--variant", type=click.Choice(["kitti", "mini", "mini-wide"]), default=None, help="Model variant (default from sensor rows).")
+@click.option("--variant", type=click.Choice(["kitti", "mini", "mini-wide", "mini-fine"]), default=None, help="Model variant (default from sensor rows).")
 @click.option("--holdout", default="00:80-100,198,199", show_default=True, help="Frames never trained on, SEQ:a-b,c;...")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--threads", type=int, default=2, show_default=True, help="torch CPU threads.")
@@ -29,7 +31,7 @@ from .common import show_progress
 @click.option("--resume", default=None, help="Continue from this checkpoint.")
 @click.option("--init", "init", default=None, help="Start from this checkpoint's weights (fresh optimizer).")
 @click.option("--val-every", type=int, default=500, show_default=True)
-def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, grad_weight, sensor, variant, holdout, seed, threads, device, resume, init, val_every):
+def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, grad_weight, range_loss, sensor, variant, holdout, seed, threads, device, resume, init, val_every):
     """Train RecNet; progress with tqdm, validation on held-out frames, checkpoints to --out."""
     from tqdm import tqdm
 
@@ -44,7 +46,7 @@ def train_cmd(data, out, steps, epochs, batch, lr, alpha, m, grad_weight, sensor
         if epochs is not None:
             steps = -1  # resolved after the pool is loaded
     cfg = TrainConfig(data=list(data), out=out, sensor=sensor, variant=variant, steps=steps, batch=batch, lr=lr,
-                      alpha=alpha, m=m, grad_weight=grad_weight, seed=seed, threads=threads, holdout=holdout, device=device,
+                      alpha=alpha, m=m, grad_weight=grad_weight, range_loss=range_loss, seed=seed, threads=threads, holdout=holdout, device=device,
                       resume=resume, init=init, val_every=val_every, epochs=epochs)
     tty = show_progress(False)
     bar = tqdm(total=None, unit="step", dynamic_ncols=True, disable=not tty)

@@ -50,3 +50,32 @@ def test_place_loss_hand_made():
     expect = (0 + math.exp(-1) ** 2) / 2
     assert math.isclose(place_loss(c_hat, d, m=10.0).item(), expect, rel_tol=1e-6)
     assert place_loss(similarity_target(d, 5.0), d, m=5.0).item() == 0.0
+
+
+def test_masked_l1_range_term_hand_made():
+    t = torch.tensor([[[0.5, 0.0, 0.5, 0.2]]])
+    m = t > 0
+    p = torch.tensor([[[0.7, 0.9, 0.1, 0.2]]])  # errors 0.2, (empty), 0.4, 0 on the valid pixels
+    logit = torch.zeros_like(t)
+    l1 = masked_reconstruction_loss(t, m, p, logit, grad_weight=0, valid_weight=0, range_loss="l1")
+    assert math.isclose(l1.item(), 0.1 * 10.0 * (0.2 + 0.4 + 0.0) / 3, rel_tol=1e-5)
+    mse = masked_reconstruction_loss(t, m, p, logit, grad_weight=0, valid_weight=0)
+    assert math.isclose(mse.item(), 10.0 * (0.04 + 0.16) / 3, rel_tol=1e-5)
+    try:
+        masked_reconstruction_loss(t, m, p, logit, range_loss="huber")
+    except ValueError as exc:
+        assert "huber" in str(exc)
+    else:
+        raise AssertionError("an unknown range loss was accepted")
+
+
+def test_masked_metric_range_term_adds_clipped_metres():
+    from reccodec.learn.model import normalize_range
+
+    r_t = torch.tensor([[[10.0, 0.0, 30.0, 5.0]]])
+    r_p = torch.tensor([[[10.4, 7.0, 40.0, 5.0]]])  # 0.4 m, (empty), 10 m (clipped to 2), 0 m
+    t, p = normalize_range(r_t), normalize_range(r_p)
+    m, logit = r_t > 0, torch.zeros_like(r_t)
+    base = masked_reconstruction_loss(t, m, p, logit, grad_weight=0, valid_weight=0)
+    metric = masked_reconstruction_loss(t, m, p, logit, grad_weight=0, valid_weight=0, range_loss="metric")
+    assert math.isclose((metric - base).item(), 1e-3 * 10.0 * (0.4 + 2.0 + 0.0) / 3, rel_tol=1e-3)

@@ -15,7 +15,17 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from .model import denormalize_range
+
 __all__ = ["reconstruction_loss", "masked_reconstruction_loss", "similarity_target", "place_loss", "total_loss"]
+
+
+METRIC_CLIP = 2.0  # metres
+
+
+def _metres(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """|range(pred) − range(target)| in metres, for log ranges normalised as in the model."""
+    return (denormalize_range(pred) - denormalize_range(target)).abs()
 
 
 def _du(x: torch.Tensor) -> torch.Tensor:
@@ -44,16 +54,28 @@ def masked_reconstruction_loss(
     mse_weight: float = 10.0,
     grad_weight: float = 1.0,
     valid_weight: float = 0.1,
+    range_loss: str = "mse",
 ) -> torch.Tensor:
     """L_rec restricted to valid pixels, plus BCE on the validity logit.
 
     ``mask`` is 1 where the target has a return. Gradient terms use neighbour pairs that are
-    both valid.
+    both valid. ``range_loss`` "l1" replaces the squared range error by ``mse_weight``/10 times
+    the absolute one: a median rather than a mean where a pixel is ambiguous (object edges), so
+    the decoder picks one of the surfaces instead of a range between them. "metric" adds to the
+    squared (log-range) error ``mse_weight``/1000 times the error in metres, clipped at
+    ``METRIC_CLIP``: the log scale tolerates far errors that a fixed-distance measure such as
+    Corr@0.5 m counts, and the clip leaves hopeless pixels (edges) to the other terms.
     """
     m = mask.to(pred.dtype)
     n = m.sum().clamp_min(1.0)
-    mse = ((pred - target) ** 2 * m).sum() / n
-    loss = mse_weight * mse
+    if range_loss == "l1":
+        loss = 0.1 * mse_weight * ((pred - target).abs() * m).sum() / n
+    elif range_loss in ("mse", "metric"):
+        loss = mse_weight * ((pred - target) ** 2 * m).sum() / n
+        if range_loss == "metric":
+            loss = loss + 1e-3 * mse_weight * (_metres(pred, target).clamp_max(METRIC_CLIP) * m).sum() / n
+    else:
+        raise ValueError(f"unknown range loss {range_loss!r}")
     if grad_weight:
         mu = _du(m).eq(0) & m[..., :, 1:].bool()
         mv = _dv(m).eq(0) & m[..., 1:, :].bool()

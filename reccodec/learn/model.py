@@ -65,6 +65,22 @@ VARIANTS["mini-wide"] = {
     "layers": [(s, f * 2 if i < 7 else f, k) for i, (s, f, k) in enumerate(VARIANTS["mini"]["layers"])],
     "latent": VARIANTS["mini"]["latent"],
 }
+# the mini with a latent twice as wide (128x64: one column per 7 image columns, 5.6 degrees of
+# azimuth, as the kitti variant's), the third layer's width stride moved into longer kernels
+VARIANTS["mini-fine"] = {
+    "input": (32, 450),
+    "layers": [
+        ((2, 2), 16, (4, 15)),
+        ((2, 2), 16, (3, 15)),
+        ((2, 1), 32, (3, 13)),
+        ((2, 1), 32, (3, 9)),
+        ((1, 1), 64, (1, 7)),
+        ((1, 1), 64, (1, 5)),
+        ((1, 1), 128, (1, 5)),
+        ((1, 1), 128, (1, 5)),
+    ],
+    "latent": (128, 1, 64),
+}
 
 R_MAX = 120.0
 _LOG_RMAX = math.log1p(R_MAX)

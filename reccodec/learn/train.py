@@ -46,6 +46,7 @@ class TrainConfig:
     alpha: float = 0.5
     m: float = 10.0
     grad_weight: float = 1.0  # weight of L_∂ in L_rec (0: the paper's L_MSE-only variant, Table II)
+    range_loss: str = "mse"  # the range term of L_rec: "mse" (the paper's), "l1" or "metric" (losses.py)
     seed: int = 0
     threads: int = 2
     holdout: str = "00:80-100,198,199"
@@ -178,10 +179,10 @@ def quantization_noise(z: torch.Tensor) -> torch.Tensor:
     return z + (torch.rand_like(z) - 0.5) * scale
 
 
-def _leg_loss(model, r: torch.Tensor, z: torch.Tensor, grad_weight: float = 1.0):
+def _leg_loss(model, r: torch.Tensor, z: torch.Tensor, grad_weight: float = 1.0, range_loss: str = "mse"):
     pred, logit = model.decode(z)
     target = normalize_range(r)
-    return masked_reconstruction_loss(target, (r > 0), pred, logit, grad_weight=grad_weight)
+    return masked_reconstruction_loss(target, (r > 0), pred, logit, grad_weight=grad_weight, range_loss=range_loss)
 
 
 def decode_range(model, z: torch.Tensor) -> torch.Tensor:
@@ -250,7 +251,8 @@ def train(cfg: TrainConfig, progress=None) -> dict:
         zb = model.encode(normalize_range(rb[:, None]))
         if torch.rand(()) < cfg.noise_prob:
             za, zb = quantization_noise(za), quantization_noise(zb)
-        l_rec = _leg_loss(model, ra, za, cfg.grad_weight) + _leg_loss(model, rb, zb, cfg.grad_weight)
+        l_rec = (_leg_loss(model, ra, za, cfg.grad_weight, cfg.range_loss)
+                 + _leg_loss(model, rb, zb, cfg.grad_weight, cfg.range_loss))
         c_hat = model.similarity(za, zb)
         l_pr = place_loss(c_hat, d, cfg.m)
         loss = l_rec + cfg.alpha * l_pr
@@ -278,7 +280,8 @@ def train(cfg: TrainConfig, progress=None) -> dict:
 def _save_ckpt(cfg, model, opt, sched, step, rng, history):
     ck = {"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
           "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "history": history,
-          "variant": cfg.variant, "sensor": cfg.sensor, "grad_weight": cfg.grad_weight}
+          "variant": cfg.variant, "sensor": cfg.sensor, "grad_weight": cfg.grad_weight,
+          "range_loss": cfg.range_loss}
     tmp = cfg.out + ".tmp"
     torch.save(ck, tmp)
     os.replace(tmp, cfg.out)
@@ -291,6 +294,7 @@ def export_weights(ckpt_path: str, model_id: str, out_dir=None, meta: dict | Non
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     net = build_model(ck["variant"])
     net.load_state_dict(ck["model"])
-    info = {"steps": ck["step"], "history": ck.get("history", []), "grad_weight": ck.get("grad_weight", 1.0)}
+    info = {"steps": ck["step"], "history": ck.get("history", []), "grad_weight": ck.get("grad_weight", 1.0),
+            "range_loss": ck.get("range_loss", "mse")}
     info.update(meta or {})
     return save_weights(net, model_id, get_sensor(ck["sensor"]), info, Path(out_dir) if out_dir else WEIGHTS_DIR)
