@@ -193,6 +193,10 @@ def main() -> None:
         ratio = np.mean(np.array(rows[k1]["bytes"]) / (np.array(rows[kd]["bytes"]) + np.array(rows[kd]["intensity"])))
         print(f"  bytes, geometry + lossless intensity at e=1cm vs Draco matched + zstd-19 intensity: "
               f"{ratio:.3f}x (target <= 0.5) {'PASS' if ratio <= 0.5 else 'MISS'}")
+        budget = 0.5 * (np.array(rows[kd]["bytes"]) + np.array(rows[kd]["intensity"]))
+        inten = np.array(rows[k1]["bytes"]) - np.array(rows[("points", 0.01, False)]["bytes"])
+        print(f"    the target leaves {np.mean(8 * (budget - inten)) / N:.2f} bpp for geometry beside this intensity "
+              f"({np.mean(8 * inten) / N:.2f} bpp; geometry now {mean(('points', 0.01, False), 'bpp'):.2f} bpp)")
         sp = med(kd, "enc") / med(k1, "enc")
         print(f"  encode speed vs Draco matched (same run): {sp:.2f}x (target >= 3) {'PASS' if sp >= 3 else 'MISS'}")
     geo = [(mean(("points", e, False), "bpp"), mean(("points", e, False), "d1"), e) for e in ERRORS + D1_SWEEP]
@@ -247,6 +251,13 @@ def _adaptive_bits(sym, ctx, alphabet):
     return bits / max(len(sym), 1)
 
 
+def _fitted_bits(sym, ctx):
+    """Empirical conditional entropy H(sym | ctx) in bits per symbol, the counts taken from the data itself."""
+    _, joint = np.unique(np.stack([ctx, sym]), axis=1, return_counts=True)
+    _, marg = np.unique(ctx, return_counts=True)
+    return float((np.sum(marg * np.log2(marg)) - np.sum(joint * np.log2(joint))) / max(len(sym), 1))
+
+
 def breakdown(files):
     """Where the bits go at e = 1 cm: geometry by component (each measured as the stream's size
     minus its size with that component zeroed) and intensity against simple adaptive models."""
@@ -265,14 +276,16 @@ def breakdown(files):
         kp = np.where(first, 0, np.roll(k, 1))
         alpha = int(k.max()) + 1
         rows.append((geo, geo - no_r, geo - no_x, geo - no_y, full - geo, _adaptive_bits(k, np.minimum(kp, 255), alpha)
-                     if alpha <= 4096 else float("nan"), 8 * intensity_anchor(a[:, 3]) / len(a)))
+                     if alpha <= 4096 else float("nan"), 8 * intensity_anchor(a[:, 3]) / len(a),
+                     _fitted_bits(k, kp)))
         print(f"[{len(rows)}/{len(files)}] {f.name}", file=sys.stderr, flush=True)
     m = np.mean(rows, axis=0)
     print(f"{len(files)} scans, e = 1 cm, ring-coded points, bits per point (means)")
     print(f"  geometry {m[0]:.2f}: range ~{m[1]:.2f}, elevation offset {m[2]:.2f}, azimuth offset {m[3]:.2f}, "
           f"column steps and the rest ~{m[0] - m[1] - m[2] - m[3]:.2f}")
     print(f"  intensity: coded {m[4]:.2f}; adaptive counts in the context of the previous value of the ring "
-          f"{m[5]:.2f}; zstd-19 of the values in file order {m[6]:.2f}")
+          f"{m[5]:.2f}; zstd-19 of the values in file order {m[6]:.2f}; the scan's own conditional entropy "
+          f"given the previous value (its own table, not sent: the floor of any order-1 model) {m[7]:.2f}")
 
 
 DRACO_LOOP = """
