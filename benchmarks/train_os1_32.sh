@@ -2,7 +2,7 @@
 # Train, export and benchmark the 32-row RecNet (`mini` variant, the paper's LTU OS1-32 model,
 # 32x450 -> 128x32) on simulated OS1-32 drives. Resumable: re-running a stage with
 # `--resume $RUNS/<stage>.pt` in place of `--init` continues it. See docs/MODEL_CARD.md.
-#   RUNS=/path/to/runs benchmarks/train_os1_32.sh [sim|train|train2|train3|train4|train5|train6|train7|train8|proxy|export|bench]...
+#   RUNS=/path/to/runs benchmarks/train_os1_32.sh [sim|train|train2|train3|train4|train5|train6|train7|train8|train9|proxy|export|bench]...
 set -euo pipefail
 RUNS=${RUNS:-runs/os1-32}
 THREADS=${THREADS:-1}
@@ -54,6 +54,10 @@ for stage in "${stages[@]}"; do
       $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
           --range-loss metric --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 500 --steps 1500 \
           --lr 3e-4 --seed 2 --init "$RUNS/wide-metric.pt" --out "$RUNS/wide-metric2.pt" ;;
+    train9)  # the eighth run continued: 3,000 more metric steps
+      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
+          --range-loss metric --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 3000 \
+          --lr 3e-4 --seed 3 --init "$RUNS/wide-metric2.pt" --out "$RUNS/wide-metric3.pt" ;;
     proxy)  # the real proxy: the 14 held-out KITTI frames thinned to the OS1-32's beams
       V="${KITTI:-../shared/data/kitti}/sequences/00/velodyne"
       $PY benchmarks/os1_32_proxy.py --out "$RUNS/proxy" "$V"/0000{8,9}[02468].bin "$V"/{000095,000100,000198,000199}.bin ;;
@@ -64,6 +68,6 @@ for stage in "${stages[@]}"; do
     bench)  # held-out seed 977, every 4th of 200 scans, against the original cloud
       $RC bench "$RUNS/evalsub" --out "$RUNS/bench" --sensor os1-32 --no-ssim --repeats 1 \
           --codecs recnet-f16,recnet-int8,recnet-r1,recnet-r3,recnet-r5,range-e0.2,range-e0.05 ;;
-    *) echo "unknown stage $stage (sim, train, train2, train3, train4, train5, train6, train7, train8, proxy, export, bench)" >&2; exit 2 ;;
+    *) echo "unknown stage $stage (sim, train, train2, train3, train4, train5, train6, train7, train8, train9, proxy, export, bench)" >&2; exit 2 ;;
   esac
 done

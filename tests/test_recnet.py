@@ -48,6 +48,11 @@ def test_mini_variant_shapes():
         r, _ = m.decode(z)
     assert z.shape == (2, 128, 1, 32) and r.shape == (2, 32, 450)
     assert len([l for l in m.encoder.net if isinstance(l, torch.nn.Conv2d)]) == 8
+    fine = build_model("mini-fine").eval()  # twice the latent columns: 5.6 deg of azimuth each
+    with torch.no_grad():
+        z = fine.encode(torch.zeros(2, 1, 32, 450))
+        r, logit = fine.decode(z)
+    assert z.shape == (2, 128, 1, 64) and r.shape == logit.shape == (2, 32, 450)
 
 
 def test_weights_shipped_small_and_hashed():
