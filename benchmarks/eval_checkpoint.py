@@ -22,7 +22,8 @@ import torch  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from reccodec.eval.metrics import chamfer, correspondence, d1_psnr  # noqa: E402
-from reccodec.learn.model import build_model, denormalize_range, normalize_range  # noqa: E402
+from reccodec.learn.model import build_model, normalize_range  # noqa: E402
+from reccodec.learn.train import decode_range  # noqa: E402
 from reccodec.projection import project, unproject  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 
@@ -40,9 +41,8 @@ def reconstruct(net, sensor, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(reconstructed points, points of the lossless projection)."""
     img = project(xyz, sensor).range
     with torch.no_grad():
-        r, logit = net.decode(net.encode(normalize_range(torch.from_numpy(img)[None, None])))
-    rec = np.where(logit[0].numpy() > 0, denormalize_range(r[0]).numpy(), 0.0).astype(np.float32)
-    return unproject(rec, sensor), unproject(img, sensor)
+        rec = decode_range(net, net.encode(normalize_range(torch.from_numpy(img)[None, None])))[0]
+    return unproject(rec.numpy().astype(np.float32), sensor), unproject(img, sensor)
 
 
 def main():

@@ -9,6 +9,8 @@ THREADS=${THREADS:-1}
 RC=${RECCODEC:-reccodec}
 PY=${PYTHON:-python}
 TRAIN="$RC train --data $RUNS/sim --sensor os1-32 --variant mini --batch 16 --threads $THREADS --holdout 53:0-99 --val-every 500"
+# simulated drives plus the 46 KITTI 00 training frames re-projected to 32x450 (runs 2 to 9)
+MIX="$RC train --data $RUNS/sim --data ${KITTI:-../shared/data/kitti} --sensor os1-32 --batch 16 --threads $THREADS --holdout 00:80-100,198,199;53:0-99"
 mkdir -p "$RUNS"
 stages=("$@")
 [ ${#stages[@]} -gt 0 ] || stages=(sim train export bench)
@@ -27,37 +29,25 @@ for stage in "${stages[@]}"; do
       $TRAIN --out "$RUNS/mini2.pt" --init "$RUNS/mini1.pt" --steps 2000 --lr 1e-3 --seed 1
       $TRAIN --out "$RUNS/mini3.pt" --init "$RUNS/mini2.pt" --steps 1500 --lr 5e-4 --seed 2 ;;
     train2)  # the second run: simulated drives plus the 46 KITTI 00 training frames re-projected to 32x450
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini --batch 16 \
-          --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 8000 --lr 1e-3 --seed 0 \
-          --out "$RUNS/mix.pt" ;;
+      $MIX --variant mini --val-every 1000 --steps 8000 --lr 1e-3 --seed 0 --out "$RUNS/mix.pt" ;;
     train3)  # the third run: the mini-wide variant (twice the mini's features, the same 128x32 latent), same data
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
-          --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 4000 --lr 1e-3 --seed 0 \
-          --out "$RUNS/wide.pt" ;;
+      $MIX --variant mini-wide --val-every 1000 --steps 4000 --lr 1e-3 --seed 0 --out "$RUNS/wide.pt" ;;
     train4)  # the fourth run: the mini-fine variant (a 128x64 latent, 5.6 degrees of azimuth a column), same data
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-fine --batch 16 \
-          --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 4000 --lr 1e-3 --seed 0 \
-          --out "$RUNS/fine.pt" ;;
+      $MIX --variant mini-fine --val-every 1000 --steps 4000 --lr 1e-3 --seed 0 --out "$RUNS/fine.pt" ;;
     train5)  # the fifth run: mini-fine with an absolute-error range term (--range-loss l1), same data
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-fine --batch 16 \
-          --range-loss l1 --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 4000 \
-          --lr 1e-3 --seed 0 --out "$RUNS/fine-l1.pt" ;;
+      $MIX --variant mini-fine --range-loss l1 --val-every 1000 --steps 4000 --lr 1e-3 --seed 0 --out "$RUNS/fine-l1.pt" ;;
     train6)  # the third run's weights fine-tuned with the metric range term (--range-loss metric)
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
-          --range-loss metric --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 500 --steps 1500 \
-          --lr 5e-4 --seed 1 --init "$RUNS/wide.pt" --out "$RUNS/wide-metric.pt" ;;
+      $MIX --variant mini-wide --range-loss metric --val-every 500 --steps 1500 --lr 5e-4 --seed 1 \
+          --init "$RUNS/wide.pt" --out "$RUNS/wide-metric.pt" ;;
     train7)  # the fourth run's weights fine-tuned with the metric range term
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-fine --batch 16 \
-          --range-loss metric --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 500 --steps 1500 \
-          --lr 5e-4 --seed 1 --init "$RUNS/fine.pt" --out "$RUNS/fine-metric.pt" ;;
+      $MIX --variant mini-fine --range-loss metric --val-every 500 --steps 1500 --lr 5e-4 --seed 1 \
+          --init "$RUNS/fine.pt" --out "$RUNS/fine-metric.pt" ;;
     train8)  # the sixth run continued: 1,500 more metric steps
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
-          --range-loss metric --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 500 --steps 1500 \
-          --lr 3e-4 --seed 2 --init "$RUNS/wide-metric.pt" --out "$RUNS/wide-metric2.pt" ;;
+      $MIX --variant mini-wide --range-loss metric --val-every 500 --steps 1500 --lr 3e-4 --seed 2 \
+          --init "$RUNS/wide-metric.pt" --out "$RUNS/wide-metric2.pt" ;;
     train9)  # the eighth run continued: 3,000 more metric steps
-      $RC train --data "$RUNS/sim" --data "${KITTI:-../shared/data/kitti}" --sensor os1-32 --variant mini-wide --batch 16 \
-          --range-loss metric --threads $THREADS --holdout "00:80-100,198,199;53:0-99" --val-every 1000 --steps 3000 \
-          --lr 3e-4 --seed 3 --init "$RUNS/wide-metric2.pt" --out "$RUNS/wide-metric3.pt" ;;
+      $MIX --variant mini-wide --range-loss metric --val-every 1000 --steps 3000 --lr 3e-4 --seed 3 \
+          --init "$RUNS/wide-metric2.pt" --out "$RUNS/wide-metric3.pt" ;;
     proxy)  # the real proxy: the 14 held-out KITTI frames thinned to the OS1-32's beams
       V="${KITTI:-../shared/data/kitti}/sequences/00/velodyne"
       $PY benchmarks/os1_32_proxy.py --out "$RUNS/proxy" "$V"/0000{8,9}[02468].bin "$V"/{000095,000100,000198,000199}.bin ;;
