@@ -9,8 +9,8 @@ import numpy as np
 
 from ..errors import RecError, SensorError
 from ..sensor import HDL64E_TABLE, Sensor, get_sensor
-from .scene import Scene, _MAT_BUMP, _MAT_DROP, _MAT_PEN, _MAT_ROUGH, _bumps
-from .trajectory import _rot_exp, _rot_log
+from .scene import Scene, MAT_BUMP, MAT_DROP, MAT_PEN, MAT_ROUGH, ground_bumps
+from .trajectory import rot_exp, rot_log
 
 
 # Beam models
@@ -159,8 +159,8 @@ class Simulator:
         ts = np.empty((len(s), 3))
         for other, m in ((after, s >= 0), (before, s < 0)):
             f = np.abs(s[m])
-            axis, ang = _rot_log(R0.T @ np.asarray(other)[:3, :3])
-            Rs[m] = R0 @ _rot_exp(axis, f * ang)
+            axis, ang = rot_log(R0.T @ np.asarray(other)[:3, :3])
+            Rs[m] = R0 @ rot_exp(axis, f * ang)
             ts[m] = pose[:3, 3] + f[:, None] * (np.asarray(other)[:3, 3] - pose[:3, 3])
         return Rs, ts
 
@@ -214,22 +214,22 @@ class Simulator:
         u = rng.random((3, n), dtype=np.float32)
         g = rng.standard_normal(n, dtype=np.float32)
         g2 = rng.standard_normal(n, dtype=np.float32)
-        pen = _MAT_PEN[mat]
+        pen = MAT_PEN[mat]
         r = th + bm.range_sigma * g - pen * np.log(np.maximum(u[0], 1e-6)) * (pen > 0)
         # received signal against a soft detection threshold (80 % albedo seen at 120 m)
         sig = alb * np.sqrt(np.maximum(cosi, 1e-3)) / np.maximum(r, 0.5) ** 2
         thr = 0.8 / 120.0**2
         p_det = 1.0 / (1.0 + (thr / np.maximum(sig, 1e-12)) ** 3)
-        p_ret = p_det * (1.0 - _MAT_DROP[mat]) * (1.0 - bm.dropout)
+        p_ret = p_det * (1.0 - MAT_DROP[mat]) * (1.0 - bm.dropout)
         ok = (u[1] < p_ret) & (r >= bm.min_range) & (r <= bm.max_range)
         sel = hit[ok]
         r = r[ok]
         # world hit (plus leaf scatter along the normal), ground bumps, then the frame of ``pose``
         mk = mat[ok]
-        rough = _MAT_ROUGH[mk] * g2[ok]
+        rough = MAT_ROUGH[mk] * g2[ok]
         w = [ow[k][sel] + dwh[k][ok] * r + nrm[k][ok] * rough for k in range(3)]
-        gi = np.flatnonzero(_MAT_BUMP[mk] > 0)
-        w[2][gi] += _MAT_BUMP[mk[gi]] * _bumps(w[0][gi], w[1][gi])
+        gi = np.flatnonzero(MAT_BUMP[mk] > 0)
+        w[2][gi] += MAT_BUMP[mk[gi]] * ground_bumps(w[0][gi], w[1][gi])
         for k in range(3):
             w[k] -= t[k]
         pts = np.empty((len(sel), 4), dtype=np.float32)

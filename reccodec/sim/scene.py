@@ -30,17 +30,20 @@ MATERIALS: dict[str, tuple[int, float, float, float, float]] = {
     "roof": (14, 0.10, 0.25, 0.0, 0.0),
     "person": (15, 0.20, 0.40, 0.0, 0.0),
 }
-_MAT_DROP = np.zeros(len(MATERIALS), dtype=np.float32)
-_MAT_PEN = np.zeros(len(MATERIALS), dtype=np.float32)
+#: Per material id (index): the extra dropout probability of a return (glass, tyres).
+MAT_DROP = np.zeros(len(MATERIALS), dtype=np.float32)
+#: Per material id: how far (m, mean) a ray penetrates before it returns (foliage, grass).
+MAT_PEN = np.zeros(len(MATERIALS), dtype=np.float32)
 for _n, (_i, _lo, _hi, _d, _p) in MATERIALS.items():
-    _MAT_DROP[_i], _MAT_PEN[_i] = _d, _p
-# leaves scatter returns around the crown surface (m, random, along the normal)
-_MAT_ROUGH = np.zeros(len(MATERIALS), dtype=np.float32)
-_MAT_ROUGH[11] = 0.04
-# ground unevenness (m, RMS): a fixed smooth bump field over the world (0.6-3 m
-# wavelengths), the same in every scan, so rings wave gently instead of jittering
-_MAT_BUMP = np.zeros(len(MATERIALS), dtype=np.float32)
-_MAT_BUMP[[0, 1, 12]] = (0.02, 0.022, 0.03)
+    MAT_DROP[_i], MAT_PEN[_i] = _d, _p
+#: Per material id: random scatter of returns along the surface normal (m; leaves around a crown).
+MAT_ROUGH = np.zeros(len(MATERIALS), dtype=np.float32)
+MAT_ROUGH[11] = 0.04
+#: Per material id: ground unevenness (m, RMS), scaling :func:`ground_bumps`, a fixed smooth
+#: bump field over the world (0.6-3 m wavelengths), the same in every scan, so rings wave gently
+#: instead of jittering.
+MAT_BUMP = np.zeros(len(MATERIALS), dtype=np.float32)
+MAT_BUMP[[0, 1, 12]] = (0.02, 0.022, 0.03)
 _bump_rng = np.random.default_rng(20240)
 _BUMP_ANG = _bump_rng.uniform(0, 2 * np.pi, 6)
 _BUMP_K = 2 * np.pi / _bump_rng.uniform(0.6, 3.0, 6)
@@ -50,7 +53,7 @@ _BUMP_PH = _bump_rng.uniform(0, 2 * np.pi, 6)
 del _bump_rng
 
 
-def _bumps(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def ground_bumps(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """The unit-RMS ground bump field at world (x, y)."""
     f = np.zeros(len(x))
     for kx, ky, ph in zip(_BUMP_KX, _BUMP_KY, _BUMP_PH):

@@ -101,8 +101,9 @@ def _rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
-def _rot_log(R: np.ndarray) -> tuple[np.ndarray, float]:
-    """Axis and angle of a rotation matrix."""
+def rot_log(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """Axis (unit 3-vector) and angle (radians) of a rotation matrix; the inverse of :func:`rot_exp`
+    (the z axis and 0 for the identity)."""
     w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     s = np.linalg.norm(w) / 2
     c = (np.trace(R) - 1) / 2
@@ -112,8 +113,9 @@ def _rot_log(R: np.ndarray) -> tuple[np.ndarray, float]:
     return w / (2 * s), ang
 
 
-def _rot_exp(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Rotations about one unit axis by many angles (Rodrigues), (n, 3, 3)."""
+def rot_exp(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Rotations about one unit axis by many angles (radians; Rodrigues), (n, 3, 3); the inverse of
+    :func:`rot_log`. The simulator's rolling shutter interpolates poses with the pair."""
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     a = np.asarray(angles, float)[:, None, None]
     return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
