@@ -84,6 +84,22 @@ def _parse_header(buf: bytes, path: str):
     return fields, dtypes, counts, points, data[0].lower(), pos
 
 
+_PAD = b"\r\n\t \x00"
+
+
+def _check_extra(path, n, point_size, tail):
+    """Refuse bytes after the declared points: they are points the header does not count (a line
+    break or padding shorter than one point is no data and passes)."""
+    if point_size == 0 or not tail or (len(tail) < point_size and not tail.strip(_PAD)):
+        return
+    m, rest = divmod(len(tail), point_size)
+    if rest == 0:
+        raise FormatError(f"{path}: header declares {n} points but the data holds {n + m}; "
+                          f"refusing rather than dropping {m}")
+    raise FormatError(f"{path}: header declares {n} points ({n * point_size} bytes) but {n * point_size + len(tail)} "
+                      f"bytes of data follow the header; refusing rather than dropping {len(tail)} bytes")
+
+
 def _columns(path, fields, counts):
     """Indices of x, y, z and the optional intensity and ring fields."""
     idx = []
@@ -119,18 +135,26 @@ def _read_pcd(path: str) -> PointCloud:
         need = n * point_size
         if len(buf) - off < need:
             raise FormatError(f"{path}: truncated PCD data ({len(buf) - off} of {need} bytes for {n} points)")
+        _check_extra(path, n, point_size, buf[off + need :])
         arr = np.frombuffer(buf, dtype=_struct_dtype(dtypes, counts), count=n, offset=off)
         get = lambda k: arr[f"f{k}"]  # noqa: E731
     elif kind == "binary_compressed":
         if len(buf) - off < 8:
             raise FormatError(f"{path}: truncated PCD binary_compressed data (no size header)")
         csize, usize = struct.unpack_from("<II", buf, off)
+        if usize > n * point_size and point_size and usize % point_size == 0:
+            raise FormatError(f"{path}: header declares {n} points but the data holds {usize // point_size}; "
+                              f"refusing rather than dropping {usize // point_size - n}")
         if usize != n * point_size:
             raise FormatError(
                 f"{path}: PCD binary_compressed holds {usize} bytes, expected {n * point_size} for {n} points"
             )
         if len(buf) - off - 8 < csize:
             raise FormatError(f"{path}: truncated PCD binary_compressed data ({len(buf) - off - 8} of {csize} bytes)")
+        tail = buf[off + 8 + csize :]
+        if tail.strip(_PAD):
+            raise FormatError(f"{path}: {len(tail)} bytes follow the {csize} bytes of PCD binary_compressed data "
+                              f"for the {n} points the header declares; refusing (they may hold more points)")
         try:
             raw = lzf.decompress(buf[off + 8 : off + 8 + csize], usize) if usize else b""
         except lzf.LZFError as e:
@@ -144,6 +168,9 @@ def _read_pcd(path: str) -> PointCloud:
             raise FormatError(f"{path}: PCD ascii data is not ASCII text") from None
         tokens = text.split()
         width = sum(counts)
+        if len(tokens) > n * width and width and len(tokens) % width == 0:
+            raise FormatError(f"{path}: header declares {n} points but the data holds {len(tokens) // width}; "
+                              f"refusing rather than dropping {len(tokens) // width - n}")
         if len(tokens) != n * width:
             raise FormatError(
                 f"{path}: PCD ascii data has {len(tokens)} values, expected {n} points x {width} = {n * width}"

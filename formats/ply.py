@@ -57,6 +57,30 @@ def _parse_header(buf: bytes, path: str):
     return fmt, elements, pos
 
 
+_PAD = b"\r\n\t \x00"
+
+
+def _check_extra(path, n, vsize, after, tail):
+    """Refuse bytes past the declared elements: they are vertices the header does not count (a
+    line break or padding shorter than one vertex is no data and passes). Elements after the
+    vertices with list properties have no fixed size, so the check stops there."""
+    if any(dt is None for _, _, props in after for _, dt in props):
+        return
+    rest = sum(count * sum(np.dtype(dt).itemsize for _, dt in props) for _, count, props in after)
+    extra = len(tail) - rest
+    if vsize == 0 or extra <= 0 or (extra < vsize and not tail[rest:].strip(_PAD)):
+        return
+    if after:
+        raise FormatError(f"{path}: {extra} bytes follow the {n} points and the other elements the header "
+                          "declares; refusing rather than dropping them")
+    m, part = divmod(extra, vsize)
+    if part == 0:
+        raise FormatError(f"{path}: header declares {n} points but the data holds {n + m}; "
+                          f"refusing rather than dropping {m}")
+    raise FormatError(f"{path}: header declares {n} points ({n * vsize} bytes) but {n * vsize + extra} bytes of "
+                      f"data follow the header; refusing rather than dropping {extra} bytes")
+
+
 def _read_ply(path: str) -> PointCloud:
     with open(path, "rb") as fh:
         buf = fh.read()
@@ -86,7 +110,16 @@ def _read_ply(path: str) -> PointCloud:
         except UnicodeDecodeError:
             raise FormatError(f"{path}: PLY ascii data is not ASCII text") from None
         skip = sum(e[1] for e in elements[:vi])
-        lines = [ln for ln in text.splitlines() if ln.strip()][skip : skip + n]
+        lines = [ln for ln in text.splitlines() if ln.strip()]
+        declared = sum(e[1] for e in elements)
+        if len(lines) > declared:
+            more = len(lines) - declared
+            if vi == len(elements) - 1:
+                raise FormatError(f"{path}: header declares {n} points but the data holds {n + more}; "
+                                  f"refusing rather than dropping {more}")
+            raise FormatError(f"{path}: header declares {declared} element lines ({n} points) but the data holds "
+                              f"{len(lines)}; refusing rather than dropping {more} lines")
+        lines = lines[skip : skip + n]
         tokens = " ".join(lines).split()
         if len(lines) != n or len(tokens) != n * len(props):
             raise FormatError(
@@ -108,6 +141,7 @@ def _read_ply(path: str) -> PointCloud:
         need = n * dt.itemsize
         if len(buf) - off < need:
             raise FormatError(f"{path}: truncated PLY data ({max(len(buf) - off, 0)} of {need} bytes for {n} vertices)")
+        _check_extra(path, n, dt.itemsize, elements[vi + 1 :], buf[off + need :])
         arr = np.frombuffer(buf, dtype=dt, count=n, offset=off)
         get = lambda name: arr[f"p{pnames.index(name)}"]  # noqa: E731
 
