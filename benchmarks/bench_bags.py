@@ -148,7 +148,7 @@ def main() -> None:
         # round trip: archive -> MCAP, stamps exact, points against the range codec's bound
         from rosbags.highlevel import AnyReader
 
-        from reccodec.api import decode_frame_cloud
+        from reccodec.api import decompress
         from reccodec.container import RecFile
         from reccodec.formats.bag import BagWriter
 
@@ -157,7 +157,7 @@ def main() -> None:
         with RecFile.open(str(d / f"bag_T{first_T}.rec")) as ar, BagWriter(str(back)) as w:
             for i in range(len(ar)):
                 fr = ar.read_frame(i)
-                c = decode_frame_cloud(fr)
+                c = decompress(fr)
                 m = fr.header["meta"]
                 w.add(m["topic"], m["stamp_ns"], m["frame_id"], c.xyz, c.intensity, c.attrs.get("ring"))
         wt = time.perf_counter() - t

@@ -58,13 +58,13 @@ def main(paths):
         proj = unproject(project(pts, sensor).range, sensor)
         for bits in (16, 8, "prior"):  # "prior": the default file (latent prior, rate 3)
             opts = {} if bits == "prior" else {"latent_bits": bits}
-            res = api.compress(pts, codec="recnet", sensor=sensor, **opts)
-            dec, hdr = api.decompress(res.data)
+            data = api.compress(pts, codec="recnet", sensor=sensor, **opts)
+            dec = api.decompress(data).xyz
             m_orig = evaluate(pts, dec)
             m_proj = evaluate(proj, dec)
-            rows.append((Path(p).name, bits, res.data, m_orig, m_proj))
+            rows.append((Path(p).name, bits, data, m_orig, m_proj))
             print(
-                f"{Path(p).name} {_label(bits)}: file {len(res.data):6d} B  "
+                f"{Path(p).name} {_label(bits)}: file {len(data):6d} B  "
                 f"vs original: Corr@0.5 {m_orig['corr_ref_to_test']:.3f}/{m_orig['corr_test_to_ref']:.3f} "
                 f"Geom {m_orig['geom_sim']:.3f} Norm {m_orig['norm_sim']:.3f} Curv {m_orig['curv_sim']:.3f} "
                 f"Chamfer {m_orig['chamfer']:.3f} D1 {m_orig['d1_psnr']:.1f} dB | "

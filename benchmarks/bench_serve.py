@@ -99,7 +99,7 @@ def base_frames(step: int) -> list[bytes]:
     out = []
     for p in SCANS:
         pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)[::step, :3]
-        out.append(api.compress(pts, codec="range", sensor="kitti-hdl64", source={"name": p.name}).data)
+        out.append(api.compress(pts, codec="range", sensor="kitti-hdl64", source={"name": p.name}))
     return out
 
 

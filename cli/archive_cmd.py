@@ -7,7 +7,9 @@ import os
 
 import click
 
-from .common import REC_SUFFIX, Run, human, one_line
+from reccodec.errors import one_line
+
+from .common import REC_SUFFIX, Run, guard, human
 
 
 def looks_like_archive(path: str) -> bool:
@@ -17,13 +19,15 @@ def looks_like_archive(path: str) -> bool:
 
 
 # --------------------------------------------------------------------------- compress
-def compress_archive(run: Run, files, output, codec, sensor, opts, fmt, force, recursive, wanted, poses, calib,
-                     threads, engine, scheduler, resume) -> None:
+def compress_archive(run: Run, files, opts, job, wanted) -> None:
     """``compress -o FILE.rec`` over a directory or several files: one archive."""
     from reccodec import batch as archive
     from reccodec.errors import RecError
     from reccodec.sensor import Sensor
 
+    output, codec, sensor, fmt, force = job.output, opts.codec, opts.sensor, job.fmt, job.force
+    recursive, poses, calib, threads, engine, scheduler, resume = (job.recursive, job.poses, job.calib, job.threads,
+                                                                  job.engine, job.scheduler, job.resume)
     for p in files:
         if p == "-":
             raise RecError("archives cannot read stdin; give files or a directory")
@@ -35,8 +39,7 @@ def compress_archive(run: Run, files, output, codec, sensor, opts, fmt, force, r
     items = [it for it in items if not it.path.endswith(REC_SUFFIX) and os.path.abspath(it.path) != os.path.abspath(output)]
     if not items:
         raise RecError(f"{output}: no point files to archive")
-    cfg = archive.EncodeConfig(codec=codec, sensor=sensor, latent=opts.get("latent", True),
-                               options={k: v for k, v in opts.items() if k != "latent"}, fmt=fmt)
+    cfg = archive.EncodeConfig.from_options(opts, fmt)
     auto = isinstance(sensor, str) and sensor.strip().lower() == "auto"
     cfg.sensor = archive.resolve_sensor(items, cfg)
     if auto:
@@ -102,6 +105,7 @@ def decompress_archive(run: Run, path, output, fmt, force, frames, merge, voxel,
 # --------------------------------------------------------------------------- test
 def test_archive(run: Run, path: str) -> None:
     """Decode every frame of an archive; report each bad one by index."""
+    from reccodec.api import decompress
     from reccodec.container import RecFile
     from reccodec.errors import RecError
 
@@ -111,7 +115,10 @@ def test_archive(run: Run, path: str) -> None:
         bad, n = [], 0
         for i in range(len(ar)):
             try:
-                n += len(ar.decode(i))
+                try:
+                    n += len(decompress(ar.read_frame(i)))
+                except RecError as exc:
+                    raise type(exc)(f"frame {i}: {one_line(exc)}") from None
             except RecError as exc:
                 bad.append(i)
                 run.error(f"{path}: {one_line(exc)}")
@@ -146,8 +153,6 @@ def _row(i: int, e: dict, status: str | None) -> dict:
 @click.option("-v", "--verbose", count=True, help="Print more detail.")
 def list_cmd(files, as_json, check, quiet, verbose):
     """List the frames of .rec archives: offset, size, time, pose, codec, points."""
-    from .commands import _guard
-
     run = Run(quiet, verbose)
     records = []
 
@@ -170,7 +175,7 @@ def list_cmd(files, as_json, check, quiet, verbose):
             _print_table(rec, check)
 
     for path in files:
-        _guard(run, path, one, path)
+        guard(run, path, one, path)
     if as_json:
         click.echo(json.dumps(records[0] if len(files) == 1 and records else records, indent=2))
     run.exit()

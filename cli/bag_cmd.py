@@ -27,14 +27,16 @@ def _size(path: str) -> int:
     return os.path.getsize(path)
 
 
-def compress_bag(run: Run, path, output, codec, sensor, opts, force, topic, pose_topic, frames, threads, engine,
-                 scheduler, resume) -> None:
+def compress_bag(run: Run, path, opts, job) -> None:
     """One bag topic -> one archive; every frame keeps its stamp (ns) and frame_id."""
     from reccodec import batch
     from reccodec.batch.bags import bag_items
     from reccodec.errors import RecError
     from reccodec.sensor import Sensor
 
+    output, codec, sensor, force = job.output, opts.codec, opts.sensor, job.force
+    topic, pose_topic, frames, threads, engine, scheduler, resume = (job.topic, job.pose_topic, job.tf_frames, job.threads,
+                                                                    job.engine, job.scheduler, job.resume)
     if not output:
         stem = path.rstrip("/") if os.path.isdir(path) else os.path.splitext(path)[0]
         output = stem + REC_SUFFIX
@@ -45,8 +47,7 @@ def compress_bag(run: Run, path, output, codec, sensor, opts, force, topic, pose
     info, items = bag_items(path, topic, pose_topic, frames)
     if not info.count:
         raise RecError(f"{path}: topic {info.topic} has no messages; nothing written")
-    cfg = batch.EncodeConfig(codec=codec, sensor=sensor, latent=opts.get("latent", True),
-                             options={k: v for k, v in opts.items() if k != "latent"})
+    cfg = batch.EncodeConfig.from_options(opts)
     cfg.sensor, items = batch.peek_sensor(items, cfg)
     if isinstance(sensor, str) and sensor.strip().lower() == "auto":
         run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from the first scan, used for every frame)")
@@ -91,10 +92,10 @@ def decompress_bag(run: Run, path, output, fmt, force, frames, topic) -> None:
     """Frames of a `.rec` -> PointCloud2 messages with their stamps, topic and frame_id."""
     import numpy as np
 
-    from reccodec.api import decode_frame_cloud
+    from reccodec.api import decompress
     from reccodec.batch import parse_frames
-    from reccodec.container import RecFile, one_line
-    from reccodec.errors import RecError
+    from reccodec.container import RecFile
+    from reccodec.errors import RecError, one_line
     from reccodec.formats.bag import BagWriter
 
     directory = fmt is not None and fmt.strip().lower() == "rosbag2"
@@ -110,7 +111,7 @@ def decompress_bag(run: Run, path, output, fmt, force, frames, topic) -> None:
             for i in sel:
                 try:
                     frame = ar.read_frame(i)
-                    cloud = decode_frame_cloud(frame)
+                    cloud = decompress(frame)
                 except RecError as exc:
                     bad.append(i)
                     run.error(f"{path}: frame {i}: {one_line(exc)}")

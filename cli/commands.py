@@ -5,8 +5,11 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from dataclasses import dataclass
 
 import click
+
+from reccodec.errors import one_line
 
 from .common import (
     REC_SUFFIX,
@@ -14,8 +17,8 @@ from .common import (
     atomic_write_bytes,
     check_target,
     expand_inputs,
+    guard,
     human,
-    one_line,
     read_input_bytes,
     write_stdout,
 )
@@ -32,33 +35,12 @@ def _common(fn):
     return fn
 
 
-def _guard(run: Run, label: str, fn, *args) -> None:
-    """Run one file's work; report project errors in one line and continue."""
-    from reccodec.errors import RecError
-
-    try:
-        fn(*args)
-    except RecError as exc:
-        run.error(f"{label}: {one_line(exc)}" if label not in str(exc) else one_line(exc))
-    except KeyboardInterrupt:
-        run.error(f"{label}: interrupted")
-        raise SystemExit(130)
-    except MemoryError:
-        run.error(f"{label}: out of memory")
-    except BrokenPipeError:
-        raise  # a reader such as `head` closed stdout: click exits quietly
-    except OSError as exc:
-        run.error(f"{label}: {exc.strerror or one_line(exc)}")
-    except Exception as exc:  # never a traceback; still one line and a non-zero exit
-        run.error(f"{label}: internal error: {type(exc).__name__}: {one_line(exc)}")
-
-
 # --------------------------------------------------------------------------- compress
 @click.command("compress")
 @click.argument("files", nargs=-1, required=True)
-@click.option("--codec", default=None, help="Codec id: auto (default: recnet where a shipped model fits the sensor, "
-              "else points), recnet (learned, KITTI HDL-64E), range (error-bounded range image) or points "
-              "(every point within --max-error, with intensity).")
+@click.option("--codec", default=None, help="Codec id: auto (default: points, unless an option only another codec "
+              "takes is given), points (every point within --max-error, with intensity), range (error-bounded range "
+              "image) or recnet (learned, a few kB, coarse; KITTI HDL-64E).")
 @click.option("--sensor", default="auto", show_default=True,
               help="Sensor preset, or 'auto' to fit the laser table (ring field, firing order or elevations).")
 @click.option("--max-error", type=float, default=None, help="range: max range error; points: max point error, Euclidean (metres, default 0.01).")
@@ -88,83 +70,120 @@ def _guard(run: Run, label: str, fn, *args) -> None:
 @click.option("--pose-topic", default=None, help="Bag: poses from this nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped or tf topic.")
 @click.option("--frames", "tf_frames", default=None, help="Bag: the tf transform to use as pose, parent:child (topic /tf by default).")
 @_common
-def compress_cmd(files, codec, sensor, max_error, intensity_bits, no_intensity, level, latent_bits, rate, model_id, no_latent, fmt, output, to_stdout, force, keep, remove, recursive,
-                 as_archive, poses, calib, threads, engine, scheduler, resume, topic, pose_topic, tf_frames, quiet, verbose):
+def compress_cmd(files, quiet, verbose, **kw):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
 
-    With -r DIR -o FILE.rec (or --archive and several files -o FILE.rec), writes one archive.
-    A ROS bag (.mcap, .db3, .bag, or a ROS 2 bag directory) becomes one archive of its
+    The default codec (auto) is points: every point back within --max-error (1 cm), with its
+    intensity. With -r DIR -o FILE.rec (or --archive and several files -o FILE.rec), writes one
+    archive. A ROS bag (.mcap, .db3, .bag, or a ROS 2 bag directory) becomes one archive of its
     PointCloud2 messages, each frame keeping its stamp and frame_id.
     """
-    from reccodec.api import DEFAULT_CODEC
     from reccodec.formats import format_for_path
 
     run = Run(quiet, verbose)
-    codec = codec or DEFAULT_CODEC
-    if keep and remove:
+    opts = compress_options(kw)
+    job = CompressJob(**kw)
+    if job.keep and job.remove:
         raise click.UsageError("-k/--keep and --rm contradict each other")
 
     def wanted(p: str) -> bool:
         if p.endswith(REC_SUFFIX):
             return False
         try:
-            format_for_path(p, fmt)
+            format_for_path(p, job.fmt)
             return True
         except Exception:
             return False
 
-    opts = {"max_error": max_error, "level": level, "latent_bits": int(latent_bits) if latent_bits else None,
-            "rate": int(rate) if rate else None, "model": model_id, "intensity_bits": intensity_bits,
-            "no_intensity": True if no_intensity else None, "latent": not no_latent}
     from .bag_cmd import compress_bag, looks_like_bag
 
     bags = [p for p in files if looks_like_bag(p)]
     if bags:
         if len(files) > 1:
             raise click.UsageError("a bag is compressed on its own: one bag per command")
-        if output and not output.endswith(REC_SUFFIX) or to_stdout or remove or as_archive or poses or calib:
+        if job.output and not job.output.endswith(REC_SUFFIX) or job.to_stdout or job.remove or job.as_archive \
+                or job.poses or job.calib:
             raise click.UsageError("a bag is written as one archive with -o FILE.rec (no -c, --rm, --archive, --poses, --calib)")
-        if scheduler and engine != "dask":
-            raise click.UsageError("--scheduler needs --engine dask")
-        if threads < 0:
-            raise click.UsageError("-T/--threads must be >= 0")
-        _guard(run, files[0], compress_bag, run, files[0], output, codec, sensor, opts, force, topic, pose_topic,
-               tf_frames, threads, engine, scheduler, resume)
+        _check_engine(job)
+        guard(run, files[0], compress_bag, run, files[0], opts, job)
         run.exit()
-    if topic or pose_topic or tf_frames:
+    if job.topic or job.pose_topic or job.tf_frames:
         raise click.UsageError("--topic, --pose-topic and --frames read ROS bags: give a .mcap, .db3, .bag or bag directory")
-    archive_mode = bool(output) and output.endswith(REC_SUFFIX) and (
-        as_archive or any(p != "-" and os.path.isdir(p) for p in files))
+    archive_mode = bool(job.output) and job.output.endswith(REC_SUFFIX) and (
+        job.as_archive or any(p != "-" and os.path.isdir(p) for p in files))
     if archive_mode:
-        if to_stdout or remove:
+        if job.to_stdout or job.remove:
             raise click.UsageError("archives are written with -o FILE.rec only (no -c, no --rm)")
-        if scheduler and engine != "dask":
-            raise click.UsageError("--scheduler needs --engine dask")
-        if threads < 0:
-            raise click.UsageError("-T/--threads must be >= 0")
+        _check_engine(job)
         from .archive_cmd import compress_archive
 
-        _guard(run, output, compress_archive, run, files, output, codec, sensor, opts, fmt, force, recursive,
-               wanted, poses, calib, threads, engine, scheduler, resume)
+        guard(run, job.output, compress_archive, run, files, opts, job, wanted)
         run.exit()
-    if as_archive or poses or calib or resume or scheduler or engine != "local" or threads != 1:
+    if job.as_archive or job.poses or job.calib or job.resume or job.scheduler or job.engine != "local" or job.threads != 1:
         raise click.UsageError("--archive, --poses, --calib, -T, --engine, --scheduler and --resume make an archive: "
                                "give -o FILE.rec and a directory (-r) or --archive")
-    inputs = expand_inputs(files, recursive, wanted, run)
-    if (output or to_stdout) and len(inputs) > 1:
+    inputs = expand_inputs(files, job.recursive, wanted, run)
+    if (job.output or job.to_stdout) and len(inputs) > 1:
         raise click.UsageError("-o/--output and -c/--stdout take a single input file (--archive packs them into one .rec)")
-    if output and to_stdout:
+    if job.output and job.to_stdout:
         raise click.UsageError("-o and -c are mutually exclusive")
     for path in inputs:
-        _guard(run, path, _compress_one, run, path, codec, sensor, opts, fmt, output, to_stdout, force, remove)
+        guard(run, path, _compress_one, run, path, opts, job)
     run.exit()
 
 
-def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force, remove):
-    from reccodec import api
+@dataclass
+class CompressJob:
+    """Where ``compress`` reads and writes (everything but the codec options)."""
+
+    fmt: str | None = None
+    output: str | None = None
+    to_stdout: bool = False
+    force: bool = False
+    keep: bool = False
+    remove: bool = False
+    recursive: bool = False
+    as_archive: bool = False
+    poses: str | None = None
+    calib: str | None = None
+    threads: int = 1
+    engine: str = "local"
+    scheduler: str | None = None
+    resume: bool = False
+    topic: str | None = None
+    pose_topic: str | None = None
+    tf_frames: str | None = None
+
+
+_OPTION_KEYS = ("codec", "sensor", "max_error", "intensity_bits", "no_intensity", "level", "latent_bits", "rate",
+                "model_id", "no_latent")
+
+
+def compress_options(kw: dict):
+    """The :class:`~reccodec.api.CompressOptions` of the compress command's flags (taken out of ``kw``)."""
+    from reccodec.api import CompressOptions
+
+    o = {k: kw.pop(k) for k in _OPTION_KEYS}
+    return CompressOptions(codec=o["codec"] or "auto", sensor=o["sensor"], max_error=o["max_error"],
+                           level=o["level"], rate=int(o["rate"]) if o["rate"] else None,
+                           latent_bits=int(o["latent_bits"]) if o["latent_bits"] else None, model=o["model_id"],
+                           intensity_bits=o["intensity_bits"], no_intensity=bool(o["no_intensity"]),
+                           latent=not o["no_latent"])
+
+
+def _check_engine(job: CompressJob) -> None:
+    if job.scheduler and job.engine != "dask":
+        raise click.UsageError("--scheduler needs --engine dask")
+    if job.threads < 0:
+        raise click.UsageError("-T/--threads must be >= 0")
+
+
+def _compress_one(run, path, opts, job: CompressJob):
+    from reccodec.api import encode_frame
     from reccodec.errors import RecError
     from reccodec.formats import format_for_path, read_points
 
+    fmt, output, to_stdout, force, remove = job.fmt, job.output, job.to_stdout, job.force, job.remove
     if path.endswith(REC_SUFFIX) and fmt is None:
         raise RecError(f"{path}: already a .rec file")
     if path == "-" and fmt is None:
@@ -191,9 +210,9 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
         source["suffix"] = os.path.splitext(path)[1].lower()
     if src_bytes is not None:
         source["bytes"] = int(src_bytes)
-    res = api.compress(cloud, codec=codec, sensor=sensor, source=source, **opts)
+    data, res = encode_frame(cloud, opts, source=source)
     st = res.stats
-    if sensor.strip().lower() == "auto" and len(cloud):
+    if isinstance(opts.sensor, str) and opts.sensor.strip().lower() == "auto" and len(cloud):
         run.info(f"{path}: sensor auto -> {res.sensor.summary()} ({res.sensor.description})")
     if res.choice is not None:
         run.info(f"{path}: codec auto -> {res.header['codec']} ({res.choice})")
@@ -204,13 +223,13 @@ def _compress_one(run, path, codec, sensor, opts, fmt, output, to_stdout, force,
     if remove:
         _check_removable(path, res.header, cloud.intensity is not None)
     if target is None:
-        write_stdout(res.data, force)
+        write_stdout(data, force)
     else:
-        atomic_write_bytes(target, res.data, force)
+        atomic_write_bytes(target, data, force)
         if remove:
-            _verify_written(target, res.data)
+            _verify_written(target, data)
             os.unlink(path)
-    size = len(res.data)
+    size = len(data)
     ratio = f"{src_bytes / size:.1f}x, " if src_bytes else ""
     run.info(
         f"{path}: {human(src_bytes) + ' -> ' if src_bytes else ''}{human(size)} bytes ({ratio}{res.header['codec']})"
@@ -297,7 +316,7 @@ def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, fram
     if wants_bag_output(output, fmt):
         if len(files) != 1 or to_stdout or remove or merge or recursive:
             raise click.UsageError("bag output takes one .rec and -o OUT (no -c, --rm, --merge, -r)")
-        _guard(run, files[0], decompress_bag, run, files[0], output, fmt, force, frames, topic)
+        guard(run, files[0], decompress_bag, run, files[0], output, fmt, force, frames, topic)
         run.exit()
     if topic:
         raise click.UsageError("--topic goes with bag output (-o OUT.mcap, .db3 or .bag)")
@@ -312,9 +331,9 @@ def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, fram
         if frames is not None or merge or looks_like_archive(path):
             if to_stdout or remove:
                 raise click.UsageError("archives decompress to files (-o), without -c or --rm")
-            _guard(run, path, decompress_archive, run, path, output, fmt, force, frames, merge, voxel, poses, calib)
+            guard(run, path, decompress_archive, run, path, output, fmt, force, frames, merge, voxel, poses, calib)
         else:
-            _guard(run, path, _decompress_one, run, path, output, fmt, to_stdout, force, remove)
+            guard(run, path, _decompress_one, run, path, output, fmt, to_stdout, force, remove)
     run.exit()
 
 
@@ -324,7 +343,8 @@ def _decompress_one(run, path, output, fmt, to_stdout, force, remove):
     from reccodec.formats import PointCloud, format_for_path, write_points
 
     data = read_input_bytes(path)
-    cloud, header = api.decompress_cloud(data)
+    cloud = api.decompress(data)
+    header = cloud.header
     points = cloud.xyz
     src = header.get("source") if isinstance(header.get("source"), dict) else {}
     if to_stdout:
@@ -469,7 +489,7 @@ def info_cmd(files, as_json, quiet, verbose):
             _print_info(d)
 
     for path in files:
-        _guard(run, path, one, path)
+        guard(run, path, one, path)
     if as_json:
         click.echo(json.dumps(_jsonable(records[0] if len(files) == 1 and records else records), indent=2))
     run.exit()
@@ -511,7 +531,7 @@ def test_cmd(files, quiet, verbose):
     run = Run(quiet, verbose)
 
     def one(path):
-        from reccodec.api import decode_frame
+        from reccodec.api import decompress
         from reccodec.container import RecFile
         from reccodec.errors import RecError
 
@@ -524,7 +544,7 @@ def test_cmd(files, quiet, verbose):
             n = 0
             for i in range(len(rf)):
                 try:
-                    n += len(decode_frame(rf.read_frame(i)))
+                    n += len(decompress(rf.read_frame(i)))
                 except RecError as exc:
                     bad.append(i)
                     run.error(f"{path}: frame {i}: {one_line(exc)}")
@@ -532,5 +552,5 @@ def test_cmd(files, quiet, verbose):
                 run.info(f"{path}: OK ({len(rf)} frame{'s' if len(rf) != 1 else ''}, {human(n)} points)")
 
     for path in files:
-        _guard(run, path, one, path)
+        guard(run, path, one, path)
     run.exit()

@@ -9,7 +9,9 @@ import time
 
 import click
 
-from .common import EXIT_ERROR, EXIT_OK, EXIT_WARNING, one_line
+from reccodec.errors import one_line
+
+from .common import EXIT_ERROR, EXIT_OK, EXIT_WARNING
 
 
 def _is_rec(path: str) -> bool:
@@ -262,10 +264,10 @@ def _query_frame(query, frame, fmt, peer) -> bytes:
     model = load_model(mod["id"], mod["sha256"])
     cloud = read_points(query, fmt)
     ring = cloud.attrs.get("ring")
-    res = api.compress(cloud.xyz, codec="range", sensor="auto", attrs=None if ring is None else {"ring": ring},
-                       source={"name": os.path.basename(query)})
+    data, res = api.compress(cloud.xyz, codec="range", sensor="auto", attrs=None if ring is None else {"ring": ring},
+                             source={"name": os.path.basename(query)}, return_info=True)
     lat = res.header.get("model")
     if "latent" not in res.header or not isinstance(lat, dict) or lat.get("sha256") != model.sha256:
         raise InputError(f"{query}: a scan of this sensor ({res.sensor.summary()}) carries no {model.id} latent, and a "
                          "peer ranks latents only; query a local map instead (reccodec query SCAN --db MAP.rec)")
-    return res.data
+    return data

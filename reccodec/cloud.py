@@ -25,6 +25,7 @@ class Cloud:
     attrs: dict = field(default_factory=dict)
     sensor: object | None = None
     ignored: tuple = field(default=(), compare=False)  # fields of the input file a reader left out
+    header: dict | None = field(default=None, compare=False, repr=False)  # the `.rec` header it was decoded from
 
     def __post_init__(self) -> None:
         self.xyz = np.ascontiguousarray(self.xyz, dtype=np.float32)
@@ -35,7 +36,41 @@ class Cloud:
     def __len__(self) -> int:
         return int(self.xyz.shape[0]) if self.xyz.ndim else 0
 
+    @property
+    def fields(self) -> dict:
+        """The per-point fields besides xyz: ``intensity`` (when kept) and every attribute."""
+        out = {} if self.intensity is None else {"intensity": self.intensity}
+        out.update(self.attrs)
+        return out
+
+    @property
+    def codec(self) -> str | None:
+        """The codec of the `.rec` frame this cloud was decoded from."""
+        return None if self.header is None else self.header.get("codec")
+
+    def _meta(self) -> dict:
+        m = (self.header or {}).get("meta")
+        return m if isinstance(m, dict) else {}
+
+    @property
+    def stamp(self) -> float | None:
+        """Acquisition time in seconds (``stamp_ns`` or ``timestamp`` of the frame's meta), when known."""
+        m = self._meta()
+        if isinstance(m.get("stamp_ns"), int) and not isinstance(m.get("stamp_ns"), bool):
+            return m["stamp_ns"] * 1e-9
+        t = m.get("timestamp")
+        return float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) else None
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        """The frame's 4×4 pose (T_world_sensor), when it has one."""
+        p = self._meta().get("pose")
+        try:
+            return None if p is None else np.asarray(p, dtype=np.float64).reshape(4, 4)
+        except (TypeError, ValueError):
+            return None
+
     def select(self, keep: np.ndarray) -> "Cloud":
         """The points (and their attributes) where the boolean mask or index array ``keep`` says."""
         return Cloud(self.xyz[keep], None if self.intensity is None else self.intensity[keep],
-                     {k: v[keep] for k, v in self.attrs.items()}, self.sensor)
+                     {k: v[keep] for k, v in self.attrs.items()}, self.sensor, header=self.header)

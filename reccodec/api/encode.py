@@ -1,9 +1,8 @@
-"""Compress a point cloud into `.rec` bytes and back (the library entry points).
+"""Compress a point cloud into `.rec` bytes (the library's encoding entry point).
 
-compress:   drop non-finite points → sensor (preset or fitted) → codec (an image codec projects
-            by eq. 1) → latent descriptor → `.rec` frame
-decompress: verify frame → codec → :class:`~reccodec.cloud.Cloud` (image codecs unproject at
-            pixel centres)
+compress: drop non-finite points → sensor (preset or fitted) → codec (an image codec projects
+by eq. 1 of the paper) → latent descriptor (the RecNet latent, the paper's place-recognition
+descriptor) and place code → `.rec` frame (:mod:`reccodec.container`).
 """
 
 from __future__ import annotations
@@ -12,54 +11,70 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import container
-from .codecs import codec_class, codec_ids, get_codec
-from .errors import CodecError, ContainerError, InputError, SensorError
-from .numeric import finite_rows
-from .cloud import Cloud
-from .projection import ProjectionStats, project
-from .sensor import Sensor, get_sensor
-from .threads import blas_one_thread
+from .. import container
+from ..cloud import Cloud
+from ..codecs import codec_class, codec_ids, get_codec
+from ..errors import CodecError, InputError, SensorError
+from ..numeric import finite_rows
+from ..projection import ProjectionStats, project
+from ..sensor import Sensor, get_sensor
+from ..threads import blas_one_thread
+from .options import CompressOptions
 
-__all__ = ["CompressResult", "compress", "decompress", "decompress_cloud", "decode_frame", "decode_frame_cloud", "verify_frame",
-           "latent_descriptor", "choose_codec", "DEFAULT_CODEC", "AUTO_FALLBACK"]
+__all__ = ["CompressInfo", "compress", "encode_frame", "as_cloud", "latent_descriptor", "choose_codec", "DEFAULT_CODEC",
+           "AUTO_ORDER", "DESCRIPTOR_RATE"]
 
-#: ``auto`` picks ``recnet`` where a shipped model fits the sensor, else :data:`AUTO_FALLBACK`.
+#: ``auto`` picks the first of :data:`AUTO_ORDER` that takes every option given.
 DEFAULT_CODEC = "auto"
-#: The codec ``auto`` falls back to: every point back, any sensor (``range`` until it is registered).
-AUTO_FALLBACK = "points"
+#: ``points`` first: every point back within the bound, with intensity, for any cloud, so that
+#: odometry and mapping work on what comes back; ``range`` and ``recnet`` only when asked for
+#: by an option only they take (``--level``; ``--rate``, ``--latent-bits``, ``--model``).
+AUTO_ORDER = ("points", "range", "recnet")
 DESCRIPTOR_BITS = 6  # latent precision of the descriptor when the model has no latent prior
 DESCRIPTOR_RATE = 3  # latent-prior rate of the descriptor embedded in non-recnet frames
 REPROJECT_MIN_ROWS = 64  # sensors this tall get a re-projected latent (16 and 32 rows measured not to retrieve)
 
 
 @dataclass
-class CompressResult:
-    data: bytes
+class CompressInfo:
+    """What :func:`compress` chose and measured: the frame's ``header`` (codec, sensor, counts,
+    descriptors), the ``sensor`` used, drop counts in ``stats`` and, for ``auto``, ``choice``
+    (why that codec)."""
+
     header: dict
     sensor: Sensor
     stats: ProjectionStats
-    choice: str | None = None  # why ``auto`` picked the codec it did
+    choice: str | None = None
+    size: int = 0
+
+    @property
+    def codec(self) -> str:
+        return self.header["codec"]
 
 
 def choose_codec(sensor: Sensor, **codec_options) -> tuple[str, str]:
-    """The codec ``auto`` picks for ``sensor``, and why: ``recnet`` where a shipped model fits
-    the sensor (and no option only another codec takes was given), else :data:`AUTO_FALLBACK`
-    (``range`` while that codec is not registered)."""
-    from .codecs import codec_ids
-    from .codecs.recnet.engine import model_for_sensor
+    """The codec ``auto`` picks for ``sensor`` and why: the first of :data:`AUTO_ORDER` that
+    takes every option given (``recnet`` also needs a model that fits the sensor)."""
+    from ..codecs.recnet.engine import model_for_sensor
 
-    fallback = AUTO_FALLBACK if AUTO_FALLBACK in codec_ids() else "range"
-    given = {k for k, v in codec_options.items() if v is not None}
-    try:
-        model = model_for_sensor(sensor)
-    except CodecError:
-        return fallback, f"no shipped RecNet model for sensor {sensor.name}"
-    extra = sorted(given - set(codec_class("recnet").options))
-    if extra:
-        flags = ", ".join("--" + k.replace("_", "-") for k in extra)
-        return fallback, f"{flags} given (model {model.id} fits sensor {sensor.name})"
-    return "recnet", f"model {model.id} fits sensor {sensor.name}"
+    given = {k for k, v in codec_options.items() if v is not None and v is not False}
+    for cid in AUTO_ORDER:
+        if cid not in codec_ids() or not given <= set(codec_class(cid).options):
+            continue
+        if cid == "recnet":
+            try:
+                model = model_for_sensor(sensor) if "model" not in given else None
+            except CodecError as exc:
+                raise CodecError(f"{_flags(given)} asks for recnet, but {exc}") from None
+            return cid, f"{_flags(given)} given" + (f" (model {model.id} fits sensor {sensor.name})" if model else "")
+        if cid == AUTO_ORDER[0]:
+            return cid, "every point back within the bound, with intensity"
+        return cid, f"{_flags(given)} given"
+    raise CodecError(f"no codec takes {_flags(given)} together")
+
+
+def _flags(names) -> str:
+    return ", ".join("--" + k.replace("_", "-") for k in sorted(names))
 
 
 def _as_xyz(xyz) -> np.ndarray:
@@ -78,60 +93,84 @@ def _per_point(name: str, v, n: int) -> np.ndarray:
     return a
 
 
-@blas_one_thread()
-def compress(
-    xyz,
-    *,
-    codec: str = DEFAULT_CODEC,
-    sensor: "str | Sensor | dict" = "auto",
-    source: dict | None = None,
-    meta: dict | None = None,
-    latent: bool = True,
-    intensity=None,
-    attrs: dict | None = None,
-    **codec_options,
-) -> CompressResult:
-    """Encode an N×3 cloud (with optional per-point ``intensity`` and ``attrs`` such as
-    ``ring``, which ``sensor="auto"`` fits the laser table from) as one `.rec` frame.
-    ``codec="auto"`` (the default) picks one by :func:`choose_codec`.
+def as_cloud(obj, intensity=None, attrs=None) -> Cloud:
+    """A Cloud from a Cloud, an N×3 (or N×4: x, y, z, intensity) array, or a point file path."""
+    import os
 
-    Non-finite points, and points the codec cannot place, are dropped and counted in
-    ``result.stats``. An empty cloud gives a valid frame with no points. With ``latent``, the
-    header carries the place-recognition descriptors whatever the codec: the RecNet latent
-    (when a shipped model fits the sensor) and the place code (:mod:`reccodec.search.place`,
-    every sensor), so retrieval never decodes geometry.
-    """
-    if isinstance(xyz, Cloud):
-        cloud_in = xyz
-        xyz, intensity = cloud_in.xyz, cloud_in.intensity if intensity is None else intensity
-        attrs = dict(cloud_in.attrs, **(attrs or {}))
-    pts = _as_xyz(xyz)
+    if isinstance(obj, (str, os.PathLike)):
+        from ..formats import read_points
+
+        obj = read_points(obj)
+    if isinstance(obj, Cloud):
+        inten = obj.intensity if intensity is None else intensity
+        return Cloud(obj.xyz, inten, dict(obj.attrs, **(attrs or {})), obj.sensor)
+    a = np.asarray(obj)
+    if a.ndim == 2 and a.shape[1] == 4 and intensity is None:
+        intensity = a[:, 3]
+    pts = _as_xyz(a)
     n = len(pts)
     inten = None if intensity is None else _per_point("intensity", intensity, n)
-    extra = {k: _per_point(k, v, n) for k, v in (attrs or {}).items()}
+    return Cloud(pts, inten, {k: _per_point(k, v, n) for k, v in (attrs or {}).items()})
+
+
+def compress(cloud, *, codec: str | None = None, max_error: float | None = None, level: int | None = None,
+             intensity=None, sensor=None, latent: bool | None = None, options: CompressOptions | None = None,
+             attrs: dict | None = None, source: dict | None = None, meta: dict | None = None,
+             return_info: bool = False, **codec_options):
+    """Compress one cloud into the bytes of a `.rec` file.
+
+    ``cloud``: a :class:`~reccodec.Cloud`, an N×3 array (N×4: the fourth column is intensity),
+    or a point file's path. ``intensity``/``attrs``: per-point values (``ring`` helps the sensor
+    fit). The options (``codec``, ``max_error``, ``level``, ``sensor``, ``latent``, and codec
+    options such as ``rate`` or ``intensity_bits``) are those of :class:`CompressOptions`;
+    given, they override ``options``. ``codec="auto"`` (the default) is ``points``: every finite
+    point back within ``max_error`` (default 1 cm), with its intensity.
+
+    Returns the bytes, or ``(bytes, CompressInfo)`` with ``return_info``. The same input and
+    options always give the same bytes.
+    """
+    opts = CompressOptions.build(options, codec=codec, max_error=max_error, level=level, sensor=sensor,
+                                 latent=latent, **codec_options)
+    data, info = encode_frame(as_cloud(cloud, intensity, attrs), opts, source=source, meta=meta)
+    return (data, info) if return_info else data
+
+
+@blas_one_thread()
+def encode_frame(cloud: Cloud, opts: CompressOptions, source: dict | None = None,
+                 meta: dict | None = None) -> tuple[bytes, CompressInfo]:
+    """One `.rec` frame of ``cloud`` under ``opts``: ``(bytes, CompressInfo)``.
+
+    Non-finite points, and points the codec cannot place, are dropped and counted in
+    ``info.stats``. An empty cloud gives a valid frame with no points. With ``opts.latent``, the
+    header carries the place-recognition descriptors whatever the codec: the RecNet latent
+    (when a shipped model fits the sensor) and the place code (every sensor).
+    """
+    pts, inten, extra = cloud.xyz, cloud.intensity, dict(cloud.attrs)
+    n = len(pts)
     finite = finite_rows(pts)
     n_nonfinite = int(np.count_nonzero(~finite))
     if n_nonfinite:
         pts = pts[finite]
         inten = None if inten is None else inten[finite]
         extra = {k: v[finite] for k, v in extra.items()}
-    if isinstance(sensor, str) and sensor.strip().lower() == "auto" and len(pts) == 0:
+    codec, sensor = str(opts.codec).strip().lower(), opts.sensor
+    codec_options = opts.codec_options()
+    auto_sensor = isinstance(sensor, str) and sensor.strip().lower() == "auto"
+    if auto_sensor and len(pts) == 0:
         sensor = "kitti-hdl64"  # nothing to estimate from; the frame is empty anyway
     choice = None
     try:
         sens = get_sensor(sensor, points=pts, ring=extra.get("ring"))
     except SensorError:
         # a cloud no sensor fits (tiny, degenerate) still codes with a codec that needs none
-        cid = AUTO_FALLBACK if str(codec).strip().lower() == "auto" else codec
-        if not (isinstance(sensor, str) and sensor.strip().lower() == "auto") or cid not in codec_ids() \
-                or codec_class(cid).needs_sensor:
+        cid = choose_codec(get_sensor("kitti-hdl64"), **codec_options)[0] if codec == "auto" else codec
+        if not auto_sensor or cid not in codec_ids() or codec_class(cid).needs_sensor:
             raise
         sens, codec, choice = get_sensor("kitti-hdl64"), cid, "no sensor fits the cloud"
-    if str(codec).strip().lower() == "auto":
+    if codec == "auto":
         codec, choice = choose_codec(sens, **codec_options)
     enc = get_codec(codec, **codec_options)
-    cloud = Cloud(pts, inten, extra, sens)
-    params, payload = enc.encode(cloud)
+    params, payload = enc.encode(Cloud(pts, inten, extra, sens))
     stats = enc.stats if enc.stats is not None else ProjectionStats(input=len(pts), kept=len(pts))
     stats.input += n_nonfinite
     stats.nonfinite += n_nonfinite
@@ -147,14 +186,14 @@ def compress(
     if meta:
         header["meta"] = dict(meta)
     header.update(enc.header_extras())
-    if latent and "latent" not in header and (enc.image is not None or len(pts)):
+    if opts.latent and "latent" not in header and (enc.image is not None or len(pts)):
         header.update(latent_descriptor(enc.image, pts, sens))
-    if latent and len(pts):
-        from .search.place import place_header
+    if opts.latent and len(pts):
+        from ..search.place import place_header
 
         header.update(place_header(pts))
     data = container.pack_frame(header, payload)
-    return CompressResult(data, header, sens, stats, choice)
+    return data, CompressInfo(header, sens, stats, choice, len(data))
 
 
 def latent_descriptor(image, points=None, sensor=None) -> dict:
@@ -166,9 +205,9 @@ def latent_descriptor(image, points=None, sensor=None) -> dict:
     A sensor no model was trained for but with at least ``REPROJECT_MIN_ROWS`` rows gets the
     latent of ``points`` re-projected into the grid of the model with the most rows up to its
     own (the measured case: an OS1-128 in the HDL-64E grid retrieves like an HDL-64E scan)."""
-    from .codecs.recnet.engine import model_for_sensor, reprojection_model
-    from .codecs.recnet.pack import pack_latent
-    from .codecs.recnet.prior import pack_prior_latent, prior_for_model
+    from ..codecs.recnet.engine import model_for_sensor, reprojection_model
+    from ..codecs.recnet.pack import pack_latent
+    from ..codecs.recnet.prior import pack_prior_latent, prior_for_model
 
     sensor = image.sensor if image is not None else sensor
     try:
@@ -193,54 +232,3 @@ def latent_descriptor(image, points=None, sensor=None) -> dict:
     return {"latent": latent, "model": {"id": model.id, "sha256": model.sha256}}
 
 
-def _frame_codec(frame: container.Frame):
-    """(decoder, codec_params, sensor) of a verified frame."""
-    header = frame.header
-    try:
-        sens = Sensor.from_dict(header["sensor"])
-    except SensorError as exc:
-        raise ContainerError(f"corrupt header ({exc})") from None
-    params = header.get("codec_params", {})
-    if not isinstance(params, dict):
-        raise ContainerError("corrupt header (codec_params)")
-    return codec_class(header["codec"]).for_header(header), params, sens
-
-
-@blas_one_thread()
-def decode_frame_cloud(frame: container.Frame) -> Cloud:
-    """The decoded :class:`Cloud` of a verified frame (attributes the codec keeps included)."""
-    dec, params, sens = _frame_codec(frame)
-    cloud = dec.decode(params, frame.payload, sens)
-    cloud.sensor = sens
-    return cloud
-
-
-def verify_frame(frame: container.Frame) -> None:
-    """Raise a RecError unless a verified frame's payload decodes (cheaper than decoding it:
-    an image codec stops at the range image)."""
-    dec, params, sens = _frame_codec(frame)
-    dec.verify(params, frame.payload, sens)
-
-
-def decode_frame(frame: container.Frame) -> np.ndarray:
-    """Decoded N×3 float32 points of a verified frame."""
-    return decode_frame_cloud(frame).xyz
-
-
-def _single(data: bytes) -> container.Frame:
-    frame, end = container.unpack_frame(data, 0)
-    if end != len(data):
-        raise ContainerError("trailing data after frame (use RecFile for archives)")
-    return frame
-
-
-def decompress(data: bytes) -> tuple[np.ndarray, dict]:
-    """Decode a single-frame `.rec` from bytes; returns (points N×3 float32, header)."""
-    frame = _single(data)
-    return decode_frame(frame), frame.header
-
-
-def decompress_cloud(data: bytes) -> tuple[Cloud, dict]:
-    """Decode a single-frame `.rec` from bytes; returns (:class:`Cloud`, header)."""
-    frame = _single(data)
-    return decode_frame_cloud(frame), frame.header

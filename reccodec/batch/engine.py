@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import sys
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -11,11 +10,12 @@ from itertools import islice
 from typing import Iterable, Iterator
 
 from .. import container
-from ..container import FLAG_ARCHIVE_MEMBER, entry_for, one_line
-from ..errors import RecError
+from ..container import FLAG_ARCHIVE_MEMBER, entry_for
+from ..errors import RecError, one_line
+from ..threads import limit_process_threads
 from .inputs import Item
 
-__all__ = ["EncodeConfig", "encode_item"]
+__all__ = ["EncodeConfig", "encode_item", "cores", "local_stream", "dask_stream"]
 
 
 @dataclass
@@ -27,6 +27,19 @@ class EncodeConfig:
     latent: bool = True
     options: dict = field(default_factory=dict)  # codec options (None values are dropped)
     fmt: str | None = None  # input format override
+
+    @classmethod
+    def from_options(cls, opts, fmt: str | None = None) -> "EncodeConfig":
+        """The config of a :class:`~reccodec.api.CompressOptions` (sensor as given, or its dict)."""
+        sensor = opts.sensor.to_dict() if hasattr(opts.sensor, "to_dict") else opts.sensor
+        return cls(codec=opts.codec, sensor=sensor, latent=opts.latent, options=opts.codec_options(), fmt=fmt)
+
+    def compress_options(self):
+        """This config as :class:`~reccodec.api.CompressOptions`."""
+        from ..api.options import CompressOptions
+
+        return CompressOptions.build(CompressOptions(codec=self.codec, sensor=self.sensor, latent=self.latent),
+                                     **{k: v for k, v in self.options.items() if v is not None})
 
 
 _WORKER_LOCK = threading.Lock()
@@ -41,8 +54,7 @@ def _prepare_worker(cfg: EncodeConfig) -> None:
     with _WORKER_LOCK:
         if key in _WORKER_READY:
             return
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            os.environ.setdefault(var, "1")
+        limit_process_threads(1)  # before the models load: read by the libraries they bring
         if cfg.codec == "recnet" or cfg.latent:
             from ..codecs.recnet.engine import available_models, load_model
 
@@ -51,28 +63,25 @@ def _prepare_worker(cfg: EncodeConfig) -> None:
                     load_model(mid)
                 except RecError:
                     pass  # reported by the frame that needs it
-        if "torch" in sys.modules:
-            sys.modules["torch"].set_num_threads(1)
+        limit_process_threads(1)  # torch, now that it may be loaded
         _WORKER_READY.add(key)
 
 
 def encode_item(item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
     """Load and encode one scan (an :class:`Item`, a bag message: anything with ``load(fmt)``
     giving (cloud, source, meta)): (archive-member frame bytes, index entry, warnings)."""
-    from .. import api
+    from ..api.encode import encode_frame
 
     _prepare_worker(cfg)
     cloud, source, meta = item.load(cfg.fmt)
-    opts = {k: v for k, v in cfg.options.items() if v is not None}
-    res = api.compress(cloud, codec=cfg.codec, sensor=cfg.sensor, source=source, meta=meta,
-                       latent=cfg.latent, **opts)
-    frame, _ = container.unpack_frame(res.data)
+    single, info = encode_frame(cloud, cfg.compress_options(), source=source, meta=meta)
+    frame, _ = container.unpack_frame(single)
     data = container.pack_frame(frame.header, frame.payload, FLAG_ARCHIVE_MEMBER)
     hlen = int.from_bytes(data[8:12], "little")
     notes = []
-    if res.stats.nonfinite:
-        notes.append(f"dropped {res.stats.nonfinite:,} non-finite (NaN/inf) points")
-    if len(cloud) == 0 or res.stats.input == res.stats.nonfinite:
+    if info.stats.nonfinite:
+        notes.append(f"dropped {info.stats.nonfinite:,} non-finite (NaN/inf) points")
+    if len(cloud) == 0 or info.stats.input == info.stats.nonfinite:
         notes.append("empty cloud; writing an empty frame")
     return data, entry_for(frame.header, hlen, len(data)), notes
 
@@ -93,14 +102,15 @@ def _encode_batch(items: list[Item], cfg: EncodeConfig) -> list:
     return [_encode_safe(it, cfg) for it in items]
 
 
-def _cores() -> int:
+def cores() -> int:
+    """CPUs this process may run on (its affinity mask), at least 1."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover
         return max(1, os.cpu_count() or 1)
 
 
-def _local_stream(items: Iterable, cfg: EncodeConfig, threads: int) -> Iterator[tuple]:
+def local_stream(items: Iterable, cfg: EncodeConfig, threads: int) -> Iterator[tuple]:
     """(item, result) in input order; at most ``2·T + 2`` items in flight, so ``items`` may be
     a stream (a bag's messages) that is never held whole."""
     if threads <= 1:
@@ -115,7 +125,7 @@ def _local_stream(items: Iterable, cfg: EncodeConfig, threads: int) -> Iterator[
     # open3d threads) that imports the heavy modules once; spawn where there is no forkserver.
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
-        mods = ["reccodec.api", "reccodec.formats", "reccodec.codecs.range"]
+        mods = ["reccodec.api.encode", "reccodec.formats", "reccodec.codecs.range"]
         if cfg.codec == "recnet" or cfg.latent:
             mods += ["reccodec.codecs.recnet.engine", "reccodec.codecs.recnet"]
         ctx.set_forkserver_preload(mods)
@@ -154,8 +164,8 @@ def _chunks(items: Iterable, n: int) -> Iterator[list]:
         yield b
 
 
-def _dask_stream(items: Iterable, cfg: EncodeConfig, workers: int, scheduler: str | None,
-                 batch: int = 4) -> Iterator[tuple]:
+def dask_stream(items: Iterable, cfg: EncodeConfig, workers: int, scheduler: str | None,
+                batch: int = 4) -> Iterator[tuple]:
     """(item, result) in input order from a Dask cluster (a LocalCluster without ``scheduler``);
     batches of ``batch`` frames, two batches per worker in flight."""
     try:

@@ -8,8 +8,9 @@ import sys
 
 import numpy as np
 
-from ..container import RecFile, one_line
-from ..errors import RecError
+from ..container import RecFile
+from ..errors import RecError, one_line
+from .create import _Quiet
 from .inputs import load_poses
 
 __all__ = ['parse_frames', 'extract', 'merge', 'VoxelMap', 'transform', 'map_accumulator']
@@ -49,11 +50,22 @@ def parse_frames(spec: str | None, n: int) -> list[int]:
     return out
 
 
+def safe_name(name) -> str | None:
+    """An archive member's name as a relative ``/``-separated path that stays inside the output
+    folder, or None (absolute, ``..``, ``.`` or empty parts, backslashes, drive letters)."""
+    if not isinstance(name, str) or not name or "\\" in name or "\0" in name or name.startswith("/"):
+        return None
+    parts = name.split("/")
+    if any(q in ("", ".", "..") for q in parts) or os.path.splitdrive(name)[0] or os.path.isabs(name):
+        return None
+    return "/".join(parts)
+
+
 def _out_name(entry: dict, i: int, fmt: str | None, src_suffix: str | None) -> str:
     from ..formats import FORMATS
 
-    name = entry.get("name")
-    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
+    name = safe_name(entry.get("name"))
+    if name is None:
         name = f"{i:06d}{src_suffix or '.bin'}"
     stem, suffix = os.path.splitext(name)
     if fmt is not None:
@@ -68,7 +80,7 @@ def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None =
     """Write the selected frames as point files in ``outdir``; (written, bad frame indices)."""
     from tqdm import tqdm
 
-    from ..api import decode_frame_cloud
+    from ..api.decode import decompress
     from ..formats import PointCloud, format_for_path, write_points
 
     report = report or _Quiet()
@@ -86,16 +98,20 @@ def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None =
             try:
                 frame = ar.read_frame(i)
                 src = frame.header.get("source") if isinstance(frame.header.get("source"), dict) else {}
+                given = ar.entries[i].get("name")
                 name = _out_name(ar.entries[i], i, fmt, src.get("suffix"))
+                if isinstance(given, str) and given and safe_name(given) is None:
+                    report.warn(f"{path}: frame {i} has the unsafe name {given!r} (it would leave {outdir}); "
+                                f"written as {name}")
                 if name in used:
                     stem, suf = os.path.splitext(name)
                     name = f"{stem}.{i:06d}{suf}"
                 used.add(name)
-                target = os.path.join(outdir, name)
+                target = _inside(outdir, name)
                 if os.path.lexists(target) and not force:
                     raise RecError(f"{target}: already exists; use -f to overwrite")
                 try:
-                    cloud = decode_frame_cloud(frame)
+                    cloud = decompress(frame)
                 except RecError as exc:
                     raise type(exc)(f"frame {i}: {one_line(exc)}") from None
                 write_points(target, PointCloud(cloud.xyz, cloud.intensity), fmt)
@@ -105,6 +121,22 @@ def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None =
                 report.error(f"{path}: {one_line(exc)}")
         return written, bad
 
+
+
+def _inside(outdir: str, name: str) -> str:
+    """``outdir/name`` with its folders made, refused when it resolves (through links already
+    there) outside ``outdir``."""
+    target = os.path.join(outdir, *name.split("/"))
+    sub = os.path.dirname(target)
+    root = os.path.realpath(outdir)
+    if os.path.commonpath([root, os.path.realpath(target)]) != root:
+        raise RecError(f"{target}: resolves outside {outdir}; not written")
+    if not os.path.isdir(sub):
+        try:
+            os.makedirs(sub, exist_ok=True)
+        except OSError as exc:
+            raise RecError(f"{sub}: cannot create folder ({exc.strerror or exc})") from None
+    return target
 
 
 class VoxelMap:
@@ -206,44 +238,57 @@ def map_accumulator(voxel: float | None):
     return VoxelMap(voxel) if voxel else _PointList()
 
 
+def merge_map(rec: RecFile, voxel: float | None = None, frames: str | None = None, P: np.ndarray | None = None,
+              progress: bool = False, report=None) -> tuple[np.ndarray, np.ndarray | None, list[int]]:
+    """Every selected frame of an open RecFile decoded and moved by its pose (``P[frame]`` when
+    given, else the frame's own) into one world map: (points, intensity or None, bad frames)."""
+    from tqdm import tqdm
+
+    from ..api.decode import decompress
+
+    report = report or _Quiet()
+    acc = map_accumulator(voxel)
+    bad: list[int] = []
+    sel = parse_frames(frames, len(rec))
+    for i in tqdm(sel, unit="scan", disable=not progress, file=sys.stderr, dynamic_ncols=True, leave=False):
+        e = rec.entries[i]
+        if P is not None:
+            k = int(e.get("frame", i))
+            if not 0 <= k < len(P):
+                raise RecError(f"no pose for frame {k} in the poses given")
+            pose = P[k]
+        else:
+            pose = rec.pose(i)
+            if pose is None:
+                raise RecError(f"{rec.path}: frame {i} has no pose; give --poses")
+        try:
+            cloud = decompress(rec.read_frame(i))
+        except RecError as exc:
+            bad.append(i)
+            report.error(f"{rec.path}: frame {i}: {one_line(exc)}")
+            continue
+        acc.add(transform(cloud.xyz, pose), cloud.intensity)
+    return acc.points(), acc.intensity(), bad
+
+
 def merge(path: str, output: str | None, voxel: float | None = None, frames: str | None = None,
           poses: str | None = None, calib: str | None = None, fmt: str | None = None, force: bool = False,
           progress: bool = False, report=None) -> tuple[np.ndarray, list[int]]:
     """Every selected frame, decoded and moved by its pose, into one world map written to
     ``output`` (when given); returns (map points, bad frame indices). Only the map is held."""
-    from tqdm import tqdm
-
     from ..formats import PointCloud, write_points
 
     report = report or _Quiet()
     if output is not None and os.path.lexists(output) and not force:
         raise RecError(f"{output}: already exists; use -f to overwrite")
     P = load_poses(poses, calib) if poses else None
-    acc = map_accumulator(voxel)
-    bad: list[int] = []
     with RecFile.open(path, recover=True) as ar:
         if ar.problem:
             report.error(f"{path}: {ar.problem}; {len(ar)} frames recovered by walking the file")
-        sel = parse_frames(frames, len(ar))
-        for i in tqdm(sel, unit="scan", disable=not progress, file=sys.stderr, dynamic_ncols=True, leave=False):
-            e = ar.entries[i]
-            if P is not None:
-                k = int(e.get("frame", i))
-                if not 0 <= k < len(P):
-                    raise RecError(f"{poses}: no pose for frame {k}")
-                pose = P[k]
-            else:
-                pose = ar.pose(i)
-                if pose is None:
-                    raise RecError(f"{path}: frame {i} has no pose; give --poses")
-            try:
-                cloud = ar.decode_cloud(i)
-            except RecError as exc:
-                bad.append(i)
-                report.error(f"{path}: {one_line(exc)}")
-                continue
-            acc.add(transform(cloud.xyz, pose), cloud.intensity)
-    pts = acc.points()
+        try:
+            pts, inten, bad = merge_map(ar, voxel, frames, P, progress, report)
+        except RecError as exc:
+            raise RecError(str(exc).replace("the poses given", str(poses))) from None
     if output is not None:
-        write_points(output, PointCloud(pts, acc.intensity()), fmt)
+        write_points(output, PointCloud(pts, inten), fmt)
     return pts, bad

@@ -150,6 +150,10 @@ def _read_index(f: BinaryIO, size: int) -> tuple[list[dict], dict]:
     return entries, meta
 
 
+class TrailingBytesError(ContainerError):
+    """A single-scan `.rec` (its frame not marked as an archive member) followed by bytes that are not its."""
+
+
 class RecFile:
     """A `.rec` file (one frame or an archive) opened for random access.
 
@@ -191,11 +195,14 @@ class RecFile:
                 rf = cls(path, f, size, [e], {}, indexed=False, archive=False)
                 rf._infos[0] = first
                 return rf
+            if not first.flags & FLAG_ARCHIVE_MEMBER:
+                # a single-scan file, not an archive: what follows its frame is not a frame
+                raise TrailingBytesError(f"trailing bytes after the frame ({size - first.end} bytes after byte {first.end})")
             if size - first.end < _FOOTER.size or not recover:
                 raise ContainerError(f"trailing data after frame (byte {first.end})")
             raise ContainerError("archive without an index (interrupted write?)")
         except ContainerError as exc:
-            if not recover:
+            if not recover or isinstance(exc, TrailingBytesError):
                 raise
             found = []
             for off, frame, hlen in walk_frames(f, size):
@@ -265,26 +272,6 @@ class RecFile:
         for i in range(len(self.entries)):
             yield self.read_frame(i)
 
-    def decode(self, i: int) -> np.ndarray:
-        """Frame i's decoded points; errors name the frame."""
-        from ..api import decode_frame
-
-        frame = self.read_frame(i)
-        try:
-            return decode_frame(frame)
-        except RecError as exc:
-            raise type(exc)(f"frame {i}: {one_line(exc)}") from None
-
-    def decode_cloud(self, i: int):
-        """Frame i's decoded :class:`~reccodec.cloud.Cloud` (attributes included)."""
-        from ..api import decode_frame_cloud
-
-        frame = self.read_frame(i)
-        try:
-            return decode_frame_cloud(frame)
-        except RecError as exc:
-            raise type(exc)(f"frame {i}: {one_line(exc)}") from None
-
     def pose(self, i: int) -> np.ndarray | None:
         p = self.entries[i].get("pose")
         return None if p is None else np.asarray(p, dtype=np.float64).reshape(4, 4)
@@ -307,6 +294,7 @@ def is_archive(path: str) -> bool:
         with open(path, "rb") as f:
             if _has_footer(f, size):
                 return True
-            return read_frame_header(f, 0, size).end < size
+            first = read_frame_header(f, 0, size)
+            return first.end < size and bool(first.flags & FLAG_ARCHIVE_MEMBER)
     except (OSError, ContainerError):
         return False

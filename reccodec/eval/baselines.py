@@ -162,12 +162,12 @@ class ApiCodec(BenchCodec):
     def encode(self, points: np.ndarray) -> bytes:
         from .. import api
 
-        return api.compress(points, codec=self.codec, sensor=self.sensor, **self.options).data
+        return api.compress(points, codec=self.codec, sensor=self.sensor, **self.options)
 
     def decode(self, data: bytes) -> np.ndarray:
         from .. import api
 
-        return api.decompress(data)[0]
+        return api.decompress(data).xyz
 
 
 def _reccodec_available(codec_id: str, family: str, note, **probe) -> bool:

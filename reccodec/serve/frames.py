@@ -222,10 +222,10 @@ def _plain(exc: BaseException) -> str:
 
 def check_decodes(frame: container.Frame) -> None:
     """Check that a whole frame's payload decodes, so every stored frame passes ``reccodec test``."""
-    from ..api import verify_frame
+    from ..api import verify
 
     try:
-        verify_frame(frame)
+        verify(frame)
     except RecError as exc:
         raise Rejected(422, f"payload does not decode ({_plain(exc)})") from None
     except (ValueError, TypeError, IndexError, MemoryError) as exc:
