@@ -104,6 +104,7 @@ def collect_inputs(paths: Iterable[str], want: Callable[[str], bool] | None = No
 
     paths = list(paths)
     items: list[Item] = []
+    bases: list[str] = []  # the folder each item's name is taken relative to
     meta: dict = {}
     seq_calib = None
     for p in paths:
@@ -119,14 +120,18 @@ def collect_inputs(paths: Iterable[str], want: Callable[[str], bool] | None = No
                 pose = None if ks.all_poses is None else _pose_list(ks.all_poses[f])
                 t = None if times is None else float(times[j])
                 items.append(Item(ks.path(f), os.path.basename(ks.path(f)), f, pose, t))
+                bases.append(os.path.dirname(ks.path(f)))
         elif os.path.isdir(p):
             from pathlib import Path
 
             found = sorted(str(q) for q in Path(p).rglob("*") if q.is_file() and (want is None or want(str(q))))
             items.extend(Item(q, os.path.basename(q), -1) for q in found)
+            bases.extend([p] * len(found))
         else:
             items.append(Item(p, os.path.basename(p), -1))
-    stems = [os.path.splitext(it.name)[0] for it in items]
+            bases.append(os.path.dirname(p))
+    _relative_names(items, bases)
+    stems = [os.path.splitext(os.path.basename(it.name))[0] for it in items]
     numeric = all(_NUM.match(s) for s in stems) and len(set(stems)) == len(stems)
     for i, it in enumerate(items):
         if it.frame < 0:
@@ -140,6 +145,22 @@ def collect_inputs(paths: Iterable[str], want: Callable[[str], bool] | None = No
     if any(it.pose is not None for it in items):
         meta["pose"] = "T_world_sensor"
     return items, meta
+
+
+def _relative_names(items: list[Item], bases: list[str]) -> None:
+    """Name every item by its path relative to the folder common to all inputs (``/``-separated):
+    the files of one ``-r`` folder keep their subfolders (``a/000.bin``, ``b/000.bin``), several
+    folders are told apart by their own names, and files from one folder keep their base names."""
+    if not items:
+        return
+    try:
+        root = os.path.commonpath([os.path.abspath(b or os.curdir) for b in set(bases)])
+    except ValueError:  # different drives
+        return
+    for it in items:
+        rel = os.path.relpath(os.path.abspath(it.path), root)
+        if not rel.startswith(os.pardir):
+            it.name = rel.replace(os.sep, "/")
 
 
 def _kitti_without_poses(root: str, seq: str):
