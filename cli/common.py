@@ -10,6 +10,8 @@ from pathlib import Path
 
 import click
 
+from reccodec.errors import one_line
+
 EXIT_OK, EXIT_ERROR, EXIT_WARNING = 0, 1, 2
 REC_SUFFIX = ".rec"
 
@@ -52,9 +54,26 @@ def show_progress(quiet: bool) -> bool:
     return not quiet and sys.stderr.isatty()
 
 
-def one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
+def guard(run: Run, label: str, fn, *args) -> None:
+    """Run one file's work ``fn(*args)``; report project errors, interrupts, memory and OS
+    errors as one line about ``label`` on ``run`` and continue (a closed stdout still ends it)."""
+    from reccodec.errors import RecError
+
+    try:
+        fn(*args)
+    except RecError as exc:
+        run.error(f"{label}: {one_line(exc)}" if label not in str(exc) else one_line(exc))
+    except KeyboardInterrupt:
+        run.error(f"{label}: interrupted")
+        raise SystemExit(130)
+    except MemoryError:
+        run.error(f"{label}: out of memory")
+    except BrokenPipeError:
+        raise  # a reader such as `head` closed stdout: click exits quietly
+    except OSError as exc:
+        run.error(f"{label}: {exc.strerror or one_line(exc)}")
+    except Exception as exc:  # never a traceback; still one line and a non-zero exit
+        run.error(f"{label}: internal error: {type(exc).__name__}: {one_line(exc)}")
 
 
 def expand_inputs(paths, recursive: bool, want, run: Run) -> list[str]:
@@ -97,7 +116,7 @@ def check_target(path: str, force: bool, source: str | None = None) -> None:
 
 def atomic_write_bytes(path: str, data: bytes, force: bool) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder and a rename."""
-    from reccodec.formats.registry import _umask
+    from reccodec.formats.registry import umask
 
     check_target(path, force)
     d = os.path.dirname(os.path.abspath(path))
@@ -107,7 +126,7 @@ def atomic_write_bytes(path: str, data: bytes, force: bool) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a .rec gets the usual mode
+        os.chmod(tmp, 0o666 & ~umask())  # mkstemp makes 0600; a .rec gets the usual mode
         os.replace(tmp, path)
     except BaseException:
         with _ignore_oserror():

@@ -7,7 +7,9 @@ import sys
 
 import click
 
-from .common import EXIT_ERROR, one_line, show_progress
+from reccodec.errors import one_line
+
+from .common import EXIT_ERROR, show_progress
 
 
 def _fmt(v, nd=3):

@@ -7,7 +7,9 @@ import sys
 
 import click
 
-from .common import EXIT_ERROR, EXIT_OK, one_line
+from reccodec.errors import one_line
+
+from .common import EXIT_ERROR, EXIT_OK
 
 _LOCAL = ("127.0.0.1", "localhost", "::1")
 
@@ -50,13 +52,11 @@ def serve_cmd(db, host, port, token, max_body, want, want_score, no_decode_check
     Robots POST frames (whole, or header first), query it by latent, and read frames back.
     Every acknowledged frame is on disk; after a crash, restarting recovers the archive.
     """
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")  # one BLAS thread per request: no oversubscribed spinning
+    from reccodec.threads import TORCH_SEARCH_THREADS, limit_process_threads
+
+    # one BLAS thread per request (no oversubscribed spinning); a search's tail takes up to TORCH_SEARCH_THREADS
+    limit_process_threads(1, torch_n=min(TORCH_SEARCH_THREADS, os.cpu_count() or 1), load_torch=True)
     import asyncio
-
-    import torch
-
-    torch.set_num_threads(min(2, os.cpu_count() or 1))  # a search's tail (search_threads) takes up to 2
 
     from reccodec.errors import RecError
 

@@ -8,13 +8,11 @@ import sys
 
 import click
 
+from reccodec.errors import one_line
+
 from .common import show_progress
 
 _SEQ = re.compile(r"^[0-9A-Za-z_-]{1,16}$")
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 @click.command("sim")
@@ -60,9 +58,9 @@ def sim(out, scans, seed, sensor, sequence, min_gap, threads, force, quiet):
             res = simmod.write_sequence(out, scans, seed=seed, sensor=beams, sequence=sequence, force=force,
                                         nthreads=threads, min_gap=min_gap, progress=bar.update)
     except RecError as exc:
-        raise click.ClickException(_one_line(exc)) from None
+        raise click.ClickException(one_line(exc, joined=True)) from None
     except OSError as exc:
-        raise click.ClickException(f"{out}: {exc.strerror or _one_line(exc)}") from None
+        raise click.ClickException(f"{out}: {exc.strerror or one_line(exc, joined=True)}") from None
     s = res.summary
     seq_dir = os.path.join(out, "sequences", sequence)
     rate = scans / res.scan_seconds if res.scan_seconds > 0 else float("inf")

@@ -154,7 +154,9 @@ def _validated(path: str, cloud) -> PointCloud:
 _UMASK: int | None = None
 
 
-def _umask() -> int:
+def umask() -> int:
+    """The process's file-creation mask (read once; from /proc where it can be read without
+    changing it), so written files get the mode a plain ``open`` would give them."""
     global _UMASK
     if _UMASK is None:
         try:
@@ -211,7 +213,7 @@ def write_points(path, cloud: PointCloud, format: str | None = None, **options) 
     try:
         with os.fdopen(fd, "wb") as f:
             spec.write(f, cloud, path, **opts)
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~umask())
         os.replace(tmp, path)
     except BaseException as e:
         try:

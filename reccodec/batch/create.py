@@ -15,7 +15,7 @@ from .. import container
 from ..container import entry_for, walk_frames
 from ..errors import FormatError, RecError
 from ..numeric import finite_rows
-from .engine import EncodeConfig, _cores, _dask_stream, _local_stream, encode_item
+from .engine import EncodeConfig, cores, dask_stream, encode_item, local_stream
 
 PART_SUFFIX = ".part"
 
@@ -157,7 +157,7 @@ def create_archive(
         raise RecError(f"{output}: already exists; use -f to overwrite")
     if engine not in ("local", "dask"):
         raise RecError(f"unknown engine {engine!r} (local or dask)")
-    threads = _cores() if threads <= 0 else int(threads)
+    threads = cores() if threads <= 0 else int(threads)
     part = output + PART_SUFFIX
     if total is None and hasattr(items, "__len__"):
         total = len(items)
@@ -183,8 +183,8 @@ def create_archive(
         if not entries:
             f.truncate(0)
         w = container.ArchiveWriter(f, meta, entries, offset)
-        stream = (_dask_stream(items, cfg, threads, scheduler) if engine == "dask"
-                  else _local_stream(items, cfg, threads))
+        stream = (dask_stream(items, cfg, threads, scheduler) if engine == "dask"
+                  else local_stream(items, cfg, threads))
         bar = tqdm(total=total, initial=done, unit="scan", disable=not progress, file=sys.stderr,
                    dynamic_ncols=True, leave=False)
         try:

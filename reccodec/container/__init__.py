@@ -6,7 +6,7 @@ multi-frame archive (:mod:`.archive`) is frames followed by an *index block* and
 without reading the others. :class:`RecFile` reads both.
 """
 
-from .archive import MIN_FRAME, ArchiveWriter, RecFile, entry_for, is_archive, one_line, walk_frames
+from .archive import MIN_FRAME, ArchiveWriter, RecFile, entry_for, is_archive, walk_frames
 from .frame import (
     FLAG_ARCHIVE_MEMBER, FLAG_LATENT, FLAGS_RESERVED, FLAGS_UNUSED, FOOTER_MAGIC, INDEX_MAGIC, MAGIC, MAJOR,
     MAX_HEADER, MINOR, REQUIRED_KEYS, Frame, FrameInfo, is_rec, open_binary, pack_frame, pack_header,
@@ -18,5 +18,5 @@ __all__ = [
     "FLAG_ARCHIVE_MEMBER", "FLAG_LATENT", "FLAGS_RESERVED", "FLAGS_UNUSED", "MIN_FRAME",
     "Frame", "FrameInfo", "pack_frame", "unpack_frame", "pack_header", "unpack_header",
     "read_frame_header", "RecFile", "ArchiveWriter", "walk_frames", "is_archive", "entry_for",
-    "one_line", "is_rec", "open_binary",
+    "is_rec", "open_binary",
 ]

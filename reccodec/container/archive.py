@@ -14,20 +14,15 @@ from typing import BinaryIO, Iterator
 import msgpack
 import numpy as np
 
-from ..errors import ChecksumError, ContainerError, RecError, VersionError
+from ..errors import ChecksumError, ContainerError, RecError, VersionError, one_line
 from .frame import (
-    _CRC, _FOOTER, _INDEX_PREFIX, FLAG_ARCHIVE_MEMBER, FOOTER_MAGIC, INDEX_MAGIC, MAJOR, MAX_INDEX, MINOR,
-    Frame, FrameInfo, _canonical, _crc, open_binary, pack_frame, read_frame_header, unpack_frame,
+    CRC, FLAG_ARCHIVE_MEMBER, FOOTER, FOOTER_MAGIC, INDEX_MAGIC, INDEX_PREFIX, MAJOR, MAX_INDEX, MINOR, Frame,
+    FrameInfo, canonical, crc, open_binary, pack_frame, read_frame_header, unpack_frame,
 )
 
-__all__ = ["RecFile", "ArchiveWriter", "walk_frames", "is_archive", "entry_for", "one_line", "MIN_FRAME"]
+__all__ = ["RecFile", "ArchiveWriter", "walk_frames", "is_archive", "entry_for", "MIN_FRAME"]
 
 MIN_FRAME = 28  # prefix + header CRC + frame CRC
-
-
-def one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
 
 
 def entry_for(header: dict, header_length: int, length: int) -> dict:
@@ -83,11 +78,11 @@ class ArchiveWriter:
         return len(self._entries)
 
     def close(self) -> None:
-        body = msgpack.packb(_canonical({"frames": self._entries, "meta": self._meta}), use_bin_type=True)
-        block = _INDEX_PREFIX.pack(INDEX_MAGIC, len(body)) + body
-        block += _CRC.pack(_crc(block))
+        body = msgpack.packb(canonical({"frames": self._entries, "meta": self._meta}), use_bin_type=True)
+        block = INDEX_PREFIX.pack(INDEX_MAGIC, len(body)) + body
+        block += CRC.pack(crc(block))
         self._f.write(block)
-        self._f.write(_FOOTER.pack(self._offset, len(block), MAJOR, MINOR, 0, FOOTER_MAGIC))
+        self._f.write(FOOTER.pack(self._offset, len(block), MAJOR, MINOR, 0, FOOTER_MAGIC))
 
 
 def walk_frames(f: BinaryIO, size: int, start: int = 0) -> Iterator[tuple[int, Frame, int]]:
@@ -107,7 +102,7 @@ def walk_frames(f: BinaryIO, size: int, start: int = 0) -> Iterator[tuple[int, F
 
 
 def _has_footer(f: BinaryIO, size: int) -> bool:
-    if size < _FOOTER.size + MIN_FRAME:
+    if size < FOOTER.size + MIN_FRAME:
         return False
     f.seek(size - 4)
     return f.read(4) == FOOTER_MAGIC
@@ -115,25 +110,25 @@ def _has_footer(f: BinaryIO, size: int) -> bool:
 
 def _read_index(f: BinaryIO, size: int) -> tuple[list[dict], dict]:
     """Entries and meta from the footer and index block alone (no frame is read)."""
-    f.seek(size - _FOOTER.size)
-    idx_off, idx_len, major, _minor, fflags, magic = _FOOTER.unpack(f.read(_FOOTER.size))
+    f.seek(size - FOOTER.size)
+    idx_off, idx_len, major, _minor, fflags, magic = FOOTER.unpack(f.read(FOOTER.size))
     if magic != FOOTER_MAGIC:
         raise ContainerError("trailing data after frame (no archive footer)")
     if major != MAJOR:
         raise VersionError(f"unsupported .rec archive major version {major}")
     if fflags & 0xFFFF:
         raise ContainerError(f"reserved footer flag bits set (0x{fflags:04x})")
-    if idx_off + idx_len != size - _FOOTER.size or idx_len < _INDEX_PREFIX.size + 4 or idx_len > MAX_INDEX:
+    if idx_off + idx_len != size - FOOTER.size or idx_len < INDEX_PREFIX.size + 4 or idx_len > MAX_INDEX:
         raise ContainerError("corrupt archive footer (index offset/length)")
     f.seek(idx_off)
     block = f.read(idx_len)
-    imagic, mlen = _INDEX_PREFIX.unpack(block[: _INDEX_PREFIX.size])
-    if imagic != INDEX_MAGIC or _INDEX_PREFIX.size + mlen + 4 != idx_len:
+    imagic, mlen = INDEX_PREFIX.unpack(block[: INDEX_PREFIX.size])
+    if imagic != INDEX_MAGIC or INDEX_PREFIX.size + mlen + 4 != idx_len:
         raise ContainerError("corrupt archive index block")
-    if _CRC.unpack(block[-4:])[0] != _crc(block[:-4]):
+    if CRC.unpack(block[-4:])[0] != crc(block[:-4]):
         raise ChecksumError("archive index checksum mismatch")
     try:
-        index = msgpack.unpackb(block[_INDEX_PREFIX.size : -4], raw=False, strict_map_key=True)
+        index = msgpack.unpackb(block[INDEX_PREFIX.size : -4], raw=False, strict_map_key=True)
         entries = [dict(e, offset=int(e["offset"]), length=int(e["length"])) for e in index["frames"]]
         meta = index.get("meta") or {}
         if not isinstance(meta, dict):
@@ -198,7 +193,7 @@ class RecFile:
             if not first.flags & FLAG_ARCHIVE_MEMBER:
                 # a single-scan file, not an archive: what follows its frame is not a frame
                 raise TrailingBytesError(f"trailing bytes after the frame ({size - first.end} bytes after byte {first.end})")
-            if size - first.end < _FOOTER.size or not recover:
+            if size - first.end < FOOTER.size or not recover:
                 raise ContainerError(f"trailing data after frame (byte {first.end})")
             raise ContainerError("archive without an index (interrupted write?)")
         except ContainerError as exc:

@@ -27,7 +27,8 @@ __all__ = [
     "MAGIC", "INDEX_MAGIC", "FOOTER_MAGIC", "MAJOR", "MINOR",
     "FLAG_ARCHIVE_MEMBER", "FLAG_LATENT", "FLAGS_RESERVED",
     "Frame", "FrameInfo", "pack_frame", "unpack_frame", "pack_header", "unpack_header",
-    "read_frame_header", "is_rec", "open_binary",
+    "read_frame_header", "is_rec", "open_binary", "crc", "canonical", "check_prefix", "PREFIX", "CRC", "FOOTER",
+    "INDEX_PREFIX",
 ]
 
 MAGIC = b"\x89REC"
@@ -40,29 +41,30 @@ FLAG_LATENT = 1 << 1  # the header carries a latent descriptor
 FLAGS_UNUSED = 0x00FC  # bits 2-7: writers set 0, readers ignore
 FLAGS_RESERVED = 0xFF00  # bits 8-15: must be 0, readers reject
 
-_PREFIX = struct.Struct("<4sBBHIQ")  # 20 bytes
-_CRC = struct.Struct("<I")
-_FOOTER = struct.Struct("<QQBBH4s")  # 24 bytes
-_INDEX_PREFIX = struct.Struct("<4sI")
+PREFIX = struct.Struct("<4sBBHIQ")  # a frame's prefix: magic, major, minor, flags, header and payload lengths (20 bytes)
+CRC = struct.Struct("<I")  # a stored CRC-32 (:func:`crc`)
+FOOTER = struct.Struct("<QQBBH4s")  # an archive's footer: index offset and length, version, flags, magic (24 bytes)
+INDEX_PREFIX = struct.Struct("<4sI")  # an archive index block's magic and msgpack length
 
 MAX_HEADER = 64 << 20
 MAX_INDEX = 1 << 30
 REQUIRED_KEYS = ("codec", "sensor", "points")
 
 
-def _crc(*parts: bytes) -> int:
+def crc(*parts: bytes) -> int:
+    """CRC-32 of the concatenated ``parts`` (unsigned), as every `.rec` checksum is computed."""
     c = 0
     for p in parts:
         c = zlib.crc32(p, c)
     return c & 0xFFFFFFFF
 
 
-def _canonical(obj):
+def canonical(obj):
     """Sort map keys recursively so equal headers give equal bytes."""
     if isinstance(obj, dict):
-        return {str(k): _canonical(obj[k]) for k in sorted(obj, key=str)}
+        return {str(k): canonical(obj[k]) for k in sorted(obj, key=str)}
     if isinstance(obj, (list, tuple)):
-        return [_canonical(v) for v in obj]
+        return [canonical(v) for v in obj]
     return obj
 
 
@@ -71,7 +73,7 @@ def pack_header(header: dict) -> bytes:
         if key not in header:
             raise ContainerError(f"header lacks required key {key!r}")
     try:
-        return msgpack.packb(_canonical(header), use_bin_type=True)
+        return msgpack.packb(canonical(header), use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as exc:
         raise ContainerError(f"header cannot be encoded: {exc}") from None
 
@@ -131,16 +133,18 @@ def pack_frame(header: dict, payload: bytes, flags: int = 0) -> bytes:
     hdr = pack_header(header)
     if len(hdr) > MAX_HEADER:
         raise ContainerError("header too large")
-    prefix = _PREFIX.pack(MAGIC, MAJOR, MINOR, flags, len(hdr), len(payload))
-    hcrc = _CRC.pack(_crc(prefix, hdr))
+    prefix = PREFIX.pack(MAGIC, MAJOR, MINOR, flags, len(hdr), len(payload))
+    hcrc = CRC.pack(crc(prefix, hdr))
     body = prefix + hdr + hcrc + bytes(payload)
-    return body + _CRC.pack(_crc(body))
+    return body + CRC.pack(crc(body))
 
 
-def _check_prefix(prefix: bytes, offset: int) -> tuple[int, int, int, int, int]:
-    if len(prefix) < _PREFIX.size:
+def check_prefix(prefix: bytes, offset: int) -> tuple[int, int, int, int, int]:
+    """(major, minor, flags, header length, payload length) of the frame prefix read at byte
+    ``offset``; :class:`ContainerError` / :class:`VersionError` when it is not a frame this reader takes."""
+    if len(prefix) < PREFIX.size:
         raise ContainerError(f"truncated frame at byte {offset}")
-    magic, major, minor, flags, hlen, plen = _PREFIX.unpack(prefix)
+    magic, major, minor, flags, hlen, plen = PREFIX.unpack(prefix)
     if magic != MAGIC:
         raise ContainerError(f"not a .rec frame at byte {offset} (bad magic)")
     if major != MAJOR:
@@ -155,19 +159,19 @@ def _check_prefix(prefix: bytes, offset: int) -> tuple[int, int, int, int, int]:
 def read_frame_header(f: BinaryIO, offset: int, file_size: int) -> FrameInfo:
     """Read and verify a frame's prefix and header without touching its payload."""
     f.seek(offset)
-    prefix = f.read(_PREFIX.size)
-    major, minor, flags, hlen, plen = _check_prefix(prefix, offset)
-    end = offset + _PREFIX.size + hlen + 4 + plen + 4
+    prefix = f.read(PREFIX.size)
+    major, minor, flags, hlen, plen = check_prefix(prefix, offset)
+    end = offset + PREFIX.size + hlen + 4 + plen + 4
     if end > file_size:
         raise ContainerError(f"truncated frame at byte {offset} (needs {end} bytes, file has {file_size})")
     raw = f.read(hlen)
     hcrc = f.read(4)
     if len(raw) != hlen or len(hcrc) != 4:
         raise ContainerError(f"truncated frame header at byte {offset}")
-    if _CRC.unpack(hcrc)[0] != _crc(prefix, raw):
+    if CRC.unpack(hcrc)[0] != crc(prefix, raw):
         raise ChecksumError(f"header checksum mismatch in frame at byte {offset}")
     header = unpack_header(raw)
-    return FrameInfo(offset, header, flags, (major, minor), hlen, offset + _PREFIX.size + hlen + 4, plen)
+    return FrameInfo(offset, header, flags, (major, minor), hlen, offset + PREFIX.size + hlen + 4, plen)
 
 
 def unpack_frame(buf: bytes, offset: int = 0) -> tuple[Frame, int]:
@@ -177,8 +181,8 @@ def unpack_frame(buf: bytes, offset: int = 0) -> tuple[Frame, int]:
     mv = memoryview(buf)
     payload = bytes(mv[info.payload_offset : info.payload_offset + info.payload_length])
     crc_at = info.payload_offset + info.payload_length
-    stored = _CRC.unpack(mv[crc_at : crc_at + 4])[0]
-    if stored != _crc(mv[offset:crc_at]):
+    stored = CRC.unpack(mv[crc_at : crc_at + 4])[0]
+    if stored != crc(mv[offset:crc_at]):
         raise ChecksumError(f"frame checksum mismatch in frame at byte {offset}")
     return Frame(info.header, payload, info.flags), info.end
 

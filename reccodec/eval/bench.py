@@ -31,6 +31,7 @@ import numpy as np
 
 from .baselines import BenchCodec, recnet_loss_variants
 from .metrics import KITTI_PEAK, evaluate
+from ..errors import one_line
 from ..projection import project, unproject
 from ..sensor import Sensor, get_sensor
 from ..threads import one_thread_env
@@ -208,11 +209,6 @@ def _timed(fn, arg, repeats: int, budget_s: float = 0.5):
     return result, 1e3 * statistics.median(times), len(times)
 
 
-def _one_line(exc: BaseException) -> str:
-    lines = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
-
-
 def _digest(a: np.ndarray) -> bytes:
     a = np.ascontiguousarray(a, dtype=np.float32)
     return hashlib.sha1(str(a.shape).encode() + a.tobytes()).digest()
@@ -261,7 +257,7 @@ def run_bench(
                         codec.decode(codec.encode(scan.xyz))
                         usable.append(codec)
                     except Exception as exc:
-                        note(f"{codec.name}: skipped ({_one_line(exc)})")
+                        note(f"{codec.name}: skipped ({one_line(exc, typed=True)})")
                         bar.total -= len(paths)
                 codecs = usable
             for codec in codecs:

@@ -62,7 +62,7 @@ def cache_drive(spec: str, model, cache_dir: str, rolls: int = 8, rate: int = 3,
     import torch
 
     from .datasets import KittiSequence
-    from ..codecs.recnet.engine import _one_thread
+    from ..threads import torch_threads
     from .model import normalize_range
     from ..codecs.recnet.pack import unpack_latent
     from ..codecs.recnet.prior import pack_prior_latent, prior_for_model
@@ -85,7 +85,7 @@ def cache_drive(spec: str, model, cache_dir: str, rolls: int = 8, rate: int = 3,
         r_q = int(rng.integers(W))
         o = np.array([(r_q + int(round(i * W / rolls))) % W for i in range(rolls)])
         stack = np.stack([np.roll(img, r_db, axis=1)] + [np.roll(img, int(v), axis=1) for v in o])[:, None]
-        with _one_thread(), torch.inference_mode():
+        with torch_threads(1), torch.inference_mode():
             z = model.net.encode(normalize_range(torch.from_numpy(stack)))[:, :, 0, :].numpy()
         params, blob = pack_prior_latent(z[0], prior, rate)
         db.append(unpack_latent(params, blob))

@@ -16,8 +16,7 @@ from typing import Iterator
 from urllib.parse import urlencode, urlsplit
 
 from .. import container
-from ..container.archive import one_line
-from ..errors import RecError
+from ..errors import RecError, one_line
 from .frames import content_hash, split_frame
 
 __all__ = ["Peer", "PeerError", "iter_rec_frames", "frame_at", "header_part", "frame_hash", "SendStats", "send_frames"]

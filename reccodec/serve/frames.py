@@ -67,13 +67,13 @@ def content_hash(raw_header: bytes, payload: bytes) -> str:
 
 def stub_bytes(raw_header: bytes, payload_length: int, flags: int) -> bytes:
     prefix = _PREFIX.pack(container.MAGIC, container.MAJOR, container.MINOR, flags, len(raw_header), payload_length)
-    return prefix + raw_header + struct.pack("<I", fmt._crc(prefix, raw_header))
+    return prefix + raw_header + struct.pack("<I", fmt.crc(prefix, raw_header))
 
 
 def member_frame(raw_header: bytes, payload: bytes, flags: int) -> bytes:
     """Frame bytes with the archive-member flag set; the header bytes are kept as they are."""
     body = stub_bytes(raw_header, len(payload), flags | container.FLAG_ARCHIVE_MEMBER) + bytes(payload)
-    return body + struct.pack("<I", fmt._crc(body))
+    return body + struct.pack("<I", fmt.crc(body))
 
 
 def split_frame(data: bytes) -> tuple[dict, bytes, int, int, int]:
@@ -81,14 +81,14 @@ def split_frame(data: bytes) -> tuple[dict, bytes, int, int, int]:
     if len(data) < PREFIX_SIZE + 4:
         raise Rejected(400, f"not a .rec frame ({len(data)} bytes)")
     try:
-        _, minor, flags, hlen, plen = fmt._check_prefix(data[:PREFIX_SIZE], 0)
+        _, minor, flags, hlen, plen = fmt.check_prefix(data[:PREFIX_SIZE], 0)
     except ContainerError as exc:
         raise Rejected(400, _plain(exc)) from None
     hend = PREFIX_SIZE + hlen
     if len(data) < hend + 4:
         raise Rejected(400, f"truncated frame header ({len(data)} bytes, the header needs {hend + 4})")
     raw = bytes(data[PREFIX_SIZE:hend])
-    if struct.unpack_from("<I", data, hend)[0] != fmt._crc(data[:PREFIX_SIZE], raw):
+    if struct.unpack_from("<I", data, hend)[0] != fmt.crc(data[:PREFIX_SIZE], raw):
         raise Rejected(400, "header checksum mismatch")
     try:
         header = container.unpack_header(raw)
@@ -116,7 +116,7 @@ def parse_upload(data: bytes, claimed_hash: str | None = None, need_hash: bool =
         end = poff + plen + 4
         if len(data) != end:
             raise Rejected(400, f"frame length disagrees with its prefix ({len(data)} bytes, expected {end})")
-        if struct.unpack_from("<I", data, end - 4)[0] != fmt._crc(memoryview(data)[: end - 4]):
+        if struct.unpack_from("<I", data, end - 4)[0] != fmt.crc(memoryview(data)[: end - 4]):
             raise Rejected(400, "frame checksum mismatch")
         payload = bytes(data[poff : end - 4])
         up = Upload(header, raw, flags, plen, payload, content_hash(raw, payload))

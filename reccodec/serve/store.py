@@ -397,7 +397,7 @@ class MapStore:
         self._lengths.append(length)
         e = entry_for(up.header, len(up.raw_header), length)
         e.update(offset=offset, sha256=up.hash)
-        packed = msgpack.packb(fmt._canonical(e), use_bin_type=True)
+        packed = msgpack.packb(fmt.canonical(e), use_bin_type=True)
         _pwrite_all(self._ix.fileno(), packed, self._ix_end)
         self._ix_end += len(packed)
         return rid
@@ -444,7 +444,7 @@ class MapStore:
             seen[up.hash] = not up.header_only
             if up.header_only:
                 body = up.stub() + bytes.fromhex(up.hash)
-                p.headers.append((up, body + _CRC.pack(fmt._crc(body))))
+                p.headers.append((up, body + _CRC.pack(fmt.crc(body))))
                 p.actions.append(("header", up))
             else:
                 p.frames.append((up, up.frame()))
@@ -513,8 +513,8 @@ class MapStore:
         pk = msgpack.Packer(use_bin_type=True)
         body = (pk.pack_map_header(2) + pk.pack("frames") + pk.pack_array_header(n)
                 + _pread(self._ix.fileno(), 0, ix_end) + pk.pack("meta") + pk.pack({"writer": "reccodec serve"}))
-        block = fmt._INDEX_PREFIX.pack(container.INDEX_MAGIC, len(body)) + body
-        block += _CRC.pack(fmt._crc(block))
+        block = fmt.INDEX_PREFIX.pack(container.INDEX_MAGIC, len(body)) + body
+        block += _CRC.pack(fmt.crc(block))
         return block
 
     def write_index(self, snapshot: tuple[int, int, int] | None = None) -> None:
@@ -523,7 +523,7 @@ class MapStore:
         if end != self.frames_end or n != len(self._frame_rid):
             return  # frames arrived meanwhile; the next pause writes it
         block = self._index_bytes(n, ix_end)
-        foot = fmt._FOOTER.pack(end, len(block), container.MAJOR, container.MINOR, 0, container.FOOTER_MAGIC)
+        foot = fmt.FOOTER.pack(end, len(block), container.MAJOR, container.MINOR, 0, container.FOOTER_MAGIC)
         os.ftruncate(self._fd, end)
         _pwrite_all(self._fd, block + foot, end)
         os.fsync(self._fd)
@@ -595,7 +595,7 @@ def _read_stored(fd: int, off: int, size: int) -> tuple[Upload, int]:
         raise Rejected(400, f"truncated frame at byte {off}")
     data = _pread(fd, off, length)
     header, raw, flags, poff, plen = split_frame(data)
-    if struct.unpack_from("<I", data, length - 4)[0] != fmt._crc(memoryview(data)[: length - 4]):
+    if struct.unpack_from("<I", data, length - 4)[0] != fmt.crc(memoryview(data)[: length - 4]):
         raise Rejected(400, f"frame checksum mismatch at byte {off}")
     payload = data[poff : poff + plen]
     return Upload(header, raw, flags, plen, payload, content_hash(raw, payload)), length
@@ -610,7 +610,7 @@ def _read_journal(fd: int, off: int, size: int) -> tuple[Upload, int]:
     if hlen > container.MAX_HEADER or off + length > size:
         raise Rejected(400, "torn journal record")
     data = _pread(fd, off, length)
-    if _CRC.unpack_from(data, length - 4)[0] != fmt._crc(data[: length - 4]):
+    if _CRC.unpack_from(data, length - 4)[0] != fmt.crc(data[: length - 4]):
         raise Rejected(400, "journal record checksum mismatch")
     stub = data[: length - 36]
     header, raw, flags, _, plen = split_frame(stub)
@@ -619,14 +619,14 @@ def _read_journal(fd: int, off: int, size: int) -> tuple[Upload, int]:
 
 def _index_frames(fd: int, size: int) -> tuple[int, int] | None:
     """(index offset, frame count) when the file ends in a valid index block and footer."""
-    foot = _pread(fd, size - fmt._FOOTER.size, fmt._FOOTER.size) if size >= fmt._FOOTER.size else b""
-    if len(foot) != fmt._FOOTER.size:
+    foot = _pread(fd, size - fmt.FOOTER.size, fmt.FOOTER.size) if size >= fmt.FOOTER.size else b""
+    if len(foot) != fmt.FOOTER.size:
         return None
-    idx_off, idx_len, major, _minor, fflags, magic = fmt._FOOTER.unpack(foot)
+    idx_off, idx_len, major, _minor, fflags, magic = fmt.FOOTER.unpack(foot)
     if magic != container.FOOTER_MAGIC or idx_off + idx_len != size - len(foot) or idx_len < 8:
         return None
     block = _pread(fd, idx_off, idx_len)
-    if _CRC.unpack(block[-4:])[0] != fmt._crc(block[:-4]) or block[:4] != container.INDEX_MAGIC:
+    if _CRC.unpack(block[-4:])[0] != fmt.crc(block[:-4]) or block[:4] != container.INDEX_MAGIC:
         return None
     try:
         index = msgpack.unpackb(block[8:-4], raw=False, strict_map_key=True)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import numpy as np
 
 from ...errors import CodecError
 from ...sensor import Sensor
-from ...threads import blas_one_thread
+from ...threads import blas_one_thread, torch_threads
 
 __all__ = ["ShippedModel", "WEIGHTS_DIR", "MODEL_PATH_ENV", "available_models", "load_model", "model_for_sensor", "save_weights"]
 
@@ -233,25 +232,13 @@ class ShippedModel:
         """Tail score ĉ ∈ [0, 1] for latents a (N×C×W or C×W) against b (broadcast)."""
         import torch
 
-        with _one_thread(), torch.inference_mode():
+        with torch_threads(1), torch.inference_mode():
             net = self.net
             ta = torch.from_numpy(np.asarray(a, np.float32)).reshape(-1, *net.latent_shape)
             tb = torch.from_numpy(np.asarray(b, np.float32)).reshape(-1, *net.latent_shape)
             if len(ta) != len(tb):
                 ta, tb = torch.broadcast_tensors(ta, tb)
             return net.similarity(ta, tb).numpy()
-
-
-@contextmanager
-def _one_thread():
-    import torch
-
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(prev)
 
 
 def _sha256(path: Path) -> str:
