@@ -132,7 +132,7 @@ def query_cmd(query, more_db, dbs, k, as_json, frame, fmt, prefilter, rolls, pee
 
 def _run(query, paths, k, frame, fmt, prefilter, rolls, latent_only=False):
     from reccodec.errors import InputError
-    from reccodec.search.retrieve import LatentDB, query_from_points, query_from_rec
+    from reccodec.search.query import search_frame, search_points
 
     if not os.path.exists(query):
         raise InputError(f"{query}: no such file")
@@ -141,73 +141,15 @@ def _run(query, paths, k, frame, fmt, prefilter, rolls, latent_only=False):
     for p in paths:
         if not os.path.exists(p):
             raise InputError(f"{p}: no such file or directory")
-    rec = _is_rec(query) and fmt is None
-    if rec and _has_latent(query, frame):
-        q, model = query_from_rec(query, frame, rolls=rolls)
-        db = LatentDB.from_paths(paths, model, exclude={(q.path, q.frame)})
-        if len(db) == 0 and db.model is None and q.place is not None:
-            return _run_places(query, paths, k, frame, fmt, rec)
-    elif rec:  # a query without a latent (no model fits its sensor): every frame's place code
-        return _run_places(query, paths, k, frame, fmt, rec)
-    else:
-        db = LatentDB.from_paths(paths)
-        if db.model is None:  # no latents: the place codes alone (sensors without a RecNet model)
-            return _run_places(query, paths, k, frame, fmt, rec)
-        from reccodec.formats import read_points
-
-        cloud = read_points(query, fmt)
-        q = query_from_points(db.model, cloud.xyz, rolls, label=query)
-    if len(db) == 0:
-        raise InputError(_empty(paths, db))
-    t = time.perf_counter()
-    if latent_only:
-        q.place = None
-    matches = db.search(q, k=k, prefilter=prefilter)
-    return db, q, matches, time.perf_counter() - t
-
-
-def _has_latent(path: str, frame: int) -> bool:
-    from reccodec.container import RecFile
-    from reccodec.errors import InputError
-
-    with RecFile.open(path) as rf:
-        if not 0 <= frame < len(rf):
-            raise InputError(f"{path}: no frame {frame} (the file has {len(rf)})")
-        return isinstance(rf.frames[frame].header.get("latent"), dict)
-
-
-def _run_places(query, paths, k, frame, fmt, rec):
-    """Rank by place codes alone: the query or the database has no usable latent."""
-    from reccodec.errors import InputError
-    from reccodec.search.place import PlaceDB, place_heights, place_query
-
-    if rec:
-        from reccodec.container import RecFile
-        from reccodec.search.entries import frame_entry
-
-        with RecFile.open(query) as rf:
-            e = frame_entry(rf, frame)
-        if e.place is None:
-            raise InputError(f"{query}: frame {frame} has neither a latent descriptor nor a usable place code")
-        q = place_query(e.place, pose=e.pose, timestamp=e.timestamp, label=e.label, path=e.path, frame=frame)
-        db = PlaceDB.from_paths(paths, exclude={(e.path, frame)})
+    if _is_rec(query) and fmt is None:
+        res = search_frame(query, frame, paths, k, prefilter=prefilter, rolls=rolls, latent_only=latent_only,
+                           details=True)
     else:
         from reccodec.formats import read_points
 
-        db = PlaceDB.from_paths(paths)
-        q = place_query(place_heights(read_points(query, fmt).xyz), label=query)
-    if len(db) == 0:
-        raise InputError(_empty(paths, db))
-    t = time.perf_counter()
-    matches = db.search(q, k=k)
-    return db, q, matches, time.perf_counter() - t
-
-
-def _empty(paths, db) -> str:
-    why = f" ({len(db.skipped)} frames without a usable descriptor)" if db.skipped else ""
-    if db.errors and not db.skipped:
-        why = f" ({db.errors[0][0]}: {db.errors[0][1]})"
-    return f"the database ({', '.join(paths)}) holds no searchable scans{why}"
+        res = search_points(read_points(query, fmt).xyz, paths, k, prefilter=prefilter, rolls=rolls,
+                            latent_only=latent_only, label=query, details=True)
+    return res.db, res.query, res.matches, res.seconds
 
 
 def _peer_query(query, url, token, k, as_json, frame, fmt, prefilter, rolls, quiet, err) -> int:

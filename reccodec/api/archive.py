@@ -12,13 +12,93 @@ from ..container import RecFile
 from ..errors import InputError, RecError, one_line
 from .decode import decompress
 
-__all__ = ["Archive", "open_archive"]
+__all__ = ["Archive", "ArchiveWriter", "open_archive"]
 
 
-def open_archive(path, recover: bool = False) -> "Archive":
-    """Open a `.rec` file (one frame or a whole archive); ``recover`` walks the frames of a
-    file whose index is missing (an interrupted write)."""
-    return Archive(RecFile.open(path, recover=recover))
+def open_archive(path, mode: str = "r", *, recover: bool = False, options=None, **kw):
+    """``mode="r"``: open a `.rec` file (one frame or a whole archive) as an :class:`Archive`;
+    ``recover`` walks the frames of a file whose index is missing (an interrupted write).
+    ``mode="w"``: an :class:`ArchiveWriter` that compresses each appended scan with ``options``
+    (as :func:`reccodec.compress`) into a new archive at ``path``."""
+    if mode == "r":
+        if options is not None or kw:
+            raise TypeError("compress options go with mode 'w'")
+        return Archive(RecFile.open(path, recover=recover))
+    if mode in ("w", "x"):
+        return ArchiveWriter(path, options, exclusive=mode == "x", **kw)
+    raise ValueError(f"mode must be 'r', 'w' or 'x', not {mode!r}")
+
+
+class ArchiveWriter:
+    """A new archive, one compressed frame per :meth:`append` (the sensor is fitted once, on the
+    first scan, as in :class:`~reccodec.Encoder`). Frames go to ``PATH.part``, renamed to
+    ``PATH`` by :meth:`close`; leaving a ``with`` block by an exception removes the part file,
+    so no half-written archive is ever left at ``PATH``."""
+
+    def __init__(self, path, options=None, exclusive: bool = False, **kw):
+        from ..container import ArchiveWriter as _Frames
+        from .stream import Encoder
+
+        self.path = os.fspath(path)
+        if exclusive and os.path.lexists(self.path):
+            raise FileExistsError(self.path)
+        self.encoder = Encoder(options, **kw)
+        self._part = self.path + ".part"
+        self._f = open(self._part, "wb")  # noqa: SIM115 (closed by close/abort)
+        self._meta = {"codec": self.encoder.options.codec}  # the index's; filled in by the first frame
+        self._w = _Frames(self._f, meta=self._meta)
+
+    def append(self, cloud, *, pose=None, stamp: float | None = None, intensity=None, source: dict | None = None) -> int:
+        """Compress ``cloud`` (as :func:`reccodec.compress` takes it) as the next frame, with its
+        4×4 ``pose`` (T_world_sensor) and ``stamp`` (seconds) when known; returns its index."""
+        from ..container import entry_for, unpack_frame
+
+        meta = {}
+        if pose is not None:
+            P = np.asarray(pose, dtype=np.float64)
+            if P.shape != (4, 4) or not np.isfinite(P).all():
+                raise InputError(f"a pose is a finite 4×4 matrix, not shape {P.shape}")
+            meta["pose"] = P.ravel().tolist()
+        if stamp is not None:
+            meta["timestamp"] = float(stamp)
+        meta["frame"] = len(self._w)
+        data = self.encoder.compress(cloud, intensity=intensity, source=source, meta=meta)
+        frame, _ = unpack_frame(data)
+        if not len(self._w):
+            self._meta.update(codec=frame.header["codec"], sensor=frame.header["sensor"].get("name"))
+        hlen = int.from_bytes(data[8:12], "little")
+        return self._w.add(frame.header, frame.payload, entry_for(frame.header, hlen, len(data)))
+
+    def __len__(self) -> int:
+        return len(self._w)
+
+    def close(self) -> None:
+        if self._f is None:
+            return
+        self._w.close()
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        self._f = None
+        os.replace(self._part, self.path)
+
+    def abort(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+            try:
+                os.unlink(self._part)
+            except OSError:
+                pass
+
+    def __enter__(self) -> "ArchiveWriter":
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 class Archive:
@@ -112,7 +192,7 @@ class Archive:
 
         if isinstance(query, (int, np.integer)):
             i = self._index(query)
-            return search_frame(self.path, i, [self.path], k=k, exclude={(os.path.abspath(self.path), i)} if exclude_self else None)
+            return search_frame(self.path, i, [self.path], k=k, exclude=None if exclude_self else set())
         xyz = query.xyz if isinstance(query, Cloud) else np.asarray(query)
         if xyz.ndim != 2 or xyz.shape[1] < 3:
             raise InputError(f"a query is a frame index, a Cloud or an N×3 array, not shape {xyz.shape}")
