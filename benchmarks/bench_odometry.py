@@ -36,18 +36,11 @@ CODECS = ("raw", "points", "range", "recnet")
 
 # --------------------------------------------------------------------------- codec round trip
 def _roundtrip(xyz: np.ndarray, intensity: np.ndarray | None, codec: str) -> tuple[np.ndarray, int]:
-    """(decoded N×3 points, compressed bytes) of one scan through ``codec`` with its defaults;
-    ``reccodec.compress``/``reccodec.decompress`` where the package has them, else ``reccodec.api``."""
+    """(decoded N×3 points, compressed bytes) of one scan through ``codec`` with its defaults."""
     import reccodec
 
-    if hasattr(reccodec, "compress"):
-        data = reccodec.compress(xyz, codec=codec, sensor="auto", intensity=intensity)
-        cloud = reccodec.decompress(data)
-    else:
-        from reccodec import api
-
-        data = api.compress(xyz, codec=codec, sensor="auto", intensity=intensity).data
-        cloud, _ = api.decompress_cloud(data)
+    data = reccodec.compress(xyz, codec=codec, sensor="auto", intensity=intensity)
+    cloud = reccodec.decompress(data)
     return np.asarray(cloud.xyz, dtype=np.float64), len(data)
 
 
