@@ -14,10 +14,11 @@ from scipy.spatial import cKDTree
 
 from reccodec import api, sim
 from reccodec.cli import main
-from reccodec.codecs.points import LaserTable, PointsCodec, payload
+from reccodec.codecs.points import PointsCodec, payload
 from reccodec.codecs.points.ring import firing_rings
 from reccodec.container import RecFile
 from reccodec.errors import CodecError, RecError
+from reccodec.sensor import LaserTable
 
 ROOT = Path(__file__).resolve().parents[1]
 SCAN90 = ROOT / "fixtures" / "kitti00_000090.bin"

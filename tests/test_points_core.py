@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reccodec.codecs.points import LaserTable, core, geometry, payload
+from reccodec.codecs.points import core, geometry, payload
 from reccodec.codecs.points.ring import assign, azimuth_step
 from reccodec.container import RecFile
+from reccodec.sensor import LaserTable
 
 ROOT = Path(__file__).resolve().parents[1]
 SCAN90 = ROOT / "fixtures" / "kitti00_000090.bin"
@@ -96,7 +97,7 @@ def test_compiled_geometry_matches_the_numpy_frame():
     L = len(tab)
     daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step))))
     ph = geometry.phases(p, np.maximum(ring, 0), L, daz)
-    fr = geometry.Frame(np.asarray(tab.elevations), tab.offsets_or_zero, ph, np.float32(tilt).astype(np.float64),
+    fr = geometry.Frame(np.asarray(tab.elevations), tab.offset_array(), ph, np.float32(tilt).astype(np.float64),
                         0.0143, 0.0095, daz)
     rp = np.flatnonzero(ring >= 0)
     want = fr.quantize(p[rp], ring[rp])

@@ -4,25 +4,36 @@ per-laser table of a spinning LiDAR.
 A :class:`Sensor` fixes how a scan is projected to an H×W range image. Presets are keyed by
 stable names and carry their laser tables; ``auto`` fits the table from a cloud
 (:func:`fit_lasers`) and snaps to a preset when the data agrees with it.
+
+Modules, each importing only those before it: :mod:`.lasers` (:class:`LaserTable`, the one
+ring assigner), :mod:`.presets` (data), :mod:`.core` (:class:`Sensor`, :data:`PRESETS`),
+:mod:`.refine` (fitting a table to ring labels), :mod:`.cluster` (the elevation clusterer),
+:mod:`.fit` (:func:`fit_lasers`), :mod:`.snap` (matching a fit to a preset) and
+:mod:`.estimate` (:func:`get_sensor`, :func:`estimate_sensor`).
 """
 
 from __future__ import annotations
 
-from .core import PROJECTION_LASERS, Sensor
-from .fit import LaserFit, estimate_sensor, fit_lasers
-from .lasers import Assignment, LaserTable, tilt_matrix
-from .presets import HDL64E_TABLE, PRESETS, get_sensor, preset_names
+from .core import PRESETS, PROJECTION_LASERS, Sensor
+from .estimate import estimate_sensor, estimate_table, get_sensor, preset_names
+from .fit import fit_lasers
+from .lasers import Assignment, LaserTable, LaserTableError, nearest_lasers, tilt_matrix
+from .presets import HDL64E_TABLE
+from .refine import LaserFit
 
 __all__ = [
     "Sensor",
     "PRESETS",
     "get_sensor",
     "estimate_sensor",
+    "estimate_table",
     "preset_names",
     "LaserTable",
+    "LaserTableError",
     "LaserFit",
     "Assignment",
     "fit_lasers",
+    "nearest_lasers",
     "tilt_matrix",
     "HDL64E_TABLE",
     "PROJECTION_LASERS",

@@ -7,11 +7,10 @@ import math
 
 import numpy as np
 
-from .fit import _TOL_MAX, _TOL_MIN, SUBSAMPLE, TOL, LaserFit, _refine
 from .lasers import LaserTable, rotate, tilt_matrix
+from .refine import SUBSAMPLE, LaserFit, refine_rings, ring_tolerance
 
 __all__ = ["cluster"]
-
 
 
 def _elev_hist(el, lo, hi, bin_deg):
@@ -73,8 +72,10 @@ def _peaks(el, sigma, min_count) -> np.ndarray:
 
 
 def cluster(p) -> LaserFit | None:
-    """Rings from the elevation histogram (tilt searched first), at the smoothing that puts
-    the most points on a ring; then refined like ring ids."""
+    """Rings of the N×3 cloud ``p`` from its elevation histogram (tilt searched first), at the
+    smoothing that puts the most points on a ring; then refined like ring ids. None when fewer
+    than four rings stand out. The one elevation clusterer: ``--sensor auto`` and the ``points``
+    codec (a cloud with no table) both use it."""
     tilt = _search_tilt(p)
     q = rotate(p, tilt_matrix(tilt)) if tilt is not None else p
     sub = q[:: max(1, len(q) // SUBSAMPLE)]
@@ -87,7 +88,7 @@ def cluster(p) -> LaserFit | None:
             continue
         table = LaserTable(tuple(c.tolist()), None, 0.2, None)
         a = table.assign(sub)
-        tol = np.clip(TOL * table.spacing(), _TOL_MIN, _TOL_MAX)
+        tol = ring_tolerance(table)
         with np.errstate(invalid="ignore"):
             share = float(np.mean((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)])))
         if best is None or share > best[0] + 0.01:
@@ -96,9 +97,9 @@ def cluster(p) -> LaserFit | None:
         return None
     table = best[1]
     a = table.assign(q)
-    tol = np.clip(TOL * table.spacing(), _TOL_MIN, _TOL_MAX)
+    tol = ring_tolerance(table)
     with np.errstate(invalid="ignore"):
         lab = np.where((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)]), a.row, -1)
-    return _refine(p, lab, "clustering", authoritative=False, tilt=tilt, min_pts=max(10, int(3e-4 * len(p))))
+    return refine_rings(p, lab, "clustering", authoritative=False, tilt=tilt, min_pts=max(10, int(3e-4 * len(p))))
 
 

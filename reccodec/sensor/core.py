@@ -1,5 +1,6 @@
 """The :class:`Sensor`: vertical field of view and range-image resolution (eq. 1 of the paper),
-optionally with the per-laser table of :mod:`reccodec.sensor.lasers`."""
+optionally with the per-laser table of :mod:`reccodec.sensor.lasers`; and :data:`PRESETS`, the
+sensors of :mod:`.presets`' data."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ from dataclasses import dataclass, field
 
 from ..errors import SensorError
 from .lasers import LaserTable
+from .presets import PRESET_SPECS
 
-__all__ = ["Sensor", "PROJECTION_LASERS"]
+__all__ = ["Sensor", "PRESETS", "PROJECTION_LASERS"]
 
 #: ``projection`` value of a sensor whose range-image rows are its lasers.
 PROJECTION_LASERS = "lasers"
@@ -48,8 +50,8 @@ class Sensor:
             raise SensorError(f"bad sensor resolution {self.height}x{self.width}")
         if self.max_range is not None and not (self.max_range > 0 and math.isfinite(self.max_range)):
             raise SensorError("sensor max_range must be positive")
-        if self.laser_rows and (self.lasers is None or len(self.lasers) != int(self.height)):
-            raise SensorError("a sensor with one row per laser needs a laser table of `height` lasers")
+        if self.laser_rows and (self.lasers is None or len(self.lasers) != int(self.height) or not self.lasers.ordered):
+            raise SensorError("a sensor with one row per laser needs a laser table of `height` lasers, top first")
 
     @property
     def fov(self) -> float:
@@ -109,8 +111,6 @@ class Sensor:
         except (KeyError, TypeError, ValueError) as exc:
             raise SensorError(f"bad sensor description: {exc}") from None
         if s.lasers is None and not s.laser_rows:
-            from .presets import PRESETS
-
             p = PRESETS.get(s.name)
             if p is not None and p.geometry == s.geometry:
                 return p
@@ -126,3 +126,7 @@ class Sensor:
         mr = f", max range {self.max_range:g} m" if self.max_range else ""
         rows = " (a row per laser)" if self.laser_rows else ""
         return f"{self.name}: {self.fov_up:+.2f}/{self.fov_down:+.2f} deg, {self.height}x{self.width}{rows}{mr}"
+
+
+#: The sensor presets, keyed by stable names (their data: :mod:`.presets`).
+PRESETS: dict[str, Sensor] = {spec["name"]: Sensor(**spec) for spec in PRESET_SPECS}

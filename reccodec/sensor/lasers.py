@@ -6,20 +6,32 @@ so a return at horizontal range ρ and height z belongs to it when ``atan2(z −
 how MPEG G-PCC's predictive geometry describes a spinning LiDAR. ``tilt`` (roll, pitch in
 degrees) is the rotation ``R = R_y(pitch)·R_x(roll)`` that takes the cloud's frame to the
 sensor's, for sensors mounted tilted on the vehicle.
+
+One :class:`LaserTable` serves the sensor model (projection rows, ``--sensor auto``), the
+simulator's beams and the ``points`` codec, which codes against any table and carries it in
+its payload. :func:`nearest_lasers` is the one ring assigner: :meth:`LaserTable.assign` and the
+``points`` codec's per-ring refit both use it.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import SensorError
+from ..errors import CodecError, SensorError
 
-__all__ = ["LaserTable", "Assignment", "tilt_matrix", "rotate"]
+__all__ = ["LaserTable", "LaserTableError", "Assignment", "nearest_lasers", "tilt_matrix", "rotate", "MAX_LASERS"]
 
+#: The most lasers a table may have (the ``points`` payload's limit too).
 MAX_LASERS = 1024
+
+
+class LaserTableError(SensorError, CodecError):
+    """An impossible laser table. It is a :class:`SensorError` (a sensor's table, ``--sensor``)
+    and a :class:`CodecError` (a table the ``points`` codec was given) alike, so callers that
+    catch either see it."""
 
 
 def tilt_matrix(tilt: "tuple[float, float] | None") -> np.ndarray:
@@ -42,6 +54,47 @@ def rotate(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     return out
 
 
+def nearest_lasers(el: np.ndarray, off: np.ndarray, rxy: np.ndarray, z: np.ndarray,
+                   iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest laser of every point by apparent elevation, and that elevation (degrees).
+
+    ``el`` (degrees) and ``off`` (metres) are the lasers' elevations and origin heights, in any
+    order; ``rxy`` and ``z`` the points' horizontal range and height. A point goes to the laser
+    whose elevation cell (halfway to its neighbours) holds ``atan2(z, ρ)``, then, ``iterations``
+    times, the cell holding ``atan2(z − o_k, ρ)`` seen from that laser's origin. Returns the
+    laser index per point (every point gets one, non-finite ones included; the caller sets its
+    own tolerance or fan edges) and ``atan2(z − o_k, ρ)`` in degrees.
+    """
+    el = np.asarray(el, dtype=np.float64)
+    off = np.asarray(off, dtype=np.float64)
+    order = np.argsort(-el, kind="stable")  # top first; the identity for a sorted table
+    e, o = el[order], off[order]
+    asc = e[::-1]
+    mids = 0.5 * (asc[1:] + asc[:-1])
+    n = len(e)
+    with np.errstate(invalid="ignore"):
+        a = np.degrees(np.arctan2(z, rxy))
+        k = n - 1 - np.searchsorted(mids, a)
+        for _ in range(iterations if np.any(o) else 0):
+            a = np.degrees(np.arctan2(z - o[k], rxy))
+            k = n - 1 - np.searchsorted(mids, a)
+        a = np.degrees(np.arctan2(z - o[k], rxy))
+    return order[k], a
+
+
+def neighbour_gaps(e: np.ndarray) -> np.ndarray:
+    """Per laser (any order), the smaller gap to an elevation neighbour (same unit as ``e``); the
+    outer lasers have one neighbour, a single laser gets 1."""
+    e = np.asarray(e, dtype=np.float64)
+    if len(e) == 1:
+        return np.ones(1)
+    o = np.argsort(-e, kind="stable")
+    g = -np.diff(e[o])
+    out = np.empty(len(e))
+    out[o] = np.minimum(np.r_[g[0], g], np.r_[g, g[-1]])
+    return out
+
+
 @dataclass
 class Assignment:
     """Nearest laser per point: ``row`` (index into the table, top first; −1 outside the fan),
@@ -57,29 +110,51 @@ class Assignment:
 @dataclass(frozen=True)
 class LaserTable:
     """Lasers sorted top first: ``elevations`` (degrees), ``offsets`` (metres, or None for a
-    common origin), ``azimuth_step`` (degrees per firing) and optional ``tilt``."""
+    common origin), ``azimuth_step`` (degrees per firing) and optional ``tilt``.
+
+    ``ordered=False`` accepts elevations in any order, repeats included: the ``points`` codec's
+    per-ring refit keeps the lasers in ring-id order, and a table a user hands the codec needs
+    no order either. :meth:`assign`, :attr:`edges` and :meth:`spacing` work in either case; a
+    :class:`~reccodec.sensor.Sensor` whose rows are its lasers needs an ordered table. The flag
+    takes no part in equality and is not stored by :meth:`to_dict`.
+
+    The azimuth step defaults to 0.2 degrees; writers that know the sensor's pass its own. An
+    impossible table raises :class:`LaserTableError`.
+    """
 
     elevations: tuple[float, ...]
     offsets: tuple[float, ...] | None = None
     azimuth_step: float = 0.2
     tilt: tuple[float, float] | None = None
+    ordered: bool = field(default=True, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        e = np.asarray(self.elevations, dtype=np.float64)
-        if e.ndim != 1 or not (1 <= len(e) <= MAX_LASERS):
-            raise SensorError(f"a laser table needs 1..{MAX_LASERS} elevations")
+        try:
+            el = tuple(float(v) for v in self.elevations)
+            off = None if self.offsets is None else tuple(float(v) for v in self.offsets)
+            step = float(self.azimuth_step)
+            tilt = None if self.tilt is None else tuple(float(v) for v in self.tilt)
+        except (TypeError, ValueError):
+            raise LaserTableError("a laser table needs numeric elevations, offsets, azimuth step and tilt") from None
+        e = np.asarray(el, dtype=np.float64)
+        if not (1 <= len(e) <= MAX_LASERS):
+            raise LaserTableError(f"a laser table needs 1..{MAX_LASERS} elevations")
         if not np.all(np.isfinite(e)) or np.any(np.abs(e) >= 90.0):
-            raise SensorError("laser elevations must be finite and within (-90, 90) degrees")
-        if np.any(np.diff(e) >= 0):
-            raise SensorError("laser elevations must be distinct and sorted top first")
-        if self.offsets is not None:
-            o = np.asarray(self.offsets, dtype=np.float64)
+            raise LaserTableError("laser elevations must be finite and within (-90, 90) degrees")
+        if self.ordered and np.any(np.diff(e) >= 0):
+            raise LaserTableError("laser elevations must be distinct and sorted top first")
+        if off is not None:
+            o = np.asarray(off, dtype=np.float64)
             if o.shape != e.shape or not np.all(np.isfinite(o)) or np.any(np.abs(o) > 10.0):
-                raise SensorError("laser offsets must be one finite value (|o| <= 10 m) per laser")
-        if not (math.isfinite(self.azimuth_step) and 0.001 <= self.azimuth_step <= 10.0):
-            raise SensorError("laser azimuth step must lie in [0.001, 10] degrees")
-        if self.tilt is not None and not (len(self.tilt) == 2 and all(math.isfinite(t) and abs(t) <= 45 for t in self.tilt)):
-            raise SensorError("laser tilt must be two finite angles within 45 degrees")
+                raise LaserTableError("laser offsets must be one finite value (|o| <= 10 m) per laser")
+        if not (math.isfinite(step) and 0.001 <= step <= 10.0):
+            raise LaserTableError("laser azimuth step must lie in [0.001, 10] degrees")
+        if tilt is not None and not (len(tilt) == 2 and all(math.isfinite(t) and abs(t) <= 45 for t in tilt)):
+            raise LaserTableError("laser tilt must be two finite angles within 45 degrees")
+        object.__setattr__(self, "elevations", el)
+        object.__setattr__(self, "offsets", off)
+        object.__setattr__(self, "azimuth_step", step)
+        object.__setattr__(self, "tilt", tilt)
 
     def __len__(self) -> int:
         return len(self.elevations)
@@ -91,7 +166,7 @@ class LaserTable:
     @property
     def edges(self) -> tuple[float, float]:
         """(top, bottom) edges of the fan: half a neighbour spacing beyond the outer lasers."""
-        e = self.elevations
+        e = self.elevations if self.ordered else tuple(sorted(self.elevations, reverse=True))
         if len(e) == 1:
             return e[0] + 0.5, e[0] - 0.5
         return e[0] + 0.5 * (e[0] - e[1]), e[-1] - 0.5 * (e[-2] - e[-1])
@@ -102,6 +177,7 @@ class LaserTable:
         return max(1, int(round(360.0 / self.azimuth_step)))
 
     def offset_array(self) -> np.ndarray:
+        """The offsets as an array, zeros for a common origin."""
         if self.offsets is None:
             return np.zeros(len(self.elevations))
         return np.asarray(self.offsets, dtype=np.float64)
@@ -115,9 +191,10 @@ class LaserTable:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "LaserTable":
+    def from_dict(cls, d: dict, ordered: bool = True) -> "LaserTable":
+        """Inverse of :meth:`to_dict` (``azimuth_step`` defaults to 0.2 degrees)."""
         if not isinstance(d, dict):
-            raise SensorError("bad laser table (not a map)")
+            raise LaserTableError("bad laser table (not a map)")
         try:
             offs = d.get("offsets")
             tilt = d.get("tilt")
@@ -126,18 +203,36 @@ class LaserTable:
                 offsets=None if offs is None else tuple(float(v) for v in offs),
                 azimuth_step=float(d.get("azimuth_step", 0.2)),
                 tilt=None if tilt is None else (float(tilt[0]), float(tilt[1])),
+                ordered=ordered,
             )
         except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise SensorError(f"bad laser table: {exc}") from None
+            raise LaserTableError(f"bad laser table: {exc}") from None
+
+    @classmethod
+    def coerce(cls, obj, ordered: bool = True) -> "LaserTable":
+        """A table from a LaserTable (returned as is), a dict (:meth:`from_dict`), or any object
+        with ``elevations``, ``azimuth_step`` and optionally ``offsets`` and ``tilt``."""
+        if isinstance(obj, cls):
+            return obj
+        if isinstance(obj, dict):
+            return cls.from_dict(obj, ordered)
+        try:
+            return cls(tuple(obj.elevations), getattr(obj, "offsets", None), float(obj.azimuth_step),
+                       getattr(obj, "tilt", None), ordered)
+        except LaserTableError:
+            raise
+        except Exception:
+            raise LaserTableError(f"not a laser table: {type(obj).__name__}") from None
 
     def with_tilt(self, tilt) -> "LaserTable":
-        return LaserTable(self.elevations, self.offsets, self.azimuth_step, tilt)
+        return LaserTable(self.elevations, self.offsets, self.azimuth_step, tilt, self.ordered)
 
     def assign(self, xyz: np.ndarray, iterations: int = 2) -> Assignment:
         """Nearest laser for every point of an N×3 array by apparent elevation (offsets applied).
 
-        A point belongs to the laser whose elevation is nearest to ``atan2(z − o_k, ρ)``; points
-        beyond the fan's :attr:`edges` (or non-finite) get row −1.
+        A point belongs to the laser whose elevation is nearest to ``atan2(z − o_k, ρ)``
+        (:func:`nearest_lasers`, ``iterations`` refinements of the origin); points beyond the
+        fan's :attr:`edges` (or non-finite) get row −1.
         """
         p = np.asarray(xyz, dtype=np.float64)[:, :3]
         if self.tilt is not None:
@@ -145,17 +240,10 @@ class LaserTable:
         rho = np.hypot(p[:, 0], p[:, 1])
         z = p[:, 2]
         e = np.asarray(self.elevations, dtype=np.float64)
-        asc = e[::-1]
-        mids = 0.5 * (asc[1:] + asc[:-1])
         offs = self.offset_array()
         n = len(e)
+        k, el = nearest_lasers(e, offs, rho, z, iterations)
         with np.errstate(invalid="ignore"):
-            el = np.degrees(np.arctan2(z, rho))
-            k = n - 1 - np.searchsorted(mids, el)
-            for _ in range(iterations if self.offsets is not None else 0):
-                el = np.degrees(np.arctan2(z - offs[k], rho))
-                k = n - 1 - np.searchsorted(mids, el)
-            el = np.degrees(np.arctan2(z - offs[k], rho))
             top, bottom = self.edges
             ok = np.isfinite(el) & (el < top) & (el >= bottom)
         k = np.where(ok, k, -1)
@@ -165,8 +253,4 @@ class LaserTable:
 
     def spacing(self) -> np.ndarray:
         """Per laser, the smaller gap to a neighbour (degrees)."""
-        e = np.asarray(self.elevations, dtype=np.float64)
-        if len(e) == 1:
-            return np.ones(1)
-        g = -np.diff(e)
-        return np.minimum(np.r_[g[0], g], np.r_[g, g[-1]])
+        return neighbour_gaps(np.asarray(self.elevations, dtype=np.float64))

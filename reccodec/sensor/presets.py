@@ -1,14 +1,16 @@
-"""Sensor presets with their laser tables, keyed by stable names."""
+"""Sensor presets as data: the laser tables of the sensors reccodec knows and each preset's
+range-image geometry (:data:`PRESET_SPECS`, keyed by stable names; :data:`ALIASES` maps other
+spellings). :mod:`.core` makes them :class:`~reccodec.sensor.Sensor` objects
+(``reccodec.sensor.PRESETS``); the simulator's beams use the same tables.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..errors import SensorError
-from .core import Sensor
 from .lasers import LaserTable
 
-__all__ = ["PRESETS", "HDL64E_TABLE", "get_sensor", "preset_names"]
+__all__ = ["PRESET_SPECS", "ALIASES", "HDL64E_TABLE", "HDL32E_TABLE", "VLP16_TABLE"]
 
 
 # Velodyne HDL-64E S2 as in KITTI, fitted to KITTI 00's rings (firing order, cone fits of
@@ -53,48 +55,24 @@ HDL64E_TABLE = _hdl64e_table()
 HDL32E_TABLE = _linear(10.67, -30.67, 32, 2048)
 VLP16_TABLE = _linear(15.0, -15.0, 16, 1800)
 
-PRESETS: dict[str, Sensor] = {
-    s.name: s
-    for s in [
-        # The OverlapNet / RecNet convention for KITTI's Velodyne HDL-64E.
-        Sensor("kitti-hdl64", 3.0, -25.0, 64, 900, description="Velodyne HDL-64E, KITTI, 64x900 (paper)",
-               lasers=HDL64E_TABLE),
-        # Same sensor at close to its native azimuth resolution (~0.17 deg at 10 Hz).
-        Sensor("hdl64", 3.0, -25.0, 64, 2048, description="Velodyne HDL-64E, full resolution 64x2048",
-               lasers=HDL64E_TABLE),
-        Sensor("hdl32", 10.67, -30.67, 32, 1024, description="Velodyne HDL-32E", lasers=HDL32E_TABLE),
-        # The paper's LTU variant (Ouster OS1-32 at 32x450).
-        Sensor("os1-32", 16.6, -16.6, 32, 450, description="Ouster OS1-32 (paper's LTU variant)",
-               lasers=_row_centres(16.6, -16.6, 32, 1024)),
-        Sensor("os1-64", 16.6, -16.6, 64, 1024, description="Ouster OS1-64", lasers=_row_centres(16.6, -16.6, 64, 1024)),
-        Sensor("os1-128", 22.5, -22.5, 128, 1024, description="Ouster OS1-128",
-               lasers=_row_centres(22.5, -22.5, 128, 1024)),
-        Sensor("vlp16", 15.0, -15.0, 16, 1800, description="Velodyne VLP-16 (Puck)", lasers=VLP16_TABLE),
-    ]
-}
-
-_ALIASES = {"kitti": "kitti-hdl64", "hdl64e": "hdl64", "hdl-64e": "hdl64", "hdl32e": "hdl32", "vlp-16": "vlp16"}
+def _spec(name, fov_up, fov_down, height, width, description, lasers) -> dict:
+    return {"name": name, "fov_up": fov_up, "fov_down": fov_down, "height": height, "width": width,
+            "description": description, "lasers": lasers}
 
 
-def preset_names() -> list[str]:
-    return list(PRESETS)
+#: Each preset's :class:`~reccodec.sensor.Sensor` fields, in the order presets are listed.
+PRESET_SPECS: tuple[dict, ...] = (
+    # The OverlapNet / RecNet convention for KITTI's Velodyne HDL-64E.
+    _spec("kitti-hdl64", 3.0, -25.0, 64, 900, "Velodyne HDL-64E, KITTI, 64x900 (paper)", HDL64E_TABLE),
+    # Same sensor at close to its native azimuth resolution (~0.17 deg at 10 Hz).
+    _spec("hdl64", 3.0, -25.0, 64, 2048, "Velodyne HDL-64E, full resolution 64x2048", HDL64E_TABLE),
+    _spec("hdl32", 10.67, -30.67, 32, 1024, "Velodyne HDL-32E", HDL32E_TABLE),
+    # The paper's LTU variant (Ouster OS1-32 at 32x450).
+    _spec("os1-32", 16.6, -16.6, 32, 450, "Ouster OS1-32 (paper's LTU variant)", _row_centres(16.6, -16.6, 32, 1024)),
+    _spec("os1-64", 16.6, -16.6, 64, 1024, "Ouster OS1-64", _row_centres(16.6, -16.6, 64, 1024)),
+    _spec("os1-128", 22.5, -22.5, 128, 1024, "Ouster OS1-128", _row_centres(22.5, -22.5, 128, 1024)),
+    _spec("vlp16", 15.0, -15.0, 16, 1800, "Velodyne VLP-16 (Puck)", VLP16_TABLE),
+)
 
-
-def get_sensor(spec: "str | Sensor | dict", points: np.ndarray | None = None, ring: np.ndarray | None = None) -> Sensor:
-    """Resolve a preset name, ``auto`` (needs ``points``; ``ring`` ids when the file has them),
-    a dict, or a ``Sensor``."""
-    if isinstance(spec, Sensor):
-        return spec
-    if isinstance(spec, dict):
-        return Sensor.from_dict(spec)
-    name = str(spec).strip().lower()
-    name = _ALIASES.get(name, name)
-    if name == "auto":
-        if points is None:
-            raise SensorError("--sensor auto needs a point cloud to estimate from")
-        from .fit import estimate_sensor
-
-        return estimate_sensor(points, ring=ring)
-    if name in PRESETS:
-        return PRESETS[name]
-    raise SensorError(f"unknown sensor {spec!r}; choose one of: auto, {', '.join(PRESETS)}")
+#: Other spellings of preset names.
+ALIASES = {"kitti": "kitti-hdl64", "hdl64e": "hdl64", "hdl-64e": "hdl64", "hdl32e": "hdl32", "vlp-16": "vlp16"}

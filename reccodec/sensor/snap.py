@@ -8,11 +8,10 @@ import math
 import numpy as np
 
 from ..errors import SensorError
-from .core import Sensor
-from .fit import MIN_POINTS, LaserFit
+from .core import PRESETS, Sensor
+from .refine import MIN_POINTS, LaserFit
 
 __all__ = ["matching_preset", "uniform_estimate"]
-
 
 
 def matching_preset(fit: LaserFit) -> str | None:
@@ -20,8 +19,6 @@ def matching_preset(fit: LaserFit) -> str | None:
     missing (sky, the ego car), 85 % of the fitted lasers within half the preset's spacing of
     distinct preset lasers at the rings' ranges (a de-skewed moving scan bends its near rings),
     and any tilt under one degree."""
-    from .presets import PRESETS
-
     t = fit.table
     if t.tilt is not None and math.hypot(*t.tilt) > 1.0:
         return None
@@ -62,8 +59,6 @@ def uniform_estimate(points: np.ndarray, why: str) -> Sensor:
     FOV spans the 0.05 % to 99.95 % elevation quantiles padded by half a row; a preset with
     that row count whose FOV agrees is used instead.
     """
-    from .presets import PRESETS
-
     xyz = np.asarray(points, dtype=np.float64)[:, :3]
     xyz = xyz[np.isfinite(xyz).all(axis=1)]
     r = np.linalg.norm(xyz, axis=1)

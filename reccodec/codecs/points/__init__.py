@@ -1,6 +1,7 @@
 """The ``points`` codec: every finite input point back once, within ``max_error`` (Euclidean), with intensity.
 
-Points are assigned to the lasers of a table (:mod:`.laser`, :mod:`.ring`) and coded ring by
+Points are assigned to the lasers of a table (the sensor's :class:`~reccodec.sensor.LaserTable`,
+:mod:`.ring`) and coded ring by
 ring in azimuth order (:mod:`.geometry`): column steps on the azimuth grid, ranges predicted
 from the previous point of the ring (contexts from the ring above at the same azimuth),
 elevation and azimuth offsets as tangential distances scaled by the decoded range. Points no
@@ -21,13 +22,13 @@ import numpy as np
 from ...cloud import Cloud
 from ...errors import CodecError
 from ...projection import ProjectionStats
-from ...sensor import Sensor
+from ...sensor import LaserTable, Sensor
 from .. import register_codec
 from ..base import Codec
-from .laser import LaserTable, table_for
 from .payload import decode as decode_payload, encode as encode_payload
+from .ring import table_for
 
-__all__ = ["PointsCodec", "LaserTable", "table_for", "DEFAULT_MAX_ERROR", "MAX_ERROR_LIMIT"]
+__all__ = ["PointsCodec", "table_for", "DEFAULT_MAX_ERROR", "MAX_ERROR_LIMIT"]
 
 DEFAULT_MAX_ERROR = 0.01
 MAX_ERROR_LIMIT = 10.0  # metres; coarser bounds are not a point cloud any more
@@ -56,7 +57,7 @@ class PointsCodec(Codec):
             intensity_bits = int(intensity_bits)
         self.intensity_bits = intensity_bits
         self.keep_intensity = not no_intensity
-        self.table = None if table is None else LaserTable.coerce(table)
+        self.table = None if table is None else LaserTable.coerce(table, ordered=False)
 
     def encode(self, cloud: Cloud) -> tuple[dict, bytes]:
         xyz = cloud.xyz

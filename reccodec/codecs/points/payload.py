@@ -19,7 +19,7 @@ from ...numeric import median_int
 from . import core, fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
-from .laser import LaserTable
+from ...sensor import LaserTable
 from .ring import assign, azimuth_step
 
 MAGIC = b"RPT"
@@ -179,7 +179,7 @@ def encode(
             tilt = np.asarray(tilt, np.float64).astype(np.float32).astype(np.float64)
             daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step, phi))))
             ph = phases(p, np.maximum(ring, 0), L, daz, phi)
-            lq = _quantize_lasers(np.asarray(tab.elevations), tab.offsets_or_zero, ph, daz)
+            lq = _quantize_lasers(np.asarray(tab.elevations), tab.offset_array(), ph, daz)
             fr = Frame(*_dequantize_lasers(*lq, daz), tilt, s_r, s_t, daz)
             rp = np.flatnonzero(ring >= 0)
     if len(rp):

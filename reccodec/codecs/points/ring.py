@@ -1,8 +1,12 @@
-"""Assigning points to the lasers of a :class:`LaserTable` and refining the table on the cloud.
+"""The laser table the ``points`` codec codes against (:func:`table_for`), assigning points to
+its lasers and refining the table on the cloud.
 
-A valid ``ring`` field (integers within the table, elevations consistent with it) is used as
-given. Otherwise each point goes to the laser whose elevation, seen from that laser's origin
-(vertical offset), is nearest. Both ways the per-laser elevation and offset are then refitted by
+Tables are the sensor's :class:`~reccodec.sensor.LaserTable` (per laser an elevation and a
+vertical origin offset, one nominal azimuth step, as in G-PCC's predictive geometry); they
+travel in the payload, so any table decodes: a sensor preset's, one fitted to the cloud, or one
+given by the user. A valid ``ring`` field (integers within the table, elevations consistent
+with it) is used as given. Otherwise each point goes to the laser whose elevation, seen from
+that laser's origin (vertical offset), is nearest (:func:`~reccodec.sensor.nearest_lasers`). Both ways the per-laser elevation and offset are then refitted by
 least squares (z = ρ·tan θ + o per ring) and a common head tilt (θ + a·cos φ + b·sin φ) is
 fitted, so the residuals the codec sees are small. Points too far from every laser get ring -1
 (the general fallback).
@@ -12,32 +16,39 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...errors import SensorError
 from ...numeric import median
-from .laser import MAX_LASERS, LaserTable
+from ...sensor import LaserTable, estimate_table, get_sensor
+from ...sensor.lasers import MAX_LASERS, nearest_lasers, neighbour_gaps
+
+#: Fewest points a table is fitted to when the cloud comes without one.
+MIN_FIT_POINTS = 64
 
 
-def _nearest(el, off, t, rxy, z, r):
-    """Index of the nearest laser and the residual (radians) for tilt term t, searched per group
-    of similar offsets: one arctan per group, each candidate's own offset to first order."""
-    best_k = np.zeros(len(z), np.int64)
-    best_e = np.full(len(z), np.inf)
-    grp = np.round(off / 0.05).astype(np.int64)
-    cr = rxy / np.maximum(r, 1e-9)  # cos(elevation) / range, times range
-    inv = cr / np.maximum(r, 1e-9)
-    for g in np.unique(grp).tolist():
-        ks = np.flatnonzero(grp == g)
-        ks = ks[np.argsort(el[ks])]
-        es = el[ks]
-        og = float(off[ks].mean())
-        th0 = np.arctan2(z - og, rxy) - t
-        j = np.searchsorted(es, th0)
-        for dj in (-1, 0):
-            k = ks[np.clip(j + dj, 0, len(ks) - 1)]
-            e = th0 - el[k] - (off[k] - og) * inv
-            better = np.abs(e) < np.abs(best_e)
-            best_k = np.where(better, k, best_k)
-            best_e = np.where(better, e, best_e)
-    return best_k, best_e
+def table_for(cloud, sensor=None) -> LaserTable | None:
+    """The laser table to code ``cloud`` with: the sensor's own table, a preset's, or one the
+    sensor fit finds in the cloud (:func:`~reccodec.sensor.estimate_table`: ring field, firing
+    order or elevation clustering, snapped to a preset that agrees).
+
+    ``cloud`` is a Cloud or an N×3 array; ``sensor`` a Sensor, a table, a preset name or None.
+    None means no table fits, and every point goes through the general fallback.
+    """
+    xyz = getattr(cloud, "xyz", cloud)
+    for obj in (sensor, getattr(sensor, "lasers", None)):
+        if obj is not None and hasattr(obj, "elevations"):
+            return LaserTable.coerce(obj, ordered=False)
+    name = getattr(sensor, "name", sensor)
+    if isinstance(name, str) and name.strip().lower() != "auto":
+        try:
+            t = get_sensor(name).lasers
+        except SensorError:
+            t = None
+        if t is not None:
+            return t
+    if len(xyz) < MIN_FIT_POINTS:
+        return None
+    attrs = getattr(cloud, "attrs", None) or {}
+    return estimate_table(np.asarray(xyz)[:, :3], attrs.get("ring"))
 
 
 def _refit(ring, L, rxy, z, w):
@@ -56,15 +67,11 @@ def _refit(ring, L, rxy, z, w):
 
 
 def _spacing(el: np.ndarray) -> np.ndarray:
-    """Per laser: the angle to its nearest neighbour (radians), for the fallback threshold."""
+    """Per laser: the angle to its nearest neighbour (radians, at least 0.05 degrees), for the
+    fallback threshold."""
     if len(el) < 2:
         return np.full(len(el), np.radians(2.0))
-    o = np.argsort(el)
-    d = np.diff(el[o])
-    near = np.minimum(np.concatenate([[d[0]], d]), np.concatenate([d, [d[-1]]]))
-    out = np.empty(len(el))
-    out[o] = np.maximum(near, np.radians(0.05))
-    return out
+    return np.maximum(neighbour_gaps(el), np.radians(0.05))
 
 
 GIVEN_TOL = np.radians(3.0)  # a given ring may stray this far from its laser's fitted elevation
@@ -124,10 +131,12 @@ def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations
 
 
 def _table(el, off, step) -> LaserTable:
+    """The refitted table (float32-rounded), lasers in ring-id order."""
     return LaserTable(
         tuple(np.degrees(el).astype(np.float32).astype(np.float64).tolist()),
         tuple(off.astype(np.float32).astype(np.float64).tolist()),
         step,
+        ordered=False,
     )
 
 
@@ -180,14 +189,15 @@ def _fit_tilt_cs(res, c, s, w):
 
 def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
     L = len(table)
-    r = np.sqrt(rxy * rxy + z * z)
     el = np.radians(np.asarray(table.elevations, dtype=np.float64))
-    off = table.offsets_or_zero.copy()
+    off = table.offset_array().copy()
     tilt = np.zeros(2)
     for it in range(iterations + 1):
-        ring, res = _nearest(el, off, tilt[0] * cphi + tilt[1] * sphi, rxy, z, r)
+        # the nearest laser once the head tilt (first order in elevation) is taken off the heights
+        zt = z - rxy * np.tan(tilt[0] * cphi + tilt[1] * sphi) if it else z
+        ring = nearest_lasers(np.degrees(el), off, rxy, zt)[0]
+        res = _res(el, off, tilt, ring, rxy, z, cphi, sphi)
         if it == iterations:
-            res = _res(el, off, tilt, ring, rxy, z, cphi, sphi)
             break
         sp = _spacing(el)
         w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)

@@ -1,0 +1,122 @@
+"""Which sensor a cloud was taken with: :func:`get_sensor` resolves a name, a map or ``auto``;
+:func:`estimate_sensor` is ``auto``: a preset whose table agrees with the fit
+(:func:`.fit.fit_lasers`), else the fitted table with one range-image row per laser, else
+uniform rows over the cloud's field of view. The range, RecNet and ``points`` codecs, the
+simulator and the command line all resolve sensors here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import SensorError
+from ..numeric import median
+from .core import PRESETS, Sensor
+from .lasers import LaserTable
+from .fit import fit_lasers
+from .presets import ALIASES
+from .snap import matching_preset, uniform_estimate
+
+__all__ = ["get_sensor", "estimate_sensor", "estimate_table", "preset_names"]
+
+MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
+QUICK_POINTS = 8000  # about this many points, in file order, try the presets first
+QUICK_SPAN = 2.0  # degrees of azimuth at most between two of them along a ring
+
+
+def preset_names() -> list[str]:
+    return list(PRESETS)
+
+
+def get_sensor(spec: "str | Sensor | dict", points: np.ndarray | None = None, ring: np.ndarray | None = None) -> Sensor:
+    """Resolve a preset name, ``auto`` (needs ``points``; ``ring`` ids when the file has them),
+    a dict, or a ``Sensor``."""
+    if isinstance(spec, Sensor):
+        return spec
+    if isinstance(spec, dict):
+        return Sensor.from_dict(spec)
+    name = str(spec).strip().lower()
+    name = ALIASES.get(name, name)
+    if name == "auto":
+        if points is None:
+            raise SensorError("--sensor auto needs a point cloud to estimate from")
+        return estimate_sensor(points, ring=ring)
+    if name in PRESETS:
+        return PRESETS[name]
+    raise SensorError(f"unknown sensor {spec!r}; choose one of: auto, {', '.join(PRESETS)}")
+
+
+def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Sensor:
+    """The sensor of a cloud: a preset whose table agrees with the fit, else the fitted table
+    with one range-image row per laser, else (no rings found) uniform rows over the FOV."""
+    # a fit on every k-th point decides most scans (a preset agrees); the full fit runs only
+    # when none does, since then its table becomes the sensor
+    k = _quick_stride(points)
+    if k >= 2:
+        try:
+            quick = fit_lasers(points, ring, stride=k)
+        except SensorError:
+            quick = None
+        match = matching_preset(quick) if quick is not None else None
+        if match is not None:
+            return _preset(PRESETS[match], quick.summary())
+    try:
+        fit = fit_lasers(points, ring)
+    except SensorError as exc:
+        if "N×3" in str(exc):
+            raise
+        return uniform_estimate(points, str(exc))
+    desc = fit.summary()
+    match = matching_preset(fit)
+    if match is not None:
+        return _preset(PRESETS[match], desc)
+    if fit.share < MIN_SHARE or fit.rings < 4:
+        return uniform_estimate(points, desc)
+    t = fit.table
+    top, bottom = t.edges
+    width = int(min(max(t.columns, 256), 4096))
+    return Sensor("auto", round(float(top), 4), round(float(bottom), 4), t.lasers, width,
+                  description=desc, lasers=t, laser_rows=True)
+
+
+def estimate_table(points: np.ndarray, ring: np.ndarray | None = None) -> LaserTable | None:
+    """The laser table of a cloud that comes without one (the ``points`` codec's case): a
+    preset's where the fitted rings agree with it, else the fitted table whatever its share;
+    None where no rings are found."""
+    k = _quick_stride(points)
+    if k >= 2:
+        try:
+            quick = fit_lasers(points, ring, stride=k)
+        except SensorError:
+            quick = None
+        match = matching_preset(quick) if quick is not None else None
+        if match is not None:
+            return PRESETS[match].lasers
+    try:
+        fit = fit_lasers(points, ring)
+    except SensorError:
+        return None
+    match = matching_preset(fit)
+    return PRESETS[match].lasers if match is not None else fit.table
+
+
+def _quick_stride(points) -> int:
+    """Every how many points in file order the first fit looks: about QUICK_POINTS of them, but
+    no more than QUICK_SPAN degrees of azimuth apart along a ring; 1 (no first fit) for a file
+    not in firing order."""
+    xyz = np.asarray(points)
+    k = len(xyz) // QUICK_POINTS
+    if k < 2 or xyz.ndim != 2 or xyz.shape[1] < 3:
+        return 1
+    head = xyz[:4096, :2].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        d = np.abs(np.diff(np.degrees(np.arctan2(head[:, 1], head[:, 0]))))
+    d = d[d < 5.0]
+    if len(d) < 0.8 * (len(head) - 1):
+        return 1
+    return max(1, min(k, int(QUICK_SPAN / max(median(d), 1e-6))))
+
+
+def _preset(s: Sensor, desc: str) -> Sensor:
+    return Sensor(s.name, s.fov_up, s.fov_down, s.height, s.width, s.max_range,
+                  description=f"{desc}; matches preset {s.name}", lasers=s.lasers)
