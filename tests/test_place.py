@@ -168,14 +168,14 @@ def test_place_codes_alone_search_a_sensor_without_a_model(vlp16_archive):
 
 
 def test_place_db_skips_frames_without_a_place_code(tmp_path):
-    from reccodec.search.place import PlaceDB
+    from reccodec.search.fused import PlaceDB, place_query
 
     (tmp_path / "a.rec").write_bytes(api.compress(_scan(0), codec="range", sensor="vlp16", max_error=0.05).data)
     (tmp_path / "b.rec").write_bytes(api.compress(_scan(90), codec="range", sensor="vlp16", latent=False).data)
     (tmp_path / "c.rec").write_bytes(b"\x89REC garbage")
     db = PlaceDB.from_paths([tmp_path])
     assert len(db) == 1 and len(db.skipped) == 1 and len(db.errors) == 1
-    m = db.search(place.place_query(place.place_heights(_rot(_scan(0), 45.0))), k=3)
+    m = db.search(place_query(place.place_heights(_rot(_scan(0), 45.0))), k=3)
     assert len(m) == 1 and m[0].score >= 0.75 and _yaw_err(m[0].yaw_deg, -45.0) <= 6.0
 
 

@@ -8,6 +8,7 @@ import pytest
 import zstandard
 
 from reccodec.codecs.range import predictive
+from reccodec.codecs.varint import read_varint, write_varint
 from reccodec.errors import CodecError
 from reccodec.codecs.range.predictive import QMAX, decode_image, encode_image
 from reccodec.projection import project
@@ -179,7 +180,7 @@ def _fix_crc(blob: bytearray) -> bytes:
     pos = 6
     try:
         for _ in range(6):
-            _, pos = predictive._read_varint(bytes(blob), pos)
+            _, pos = read_varint(bytes(blob), pos, **predictive._HEAD_VARINT)
     except predictive._Err:
         return bytes(blob)
     if pos + 4 <= len(blob):
@@ -249,7 +250,7 @@ def test_random_garbage_with_valid_header():
         words = rng.integers(0, 2**32, int(rng.integers(1, 100)), dtype=np.uint64).astype("<u4").tobytes()
         vals[5] = len(words) // 4
         body = rng.integers(0, 256, 4, dtype=np.uint8).tobytes() + model + words
-        blob = head + b"".join(predictive._varint(v) for v in vals) + struct.pack("<I", zlib.crc32(body)) + body
+        blob = head + b"".join(write_varint(v) for v in vals) + struct.pack("<I", zlib.crc32(body)) + body
         _decodes_or_codec_error(decode_image, blob, shape)
 
 
@@ -259,7 +260,7 @@ def test_valid_model_with_random_entropy_stream():
     pos = 6
     vals = []
     for _ in range(6):
-        v, pos = predictive._read_varint(data, pos)
+        v, pos = read_varint(data, pos, **predictive._HEAD_VARINT)
         vals.append(v)
     nmodel = vals[4]
     model = data[pos + 4 : pos + 8 + nmodel]  # values checksum, then the model section
@@ -270,7 +271,7 @@ def test_valid_model_with_random_entropy_stream():
         words = rng.integers(1, 2**32, nw, dtype=np.uint64).astype("<u4").tobytes()
         head = bytearray(data[:6])
         for v in vals[:5] + [nw]:
-            head += predictive._varint(v)
+            head += write_varint(v)
         body = model + words
         blob = bytes(head) + struct.pack("<I", zlib.crc32(body)) + body
         decoded += _decodes_or_codec_error(decode_image, blob, q.shape)

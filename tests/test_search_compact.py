@@ -10,8 +10,11 @@ from conftest import FIXTURES
 
 from reccodec.codecs.recnet.engine import model_for_sensor  # noqa: E402
 from reccodec.projection import project  # noqa: E402
-from reccodec.search import retrieve  # noqa: E402
-from reccodec.search.retrieve import LatentDB, Query, encode_query, pooled_descriptor  # noqa: E402
+from reccodec.search import align, database, descriptors, types  # noqa: E402
+from reccodec.search.database import LatentDB  # noqa: E402
+from reccodec.search.descriptors import pooled_descriptor  # noqa: E402
+from reccodec.search.encode import encode_query  # noqa: E402
+from reccodec.search.types import Query  # noqa: E402
 from reccodec.sensor import get_sensor  # noqa: E402
 from reccodec.serve.livedb import LiveLatentDB  # noqa: E402
 
@@ -60,7 +63,7 @@ def _ref_shift(q, d, T):
     return arg
 
 
-def _reference(model, lat16, q, k, prefilter=retrieve.DEFAULT_PREFILTER, subset=None):
+def _reference(model, lat16, q, k, prefilter=database.DEFAULT_PREFILTER, subset=None):
     """float32 prefilter over every entry (or only ``subset``, standardised over all), then the
     tail on its top ``prefilter`` (one roll each)."""
     import torch
@@ -90,7 +93,7 @@ def _reference(model, lat16, q, k, prefilter=retrieve.DEFAULT_PREFILTER, subset=
     a = np.where(((cols >= 0) & (cols < W))[:, None, :], a, dl)
     with torch.inference_mode():
         sc = model.net.tail(torch.from_numpy(a)[:, :, None, :], torch.from_numpy(dl)[:, :, None, :]).numpy()
-    yaw = retrieve._wrap_deg((q.col_px * t - q.rolls_px[roll]) * 360.0 / q.width)
+    yaw = align.wrap_deg((q.col_px * t - q.rolls_px[roll]) * 360.0 / q.width)
     order = np.argsort(-sc, kind="stable")[:k]
     return sel[order], sc[order], yaw[order], pf[sel[order]]
 
@@ -173,7 +176,7 @@ def test_coarse_pass_on_a_large_map(setup, monkeypatch):
             changed += int(idx.tolist() != full.tolist())
         assert changed < len(queries)  # the cut rarely reaches the top ten
     finally:
-        db.coarse_keep = live.coarse_keep = retrieve.COARSE_KEEP
+        db.coarse_keep = live.coarse_keep = database.COARSE_KEEP
 
 
 def test_vectorised_shift_as_trace(setup):
@@ -182,7 +185,7 @@ def test_vectorised_shift_as_trace(setup):
     d = db.latents[rng.integers(0, N, 40)].astype(np.float32)
     for q in queries[:3]:
         qq = q.latents[rng.integers(0, len(q.latents), 40)]
-        assert retrieve.best_shift(qq, d, 12).tolist() == _ref_shift(qq, d, 12).tolist()
+        assert align.best_shift(qq, d, 12).tolist() == _ref_shift(qq, d, 12).tolist()
 
 
 def test_int8_products_exact_without_the_quantized_kernel(setup, monkeypatch):
@@ -222,7 +225,7 @@ def test_live_search_excluding_an_entry(setup):
 def test_live_database_holds_no_descriptors_in_memory(setup):
     model, db, _, queries = setup
     built = []
-    live = LiveLatentDB(model, entry_of=lambda i: built.append(i) or retrieve.Entry(f"e{i}", i))
+    live = LiveLatentDB(model, entry_of=lambda i: built.append(i) or types.Entry(f"e{i}", i))
     lat = db.latents
     for z in lat:
         live.add(z)
@@ -249,5 +252,5 @@ def test_prefilter_descriptors_are_float16_values_so_half_storage_is_lossless(se
     d = pooled_descriptor(db.latents[:64])
     assert d.dtype == np.float32 and np.array_equal(d.astype(np.float16).astype(np.float32), d)
     np.testing.assert_array_equal(live.raw_descriptors(np.arange(64)), d)  # the scratch file's float16 copy
-    coarse = retrieve.CoarseIndex.describe(db.latents[:64])
+    coarse = descriptors.CoarseIndex.describe(db.latents[:64])
     assert np.array_equal(coarse.astype(np.float16).astype(np.float32), coarse)

@@ -102,7 +102,7 @@ def cache_drive(spec: str, model, cache_dir: str, rolls: int = 8, rate: int = 3,
 
 def _aligned(db, q, idx, per):
     """Query latents aligned to database entries ``idx`` as :meth:`LatentDB._align_and_tail` does."""
-    from ..search.retrieve import best_shift
+    from ..search.align import best_shift
 
     R = len(q.latents)
     step = q.width / (R * q.col_px)
@@ -120,7 +120,9 @@ def _aligned(db, q, idx, per):
 
 def mine(drive: dict, model, k: int = 48, min_gap: float = 10.0, add_positives: bool = True) -> tuple:
     """Per query: (candidate indices, distances, aligned query latents, database latents)."""
-    from ..search.retrieve import LatentDB, Query, col_px
+    from ..search.database import LatentDB
+    from ..search.encode import col_px
+    from ..search.types import Query
 
     db = LatentDB.from_latents(model, drive["db"])
     pos, t = drive["pos"], drive["times"]

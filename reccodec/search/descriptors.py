@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pooled_descriptor", "learned_descriptor", "CoarseIndex", "PackedRows", "quantize_rows", "dot_int8"]
+__all__ = ["pooled_descriptor", "learned_descriptor", "CoarseIndex", "PackedRows", "quantize_rows", "dot_int8",
+           "to_half", "to_single", "normalize_rows", "guard_sd", "running_stats"]
 
 _BLOCKS = 16  # coarse column pooling of the prefilter descriptor (4 latent columns each)
 
@@ -21,7 +22,7 @@ def pooled_descriptor(latents: np.ndarray, blocks: int = _BLOCKS) -> np.ndarray:
     n, c, w = z.shape
     blocks = max(1, min(int(blocks), w))
     d = z[:, :, : w - w % blocks].reshape(n, c, blocks, -1).mean(axis=3).reshape(n, c * blocks)
-    return _single(_half(d))
+    return to_single(to_half(d))
 
 
 def learned_descriptor(tail, latents: np.ndarray, chunk: int = 256) -> np.ndarray:
@@ -37,30 +38,33 @@ def learned_descriptor(tail, latents: np.ndarray, chunk: int = 256) -> np.ndarra
         for s in range(0, len(z), chunk):
             out.append(tail.embed(torch.from_numpy(np.ascontiguousarray(z[s : s + chunk], np.float32))).numpy())
     d = np.concatenate(out) if out else np.zeros((0, tail.head.fc.out_features), np.float32)
-    return _single(_half(d))
+    return to_single(to_half(d))
 
 
-def _half(x: np.ndarray) -> np.ndarray:
-    """float32 → float16 (torch converts as numpy does, many times faster)."""
+def to_half(x: np.ndarray) -> np.ndarray:
+    """float32 → float16, rounded as numpy rounds (torch converts many times faster)."""
     import torch
 
     return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).half().numpy()
 
 
-def _single(x: np.ndarray) -> np.ndarray:
+def to_single(x: np.ndarray) -> np.ndarray:
     """float16 → float32, exact."""
     import torch
 
     return torch.from_numpy(np.ascontiguousarray(x)).float().numpy()
 
 
-def _normalize_rows(x: np.ndarray) -> np.ndarray:
+def normalize_rows(x: np.ndarray) -> np.ndarray:
+    """Rows of ``x`` scaled to unit length (rows of norm below 1e-12 divided by 1e-12)."""
     n = np.linalg.norm(x, axis=1, keepdims=True)
     return x / np.maximum(n, 1e-12)
 
 
 # --------------------------------------------------------------------------- coarse pass
-def _guard_sd(sd: np.ndarray) -> np.ndarray:
+def guard_sd(sd: np.ndarray) -> np.ndarray:
+    """Per-dimension standard deviations safe to divide by: values at or below 1e-6 of the
+    largest (constant dimensions) are replaced by max(largest, 1)."""
     top = float(sd.max()) if sd.size else 1.0
     return np.where(sd > 1e-6 * max(top, 1e-12), sd, max(top, 1.0))
 
@@ -68,7 +72,7 @@ def _guard_sd(sd: np.ndarray) -> np.ndarray:
 def running_stats(total: np.ndarray, sq: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Mean and (guarded) standard deviation, float32, from running float64 sums of n rows."""
     mu = total / max(n, 1)
-    sd = _guard_sd(np.sqrt(np.maximum(sq / max(n, 1) - mu * mu, 0.0)))
+    sd = guard_sd(np.sqrt(np.maximum(sq / max(n, 1) - mu * mu, 0.0)))
     return mu.astype(np.float32), sd.astype(np.float32)
 
 
@@ -103,7 +107,7 @@ class CoarseIndex:
     def add(self, latents: np.ndarray) -> None:
         """Append the coarse descriptors of k×C×W latents."""
         rows = self.describe(latents)
-        self._store(_half(rows))
+        self._store(to_half(rows))
         self._n += len(rows)
         r = rows.astype(np.float64)
         self._sum += r.sum(axis=0)

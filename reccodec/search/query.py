@@ -44,7 +44,8 @@ def search_frame(path, frame: int, db_paths, k: int = 5, *, prefilter: int | Non
     """Rank the frames of ``db_paths`` against frame ``frame`` of the `.rec` at ``path``.
     ``exclude``: (absolute path, frame) pairs left out (the query itself, by default).
     Returns the matches, or a :class:`SearchResult` with ``details``."""
-    from .retrieve import DEFAULT_PREFILTER, DEFAULT_ROLLS, LatentDB, query_from_rec
+    from .database import DEFAULT_PREFILTER, LatentDB
+    from .encode import DEFAULT_ROLLS, query_from_rec
 
     prefilter = DEFAULT_PREFILTER if prefilter is None else prefilter
     rolls = DEFAULT_ROLLS if rolls is None else rolls
@@ -63,8 +64,10 @@ def search_points(xyz, db_paths, k: int = 5, *, prefilter: int | None = None, ro
                   latent_only: bool = False, label: str = "points", details: bool = False):
     """Rank the frames of ``db_paths`` against an N×3 scan (projected and encoded with the
     database's RecNet model; place codes alone when the database has no latents)."""
-    from .place import PlaceDB, place_heights, place_query
-    from .retrieve import DEFAULT_PREFILTER, DEFAULT_ROLLS, LatentDB, query_from_points
+    from .database import DEFAULT_PREFILTER, LatentDB
+    from .encode import DEFAULT_ROLLS, query_from_points
+    from .fused import PlaceDB, place_query
+    from .place import place_heights
 
     prefilter = DEFAULT_PREFILTER if prefilter is None else prefilter
     rolls = DEFAULT_ROLLS if rolls is None else rolls
@@ -81,7 +84,7 @@ def search_points(xyz, db_paths, k: int = 5, *, prefilter: int | None = None, ro
 def _places_for_frame(path, frame, db_paths, k, exclude, details):
     from ..container import RecFile
     from .entries import frame_entry
-    from .place import PlaceDB, place_query
+    from .fused import PlaceDB, place_query
 
     with RecFile.open(path) as rf:
         e = frame_entry(rf, frame)

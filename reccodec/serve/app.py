@@ -22,7 +22,7 @@ from aiohttp import web
 
 from .. import container
 from ..errors import RecError
-from ..search.retrieve import DEFAULT_PREFILTER
+from ..search.database import DEFAULT_PREFILTER
 from .frames import Rejected, check_decodes, frame_latent, parse_upload
 from .store import MapStore
 
@@ -286,7 +286,7 @@ def _want_payload(store: MapStore, cfg: PeerConfig, h: str, duplicate: bool) -> 
     rec = store.by_hash[h]
     if store.db is None or rec.pos < 0 or len(store.db) < 2:
         return False, None
-    from ..search.retrieve import query_from_latent
+    from ..search.encode import query_from_latent
 
     q = query_from_latent(store.model, store._latent(rec.pos),
                           place=store.db.place_of(rec.pos) if store.db.has_places else None)
@@ -316,7 +316,8 @@ def _int_param(request: web.Request, name: str, default: int, lo: int, hi: int) 
 
 def _build_query(store: MapStore, data: bytes, rolls: int | None):
     """(Query, upload) from a whole frame (decoded for the extra yaw rolls) or a header-only one."""
-    from ..search.retrieve import _decode_range, encode_query, query_from_latent
+    from ..search.encode import encode_query, query_from_latent
+    from ..search.reader import decode_range
     from .. import container
 
     up = parse_upload(data, need_hash=False)
@@ -338,7 +339,7 @@ def _build_query(store: MapStore, data: bytes, rolls: int | None):
     if up.header_only or rolls <= 1:
         return query_from_latent(m, z, **kw), up, 1
     try:
-        img = _decode_range(container.Frame(up.header, up.payload, up.flags), m)
+        img = decode_range(container.Frame(up.header, up.payload, up.flags), m)
     except RecError as exc:
         raise Rejected(422, f"the query frame does not decode ({(str(exc).splitlines() or [''])[0]})") from None
     return encode_query(m, img, rolls, latent=z, **kw), up, rolls

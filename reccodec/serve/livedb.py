@@ -1,6 +1,6 @@
 """A latent database that grows frame by frame, for the peer.
 
-:class:`LiveLatentDB` scores exactly like :class:`reccodec.search.retrieve.LatentDB` (the coarse
+:class:`LiveLatentDB` scores exactly like :class:`reccodec.search.database.LatentDB` (the coarse
 pass on large maps, the pooled-latent or learned-descriptor prefilter, then the tail
 ĉ = T(β_query, β_map) of Sec. III-D on the best candidates) but ``add`` costs O(1) and the process holds no per-entry
 descriptors:
@@ -27,10 +27,12 @@ import tempfile
 
 import numpy as np
 
-from ..search.descriptors import CoarseIndex, _half, _single, running_stats
+from ..search.database import LatentDB
+from ..search.descriptors import CoarseIndex, running_stats, to_half, to_single
 from ..search.place import place_int8, ring_sums
-from ..search.retrieve import Entry, LatentDB, search_threads
 from ..search.scancontext import RINGS, SECTORS
+from ..search.types import Entry
+from ..threads import search_threads
 
 __all__ = ["LiveLatentDB"]
 
@@ -141,7 +143,7 @@ class LiveLatentDB(LatentDB):
         n = len(self.entries)
         d = self.describe(z[None].astype(np.float32))[0]  # float16 values
         code = np.zeros((RINGS, SECTORS), np.int8) if place is None else place_int8(place)
-        os.pwrite(self._fd, z.tobytes() + _half(d).tobytes() + code.tobytes(), n * self._row_bytes)
+        os.pwrite(self._fd, z.tobytes() + to_half(d).tobytes() + code.tobytes(), n * self._row_bytes)
         self._all_places &= place is not None
         if n >= len(self._rkeys):
             self._rkeys = np.concatenate([self._rkeys, np.zeros_like(self._rkeys)])
@@ -203,7 +205,7 @@ class LiveLatentDB(LatentDB):
     def raw_descriptors(self, idx) -> np.ndarray:
         """float32 pooled descriptors of entries ``idx``, read from the scratch file."""
         idx = np.asarray(idx, dtype=np.int64)
-        return _single(self._read_descriptors(idx, np.empty((len(idx), self._dim), np.float16)))
+        return to_single(self._read_descriptors(idx, np.empty((len(idx), self._dim), np.float16)))
 
     def exact_prefilter(self, query, idx) -> tuple[np.ndarray, np.ndarray]:
         """The float32 prefilter of entries ``idx`` (len(idx), len(idx)×R), standardised in place."""

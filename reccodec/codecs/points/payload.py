@@ -16,6 +16,7 @@ import zstandard
 
 from ...errors import CodecError
 from ...numeric import median_int
+from ..varint import read_varint, write_varint
 from . import core, fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
@@ -28,28 +29,6 @@ MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm d
 MAX_POINTS = 1 << 26
 R_LIMIT = 1 << 31
 _HEAD = struct.Struct("<7d3d")
-
-
-def _varint(v: int) -> bytes:
-    out = bytearray()
-    while True:
-        b, v = v & 0x7F, v >> 7
-        out.append(b | 0x80 if v else b)
-        if not v:
-            return bytes(out)
-
-
-def _read_varint(buf: bytes, pos: int) -> tuple[int, int]:
-    v = 0
-    for k in range(10):
-        if pos >= len(buf):
-            raise CodingError("truncated")
-        b = buf[pos]
-        pos += 1
-        v |= (b & 0x7F) << (7 * k)
-        if not b & 0x80:
-            return v, pos
-    raise CodingError("varint too long")
 
 
 def steps(e: float, split: float = 1.5) -> tuple[float, float, float]:
@@ -120,7 +99,7 @@ def _unpack_lasers_slow(buf: bytes, pos: int, L: int):
     vals = np.zeros((L, 4), np.int64)
     for i in range(L):
         for j in range(4):
-            v, pos = _read_varint(buf, pos)
+            v, pos = read_varint(buf, pos, error=CodingError)
             if v >= 1 << 40:
                 raise CodingError("bad laser table")
             vals[i, j] = (v >> 1) ^ -(v & 1) if j < 3 else v
@@ -255,7 +234,7 @@ def encode(
     flags = (1 if has_i else 0) | (0 if out32 else 2)
     head = bytearray(MAGIC + bytes([VERSION, flags]))
     for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(stream)):
-        head += _varint(int(v))
+        head += write_varint(int(v))
     tilt = fr.tilt if fr is not None else np.zeros(2)
     daz = fr.daz if fr is not None else 0.0
     head += _HEAD.pack(max_error, s_r, s_t, s_f, daz, float(tilt[0]), float(tilt[1]), *[float(v) for v in origin])
@@ -302,7 +281,7 @@ def _decode(buf: bytes):
     pos = 5
     vals = []
     for _ in range(9 if ver == 1 else 10):
-        v, pos = _read_varint(buf, pos)
+        v, pos = read_varint(buf, pos, error=CodingError)
         vals.append(v)
     n, nr, ng, nraw, L, dtyp, treset, nside, nwords = vals[:9]
     ncore = vals[9] if ver == 2 else 0

@@ -39,6 +39,7 @@ import numpy as np
 import zstandard
 
 from ...errors import CodecError
+from ..varint import read_varint, write_varint
 from ..tables import LEVEL_P as _LEVEL_P
 from ..tables import quantize_table as _quantize_table
 from ..tables import table_model as _model
@@ -103,28 +104,8 @@ class _Err(Exception):
 # ----------------------------------------------------------------------------- helpers
 
 
-def _varint(v: int) -> bytes:
-    out = bytearray()
-    while True:
-        b, v = v & 0x7F, v >> 7
-        out.append(b | 0x80 if v else b)
-        if not v:
-            return bytes(out)
-
-
-def _read_varint(buf: bytes, pos: int) -> tuple[int, int]:
-    v = 0
-    for k in range(6):
-        if pos >= len(buf):
-            raise _Err("truncated header")
-        b = buf[pos]
-        pos += 1
-        v |= (b & 0x7F) << (7 * k)
-        if not b & 0x80:
-            if b == 0 and k:
-                raise _Err("non-canonical varint")
-            return v, pos
-    raise _Err("varint too long")
+# the header's varints: at most 6 bytes, canonical, malformed ones raise _Err
+_HEAD_VARINT = dict(max_bytes=6, canonical=True, error=_Err, truncated="truncated header")
 
 
 def _tokenize(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -495,7 +476,7 @@ def encode_image(q: np.ndarray, level: int = 3) -> bytes:
     body = struct.pack("<I", vcrc) + model + words
     head = MAGIC + bytes([VERSION, layout, int(select)])
     for v in (H, W, n, len(runs), len(model), len(words) // 4):
-        head += _varint(v)
+        head += write_varint(v)
     return head + struct.pack("<I", zlib.crc32(body)) + body
 
 
@@ -567,7 +548,7 @@ def _decode_inner(buf: bytes, H: int, W: int, verify: bool) -> np.ndarray:
     pos = 6
     vals = []
     for _ in range(6):
-        v, pos = _read_varint(buf, pos)
+        v, pos = read_varint(buf, pos, **_HEAD_VARINT)
         vals.append(v)
     h, w, n, nruns, nmodel, nwords = vals
     if (h, w) != (H, W):
