@@ -119,9 +119,9 @@ def test_archive_index_poses_and_random_access(drive, kitti):
         h = ar.read_header(2)
         assert h["meta"]["frame"] == 199 and h["source"]["name"] == "000199.bin"
         # frame 2 decodes like the single-file path
-        ref, _ = api.decompress(api.compress(np.fromfile(SCANS[199 % 3], np.float32).reshape(-1, 4)[:, :3],
-                                             codec="range", sensor="kitti-hdl64", latent=False).data)
-        assert np.array_equal(ar.decode(2), ref)
+        ref = api.decompress(api.compress(np.fromfile(SCANS[199 % 3], np.float32).reshape(-1, 4)[:, :3],
+                                          codec="range", sensor="kitti-hdl64", latent=False)).xyz
+        assert np.array_equal(api.decompress(ar.read_frame(2)).xyz, ref)
 
 
 def test_list_json_and_text(drive):
@@ -159,7 +159,7 @@ def test_latent_location(kitti, tmp_path):
     assert res.exit_code == 0, res.stderr
     with RecFile.open(out) as ar:
         assert all(e["latent_in"] == "payload" and e["codec"] == "recnet" for e in ar.entries)
-        assert len(ar.decode(0)) > 1000
+        assert len(api.decompress(ar.read_frame(0)).xyz) > 1000
 
 
 def test_process_pool_matches_serial(drive, kitti, tmp_path):
@@ -208,7 +208,7 @@ def test_decompress_frames_slice(drive, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["000090.bin", "000199.bin"]
     with RecFile.open(drive) as ar:
         back = np.fromfile(out / "000199.bin", np.float32).reshape(-1, 4)
-        assert np.array_equal(back[:, :3], ar.decode(2))
+        assert np.array_equal(back[:, :3], api.decompress(ar.read_frame(2)).xyz)
     res = run("decompress", drive, "--frames", "0", "-o", out, "--format", "pcd", "-q")
     assert res.exit_code == 0 and (out / "000000.pcd").exists()
     assert run("decompress", drive, "--frames", "1", "-o", out, "-q").exit_code == 1  # exists, no -f
@@ -237,7 +237,7 @@ def test_merge_map(drive, tmp_path):
     ref = archive.VoxelMap(0.5)
     with RecFile.open(drive) as ar:
         for i in range(len(ar)):
-            ref.add(archive.transform(ar.decode(i), ar.pose(i)))
+            ref.add(archive.transform(api.decompress(ar.read_frame(i)).xyz, ar.pose(i)))
     np.testing.assert_allclose(got, ref.points(), atol=1e-4)
     # frames were moved apart by their poses (0.8 m a frame along the world z, KITTI's camera 0)
     assert np.ptp(got[:, 2]) > 150
@@ -391,4 +391,4 @@ def test_archive_golden(tmp_path, regen_golden):
         assert [e["timestamp"] for e in ar.entries] == pytest.approx([0.05, 9.05, 19.95])
         assert ar.entries[0]["header_length"] > 0 and ar.entries[2]["codec"] == "range"
         for i in range(3):
-            assert len(ar.decode(i)) == ar.entries[i]["kept"] > 1000
+            assert len(api.decompress(ar.read_frame(i)).xyz) == ar.entries[i]["kept"] > 1000

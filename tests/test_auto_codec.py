@@ -1,22 +1,37 @@
-"""The default codec ``auto`` and the ring field: recnet where a shipped model fits the fitted
-sensor, the every-point codec otherwise; readers deliver ``ring`` to the fit."""
+"""The default codec ``auto`` and the ring field: the every-point codec for every sensor (KITTI
+included), range or recnet only when an option only they take asks for them; readers deliver
+``ring`` to the fit."""
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from scipy.spatial import cKDTree
 
 from reccodec import api, sim
+from reccodec.api.encode import AUTO_ORDER
 from reccodec.cli import main
 from reccodec.codecs import codec_ids
+from reccodec.errors import CodecError
 from reccodec.formats import read_points, write_points
 from reccodec.sensor import get_sensor
 
-# until the every-point codec registers, auto falls back to the range image
-FALLBACK = api.AUTO_FALLBACK if api.AUTO_FALLBACK in codec_ids() else "range"
+DEFAULT = AUTO_ORDER[0]  # what auto picks when no option asks for another codec
 
 
 def run(*args):
     return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def assert_every_point_back(inp, inten_in, cloud, e=0.01):
+    """Same count; every input point within e of an output point, every output point within e of
+    an input point with its intensity."""
+    inp, out = np.asarray(inp, np.float64), np.asarray(cloud.xyz, np.float64)
+    assert len(out) == len(inp) and cloud.intensity is not None
+    d, _ = cKDTree(out).query(inp)
+    assert d.max() <= e
+    balls = cKDTree(inp).query_ball_point(out, e)
+    assert all(np.any(inten_in[b] == v) for b, v in zip(balls, cloud.intensity))
+    assert np.array_equal(np.sort(inten_in), np.sort(cloud.intensity))
 
 
 def write_bin(path, xyz):
@@ -38,29 +53,35 @@ def sim_scans():
     return out
 
 
-def test_fallback_constant_names_the_every_point_codec():
-    assert api.DEFAULT_CODEC == "auto" and api.AUTO_FALLBACK == "points"
-    assert FALLBACK == ("points" if "points" in codec_ids() else "range")
+def test_auto_order_starts_with_the_every_point_codec():
+    assert api.DEFAULT_CODEC == "auto" and AUTO_ORDER == ("points", "range", "recnet")
+    assert DEFAULT == "points" and "points" in codec_ids()
 
 
 def test_choose_codec():
-    assert api.choose_codec(get_sensor("kitti-hdl64"))[0] == "recnet"
+    every = "every point back within the bound, with intensity"
+    for name in ("kitti-hdl64", "vlp16"):
+        assert api.choose_codec(get_sensor(name)) == ("points", every)  # KITTI too: no recnet by default
+        assert api.choose_codec(get_sensor(name), max_error=0.02) == ("points", every)
+        codec, why = api.choose_codec(get_sensor(name), level=3)
+        assert codec == "range" and "--level" in why  # only the range image takes a level
     assert api.choose_codec(get_sensor("kitti-hdl64"), latent_bits=6)[0] == "recnet"
-    codec, why = api.choose_codec(get_sensor("kitti-hdl64"), max_error=0.02)
-    assert codec == FALLBACK and "--max-error" in why  # an error bound recnet cannot give
-    codec, why = api.choose_codec(get_sensor("vlp16"))
-    assert codec == FALLBACK and "no shipped RecNet model" in why
+    codec, why = api.choose_codec(get_sensor("kitti-hdl64"), rate=1)
+    assert codec == "recnet" and "--rate" in why and "recnet-kitti-v1" in why
+    with pytest.raises(CodecError, match="--rate asks for recnet, but"):
+        api.choose_codec(get_sensor("vlp16"), rate=1)  # no shipped RecNet model for a VLP-16
 
 
 @pytest.mark.parametrize("name", ["vlp16", "hdl32", "os1-128"])
-def test_auto_picks_the_fallback_on_simulated_scans(sim_scans, name, tmp_path):
+def test_auto_picks_points_on_simulated_scans(sim_scans, name, tmp_path):
     path = write_bin(tmp_path / f"{name}.bin", sim_scans[name])
     r = run("compress", path)
     assert r.exit_code == 0, r.output
     assert f"sensor auto -> {name}:" in r.stderr  # the fit recognises the simulated preset
-    assert f"codec auto -> {FALLBACK} (no shipped RecNet model for sensor {name})" in r.stderr
-    pts, header = api.decompress((tmp_path / f"{name}.rec").read_bytes())
-    assert header["codec"] == FALLBACK and len(pts) > 0.5 * len(sim_scans[name]) and "place" in header
+    assert f"codec auto -> {DEFAULT} (every point back within the bound, with intensity)" in r.stderr
+    c = api.decompress((tmp_path / f"{name}.rec").read_bytes())
+    pts, header = c.xyz, c.header
+    assert header["codec"] == DEFAULT and len(pts) > 0.5 * len(sim_scans[name]) and "place" in header
     # 128 rows: the latent of the scan re-projected into the HDL-64E model's grid; 16 and 32 rows: none
     assert ("latent" in header) == (name == "os1-128")
     if name == "os1-128":
@@ -70,20 +91,33 @@ def test_auto_picks_the_fallback_on_simulated_scans(sim_scans, name, tmp_path):
     assert len([ln for ln in r.stderr.splitlines() if ln.strip()]) == 1 and "Traceback" not in r.stderr
 
 
-def test_auto_picks_recnet_on_kitti(tmp_path):
+def test_auto_picks_points_on_kitti(tmp_path):
     from conftest import KITTI_SCANS
 
     for src in KITTI_SCANS:
         path = tmp_path / src.name
         path.write_bytes(src.read_bytes())
         r = run("compress", path)
-        assert r.exit_code == 0 and "codec auto -> recnet (model recnet-kitti-v1 fits sensor kitti-hdl64)" in r.stderr
-        assert api.decompress(path.with_suffix(".rec").read_bytes())[1]["codec"] == "recnet"
+        assert r.exit_code == 0 and "sensor auto -> kitti-hdl64" in r.stderr
+        assert "codec auto -> points (every point back within the bound, with intensity)" in r.stderr
+        cloud = api.decompress(path.with_suffix(".rec").read_bytes())
+        assert cloud.codec == "points"
+        a = np.fromfile(src, np.float32).reshape(-1, 4)
+        assert_every_point_back(a[:, :3], a[:, 3], cloud, 0.01)  # every KITTI point within 1 cm, with its intensity
     r = run("compress", "-q", "-f", path)
     assert r.exit_code == 0 and r.stderr == ""
+    # recnet only when asked for: --rate (auto) or --codec recnet
+    r = run("compress", "-f", "--rate", "1", path)
+    assert r.exit_code == 0
+    assert "codec auto -> recnet (--rate given (model recnet-kitti-v1 fits sensor kitti-hdl64))" in r.stderr
+    assert api.decompress(path.with_suffix(".rec").read_bytes()).codec == "recnet"
+    r = run("compress", "-f", "--codec", "recnet", path)
+    assert r.exit_code == 0 and "codec auto" not in r.stderr
+    cloud = api.decompress(path.with_suffix(".rec").read_bytes())
+    assert cloud.codec == "recnet" and cloud.header["model"]["id"] == "recnet-kitti-v1"
 
 
-def test_auto_picks_recnet_with_stray_points_above_3_degrees(tmp_path, kitti_points):
+def test_stray_points_above_3_degrees_keep_the_kitti_fit(tmp_path, kitti_points):
     rng = np.random.default_rng(7)
     n = int(0.003 * len(kitti_points))
     az, el, r = rng.uniform(-np.pi, np.pi, n), np.radians(rng.uniform(4, 6, n)), rng.uniform(5, 50, n)
@@ -91,13 +125,17 @@ def test_auto_picks_recnet_with_stray_points_above_3_degrees(tmp_path, kitti_poi
     xyz = np.concatenate([kitti_points[:, :3], s])
     path = write_bin(tmp_path / "stray.bin", xyz)
     r = run("compress", path)
+    assert r.exit_code == 0 and "sensor auto -> kitti-hdl64" in r.stderr and "codec auto -> points" in r.stderr
+    c = api.decompress((tmp_path / "stray.rec").read_bytes())
+    assert c.codec == "points" and len(c) == len(xyz) and c.header["stats"]["out_of_fov"] == 0  # the stray points too
+    r = run("compress", "-f", "--rate", "1", path)
     assert r.exit_code == 0 and "sensor auto -> kitti-hdl64" in r.stderr and "codec auto -> recnet" in r.stderr
-    h = api.decompress((tmp_path / "stray.rec").read_bytes())[1]
+    h = api.decompress((tmp_path / "stray.rec").read_bytes()).header
     assert h["codec"] == "recnet" and h["stats"]["out_of_fov"] >= 0.9 * n
 
 
 def test_descriptor_kept_whenever_a_model_fits(kitti_points):
-    res = api.compress(kitti_points[:, :3], codec="range", sensor="auto")
+    _, res = api.compress(kitti_points[:, :3], codec="range", sensor="auto", return_info=True)
     assert res.header["sensor"]["name"] == "kitti-hdl64" and "latent" in res.header
 
 
@@ -108,7 +146,7 @@ def test_archive_resolves_auto_once(tmp_path, kitti_path):
         (d / f"{i:06d}.bin").write_bytes(kitti_path.read_bytes())
     r = run("compress", "-r", d, "-o", tmp_path / "a.rec")
     assert r.exit_code == 0, r.output
-    assert "codec auto -> recnet" in r.stderr and ", recnet," in r.stderr
+    assert "codec auto -> points" in r.stderr and ", points," in r.stderr
 
 
 # --------------------------------------------------------------------------- ring field
@@ -187,7 +225,9 @@ def test_bad_clouds_compress_by_default(tmp_path, kitti_points, case):
     r = run("compress", path)
     assert r.exit_code in (0, 2) and "Traceback" not in r.stderr, r.stderr
     assert "codec auto ->" in r.stderr
-    pts, header = api.decompress((tmp_path / f"{case}.rec").read_bytes())
+    c = api.decompress((tmp_path / f"{case}.rec").read_bytes())
+    pts, header = c.xyz, c.header
     assert len(pts) >= 1 and np.isfinite(pts).all()
+    assert header["codec"] == "points" and len(pts) == np.isfinite(xyz).all(1).sum()  # every finite point
     if case in ("far", "nan"):
-        assert header["sensor"]["name"] == "kitti-hdl64" and header["codec"] == "recnet"
+        assert header["sensor"]["name"] == "kitti-hdl64"

@@ -9,6 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from bagdata import lidar_points, make_msg, odometry, tf_message, write_bag
+from reccodec import api
 from reccodec.cli import main
 from reccodec.container import RecFile
 from reccodec.formats.bag import PC2_TYPE
@@ -254,7 +255,7 @@ def test_organised_big_endian_nan_padded_cloud(tmp_path):
     with RecFile.open(tmp_path / "org.rec") as ar:
         src = ar.read_frame(0).header["source"]
         assert src["organised"] == [h, w] and src["nonfinite"] == int(hole.sum())
-        back = ar.decode(0)
+        back = api.decompress(ar.read_frame(0)).xyz
     keep = ~hole
     orig = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)[keep][np.argsort(pix[keep])]
     assert back.shape == orig.shape
@@ -330,4 +331,4 @@ def test_bag_archive_golden(tmp_path, regen_golden):
             (T0 + i * DT + i, "velodyne", "/points", f"{i:06d}") for i in range(3)]
         m = ar.read_frame(2).header["meta"]
         assert (m["stamp_ns"], m["log_ns"], m["frame"]) == (T0 + 2 * DT + 2, T0 + 2 * DT + 999, 2)
-        assert all(len(ar.decode(i)) == 100 for i in range(3))
+        assert all(len(api.decompress(ar.read_frame(i)).xyz) == 100 for i in range(3))

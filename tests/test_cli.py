@@ -132,8 +132,9 @@ def test_never_overwrite_without_force(scan, rec):
     assert run("compress", scan, "-f", "-q").exit_code == 0
 
 
-def test_rm_deletes_source_after_verified_write(scan):
-    res = run("compress", scan, "--codec", "points", "--rm", "-q")
+@pytest.mark.parametrize("opts", [["--codec", "points"], []])  # the default codec is points
+def test_rm_deletes_source_after_verified_write(scan, opts):
+    res = run("compress", scan, *opts, "--rm", "-q")
     assert res.exit_code == 0
     assert not scan.exists() and scan.with_suffix(".rec").exists()
 
@@ -144,7 +145,8 @@ def test_keep_and_rm_conflict(scan):
     assert not scan.with_suffix(".rec").exists()
 
 
-@pytest.mark.parametrize("opts", [[], ["--codec", "range"], ["--codec", "points", "--no-intensity"],
+@pytest.mark.parametrize("opts", [["--codec", "recnet"], ["--rate", "1"], ["--codec", "range"],
+                                  ["--codec", "points", "--no-intensity"],
                                   ["--codec", "points", "--intensity-bits", "4"]])
 def test_rm_refuses_a_codec_that_loses_points_or_intensity(scan, opts):
     size = scan.stat().st_size
@@ -188,8 +190,8 @@ def test_stdout_and_stdin(scan, tmp_path):
     assert res.exit_code == 0
     from reccodec import api
 
-    a, ha = api.decompress(res.stdout_bytes)
-    b, hb = api.decompress(data)
+    ca, cb = api.decompress(res.stdout_bytes), api.decompress(data)
+    a, ha, b, hb = ca.xyz, ca.header, cb.xyz, cb.header
     assert np.array_equal(a, b) and ha["source"]["name"] == "-" and hb["source"]["name"] == "scan.bin"
 
 

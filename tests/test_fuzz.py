@@ -16,7 +16,7 @@ from reccodec.errors import RecError
 @pytest.fixture(scope="module", params=["range", "recnet", "points"])
 def rec_bytes(request, kitti_points):
     pts = kitti_points[::4, :3].copy()
-    return api.compress(pts, codec=request.param, sensor="kitti-hdl64").data
+    return api.compress(pts, codec=request.param, sensor="kitti-hdl64")
 
 
 def _mutate(b: bytearray, rng: random.Random) -> bytearray:
@@ -52,7 +52,7 @@ def _refresh_crcs(b: bytearray) -> bytes:
 def _read_all(path):
     with RecFile.open(path) as rf:
         for i in range(len(rf)):
-            pts = api.decode_frame(rf.read_frame(i))
+            pts = api.decompress(rf.read_frame(i)).xyz
             assert np.isfinite(pts).all()
 
 
@@ -79,7 +79,7 @@ def test_decoder_mutations_behind_valid_crcs(rec_bytes):
             b[rng.randrange(lo, hi)] = rng.randrange(256)
         try:
             frame, _ = container.unpack_frame(_refresh_crcs(b))
-            pts = api.decode_frame(frame)
+            pts = api.decompress(frame).xyz
             assert np.isfinite(pts).all()
         except RecError:
             pass

@@ -46,7 +46,7 @@ def _small_cloud() -> np.ndarray:
 
 def _range_frame() -> bytes:
     src = {"format": "bin", "name": "kitti00_000000.bin", "suffix": ".bin", "intensity": True}
-    return api.compress(_small_cloud(), codec="range", sensor="kitti-hdl64", max_error=0.01, source=src, latent=False).data
+    return api.compress(_small_cloud(), codec="range", sensor="kitti-hdl64", max_error=0.01, source=src, latent=False)
 
 
 def _laser_sensor():
@@ -60,7 +60,7 @@ def _laser_sensor():
 
 def _range_lasers_frame() -> bytes:
     """A fitted sensor (one row per laser, offsets, tilt): the sensor map's optional keys."""
-    return api.compress(_small_cloud(), codec="range", sensor=_laser_sensor(), max_error=0.01, latent=False).data
+    return api.compress(_small_cloud(), codec="range", sensor=_laser_sensor(), max_error=0.01, latent=False)
 
 
 def _points_frame() -> bytes:
@@ -71,12 +71,12 @@ def _points_frame() -> bytes:
     pts = np.concatenate([pts, extra])
     src = {"format": "bin", "name": "kitti00_000000.bin", "suffix": ".bin", "intensity": True}
     return api.compress(pts[:, :3].copy(), intensity=pts[:, 3].copy(), codec="points", sensor="kitti-hdl64",
-                        max_error=0.01, source=src, latent=False).data
+                        max_error=0.01, source=src, latent=False)
 
 
 def _place_frame() -> bytes:
     """A frame with a place code and no latent (no RecNet model fits a VLP-16): the header's ``place`` map."""
-    return api.compress(_small_cloud(), codec="range", sensor="vlp16", max_error=0.05).data
+    return api.compress(_small_cloud(), codec="range", sensor="vlp16", max_error=0.05)
 
 
 VECTORS = {
@@ -114,19 +114,22 @@ def test_reader_decodes_golden(regen_golden):
     with RecFile.open(GOLDEN / "archive_v1.rec") as rf:
         assert rf.archive and len(rf) == 2
         assert rf.read_frame(1).payload == b"\x01" * 6
-    points, header = api.decompress((GOLDEN / "range_v1.rec").read_bytes())
+    rc = api.decompress((GOLDEN / "range_v1.rec").read_bytes())
+    points, header = rc.xyz, rc.header
     got = {"range_v1.rec": {"points": len(points), "sha256": _digest(points)}}
-    lp, lh = api.decompress((GOLDEN / "range_lasers_v1.rec").read_bytes())
+    lc = api.decompress((GOLDEN / "range_lasers_v1.rec").read_bytes())
+    lp, lh = lc.xyz, lc.header
     got["range_lasers_v1.rec"] = {"points": len(lp), "sha256": _digest(lp)}
     assert lh["sensor"]["projection"] == "lasers" and lh["sensor"]["lasers"] == _laser_sensor().lasers.to_dict()
-    cloud, pheader = api.decompress_cloud((GOLDEN / "points_v1.rec").read_bytes())
+    cloud = api.decompress((GOLDEN / "points_v1.rec").read_bytes())
+    pheader = cloud.header
     got["points_v1.rec"] = {"points": len(cloud), "sha256": _digest(cloud.xyz),
                             "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
     for name in ("points_writer_v1.rec", "points_writer_v2.rec"):
-        wcloud, _ = api.decompress_cloud((GOLDEN / name).read_bytes())
+        wcloud = api.decompress((GOLDEN / name).read_bytes())
         got[name] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
                      "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
-    _, plh = api.decompress((GOLDEN / "place_v1.rec").read_bytes())
+    plh = api.decompress((GOLDEN / "place_v1.rec").read_bytes()).header
     code = np.rint(unpack_place(plh["place"]) / plh["place"]["step"]).astype(np.int8)
     got["place_v1.rec"] = {"place_sha256": hashlib.sha256(code.tobytes()).hexdigest()}
     assert "latent" not in plh and np.array_equal(code, place_code(_small_cloud()))

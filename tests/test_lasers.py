@@ -221,10 +221,10 @@ def test_laser_rows_round_trip_in_header_and_codec():
     from reccodec import api
 
     xyz, _ = spin(NONUNIFORM_128, columns=1024)
-    res = api.compress(xyz, codec="range", sensor="auto", latent=False)
+    data, res = api.compress(xyz, codec="range", sensor="auto", latent=False, return_info=True)
     h = res.header["sensor"]
     assert h["projection"] == "lasers" and len(h["lasers"]["elevations"]) == 128
-    pts, _ = api.decompress(res.data)
+    pts = api.decompress(data).xyz
     assert len(pts) == res.stats.kept > 0.9 * len(xyz)
     from scipy.spatial import cKDTree
 

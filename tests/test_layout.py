@@ -51,9 +51,11 @@ def test_codecs_implement_the_cloud_interface(kitti_path):
         cls = codec_class(cid)
         assert issubclass(cls, Codec) and issubclass(cls, ImageCodec)
     assert {"range", "recnet"} <= set(codec_ids())
-    res = api.compress(Cloud(src.xyz, src.intensity), codec="range", sensor="kitti-hdl64", latent=False)
-    cloud, header = api.decompress_cloud(res.data)
-    pts, header2 = api.decompress(res.data)
+    data = api.compress(Cloud(src.xyz, src.intensity), codec="range", sensor="kitti-hdl64", latent=False)
+    cloud = api.decompress(data)
+    header = cloud.header
+    byframe = api.decompress(__import__("reccodec").container.unpack_frame(data)[0])  # a Frame decodes alike
+    pts, header2 = byframe.xyz, byframe.header
     assert isinstance(cloud, Cloud) and cloud.sensor.name == "kitti-hdl64"
     np.testing.assert_array_equal(cloud.xyz, pts)
     assert header == header2 and len(pts) == header["stats"]["kept"] > 40000
@@ -80,12 +82,12 @@ def test_reader_recovers_an_archive_without_index(tmp_path, kitti_path):
     with open(path, "wb") as f:
         w = ArchiveWriter(f)
         for r in frames:
-            fr, _ = __import__("reccodec").container.unpack_frame(r.data)
+            fr, _ = __import__("reccodec").container.unpack_frame(r)
             w.add(fr.header, fr.payload)
         w.close()
     with RecFile.open(path) as rf:
         assert rf.indexed and rf.archive and len(rf) == 3
-        assert np.allclose(rf.decode(2), api.decompress(frames[2].data)[0])
+        assert np.allclose(api.decompress(rf.read_frame(2)).xyz, api.decompress(frames[2]).xyz)
     torn = path.read_bytes()[:-30]  # footer gone: an interrupted write
     (tmp_path / "b.rec").write_bytes(torn)
     with pytest.raises(ContainerError):

@@ -56,15 +56,16 @@ def test_unpack_place_rejects_malformed_maps(bad):
 
 def test_every_frame_carries_a_place_code():
     p = _scan(0)
-    r = api.compress(p, codec="range", sensor="vlp16", max_error=0.05)  # no RecNet model fits a VLP-16
+    # no RecNet model fits a VLP-16
+    rdata, r = api.compress(p, codec="range", sensor="vlp16", max_error=0.05, return_info=True)
     assert "place" in r.header and "latent" not in r.header
-    assert r.data == api.compress(p, codec="range", sensor="vlp16", max_error=0.05).data  # deterministic
-    k = api.compress(p, codec="range", sensor="kitti-hdl64")
+    assert rdata == api.compress(p, codec="range", sensor="vlp16", max_error=0.05)  # deterministic
+    kdata, k = api.compress(p, codec="range", sensor="kitti-hdl64", return_info=True)
     assert "place" in k.header and "latent" in k.header
     assert np.array_equal(place.unpack_place(k.header["place"]), place.unpack_place(r.header["place"]))
-    n = api.compress(p, codec="range", sensor="kitti-hdl64", latent=False)
+    _, n = api.compress(p, codec="range", sensor="kitti-hdl64", latent=False, return_info=True)
     assert "place" not in n.header and "latent" not in n.header
-    assert 200 < len(k.data) - len(api.compress(p, codec="range", sensor="kitti-hdl64", latent=False).data)
+    assert 200 < len(kdata) - len(api.compress(p, codec="range", sensor="kitti-hdl64", latent=False))
 
 
 def test_fused_search_finds_turned_revisits_of_real_scans():
@@ -92,7 +93,7 @@ def test_search_reads_place_codes_from_files(tmp_path):
     paths = []
     for n in (0, 90, 199):
         f = tmp_path / f"{n}.rec"
-        f.write_bytes(api.compress(_scan(n), codec="range", sensor="kitti-hdl64", max_error=0.05).data)
+        f.write_bytes(api.compress(_scan(n), codec="range", sensor="kitti-hdl64", max_error=0.05))
         paths.append(f)
     db = LatentDB.from_paths([tmp_path])
     assert len(db) == 3 and db.has_places
@@ -108,12 +109,12 @@ def test_search_reads_place_codes_from_files(tmp_path):
     assert best.entry.path == str(paths[1]) and best.score >= 0.9 and abs(best.yaw_deg) <= 3.0
     # one entry without a place code: the search falls back to the latent alone
     (tmp_path / "x.rec").write_bytes(api.compress(_rot(_scan(0), 30.0), codec="range", sensor="kitti-hdl64",
-                                                  max_error=0.05).data)
+                                                  max_error=0.05))
     db2 = LatentDB.from_paths([tmp_path])
     assert db2.has_places
     from reccodec import container
 
-    hdr = dict(api.decompress((tmp_path / "x.rec").read_bytes())[1])
+    hdr = dict(api.decompress((tmp_path / "x.rec").read_bytes()).header)
     hdr.pop("place")
     with container.RecFile.open(tmp_path / "x.rec") as rf:
         payload = rf.read_frame(0).payload
@@ -170,8 +171,8 @@ def test_place_codes_alone_search_a_sensor_without_a_model(vlp16_archive):
 def test_place_db_skips_frames_without_a_place_code(tmp_path):
     from reccodec.search.fused import PlaceDB, place_query
 
-    (tmp_path / "a.rec").write_bytes(api.compress(_scan(0), codec="range", sensor="vlp16", max_error=0.05).data)
-    (tmp_path / "b.rec").write_bytes(api.compress(_scan(90), codec="range", sensor="vlp16", latent=False).data)
+    (tmp_path / "a.rec").write_bytes(api.compress(_scan(0), codec="range", sensor="vlp16", max_error=0.05))
+    (tmp_path / "b.rec").write_bytes(api.compress(_scan(90), codec="range", sensor="vlp16", latent=False))
     (tmp_path / "c.rec").write_bytes(b"\x89REC garbage")
     db = PlaceDB.from_paths([tmp_path])
     assert len(db) == 1 and len(db.skipped) == 1 and len(db.errors) == 1
@@ -190,9 +191,9 @@ def test_a_128_row_sensor_carries_a_reprojected_latent_that_retrieves(tmp_path):
     scans = {}
     for k in (0, 150, 299):
         scans[k] = s.scan(traj.poses[k], np.random.default_rng(k))[:, :3]
-        r = api.compress(scans[k], codec="range", sensor="os1-128", max_error=0.05)
+        data, r = api.compress(scans[k], codec="range", sensor="os1-128", max_error=0.05, return_info=True)
         assert r.header["model"]["id"] == "recnet-kitti-v1" and "place" in r.header
-        (tmp_path / f"{k}.rec").write_bytes(r.data)
+        (tmp_path / f"{k}.rec").write_bytes(data)
     db = LatentDB.from_paths([tmp_path])
     assert len(db) == 3 and db.has_places and db.model.id == "recnet-kitti-v1"
     for k, p in scans.items():
@@ -215,10 +216,10 @@ def test_a_query_without_latent_searches_every_frame_by_place_code(vlp16_archive
     d = tmp_path / "map"
     d.mkdir()
     (d / "v16.rec").write_bytes(rec.read_bytes())
-    (d / "kitti.rec").write_bytes(api.compress(_scan(0), codec="range", sensor="kitti-hdl64", max_error=0.05).data)
+    (d / "kitti.rec").write_bytes(api.compress(_scan(0), codec="range", sensor="kitti-hdl64", max_error=0.05))
     q = tmp_path / "q.rec"
     pts = np.fromfile(scans / "000010.bin", np.float32).reshape(-1, 4)[:, :3]
-    q.write_bytes(api.compress(_rot(pts, 45.0), codec="range", sensor="vlp16", max_error=0.05).data)
+    q.write_bytes(api.compress(_rot(pts, 45.0), codec="range", sensor="vlp16", max_error=0.05))
     r = CliRunner().invoke(main, ["query", str(q), "--db", str(d), "--json", "-k", "41"], catch_exceptions=False)
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)

@@ -50,9 +50,9 @@ def assert_matched(inp, out, e, inten_in=None, inten_out=None):
 
 
 def roundtrip(xyz, inten=None, **kw):
-    res = api.compress(xyz, intensity=inten, codec="points", latent=False, **kw)
-    cloud, header = api.decompress_cloud(res.data)
-    return cloud, header, res
+    data, res = api.compress(xyz, intensity=inten, codec="points", latent=False, return_info=True, **kw)
+    cloud = api.decompress(data)
+    return cloud, cloud.header, res
 
 
 # --------------------------------------------------------------------------- KITTI fixture
@@ -109,8 +109,8 @@ def test_merged_two_scan_map_round_trips():
 
 def test_deterministic():
     a = load(SCAN90)[::2]
-    r1 = api.compress(a[:, :3], intensity=a[:, 3], codec="points", sensor="kitti-hdl64").data
-    r2 = api.compress(a[:, :3].copy(), intensity=a[:, 3].copy(), codec="points", sensor="kitti-hdl64").data
+    r1 = api.compress(a[:, :3], intensity=a[:, 3], codec="points", sensor="kitti-hdl64")
+    r2 = api.compress(a[:, :3].copy(), intensity=a[:, 3].copy(), codec="points", sensor="kitti-hdl64")
     assert r1 == r2
 
 
@@ -123,16 +123,16 @@ def test_intensity_options():
     assert abs(np.sort(c8.intensity) - np.sort(a[:, 3])).max() <= span / 15 / 2 + 1e-6
     c0, h0, r0 = roundtrip(a[:, :3], a[:, 3], no_intensity=True)
     assert c0.intensity is None and h0["codec_params"]["intensity"] is False
-    full = api.compress(a[:, :3], intensity=a[:, 3], codec="points", latent=False).data
-    assert len(r0.data) < len(full)
+    full = api.compress(a[:, :3], intensity=a[:, 3], codec="points", latent=False)
+    assert r0.size < len(full)
 
 
 @pytest.mark.parametrize("bits", [7, 8, 16])
 def test_intensity_bits_keep_a_grid_of_no_more_levels_losslessly(bits):
     a = load(SCAN90)[::4]  # KITTI reflectance: 0.01 steps in [0, 0.99], 100 levels
     c, h, r = roundtrip(a[:, :3], a[:, 3], intensity_bits=bits)
-    full = api.compress(a[:, :3], intensity=a[:, 3], codec="points", latent=False).data
-    assert len(r.data) <= len(full) and "intensity_bits" not in h["codec_params"]
+    full = api.compress(a[:, :3], intensity=a[:, 3], codec="points", latent=False)
+    assert r.size <= len(full) and "intensity_bits" not in h["codec_params"]
     assert_matched(a[:, :3], c.xyz, 0.01, a[:, 3], c.intensity)
     c6, h6, r6 = roundtrip(a[:, :3], a[:, 3], intensity_bits=6)  # fewer levels than the grid: lossy
     assert h6["codec_params"]["intensity_bits"] == 6 and len(np.unique(c6.intensity)) <= 64
@@ -258,7 +258,7 @@ def test_archive_and_merge(tmp_path):
     assert res.exit_code == 0, res.stderr
     with RecFile.open(out) as rf:
         assert len(rf) == 2 and rf.read_header(0)["codec"] == "points"
-        c = rf.decode_cloud(1)
+        c = api.decompress(rf.read_frame(1))
     src = load(d / "000001.bin")
     assert_matched(src[:, :3], c.xyz, 0.01, src[:, 3], c.intensity)
     ex = tmp_path / "ex"

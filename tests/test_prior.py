@@ -76,12 +76,13 @@ def test_sizes_fall_with_rate_and_escapes_survive(prior, latent):
 
 
 def test_default_file_small_and_good_on_held_out_scan(pts, prior):
-    res = api.compress(pts, codec="recnet", sensor=K)
-    dec, hdr = api.decompress(res.data)
+    data = api.compress(pts, codec="recnet", sensor=K)
+    c = api.decompress(data)
+    dec, hdr = c.xyz, c.header
     p = hdr["codec_params"]
     assert p["coding"] == "prior" and p["prior"] == {"id": prior.id, "sha256": prior.sha256} and p["rate"] == 3
     assert hdr["latent"] == {"in_payload": True}
-    assert len(res.data) <= 6000
+    assert len(data) <= 6000
     # thresholds a little under the figures in docs/MODEL_CARD.md for this scan
     assert correspondence(pts, dec, 0.5) > 0.62
     assert chamfer(pts, dec) < 0.65
@@ -90,8 +91,9 @@ def test_default_file_small_and_good_on_held_out_scan(pts, prior):
 
 
 def test_calibrated_threshold_is_applied(pts, model, prior, latent):
-    dec, hdr = api.decompress(api.compress(pts, codec="recnet", sensor=K).data)
-    z = prior.decode(container.unpack_frame(api.compress(pts, codec="recnet", sensor=K).data)[0].payload, 3, latent.shape)
+    c = api.decompress(api.compress(pts, codec="recnet", sensor=K))
+    dec, hdr = c.xyz, c.header
+    z = prior.decode(container.unpack_frame(api.compress(pts, codec="recnet", sensor=K))[0].payload, 3, latent.shape)
     assert len(dec) == np.count_nonzero(model.decode(z, prior.valid_logit))
     assert np.count_nonzero(model.decode(z, prior.valid_logit)) != np.count_nonzero(model.decode(z))
 
@@ -100,13 +102,14 @@ def test_old_int8_file_still_decodes():
     """A file written before the prior existed (8-bit latents + zstd, threshold 0)."""
     data = (GOLDEN / "recnet_int8_v1.rec").read_bytes()
     want = json.loads((GOLDEN / "recnet_int8_v1.json").read_text())["recnet_int8_v1.rec"]
-    points, hdr = api.decompress(data)
+    c = api.decompress(data)
+    points, hdr = c.xyz, c.header
     assert "coding" not in hdr["codec_params"] and hdr["codec_params"]["dtype"] == "i1"
     assert abs(len(points) - want["points"]) <= 0.001 * want["points"]
 
 
 def test_latent_bits_keeps_the_old_packing(pts):
-    hdr = api.compress(pts, codec="recnet", sensor=K, latent_bits=8).header
+    hdr = api.compress(pts, codec="recnet", sensor=K, latent_bits=8, return_info=True)[1].header
     assert hdr["codec_params"]["dtype"] == "i1" and "coding" not in hdr["codec_params"]
     with pytest.raises(CodecError, match="cannot be combined"):
         api.compress(pts, codec="recnet", sensor=K, latent_bits=8, rate=2)
@@ -115,7 +118,7 @@ def test_latent_bits_keeps_the_old_packing(pts):
 
 
 def test_corrupt_prior_frames_are_clear_errors(pts):
-    frame, _ = container.unpack_frame(api.compress(pts, codec="recnet", sensor=K).data)
+    frame, _ = container.unpack_frame(api.compress(pts, codec="recnet", sensor=K))
     cases = [
         (dict(frame.header["codec_params"], rate=4), frame.payload),  # wrong tables: garbage or trailing data
         (dict(frame.header["codec_params"], rate="3"), frame.payload),

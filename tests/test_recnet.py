@@ -66,27 +66,28 @@ def test_weights_shipped_small_and_hashed():
 
 def test_recnet_round_trip_quality(held_out):
     path, pts = held_out
-    res = api.compress(pts[:, :3], codec="recnet", sensor="kitti-hdl64")
-    dec, hdr = api.decompress(res.data)
+    data = api.compress(pts[:, :3], codec="recnet", sensor="kitti-hdl64")
+    c = api.decompress(data)
+    dec, hdr = c.xyz, c.header
     assert hdr["model"]["sha256"] == model_for_sensor(K).sha256
     proj = unproject(project(pts, K).range, K)
     # held-out real scan: plausibly rebuilt (thresholds below the measured figures in MODEL_CARD.md)
     assert correspondence(proj, dec, 0.5) > 0.6
     assert correspondence(dec, proj, 0.5) > 0.55
     assert 0.5 * len(proj) < len(dec) < 1.5 * len(proj)
-    assert len(res.data) < 13_600
+    assert len(data) < 13_600
 
 
 def test_deterministic_bytes(held_out):
     _, pts = held_out
-    a = api.compress(pts[:, :3], codec="recnet", sensor="kitti-hdl64").data
-    b = api.compress(pts[:, :3], codec="recnet", sensor="kitti-hdl64").data
+    a = api.compress(pts[:, :3], codec="recnet", sensor="kitti-hdl64")
+    b = api.compress(pts[:, :3], codec="recnet", sensor="kitti-hdl64")
     assert a == b
 
 
 def test_latent_bits_sizes(held_out):
     _, pts = held_out
-    sizes = {b: len(api.compress(pts[:, :3], codec="recnet", sensor=K, latent_bits=b).data) for b in (16, 8, 4)}
+    sizes = {b: len(api.compress(pts[:, :3], codec="recnet", sensor=K, latent_bits=b)) for b in (16, 8, 4)}
     assert sizes[16] > sizes[8] > sizes[4]
     with pytest.raises(CodecError):
         api.compress(pts[:, :3], codec="recnet", sensor=K, latent_bits=5)
@@ -94,10 +95,10 @@ def test_latent_bits_sizes(held_out):
 
 def test_every_rec_carries_latent(held_out):
     _, pts = held_out
-    hdr = api.compress(pts[:, :3], codec="range", sensor=K).header
+    hdr = api.compress(pts[:, :3], codec="range", sensor=K, return_info=True)[1].header
     assert hdr["latent"]["coding"] == "prior" and hdr["latent"]["rate"] == 3 and len(hdr["latent"]["data"]) > 1000
     assert hdr["model"]["id"] == model_for_sensor(K).id
-    assert "latent" not in api.compress(pts[:, :3], codec="range", sensor=K, latent=False).header
+    assert "latent" not in api.compress(pts[:, :3], codec="range", sensor=K, latent=False, return_info=True)[1].header
 
 
 def test_other_sensors_refuse_recnet_clearly():
@@ -106,15 +107,16 @@ def test_other_sensors_refuse_recnet_clearly():
         with pytest.raises(CodecError, match="no trained RecNet model.*--codec range"):
             api.compress(pts, codec="recnet", sensor=name)
         # the range codec still works; only the 128-row sensor gets a (re-projected) latent
-        assert ("latent" in api.compress(pts, codec="range", sensor=name).header) == (name == "os1-128")
+        hdr = api.compress(pts, codec="range", sensor=name, return_info=True)[1].header
+        assert ("latent" in hdr) == (name == "os1-128")
 
 
 def test_wrong_model_is_a_clear_error(held_out):
     _, pts = held_out
-    res = api.compress(pts[:, :3], codec="recnet", sensor=K)
+    data = api.compress(pts[:, :3], codec="recnet", sensor=K)
     from reccodec import container
 
-    frame, _ = container.unpack_frame(res.data)
+    frame, _ = container.unpack_frame(data)
     frame.header["model"]["sha256"] = "0" * 64
     bad = container.pack_frame(frame.header, frame.payload)
     with pytest.raises(CodecError, match="installed one"):
@@ -140,21 +142,21 @@ def test_model_option_and_model_path(tmp_path, held_out, monkeypatch):
     v = rc.loss_variants()
     assert v == {k: {"model": mid, "latent_bits": 8} for k, mid in rc.TABLE2_MODELS.items()}
     assert model_for_sensor(K).id == "recnet-kitti-v1"
-    res = api.compress(pts[:, :3], codec="recnet", sensor=K, **v["mse"])
+    data, res = api.compress(pts[:, :3], codec="recnet", sensor=K, return_info=True, **v["mse"])
     assert res.header["model"]["id"] == rc.TABLE2_MODELS["mse"]
-    back, _ = api.decompress(res.data)
+    back = api.decompress(data).xyz
     assert len(back) > 30000
     out = tmp_path / "cli.rec"
     r = CliRunner().invoke(main, ["compress", "-q", "-f", "--codec", "recnet", "--model", rc.TABLE2_MODELS["mse"],
                                   "--latent-bits", "8", str(held_out[0]), "-o", str(out)])
     assert r.exit_code == 0, r.output
-    assert api.decompress(out.read_bytes())[1]["model"]["id"] == rc.TABLE2_MODELS["mse"]
+    assert api.decompress(out.read_bytes()).header["model"]["id"] == rc.TABLE2_MODELS["mse"]
     r = CliRunner().invoke(main, ["compress", "-q", "-f", "--codec", "points", "--model", "x", str(held_out[0]),
                                   "-o", str(tmp_path / "p.rec")])
     assert r.exit_code != 0 and "--model" in r.output
     monkeypatch.delenv(MODEL_PATH_ENV)
     with pytest.raises(CodecError, match="not installed"):
-        api.decompress(res.data)
+        api.decompress(data)
     with pytest.raises(CodecError, match="not installed"):
         api.compress(pts[:, :3], codec="recnet", sensor=K, model="recnet-nope-v9")
     with pytest.raises(CodecError, match="not trained for sensor"):
@@ -184,7 +186,7 @@ def test_compress_and_decompress_do_not_import_torch(tmp_path, held_out):
         "import sys, numpy as np\n"
         "from reccodec import api\n"
         f"pts = np.fromfile({str(path)!r}, np.float32).reshape(-1, 4)\n"
-        "data = api.compress(pts[:, :3], codec='recnet', sensor='kitti-hdl64').data\n"
+        "data = api.compress(pts[:, :3], codec='recnet', sensor='kitti-hdl64')\n"
         "api.decompress(data)\n"
         "print('torch' in sys.modules)\n"
     )

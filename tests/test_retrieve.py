@@ -55,15 +55,14 @@ def db_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("db")
     files = {}
     for n, x in ((0, 0.0), (90, 80.0), (199, 300.0)):
-        res = api.compress(_pts(n), codec="range", sensor="kitti-hdl64", meta={"pose": _pose(x).ravel().tolist()})
+        data = api.compress(_pts(n), codec="range", sensor="kitti-hdl64", meta={"pose": _pose(x).ravel().tolist()})
         p = d / f"scan{n:03d}.rec"
-        p.write_bytes(res.data)
+        p.write_bytes(data)
         files[n] = p
     buf = io.BytesIO()
     w = container.ArchiveWriter(buf, meta={"sequence": "t"})
     for k, (n, deg) in enumerate(((90, 180.0), (199, 180.0), (90, 90.0), (199, -90.0))):
-        res = api.compress(_rot(_pts(n), deg), codec="recnet", sensor="kitti-hdl64")
-        fr, _ = container.unpack_frame(res.data)
+        fr, _ = container.unpack_frame(api.compress(_rot(_pts(n), deg), codec="recnet", sensor="kitti-hdl64"))
         w.add(fr.header, fr.payload, {"pose": _pose(1000.0 + 50 * k).ravel().tolist(), "timestamp": float(k)})
     w.close()
     (d / "sub").mkdir()
@@ -73,6 +72,7 @@ def db_dir(tmp_path_factory):
 
 def test_db_reads_headers_only(db_dir, monkeypatch):
     d, _ = db_dir
+    import reccodec.api.decode
     import reccodec.codecs.range.predictive
     import reccodec.codecs.recnet.engine
 
@@ -80,7 +80,8 @@ def test_db_reads_headers_only(db_dir, monkeypatch):
         raise AssertionError("geometry decoded")
 
     monkeypatch.setattr(reccodec.codecs.range.predictive, "decode_image", boom)
-    monkeypatch.setattr(api, "decode_frame", boom)
+    monkeypatch.setattr(reccodec.api.decode, "decompress", boom)
+    monkeypatch.setattr(api, "decompress", boom)
     monkeypatch.setattr(reccodec.codecs.recnet.engine.ShippedModel, "decode", boom)
 
     counted = {"n": 0}
@@ -169,8 +170,7 @@ def test_query_from_rec_uses_stored_latent_and_pose(db_dir, model):
 
 
 def test_db_skips_frames_without_latent(tmp_path, model):
-    res = api.compress(_pts(90), codec="range", sensor="kitti-hdl64", latent=False)
-    (tmp_path / "a.rec").write_bytes(res.data)
+    (tmp_path / "a.rec").write_bytes(api.compress(_pts(90), codec="range", sensor="kitti-hdl64", latent=False))
     (tmp_path / "bad.rec").write_bytes(b"\x89REC garbage")
     db = LatentDB.from_paths([tmp_path])
     assert len(db) == 0 and len(db.skipped) == 1 and len(db.errors) == 1

@@ -42,7 +42,7 @@ def test_decoding_reuses_freed_buffers_instead_of_faulting_them_in(tmp_path):
     for p in sorted(FIXTURES.glob("kitti00_*.bin")):
         pts = np.fromfile(p, dtype=np.float32).reshape(-1, 4)[:, :3]
         f = tmp_path / (p.stem + ".rec")
-        f.write_bytes(api.compress(pts, codec="range", sensor="kitti-hdl64", latent=False).data)
+        f.write_bytes(api.compress(pts, codec="range", sensor="kitti-hdl64", latent=False))
         files.append(f)
     plain, keep = _faults("plain", files), _faults("keep", files)
     assert plain > 200  # glibc's defaults hand the decoder's buffers back and fault them in again

@@ -36,9 +36,8 @@ def _frame(i: int, scan: int, step: int, start: int = 0, rot_deg: float = 0.0, o
         pts = pts @ R.T
     pose = POSE.copy()
     pose[0, 3] = 10.0 * i
-    res = api.compress(pts.astype(np.float32), codec="range", sensor="kitti-hdl64",
-                       meta={"frame": i, "pose": pose.ravel().tolist()}, source={"name": f"scan{i:03d}.bin"})
-    return res.data
+    return api.compress(pts.astype(np.float32), codec="range", sensor="kitti-hdl64",
+                        meta={"frame": i, "pose": pose.ravel().tolist()}, source={"name": f"scan{i:03d}.bin"})
 
 
 @pytest.fixture(scope="module")
@@ -568,7 +567,7 @@ def test_send_skips_a_corrupt_frame_and_sends_the_rest(peer_at, frames, tmp_path
 
 def test_header_only_send_of_recnet_frames_sends_them_whole(peer_at, kitti_path):
     a = np.fromfile(kitti_path, np.float32).reshape(-1, 4)
-    data = api.compress(a[:, :3], codec="recnet").data  # its latent is the payload
+    data = api.compress(a[:, :3], codec="recnet")  # its latent is the payload
     p = peer_at()
     with Peer(p.url) as c:
         st = send_frames(c, [("k", data)], header_only=True)

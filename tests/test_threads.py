@@ -6,6 +6,7 @@ import numpy as np
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from reccodec import api
+from reccodec.api import decode, encode
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
@@ -17,7 +18,7 @@ def _blas_threads():
 def test_compress_and_decode_pin_blas_to_one_thread_and_restore_it(monkeypatch):
     a = np.fromfile(FIXTURES / "kitti00_000090.bin", np.float32).reshape(-1, 4)[::8]
     seen = []
-    get_sensor, frame_codec = api.get_sensor, api._frame_codec
+    get_sensor, frame_codec = encode.get_sensor, decode._decoder
 
     def spy_sensor(*args, **kw):
         seen.append(("compress", _blas_threads()))
@@ -27,12 +28,12 @@ def test_compress_and_decode_pin_blas_to_one_thread_and_restore_it(monkeypatch):
         seen.append(("decode", _blas_threads()))
         return frame_codec(*args, **kw)
 
-    monkeypatch.setattr(api, "get_sensor", spy_sensor)
-    monkeypatch.setattr(api, "_frame_codec", spy_frame)
+    monkeypatch.setattr(encode, "get_sensor", spy_sensor)
+    monkeypatch.setattr(decode, "_decoder", spy_frame)
     with threadpool_limits(limits=2, user_api="blas"):
         outside = _blas_threads()
-        data = api.compress(a[:, :3], intensity=a[:, 3], codec="points").data
-        cloud, _ = api.decompress_cloud(data)
+        data = api.compress(a[:, :3], intensity=a[:, 3], codec="points")
+        cloud = api.decompress(data)
         after = _blas_threads()
     assert len(cloud.xyz) == len(a)
     assert [s for s, _ in seen] == ["compress", "decode"]

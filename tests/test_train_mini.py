@@ -50,9 +50,10 @@ def test_mini_trains_exports_and_runs_in_the_numpy_engine(drive, tmp_path, monke
         _, logit = sm.net.decode(torch.from_numpy(zt)[None, :, None, :])
     assert r.shape == (32, 450) and np.mean((r > 0) == (logit[0].numpy() > 0)) > 0.999
     # the codec and the descriptor pick the model up for the 32-row grid (no prior: the plain packing)
-    out = api.compress(pts[:, :3], codec="recnet", sensor="os1-32")
+    data, out = api.compress(pts[:, :3], codec="recnet", sensor="os1-32", return_info=True)
     assert out.header["model"]["id"] == "recnet-os1-32-test"
-    dec, header = api.decompress(out.data)
+    cloud = api.decompress(data)
+    dec, header = cloud.xyz, cloud.header
     assert header["codec"] == "recnet" and len(dec) == int(np.count_nonzero(r > 0))
 
 
