@@ -32,7 +32,9 @@ class CreateResult:
     seconds: float = 0.0
 
 
-class _Quiet:
+class Quiet:
+    """A report that drops every message (the default when a caller passes none)."""
+
     def info(self, msg):
         pass
 
@@ -151,7 +153,7 @@ def create_archive(
     """
     import time
 
-    report = report or _Quiet()
+    report = report or Quiet()
     t0 = time.perf_counter()
     if os.path.lexists(output) and not force:
         raise RecError(f"{output}: already exists; use -f to overwrite")

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..container import RecFile
 from ..errors import RecError, one_line
-from .create import _Quiet
+from .create import Quiet
 from .inputs import load_poses
 
 __all__ = ['parse_frames', 'extract', 'merge', 'VoxelMap', 'transform', 'map_accumulator']
@@ -83,7 +83,7 @@ def extract(path: str, outdir: str, frames: str | None = None, fmt: str | None =
     from ..api.decode import decompress
     from ..formats import PointCloud, format_for_path, write_points
 
-    report = report or _Quiet()
+    report = report or Quiet()
     if fmt is not None:
         fmt = format_for_path("x", fmt)
     with RecFile.open(path, recover=True) as ar:
@@ -246,7 +246,7 @@ def merge_map(rec: RecFile, voxel: float | None = None, frames: str | None = Non
 
     from ..api.decode import decompress
 
-    report = report or _Quiet()
+    report = report or Quiet()
     acc = map_accumulator(voxel)
     bad: list[int] = []
     sel = parse_frames(frames, len(rec))
@@ -278,7 +278,7 @@ def merge(path: str, output: str | None, voxel: float | None = None, frames: str
     ``output`` (when given); returns (map points, bad frame indices). Only the map is held."""
     from ..formats import PointCloud, write_points
 
-    report = report or _Quiet()
+    report = report or Quiet()
     if output is not None and os.path.lexists(output) and not force:
         raise RecError(f"{output}: already exists; use -f to overwrite")
     P = load_poses(poses, calib) if poses else None

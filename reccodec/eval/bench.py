@@ -22,7 +22,7 @@ import os
 import statistics
 import sys
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -34,7 +34,7 @@ from .metrics import KITTI_PEAK, evaluate
 from ..errors import one_line
 from ..projection import project, unproject
 from ..sensor import Sensor, get_sensor
-from ..threads import one_thread_env
+from ..threads import one_thread_env, torch_threads
 
 __all__ = [
     "SCHEMA",
@@ -170,7 +170,7 @@ def load_scan(path: str, sensor: Sensor) -> ScanData:
 def single_threaded(import_torch: bool = False):
     """One thread for OpenMP/BLAS (env; effective for libraries loaded later) and torch, with
     fixed numpy/torch seeds; previous thread count, env and RNG states are restored on exit."""
-    with one_thread_env():
+    with one_thread_env(), ExitStack() as pools:
         np_state = np.random.get_state()
         np.random.seed(0)
         torch = None
@@ -180,16 +180,14 @@ def single_threaded(import_torch: bool = False):
             except Exception:
                 torch = None
         if torch is not None:
-            threads = torch.get_num_threads()
             t_state = torch.random.get_rng_state()
-            torch.set_num_threads(1)
+            pools.enter_context(torch_threads(1))
             torch.manual_seed(0)
         try:
             yield
         finally:
             np.random.set_state(np_state)
             if torch is not None:
-                torch.set_num_threads(threads)
                 torch.random.set_rng_state(t_state)
 
 

@@ -318,7 +318,7 @@ def encode_sequence(root: str, sequence: str = "00", model=None, rolls: int = 8,
 
 
 # --------------------------------------------------------------------------- evaluation
-def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, progress=None, places=None):
+def recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, progress=None, places=None):
     """Per protocol: rank-key matrix (tail ĉ for reranked candidates) and yaw matrix; tail
     scores are shared between protocols. With ``places`` (N×R×S place-code heights) and a
     learned descriptor tail, also the fused matrices and yaws of a search with place codes
@@ -380,8 +380,8 @@ def _recnet_matrices(enc: Encoded, model, masks: dict, prefilter: int | None, pr
     return out, tail, yaw, db, (fused, fz, fyaw, fsim, fcos)
 
 
-def _place_matrices(places: np.ndarray, masks: dict):
-    """Per protocol: ĉ of the place codes alone on the candidates :class:`~reccodec.search.place.PlaceDB`
+def place_matrices(places: np.ndarray, masks: dict):
+    """Per protocol: ĉ of the place codes alone on the candidates :class:`~reccodec.search.fused.PlaceDB`
     reranks (the nearest ring keys), the others −inf; and the yaw matrix."""
     from ..search.place import PLACE_CANDIDATES, place_int8, place_score, ring_nearest, ring_sums
     from .scancontext import sc_distance_matrix, shift_to_yaw
@@ -456,7 +456,7 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
     log(f"encoded {n} scans in {t_enc:.1f} s{' (cache)' if enc.seconds.get('cached') else ''}; scoring")
     t1 = time.perf_counter()
     places = stored_places(enc.sc)
-    rec_mats, tail, yaw, db, (fused, fz, fyaw, _, _) = _recnet_matrices(enc, model, masks, prefilter, places=places)
+    rec_mats, tail, yaw, db, (fused, fz, fyaw, _, _) = recnet_matrices(enc, model, masks, prefilter, places=places)
     t_rec = time.perf_counter() - t1
     t2 = time.perf_counter()
     sc_dist, sc_shift = sc_distance_matrix(enc.sc, enc.sc)
@@ -465,7 +465,7 @@ def run_eval(root: str, sequence: str = "00", protocols=PROTOCOLS, out_dir: str 
     methods = [("recnet", rec_mats, yaw, threshold)]
     if fused is not None:  # the files' place codes (quantized Scan Context) fused with the latent descriptor
         methods.append(("recnet+place", fused, fyaw, threshold))
-    methods.append(("place", *_place_matrices(places, masks), threshold))  # as frames without a latent rank
+    methods.append(("place", *place_matrices(places, masks), threshold))  # as frames without a latent rank
     report = {
         "dataset": os.path.abspath(root), "sequence": sequence, "scans": n,
         "duration_s": float(enc.times.max() - enc.times.min()) if n else 0.0,

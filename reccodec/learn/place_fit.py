@@ -32,8 +32,8 @@ def _collect(root: str, prefilter: int = 48):
     pos = enc.poses[:, :3, 3]
     D = np.linalg.norm(pos[:, None] - pos[None], axis=2)
     masks = {p: P.protocol_mask(p, enc.times, enc.frames, 20.0, 30.0, 100) for p in P.PROTOCOLS}
-    _, _, _, _, (fused, _, _, sim, cos) = P._recnet_matrices(enc, model, masks, prefilter, places=places)
-    place_only, _ = P._place_matrices(places, masks)
+    _, _, _, _, (fused, _, _, sim, cos) = P.recnet_matrices(enc, model, masks, prefilter, places=places)
+    place_only, _ = P.place_matrices(places, masks)
     fused_c = {p: m > -2.0 for p, m in fused.items()}  # reranked: ĉ ∈ [0, 1]; the rest pf − 4 or −inf
     place_c = {p: np.isfinite(m) for p, m in place_only.items()}
     return D, masks, sim, cos, fused_c, place_c
