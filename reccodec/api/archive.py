@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from typing import Iterator
 
 import numpy as np
@@ -184,7 +185,7 @@ class Archive:
 
     def search(self, query, k: int = 5, exclude_self: bool = True) -> list:
         """The ``k`` frames most like ``query`` (best first, as :class:`reccodec.search.Match`:
-        ``index``, ``score``, ``yaw_deg``, ``distance_m``): from the descriptors in the headers
+        ``index`` (the frame number), ``score``, ``yaw_deg``, ``distance_m``): from the descriptors in the headers
         alone, the fused RecNet latent + place code where the frames have latents, the place
         code otherwise. ``query``: a frame index of this archive (left out of the candidates
         with ``exclude_self``), a :class:`~reccodec.Cloud` or an N×3 array."""
@@ -192,11 +193,13 @@ class Archive:
 
         if isinstance(query, (int, np.integer)):
             i = self._index(query)
-            return search_frame(self.path, i, [self.path], k=k, exclude=None if exclude_self else set())
-        xyz = query.xyz if isinstance(query, Cloud) else np.asarray(query)
-        if xyz.ndim != 2 or xyz.shape[1] < 3:
-            raise InputError(f"a query is a frame index, a Cloud or an N×3 array, not shape {xyz.shape}")
-        return search_points(xyz[:, :3], [self.path], k=k)
+            found = search_frame(self.path, i, [self.path], k=k, exclude=None if exclude_self else set())
+        else:
+            xyz = query.xyz if isinstance(query, Cloud) else np.asarray(query)
+            if xyz.ndim != 2 or xyz.shape[1] < 3:
+                raise InputError(f"a query is a frame index, a Cloud or an N×3 array, not shape {xyz.shape}")
+            found = search_points(xyz[:, :3], [self.path], k=k)
+        return [replace(m, index=m.entry.frame) for m in found]  # frame numbers of this archive
 
     def merge(self, voxel: float | None = None, frames: str | None = None) -> Cloud:
         """Every frame (or the ``frames`` slice, ``"100:200"``) decoded and moved by its pose into
