@@ -163,7 +163,28 @@ def test_one_line_is_defined_once():
 
 def test_varints_are_defined_once():
     defs = _functions(lambda n: "varint" in n.lower() or "leb128" in n.lower())
-    assert defs == [("reccodec.codecs.varint", "read_varint"), ("reccodec.codecs.varint", "write_varint")]
+    assert sorted(defs) == [("reccodec.codecs.varint", f) for f in ("read_varint", "read_varints", "write_varint", "write_varints")]
+
+
+def test_varint_arrays_match_one_at_a_time():
+    import numpy as np
+
+    from reccodec.codecs.varint import VarintError, read_varint, read_varints, write_varint, write_varints
+
+    rng = np.random.default_rng(1)
+    vals = np.concatenate([rng.integers(0, 1 << 34, 500), [0, 127, 128, 1 << 21], rng.integers(0, 300, 50)])
+    blob = write_varints(vals)
+    assert blob == b"".join(write_varint(int(v)) for v in vals)
+    out, end = read_varints(blob + b"tail", 0, len(vals))
+    assert end == len(blob) and np.array_equal(out, vals)
+    long_form = write_varint(5)[:0] + bytes([0x85, 0x80, 0x80, 0x80, 0x80, 0x00])  # 6 bytes: the one-at-a-time path
+    assert read_varints(long_form, 0, 1)[0].tolist() == [5] == [read_varint(long_form, 0)[0]]
+    import pytest
+
+    with pytest.raises(VarintError, match="truncated"):
+        read_varints(blob[:-1], 0, len(vals))
+    with pytest.raises(VarintError, match="too large"):
+        read_varints(write_varint(1 << 41), 0, 1)
 
 
 def test_thread_control_lives_in_threads():

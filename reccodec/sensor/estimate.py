@@ -46,20 +46,27 @@ def get_sensor(spec: "str | Sensor | dict", points: np.ndarray | None = None, ri
     raise SensorError(f"unknown sensor {spec!r}; choose one of: auto, {', '.join(PRESETS)}")
 
 
+def quick_preset(points: np.ndarray, ring: np.ndarray | None = None):
+    """(preset name, fit) when a fit on a subsample of ``points`` agrees with a preset's table,
+    else (None, that fit or None)."""
+    k = _quick_stride(points)
+    if k < 2:
+        return None, None
+    try:
+        quick = fit_lasers(points, ring, stride=k)
+    except SensorError:
+        return None, None
+    return matching_preset(quick), quick
+
+
 def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Sensor:
     """The sensor of a cloud: a preset whose table agrees with the fit, else the fitted table
     with one range-image row per laser, else (no rings found) uniform rows over the FOV."""
     # a fit on every k-th point decides most scans (a preset agrees); the full fit runs only
     # when none does, since then its table becomes the sensor
-    k = _quick_stride(points)
-    if k >= 2:
-        try:
-            quick = fit_lasers(points, ring, stride=k)
-        except SensorError:
-            quick = None
-        match = matching_preset(quick) if quick is not None else None
-        if match is not None:
-            return _preset(PRESETS[match], quick.summary())
+    match, quick = quick_preset(points, ring)
+    if match is not None:
+        return _preset(PRESETS[match], quick.summary())
     try:
         fit = fit_lasers(points, ring)
     except SensorError as exc:
@@ -83,15 +90,9 @@ def estimate_table(points: np.ndarray, ring: np.ndarray | None = None) -> LaserT
     """The laser table of a cloud that comes without one (the ``points`` codec's case): a
     preset's where the fitted rings agree with it, else the fitted table whatever its share;
     None where no rings are found."""
-    k = _quick_stride(points)
-    if k >= 2:
-        try:
-            quick = fit_lasers(points, ring, stride=k)
-        except SensorError:
-            quick = None
-        match = matching_preset(quick) if quick is not None else None
-        if match is not None:
-            return PRESETS[match].lasers
+    match, _ = quick_preset(points, ring)
+    if match is not None:
+        return PRESETS[match].lasers
     try:
         fit = fit_lasers(points, ring)
     except SensorError:

@@ -16,7 +16,7 @@ import zstandard
 
 from ...errors import CodecError
 from ...numeric import median_int
-from ..varint import read_varint, write_varint
+from ..varint import read_varint, read_varints, write_varint, write_varints
 from . import core, fallback, intensity as inten
 from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
@@ -67,42 +67,13 @@ def _pack_lasers(eq, oq, pq, counts) -> bytes:
     v = np.stack([de, do, np.asarray(pq, np.int64), np.asarray(counts, np.int64)], axis=1).astype(np.int64)
     z = v.copy()
     z[:, :3] = zigzag(v[:, :3])
-    z = z.ravel().astype(np.uint64)
-    nb = np.ones(len(z), np.int64)  # 7-bit groups per varint
-    t = z >> np.uint64(7)
-    while t.any():
-        nb += t > 0
-        t >>= np.uint64(7)
-    which = np.repeat(np.arange(len(z)), nb)
-    k = np.arange(len(which)) - np.repeat(np.cumsum(nb) - nb, nb)
-    b = (z[which] >> (7 * k).astype(np.uint64)) & np.uint64(0x7F)
-    b |= np.where(k < nb[which] - 1, np.uint64(0x80), np.uint64(0))
-    return b.astype(np.uint8).tobytes()
+    return write_varints(z)
 
 
 def _unpack_lasers(buf: bytes, pos: int, L: int):
-    m = 4 * L
-    a = np.frombuffer(buf, np.uint8, count=min(len(buf) - pos, 5 * m), offset=pos) if pos < len(buf) else np.zeros(0, np.uint8)
-    ends = np.flatnonzero(a < 0x80)[:m]
-    starts = np.concatenate([[0], ends[:-1] + 1]) if len(ends) else ends
-    if len(ends) < m or (ends - starts).max(initial=0) >= 5:
-        return _unpack_lasers_slow(buf, pos, L)  # truncated or long (non-canonical) varints
-    k = np.arange(ends[-1] + 1 if m else 0) - np.repeat(starts, ends - starts + 1)
-    g = (a[: len(k)].astype(np.int64) & 0x7F) << (7 * k)
-    u = np.add.reduceat(g, starts) if m else np.zeros(0, np.int64)  # below 2^35
+    u, pos = read_varints(buf, pos, 4 * L, max_bits=40, error=CodingError, too_large="bad laser table")
     vals = u.reshape(L, 4)
     vals[:, :3] = unzigzag(vals[:, :3])
-    return np.cumsum(vals[:, 0]), np.cumsum(vals[:, 1]), vals[:, 2], vals[:, 3], pos + (int(ends[-1]) + 1 if m else 0)
-
-
-def _unpack_lasers_slow(buf: bytes, pos: int, L: int):
-    vals = np.zeros((L, 4), np.int64)
-    for i in range(L):
-        for j in range(4):
-            v, pos = read_varint(buf, pos, error=CodingError)
-            if v >= 1 << 40:
-                raise CodingError("bad laser table")
-            vals[i, j] = (v >> 1) ^ -(v & 1) if j < 3 else v
     return np.cumsum(vals[:, 0]), np.cumsum(vals[:, 1]), vals[:, 2], vals[:, 3], pos
 
 
