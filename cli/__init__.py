@@ -26,6 +26,22 @@ from .serve_cmd import send_cmd, serve_cmd
 def main(ctx: click.Context) -> None:
     """reccodec: compress LiDAR scans into small, searchable .rec files."""
     keep_freed_memory()  # codec and search temporaries stay in the heap between calls (reccodec.runtime)
+    _one_line_warnings()
+
+
+def _one_line_warnings() -> None:
+    """The library's warnings (a slow pure-Python core, …) as one ``reccodec: warning:`` line each."""
+    import warnings
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if category.__module__.startswith("reccodec"):
+            click.echo(f"reccodec: warning: {message}", err=True)
+        else:
+            default(message, category, filename, lineno, file, line)
+
+    default = warnings.showwarning
+    if getattr(default, "__name__", "") != "show":
+        warnings.showwarning = show
 
 
 main.add_command(compress_cmd)

@@ -62,6 +62,25 @@ def compiled() -> bool:
     return _LIB is not None
 
 
+class SlowCoreWarning(UserWarning):
+    """The ``points`` codec runs its pure-Python reference: the compiled core was not built."""
+
+
+_WARNED = [False]
+SLOW_CORE_MESSAGE = ("the points codec's compiled core is not built (no C compiler at install?): points runs about "
+                     "100x slower in pure Python, with the same bytes; install a C compiler and reinstall reccodec")
+
+
+def warn_if_slow() -> None:
+    """Warn once per process (:class:`SlowCoreWarning`) when the pure-Python reference stands in
+    for the compiled core."""
+    if _LIB is None and not _WARNED[0]:
+        _WARNED[0] = True
+        import warnings
+
+        warnings.warn(SLOW_CORE_MESSAGE, SlowCoreWarning, stacklevel=3)
+
+
 def _ptr(a):
     return None if a is None else a.ctypes.data
 
@@ -76,6 +95,8 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
     K = None if K is None else _i64(K)
     Krest = None if Krest is None else _i64(Krest)
     if _LIB is None or python:
+        if not python:
+            warn_if_slow()
         return _py_run(True, counts, dtyp, treset, c, R, X, Y, K, Krest)
     nv = len(c) * (5 if K is not None else 4) + (0 if Krest is None else len(Krest))
     for cap in (2 * nv + 4096, 100 * nv + 4096):
@@ -97,6 +118,8 @@ def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, 
     K = np.zeros(nr, np.int64) if has_k else None
     Kr = np.zeros(nrest, np.int64) if has_k else None
     if _LIB is None or python:
+        if not python:
+            warn_if_slow()
         _py_run(False, counts, dtyp, treset, c, R, X, Y, K, Kr, buf)
     else:
         src = np.frombuffer(buf, np.uint8) if len(buf) else np.zeros(1, np.uint8)
