@@ -123,8 +123,9 @@ def test_first_look_on_a_subsample_agrees_with_the_full_fit(kitti):
     assert s.name == "kitti-hdl64" and "fitted on 1 in" in s.description
     xyz, _ = spin(NONUNIFORM_128, columns=1024)  # 128 beams: the first look must keep its rings apart
     assert "fitted on 1 in" not in estimate_sensor(xyz).description
-    with pytest.raises(SensorError):  # no clustering on a first look
-        fit_lasers(xyz[np.random.default_rng(0).permutation(len(xyz))], stride=4)
+    # an unordered cloud's first look clusters the elevation histogram of its subsample
+    look = fit_lasers(xyz[np.random.default_rng(0).permutation(len(xyz))], stride=4)
+    assert look.method == "clustering" and "fitted on 1 in 4 points" in look.notes
 
 
 @pytest.mark.parametrize("where", ["appended", "interleaved"])

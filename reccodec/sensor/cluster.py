@@ -1,5 +1,14 @@
-"""``--sensor auto`` without ring ids: rings from the elevation histogram of an unordered cloud,
-after searching the tilt that makes it sharpest."""
+"""``--sensor auto`` without ring ids: rings from the peaks of the elevation histogram of an
+unordered cloud.
+
+A spinning LiDAR's elevation histogram has one peak per laser. It is taken on a subsample of
+:data:`PEAK_POINTS` points, once per origin height in :data:`ORIGINS` (a laser mounted above the
+sensor origin smears its near returns upwards; seen from its own height its peak is sharp), and
+every elevation takes the origin whose histogram is sharpest there. A tilted mount shifts the
+fan by ``a·sin φ + b·cos φ`` in azimuth φ: the shift of each azimuth sector's coarse histogram
+against the whole cloud's gives it, and it is removed before the peaks are taken. The peaks'
+table then labels the points for :func:`.refine.refine_rings` (cones, offsets, the exact tilt).
+"""
 
 from __future__ import annotations
 
@@ -7,87 +16,175 @@ import math
 
 import numpy as np
 
-from .lasers import LaserTable, rotate, tilt_matrix
+from .lasers import LaserTable, LaserTableError, rotate, tilt_matrix
 from .refine import SUBSAMPLE, LaserFit, refine_rings, ring_tolerance
 
-__all__ = ["cluster"]
+__all__ = ["cluster", "PEAK_POINTS", "ORIGINS"]
+
+#: Points the histograms are taken on.
+PEAK_POINTS = 4000
+#: Origin heights (metres above the sensor origin) the elevations are seen from.
+ORIGINS = (0.0,)
+#: Histogram bin (degrees).
+BIN = 0.01
+#: Smoothings (degrees) tried; the one that puts the most points on a ring wins.
+SIGMAS = (0.03, 0.06, 0.12, 0.2)
+#: Points the tilt is searched on.
+TILT_POINTS = 4000
+#: Tilts below this (degrees) are left to the cone fit.
+MIN_TILT = 0.2
+#: A peak stands out by this share of its height (its prominence).
+PROMINENCE = 0.3
+#: Points the share of each smoothing's table is measured on.
+SHARE_POINTS = 2000
+#: Histogram weight ~ horizontal range to this power, capped at RANGE_CAP metres (near returns
+#: smear: origin offsets, motion in a de-skewed scan).
+RANGE_POWER, RANGE_CAP = 1.0, 40.0
 
 
-def _elev_hist(el, lo, hi, bin_deg):
-    nb = max(1, int(math.ceil((hi - lo) / bin_deg)))
-    h = np.bincount(np.clip(((el - lo) / bin_deg).astype(np.int64), 0, nb - 1), minlength=nb)
-    return h
+def _smooth(h: np.ndarray, sigma_bins: float) -> np.ndarray:
+    """``h`` (1-D, or rows of a 2-D array) convolved with a Gaussian of ``sigma_bins`` bins."""
+    r = max(1, int(math.ceil(3.0 * sigma_bins)))
+    g = np.exp(-0.5 * (np.arange(-r, r + 1) / max(sigma_bins, 1e-9)) ** 2)
+    g /= g.sum()
+    if h.ndim == 1:
+        return np.convolve(h, g, mode="same") if len(h) >= len(g) else h.astype(np.float64)
+    return np.stack([_smooth(row, sigma_bins) for row in h])
 
 
-def _search_tilt(p, rng_deg=10.0) -> tuple[float, float] | None:
-    """Tilt whose compensation makes the elevation histogram sharpest (coarse to fine)."""
-    sub = p[:: max(1, len(p) // 6000)]
-    rho = np.hypot(sub[:, 0], sub[:, 1])
-    el = np.degrees(np.arctan2(sub[:, 2], rho))
-    phi = np.arctan2(sub[:, 1], sub[:, 0])
+def _find_peaks(y: np.ndarray, prominence: float) -> np.ndarray:
+    """Indices of the local maxima of ``y`` that rise above the deeper of the valleys to their
+    neighbouring maxima by ``prominence`` of their height (lower ones are dropped first, and the
+    valleys taken again, until all stand out)."""
+    d = np.diff(y)
+    pk = np.flatnonzero((np.r_[1.0, d] > 0) & (np.r_[d, -1.0] <= 0) & (y > 0))
+    ok = np.ones(len(pk), dtype=bool)
+    for _ in range(8):
+        if len(pk) < 2:
+            break
+        mins = np.minimum.reduceat(y, pk)  # from each maximum to the next (the last: to the end)
+        left = np.r_[y[: pk[0] + 1].min(), mins[:-1]]
+        base = np.maximum(left, mins)
+        ok = y[pk] - base >= prominence * y[pk]
+        if ok.all():
+            break
+        # a failing maximum lower than a neighbour goes; the valleys are then taken again
+        hy = y[pk]
+        top = hy >= np.maximum(np.r_[hy[1:], 0.0], np.r_[0.0, hy[:-1]])
+        pk, ok = pk[ok | top], ok[ok | top]
+    return pk[ok]
+
+
+def _subsample(p: np.ndarray, m: int) -> np.ndarray:
+    """About ``m`` points of ``p``, the same ones for the same cloud (a fixed draw, so no
+    period of the file's order aliases with it)."""
+    if len(p) <= m:
+        return p
+    return p[np.sort(np.random.default_rng(len(p)).integers(0, len(p), m))]
+
+
+def _search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 10.0):
+    """The tilt (roll, pitch) whose removal lines the sectors' elevation histograms up, or None
+    below :data:`MIN_TILT`: the shift of each sector's coarse histogram against the cloud's, a
+    sinusoid fitted to the shifts, three rounds."""
+    el = np.degrees(np.arctan2(z, rho))
     s, c = np.sin(phi), np.cos(phi)
-    lo, hi = el.min() - rng_deg * 1.5, el.max() + rng_deg * 1.5
-
-    def score(a, b, bin_deg):
-        # elevation after removing a·sin φ + b·cos φ; sharpness = Σ h²
-        out = np.empty(len(a))
-        for i0 in range(0, len(a), 64):
-            E = el[None, :] - a[i0:i0 + 64, None] * s[None] - b[i0:i0 + 64, None] * c[None]
-            nb = int(math.ceil((hi - lo) / bin_deg))
-            k = np.clip(((E - lo) / bin_deg).astype(np.int64), 0, nb - 1) + nb * np.arange(len(E))[:, None]
-            h = np.bincount(k.ravel(), minlength=nb * len(E)).reshape(len(E), nb)
-            out[i0:i0 + 64] = (h.astype(np.float64) ** 2).sum(axis=1)
-        return out
-
-    best = (0.0, 0.0)
-    for half, step, bin_deg in ((rng_deg, 0.5, 0.25), (0.6, 0.1, 0.05), (0.12, 0.02, 0.02)):
-        g = np.arange(-half, half + 1e-9, step)
-        A, B = np.meshgrid(best[0] + g, best[1] + g, indexing="ij")
-        sc = score(A.ravel(), B.ravel(), bin_deg)
-        zero = score(np.zeros(1), np.zeros(1), bin_deg)[0] if best == (0.0, 0.0) else -1
-        i = int(np.argmax(sc))
-        if sc[i] > 1.02 * zero:
-            best = (float(A.ravel()[i]), float(B.ravel()[i]))
-    if math.hypot(*best) < 0.05:
+    sec = np.minimum(((phi + math.pi) / (2 * math.pi) * sectors).astype(np.int64), sectors - 1)
+    cnt = np.bincount(sec, minlength=sectors)
+    if np.count_nonzero(cnt >= 50) < 6:
         return None
-    # apparent a·sin φ + b·cos φ → rotation removing it (first order)
-    return (-best[0], best[1])
+    ms = np.bincount(sec, s, sectors) / np.maximum(cnt, 1)
+    mc = np.bincount(sec, c, sectors) / np.maximum(cnt, 1)
+    coarse = 0.1
+    lo = float(el.min()) - max_deg - 1.0
+    nb = int(math.ceil((float(el.max()) + max_deg + 1.0 - lo) / coarse))
+    nf = 1 << int(math.ceil(math.log2(2 * nb)))
+    lag = np.fft.fftfreq(nf, 1.0 / nf)
+    a = b = 0.0
+    for _ in range(4):
+        e = el - a * s - b * c
+        k = np.clip(((e - lo) / coarse).astype(np.int64), 0, nb - 1)
+        h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
+        h = _smooth(h, 0.3 / coarse)
+        ref = h.sum(axis=0)
+        xc = np.fft.irfft(np.fft.rfft(h, nf, axis=1) * np.conj(np.fft.rfft(ref, nf))[None], nf, axis=1)
+        xc[:, np.abs(lag) > max_deg / coarse] = -np.inf
+        i = np.argmax(xc, axis=1)
+        # parabola through the peak and its neighbours: the shift to a fraction of a bin
+        y0, y1, y2 = (xc[np.arange(sectors), (i + d) % nf] for d in (-1, 0, 1))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = np.where(np.isfinite(y0 + y2) & (y0 - 2 * y1 + y2 < 0), 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), 0.0)
+        shift = (lag[i] + np.clip(frac, -0.5, 0.5)) * coarse
+        w = (cnt >= 50).astype(np.float64)
+        A = np.stack([ms, mc], 1) * w[:, None]
+        sol, *_ = np.linalg.lstsq(A, shift * w, rcond=None)
+        a, b = a + float(sol[0]), b + float(sol[1])
+        if math.hypot(*sol) < 0.02:
+            break
+    if math.hypot(a, b) < MIN_TILT or math.hypot(a, b) > 2 * max_deg:
+        return None
+    # kept only where it sharpens the histogram (a scene's content shifts sectors too)
+    def sharpness(e):
+        h = np.bincount(np.clip(((e - lo) / 0.05).astype(np.int64), 0, int(nb * coarse / 0.05)), minlength=1)
+        return float(np.sum(h.astype(np.float64) ** 2))
+
+    if sharpness(el - a * s - b * c) < 1.1 * sharpness(el):
+        return None
+    return (-a, b)  # apparent a·sin φ + b·cos φ → the rotation removing it (first order)
 
 
-def _peaks(el, sigma, min_count) -> np.ndarray:
-    """Ring elevations: prominent peaks of the elevation histogram smoothed by ``sigma`` deg."""
-    from scipy.ndimage import gaussian_filter1d
-    from scipy.signal import find_peaks
-
-    bin_deg = 0.005
-    lo, hi = float(el.min()) - 0.1, float(el.max()) + 0.1
-    h = _elev_hist(el, lo, hi, bin_deg).astype(np.float64)
-    hs = gaussian_filter1d(h, sigma / bin_deg)
-    pk, prop = find_peaks(hs, prominence=0.0)
+def _histogram_peaks(rho, z, origins, sigma, min_count, w=None):
+    """(elevations, origin heights) of the prominent peaks of the elevation histograms seen from
+    ``origins``, smoothed by ``sigma`` degrees; each elevation from the sharpest origin there."""
+    els = [np.degrees(np.arctan2(z - o, rho)) for o in origins]
+    lo = min(float(e.min()) for e in els) - 0.1
+    hi = max(float(e.max()) for e in els) + 0.1
+    nb = max(3, int(math.ceil((hi - lo) / BIN)))
+    h = np.stack([np.bincount(np.clip(((e - lo) / BIN).astype(np.int64), 0, nb - 1), w, minlength=nb)
+                  for e in els]).astype(np.float64)
+    hs = _smooth(h, sigma / BIN)
+    if len(origins) > 1:
+        sharp = _smooth(hs * hs, max(0.3, 4 * sigma) / BIN)
+        j = np.argmax(sharp, axis=0)
+        comp = hs[j, np.arange(nb)]
+    else:
+        j = np.zeros(nb, dtype=np.int64)
+        comp = hs[0]
+    pk = _find_peaks(comp, PROMINENCE)
     if len(pk) == 0:
-        return np.zeros(0)
-    mass = hs[pk] * math.sqrt(2 * math.pi) * sigma / bin_deg
-    keep = (prop["prominences"] >= 0.5 * hs[pk]) & (mass >= min_count)
-    return np.sort(lo + (pk[keep] + 0.5) * bin_deg)[::-1]
+        return np.zeros(0), np.zeros(0)
+    mass = comp[pk] * math.sqrt(2 * math.pi) * sigma / BIN
+    keep = mass >= min_count
+    pk = pk[keep][::-1]  # top first
+    return lo + (pk + 0.5) * BIN, np.asarray(origins, dtype=np.float64)[j[pk]]
 
 
 def cluster(p) -> LaserFit | None:
-    """Rings of the N×3 cloud ``p`` from its elevation histogram (tilt searched first), at the
+    """Rings of the N×3 cloud ``p`` from its elevation histogram (tilt removed first), at the
     smoothing that puts the most points on a ring; then refined like ring ids. None when fewer
     than four rings stand out. The one elevation clusterer: ``--sensor auto`` and the ``points``
     codec (a cloud with no table) both use it."""
-    tilt = _search_tilt(p)
-    q = rotate(p, tilt_matrix(tilt)) if tilt is not None else p
-    sub = q[:: max(1, len(q) // SUBSAMPLE)]
-    el = np.degrees(np.arctan2(sub[:, 2], np.hypot(sub[:, 0], sub[:, 1])))
-    min_count = max(10, int(3e-4 * len(sub)))
+    p = np.asarray(p, dtype=np.float64)
+    sub = _subsample(p, PEAK_POINTS)
+    rho, z = np.hypot(sub[:, 0], sub[:, 1]), sub[:, 2]
+    t = slice(None, None, max(1, len(sub) // TILT_POINTS))
+    tilt = _search_tilt(rho[t], z[t], np.arctan2(sub[t, 1], sub[t, 0]))
+    if tilt is not None:
+        q = rotate(sub, tilt_matrix(tilt))
+        rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
+    w = np.minimum(rho, RANGE_CAP) ** RANGE_POWER
+    min_count = max(5, int(6e-4 * len(sub))) * float(np.mean(w))
+    test = sub[:: max(1, len(sub) // SHARE_POINTS)]
     best = None
-    for sigma in (0.01, 0.02, 0.04, 0.08, 0.16):
-        c = _peaks(el, sigma, min_count)
+    for sigma in SIGMAS:
+        c, o = _histogram_peaks(rho, z, ORIGINS, sigma, min_count, w)
         if len(c) < 4 or np.any(np.diff(c) >= 0):
             continue
-        table = LaserTable(tuple(c.tolist()), None, 0.2, None)
-        a = table.assign(sub)
+        try:
+            table = LaserTable(tuple(c.tolist()), tuple(o.tolist()) if np.any(o) else None, 0.2, tilt)
+        except LaserTableError:
+            continue
+        a = table.assign(test)
         tol = ring_tolerance(table)
         with np.errstate(invalid="ignore"):
             share = float(np.mean((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)])))
@@ -96,10 +193,11 @@ def cluster(p) -> LaserFit | None:
     if best is None:
         return None
     table = best[1]
-    a = table.assign(q)
+    # label the points refine_rings iterates on (every k-th); it assigns every point at the end
+    k = max(1, len(p) // SUBSAMPLE)
+    a = table.assign(p[::k])
     tol = ring_tolerance(table)
+    lab = np.full(len(p), -1, dtype=np.int64)
     with np.errstate(invalid="ignore"):
-        lab = np.where((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)]), a.row, -1)
+        lab[::k] = np.where((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)]), a.row, -1)
     return refine_rings(p, lab, "clustering", authoritative=False, tilt=tilt, min_pts=max(10, int(3e-4 * len(p))))
-
-

@@ -20,8 +20,8 @@ from .snap import matching_preset, uniform_estimate
 __all__ = ["get_sensor", "estimate_sensor", "estimate_table", "preset_names"]
 
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
-QUICK_POINTS = 8000  # about this many points, in file order, try the presets first
-QUICK_SPAN = 2.0  # degrees of azimuth at most between two of them along a ring
+QUICK_POINTS = 4000  # about this many points, in file order, try the presets first
+QUICK_SPAN = 4.0  # degrees of azimuth at most between two of them along a ring (firing order)
 
 
 def preset_names() -> list[str]:
@@ -68,7 +68,8 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
     if match is not None:
         return _preset(PRESETS[match], quick.summary())
     try:
-        fit = fit_lasers(points, ring)
+        # an unordered cloud's first look is its clustering already; more points add little
+        fit = quick if quick is not None and quick.method == "clustering" else fit_lasers(points, ring)
     except SensorError as exc:
         if "N×3" in str(exc):
             raise
@@ -90,11 +91,11 @@ def estimate_table(points: np.ndarray, ring: np.ndarray | None = None) -> LaserT
     """The laser table of a cloud that comes without one (the ``points`` codec's case): a
     preset's where the fitted rings agree with it, else the fitted table whatever its share;
     None where no rings are found."""
-    match, _ = quick_preset(points, ring)
+    match, quick = quick_preset(points, ring)
     if match is not None:
         return PRESETS[match].lasers
     try:
-        fit = fit_lasers(points, ring)
+        fit = quick if quick is not None and quick.method == "clustering" else fit_lasers(points, ring)
     except SensorError:
         return None
     match = matching_preset(fit)
@@ -102,9 +103,8 @@ def estimate_table(points: np.ndarray, ring: np.ndarray | None = None) -> LaserT
 
 
 def _quick_stride(points) -> int:
-    """Every how many points in file order the first fit looks: about QUICK_POINTS of them, but
-    no more than QUICK_SPAN degrees of azimuth apart along a ring; 1 (no first fit) for a file
-    not in firing order."""
+    """Every how many points in file order the first fit looks: about QUICK_POINTS of them, in
+    a file in firing order no more than QUICK_SPAN degrees of azimuth apart along a ring."""
     xyz = np.asarray(points)
     k = len(xyz) // QUICK_POINTS
     if k < 2 or xyz.ndim != 2 or xyz.shape[1] < 3:
@@ -114,7 +114,7 @@ def _quick_stride(points) -> int:
         d = np.abs(np.diff(np.degrees(np.arctan2(head[:, 1], head[:, 0]))))
     d = d[d < 5.0]
     if len(d) < 0.8 * (len(head) - 1):
-        return 1
+        return k  # no firing order: any k-th point will do
     return max(1, min(k, int(QUICK_SPAN / max(median(d), 1e-6))))
 
 

@@ -29,25 +29,26 @@ __all__ = ["LaserFit", "fit_lasers"]
 def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int = 1) -> LaserFit:
     """Fit a laser table to an N×3 cloud (``ring``: optional per-point laser ids).
 
-    ``stride`` > 1 is a first look: it fits every ``stride``-th valid point in file order only
-    (the firing order survives it; rows of the points left out are −1, and the azimuth step is
-    scaled back), and gives up (SensorError) where the ring field and the file order do not
-    give the rings, or where the sensor is tilted by more than 0.5 deg."""
+    ``stride`` > 1 is a first look: it fits every ``stride``-th point in file order only (the
+    firing order survives it; rows of the points left out are −1, and the azimuth step is
+    scaled back), and gives up (SensorError) where the firing order shows a sensor tilted by
+    more than 0.5 deg."""
     xyz = np.asarray(points)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise SensorError("--sensor auto needs an N×3 point array")
-    xyz = xyz[:, :3].astype(np.float64, copy=False)
-    with np.errstate(invalid="ignore", over="ignore"):
-        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-        r2 = x * x + y * y + z * z
-    ok = np.isfinite(r2) & (r2 > 1e-6)
-    idx = np.flatnonzero(ok)
     stride = max(1, int(stride))
-    if stride > 1:
-        idx = idx[::stride]
+    # a first look reads its points only (the finite test included)
+    look = np.arange(0, len(xyz), stride) if stride > 1 else None
+    sel = xyz[look, :3] if look is not None else xyz[:, :3]
+    with np.errstate(invalid="ignore", over="ignore"):
+        x, y, z = (sel[:, i].astype(np.float64) for i in range(3))
+        r2 = x * x + y * y + z * z
+    idx = np.flatnonzero(np.isfinite(r2) & (r2 > 1e-6))
+    p = np.stack([x[idx], y[idx], z[idx]], axis=1) if len(idx) < len(sel) else np.stack([x, y, z], axis=1)
+    if look is not None:
+        idx = look[idx]
     if len(idx) < MIN_POINTS:
         raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
-    p = xyz if len(idx) == len(xyz) else xyz[idx]
     notes: list[str] = []
     fit = None
     if ring is not None:
@@ -57,13 +58,14 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int =
             if fit is None or fit.share < 0.5:
                 notes.append("ring field inconsistent with elevations, ignored")
                 fit = None
+    gave_up = False
     if fit is None:
-        labels, how = _labels_from_order(p, idx)
+        labels, how = _labels_from_order(p, idx, 5.0 * stride ** 0.5 if stride > 1 else 5.0)
         if labels is not None:
             fit = refine_rings(p, labels, how)
             tilted = fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5
             if tilted and stride > 1:
-                fit = None
+                fit, gave_up = None, True
             elif tilted:
                 # a tilted sensor: cut the turns again with the tilt removed
                 tilt = fit.table.tilt
@@ -71,7 +73,7 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int =
                 fit = None if labels is None else refine_rings(p, labels, how, tilt=tilt)
             if fit is not None and fit.share < 0.5:
                 fit = None
-    if fit is None and stride == 1:
+    if fit is None and not gave_up:
         fit = cluster(p)
     if fit is None:
         raise SensorError("--sensor auto found no laser rings in this cloud")
@@ -106,11 +108,12 @@ def _labels_from_field(ring, idx, n, notes) -> np.ndarray | None:
     return iv
 
 
-def _labels_from_order(p, idx) -> tuple[np.ndarray | None, str]:
-    """Ring ids from the file order: ring after ring (azimuth wraps), or column after column."""
+def _labels_from_order(p, idx, gap: float = 5.0) -> tuple[np.ndarray | None, str]:
+    """Ring ids from the file order: ring after ring (azimuth wraps), or column after column;
+    consecutive points of a ring lie within ``gap`` degrees of azimuth."""
     phi = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
     d = np.diff(phi)
-    cont = np.abs(d) < 5.0
+    cont = np.abs(d) < gap
     if len(d) and np.mean(cont) > 0.8:
         s = 1.0 if median(d[cont]) >= 0 else -1.0
         sd = s * d

@@ -50,6 +50,7 @@ def matching_preset(fit: LaserFit) -> str | None:
 
 
 _STANDARD_ROWS = (16, 32, 64, 128)
+COUNT_POINTS = 16000  # about this many points count the rings
 
 
 def uniform_estimate(points: np.ndarray, why: str) -> Sensor:
@@ -59,7 +60,9 @@ def uniform_estimate(points: np.ndarray, why: str) -> Sensor:
     FOV spans the 0.05 % to 99.95 % elevation quantiles padded by half a row; a preset with
     that row count whose FOV agrees is used instead.
     """
-    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    xyz = np.asarray(points)
+    k = max(1, len(xyz) // COUNT_POINTS)  # rings are counted on every k-th point, in k times wider slices
+    xyz = xyz[::k, :3].astype(np.float64)
     xyz = xyz[np.isfinite(xyz).all(axis=1)]
     r = np.linalg.norm(xyz, axis=1)
     xyz, r = xyz[r > 1e-3], r[r > 1e-3]
@@ -72,7 +75,7 @@ def uniform_estimate(points: np.ndarray, why: str) -> Sensor:
         return Sensor("auto", round(min(hi, 90.0), 2), round(max(lo, -90.0), 2), 64, 1024,
                       description=f"{len(r)} points, too few to fit lasers; uniform 64 rows over {lo:+.2f}..{hi:+.2f} deg")
     lo, hi = np.quantile(elev, [0.0005, 0.9995])
-    rows = _count_rings(xyz, elev)
+    rows = _count_rings(xyz, elev, 0.5 * k)
     rows = min(_STANDARD_ROWS, key=lambda n: abs(math.log(n / max(rows, 1))))
     pad = 0.5 * (hi - lo) / max(rows - 1, 1)
     fov_up, fov_down = min(round(float(hi + pad), 2), 90.0), max(round(float(lo - pad), 2), -90.0)
@@ -92,10 +95,10 @@ def uniform_estimate(points: np.ndarray, why: str) -> Sensor:
     return Sensor("auto", fov_up, fov_down, rows, width, description=desc)
 
 
-def _count_rings(xyz: np.ndarray, elev: np.ndarray) -> int:
-    """Distinct elevations (gaps over 0.2 deg) inside 0.5-degree azimuth slices, 95th percentile."""
+def _count_rings(xyz: np.ndarray, elev: np.ndarray, width: float = 0.5) -> int:
+    """Distinct elevations (gaps over 0.2 deg) inside ``width``-degree azimuth slices, 95th percentile."""
     az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
-    sl = np.floor((az + 180.0) / 0.5).astype(np.int64)
+    sl = np.floor((az + 180.0) / width).astype(np.int64)
     order = np.lexsort((elev, sl))
     s, e = sl[order], elev[order]
     new = np.ones(len(e), dtype=bool)
