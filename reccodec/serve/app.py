@@ -9,11 +9,16 @@ only once durable. The committer also writes the archive index when appends paus
 from __future__ import annotations
 
 import asyncio
+import base64
+import collections
 import gc
+import hashlib
 import hmac
+import math
 import multiprocessing
 import os
 import time
+from array import array
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -24,13 +29,18 @@ from .. import container
 from ..errors import RecError
 from ..search.database import DEFAULT_PREFILTER
 from .frames import Rejected, check_decodes, frame_latent, parse_upload
-from .store import MapStore
+from .store import MapStore, header_meta
 
-__all__ = ["make_app", "PeerConfig", "ThreadedPeer", "DEFAULT_PORT", "HASH_HEADER"]
+__all__ = ["make_app", "PeerConfig", "ThreadedPeer", "DEFAULT_PORT", "HASH_HEADER", "SENDER_HEADER"]
 
 DEFAULT_PORT = 7433
 HASH_HEADER = "X-Rec-Hash"
+SENDER_HEADER = "X-Rec-Sender"
 MAX_K = 100
+MAP_POINTS = 2000  # default and
+MAX_MAP_POINTS = 20_000  # most rows of one GET /map reply (a stride thins longer ranges)
+MAX_SENDERS = 256  # senders tracked by name; later ones count as "other"
+RECENT = 20  # uploads listed by GET /robots
 _STORE = web.AppKey("store", MapStore)
 _STATE = web.AppKey("state", object)
 
@@ -121,6 +131,7 @@ class _State:
         self.cpu = ThreadPoolExecutor(2, thread_name_prefix="rec-verify")
         self.started = time.time()
         self.rejected = 0
+        self.page = _PageState()
 
 
 def make_app(store: MapStore, cfg: PeerConfig | None = None) -> web.Application:
@@ -135,6 +146,10 @@ def make_app(store: MapStore, cfg: PeerConfig | None = None) -> web.Application:
     app.router.add_post("/query", query)
     app.router.add_get("/status", status)
     app.router.add_get("/wanted", wanted)
+    app.router.add_get("/query", query_stored)
+    app.router.add_get("/map", map_rows)
+    app.router.add_get("/robots", robots)
+    app.router.add_get("/", page)
     app.on_startup.append(_start)
     app.on_cleanup.append(_stop)
     return app
@@ -161,11 +176,11 @@ async def _guard(request: web.Request, handler):
     """Token check, and every failure as a 4xx with a one-line JSON ``error``."""
     st = request.app[_STATE]
     token = st.cfg.token
-    if token is not None:
-        got = request.headers.get("Authorization", "")
-        if got[:7].lower() != "bearer " or not hmac.compare_digest(got[7:].strip().encode(), token.encode()):
-            st.rejected += 1
-            return _error(401, "missing or bad token (send Authorization: Bearer TOKEN)")
+    if token is not None and not _authorized(request, token):
+        st.rejected += 1
+        if request.path == "/" and request.method in ("GET", "HEAD"):
+            return _page_unauthorized()
+        return _error(401, "missing or bad token (send Authorization: Bearer TOKEN)")
     length = request.content_length
     if length is not None and length > st.cfg.max_body:
         st.rejected += 1
@@ -189,6 +204,18 @@ async def _guard(request: web.Request, handler):
         return _error(503, f"cannot write the map ({exc.strerror or type(exc).__name__}); retry later")
     except Exception as exc:  # a bug: still one line, and the server stays up
         return _error(500, f"internal error: {type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}")
+
+
+def _authorized(request: web.Request, token: str) -> bool:
+    """``Authorization: Bearer TOKEN``; the page itself (``GET /`` only) also takes ``?token=``,
+    since a browser cannot send a header when it opens an address."""
+    want = token.encode()
+    got = request.headers.get("Authorization", "")
+    if got[:7].lower() == "bearer " and hmac.compare_digest(got[7:].strip().encode(), want):
+        return True
+    if request.path == "/" and request.method in ("GET", "HEAD") and "token" in request.query:
+        return hmac.compare_digest(request.query["token"].encode(), want)
+    return False
 
 
 async def _body(request: web.Request) -> bytes:
@@ -257,6 +284,17 @@ async def _check_decodes(st: "_State", data: bytes) -> None:
 
 
 async def post_frame(request: web.Request) -> web.Response:
+    st = request.app[_STATE]
+    sid = st.page.contact(request)
+    try:
+        resp = await _post_frame(request, sid)
+    except BaseException as exc:
+        st.page.refused(sid, exc)
+        raise
+    return resp
+
+
+async def _post_frame(request: web.Request, sid: int) -> web.Response:
     store, st = request.app[_STORE], request.app[_STATE]
     data = await _body(request)
     loop = asyncio.get_running_loop()
@@ -265,7 +303,13 @@ async def post_frame(request: web.Request) -> web.Response:
     rec = store.by_hash.get(up.hash)
     if st.cfg.verify_decode and not up.header_only and (rec is None or rec.index is None):
         await _check_decodes(st, data)  # a frame already stored whole was checked when it came
-    reply = await st.committer.submit(up)
+    st.page.pending.setdefault(up.hash, sid)
+    try:
+        reply = await st.committer.submit(up)
+    finally:
+        if st.page.pending.get(up.hash) == sid:
+            del st.page.pending[up.hash]
+    st.page.stored(store, sid, up, reply, len(data))
     reply["payload_wanted"] = False
     if not reply["payload"]:
         reply["payload_wanted"], why = _want_payload(store, st.cfg, up.hash, reply["duplicate"])
@@ -363,6 +407,17 @@ async def query(request: web.Request) -> web.Response:
         cand[own.pos] = False
     matches = store.db.search(q, k=k, prefilter=pre, candidates=cand)
     t2 = time.perf_counter()
+    return web.json_response({
+        "model": {"id": store.model.id, "sha256": store.model.sha256},
+        "database": {"frames": len(store.db)},
+        "settings": {"k": k, "prefilter": pre, "rolls": used, "query": "header" if up.header_only else "frame",
+                     "yaw_convention": "query heading relative to the candidate, degrees, counter-clockwise"},
+        "encode_ms": round((t1 - t0) * 1e3, 2), "search_ms": round((t2 - t1) * 1e3, 2),
+        "results": _result_rows(store, st, matches),
+    })
+
+
+def _result_rows(store: MapStore, st: "_State", matches) -> list[dict]:
     rows = []
     for r, mt in enumerate(matches):
         rec = store.record_at(mt.index)
@@ -371,13 +426,46 @@ async def query(request: web.Request) -> web.Response:
         rows.append(dict(rec.summary(), rank=r + 1, score=round(float(mt.score), 6),
                          yaw_deg=round(float(mt.yaw_deg), 2), prefilter=round(float(mt.prefilter), 6),
                          distance_m=None if mt.distance_m is None else round(float(mt.distance_m), 3)))
+    return rows
+
+
+async def query_stored(request: web.Request) -> web.Response:
+    """``GET /query?frame=i``: the map ranked against stored frame ``i``'s own latent (one roll),
+    frame ``i`` left out."""
+    from ..search.encode import query_from_latent
+
+    store, st = request.app[_STORE], request.app[_STATE]
+    if "frame" not in request.query:
+        raise Rejected(400, "give frame=INDEX (a stored frame), or POST a query frame")
+    i = _int_param(request, "frame", 0, 0, 1 << 62)
+    k = _int_param(request, "k", 5, 1, MAX_K)
+    pre = _int_param(request, "prefilter", DEFAULT_PREFILTER, 0, 1_000_000)
+    if not i < len(store.frames):
+        raise Rejected(404, f"no frame {i} (the map has {len(store.frames)})")
+    rec = store.frames[i]
+    if store.db is None or rec.pos < 0:
+        raise Rejected(422, f"frame {i} carries no latent descriptor; a peer ranks latents only")
+    pos, db = rec.pos, store.db
+
+    def build():
+        _, pose, ts, _ = rec.meta()
+        return query_from_latent(store.model, store._latent(pos), pose=pose, timestamp=ts, label=f"frame {i}",
+                                 place=db.place_of(pos) if db.has_places else None)
+
+    t0 = time.perf_counter()
+    q = await asyncio.get_running_loop().run_in_executor(st.cpu, build)
+    t1 = time.perf_counter()
+    cand = np.ones(len(db), bool)
+    cand[pos] = False
+    matches = db.search(q, k=k, prefilter=pre, candidates=cand) if len(db) > 1 else []
+    t2 = time.perf_counter()
     return web.json_response({
         "model": {"id": store.model.id, "sha256": store.model.sha256},
-        "database": {"frames": len(store.db)},
-        "settings": {"k": k, "prefilter": pre, "rolls": used, "query": "header" if up.header_only else "frame",
+        "database": {"frames": len(db)},
+        "settings": {"k": k, "prefilter": pre, "rolls": 1, "query": f"frame {i}",
                      "yaw_convention": "query heading relative to the candidate, degrees, counter-clockwise"},
         "encode_ms": round((t1 - t0) * 1e3, 2), "search_ms": round((t2 - t1) * 1e3, 2),
-        "results": rows,
+        "results": _result_rows(store, st, matches),
     })
 
 
@@ -437,6 +525,208 @@ async def status(request: web.Request) -> web.Response:
 async def wanted(request: web.Request) -> web.Response:
     store = request.app[_STORE]
     return web.json_response({"wanted": sorted(store.wanted)})
+
+# ---------------------------------------------------------------------- the page and its data
+class _Sender:
+    __slots__ = ("name", "address", "first", "last", "uploads", "frames", "headers", "duplicates", "refused",
+                 "bytes", "last_index")
+
+    def __init__(self, name: str, address: str | None, now: float):
+        self.name, self.address, self.first, self.last = name, address, now, now
+        self.uploads = self.frames = self.headers = self.duplicates = self.refused = self.bytes = 0
+        self.last_index = None
+
+    def row(self) -> dict:
+        return {"name": self.name, "address": self.address, "first_contact": round(self.first, 3),
+                "last_contact": round(self.last, 3), "uploads": self.uploads, "frames": self.frames,
+                "headers_only": self.headers, "duplicates": self.duplicates, "refused": self.refused,
+                "bytes": self.bytes, "last_index": self.last_index}
+
+
+def _sender_name(request: web.Request) -> str:
+    """The ``X-Rec-Sender`` request header (printable, at most 64 characters), else the client's address."""
+    raw = request.headers.get(SENDER_HEADER, "").strip()
+    if raw and len(raw) <= 64 and raw.isprintable():
+        return raw
+    return request.remote or "unknown"
+
+
+class _PageState:
+    """Who uploads (kept in memory since the server started) and the map's per-record summary
+    columns for ``GET /map`` (pose x/y, timestamp, codec, sender: ~19 bytes a record, filled from
+    the upload's parsed header, or once from the stored header for records older than the server)."""
+
+    def __init__(self):
+        self.senders: list[_Sender] = []
+        self.by_name: dict[str, int] = {}
+        self.recent: collections.deque = collections.deque(maxlen=RECENT)
+        self.pending: dict[str, int] = {}  # content hash → sender, while the upload is being committed
+        self.codecs: list[str] = []
+        self.x, self.y, self.t = array("f"), array("f"), array("d")
+        self.codec, self.sender, self.filled = bytearray(), array("h"), bytearray()
+
+    # senders
+    def contact(self, request: web.Request) -> int:
+        name, now = _sender_name(request), time.time()
+        sid = self.by_name.get(name)
+        if sid is None:
+            if len(self.senders) >= MAX_SENDERS:
+                name = "other"
+                sid = self.by_name.get(name)
+            if sid is None:
+                sid = len(self.senders)
+                self.senders.append(_Sender(name, request.remote, now))
+                self.by_name[name] = sid
+        s = self.senders[sid]
+        s.last, s.uploads = now, s.uploads + 1
+        if name != "other":
+            s.address = request.remote
+        return sid
+
+    def refused(self, sid: int, exc: BaseException) -> None:
+        self.senders[sid].refused += 1
+        status = getattr(exc, "status", None)
+        self.recent.append({"time": round(time.time(), 3), "sender": self.senders[sid].name, "outcome": "refused",
+                            "status": status if isinstance(status, int) else None, "index": None, "hash": None})
+
+    def stored(self, store: MapStore, sid: int, up, reply: dict, nbytes: int) -> None:
+        s = self.senders[sid]
+        if reply["duplicate"]:
+            s.duplicates += 1
+            outcome = "duplicate"
+        elif reply["payload"]:
+            s.frames += 1
+            outcome = "frame"
+        else:
+            s.headers += 1
+            outcome = "header"
+        s.bytes += nbytes
+        if reply["index"] is not None:
+            s.last_index = reply["index"]
+        rec = store.by_hash.get(up.hash)
+        if rec is not None:
+            self.grow(len(store.records))
+            if not self.filled[rec.rid]:
+                self.fill(rec.rid, header_meta(up.header))
+            if self.sender[rec.rid] < 0:
+                self.sender[rec.rid] = sid
+        self.recent.append({"time": round(time.time(), 3), "sender": s.name, "outcome": outcome, "status": None,
+                            "index": reply["index"], "hash": up.hash})
+
+    # per-record columns
+    def grow(self, n: int) -> None:
+        k = n - len(self.filled)
+        if k > 0:
+            nan = array("f", [math.nan]) * k
+            self.x.extend(nan)
+            self.y.extend(nan)
+            self.t.extend(array("d", [math.nan]) * k)
+            self.codec.extend(b"\xff" * k)
+            self.sender.extend(array("h", [-1]) * k)
+            self.filled.extend(bytes(k))
+
+    def fill(self, rid: int, meta: tuple) -> None:
+        _, pose, ts, codec = meta
+        if pose is not None:
+            self.x[rid], self.y[rid] = float(pose[0, 3]), float(pose[1, 3])
+        if ts is not None:
+            self.t[rid] = ts
+        if codec not in self.codecs and len(self.codecs) < 255:
+            self.codecs.append(codec)
+        self.codec[rid] = self.codecs.index(codec) if codec in self.codecs else 255
+        self.filled[rid] = 1
+
+    def row(self, store: MapStore, rid: int) -> dict:
+        sid = self.sender[rid]
+        rec = store.records[rid]
+        if sid < 0 and self.pending:
+            sid = self.pending.get(rec.hash, -1)
+        x, y, t, c = self.x[rid], self.y[rid], self.t[rid], self.codec[rid]
+        return {"record": rid, "index": rec.index, "sender": self.senders[sid].name if sid >= 0 else None,
+                "x": None if math.isnan(x) else round(x, 3), "y": None if math.isnan(y) else round(y, 3),
+                "timestamp": None if math.isnan(t) else t, "codec": self.codecs[c] if c < len(self.codecs) else None}
+
+
+async def map_rows(request: web.Request) -> web.Response:
+    """``GET /map?since=r[&points=n]``: header data of records r…, at most n of them (a stride
+    thins a longer range; the newest record is always in). Nothing is decoded."""
+    store, st = request.app[_STORE], request.app[_STATE]
+    since = _int_param(request, "since", 0, 0, 1 << 62)
+    points = _int_param(request, "points", MAP_POINTS, 2, MAX_MAP_POINTS)
+    pg = st.page
+    n = len(store.records)
+    pg.grow(n)
+    lo = min(since, n)
+    stride = max(1, math.ceil((n - lo) / points))
+    rids = list(range(lo, n, stride))
+    if rids and rids[-1] != n - 1:
+        rids[-1] = n - 1  # keeps at most `points` rows
+    todo = [r for r in rids if not pg.filled[r]]
+    if todo:  # records older than this server: their stored headers, read once
+        metas = await asyncio.get_running_loop().run_in_executor(
+            st.cpu, lambda: [store.records[r].meta() for r in todo])
+        for r, m in zip(todo, metas):
+            pg.fill(r, m)
+    return web.json_response({"since": lo, "next": n, "total": n, "frames": len(store.frames), "stride": stride,
+                              "rows": [pg.row(store, r) for r in rids]})
+
+
+async def robots(request: web.Request) -> web.Response:
+    """``GET /robots``: each sender seen since the server started, and the latest uploads."""
+    pg = request.app[_STATE].page
+    return web.json_response({"now": round(time.time(), 3), "robots": [s.row() for s in pg.senders],
+                              "recent": list(reversed(pg.recent))})
+
+
+def _static(name: str) -> str:
+    from importlib.resources import files
+
+    return files(__package__).joinpath("static", name).read_text(encoding="utf-8")
+
+
+def _csp_hash(text: str) -> str:
+    return "'sha256-" + base64.b64encode(hashlib.sha256(text.encode()).digest()).decode() + "'"
+
+
+_PAGES: dict[str, tuple[str, str]] = {}
+
+
+def _page_source(name: str) -> tuple[str, str]:
+    """(HTML, Content-Security-Policy) of a static page; its inline script and style are
+    allowed by hash, and it may fetch from this peer only."""
+    got = _PAGES.get(name)
+    if got is None:
+        import re
+
+        html = _static(name)
+        if "/*APP_JS*/" in html:
+            html = html.replace("/*APP_JS*/", _static("app.js"))
+        scripts = [_csp_hash(m) for m in re.findall(r"<script>(.*?)</script>", html, re.S)]
+        styles = [_csp_hash(m) for m in re.findall(r"<style>(.*?)</style>", html, re.S)]
+        csp = (f"default-src 'none'; script-src {' '.join(scripts) or chr(39) + 'none' + chr(39)}; "
+               f"style-src {' '.join(styles) or chr(39) + 'none' + chr(39)}; connect-src 'self'; img-src 'self' data:; "
+               "base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
+        got = _PAGES[name] = (html, csp)
+    return got
+
+
+def _html(name: str, status: int = 200, **fields: str) -> web.Response:
+    html, csp = _page_source(name)
+    for k, v in fields.items():
+        html = html.replace("{{" + k + "}}", v)
+    return web.Response(text=html, status=status, content_type="text/html", charset="utf-8",
+                        headers={"Content-Security-Policy": csp, "Cache-Control": "no-store",
+                                 "Referrer-Policy": "no-referrer", "X-Content-Type-Options": "nosniff"})
+
+
+def _page_unauthorized() -> web.Response:
+    return _html("locked.html", status=401)
+
+
+async def page(request: web.Request) -> web.Response:
+    """``GET /``: the peer's page (robots, the map from above, recent uploads, search)."""
+    n = len(request.app[_STORE].frames)
+    return _html("index.html", frames=f"{n} frames")
 
 
 def _rss() -> int:
