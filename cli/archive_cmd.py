@@ -43,7 +43,7 @@ def compress_archive(run: Run, files, opts, job, wanted) -> None:
     auto = isinstance(sensor, str) and sensor.strip().lower() == "auto"
     cfg.sensor = archive.resolve_sensor(items, cfg)
     if auto:
-        run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from {items[0].name}, used for every frame)")
+        run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from {items[0].name}; checked on every frame, refitted where its rings disagree)")
     if str(codec).strip().lower() == "auto":
         from reccodec.api import choose_codec
 

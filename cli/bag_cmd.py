@@ -50,7 +50,7 @@ def compress_bag(run: Run, path, opts, job) -> None:
     cfg = batch.EncodeConfig.from_options(opts)
     cfg.sensor, items = batch.peek_sensor(items, cfg)
     if isinstance(sensor, str) and sensor.strip().lower() == "auto":
-        run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from the first scan, used for every frame)")
+        run.info(f"{output}: sensor auto -> {Sensor.from_dict(cfg.sensor).summary()} (from the first scan; checked on every frame, refitted where its rings disagree)")
     if str(codec).strip().lower() == "auto":
         from reccodec.api import choose_codec
 

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -62,3 +64,23 @@ def test_auto_recovers_row_count(name):
 def test_auto_needs_points():
     with pytest.raises(SensorError):
         estimate_sensor(np.zeros((5, 3)))
+
+
+FIXTURE_SCANS = sorted((Path(__file__).resolve().parents[1] / "fixtures").glob("kitti00_*.bin"))
+
+
+@pytest.mark.parametrize("path", FIXTURE_SCANS, ids=lambda p: p.name)
+def test_fit_quality_on_the_kitti_fixtures(path):
+    from reccodec.sensor import fit_lasers
+
+    xyz = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3]
+    # file order: the first look snaps to the preset, and the full fit keeps nearly every point
+    s = estimate_sensor(xyz)
+    assert s.name == "kitti-hdl64" and "fitted on 1 in" in s.description
+    full = fit_lasers(xyz)
+    assert full.method == "firing order" and 62 <= full.rings <= 66 and full.share > 0.96
+    # shuffled: the elevation histogram's peaks (no ring ids, no firing order)
+    shuffled = xyz[np.random.default_rng(0).permutation(len(xyz))]
+    fit = fit_lasers(shuffled)
+    assert fit.method == "clustering" and 45 <= fit.rings <= 90 and fit.share > 0.45, fit.summary()
+    assert estimate_sensor(shuffled).height == 64

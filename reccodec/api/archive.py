@@ -32,7 +32,8 @@ def open_archive(path, mode: str = "r", *, recover: bool = False, options=None, 
 
 class ArchiveWriter:
     """A new archive, one compressed frame per :meth:`append` (the sensor is fitted once, on the
-    first scan, as in :class:`~reccodec.Encoder`). Frames go to ``PATH.part``, renamed to
+    first scan, and checked on every later one, as in :class:`~reccodec.Encoder`; the frames
+    that were refitted to another sensor are listed in the index meta as ``refits``). Frames go to ``PATH.part``, renamed to
     ``PATH`` by :meth:`close`; leaving a ``with`` block by an exception removes the part file,
     so no half-written archive is ever left at ``PATH``."""
 
@@ -67,6 +68,8 @@ class ArchiveWriter:
         frame, _ = unpack_frame(data)
         if not len(self._w):
             self._meta.update(codec=frame.header["codec"], sensor=frame.header["sensor"].get("name"))
+        if self.encoder.refits:
+            self._meta["refits"] = [dict(r) for r in self.encoder.refits]
         hlen = int.from_bytes(data[8:12], "little")
         return self._w.add(frame.header, frame.payload, entry_for(frame.header, hlen, len(data)))
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..cloud import Cloud
-from ..sensor import Sensor
+from ..sensor import Sensor, needs_refit, ring_share
 from .decode import decompress
 from .encode import as_cloud, encode_frame
 from .options import CompressOptions
@@ -15,24 +15,43 @@ class Encoder:
     """Compress a stream of scans from one sensor: ``enc.compress(scan)`` per frame.
 
     With ``sensor="auto"`` the sensor is fitted on the first frame that fits one and reused for
-    the frames after it, so a stream pays for one fit; :meth:`reset` forgets it (a new sensor).
-    ``sensor`` says which sensor the stream is using. Options as :func:`reccodec.compress`.
+    the frames after it, so a stream pays for one fit. Each later frame is checked first: the
+    share of its far points on the sensor's rings (:func:`~reccodec.sensor.ring_share`, a
+    fraction of a millisecond); a frame whose share falls well below the fitted frame's
+    (:func:`~reccodec.sensor.needs_refit`: the sensor changed) gets a fit of its own, which the
+    stream keeps, and ``refits`` lists it as ``{"frame": i, "sensor": name}`` where it gave
+    another sensor. :meth:`reset` forgets the sensor. ``sensor`` says which sensor the stream
+    is using. Options as :func:`reccodec.compress`.
     """
 
     def __init__(self, options: CompressOptions | None = None, **kw):
         self.options = CompressOptions.build(options, **kw)
         self.sensor: Sensor | None = None  # fitted on the first frame (sensor auto)
+        self.fitted_share: float | None = None  # ring_share of the frame it was fitted on
+        self.refits: list[dict] = []
         self.frames = 0
 
     def reset(self) -> None:
         self.sensor = None
+        self.fitted_share = None
 
     def compress(self, cloud, *, intensity=None, attrs=None, source=None, meta=None, return_info=False):
+        c = as_cloud(cloud, intensity, attrs)
+        auto = _is_auto(self.options.sensor)
+        before = self.sensor
+        if auto and before is not None and self.fitted_share is not None and len(c.xyz):
+            if needs_refit(ring_share(before, c.xyz), self.fitted_share):
+                self.sensor = None  # this frame fits its own
         opts = self.options if self.sensor is None else self.options.replace(sensor=self.sensor)
-        data, info = encode_frame(as_cloud(cloud, intensity, attrs), opts, source=source, meta=meta)
-        if self.sensor is None and _is_auto(self.options.sensor) and info.stats.input > info.stats.nonfinite:
-            if info.choice != "no sensor fits the cloud":
+        data, info = encode_frame(c, opts, source=source, meta=meta)
+        if self.sensor is None and auto:
+            if info.stats.input > info.stats.nonfinite and info.choice != "no sensor fits the cloud":
                 self.sensor = info.sensor
+                self.fitted_share = ring_share(self.sensor, c.xyz)
+                if before is not None and self.sensor.to_dict() != before.to_dict():
+                    self.refits.append({"frame": self.frames, "sensor": self.sensor.name})
+            else:
+                self.sensor = before  # nothing to fit on: the stream's sensor stays
         self.frames += 1
         return (data, info) if return_info else data
 

@@ -15,7 +15,7 @@ from .. import container
 from ..container import entry_for, walk_frames
 from ..errors import FormatError, RecError
 from ..numeric import finite_rows
-from .engine import EncodeConfig, cores, dask_stream, encode_item, local_stream
+from .engine import EncodeConfig, SensorTrack, cores, dask_stream, encode_item, local_stream
 
 PART_SUFFIX = ".part"
 
@@ -46,9 +46,11 @@ class Quiet:
 
 
 def resolve_sensor(items: Iterable, cfg: EncodeConfig) -> dict:
-    """The sensor every frame uses: ``auto`` is estimated once, from the first readable scan
-    (of a list; give a stream through :func:`peek_sensor`)."""
-    from ..sensor import get_sensor
+    """The stream's sensor: ``auto`` is estimated once, from the first readable scan (of a list;
+    give a stream through :func:`peek_sensor`), and ``cfg.fitted_share`` set to its
+    :func:`~reccodec.sensor.ring_share` there, so that the later frames are checked against it
+    (and refitted where the check fails)."""
+    from ..sensor import get_sensor, ring_share
 
     if not (isinstance(cfg.sensor, str) and cfg.sensor.strip().lower() == "auto"):
         return get_sensor(cfg.sensor).to_dict()
@@ -60,7 +62,9 @@ def resolve_sensor(items: Iterable, cfg: EncodeConfig) -> dict:
         ok = finite_rows(cloud.xyz)
         ring = cloud.attrs.get("ring")
         if ok.any():
-            return get_sensor("auto", points=cloud.xyz[ok], ring=None if ring is None else ring[ok]).to_dict()
+            s = get_sensor("auto", points=cloud.xyz[ok], ring=None if ring is None else ring[ok])
+            cfg.fitted_share = ring_share(s, cloud.xyz[ok])
+            return s.to_dict()
     return get_sensor("kitti-hdl64").to_dict()
 
 
@@ -77,10 +81,14 @@ def peek_sensor(items: Iterator, cfg: EncodeConfig) -> tuple[dict, Iterator]:
     return sensor, chain(seen, items)
 
 
-def _recover(part: str, items: Iterator, cfg: EncodeConfig) -> tuple[list[dict], int, int, Iterator]:
+def _recover(part: str, items: Iterator, cfg: EncodeConfig,
+             refits: list | None = None) -> tuple[list[dict], int, int, Iterator]:
     """Keep a partial archive's valid prefix: (entries, byte end, inputs done, the inputs left);
-    truncates the rest."""
+    truncates the rest. With a checked sensor (``cfg.fitted_share``) the frames may change
+    sensor: those that did go to ``refits``, and ``cfg.sensor`` becomes the last frame's."""
     entries: list[dict] = []
+    checked = cfg.fitted_share is not None
+    current = cfg.sensor
     end = 0
     pos = 0
     first: tuple[object, dict] | None = None
@@ -98,7 +106,11 @@ def _recover(part: str, items: Iterator, cfg: EncodeConfig) -> tuple[list[dict],
                 pos += 1
                 if cand.name == src.get("name") and cand.frame == fno:
                     break
-            if h["codec"] != cfg.codec or (isinstance(cfg.sensor, dict) and h["sensor"] != cfg.sensor):
+            if checked and h["sensor"] != current:
+                if entries and refits is not None:
+                    refits.append({"frame": len(entries), "sensor": h["sensor"].get("name")})
+                current = h["sensor"]
+            elif h["codec"] != cfg.codec or (isinstance(cfg.sensor, dict) and h["sensor"] != cfg.sensor):
                 raise RecError(f"{part}: was written with another codec or sensor ({h['codec']}, {h['sensor'].get('name')})")
             if first is None:
                 first = (cand, h)
@@ -111,6 +123,8 @@ def _recover(part: str, items: Iterator, cfg: EncodeConfig) -> tuple[list[dict],
             raise RecError(f"{part}: was written with other codec options (e.g. --max-error, --no-latent); "
                            "resume with the same options, or -f to start over")
         f.truncate(end)
+    if checked:
+        cfg.sensor = current
     return entries, end, pos, items
 
 
@@ -166,15 +180,19 @@ def create_archive(
     items = iter(items)
     cfg.sensor, items = peek_sensor(items, cfg)
     entries, offset, done = [], 0, 0
+    refits: list[dict] = []
+    first_sensor = cfg.sensor
     if os.path.exists(part):
         if resume:
-            entries, offset, done, items = _recover(part, items, cfg)
+            entries, offset, done, items = _recover(part, items, cfg, refits)
             report.info(f"{part}: resuming after {len(entries)} valid frames ({offset:,} bytes)")
         elif not force:
             raise RecError(f"{part}: a partial archive exists; --resume continues it, -f starts over")
     elif resume:
         report.info(f"{output}: no partial archive to resume; starting")
-    meta = dict(meta or {}, codec=cfg.codec, sensor=cfg.sensor.get("name"))
+    meta = dict(meta or {}, codec=cfg.codec, sensor=(first_sensor if entries else cfg.sensor).get("name"))
+    track = SensorTrack(cfg, len(entries), report)
+    track.refits = refits
     failed: list = []
     from tqdm import tqdm
 
@@ -185,8 +203,8 @@ def create_archive(
         if not entries:
             f.truncate(0)
         w = container.ArchiveWriter(f, meta, entries, offset)
-        stream = (dask_stream(items, cfg, threads, scheduler) if engine == "dask"
-                  else local_stream(items, cfg, threads))
+        stream = (dask_stream(items, track, threads, scheduler) if engine == "dask"
+                  else local_stream(items, track, threads))
         bar = tqdm(total=total, initial=done, unit="scan", disable=not progress, file=sys.stderr,
                    dynamic_ncols=True, leave=False)
         try:
@@ -213,6 +231,8 @@ def create_archive(
                 f.close()
                 os.unlink(part)
         empty = not len(w)
+        if track.refits:
+            meta["refits"] = [dict(r) for r in track.refits]  # the index's: frames refitted to another sensor
         if not empty:
             w.close()
             f.truncate()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import threading
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import islice
 from typing import Iterable, Iterator
 
@@ -15,7 +15,7 @@ from ..errors import RecError, one_line
 from ..threads import limit_process_threads
 from .inputs import Item
 
-__all__ = ["EncodeConfig", "encode_item", "cores", "local_stream", "dask_stream"]
+__all__ = ["EncodeConfig", "SensorTrack", "encode_item", "cores", "local_stream", "dask_stream"]
 
 
 @dataclass
@@ -27,6 +27,9 @@ class EncodeConfig:
     latent: bool = True
     options: dict = field(default_factory=dict)  # codec options (None values are dropped)
     fmt: str | None = None  # input format override
+    # the stream's sensor was fitted (sensor auto) on a frame with this ring_share: later frames
+    # are checked against it and refitted where it fails (None: the sensor is used as given)
+    fitted_share: float | None = None
 
     @classmethod
     def from_options(cls, opts, fmt: str | None = None) -> "EncodeConfig":
@@ -70,10 +73,30 @@ def _prepare_worker(cfg: EncodeConfig) -> None:
 def encode_item(item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
     """Load and encode one scan (an :class:`Item`, a bag message: anything with ``load(fmt)``
     giving (cloud, source, meta)): (archive-member frame bytes, index entry, warnings)."""
+    return _encode_checked(item, cfg)[:3]
+
+
+def _encode_checked(item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str], tuple | None]:
+    """encode_item, with the stream's sensor check (``cfg.fitted_share``): a frame that fails it
+    is encoded with its own fit, returned last as (sensor dict, its ring_share), else None."""
     from ..api.encode import encode_frame
 
     _prepare_worker(cfg)
     cloud, source, meta = item.load(cfg.fmt)
+    refit = None
+    if cfg.fitted_share is not None and isinstance(cfg.sensor, dict) and len(cloud):
+        from ..numeric import finite_rows
+        from ..sensor import Sensor, get_sensor, needs_refit, ring_share
+
+        if needs_refit(ring_share(Sensor.from_dict(cfg.sensor), cloud.xyz), cfg.fitted_share):
+            ok = finite_rows(cloud.xyz)
+            if ok.any():
+                ring = cloud.attrs.get("ring")
+                own = get_sensor("auto", points=cloud.xyz[ok], ring=None if ring is None else ring[ok])
+                d = own.to_dict()
+                refit = (d, ring_share(own, cloud.xyz))
+                if d != cfg.sensor:
+                    cfg = replace(cfg, sensor=d)
     single, info = encode_frame(cloud, cfg.compress_options(), source=source, meta=meta)
     frame, _ = container.unpack_frame(single)
     data = container.pack_frame(frame.header, frame.payload, FLAG_ARCHIVE_MEMBER)
@@ -83,13 +106,47 @@ def encode_item(item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str]]:
         notes.append(f"dropped {info.stats.nonfinite:,} non-finite (NaN/inf) points")
     if len(cloud) == 0 or info.stats.input == info.stats.nonfinite:
         notes.append("empty cloud; writing an empty frame")
-    return data, entry_for(frame.header, hlen, len(data)), notes
+    return data, entry_for(frame.header, hlen, len(data)), notes, refit
+
+
+class SensorTrack:
+    """The stream's sensor across an archive, decided in input order whatever the workers: each
+    frame is encoded with the config current when it was sent; a result sent with an older one
+    (a refit came in between) is encoded again with the current one, here, so every ``-T``
+    writes the same bytes as ``-T 1``. ``refits``: ``{"frame": i, "sensor": name}`` per frame
+    that changed the sensor; ``frame``: the frames accepted so far."""
+
+    def __init__(self, cfg: EncodeConfig, frame: int = 0, report=None):
+        self.cfg = cfg
+        self.frame = frame
+        self.refits: list[dict] = []
+        self.report = report
+
+    def accept(self, item, res, sent: EncodeConfig):
+        """The result of ``item`` (sent with config ``sent``) as (data, entry, notes) or an error line."""
+        if sent is not self.cfg and sent != self.cfg:
+            res = _encode_safe(item, self.cfg)
+        if isinstance(res, str):
+            return res
+        data, entry, notes, refit = res
+        if refit is not None:
+            changed = refit[0] != self.cfg.sensor
+            self.cfg = replace(self.cfg, sensor=refit[0], fitted_share=refit[1])
+            if changed:
+                self.refits.append({"frame": self.frame, "sensor": refit[0].get("name")})
+                if self.report is not None:
+                    from ..sensor import Sensor
+
+                    self.report.info(f"{getattr(item, 'path', item)}: frame {self.frame}: the rings no longer fit the "
+                                     f"stream's sensor; sensor auto -> {Sensor.from_dict(refit[0]).summary()}")
+        self.frame += 1
+        return data, entry, notes
 
 
 def _encode_safe(item: Item, cfg: EncodeConfig):
-    """encode_item, with project errors returned (as one line) instead of raised."""
+    """_encode_checked, with project errors returned (as one line) instead of raised."""
     try:
-        return encode_item(item, cfg)
+        return _encode_checked(item, cfg)
     except RecError as exc:
         return one_line(exc)
     except MemoryError:
@@ -99,7 +156,15 @@ def _encode_safe(item: Item, cfg: EncodeConfig):
 
 
 def _encode_batch(items: list[Item], cfg: EncodeConfig) -> list:
-    return [_encode_safe(it, cfg) for it in items]
+    """A batch of frames sent with one config: the first refit's config goes on to the next
+    frames (the parent keeps the same order)."""
+    out = []
+    for it in items:
+        r = _encode_safe(it, cfg)
+        out.append((r, cfg))
+        if not isinstance(r, str) and r[3] is not None:
+            cfg = replace(cfg, sensor=r[3][0], fitted_share=r[3][1])
+    return out
 
 
 def cores() -> int:
@@ -110,12 +175,16 @@ def cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def local_stream(items: Iterable, cfg: EncodeConfig, threads: int) -> Iterator[tuple]:
+def local_stream(items: Iterable, cfg: "EncodeConfig | SensorTrack", threads: int) -> Iterator[tuple]:
     """(item, result) in input order; at most ``2·T + 2`` items in flight, so ``items`` may be
-    a stream (a bag's messages) that is never held whole."""
+    a stream (a bag's messages) that is never held whole. ``cfg`` may be a :class:`SensorTrack`
+    (the config of each frame as the track decides it)."""
+    track = cfg if isinstance(cfg, SensorTrack) else SensorTrack(cfg)
+    cfg = track.cfg
     if threads <= 1:
         for it in items:
-            yield it, _encode_safe(it, cfg)
+            sent = track.cfg
+            yield it, track.accept(it, _encode_safe(it, sent), sent)
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -137,21 +206,22 @@ def local_stream(items: Iterable, cfg: EncodeConfig, threads: int) -> Iterator[t
         window = 2 * threads + 2
         try:
             for x in it:
-                pending.append((x, ex.submit(_encode_safe, x, cfg)))
+                pending.append((x, track.cfg, ex.submit(_encode_safe, x, track.cfg)))
                 if len(pending) >= window:
                     break
             while pending:
-                x, fut = pending.popleft()
+                x, sent, fut = pending.popleft()
                 try:
                     res = fut.result()
                 except BrokenProcessPool:
                     raise RecError("a worker process died (out of memory, or killed)") from None
+                res = track.accept(x, res, sent)
                 nxt = next(it, None)
                 if nxt is not None:
-                    pending.append((nxt, ex.submit(_encode_safe, nxt, cfg)))
+                    pending.append((nxt, track.cfg, ex.submit(_encode_safe, nxt, track.cfg)))
                 yield x, res
         finally:
-            for _, f in pending:
+            for *_, f in pending:
                 f.cancel()
 
 
@@ -164,10 +234,11 @@ def _chunks(items: Iterable, n: int) -> Iterator[list]:
         yield b
 
 
-def dask_stream(items: Iterable, cfg: EncodeConfig, workers: int, scheduler: str | None,
+def dask_stream(items: Iterable, cfg: "EncodeConfig | SensorTrack", workers: int, scheduler: str | None,
                 batch: int = 4) -> Iterator[tuple]:
     """(item, result) in input order from a Dask cluster (a LocalCluster without ``scheduler``);
-    batches of ``batch`` frames, two batches per worker in flight."""
+    batches of ``batch`` frames, two batches per worker in flight; ``cfg`` as :func:`local_stream`."""
+    track = cfg if isinstance(cfg, SensorTrack) else SensorTrack(cfg)
     try:
         from distributed import Client, LocalCluster
     except ImportError:
@@ -190,17 +261,18 @@ def dask_stream(items: Iterable, cfg: EncodeConfig, workers: int, scheduler: str
         pending: deque = deque()
         it = _chunks(items, batch)
         for b in it:
-            pending.append((b, client.submit(_encode_batch, b, cfg, pure=False)))
+            pending.append((b, track.cfg, client.submit(_encode_batch, b, track.cfg, pure=False)))
             if len(pending) >= window:
                 break
         while pending:
-            b, fut = pending.popleft()
+            b, _, fut = pending.popleft()
             res = fut.result()
             fut.release()
             nxt = next(it, None)
+            out = [(x, track.accept(x, r, used)) for x, (r, used) in zip(b, res)]
             if nxt is not None:
-                pending.append((nxt, client.submit(_encode_batch, nxt, cfg, pure=False)))
-            yield from zip(b, res)
+                pending.append((nxt, track.cfg, client.submit(_encode_batch, nxt, track.cfg, pure=False)))
+            yield from out
     finally:
         client.close()
         if cluster is not None:

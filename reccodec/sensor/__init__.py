@@ -15,7 +15,7 @@ ring assigner), :mod:`.presets` (data), :mod:`.core` (:class:`Sensor`, :data:`PR
 from __future__ import annotations
 
 from .core import PRESETS, PROJECTION_LASERS, Sensor
-from .estimate import estimate_sensor, estimate_table, get_sensor, preset_names
+from .estimate import estimate_sensor, estimate_table, get_sensor, needs_refit, preset_names, ring_share
 from .fit import fit_lasers
 from .lasers import Assignment, LaserTable, LaserTableError, nearest_lasers, tilt_matrix
 from .presets import HDL64E_TABLE
@@ -28,6 +28,8 @@ __all__ = [
     "estimate_sensor",
     "estimate_table",
     "preset_names",
+    "ring_share",
+    "needs_refit",
     "LaserTable",
     "LaserTableError",
     "LaserFit",

@@ -12,16 +12,21 @@ import numpy as np
 from ..errors import SensorError
 from ..numeric import median
 from .core import PRESETS, Sensor
-from .lasers import LaserTable
+from .lasers import LaserTable, neighbour_gaps, rotate, tilt_matrix
 from .fit import fit_lasers
 from .presets import ALIASES
 from .snap import matching_preset, uniform_estimate
 
-__all__ = ["get_sensor", "estimate_sensor", "estimate_table", "preset_names"]
+__all__ = ["get_sensor", "estimate_sensor", "estimate_table", "preset_names", "ring_share", "needs_refit"]
 
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
 QUICK_POINTS = 4000  # about this many points, in file order, try the presets first
 QUICK_SPAN = 4.0  # degrees of azimuth at most between two of them along a ring (firing order)
+# the once-per-stream check (ring_share): a later frame's far points on the stream's rings
+CHECK_POINTS = 1000  # points looked at
+CHECK_RANGE = 12.0  # metres of horizontal range at least (near returns smear: origin offsets, motion)
+CHECK_TOL = 0.15  # share of a laser's neighbour spacing a point lies within to be on it
+REFIT_RATIO = 0.55  # a frame whose share falls below this share of the fitted frame's is refitted
 
 
 def preset_names() -> list[str]:
@@ -100,6 +105,55 @@ def estimate_table(points: np.ndarray, ring: np.ndarray | None = None) -> LaserT
         return None
     match = matching_preset(fit)
     return PRESETS[match].lasers if match is not None else fit.table
+
+
+def ring_share(sensor: Sensor, points: np.ndarray) -> float:
+    """The share of a cloud's far points (horizontal range over CHECK_RANGE m, where 200 or more
+    of a fixed draw of points are) within CHECK_TOL of the neighbour spacing of a laser of
+    ``sensor``'s table, or inside its FOV for a sensor without one. The once-per-stream check:
+    a few thousand points, a fraction of a millisecond."""
+    from .refine import TOL_MAX, TOL_MIN
+
+    xyz = np.asarray(points)
+    if xyz.ndim != 2 or xyz.shape[1] < 3 or len(xyz) == 0:
+        return 0.0
+    q = xyz[np.random.default_rng(len(xyz)).integers(0, len(xyz), min(len(xyz), 3 * CHECK_POINTS)), :3]
+    q = q.astype(np.float64)
+    q = q[np.isfinite(q).all(axis=1)]
+    rho = np.hypot(q[:, 0], q[:, 1])
+    far = rho > CHECK_RANGE
+    if np.count_nonzero(far) >= 200:
+        q, rho = q[far], rho[far]
+    q, rho = q[:CHECK_POINTS], rho[:CHECK_POINTS]
+    if len(q) == 0:
+        return 0.0
+    t = sensor.lasers
+    if t is None:
+        el = np.degrees(np.arctan2(q[:, 2], rho))
+        return float(np.mean((el <= sensor.fov_up) & (el >= sensor.fov_down)))
+    if t.tilt is not None:
+        q = rotate(q, tilt_matrix(t.tilt))
+        rho = np.hypot(q[:, 0], q[:, 1])
+    # LaserTable.assign's test, lean: the nearest laser by elevation, once more from its origin
+    e = np.asarray(t.elevations, dtype=np.float64)
+    order = np.argsort(-e, kind="stable")
+    e, o = e[order], t.offset_array()[order]
+    mids = 0.5 * (e[::-1][1:] + e[::-1][:-1])
+    tol = np.clip(CHECK_TOL * neighbour_gaps(e), TOL_MIN, TOL_MAX)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = 1.0 / rho
+        el = np.degrees(np.arctan(q[:, 2] * inv))
+        k = len(e) - 1 - np.searchsorted(mids, el)
+        if np.any(o):
+            el = np.degrees(np.arctan((q[:, 2] - o[k]) * inv))
+            k = len(e) - 1 - np.searchsorted(mids, el)
+        return float(np.mean(np.abs(el - e[k]) <= tol[k]))
+
+
+def needs_refit(share: float, fitted: float) -> bool:
+    """Whether a frame whose :func:`ring_share` is ``share`` needs its own fit, the stream's
+    sensor having had ``fitted`` on the frame it was fitted on."""
+    return share < REFIT_RATIO * fitted
 
 
 def _quick_stride(points) -> int:
