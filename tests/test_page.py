@@ -216,8 +216,8 @@ async def _evaluate(ws, expr: str, _ids=iter(range(1, 1 << 30))):
     await ws.send_json({"id": i, "method": "Runtime.evaluate", "params": {"expression": expr, "returnByValue": True}})
     while True:
         msg = await ws.receive_json(timeout=30)
-        if msg.get("id") == i:
-            return msg["result"]["result"].get("value")
+        if msg.get("id") == i:  # None while the page navigates
+            return msg.get("result", {}).get("result", {}).get("value")
 
 
 def _devtools_port(proc: subprocess.Popen, profile: str) -> int:
@@ -235,7 +235,8 @@ def _devtools_port(proc: subprocess.Popen, profile: str) -> int:
 
 
 def test_the_open_page_updates_within_two_seconds_of_an_upload(peer, drives):
-    """A live page (no virtual time): an upload shows within 2 s; the token left the address bar."""
+    """A live page (no virtual time): the token leaves the address bar, a reload still opens the
+    page, and an upload shows within 2 s."""
     import aiohttp
 
     exe = _chromium()
@@ -263,10 +264,17 @@ def test_the_open_page_updates_within_two_seconds_of_an_upload(peer, drives):
                     await wait_for("2 frames", 30)
                     href = await _evaluate(ws, "location.href")
                     assert "token" not in href and href.rstrip("/") == peer.url, href
+                    refused = _status(peer.url)["rejected"]
+                    await _evaluate(ws, "location.reload(), 1")  # the bare address: the tab's kept token opens it
+                    await asyncio.sleep(0.5)
+                    await wait_for("2 frames", 30)
+                    assert "token" not in await _evaluate(ws, "location.href")
+                    assert _status(peer.url)["rejected"] == refused + 1  # the bare reload's 401, then one retry
                     await asyncio.get_running_loop().run_in_executor(
                         None, _upload, peer.url, "robot-b", drives["robot-b"][:1])
                     took = await wait_for("3 frames", 10)
                     assert took < 2.0, f"the page took {took:.2f} s to show the upload"
+                    print(f"the page showed the upload after {took:.2f} s")
                     drawn = await _evaluate(ws, "document.getElementById('map').dataset.drawnPoints")
                     assert drawn == "3"
                     await ws.close()

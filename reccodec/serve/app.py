@@ -287,11 +287,10 @@ async def post_frame(request: web.Request) -> web.Response:
     st = request.app[_STATE]
     sid = st.page.contact(request)
     try:
-        resp = await _post_frame(request, sid)
-    except BaseException as exc:
+        return await _post_frame(request, sid)
+    except Exception as exc:  # answered as a refusal by _guard
         st.page.refused(sid, exc)
         raise
-    return resp
 
 
 async def _post_frame(request: web.Request, sid: int) -> web.Response:
@@ -446,11 +445,12 @@ async def query_stored(request: web.Request) -> web.Response:
     if store.db is None or rec.pos < 0:
         raise Rejected(422, f"frame {i} carries no latent descriptor; a peer ranks latents only")
     pos, db = rec.pos, store.db
+    place = db.place_of(pos) if db.has_places else None
 
-    def build():
+    def build():  # reads the stored header (and a recnet frame's payload) off the event loop
         _, pose, ts, _ = rec.meta()
         return query_from_latent(store.model, store._latent(pos), pose=pose, timestamp=ts, label=f"frame {i}",
-                                 place=db.place_of(pos) if db.has_places else None)
+                                 place=place)
 
     t0 = time.perf_counter()
     q = await asyncio.get_running_loop().run_in_executor(st.cpu, build)
