@@ -18,6 +18,7 @@ from .archive_cmd import list_cmd
 from .evalpr_cmd import evalpr_cmd
 from .query_cmd import query_cmd
 from .serve_cmd import send_cmd, serve_cmd
+from .view_cmd import view_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -56,3 +57,4 @@ main.add_command(query_cmd)
 main.add_command(evalpr_cmd)
 main.add_command(serve_cmd)
 main.add_command(send_cmd)
+main.add_command(view_cmd)
