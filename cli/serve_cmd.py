@@ -134,9 +134,10 @@ async def _serve(db, host, port, token, limit, want, want_score, decode, decoder
 @click.option("--topic", default=None, help="Bags: the PointCloud2 topic (needed when there are several).")
 @click.option("--codec", default="auto", show_default=True, help="Bags: codec for the messages (as for compress).")
 @click.option("--sensor", default="auto", show_default=True, help="Bags: sensor preset or auto.")
+@click.option("--name", default=None, metavar="ROBOT", help="The robot's name on the peer's page (default: this machine's address).")
 @click.option("-q", "--quiet", is_flag=True, help="Only print errors.")
 @click.option("-v", "--verbose", count=True, help="Print the peer's reply per frame.")
-def send_cmd(files, url, header_only, token, retry_for, window, topic, codec, sensor, quiet, verbose):
+def send_cmd(files, url, header_only, token, retry_for, window, topic, codec, sensor, name, quiet, verbose):
     """Stream the frames of .rec FILES (single scans or archives) or ROS bags to a peer.
 
     Bag messages are compressed on the fly, one frame each. A lost connection is retried;
@@ -173,7 +174,7 @@ def send_cmd(files, url, header_only, token, retry_for, window, topic, codec, se
             click.echo(f"{label}: {what}" + (f" as frame {idx}" if idx is not None else "") + wanted, err=True)
 
     try:
-        with Peer(url, token, retry_s=retry_for) as peer:
+        with Peer(url, token, retry_s=retry_for, name=name) as peer:
             st = send_frames(peer, (x for src in sources for x in src), header_only=header_only,
                              on_reply=on_reply, window=window)
     except RecError as exc:

@@ -448,6 +448,15 @@ def test_serve_cli_warns_beyond_localhost_and_send_cli(tmp_path, frames):
         assert r.exit_code == 0 and "2 new, 0 already there" in r.output
         r = CliRunner().invoke(_cli(), ["send", *files, "--to", f"http://127.0.0.1:{port}", "--header-only"])
         assert r.exit_code == 0 and "0 new, 2 already there" in r.output
+        r = CliRunner().invoke(_cli(), ["send", *files, "--to", f"http://127.0.0.1:{port}", "--name", "rover-7"])
+        assert r.exit_code == 0
+        import json
+        import urllib.request
+
+        robots = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/robots", timeout=10).read())
+        assert "rover-7" in json.dumps(robots)
+        r = CliRunner().invoke(_cli(), ["send", *files, "--to", f"http://127.0.0.1:{port}", "--name", "a\tb"])
+        assert r.exit_code == 1 and "--name must be" in r.output and "Traceback" not in r.output
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=60)

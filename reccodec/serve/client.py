@@ -43,13 +43,16 @@ def frame_hash(frame: bytes) -> str:
 
 
 class Peer:
-    def __init__(self, url: str, token: str | None = None, timeout: float = 30.0, retry_s: float = 60.0):
+    def __init__(self, url: str, token: str | None = None, timeout: float = 30.0, retry_s: float = 60.0,
+                 name: str | None = None):
+        if name is not None and not (0 < len(name) <= 64 and name.isprintable()):
+            raise RecError(f"--name must be 1..64 printable characters, got {name!r}")
         u = urlsplit(url if "://" in url else "http://" + url)
         if u.scheme != "http" or not u.hostname:
             raise RecError(f"{url}: give the peer as http://HOST:PORT")
         self.url = f"http://{u.hostname}:{u.port or 7433}"
         self.host, self.port = u.hostname, u.port or 7433
-        self.token, self.timeout, self.retry_s = token, timeout, retry_s
+        self.token, self.timeout, self.retry_s, self.name = token, timeout, retry_s, name
         self._conn: http.client.HTTPConnection | None = None
         self.retries = 0
 
@@ -70,6 +73,8 @@ class Peer:
         hdrs = {"Content-Type": "application/x-rec"} if body is not None else {}
         if self.token:
             hdrs["Authorization"] = f"Bearer {self.token}"
+        if self.name:
+            hdrs["X-Rec-Sender"] = self.name  # the robot the peer's page lists
         hdrs.update(headers or {})
         deadline = time.monotonic() + (self.retry_s if retry else 0)
         delay = 0.05
@@ -205,7 +210,7 @@ def send_frames(peer: Peer, sources, header_only: bool = False, on_reply=None, w
     def conn() -> Peer:
         c = getattr(local, "peer", None)
         if c is None:
-            c = local.peer = Peer(peer.url, peer.token, peer.timeout, peer.retry_s)
+            c = local.peer = Peer(peer.url, peer.token, peer.timeout, peer.retry_s, peer.name)
             with lock:
                 conns.append(c)
         return c
