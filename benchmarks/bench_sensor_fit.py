@@ -8,6 +8,8 @@ with its table, else ``auto`` with a row per laser) and the fit time:
 
 - the real KITTI scans in ``--kitti`` (default: the shared KITTI 00 drive), in their file order
   (firing order), shuffled (clustering), and with 0.3 % stray points at +4..+6 deg;
+- the once-per-stream check (``ring_share``: a later frame's far points on the stream's rings)
+  of the first scan against its own sensor;
 - simulated scans (``reccodec.sim``) of every preset, a non-uniform 128-beam sensor over
   -25..+15 deg and a 32-beam sensor tilted by 2/-4 deg (roll/pitch), in firing order, shuffled,
   and with the simulator's ring ids as a ``ring`` field.
@@ -29,7 +31,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from reccodec.projection import project  # noqa: E402
-from reccodec.sensor import estimate_sensor, fit_lasers, get_sensor, tilt_matrix  # noqa: E402
+from reccodec.sensor import estimate_sensor, fit_lasers, get_sensor, ring_share, tilt_matrix  # noqa: E402
 
 KITTI = "/work/shared/data/kitti/sequences/00/velodyne"
 NONUNIFORM_128 = tuple(np.round(np.r_[np.linspace(15, 5, 10, endpoint=False), np.linspace(5, -6, 80, endpoint=False),
@@ -82,12 +84,15 @@ def kitti_cases(directory, repeat):
             summary[k].append((fit.rings, fit.share))
             names[k][s.name] = names[k].get(s.name, 0) + 1
             if i == 0:
-                ms = median_ms(lambda: estimate_sensor(q), repeat) if k == "order" else None
+                ms = median_ms(lambda: estimate_sensor(q), repeat)
                 row(f"KITTI {os.path.basename(f)} {k}", fit, s, ms)
+                proj = median_ms(lambda: project(q, get_sensor("kitti-hdl64")), repeat)
+                print(f"{'':<34} ({len(q):,} points; eq. (1) projection of the same scan: {proj:.1f} ms, "
+                      f"fit/projection {ms / proj:.2f}x)")
                 if k == "order":
-                    proj = median_ms(lambda: project(q, get_sensor("kitti-hdl64")), repeat)
-                    print(f"{'':<34} ({len(q):,} points; eq. (1) projection of the same scan: {proj:.1f} ms, "
-                          f"fit/projection {ms / proj:.1f}x)")
+                    chk = median_ms(lambda: ring_share(s, q), 5 * repeat)
+                    print(f"{'':<34} (the once-per-stream check of a later frame: {chk:.2f} ms, "
+                          f"check/projection {chk / proj:.2f}x)")
     print()
     for k in summary:
         r = np.array(summary[k])
@@ -122,7 +127,7 @@ def sim_cases(repeat):
                                ("ring field, shuffled", pts[perm], ring[perm])):
             fit = fit_lasers(q, ring=rf)
             sen = estimate_sensor(q, ring=rf)
-            ms = median_ms(lambda: estimate_sensor(q, ring=rf), max(1, repeat // 2)) if variant == "order" else None
+            ms = median_ms(lambda: estimate_sensor(q, ring=rf), max(1, repeat // 2))
             row(f"sim {name} {variant}", fit, sen, ms)
 
 

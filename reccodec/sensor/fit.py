@@ -21,6 +21,8 @@ from .refine import MIN_POINTS, LaserFit, fit_cones, refine_rings
 
 __all__ = ["LaserFit", "fit_lasers"]
 
+LOOK_ROUNDS = 4  # rounds of cone fits and tilt of a first look (it only has to match a preset)
+
 
 # --------------------------------------------------------------------------------------------
 # entry point
@@ -59,10 +61,11 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int =
                 notes.append("ring field inconsistent with elevations, ignored")
                 fit = None
     gave_up = False
+    rounds = LOOK_ROUNDS if stride > 1 else 10
     if fit is None:
         labels, how = _labels_from_order(p, idx, 5.0 * stride ** 0.5 if stride > 1 else 5.0)
         if labels is not None:
-            fit = refine_rings(p, labels, how)
+            fit = refine_rings(p, labels, how, iterations=rounds)
             tilted = fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5
             if tilted and stride > 1:
                 fit, gave_up = None, True

@@ -96,7 +96,7 @@ def fit_cones(sums, lab, n, w=None, prior=0.05):
     return t, o, S
 
 
-def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None) -> LaserFit | None:
+def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None, iterations=10) -> LaserFit | None:
     """Fit a cone per label (−1: no ring) of the N×3 cloud ``p``, then the shared tilt, and
     assign points; None when too few rings. ``method`` names the labels' source in the fit's
     summary; ``tilt`` starts the tilt search; ``min_pts`` is the fewest points a ring needs.
@@ -110,7 +110,7 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None)
     p, lab = full_p[::k], full_lab[::k]
     need = 1 if method == "ring field" else 4
     use_offsets = True
-    for it in range(10):
+    for it in range(iterations):
         q = rotate(p, tilt_matrix(tilt)) if tilt is not None else p
         rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
         has = lab >= 0
@@ -192,7 +192,7 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None)
         # ring, not only those within the tolerance, which would clip the sinusoid's peaks)
         with np.errstate(invalid="ignore"):
             near = (row >= 0) & (np.abs(resid) <= np.maximum(thr, 2.0)[np.maximum(row, 0)])
-        if it < 9 and np.count_nonzero(near) > 50:
+        if it < iterations - 1 and np.count_nonzero(near) > 50:
             ab = _sinusoid(q[:, 0][near], q[:, 1][near], rho[near], resid[near])
             if ab is not None and math.hypot(*ab) > 0.01:
                 roll, pitch = tilt if tilt is not None else (0.0, 0.0)

@@ -50,7 +50,7 @@ def matching_preset(fit: LaserFit) -> str | None:
 
 
 _STANDARD_ROWS = (16, 32, 64, 128)
-COUNT_POINTS = 16000  # about this many points count the rings
+COUNT_POINTS = 8000  # about this many points count the rings
 
 
 def uniform_estimate(points: np.ndarray, why: str) -> Sensor:
