@@ -1,4 +1,5 @@
-"""ROS bags on the command line: ``compress BAG -o X.rec`` and ``decompress X.rec -o OUT.mcap|.db3|.bag``."""
+"""ROS bags on the command line: ``compress BAG -o X.rec``, ``decompress X.rec -o OUT.mcap|.db3|.bag``, and bag to bag
+(``compress BAG -o SMALL.mcap``, ``decompress SMALL.mcap -o FULL.mcap``)."""
 
 from __future__ import annotations
 
@@ -129,3 +130,29 @@ def decompress_bag(run: Run, path, output, fmt, force, frames, topic) -> None:
     note = f"; intensity not kept by the codec in {no_intensity}, written as 0" if no_intensity else ""
     run.info(f"{path}: {w.count} frame(s) -> {output} (PointCloud2){note}"
              + (f" ({len(bad)} bad frame(s) skipped)" if bad else ""))
+
+
+def compress_bag_to_bag(run: Run, path, opts, job) -> None:
+    """A bag -> a bag of the same ROS version: PointCloud2 topics as CompressedPointCloud2, the rest copied."""
+    import time
+
+    from reccodec.formats.bagconvert import compress_bag_to_bag as convert
+
+    t0 = time.perf_counter()
+    rep = convert(path, job.output, opts, topic=job.topic, force=job.force)
+    dt = time.perf_counter() - t0
+    src, out = _size(path), _size(job.output)
+    rate = rep.converted / dt if dt > 0 else 0.0
+    run.info(f"{job.output}: {rep.converted} PointCloud2 message(s) on {', '.join(rep.topics)} -> CompressedPointCloud2 "
+             f"({', '.join(sorted(rep.codecs)) or '-'}), {human(rep.bytes_in)} -> {human(rep.bytes_out)} bytes"
+             + (f" ({rep.bytes_in / rep.bytes_out:.1f}x)" if rep.bytes_out else "")
+             + f"; {rep.copied} other message(s) copied; bag {human(src)} -> {human(out)} bytes, {rate:.1f} scans/s")
+
+
+def decompress_bag_to_bag(run: Run, path, output, force, topic) -> None:
+    """A bag of CompressedPointCloud2 (reccodec format) -> PointCloud2 again, the rest copied."""
+    from reccodec.formats.bagconvert import decompress_bag_to_bag as convert
+
+    rep = convert(path, output, topic=topic, force=force)
+    run.info(f"{output}: {rep.converted} CompressedPointCloud2 message(s) on {', '.join(rep.topics)} -> PointCloud2; "
+             f"{rep.copied} other message(s) copied; bag {human(_size(path))} -> {human(_size(output))} bytes")

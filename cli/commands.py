@@ -101,6 +101,15 @@ def compress_cmd(files, quiet, verbose, **kw):
     if bags:
         if len(files) > 1:
             raise click.UsageError("a bag is compressed on its own: one bag per command")
+        from .bag_cmd import compress_bag_to_bag, wants_bag_output
+
+        if job.output and wants_bag_output(job.output, None):
+            if job.to_stdout or job.remove or job.as_archive or job.poses or job.calib or job.pose_topic \
+                    or job.tf_frames or job.resume or job.scheduler or job.engine != "local" or job.threads != 1:
+                raise click.UsageError("bag to bag takes --topic, codec options and -f (no -c, --rm, --archive, --poses, "
+                                       "--calib, --pose-topic, --frames, --resume, -T, --engine, --scheduler)")
+            guard(run, files[0], compress_bag_to_bag, run, files[0], opts, job)
+            run.exit()
         if job.output and not job.output.endswith(REC_SUFFIX) or job.to_stdout or job.remove or job.as_archive \
                 or job.poses or job.calib:
             raise click.UsageError("a bag is written as one archive with -o FILE.rec (no -c, --rm, --archive, --poses, --calib)")
@@ -316,6 +325,13 @@ def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, fram
     if wants_bag_output(output, fmt):
         if len(files) != 1 or to_stdout or remove or merge or recursive:
             raise click.UsageError("bag output takes one .rec and -o OUT (no -c, --rm, --merge, -r)")
+        from .bag_cmd import decompress_bag_to_bag, looks_like_bag
+
+        if looks_like_bag(files[0]):
+            if frames is not None or (fmt is not None and fmt.strip().lower() == "rosbag2"):
+                raise click.UsageError("bag to bag takes -o OUT.mcap, .db3 or .bag, --topic and -f (no --frames, --format)")
+            guard(run, files[0], decompress_bag_to_bag, run, files[0], output, force, topic)
+            run.exit()
         guard(run, files[0], decompress_bag, run, files[0], output, fmt, force, frames, topic)
         run.exit()
     if topic:

@@ -261,6 +261,40 @@ class BagWriter:
             raise FormatError(f"{self.path}: cannot write message {self.count} ({_short(exc)})") from None
         self.count += 1
 
+    def connection(self, topic: str, msgtype: str, *, typestore=None, msgdef: str | None = None,
+                   digest: str | None = None, ext=None):
+        """A connection to write raw messages on: the definition and hash (RIHS01 for ROS 2,
+        MD5 for ROS 1) as given, else generated from ``typestore``; ``ext`` carries the
+        source connection's QoS profiles (ROS 2) or callerid and latching (ROS 1)."""
+        try:
+            if self.ros1:
+                kw = {"callerid": getattr(ext, "callerid", None), "latching": getattr(ext, "latching", None)}
+                if msgdef and digest:
+                    return self._w.add_connection(topic, msgtype, msgdef=msgdef, md5sum=digest, **kw)
+                return self._w.add_connection(topic, msgtype, typestore=typestore or self._ts, **kw)
+            kw = {"serialization_format": getattr(ext, "serialization_format", None) or "cdr",
+                  "offered_qos_profiles": list(getattr(ext, "offered_qos_profiles", None) or ())}
+            if msgdef and not digest:  # MCAP stores no hash: the definition's own, keeping its text
+                try:
+                    digest = (typestore or self._ts).hash_rihs01(msgtype)
+                except Exception:
+                    digest = None
+            if msgdef and digest:
+                return self._w.add_connection(topic, msgtype, msgdef=msgdef, rihs01=digest, **kw)
+            return self._w.add_connection(topic, msgtype, typestore=typestore or self._ts, **kw)
+        except FormatError:
+            raise
+        except Exception as exc:
+            raise FormatError(f"{self.path}: cannot add topic {topic} ({msgtype}): {_short(exc)}") from None
+
+    def write_raw(self, conn, log_ns: int, raw: bytes) -> None:
+        """Append one serialised message as it is, at record time ``log_ns``."""
+        try:
+            self._w.write(conn, int(log_ns), raw)
+        except Exception as exc:
+            raise FormatError(f"{self.path}: cannot write message {self.count} ({_short(exc)})") from None
+        self.count += 1
+
     def close(self) -> None:
         """Finish the bag and move it into place."""
         if self._tmp is None:
