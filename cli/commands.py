@@ -66,7 +66,7 @@ def _common(fn):
 @click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True, help="Archive: process pool or Dask cluster.")
 @click.option("--scheduler", default=None, help="Archive, --engine dask: scheduler address (default: a LocalCluster).")
 @click.option("--resume", is_flag=True, help="Archive: continue the partial OUTPUT.part of an interrupted run.")
-@click.option("--topic", default=None, help="Bag: the PointCloud2 topic (needed when the bag has several).")
+@click.option("--topic", default=None, help="Bag: the PointCloud2 topic (needed when the bag has several; bag to bag: only this one, default all).")
 @click.option("--pose-topic", default=None, help="Bag: poses from this nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped or tf topic.")
 @click.option("--frames", "tf_frames", default=None, help="Bag: the tf transform to use as pose, parent:child (topic /tf by default).")
 @_common
@@ -76,7 +76,8 @@ def compress_cmd(files, quiet, verbose, **kw):
     The default codec (auto) is points: every point back within --max-error (1 cm), with its
     intensity. With -r DIR -o FILE.rec (or --archive and several files -o FILE.rec), writes one
     archive. A ROS bag (.mcap, .db3, .bag, or a ROS 2 bag directory) becomes one archive of its
-    PointCloud2 messages, each frame keeping its stamp and frame_id.
+    PointCloud2 messages, each frame keeping its stamp and frame_id; with -o OUT.mcap, .db3 or .bag
+    it becomes a bag whose PointCloud2 messages are CompressedPointCloud2, the rest copied.
     """
     from reccodec.formats import format_for_path
 
@@ -310,14 +311,15 @@ def _verify_written(target: str, data: bytes) -> None:
 @click.option("--voxel", type=float, default=None, help="--merge: voxel size in metres for downsampling.")
 @click.option("--poses", default=None, help="--merge: KITTI poses file instead of the archive's poses.")
 @click.option("--calib", default=None, help="--merge: calib.txt with Tr for --poses ('identity': sensor poses).")
-@click.option("--topic", default=None, help="Bag output: topic for every message (default: each frame's own).")
+@click.option("--topic", default=None, help="Bag output: topic for every message (default: each frame's own); bag to bag: the one topic to decompress.")
 @_common
 def decompress_cmd(files, output, fmt, to_stdout, force, remove, recursive, frames, merge, voxel, poses, calib, topic, quiet, verbose):
     """Decompress .rec files back to point files (the original format by default).
 
     An archive extracts to a directory (-o DIR, default: its name without .rec), or with
     --merge to one world map. -o OUT.mcap, OUT.db3 or OUT.bag (or --format rosbag2 -o DIR)
-    writes the frames as PointCloud2 messages with their stamps, topic and frame_id.
+    writes the frames as PointCloud2 messages with their stamps, topic and frame_id. A bag of
+    CompressedPointCloud2 (compress BAG -o SMALL.mcap) gives its PointCloud2 messages back.
     """
     run = Run(quiet, verbose)
     from .bag_cmd import decompress_bag, wants_bag_output

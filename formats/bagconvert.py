@@ -79,7 +79,6 @@ class ConvertReport:
     bytes_in: int = 0  # serialised bytes of the converted messages, before
     bytes_out: int = 0  # and after
     codecs: set = field(default_factory=set)
-    foreign: dict = field(default_factory=dict)  # topic -> format of compressed messages not ours (copied)
 
 
 def _open(path: str):
@@ -173,7 +172,6 @@ def _copy_bag(path: str, output: str, force: bool, msgtype: str, new_type: str, 
                         if progress is not None:
                             progress(rep.converted)
                         continue
-                    # not ours: the original bytes can only be written on a connection of their own type
                     raise FormatError(f"{path}: message {i} on {conn.topic} cannot be converted")
                 w.write_raw(out_conns[conn.id], log_ns, raw)
                 rep.copied += 1
