@@ -16,7 +16,7 @@ from .place import (PLACE_CANDIDATES, STEP, fused_score, place_int8, place_score
 from .scancontext import RINGS, SECTORS, shift_to_yaw
 from .types import Match, Query, pose_distance
 
-__all__ = ["PlaceIndex", "PlaceDB", "place_query"]
+__all__ = ["PlaceIndex", "PlaceDB", "place_query", "place_rank"]
 
 
 class PlaceIndex:
@@ -74,6 +74,30 @@ class PlaceIndex:
         (:func:`reccodec.search.place.fused_score`); the yaw is the place code's best sector shift."""
         sim, shift, cos = self.place_parts(query, idx)
         return fused_score(sim, cos), shift_to_yaw(shift)
+
+
+def place_rank(ring_keys: np.ndarray, rows, place: np.ndarray, k: int, candidates=None,
+               place_candidates: int = PLACE_CANDIDATES) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``k`` best entries by place code alone, as :meth:`PlaceDB.search` ranks them: the
+    ``place_candidates`` nearest ring keys (N×R int16, :func:`ring_sums`) among ``candidates``
+    (a boolean mask or positions; default all), scored by ĉ = σ(a₀·s + b₀) of the Scan Context
+    similarity. ``rows(idx)``: the int8 place codes of entries ``idx``. Returns (positions,
+    ĉ, yaw in degrees), best first."""
+    n = len(ring_keys)
+    if candidates is None:
+        cand = np.arange(n)
+    else:
+        c = np.asarray(candidates)
+        cand = np.flatnonzero(c) if c.dtype == bool else np.unique(c.astype(np.int64))
+    kk = int(place_candidates)
+    if len(cand) > kk:
+        cand = np.sort(cand[ring_nearest(ring_keys[cand], place, kk)])
+    if len(cand) == 0 or k <= 0:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    sim, shift = place_similarity(place, rows(cand).astype(np.float32) * np.float32(STEP))
+    score, yaw = place_score(sim), shift_to_yaw(shift)
+    order = np.argsort(-score, kind="stable")[: int(k)]
+    return cand[order], score[order], yaw[order]
 
 
 def place_query(place: np.ndarray, **info):

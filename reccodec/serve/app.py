@@ -362,20 +362,22 @@ def _build_query(store: MapStore, data: bytes, rolls: int | None):
     from ..search.reader import decode_range
     from .. import container
 
+    from ..search.fused import place_query
+    from ..search.place import header_place
+    from .store import header_meta
+
     up = parse_upload(data, need_hash=False)
     got = frame_latent(up)
-    if got is None:
-        raise Rejected(422, "the query frame carries no latent descriptor (a peer ranks latents only; frames "
-                            "without one, such as 16- and 32-row scans, are searched locally with reccodec query --db)")
+    name, pose, ts, _ = header_meta(up.header)
+    kw = dict(pose=pose, timestamp=ts, label=name or "query", place=header_place(up.header))
+    if got is None:  # 16- and 32-row scans: ranked by the place code alone
+        if kw["place"] is None:
+            raise Rejected(422, "the query frame carries neither a latent descriptor nor a usable place code")
+        return place_query(kw.pop("place"), **kw), up, 1
     m, z = got
     if store.model is not None and m.sha256 != store.model.sha256:
         raise Rejected(422, f"query made with model {m.id} {m.sha256[:12]}; this map uses "
                             f"{store.model.id} {store.model.sha256[:12]}")
-    from ..search.place import header_place
-    from .store import header_meta
-
-    name, pose, ts, _ = header_meta(up.header)
-    kw = dict(pose=pose, timestamp=ts, label=name or "query", place=header_place(up.header))
     if rolls is None:
         rolls = 1 if up.header_only else 8
     if up.header_only or rolls <= 1:
@@ -393,21 +395,16 @@ async def query(request: web.Request) -> web.Response:
     pre = _int_param(request, "prefilter", DEFAULT_PREFILTER, 0, 1_000_000)
     rolls = _int_param(request, "rolls", -1, 1, 64) if "rolls" in request.query else None
     data = await _body(request)
-    if store.db is None or len(store.db) == 0:
+    if store.searchable == 0:
         raise Rejected(409, "the map holds no searchable frames yet")
     t0 = time.perf_counter()
     q, up, used = await asyncio.get_running_loop().run_in_executor(st.cpu, _build_query, store, data, rolls)
     t1 = time.perf_counter()
-    cand = None
-    own = store.by_hash.get(up.hash)
-    if own is not None and own.pos >= 0:
-        cand = np.ones(len(store.db), bool)
-        cand[own.pos] = False
-    matches = store.db.search(q, k=k, prefilter=pre, candidates=cand)
+    matches = store.search(q, k, pre, exclude=store.by_hash.get(up.hash))
     t2 = time.perf_counter()
     return web.json_response({
-        "model": {"id": store.model.id, "sha256": store.model.sha256},
-        "database": {"frames": len(store.db)},
+        "model": _model_of(store),
+        "database": _database_of(store),
         "settings": {"k": k, "prefilter": pre, "rolls": used, "query": "header" if up.header_only else "frame",
                      "yaw_convention": "query heading relative to the candidate, degrees, counter-clockwise"},
         "encode_ms": round((t1 - t0) * 1e3, 2), "search_ms": round((t2 - t1) * 1e3, 2),
@@ -415,22 +412,32 @@ async def query(request: web.Request) -> web.Response:
     })
 
 
+def _model_of(store: MapStore) -> dict | None:
+    return None if store.model is None else {"id": store.model.id, "sha256": store.model.sha256}
+
+
+def _database_of(store: MapStore) -> dict:
+    return {"frames": store.searchable, "place_only": 0 if store.places is None else len(store.places)}
+
+
 def _result_rows(store: MapStore, st: "_State", matches) -> list[dict]:
+    """Result rows of :meth:`MapStore.search`'s (record, match, by) triples."""
     rows = []
-    for r, mt in enumerate(matches):
-        rec = store.record_at(mt.index)
+    for r, (rec, mt, by) in enumerate(matches):
         if rec.index is None and st.cfg.want != "none" and mt.score >= st.cfg.want_score:
             store.wanted.add(rec.hash)
-        rows.append(dict(rec.summary(), rank=r + 1, score=round(float(mt.score), 6),
-                         yaw_deg=round(float(mt.yaw_deg), 2), prefilter=round(float(mt.prefilter), 6),
+        pf = float(mt.prefilter)
+        rows.append(dict(rec.summary(), rank=r + 1, score=round(float(mt.score), 6), by=by,
+                         yaw_deg=round(float(mt.yaw_deg), 2), prefilter=None if math.isnan(pf) else round(pf, 6),
                          distance_m=None if mt.distance_m is None else round(float(mt.distance_m), 3)))
     return rows
 
 
 async def query_stored(request: web.Request) -> web.Response:
-    """``GET /query?frame=i``: the map ranked against stored frame ``i``'s own latent (one roll),
-    frame ``i`` left out."""
+    """``GET /query?frame=i``: the map ranked against stored frame ``i``'s own latent (one roll)
+    and place code, or its place code alone when it has no latent; frame ``i`` left out."""
     from ..search.encode import query_from_latent
+    from ..search.fused import place_query
 
     store, st = request.app[_STORE], request.app[_STATE]
     if "frame" not in request.query:
@@ -441,26 +448,29 @@ async def query_stored(request: web.Request) -> web.Response:
     if not i < len(store.frames):
         raise Rejected(404, f"no frame {i} (the map has {len(store.frames)})")
     rec = store.frames[i]
-    if store.db is None or rec.pos < 0:
-        raise Rejected(422, f"frame {i} carries no latent descriptor; a peer ranks latents only")
     pos, db = rec.pos, store.db
-    place = db.place_of(pos) if db.has_places else None
+    if pos < 0 and rec.place_pos < 0:
+        raise Rejected(422, f"frame {i} carries neither a latent descriptor nor a usable place code")
+    if pos >= 0:
+        place = db.place_of(pos) if db.has_places else None
+    else:
+        place = store.places.place_of(rec.place_pos)
 
     def build():  # reads the stored header (and a recnet frame's payload) off the event loop
         _, pose, ts, _ = rec.meta()
+        if pos < 0:
+            return place_query(place, pose=pose, timestamp=ts, label=f"frame {i}")
         return query_from_latent(store.model, store._latent(pos), pose=pose, timestamp=ts, label=f"frame {i}",
                                  place=place)
 
     t0 = time.perf_counter()
     q = await asyncio.get_running_loop().run_in_executor(st.cpu, build)
     t1 = time.perf_counter()
-    cand = np.ones(len(db), bool)
-    cand[pos] = False
-    matches = db.search(q, k=k, prefilter=pre, candidates=cand) if len(db) > 1 else []
+    matches = store.search(q, k, pre, exclude=rec)
     t2 = time.perf_counter()
     return web.json_response({
-        "model": {"id": store.model.id, "sha256": store.model.sha256},
-        "database": {"frames": len(db)},
+        "model": _model_of(store),
+        "database": _database_of(store),
         "settings": {"k": k, "prefilter": pre, "rolls": 1, "query": f"frame {i}",
                      "yaw_convention": "query heading relative to the candidate, degrees, counter-clockwise"},
         "encode_ms": round((t1 - t0) * 1e3, 2), "search_ms": round((t2 - t1) * 1e3, 2),
@@ -515,7 +525,9 @@ async def status(request: web.Request) -> web.Response:
     store, st = request.app[_STORE], request.app[_STATE]
     out = store.status()
     t = os.times()
-    out.update(rss_bytes=_rss(), cpu_s=round(t.user + t.system, 3), index_bytes=0 if store.db is None else store.db.memory_bytes(),
+    index_bytes = (0 if store.db is None else store.db.memory_bytes()) + (
+        0 if store.places is None else store.places.memory_bytes())
+    out.update(rss_bytes=_rss(), cpu_s=round(t.user + t.system, 3), index_bytes=index_bytes,
                rejected=st.rejected, uptime_s=round(time.time() - st.started, 1),
                commits=st.committer.batches if st.committer else 0)
     return web.json_response(out)

@@ -18,6 +18,11 @@ descriptors:
 
 The prefilter is computed in float32 from those descriptors, so it is exact (the in-memory
 :class:`LatentDB` reaches the same values through its int8 rows and exact rescoring at the cut).
+
+:class:`LivePlaceDB` is the peer's index of frames without a latent (sensors without a RecNet
+model): their place codes (int8, 1.2 kB) in an unlinked scratch file, their ring sums (R int16)
+in memory, searched as :class:`reccodec.search.fused.PlaceDB` does (ring-key prefilter, then
+the Scan Context similarity of the candidates).
 """
 
 from __future__ import annotations
@@ -28,13 +33,14 @@ import tempfile
 import numpy as np
 
 from ..search.database import LatentDB
+from ..search.fused import place_rank
 from ..search.descriptors import CoarseIndex, running_stats, to_half, to_single
-from ..search.place import place_int8, ring_sums
+from ..search.place import STEP, place_int8, ring_sums
 from ..search.scancontext import RINGS, SECTORS
-from ..search.types import Entry
+from ..search.types import Entry, Match, pose_distance
 from ..threads import search_threads
 
-__all__ = ["LiveLatentDB"]
+__all__ = ["LiveLatentDB", "LivePlaceDB"]
 
 _READ = 256  # descriptors read and scored per chunk (reused buffers: 6 MiB)
 _PLACE_BYTES = RINGS * SECTORS
@@ -274,3 +280,63 @@ class LiveLatentDB(LatentDB):
     def memory_bytes(self) -> int:
         """Bytes held in memory per entry for search: the coarse rows' cached norms (4 per entry)."""
         return self._coarse.nbytes
+
+
+class LivePlaceDB:
+    """Place codes of the frames without a latent, appended one by one: the codes (int8 R×S)
+    in an unlinked scratch file, read back by ``pread`` for the ring-key candidates; in memory
+    only their ring sums (R int16, 40 bytes an entry). ``entry_of(position)`` builds the entries."""
+
+    def __init__(self, spill_dir: str | None = None, entry_of=None):
+        self.entries = _EntryView(entry_of or (lambda i: Entry(f"#{i}", i)))
+        self._file = tempfile.TemporaryFile(prefix="reccodec-places-", dir=spill_dir)
+        self._fd = self._file.fileno()
+        self._rkeys = np.zeros((64, RINGS), np.int16)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def close(self) -> None:
+        self._file.close()
+
+    def add(self, place: np.ndarray) -> int:
+        """Append one place code (R×S heights, m); returns its position."""
+        code = place_int8(place)
+        n = len(self.entries)
+        os.pwrite(self._fd, code.tobytes(), n * _PLACE_BYTES)
+        if n >= len(self._rkeys):
+            self._rkeys = np.concatenate([self._rkeys, np.zeros_like(self._rkeys)])
+        self._rkeys[n] = ring_sums(code)
+        self.entries.append(None)
+        return n
+
+    def ring_keys(self) -> np.ndarray:
+        return self._rkeys[: len(self.entries)]
+
+    def place_rows(self, idx) -> np.ndarray:
+        """int8 place codes of entries ``idx``, read from the scratch file."""
+        out = np.empty((len(idx), RINGS, SECTORS), np.int8)
+        for k, i in enumerate(np.asarray(idx, dtype=np.int64).tolist()):
+            buf = os.pread(self._fd, _PLACE_BYTES, i * _PLACE_BYTES)
+            if len(buf) != _PLACE_BYTES:
+                raise OSError("short read from the place scratch file")
+            out[k] = np.frombuffer(buf, np.int8).reshape(RINGS, SECTORS)
+        return out
+
+    def place_of(self, i: int) -> np.ndarray:
+        """Place-code heights (m) of entry ``i``."""
+        return self.place_rows([int(i)])[0].astype(np.float32) * np.float32(STEP)
+
+    def search(self, query, k: int = 5, candidates=None) -> list[Match]:
+        """The ``k`` best entries by place code (``query.place``, heights in m), among
+        ``candidates`` (a boolean mask or positions; default all)."""
+        idx, score, yaw = place_rank(self.ring_keys(), self.place_rows, query.place, k, candidates)
+        out = []
+        for i, sc, y in zip(idx.tolist(), score.tolist(), yaw.tolist()):
+            e = self.entries[i]
+            out.append(Match(i, sc, y, e, distance_m=pose_distance(e, query.pose)))
+        return out
+
+    def memory_bytes(self) -> int:
+        """Bytes held in memory for search: the ring sums (2·R per entry, capacity doubled)."""
+        return self._rkeys.nbytes

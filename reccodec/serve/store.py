@@ -31,7 +31,7 @@ from ..errors import RecError
 from ..search.place import header_place
 from ..search.retrieve import Entry
 from .frames import PREFIX_SIZE, Rejected, Upload, content_hash, frame_latent, split_frame
-from .livedb import LiveLatentDB
+from .livedb import LiveLatentDB, LivePlaceDB
 
 __all__ = ["MapStore", "Record", "Plan", "JOURNAL_SUFFIX"]
 
@@ -85,6 +85,11 @@ class Record:
     @property
     def pos(self) -> int:
         return self._store._pos[self.rid]
+
+    @property
+    def place_pos(self) -> int:
+        """Position in the place-only index (a frame without a latent), -1 otherwise."""
+        return self._store._ppos[self.rid]
 
     def meta(self) -> tuple:
         if self._meta is None:
@@ -207,6 +212,7 @@ class MapStore:
         self._journal = bytearray()  # 1 while the record lives in the journal
         self._offset = array("q")  # byte offset in the archive or the journal
         self._pos = array("i")  # latent-database position, -1 when not searchable
+        self._ppos = array("i")  # place-only index position (no latent), -1 otherwise
         self._table = _HashTable(self._hash)
         # per archive frame
         self._frame_rid = array("i")
@@ -218,6 +224,8 @@ class MapStore:
         self.model = None
         self.wanted: set[str] = set()
         self._by_pos = array("i")  # record id by latent-database position
+        self.places: LivePlaceDB | None = None  # frames without a latent, by their place codes
+        self._by_ppos = array("i")  # record id by place-only position
         self.records = _View(lambda: len(self._index), lambda rid: Record(self, rid))
         self.frames = _View(lambda: len(self._frame_rid), lambda i: Record(self, self._frame_rid[i]))
         self.by_hash = _View(lambda: len(self._index), self._lookup,
@@ -327,6 +335,8 @@ class MapStore:
     def close(self) -> None:
         if self.db is not None:
             self.db.close()
+        if self.places is not None:
+            self.places.close()
         if self._ix is not None:
             self._ix.close()
             self._ix = None
@@ -350,7 +360,7 @@ class MapStore:
         except Rejected:
             got = None
         if got is None:
-            self.recovered["unsearchable"] += 1
+            self._place_only(up, rid)
             return
         m, z = got
         if self.db is None:
@@ -362,6 +372,70 @@ class MapStore:
             return
         self._pos[rid] = self.db.add(z, place=header_place(up.header))
         self._by_pos.append(rid)
+
+    def _place_only(self, up: Upload, rid: int) -> None:
+        """Index a frame without a latent by its place code (when it has one)."""
+        place = header_place(up.header)
+        if place is None:
+            self.recovered["unsearchable"] += 1
+            return
+        if self.places is None:
+            self.places = LivePlaceDB(spill_dir=os.path.dirname(os.path.abspath(self.path)) or None,
+                                      entry_of=lambda p: self._record_entry(Record(self, self._by_ppos[p])))
+        self._ppos[rid] = self.places.add(place)
+        self._by_ppos.append(rid)
+
+    def place_record_at(self, pos: int) -> Record:
+        return Record(self, self._by_ppos[pos])
+
+    @property
+    def searchable(self) -> int:
+        """Frames any search ranks: with a latent, or by place code alone."""
+        return (0 if self.db is None else len(self.db)) + (0 if self.places is None else len(self.places))
+
+    def search(self, q, k: int, prefilter: int, exclude: Record | None = None) -> list[tuple[Record, object, str]]:
+        """Rank every searchable frame against query ``q``: (record, match, by) best first.
+
+        Frames with a latent: by the latent database's score (the fused latent + place score
+        when the query and the map carry place codes, "latent+place"; the latent tail alone
+        otherwise, "latent"), or by place code alone when the query has no latent ("place").
+        Frames without a latent: by place code ("place"). Both scores are ĉ in [0, 1] (calibrated
+        as exp(−d / 10 m)); the two lists are merged by score. ``exclude``: a record left out."""
+        out = []
+        db, pl = self.db, self.places
+        has_latent = q.latents is not None and len(q.latents) > 0
+        if db is not None and len(db):
+            mask = None
+            if exclude is not None and exclude.pos >= 0:
+                mask = np.ones(len(db), bool)
+                mask[exclude.pos] = False
+            if has_latent and self.model is not None:
+                fused = db.learned and q.place is not None and db.has_places
+                by = "latent+place" if fused else "latent"
+                if mask is None or mask.any():
+                    out += [(self.record_at(m.index), m, by) for m in db.search(q, k=k, prefilter=prefilter,
+                                                                                candidates=mask)]
+            elif q.place is not None and db.has_places:
+                from ..search.fused import place_rank
+                from ..search.types import Match, pose_distance
+
+                idx, score, yaw = place_rank(db._ring_keys(), db._place_rows, q.place, k, mask)
+                for i, sc, y in zip(idx.tolist(), score.tolist(), yaw.tolist()):
+                    e = db.entries[i]
+                    out.append((self.record_at(i), Match(i, sc, y, e, distance_m=pose_distance(e, q.pose)), "place"))
+        if pl is not None and len(pl) and q.place is not None:
+            mask = None
+            if exclude is not None and exclude.place_pos >= 0:
+                mask = np.ones(len(pl), bool)
+                mask[exclude.place_pos] = False
+            out += [(self.place_record_at(m.index), m, "place") for m in pl.search(q, k=k, candidates=mask)]
+        out.sort(key=lambda r: -r[1].score)  # stable: ties keep the latent frames first
+        return out[: max(0, int(k))]
+
+    def _record_entry(self, rec: Record) -> Entry:
+        _, pose, ts, codec = rec.meta()
+        i = rec.index
+        return Entry(self.path, -1 if i is None else i, pose, ts, codec, True)
 
     def _entry_of(self, pos: int) -> Entry:
         rec = self.record_at(pos)
@@ -380,6 +454,7 @@ class MapStore:
         self._journal.append(journal)
         self._offset.append(offset)
         self._pos.append(-1)
+        self._ppos.append(-1)
         self._table.add(raw, rid)
         self._searchable(up, rid)
         return rid
@@ -550,7 +625,8 @@ class MapStore:
     def status(self) -> dict:
         return {
             "frames": len(self._frame_rid), "headers_only": len(self._index) - len(self._frame_rid),
-            "searchable": 0 if self.db is None else len(self.db),
+            "searchable": self.searchable,
+            "searchable_place_only": 0 if self.places is None else len(self.places),
             "model": None if self.model is None else {"id": self.model.id, "sha256": self.model.sha256},
             "bytes": int(self._size if self._size >= 0 else os.fstat(self._fd).st_size),
             "frames_bytes": int(self.frames_end), "indexed": self._indexed, "wanted": len(self.wanted),
