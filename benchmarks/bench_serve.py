@@ -14,6 +14,11 @@
 4. Faults: kill -9 the peer mid-stream (2 senders), restart it on the same map; every
    acknowledged frame is there, the senders' retries lose nothing and duplicate nothing,
    ``reccodec test`` passes.
+5. Mixed fleet (``--fleet SEEDS``, ``--fleet-only`` for this part alone): per seed, a simulated
+   HDL-64E robot (latents + place codes, frames 0-59 of the drive) and a VLP-16 robot (place
+   codes only, frames 176-215: the same streets on the next lap) share one peer; cross-sensor
+   R@1 / R@5 (a match within 3 m): VLP-16 queries against the HDL-64E frames, and HDL-64E
+   frames' queries against the VLP-16 frames.
 
 Timings are also given as a ratio to a fixed baseline (a 1024³ float32 matmul) measured in
 the same process, so runs on loaded machines compare.
@@ -154,7 +159,12 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--steps", default="1,4", help="throughput runs keeping every STEP-th point (1: full scans)")
     ap.add_argument("--window", type=int, default=4, help="requests in flight per sender")
+    ap.add_argument("--fleet", default="2,6", help="seeds of the mixed-fleet runs (empty: none)")
+    ap.add_argument("--fleet-only", action="store_true", help="run the mixed-fleet part alone")
     args = ap.parse_args()
+    if args.fleet_only:
+        mixed_fleet([int(v) for v in args.fleet.split(",") if v])
+        return
     base = _baseline()
     print(f"baseline (1024^3 matmul): {base * 1e3:.1f} ms")
     tmp = tempfile.mkdtemp(prefix="bench_serve_")
@@ -278,6 +288,46 @@ def main() -> None:
           f"{sum(s.retries for s in stats)} times; final map {len(final)} frames, {len(set(final))} distinct, "
           f"missing {len(want - set(final))}, duplicated {len(final) - len(set(final))}; "
           f"reccodec test: {'passes' if test.returncode == 0 else 'FAILS'} ({test.stderr.strip()})")
+
+    if args.fleet:
+        mixed_fleet([int(v) for v in args.fleet.split(",") if v])
+
+
+def mixed_fleet(seeds: list[int]) -> None:
+    """Cross-sensor recall of a VLP-16 and an HDL-64E robot sharing one peer (see the docstring)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_fleet import HDL, NEAR_M, VLP, compress_fleet, recall, simulate_fleet
+
+    from reccodec.serve.app import PeerConfig, ThreadedPeer
+
+    for seed in seeds:
+        fleet = simulate_fleet(seed, 240, HDL, VLP)
+        xy = {k: np.array([p[:2, 3] for _, _, p in v]) for k, v in fleet.items()}
+        gap = np.linalg.norm(xy["kitti-hdl64"][:, None] - xy["vlp16"][None], axis=2)
+        frames = compress_fleet(fleet)
+        hdl, vlp = frames["kitti-hdl64"], frames["vlp16"]
+        d = tempfile.mkdtemp(prefix="bench_fleet_")
+        _DIRS.append(d)
+        with ThreadedPeer(os.path.join(d, "map.rec"), PeerConfig(verify_workers=0)) as p, Peer(p.url) as c:
+            for f in hdl:
+                c.post_frame(f)
+            qv = [j for j in range(len(vlp)) if gap[:, j].min() < NEAR_M]
+            t0 = time.perf_counter()
+            posted = [c.query(vlp[j], k=5)["results"] for j in qv]
+            ms = (time.perf_counter() - t0) / max(1, len(qv)) * 1e3
+            for f in vlp:
+                c.post_frame(f)
+            n = len(hdl)
+            stored = [[x for x in c._json("GET", f"/query?frame={n + j}&k=40")["results"] if x["index"] < n]
+                      for j in qv]
+            qh = np.flatnonzero(gap.min(axis=1) < NEAR_M).tolist()
+            back = [[x for x in c._json("GET", f"/query?frame={i}&k=40")["results"] if x["index"] >= n] for i in qh]
+            st = c.status()
+        a, b, r = recall(posted), recall(stored), recall(back)
+        print(f"\n[fleet seed {seed}] {n} HDL-64E + {len(vlp)} VLP-16 frames ({st['searchable_place_only']} by place "
+              f"only); R@1 / R@5 within {NEAR_M:.0f} m: VLP-16 query -> HDL-64E map {a[1]:.3f} / {a[5]:.3f} "
+              f"({len(qv)} queries, {ms:.1f} ms each); stored VLP-16 frame -> HDL-64E frames {b[1]:.3f} / {b[5]:.3f}; "
+              f"HDL-64E frame -> VLP-16 frames {r[1]:.3f} / {r[5]:.3f} ({len(qh)} queries)")
 
 
 if __name__ == "__main__":

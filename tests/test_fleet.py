@@ -82,7 +82,7 @@ def test_cross_sensor_revisits_on_one_peer(tmp_path, fleet_frames):
         cross = [[x for x in r["results"] if x["index"] < n] for r in mixed]
         assert min(len(x) for x in cross) >= 5
         r_stored = recall(cross)
-        assert r_stored[1] >= 0.8 and r_stored[5] >= 0.9, r_stored
+        assert r_stored[1] >= 0.8 and r_stored[5] >= 0.9, r_stored  # measured: 1.0, 1.0
         scores = [x["score"] for x in mixed[0]["results"]]
         assert scores == sorted(scores, reverse=True)
         # an HDL-64E query (latent + place) finds the VLP-16 robot's frames on the revisited streets
@@ -92,7 +92,7 @@ def test_cross_sensor_revisits_on_one_peer(tmp_path, fleet_frames):
         assert all({x["by"] for x in r["results"]} == {"latent+place", "place"} for r in back)
         assert all(x["by"] == ("place" if x["index"] >= n else "latent+place") for r in back for x in r["results"])
         r_back = recall([[x for x in r["results"] if x["index"] >= n] for r in back])
-        assert r_back[5] >= 0.75, r_back
+        assert r_back[5] >= 0.75, r_back  # measured: R@1 = R@5 = 1.0
         before = c._json("GET", f"/query?frame={n + 5}&k=10")["results"]
 
     # a restart on the same map indexes the place-only frames again
