@@ -18,7 +18,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Iterator
 
-from reccodec.errors import FormatError
+from reccodec.errors import FormatError, one_line
 
 from .pointcloud2 import PC2Cloud, pack_pointcloud2, parse_pointcloud2, split_stamp
 
@@ -45,11 +45,6 @@ def typestore(ros1: bool):
     return get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
 
 
-def _short(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return (text[:200] + "…" if len(text) > 200 else text) or type(exc).__name__
-
-
 @dataclass
 class BagMessage:
     """One PointCloud2 message as stored: picklable, parsed by :func:`decode_message`."""
@@ -67,7 +62,7 @@ def decode_message(msg: BagMessage) -> PC2Cloud:
     try:
         obj = ts.deserialize_ros1(msg.raw, PC2_TYPE) if msg.ros1 else ts.deserialize_cdr(msg.raw, PC2_TYPE)
     except Exception as exc:  # rosbags raises several types for bad bytes
-        raise FormatError(f"message {msg.index} on {msg.topic}: cannot deserialise PointCloud2 ({_short(exc)})") from None
+        raise FormatError(f"message {msg.index} on {msg.topic}: cannot deserialise PointCloud2 ({one_line(exc, joined=True, limit=200)})") from None
     try:
         return parse_pointcloud2(obj)
     except FormatError as exc:
@@ -105,7 +100,7 @@ class BagReader:
             r = AnyReader([p], default_typestore=typestore(self.ros1))
             r.open()
         except Exception as exc:
-            raise FormatError(f"{self.path}: not a readable bag ({_short(exc)})") from None
+            raise FormatError(f"{self.path}: not a readable bag ({one_line(exc, joined=True, limit=200)})") from None
         self._reader = r
         try:
             self._select()
@@ -157,7 +152,7 @@ class BagReader:
                     raise FormatError(f"{self.path}: corrupt bag: {i} of {self.count} messages on {self.topic} readable") from None
                 return
             except Exception as exc:
-                raise FormatError(f"{self.path}: corrupt bag after {i} messages on {self.topic} ({_short(exc)})") from None
+                raise FormatError(f"{self.path}: corrupt bag after {i} messages on {self.topic} ({one_line(exc, joined=True, limit=200)})") from None
             yield BagMessage(i, int(t), bytes(raw), self.ros1, self.topic)
             i += 1
 
@@ -172,7 +167,7 @@ class BagReader:
             except StopIteration:
                 return
             except Exception as exc:
-                raise FormatError(f"{self.path}: corrupt bag while reading {topic} ({_short(exc)})") from None
+                raise FormatError(f"{self.path}: corrupt bag while reading {topic} ({one_line(exc, joined=True, limit=200)})") from None
             yield conn.msgtype, msg
 
 
@@ -210,7 +205,7 @@ class BagWriter:
             self.abort()
             if isinstance(exc, FormatError) or not isinstance(exc, Exception):
                 raise
-            raise FormatError(f"{self.path}: cannot write ({_short(exc)})") from None
+            raise FormatError(f"{self.path}: cannot write ({one_line(exc, joined=True, limit=200)})") from None
 
     def _open(self) -> None:
         if self.ros1:
@@ -258,7 +253,7 @@ class BagWriter:
             raw = self._ts.serialize_ros1(msg, PC2_TYPE) if self.ros1 else self._ts.serialize_cdr(msg, PC2_TYPE)
             self._w.write(conn, int(stamp_ns if log_ns is None else log_ns), raw)
         except Exception as exc:
-            raise FormatError(f"{self.path}: cannot write message {self.count} ({_short(exc)})") from None
+            raise FormatError(f"{self.path}: cannot write message {self.count} ({one_line(exc, joined=True, limit=200)})") from None
         self.count += 1
 
     def connection(self, topic: str, msgtype: str, *, typestore=None, msgdef: str | None = None,
@@ -285,14 +280,14 @@ class BagWriter:
         except FormatError:
             raise
         except Exception as exc:
-            raise FormatError(f"{self.path}: cannot add topic {topic} ({msgtype}): {_short(exc)}") from None
+            raise FormatError(f"{self.path}: cannot add topic {topic} ({msgtype}): {one_line(exc, joined=True, limit=200)}") from None
 
     def write_raw(self, conn, log_ns: int, raw: bytes) -> None:
         """Append one serialised message as it is, at record time ``log_ns``."""
         try:
             self._w.write(conn, int(log_ns), raw)
         except Exception as exc:
-            raise FormatError(f"{self.path}: cannot write message {self.count} ({_short(exc)})") from None
+            raise FormatError(f"{self.path}: cannot write message {self.count} ({one_line(exc, joined=True, limit=200)})") from None
         self.count += 1
 
     def close(self) -> None:
@@ -306,7 +301,7 @@ class BagWriter:
             os.replace(self._file, self.path)
         except Exception as exc:
             self.abort()
-            raise FormatError(f"{self.path}: cannot write ({_short(exc)})") from None
+            raise FormatError(f"{self.path}: cannot write ({one_line(exc, joined=True, limit=200)})") from None
         shutil.rmtree(self._tmp, ignore_errors=True)
         self._tmp = None
 

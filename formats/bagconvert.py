@@ -19,9 +19,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Callable
 
-from reccodec.errors import FormatError
+from reccodec.errors import FormatError, one_line
 
-from .bag import PC2_TYPE, BagWriter, _short, typestore
+from .bag import PC2_TYPE, BagWriter, typestore
 from .pointcloud2 import pack_pointcloud2, parse_pointcloud2
 
 __all__ = ["COMPRESSED_TYPE", "COMPRESSED_MSG", "FORMAT_PREFIX", "compressed_typestore", "ConvertReport",
@@ -94,7 +94,7 @@ def _open(path: str):
         r = AnyReader([p], default_typestore=typestore(ros1))
         r.open()
     except Exception as exc:
-        raise FormatError(f"{path}: not a readable bag ({_short(exc)})") from None
+        raise FormatError(f"{path}: not a readable bag ({one_line(exc, joined=True, limit=200)})") from None
     return r, ros1
 
 
@@ -152,7 +152,7 @@ def _copy_bag(path: str, output: str, force: bool, msgtype: str, new_type: str, 
                 except StopIteration:
                     break
                 except Exception as exc:
-                    raise FormatError(f"{path}: corrupt bag after {n} messages ({_short(exc)})") from None
+                    raise FormatError(f"{path}: corrupt bag after {n} messages ({one_line(exc, joined=True, limit=200)})") from None
                 n += 1
                 raw = bytes(raw)
                 if conn.topic in chosen and conn.msgtype == msgtype:
@@ -162,7 +162,7 @@ def _copy_bag(path: str, output: str, force: bool, msgtype: str, new_type: str, 
                         msg = (cts.deserialize_ros1(raw, msgtype) if ros1 else cts.deserialize_cdr(raw, msgtype))
                     except Exception as exc:
                         raise FormatError(f"{path}: message {i} on {conn.topic}: cannot deserialise {msgtype} "
-                                          f"({_short(exc)})") from None
+                                          f"({one_line(exc, joined=True, limit=200)})") from None
                     new = convert(conn.topic, i, msg, raw)
                     if new is not None:
                         w.write_raw(out_conns[conn.id], log_ns, new)

@@ -33,10 +33,11 @@ class InputError(RecError):
     """Bad point data (for example every point is NaN)."""
 
 
-def one_line(exc: BaseException, *, typed: bool = False, joined: bool = False) -> str:
+def one_line(exc: BaseException, *, typed: bool = False, joined: bool = False, limit: int | None = None) -> str:
     """``exc`` as one line of text for a user: the first line of its message, or with ``joined``
     the whole message with every run of whitespace (line breaks included) made one space;
-    prefixed by the exception's type name with ``typed``. An empty message gives the type name."""
+    prefixed by the exception's type name with ``typed``; cut to ``limit`` characters (and an
+    ellipsis) when given. An empty message gives the type name."""
     if joined:
         text = " ".join(str(exc).split())
         lines = [text] if text else []
@@ -44,4 +45,5 @@ def one_line(exc: BaseException, *, typed: bool = False, joined: bool = False) -
         lines = str(exc).strip().splitlines()
     if not lines:
         return type(exc).__name__
-    return f"{type(exc).__name__}: {lines[0]}" if typed else lines[0]
+    line = f"{type(exc).__name__}: {lines[0]}" if typed else lines[0]
+    return line[:limit] + "…" if limit is not None and len(line) > limit else line

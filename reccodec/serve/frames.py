@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import container
 from ..container import frame as fmt
-from ..errors import CodecError, ContainerError, RecError, SensorError
+from ..errors import CodecError, ContainerError, RecError, SensorError, one_line
 
 __all__ = ["Upload", "Rejected", "parse_upload", "check_decodes", "stub_bytes", "content_hash", "split_frame",
            "member_frame", "frame_latent", "model_of", "PREFIX_SIZE"]
@@ -215,8 +215,7 @@ def frame_latent(up_or_header, payload: bytes | None = None):
 
 
 def _plain(exc: BaseException) -> str:
-    s = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-    return s.replace(" in frame at byte 0", "").replace(" at byte 0", "")
+    return one_line(exc).replace(" in frame at byte 0", "").replace(" at byte 0", "")
 
 
 
