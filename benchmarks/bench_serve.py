@@ -1,6 +1,7 @@
 """The map-sharing peer over loopback: send throughput, query latency, server RSS, kill -9.
 
     python benchmarks/bench_serve.py [--frames 1000] [--map 10000] [--queries 200] [--steps 1,4] [--window 4]
+    python benchmarks/bench_serve.py --reopen 100000   # reopen times alone, the map written through MapStore
 
 1. Throughput: 2 concurrent senders × ``--frames`` range frames each (KITTI fixture scans,
    every STEP-th point, renumbered so every frame is distinct), each frame verified (and
@@ -8,7 +9,8 @@
 2. Map of ``--map`` latent-bearing frames: small range frames whose header latents are the
    fixture scans' latents plus noise (synthetic, written through the real frame format and
    sent over HTTP by 2 senders); the server's RSS is printed at 1k / 5k / 10k frames, with the
-   bytes it holds in memory for search (per-frame search data).
+   bytes it holds in memory for search (per-frame search data); then the peer's restart time
+   on that map with its reopen index (``map.rec.idx``) and without it (rebuilt).
 3. Query latency (round trip) against that map: header-only queries (the stored latent
    alone) and whole-frame queries (decoded, 8 yaw rolls), p50 / p99.
 4. Faults: kill -9 the peer mid-stream (2 senders), restart it on the same map; every
@@ -161,7 +163,17 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=4, help="requests in flight per sender")
     ap.add_argument("--fleet", default="2,6", help="seeds of the mixed-fleet runs (empty: none)")
     ap.add_argument("--fleet-only", action="store_true", help="run the mixed-fleet part alone")
+    ap.add_argument("--reopen", type=int, default=0, help="only time reopening a map of this many frames, written "
+                    "through MapStore directly (e.g. 100000)")
     args = ap.parse_args()
+    if args.reopen:
+        tmp = tempfile.mkdtemp(prefix="bench_serve_")
+        _DIRS.append(tmp)
+        t0 = time.perf_counter()
+        build_direct(os.path.join(tmp, "map.rec"), args.reopen)
+        print(f"[map] {args.reopen} synthetic-latent frames written through MapStore in {time.perf_counter() - t0:.0f} s")
+        reopen_times(os.path.join(tmp, "map.rec"), args.reopen)
+        return
     if args.fleet_only:
         mixed_fleet([int(v) for v in args.fleet.split(",") if v])
         return
@@ -246,10 +258,7 @@ def main() -> None:
     print(f"[query] {len(lat_f)} whole-frame queries (KITTI fixture scans, decoded, 8 yaw rolls), k=5: p50 {pct(lat_f, 50):.1f} ms, "
           f"p99 {pct(lat_f, 99):.1f} ms")
     stop(proc)
-    t0 = time.perf_counter()
-    proc, port = serve(os.path.join(tmp, "map.rec"))
-    print(f"[restart] reopening the {N}-frame map (every frame walked and checked): {time.perf_counter() - t0:.1f} s")
-    stop(proc)
+    reopen_times(os.path.join(tmp, "map.rec"), N)
 
     # 4. kill -9 mid-stream -------------------------------------------------------------
     db = os.path.join(tmp, "fault.rec")
@@ -291,6 +300,41 @@ def main() -> None:
 
     if args.fleet:
         mixed_fleet([int(v) for v in args.fleet.split(",") if v])
+
+
+def reopen_times(db: str, n: int) -> None:
+    """Peer start to listening on a map of ``n`` frames: with its reopen index (map.rec.idx),
+    then without it (every frame walked, decoded and described; the index rebuilt)."""
+    t0 = time.perf_counter()
+    proc, _ = serve(db)
+    with_idx = time.perf_counter() - t0
+    stop(proc)
+    os.remove(db + ".idx")
+    t0 = time.perf_counter()
+    proc, _ = serve(db)
+    without = time.perf_counter() - t0
+    stop(proc)
+    print(f"[restart] reopening the {n}-frame map: {with_idx:.2f} s with its index (map.rec.idx), {without:.1f} s "
+          f"without it (every frame walked, decoded and described; the index rebuilt) [target <= 1 s at 10k]")
+
+
+def build_direct(db: str, n: int) -> None:
+    """A map of ``n`` synthetic-latent frames written through MapStore in batches of 500 (no HTTP)."""
+    from reccodec.serve.store import MapStore
+
+    small = base_frames(16)
+    lat = [parse_upload(f).latent[1] for f in small]
+    rng = np.random.default_rng(0)
+    with MapStore(db) as s:
+        for b in range(0, n, 500):
+            ups = []
+            for i in range(b, min(n, b + 500)):
+                z = lat[i % len(lat)] + 0.6 * rng.standard_normal(lat[0].shape).astype(np.float32)
+                params, blob = pack_latent(z, 6, level=3)
+                ups.append(parse_upload(renumber(small[i % len(small)], i, dict(params, encoding="zstd", data=blob))))
+            p = s.plan(ups)
+            s.write(p)
+            s.apply(p)
 
 
 def mixed_fleet(seeds: list[int]) -> None:

@@ -117,15 +117,19 @@ class LiveLatentDB(LatentDB):
     system's temporary directory); they are unlinked at once and rebuilt on each open.
     ``entry_of(position)``: build entries on demand instead of holding the ones given to ``add``."""
 
-    def __init__(self, model, spill_dir: str | None = None, entry_of=None):
+    def __init__(self, model, spill_dir: str | None = None, entry_of=None, rows_path: str | None = None):
         super().__init__(model)
         if entry_of is not None:
             self.entries = _EntryView(entry_of)
         c, _, w = model.net.latent_shape
         self._lat_shape = (c, w)
         self._lat_bytes = c * w * 2
-        self._file = tempfile.TemporaryFile(prefix="reccodec-latents-", dir=spill_dir)
+        if rows_path is None:
+            self._file = tempfile.TemporaryFile(prefix="reccodec-latents-", dir=spill_dir)
+        else:  # a kept row file (the peer's reopen index): rows are adopted by ``load``
+            self._file = open(os.open(rows_path, os.O_RDWR | os.O_CREAT, 0o644), "r+b", buffering=0)
         self._fd = self._file.fileno()
+        self.last = None  # (descriptor, ring sums, coarse row) bytes of the latest ``add``
         self._dim = self.describe(np.zeros((1, c, w), np.float32)).shape[1]
         self._desc_bytes = self._dim * 2
         # scratch row: latent, descriptor (float16), place code (int8)
@@ -154,13 +158,44 @@ class LiveLatentDB(LatentDB):
         if n >= len(self._rkeys):
             self._rkeys = np.concatenate([self._rkeys, np.zeros_like(self._rkeys)])
         self._rkeys[n] = ring_sums(code)
+        coarse = b""
         if not self.learned:  # a learned descriptor needs no coarse pass
             self._coarse.add(z[None])
+            coarse = to_half(self._coarse.describe(z[None])).tobytes()
+        self.last = (to_half(d).tobytes(), self._rkeys[n].tobytes(), coarse)
         self._sum += d
         self._sq += np.square(d, dtype=np.float64)
         self.entries.append(entry or Entry(f"#{n}", n))  # an entry view only counts it
         self._dirty = True
         return n
+
+    def sync(self) -> None:
+        os.fdatasync(self._fd)
+
+    def load(self, desc: bytes, rkeys: bytes, coarse: bytes, all_places: bool) -> None:
+        """Adopt the first n rows of the kept row file (an empty database only), given their
+        descriptors, ring sums and coarse rows as ``add`` made them (``last``); the running sums
+        are rebuilt in ``add``'s order, so the standardisation is bit-identical."""
+        d = np.frombuffer(desc, np.float16).reshape(-1, self._dim)
+        n = len(d)
+        if os.fstat(self._fd).st_size < n * self._row_bytes:
+            raise ValueError("the latent row file is shorter than the index")
+        if n and os.pread(self._fd, self._desc_bytes, (n - 1) * self._row_bytes + self._lat_bytes) != d[-1].tobytes():
+            raise ValueError("the latent row file disagrees with the index")
+        os.ftruncate(self._fd, n * self._row_bytes)
+        self._rkeys = np.zeros((max(64, 1 << max(n - 1, 0).bit_length()), RINGS), np.int16)
+        self._rkeys[:n] = np.frombuffer(rkeys, np.int16).reshape(n, RINGS)
+        self._all_places = all_places
+        self._sum, self._sq = _sequential_sums(d, self._sum, self._sq)
+        if not self.learned and n:
+            rows = np.frombuffer(coarse, np.float16).reshape(n, -1)
+            c = self._coarse
+            c._store(rows)
+            c._n = n
+            c._sum, c._sq = _sequential_sums(rows, c._sum, c._sq)
+            c._norm = None
+        self.entries._n = n
+        self._dirty = True
 
     def _read_latents(self, idx: np.ndarray) -> np.ndarray:
         out = np.empty((len(idx), *self._lat_shape), np.float16)
@@ -282,6 +317,17 @@ class LiveLatentDB(LatentDB):
         return self._coarse.nbytes
 
 
+def _sequential_sums(rows: np.ndarray, total: np.ndarray, sq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``total`` and ``sq`` plus the float64 sums of ``rows`` (and their squares) added row by
+    row, in order, as appends do (a cumulative sum, in chunks)."""
+    total, sq = total.copy(), sq.copy()
+    for s in range(0, len(rows), 4096):
+        r = rows[s : s + 4096].astype(np.float64)
+        total = np.cumsum(np.vstack([total[None], r]), axis=0)[-1]
+        sq = np.cumsum(np.vstack([sq[None], np.square(r)]), axis=0)[-1]
+    return total, sq
+
+
 class LivePlaceDB:
     """Place codes of the frames without a latent, appended one by one: the codes (int8 R×S)
     in an unlinked scratch file, read back by ``pread`` for the ring-key candidates; in memory
@@ -309,6 +355,18 @@ class LivePlaceDB:
         self._rkeys[n] = ring_sums(code)
         self.entries.append(None)
         return n
+
+    def load(self, codes: bytes) -> None:
+        """Append many place codes (int8 R×S each, as stored) at once."""
+        c = np.frombuffer(codes, np.int8).reshape(-1, RINGS, SECTORS)
+        n, k = len(self.entries), len(c)
+        os.pwrite(self._fd, codes, n * _PLACE_BYTES)
+        if n + k > len(self._rkeys):
+            grown = np.zeros((max(2 * len(self._rkeys), 1 << (n + k - 1).bit_length()), RINGS), np.int16)
+            grown[:n] = self._rkeys[:n]
+            self._rkeys = grown
+        self._rkeys[n : n + k] = ring_sums(c)
+        self.entries._n += k
 
     def ring_keys(self) -> np.ndarray:
         return self._rkeys[: len(self.entries)]

@@ -10,6 +10,10 @@ byte 0 (every CRC checked), the torn tail is cut and the index rewritten.
 Journal ``map.rec.headers``: header-only frames, each ``prefix | header | header_crc``
 followed by the 32-byte content hash and a CRC-32 of the record; walked and cut the same way.
 A header-only frame whose whole frame has since arrived is kept in the journal and ignored.
+
+Reopen index ``map.rec.idx`` (+ ``map.rec.idx.latents``, :mod:`.index`): a cache of what
+registering every frame computes (hashes, offsets, entries, descriptors); replayed on open
+when it agrees with the archive, rebuilt from it otherwise.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import fcntl
 import os
 import struct
 import tempfile
+import threading
 from array import array
 from dataclasses import dataclass, field
 
@@ -28,7 +33,8 @@ from .. import container
 from ..container import entry_for
 from ..container import frame as fmt
 from ..errors import RecError
-from ..search.place import header_place
+from ..search.place import header_place, place_int8
+from . import index as _idx
 from ..search.retrieve import Entry
 from .frames import PREFIX_SIZE, Rejected, Upload, content_hash, frame_latent, split_frame
 from .livedb import LiveLatentDB, LivePlaceDB
@@ -234,8 +240,10 @@ class MapStore:
         self._size = 0
         self._indexed = False
         self._jend = 0
-        self._fd = self._jfd = self._lockfd = None
-        self.recovered = {"frames": 0, "headers": 0, "dropped_bytes": 0, "unsearchable": 0}
+        self._fd = self._jfd = self._lockfd = self._idxfd = None
+        self.idx_path = self.path + _idx.IDX_SUFFIX
+        self._idx_buf, self._idx_end, self._idx_lock, self._replaying = bytearray(), 0, threading.Lock(), False
+        self.recovered = {"frames": 0, "headers": 0, "dropped_bytes": 0, "unsearchable": 0, "index": "none"}
 
     def _rid(self, h: str) -> int:
         """Record id of a (valid, hex) content hash, -1 when the map does not know it."""
@@ -253,6 +261,15 @@ class MapStore:
 
     # ------------------------------------------------------------------ open / recover
     def open(self) -> "MapStore":
+        try:
+            return self._open(True)
+        except _idx.Bad as exc:
+            self._log(f"{self.idx_path}: {exc}; rebuilding it from the map")
+            self.close()
+            self.__init__(self.path, self._log)
+            return self._open(False)
+
+    def _open(self, use_index: bool) -> "MapStore":
         d = os.path.dirname(self.path)
         if not os.path.isdir(d):
             raise RecError(f"{os.path.dirname(self.path)}: no such directory")
@@ -270,20 +287,55 @@ class MapStore:
             self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             self._ix = tempfile.TemporaryFile(prefix="reccodec-index-", dir=d)
             self._jfd = os.open(self.journal_path, os.O_RDWR | os.O_CREAT, 0o644)
+            self._idxfd = os.open(self.idx_path, os.O_RDWR | os.O_CREAT, 0o644)
             if created:
                 _fsync_dir(d)
-            self._recover_archive()
-            self._recover_journal()
+            if not (use_index and _idx.replay(self, _read_stored, _read_journal)):
+                os.ftruncate(self._idxfd, 0)
+                _pwrite_all(self._idxfd, _idx.MAGIC, 0)
+                self._idx_end = len(_idx.MAGIC)
+                if os.path.exists(self.path + _idx.ROWS_SUFFIX):
+                    os.truncate(self.path + _idx.ROWS_SUFFIX, 0)
+                self.recovered["index"] = "rebuilt"
+            self._recover_archive(self.frames_end)
+            self._recover_journal(self._jend)
             if self.frames and not self._indexed:
                 self.write_index()
+            self.flush_index()
         except BaseException:
             self.close()
             raise
         return self
 
-    def _recover_archive(self) -> None:
+    def _new_db(self, m) -> LiveLatentDB:
+        return LiveLatentDB(m, spill_dir=os.path.dirname(self.path) or None, entry_of=self._entry_of,
+                            rows_path=self.path + _idx.ROWS_SUFFIX)
+
+    def _new_places(self) -> LivePlaceDB:
+        if self.places is None:
+            self.places = LivePlaceDB(spill_dir=os.path.dirname(self.path) or None,
+                                      entry_of=lambda p: self._record_entry(Record(self, self._by_ppos[p])))
+        return self.places
+
+    def flush_index(self) -> None:
+        """Append the reopen index's pending records (after the latent rows they list are durable)."""
+        with self._idx_lock:
+            data, self._idx_buf = self._idx_buf, bytearray()
+            if not data or self._idxfd is None:
+                return
+            if self.db is not None:
+                self.db.sync()
+            _pwrite_all(self._idxfd, bytes(data), self._idx_end)
+            self._idx_end += len(data)
+
+    def _index_record(self, rec: bytes) -> None:
+        if not self._replaying:
+            with self._idx_lock:
+                self._idx_buf += rec
+
+    def _recover_archive(self, start: int = 0) -> None:
         size = os.fstat(self._fd).st_size
-        off = 0
+        off = start
         problem = None
         while off < size:
             try:
@@ -294,7 +346,7 @@ class MapStore:
             self._register_frame(up, off, length)
             off += length
         self.frames_end = self._size = size
-        self.recovered["frames"] = len(self.frames)
+        self.recovered["frames"] = len(self.frames)  # listed by the index or walked
         if off < size:
             listed = _index_frames(self._fd, size)
             if listed is not None and listed[0] == off and listed[1] == len(self.frames):
@@ -314,16 +366,16 @@ class MapStore:
                 self._size = off
         self.frames_end = off
 
-    def _recover_journal(self) -> None:
+    def _recover_journal(self, start: int = 0) -> None:
         size = os.fstat(self._jfd).st_size
-        off = 0
+        off = start
         while off < size:
             try:
                 up, length = _read_journal(self._jfd, off, size)
             except Rejected:
                 break
             if self._rid(up.hash) < 0:
-                self._register_header(up, off)
+                self._register_header(up, off, length)
                 self.recovered["headers"] += 1
             off += length
         if off < size:
@@ -333,6 +385,14 @@ class MapStore:
         self._jend = off
 
     def close(self) -> None:
+        if self._idxfd is not None:
+            try:
+                self.flush_index()
+                if self._fd is not None and self._jfd is not None and self._idx_end:
+                    _pwrite_all(self._idxfd, _idx.seal_record(self._fd, self._jfd), self._idx_end)
+            finally:
+                os.close(self._idxfd)
+                self._idxfd = None
         if self.db is not None:
             self.db.close()
         if self.places is not None:
@@ -354,36 +414,35 @@ class MapStore:
         self.close()
 
     # ------------------------------------------------------------------ in-memory registration
-    def _searchable(self, up: Upload, rid: int) -> None:
+    def _searchable(self, up: Upload, rid: int):
+        """Index a frame for search; what the reopen index keeps of it (None: not searchable)."""
         try:
             got = frame_latent(up)
         except Rejected:
             got = None
         if got is None:
-            self._place_only(up, rid)
-            return
+            return self._place_only(up, rid)
         m, z = got
         if self.db is None:
             self.model = m
-            self.db = LiveLatentDB(m, spill_dir=os.path.dirname(os.path.abspath(self.path)) or None,
-                                   entry_of=self._entry_of)
+            self.db = self._new_db(m)
         elif m.sha256 != self.model.sha256:
             self.recovered["unsearchable"] += 1
-            return
-        self._pos[rid] = self.db.add(z, place=header_place(up.header))
+            return None
+        place = header_place(up.header)
+        self._pos[rid] = self.db.add(z, place=place)
         self._by_pos.append(rid)
+        return ("latent", m.sha256, place is not None, *self.db.last)
 
-    def _place_only(self, up: Upload, rid: int) -> None:
+    def _place_only(self, up: Upload, rid: int):
         """Index a frame without a latent by its place code (when it has one)."""
         place = header_place(up.header)
         if place is None:
             self.recovered["unsearchable"] += 1
-            return
-        if self.places is None:
-            self.places = LivePlaceDB(spill_dir=os.path.dirname(os.path.abspath(self.path)) or None,
-                                      entry_of=lambda p: self._record_entry(Record(self, self._by_ppos[p])))
-        self._ppos[rid] = self.places.add(place)
+            return None
+        self._ppos[rid] = self._new_places().add(place)
         self._by_ppos.append(rid)
+        return ("place", place_int8(place).tobytes())
 
     def place_record_at(self, pos: int) -> Record:
         return Record(self, self._by_ppos[pos])
@@ -446,7 +505,7 @@ class MapStore:
     def record_at(self, pos: int) -> Record:
         return Record(self, self._by_pos[pos])
 
-    def _new_record(self, up: Upload, index: int, journal: bool, offset: int) -> int:
+    def _new_record(self, up: Upload, index: int, journal: bool, offset: int, length: int, entry) -> int:
         rid = len(self._index)
         raw = bytes.fromhex(up.hash)
         self._hash += raw
@@ -456,29 +515,31 @@ class MapStore:
         self._pos.append(-1)
         self._ppos.append(-1)
         self._table.add(raw, rid)
-        self._searchable(up, rid)
+        search = self._searchable(up, rid)
+        self._index_record(_idx.new_record(journal, offset, length, raw, entry, search))
         return rid
 
     def _register_frame(self, up: Upload, offset: int, length: int) -> int:
         rid = self._rid(up.hash)
         k = len(self._frame_rid)
-        if rid >= 0 and self._index[rid] < 0:  # header-only frame upgraded
-            self._index[rid], self._journal[rid], self._offset[rid] = k, False, offset
-            self.wanted.discard(up.hash)
-        else:
-            rid = self._new_record(up, k, False, offset)
-        self._frame_rid.append(rid)
-        self._offsets.append(offset)
-        self._lengths.append(length)
         e = entry_for(up.header, len(up.raw_header), length)
         e.update(offset=offset, sha256=up.hash)
         packed = msgpack.packb(fmt.canonical(e), use_bin_type=True)
+        if rid >= 0 and self._index[rid] < 0:  # header-only frame upgraded
+            self._index[rid], self._journal[rid], self._offset[rid] = k, False, offset
+            self.wanted.discard(up.hash)
+            self._index_record(_idx.upgrade_record(offset, length, bytes.fromhex(up.hash), packed))
+        else:
+            rid = self._new_record(up, k, False, offset, length, packed)
+        self._frame_rid.append(rid)
+        self._offsets.append(offset)
+        self._lengths.append(length)
         _pwrite_all(self._ix.fileno(), packed, self._ix_end)
         self._ix_end += len(packed)
         return rid
 
-    def _register_header(self, up: Upload, offset: int) -> int:
-        return self._new_record(up, -1, True, offset)
+    def _register_header(self, up: Upload, offset: int, length: int) -> int:
+        return self._new_record(up, -1, True, offset, length, None)
 
     def _stored_header(self, rid: int) -> tuple[dict, int, int, int]:
         """(header, file descriptor, payload offset, payload length) of record ``rid`` as stored."""
@@ -558,7 +619,7 @@ class MapStore:
                 self.frames_end += len(data)
             elif kind == "header":
                 data = next(headers)[1]
-                rid = self._register_header(up, self._jend)
+                rid = self._register_header(up, self._jend, len(data))
                 self._jend += len(data)
             else:
                 rid = self._rid(up.hash)
@@ -595,6 +656,7 @@ class MapStore:
     def write_index(self, snapshot: tuple[int, int, int] | None = None) -> None:
         """Write the index and footer after the frames (the archive is then complete at rest)."""
         end, n, ix_end = snapshot or self.index_snapshot()
+        self.flush_index()
         if end != self.frames_end or n != len(self._frame_rid):
             return  # frames arrived meanwhile; the next pause writes it
         block = self._index_bytes(n, ix_end)
@@ -608,6 +670,7 @@ class MapStore:
     def flush(self) -> None:
         if self._fd is not None and self.index_stale():
             self.write_index()
+        self.flush_index()
 
     # ------------------------------------------------------------------ reading
     def frame_bytes(self, i: int) -> bytes:

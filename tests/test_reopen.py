@@ -1,0 +1,130 @@
+"""The peer's reopen index (map.rec.idx): used when it agrees with the map, rebuilt otherwise."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from reccodec import api, container
+from reccodec.serve import store as storemod
+from reccodec.serve.client import frame_hash, header_part
+from reccodec.serve.frames import parse_upload
+from reccodec.serve.store import MapStore
+
+from conftest import KITTI_SCANS
+
+
+def _frame(i: int) -> bytes:
+    pts = np.fromfile(KITTI_SCANS[i % 3], dtype=np.float32).reshape(-1, 4)[i // 3 :: 8, :3]
+    pose = np.eye(4)
+    pose[0, 3] = 5.0 * i
+    return api.compress(pts, codec="range", sensor="kitti-hdl64", meta={"frame": i, "pose": pose.ravel().tolist()},
+                        source={"name": f"scan{i:03d}.bin"})
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[bytes]:
+    base = [_frame(i) for i in range(6)]
+    out = []
+    for i in range(24):  # renumbered copies: distinct frames, the same places
+        f = container.unpack_frame(base[i % 6])[0]
+        out.append(container.pack_frame(dict(f.header, meta=dict(f.header["meta"], frame=i)), f.payload))
+    return out
+
+
+def _state(s: MapStore) -> tuple:
+    from reccodec.search.encode import query_from_latent
+
+    st = s.status()
+    res = []
+    for pos in range(0, len(s.db), 5):
+        q = query_from_latent(s.model, s._latent(pos), place=s.db.place_of(pos) if s.db.has_places else None)
+        res.append([(r.hash, r.index, round(m.score, 6), by) for r, m, by in s.search(q, 5, 32)])
+    summaries = [s.frames[i].summary() for i in range(len(s.frames))]
+    return st, res, summaries, sorted(s.by_hash)
+
+
+def _build(path: str, frames: list[bytes]) -> None:
+    with MapStore(path) as s:
+        for f in frames[:20]:
+            s.add(parse_upload(f))
+        s.add(parse_upload(header_part(frames[20]), frame_hash(frames[20])))  # header-only
+        s.add(parse_upload(header_part(frames[3]), frame_hash(frames[3])))  # known: a duplicate
+
+
+def _count_reads(monkeypatch) -> list:
+    calls = []
+    real = storemod._read_stored
+
+    def counted(*a):
+        calls.append(a[1])
+        return real(*a)
+
+    monkeypatch.setattr(storemod, "_read_stored", counted)
+    return calls
+
+
+def test_a_valid_index_is_used_and_reads_no_frame_headers(tmp_path, frames, monkeypatch):
+    path = str(tmp_path / "map.rec")
+    _build(path, frames)
+    assert os.path.getsize(path + ".idx") > 0 and os.path.getsize(path + ".idx.latents") > 0
+    calls = _count_reads(monkeypatch)
+    with MapStore(path) as s:
+        assert s.recovered["index"] == "used" and len(s.frames) == 20 and s.status()["headers_only"] == 1
+        assert len(calls) <= 3  # the first and last frames listed, and a look past them
+        used = _state(s)
+    os.remove(path + ".idx")
+    calls.clear()
+    with MapStore(path) as s:  # missing: rebuilt by walking every frame
+        assert s.recovered["index"] == "rebuilt" and len(calls) >= 20
+        assert _state(s) == used
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "garbage", "rows"])
+def test_a_damaged_index_is_detected_and_rebuilt(tmp_path, frames, damage, monkeypatch):
+    path = str(tmp_path / "map.rec")
+    _build(path, frames)
+    with MapStore(path) as s:
+        want = _state(s)
+    idx = path + ".idx"
+    data = bytearray(open(idx, "rb").read())
+    if damage == "flip":  # a record's checksum fails: records after it are cut, the frames walked
+        data[len(data) // 2] ^= 0x40
+        open(idx, "wb").write(bytes(data))
+    elif damage == "truncate":  # a torn tail
+        open(idx, "wb").write(bytes(data[: len(data) - 777]))
+    elif damage == "garbage":
+        open(idx, "wb").write(b"not an index at all")
+    else:  # the latent rows lost
+        open(path + ".idx.latents", "r+b").truncate(1000)
+    with MapStore(path) as s:
+        assert _state(s) == want
+        assert s.recovered["index"] == ("used" if damage in ("flip", "truncate") else "rebuilt")
+    calls = _count_reads(monkeypatch)
+    with MapStore(path) as s:  # whole again: the next reopen reads nothing
+        assert s.recovered["index"] == "used" and len(calls) <= 3 and _state(s) == want
+
+
+def test_an_index_that_disagrees_with_the_map_is_rebuilt(tmp_path, frames):
+    path, other = str(tmp_path / "map.rec"), str(tmp_path / "other.rec")
+    _build(path, frames)
+    with MapStore(other) as s:
+        for f in frames[4:24]:
+            s.add(parse_upload(f))
+    os.replace(path + ".idx", other + ".idx")  # another map's index
+    with MapStore(other) as s:
+        assert s.recovered["index"] == "rebuilt" and s.frames[0].hash == frame_hash(frames[4])
+    with MapStore(path) as s:  # an index that lags the map: the frames after it are walked
+        s.add(parse_upload(frames[22]))
+    with open(path + ".idx", "r+b") as f:
+        f.truncate(os.path.getsize(path + ".idx") - 2000)
+    with MapStore(path) as s:
+        assert s.recovered["index"] == "used" and len(s.frames) == 21
+        assert s.frames[20].hash == frame_hash(frames[22])
+        cut = s.frames_end - 100
+    with open(path, "r+b") as f:  # the archive cut short under the index: never trusted beyond it
+        f.truncate(cut)
+    with MapStore(path) as s:
+        assert s.recovered["index"] == "rebuilt" and len(s.frames) == 20
