@@ -45,7 +45,7 @@ def _chromium() -> str:
 def _browse(url: str, *mode: str, budget_ms: int = 5000) -> subprocess.CompletedProcess:
     """One headless Chromium run on ``url`` with a fresh profile (``--dump-dom`` or ``--screenshot=…``)."""
     exe = _chromium()
-    with tempfile.TemporaryDirectory(prefix="reccodec-chromium-") as profile:
+    with tempfile.TemporaryDirectory(prefix="reccodec-chromium-", ignore_cleanup_errors=True) as profile:
         r = subprocess.run([exe, *FLAGS, f"--user-data-dir={profile}", f"--virtual-time-budget={budget_ms}", *mode, url],
                            capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, f"chromium exited with {r.returncode}: {r.stderr[-2000:]}"
@@ -241,7 +241,7 @@ def test_the_open_page_updates_within_two_seconds_of_an_upload(peer, drives):
 
     exe = _chromium()
     _upload(peer.url, "robot-a", drives["robot-a"][:2])
-    with tempfile.TemporaryDirectory(prefix="reccodec-chromium-") as profile:
+    with tempfile.TemporaryDirectory(prefix="reccodec-chromium-", ignore_cleanup_errors=True) as profile:
         proc = subprocess.Popen([exe, *FLAGS, f"--user-data-dir={profile}", "--remote-debugging-port=0",
                                  f"{peer.url}/?token={TOKEN}"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
