@@ -165,14 +165,20 @@ def main() -> None:
     ap.add_argument("--fleet-only", action="store_true", help="run the mixed-fleet part alone")
     ap.add_argument("--reopen", type=int, default=0, help="only time reopening a map of this many frames, written "
                     "through MapStore directly (e.g. 100000)")
+    ap.add_argument("--no-rebuild", action="store_true", help="with --reopen: skip timing the reopen without index")
+    ap.add_argument("--reopen-fault", action="store_true", help="with --reopen: then kill -9 the peer mid-stream "
+                    "on that map and restart it")
     args = ap.parse_args()
     if args.reopen:
         tmp = tempfile.mkdtemp(prefix="bench_serve_")
         _DIRS.append(tmp)
+        db = os.path.join(tmp, "map.rec")
         t0 = time.perf_counter()
-        build_direct(os.path.join(tmp, "map.rec"), args.reopen)
+        small = build_direct(db, args.reopen)
         print(f"[map] {args.reopen} synthetic-latent frames written through MapStore in {time.perf_counter() - t0:.0f} s")
-        reopen_times(os.path.join(tmp, "map.rec"), args.reopen)
+        reopen_times(db, args.reopen, without=not args.no_rebuild)
+        if args.reopen_fault:
+            kill9(db, small, args.reopen)
         return
     if args.fleet_only:
         mixed_fleet([int(v) for v in args.fleet.split(",") if v])
@@ -261,11 +267,19 @@ def main() -> None:
     reopen_times(os.path.join(tmp, "map.rec"), N)
 
     # 4. kill -9 mid-stream -------------------------------------------------------------
-    db = os.path.join(tmp, "fault.rec")
+    kill9(os.path.join(tmp, "fault.rec"), small, 0)
+
+    if args.fleet:
+        mixed_fleet([int(v) for v in args.fleet.split(",") if v])
+
+
+def kill9(db: str, small: list[bytes], n0: int, m: int = 300) -> None:
+    """kill -9 the peer while 2 senders × ``m`` frames are in flight on ``db`` (``n0`` frames
+    already), restart it on the same map: every acknowledged frame is there, retries lose and
+    duplicate nothing, ``reccodec test`` passes."""
     proc, port = serve(db)
     url = f"http://127.0.0.1:{port}"
-    m = 300
-    fstreams = [[(f"k{j}-{i}", renumber(small[i % len(small)], 10**6 + j * m + i)) for i in range(m)] for j in range(2)]
+    fstreams = [[(f"k{j}-{i}", renumber(small[i % len(small)], 10**7 + j * m + i)) for i in range(m)] for j in range(2)]
     acked: list[str] = []
     lock = threading.Lock()
 
@@ -282,59 +296,91 @@ def main() -> None:
     proc.wait()
     at_kill = set(acked)
     time.sleep(1.0)
+    t0 = time.perf_counter()
     proc, _ = serve(db, port)
+    t_restart = time.perf_counter() - t0
     with Peer(url) as c:
-        after = {x["hash"] for x in c.summaries(limit=100000)["frames"]}
+        after = {x["hash"] for x in c.summaries(since=n0, limit=100000)["frames"]}
     t.join()
     dt, stats = out["r"]
     with Peer(url) as c:
-        final = [x["hash"] for x in c.summaries(limit=100000)["frames"]]
+        final = [x["hash"] for x in c.summaries(since=n0, limit=100000)["frames"]]
     stop(proc)
     want = {frame_hash(d) for s in fstreams for _, d in s}
     test = subprocess.run([sys.executable, "-m", "reccodec", "test", db], capture_output=True, text=True, env=ENV)
-    print(f"\n[fault] kill -9 after {len(at_kill)} acknowledged frames of {2 * m}; restart: "
+    print(f"\n[fault] {n0}-frame map: kill -9 after {len(at_kill)} acknowledged frames of {2 * m}; restart in "
+          f"{t_restart:.2f} s (unsealed index: every listed frame's CRC read): "
           f"{len(at_kill & after)}/{len(at_kill)} acknowledged frames present; senders reconnected "
-          f"{sum(s.retries for s in stats)} times; final map {len(final)} frames, {len(set(final))} distinct, "
+          f"{sum(s.retries for s in stats)} times; new frames {len(final)}, {len(set(final))} distinct, "
           f"missing {len(want - set(final))}, duplicated {len(final) - len(set(final))}; "
           f"reccodec test: {'passes' if test.returncode == 0 else 'FAILS'} ({test.stderr.strip()})")
 
-    if args.fleet:
-        mixed_fleet([int(v) for v in args.fleet.split(",") if v])
+
+def _rss() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def reopen_times(db: str, n: int) -> None:
-    """Peer start to listening on a map of ``n`` frames: with its reopen index (map.rec.idx),
-    then without it (every frame walked, decoded and described; the index rebuilt)."""
-    t0 = time.perf_counter()
-    proc, _ = serve(db)
-    with_idx = time.perf_counter() - t0
+def reopen_times(db: str, n: int, without: bool = True) -> None:
+    """Reopening a map of ``n`` frames: ``MapStore.open`` in this process (time, RSS it adds per
+    frame) and the peer's start to listening (its RSS then, per frame over an empty peer's),
+    with its reopen index (map.rec.idx); then, unless ``without`` is False, without it (every
+    frame walked, decoded and described; the index rebuilt)."""
+    from reccodec.serve.store import MapStore
+
+    for _ in range(2):  # the second open: the page cache warm, as after a restart
+        r0, t0 = _rss(), time.perf_counter()
+        s = MapStore(db).open()
+        t_open, added = time.perf_counter() - t0, _rss() - r0
+        assert s.recovered["index"] == "used" and len(s.frames) == n, s.recovered
+        s.close()
+    empty = os.path.join(os.path.dirname(db), "empty.rec")
+    proc, port = serve(empty)
+    with Peer(f"http://127.0.0.1:{port}") as c:
+        rss_empty = c.status()["rss_bytes"]
     stop(proc)
+    t0 = time.perf_counter()
+    proc, port = serve(db)
+    with_idx = time.perf_counter() - t0
+    with Peer(f"http://127.0.0.1:{port}") as c:
+        rss = c.status()["rss_bytes"]
+    stop(proc)
+    print(f"[restart] {n}-frame map with its index (map.rec.idx): MapStore.open {t_open:.2f} s (adds "
+          f"{added / 2**20:.1f} MiB RSS = {added / n:.0f} B/frame, model and database buffers included); peer start "
+          f"to listening {with_idx:.2f} s, RSS {rss / 2**20:.0f} MiB ({(rss - rss_empty) / n:.0f} B/frame over an "
+          f"empty peer's {rss_empty / 2**20:.0f} MiB) [target <= 1 s at 10k, <= 5 s at 100k]")
+    if not without:
+        return
     os.remove(db + ".idx")
     t0 = time.perf_counter()
     proc, _ = serve(db)
-    without = time.perf_counter() - t0
+    t_without = time.perf_counter() - t0
     stop(proc)
-    print(f"[restart] reopening the {n}-frame map: {with_idx:.2f} s with its index (map.rec.idx), {without:.1f} s "
-          f"without it (every frame walked, decoded and described; the index rebuilt) [target <= 1 s at 10k]")
+    print(f"[restart] {n}-frame map without its index: {t_without:.1f} s (every frame walked, decoded and "
+          f"described; the index rebuilt)")
 
 
-def build_direct(db: str, n: int) -> None:
-    """A map of ``n`` synthetic-latent frames written through MapStore in batches of 500 (no HTTP)."""
+def build_direct(db: str, n: int, pool: int = 1000) -> list[bytes]:
+    """A map of ``n`` synthetic-latent frames written through MapStore in batches of 2,000 (no
+    HTTP): ``pool`` noisy latents, reused, each frame renumbered (distinct content hashes)."""
     from reccodec.serve.store import MapStore
 
     small = base_frames(16)
     lat = [parse_upload(f).latent[1] for f in small]
     rng = np.random.default_rng(0)
+    packed, pool = [], pool - pool % len(small)  # latent i made from scan i % len(small), as frame i
+    for i in range(min(n, pool)):
+        z = lat[i % len(lat)] + 0.6 * rng.standard_normal(lat[0].shape).astype(np.float32)
+        params, blob = pack_latent(z, 6, level=3)
+        packed.append(dict(params, encoding="zstd", data=blob))
     with MapStore(db) as s:
-        for b in range(0, n, 500):
-            ups = []
-            for i in range(b, min(n, b + 500)):
-                z = lat[i % len(lat)] + 0.6 * rng.standard_normal(lat[0].shape).astype(np.float32)
-                params, blob = pack_latent(z, 6, level=3)
-                ups.append(parse_upload(renumber(small[i % len(small)], i, dict(params, encoding="zstd", data=blob))))
+        for b in range(0, n, 2000):
+            ups = [parse_upload(renumber(small[i % len(small)], i, packed[i % len(packed)]))
+                   for i in range(b, min(n, b + 2000))]
             p = s.plan(ups)
             s.write(p)
             s.apply(p)
+    return small
 
 
 def mixed_fleet(seeds: list[int]) -> None:

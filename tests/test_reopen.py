@@ -128,3 +128,66 @@ def test_an_index_that_disagrees_with_the_map_is_rebuilt(tmp_path, frames):
         f.truncate(cut)
     with MapStore(path) as s:
         assert s.recovered["index"] == "rebuilt" and len(s.frames) == 20
+
+
+def _old_layout(path: str, s: MapStore) -> bytes:
+    """An index of the previous layout (magic RECIDX\\0\\1, one variable-size record per frame)
+    listing the frames of ``s``, as that layout wrote it (searchable kind 0: no search data)."""
+    import struct
+
+    import msgpack
+
+    from reccodec.container import frame as fmt
+
+    out = [b"RECIDX\x00\x01"]
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(storemod._pread(s._ix.fileno(), 0, s._ix_end))
+    entries = [msgpack.packb(e, use_bin_type=True) for e in unpacker]
+    for i in range(len(s.frames)):
+        body = struct.pack("<BBqq32s", 0, 0, s._offsets[i], s._lengths[i], bytes.fromhex(s.frames[i].hash))
+        body += struct.pack("<I", len(entries[i])) + entries[i]
+        head = struct.pack("<IB", len(body), ord("N"))
+        out.append(head + body + struct.pack("<I", fmt.crc(head + body)))
+    return b"".join(out)
+
+
+def test_an_index_of_the_previous_layout_is_rebuilt(tmp_path, frames, monkeypatch):
+    path = str(tmp_path / "map.rec")
+    _build(path, frames)
+    with MapStore(path) as s:
+        want = _state(s)
+        old = _old_layout(path, s)
+    with open(path + ".idx", "wb") as f:
+        f.write(old)
+    with MapStore(path) as s:  # not read as an index of this layout: rebuilt from the map
+        assert s.recovered["index"] == "rebuilt" and _state(s) == want
+    with open(path + ".idx", "rb") as f:
+        assert f.read(8) == storemod._idx.MAGIC != old[:8]
+    calls = _count_reads(monkeypatch)
+    with MapStore(path) as s:
+        assert s.recovered["index"] == "used" and len(calls) <= 3 and _state(s) == want
+
+
+def test_many_events_replay_column_by_column(tmp_path, frames):
+    """Blocks of several flushes, header-only frames made whole later, the journal: the index
+    gives the state the map had when it was closed, record ids included."""
+    path = str(tmp_path / "map.rec")
+    with MapStore(path) as s:
+        for f in frames[:6]:
+            s.add(parse_upload(f))
+        for f in frames[6:10]:
+            s.add(parse_upload(header_part(f), frame_hash(f)))
+        s.flush()
+        for f in frames[6:8] + frames[10:14]:  # two header-only frames made whole
+            s.add(parse_upload(f))
+        s.flush()
+        s.add(parse_upload(header_part(frames[14]), frame_hash(frames[14])))
+        s.flush()
+        live = _state(s), [s._rid(frame_hash(f)) for f in frames[:16]], s.status()["headers_only"]
+    with MapStore(path) as s:
+        assert s.recovered["index"] == "used" and live[2] == 3
+        assert (_state(s), [s._rid(frame_hash(f)) for f in frames[:16]], s.status()["headers_only"]) == live
+    os.remove(path + ".idx")
+    with MapStore(path) as s:  # walked: the same frames and hashes (record ids in walking order)
+        assert s.recovered["index"] == "rebuilt"
+        assert _state(s)[2:] == live[0][2:] and s.status()["headers_only"] == 3

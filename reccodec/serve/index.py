@@ -4,16 +4,22 @@ A private cache next to the map, never part of the ``.rec`` format: reopening re
 instead of walking, decoding and describing every frame of the archive.
 
 ``map.rec.idx`` is ``MAGIC`` then append-only records, each ``u32 length | u8 kind | body |
-u32 CRC-32`` (the CRC over length, kind and body), one per event of the store, in order:
+u32 CRC-32`` (the CRC over length, kind and body):
 
-- ``N`` a new record: journal flag, searchable kind (0 none, 1 latent, 2 place only), byte
-  offset (archive or journal), frame length (0 for a header-only frame), content hash, then
-  for an archive frame its packed index entry; for a latent frame the model's sha256, whether
-  it has a place code, its prefilter descriptor (float16), ring sums (int16) and coarse row
-  (float16, empty for a learned descriptor tail); for a place-only frame its place code (int8);
-- ``U`` a header-only record whose whole frame arrived: archive offset, length, hash, entry;
+- ``B`` a block, written each time appends pause, of the store's events since the last one,
+  in order, as columns: ``u32 count``, then ``count`` fixed-size rows (:data:`ROW`: event kind
+  (``N`` a new record, ``U`` a header-only record whose whole frame arrived), journal flag,
+  searchable kind (0 none, 1 latent, 2 place only), whether a latent frame has a place code,
+  byte offset (archive or journal), frame length, content hash, and the lengths of the row's
+  packed index entry, descriptor (or place code), ring sums and coarse row), then the
+  concatenated packed index entries (archive frames), model sha256s, prefilter descriptors
+  (float16), ring sums (int16), coarse rows (float16, none for a learned descriptor tail) of
+  the latent frames, and the place codes (int8) of the place-only frames;
 - ``S`` a seal, written when the map is closed: the archive's and the journal's size and
   modification time (ns) then.
+
+Reading is a few ``numpy`` views per block, whatever the number of frames. An index of another
+layout (another ``MAGIC``) is not read: it is rebuilt.
 
 ``map.rec.idx.latents`` is the latent database's row file (latent, descriptor, place code
 per row, fixed size), kept instead of an unlinked scratch file.
@@ -34,20 +40,26 @@ import mmap
 import os
 import struct
 
+import numpy as np
+
 from ..container import frame as fmt
 from .frames import Rejected, model_of
 
-__all__ = ["MAGIC", "IDX_SUFFIX", "ROWS_SUFFIX", "new_record", "upgrade_record", "read_records", "replay", "Bad"]
+__all__ = ["MAGIC", "IDX_SUFFIX", "ROWS_SUFFIX", "ROW", "Pending", "new_record", "upgrade_record",
+           "read_records", "replay", "Bad"]
 
-MAGIC = b"RECIDX\x00\x01"
+MAGIC = b"RECIDX\x00\x02"
 IDX_SUFFIX = ".idx"
 ROWS_SUFFIX = ".idx.latents"
 _HEAD = struct.Struct("<IB")
 _CRC = struct.Struct("<I")
-_NEW = struct.Struct("<BBqq32s")  # journal, searchable kind, offset, length, hash
-_UPG = struct.Struct("<qq32s")
 _U32 = struct.Struct("<I")
 _SEAL = struct.Struct("<qqqq")
+ROW = np.dtype([("kind", "u1"), ("journal", "u1"), ("sk", "u1"), ("has_place", "u1"), ("offset", "<i8"),
+                ("length", "<i8"), ("hash", "u1", (32,)), ("elen", "<u4"), ("dlen", "<u4"), ("rlen", "<u4"),
+                ("clen", "<u4")])
+_N, _U = ord("N"), ord("U")
+_BLOBS = ("entries", "shas", "desc", "rkeys", "coarse", "places")
 
 
 class Bad(Exception):
@@ -59,23 +71,47 @@ def _record(kind: bytes, body: bytes) -> bytes:
     return head + body + _CRC.pack(fmt.crc(head + body))
 
 
-def new_record(journal: bool, offset: int, length: int, h: bytes, entry: bytes | None, search: tuple | None) -> bytes:
-    """``search``: None (not searchable), ("latent", sha, has_place, desc, rkeys, coarse) or ("place", code)."""
-    kind = 0 if search is None else (1 if search[0] == "latent" else 2)
-    parts = [_NEW.pack(journal, kind, offset, length, h)]
-    if entry is not None:
-        parts += [_U32.pack(len(entry)), entry]
-    if kind == 1:
+_ROW = struct.Struct("<BBBBqq32sIIII")  # a ROW, packed
+
+
+class Pending:
+    """The events not yet written, as a block's columns (no object per event)."""
+
+    def __init__(self):
+        self.n, self.rows, self.blobs = 0, bytearray(), {k: bytearray() for k in _BLOBS}
+
+    def encode(self) -> bytes:
+        """One ``B`` record of the events, in order."""
+        return _record(b"B", b"".join([_U32.pack(self.n), self.rows] + [self.blobs[k] for k in _BLOBS]))
+
+
+def new_record(buf: Pending, journal: bool, offset: int, length: int, h: bytes, entry: bytes | None,
+               search: tuple | None) -> None:
+    """Add a new record to ``buf``. ``search``: None (not searchable), ("latent", sha, has_place,
+    desc, rkeys, coarse) or ("place", code)."""
+    entry = entry or b""
+    bl = buf.blobs
+    bl["entries"] += entry
+    sk = has_place = dlen = rlen = clen = 0
+    if search is not None and search[0] == "latent":
         _, sha, has_place, desc, rkeys, coarse = search
-        parts += [bytes.fromhex(sha), bytes([has_place]), _U32.pack(len(desc)), desc, _U32.pack(len(rkeys)), rkeys,
-                  _U32.pack(len(coarse)), coarse]
-    elif kind == 2:
-        parts += [_U32.pack(len(search[1])), search[1]]
-    return _record(b"N", b"".join(parts))
+        sk, has_place, dlen, rlen, clen = 1, bool(has_place), len(desc), len(rkeys), len(coarse)
+        bl["shas"] += bytes.fromhex(sha)
+        bl["desc"] += desc
+        bl["rkeys"] += rkeys
+        bl["coarse"] += coarse
+    elif search is not None:
+        sk, dlen = 2, len(search[1])
+        bl["places"] += search[1]
+    buf.rows += _ROW.pack(_N, journal, sk, has_place, offset, length, h, len(entry), dlen, rlen, clen)
+    buf.n += 1
 
 
-def upgrade_record(offset: int, length: int, h: bytes, entry: bytes) -> bytes:
-    return _record(b"U", _UPG.pack(offset, length, h) + _U32.pack(len(entry)) + entry)
+def upgrade_record(buf: Pending, offset: int, length: int, h: bytes, entry: bytes) -> None:
+    """Add to ``buf``: the header-only record of hash ``h`` is now the whole frame at ``offset``."""
+    buf.blobs["entries"] += entry
+    buf.rows += _ROW.pack(_U, 0, 0, 0, offset, length, h, len(entry), 0, 0, 0)
+    buf.n += 1
 
 
 def seal_record(fd: int, jfd: int) -> bytes:
@@ -83,165 +119,176 @@ def seal_record(fd: int, jfd: int) -> bytes:
     return _record(b"S", _SEAL.pack(a.st_size, a.st_mtime_ns, j.st_size, j.st_mtime_ns))
 
 
-def _sealed(recs: list, fd: int, jfd: int) -> bool:
-    a, j = os.fstat(fd), os.fstat(jfd)
-    return bool(recs) and recs[-1][0] == "S" and recs[-1][1] == (a.st_size, a.st_mtime_ns, j.st_size, j.st_mtime_ns)
+def _blob_sizes(rows: np.ndarray) -> list[int]:
+    lat, pl = rows["sk"] == 1, rows["sk"] == 2
+    return [int(rows["elen"].sum()), 32 * int(lat.sum()), int(rows["dlen"][lat].sum()), int(rows["rlen"][lat].sum()),
+            int(rows["clen"][lat].sum()), int(rows["dlen"][pl].sum())]
 
 
-def _crcs_ok(fd: int, group: list) -> bool:
-    """Whether every listed record (offset, length, hash) ends in the CRC-32 of its bytes."""
+def read_records(fd: int):
+    """(rows, blobs, seal, good end): the events of an index file's valid blocks (memory-mapped)
+    as one :data:`ROW` array and the concatenated blobs by name; ``seal`` the last record's
+    sizes and times when it is a seal, else None. Raises :class:`Bad` when the file is not an
+    index of this layout."""
+    size = os.fstat(fd).st_size
+    if size < len(MAGIC):
+        raise Bad("empty index")
+    mm = mmap.mmap(fd, size, prot=mmap.PROT_READ)
+    mv = memoryview(mm)
+    try:
+        if bytes(mv[: len(MAGIC)]) != MAGIC:
+            raise Bad("not an index file of this layout")
+        rows, blobs, seal, off = [], {k: [] for k in _BLOBS}, None, len(MAGIC)
+        crc = fmt.crc
+        while off + _HEAD.size + 4 <= size:
+            n, kind = _HEAD.unpack_from(mv, off)
+            end = off + _HEAD.size + n
+            if end + 4 > size or _CRC.unpack_from(mv, end)[0] != crc(mv[off:end]):
+                break
+            b = off + _HEAD.size
+            if kind == ord("B"):
+                count = _U32.unpack_from(mv, b)[0]
+                at = b + 4 + count * ROW.itemsize
+                if at > end:
+                    raise Bad("a block shorter than its rows")
+                r = np.frombuffer(mm, ROW, count, b + 4).copy()
+                sizes = _blob_sizes(r)
+                if at + sum(sizes) != end or not np.isin(r["kind"], (_N, _U)).all():
+                    raise Bad("a block that disagrees with its rows")
+                for k, s in zip(_BLOBS, sizes):
+                    blobs[k].append(bytes(mv[at : at + s]))
+                    at += s
+                rows.append(r)
+                seal = None
+            elif kind == ord("S"):
+                seal = _SEAL.unpack_from(mv, b)
+            else:
+                break
+            off = end + 4
+    finally:
+        mv.release()
+        mm.close()
+    rows = np.concatenate(rows) if rows else np.zeros(0, ROW)
+    return rows, {k: b"".join(v) for k, v in blobs.items()}, seal, off
+
+
+def _crcs_ok(fd: int, offs: np.ndarray, lens: np.ndarray) -> bool:
+    """Whether every listed record (offset, length) ends in the CRC-32 of its bytes."""
     crc = fmt.crc
-    for off, length, _ in group:
+    for off, length in zip(offs.tolist(), lens.tolist()):
         data = os.pread(fd, length, off)
         if len(data) != length or _CRC.unpack_from(data, length - 4)[0] != crc(memoryview(data)[:-4]):
             return False
     return True
 
 
-def _blob(mv, at: int) -> tuple[bytes, int]:
-    n = _U32.unpack_from(mv, at)[0]
-    return bytes(mv[at + 4 : at + 4 + n]), at + 4 + n
-
-
-def read_records(fd: int):
-    """(records, good end): the valid records of an index file (memory-mapped), each a tuple
-    ("N", journal, offset, length, hash, entry, search) or ("U", offset, length, hash, entry)
-    with bytes fields. Raises :class:`Bad` when the file is not an index."""
-    size = os.fstat(fd).st_size
-    if size < len(MAGIC):
-        raise Bad("empty index")
-    mm = mmap.mmap(fd, size, prot=mmap.PROT_READ)
-    mv = memoryview(mm)
-    if bytes(mv[: len(MAGIC)]) != MAGIC:
-        raise Bad("not an index file")
-    out, off = [], len(MAGIC)
-    crc = fmt.crc
-    while off + _HEAD.size + 4 <= size:
-        n, kind = _HEAD.unpack_from(mv, off)
-        end = off + _HEAD.size + n
-        if end + 4 > size or _CRC.unpack_from(mv, end)[0] != crc(mv[off:end]):
-            break
-        b = off + _HEAD.size
-        if kind == ord("N"):
-            journal, sk, o, ln, h = _NEW.unpack_from(mv, b)
-            at = b + _NEW.size
-            entry = None
-            if not journal:
-                entry, at = _blob(mv, at)
-            search = None
-            if sk == 1:
-                sha, has_place = mv[at : at + 32].hex(), mv[at + 32]
-                desc, at = _blob(mv, at + 33)
-                rkeys, at = _blob(mv, at)
-                coarse, at = _blob(mv, at)
-                search = ("latent", sha, has_place, desc, rkeys, coarse)
-            elif sk == 2:
-                search = ("place", _blob(mv, at)[0])
-            out.append(("N", bool(journal), o, ln, h, entry, search))
-        elif kind == ord("U"):
-            o, ln, h = _UPG.unpack_from(mv, b)
-            out.append(("U", o, ln, h, _blob(mv, b + _UPG.size)[0]))
-        elif kind == ord("S"):
-            out.append(("S", _SEAL.unpack_from(mv, b)))
-        else:
-            break
-        off = end + 4
-    mv.release()
-    mm.close()
-    return out, off
-
-
 def replay(self, read_stored, read_journal) -> bool:
     """Register in ``self`` (a MapStore) the records the reopen index lists, when it agrees with
     the archive and the journal (raises :class:`Bad` once registering began). False: no usable index."""
     try:
-        recs, end = read_records(self._idxfd)
+        rows, blobs, seal, end = read_records(self._idxfd)
     except Bad:
         return False
-    sealed = _sealed(recs, self._fd, self._jfd)
-    recs = [r for r in recs if r[0] != "S"]
-    frames = [(r[2], r[3], r[4]) if r[0] == "N" else r[1:4] for r in recs if r[0] == "U" or not r[1]]
-    heads = [(r[2], r[3], r[4]) for r in recs if r[0] == "N" and r[1]]
-    size, jsize = os.fstat(self._fd).st_size, os.fstat(self._jfd).st_size
+    a, j = os.fstat(self._fd), os.fstat(self._jfd)
+    sealed = len(rows) > 0 and seal == (a.st_size, a.st_mtime_ns, j.st_size, j.st_mtime_ns)
+    is_new = rows["kind"] == _N
+    heads = is_new & (rows["journal"] == 1)
+    frames = ~heads
     try:  # the first and last frames (and journal record) listed are read back and compared
-        for fd, sz, read, group in ((self._fd, size, read_stored, frames), (self._jfd, jsize, read_journal, heads)):
-            for off, length, h in {group[0], group[-1]} if group else ():
-                up, n = read(fd, off, sz)
-                if n != length or bytes.fromhex(up.hash) != h:
+        for fd, sz, read, sel in ((self._fd, a.st_size, read_stored, frames), (self._jfd, j.st_size, read_journal, heads)):
+            idx = np.flatnonzero(sel)
+            for i in {int(idx[0]), int(idx[-1])} if len(idx) else ():
+                up, n = read(fd, int(rows["offset"][i]), sz)
+                if n != int(rows["length"][i]) or bytes.fromhex(up.hash) != rows["hash"][i].tobytes():
                     return False
     except Rejected:
         return False
-    if not sealed and not (_crcs_ok(self._fd, frames) and _crcs_ok(self._jfd, heads)):
+    if not sealed and not all(_crcs_ok(fd, rows["offset"][sel], rows["length"][sel])
+                              for fd, sel in ((self._fd, frames), (self._jfd, heads))):
         return False
     self.recovered["index_sealed"] = sealed
     if end < os.fstat(self._idxfd).st_size:
         self._log(f"{self.idx_path}: cut a torn tail of {os.fstat(self._idxfd).st_size - end:,} bytes")
         os.ftruncate(self._idxfd, end)
     self._idx_end = end
-    self._replaying = True
     try:
-        _register_listed(self, recs)
+        _register_listed(self, rows, blobs)
     except (ValueError, OSError, Rejected, KeyError) as exc:
         raise Bad(f"does not agree with the map ({exc})") from None
-    finally:
-        self._replaying = False
     self.recovered["index"] = "used"
     return True
 
 
-def _register_listed(self, recs: list) -> None:
-    lat = ([], [], [])
-    places, entries, all_places = [], [], True
-    for r in recs:
-        if r[0] == "U":
-            _, off, length, h, entry = r
-            rid = self._table.get(h)
-            if rid < 0:
-                raise KeyError("an upgrade of an unknown record")
-            self._index[rid], self._journal[rid], self._offset[rid] = len(self._frame_rid), False, off
-        else:
-            _, journal, off, length, h, entry, search = r
-            rid = len(self._index)
-            self._hash += h
-            self._index.append(-1 if journal else len(self._frame_rid))
-            self._journal.append(journal)
-            self._offset.append(off)
-            self._pos.append(-1)
-            self._ppos.append(-1)
-            self._table.add(h, rid)
-            if journal:
-                self._jend = max(self._jend, off + length)
-            if search is not None and search[0] == "latent":
-                if self.db is None:
-                    self.model = model_of(self._stored_header(rid)[0])
-                    self.db = self._new_db(self.model)
-                if search[1] != self.model.sha256:
-                    search = None
-                else:
-                    self._pos[rid] = len(self._by_pos)
-                    self._by_pos.append(rid)
-                    all_places &= bool(search[2])
-                    for acc, v in zip(lat, search[3:]):
-                        acc.append(v)
-            elif search is not None:
-                self._ppos[rid] = len(self._by_ppos)
-                self._by_ppos.append(rid)
-                places.append(search[1])
-            if search is None:
-                self.recovered["unsearchable"] += 1
-            if journal:
-                continue
-        self._frame_rid.append(rid)
-        self._offsets.append(off)
-        self._lengths.append(length)
-        entries.append(entry)
-        self.frames_end = max(self.frames_end, off + length)
-    self.recovered["headers"] = sum(self._journal)
-    if self.db is not None:
-        self.db.load(*(b"".join(v) for v in lat), all_places)
-    if places:
-        self._new_places().load(b"".join(places))
-    data = b"".join(entries)
+def _pick(blob: bytes, lens: np.ndarray, keep: np.ndarray) -> bytes:
+    """The parts of ``blob`` (concatenated, of lengths ``lens``) where ``keep``."""
+    if keep.all():
+        return blob
+    ends = np.cumsum(lens).tolist()
+    return b"".join(blob[e - n : e] for e, n, k in zip(ends, lens.tolist(), keep.tolist()) if k)
+
+
+def _register_listed(self, rows: np.ndarray, blobs: dict) -> None:
+    """The store's columns, hash table, latent and place databases from the index's events
+    (an empty store), column by column."""
+    is_new = rows["kind"] == _N
+    new = rows[is_new]
+    n = len(new)
+    hashes = new["hash"].tobytes()
+    self._hash += hashes
+    self._table.build()
+    rid_of = np.cumsum(is_new) - 1  # the record id each N event creates
+    fr = np.flatnonzero(~(is_new & (rows["journal"] == 1)))  # frame events, in archive order
+    frame_rid = rid_of[fr].astype(np.int64)
+    for k in np.flatnonzero(rows["kind"][fr] == _U).tolist():  # header-only records whose frame arrived
+        rid = self._table.get(rows["hash"][fr[k]].tobytes())
+        if rid < 0 or rid >= rid_of[fr[k]] + 1:
+            raise KeyError("an upgrade of an unknown record")
+        frame_rid[k] = rid
+    if len(np.unique(frame_rid)) != len(frame_rid):
+        raise ValueError("a record listed as two frames")
+    journal = new["journal"].astype(np.uint8)
+    if (journal[frame_rid[rows["kind"][fr] == _U]] == 0).any():
+        raise ValueError("an upgrade of a whole frame")
+    index = np.full(n, -1, np.int32)
+    index[frame_rid] = np.arange(len(fr), dtype=np.int32)
+    journal[frame_rid] = 0
+    offset = new["offset"].copy()
+    offset[frame_rid] = rows["offset"][fr]
+    self._index.frombytes(index.tobytes())
+    self._journal += journal.tobytes()
+    self._offset.frombytes(offset.astype(np.int64).tobytes())
+    jn = new["journal"] == 1
+    if jn.any():
+        self._jend = max(self._jend, int((new["offset"][jn] + new["length"][jn]).max()))
+    pos, ppos = np.full(n, -1, np.int32), np.full(n, -1, np.int32)
+    lat, pl = new["sk"] == 1, new["sk"] == 2
+    unsearchable = int((new["sk"] == 0).sum())
+    self._frame_rid.frombytes(frame_rid.astype(np.int32).tobytes())
+    self._offsets.frombytes(rows["offset"][fr].astype(np.int64).tobytes())
+    self._lengths.frombytes(rows["length"][fr].astype(np.int64).tobytes())
+    if len(fr):
+        self.frames_end = max(self.frames_end, int((rows["offset"][fr] + rows["length"][fr]).max()))
+    if lat.any():
+        rl = np.flatnonzero(lat)
+        self.model = model_of(self._stored_header(int(rl[0]))[0])
+        self.db = self._new_db(self.model)
+        ok = (np.frombuffer(blobs["shas"], np.uint8).reshape(-1, 32)
+              == np.frombuffer(bytes.fromhex(self.model.sha256), np.uint8)).all(axis=1)
+        unsearchable += int((~ok).sum())
+        pos[rl[ok]] = np.arange(int(ok.sum()), dtype=np.int32)
+        self._by_pos.frombytes(rl[ok].astype(np.int32).tobytes())
+        got = [_pick(blobs[k], new[c][lat], ok) for k, c in (("desc", "dlen"), ("rkeys", "rlen"), ("coarse", "clen"))]
+        self.db.load(*got, bool(new["has_place"][rl[ok]].all()))
+    if pl.any():
+        rp = np.flatnonzero(pl)
+        ppos[rp] = np.arange(len(rp), dtype=np.int32)
+        self._by_ppos.frombytes(rp.astype(np.int32).tobytes())
+        self._new_places().load(blobs["places"])
+    self._pos.frombytes(pos.tobytes())
+    self._ppos.frombytes(ppos.tobytes())
+    self.recovered["unsearchable"] += unsearchable
+    self.recovered["headers"] = int(journal.sum())
+    data = blobs["entries"]
     if os.pwrite(self._ix.fileno(), data, 0) != len(data):
         raise OSError("short write to the index scratch file")
     self._ix_end = len(data)

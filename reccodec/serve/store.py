@@ -128,7 +128,8 @@ class Record:
 
 class _HashTable:
     """Content hash → record id: open addressing on the hash's first 8 bytes (load ≤ ½, ~24
-    bytes per record), the full 32 bytes compared in the store's hash column."""
+    bytes per record), the full 32 bytes compared in the store's hash column. Built in bulk
+    (numpy, a probing round per step) on reopen and when it grows."""
 
     def __init__(self, hashes: bytearray):
         self._hashes = hashes
@@ -150,13 +151,35 @@ class _HashTable:
     def get(self, h: bytes) -> int:
         return self._slot(h)[1]
 
+    def build(self, size: int = 64) -> None:
+        """Every record of the hash column (distinct hashes, else ValueError), in a table of at
+        least ``size`` slots: linear probing in rounds, each placing, per free slot, the first
+        record that reaches it and moving the others one slot on."""
+        n = len(self._hashes) // 32
+        while size < 2 * n:
+            size *= 2
+        keys = np.frombuffer(self._hashes, np.uint64, 4 * n).reshape(n, 4)[:, 0].copy()
+        if len(np.unique(keys)) != n and len(np.unique(np.frombuffer(bytes(self._hashes), "V32"))) != n:
+            raise ValueError("a content hash listed twice")
+        mask = np.uint64(size - 1)
+        tk, tv = np.zeros(size, np.uint64), np.full(size, -1, np.int32)
+        pending, slot = np.arange(n), (keys & mask).astype(np.int64)
+        while len(pending):
+            s = slot[pending]
+            free = tv[s] < 0
+            taken, first = np.unique(s[free], return_index=True)
+            won = pending[free][first]
+            tv[taken], tk[taken] = won, keys[won]
+            placed = np.zeros(n, bool)
+            placed[won] = True
+            pending = pending[~placed[pending]]
+            slot[pending] = (slot[pending] + 1) & (size - 1)
+        self._keys, self._vals, self._n = array("Q", tk.tobytes()), array("i", tv.tobytes()), n
+
     def add(self, h: bytes, rid: int) -> None:
+        """Record ``rid`` (whose hash ``h`` the column already holds at ``rid``)."""
         if 2 * (self._n + 1) > len(self._keys):
-            old = [v for v in self._vals if v >= 0]
-            size = 2 * len(self._keys)
-            self._keys, self._vals, self._n = array("Q", bytes(8 * size)), array("i", [-1]) * size, 0
-            for v in old:
-                self.add(bytes(self._hashes[32 * v : 32 * v + 32]), v)
+            self.build(2 * len(self._keys))  # ``rid`` included
         i, v = self._slot(h)
         if v < 0:
             self._keys[i], self._vals[i] = int.from_bytes(h[:8], "little"), rid
@@ -242,7 +265,7 @@ class MapStore:
         self._jend = 0
         self._fd = self._jfd = self._lockfd = self._idxfd = None
         self.idx_path = self.path + _idx.IDX_SUFFIX
-        self._idx_buf, self._idx_end, self._idx_lock, self._replaying = bytearray(), 0, threading.Lock(), False
+        self._idx_buf, self._idx_end, self._idx_lock = _idx.Pending(), 0, threading.Lock()
         self.recovered = {"frames": 0, "headers": 0, "dropped_bytes": 0, "unsearchable": 0, "index": "none"}
 
     def _rid(self, h: str) -> int:
@@ -320,18 +343,18 @@ class MapStore:
     def flush_index(self) -> None:
         """Append the reopen index's pending records (after the latent rows they list are durable)."""
         with self._idx_lock:
-            data, self._idx_buf = self._idx_buf, bytearray()
-            if not data or self._idxfd is None:
+            events, self._idx_buf = self._idx_buf, _idx.Pending()
+            if not events.n or self._idxfd is None:
                 return
             if self.db is not None:
                 self.db.sync()
-            _pwrite_all(self._idxfd, bytes(data), self._idx_end)
+            data = events.encode()
+            _pwrite_all(self._idxfd, data, self._idx_end)
             self._idx_end += len(data)
 
-    def _index_record(self, rec: bytes) -> None:
-        if not self._replaying:
-            with self._idx_lock:
-                self._idx_buf += rec
+    def _index_record(self, add, *event) -> None:
+        with self._idx_lock:
+            add(self._idx_buf, *event)
 
     def _recover_archive(self, start: int = 0) -> None:
         size = os.fstat(self._fd).st_size
@@ -516,7 +539,7 @@ class MapStore:
         self._ppos.append(-1)
         self._table.add(raw, rid)
         search = self._searchable(up, rid)
-        self._index_record(_idx.new_record(journal, offset, length, raw, entry, search))
+        self._index_record(_idx.new_record, journal, offset, length, raw, entry, search)
         return rid
 
     def _register_frame(self, up: Upload, offset: int, length: int) -> int:
@@ -528,7 +551,7 @@ class MapStore:
         if rid >= 0 and self._index[rid] < 0:  # header-only frame upgraded
             self._index[rid], self._journal[rid], self._offset[rid] = k, False, offset
             self.wanted.discard(up.hash)
-            self._index_record(_idx.upgrade_record(offset, length, bytes.fromhex(up.hash), packed))
+            self._index_record(_idx.upgrade_record, offset, length, bytes.fromhex(up.hash), packed)
         else:
             rid = self._new_record(up, k, False, offset, length, packed)
         self._frame_rid.append(rid)
