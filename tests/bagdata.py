@@ -7,6 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from click.testing import CliRunner
+
+from reccodec.cli import main
 from reccodec.formats.bag import PC2_TYPE
 from reccodec.formats.bag import typestore as _stock
 from reccodec.formats.pointcloud2 import DATATYPES, split_stamp
@@ -147,3 +150,15 @@ def write_bag(path, topics: dict) -> Path:
     (bagdir / f"{bagdir.name}{path.suffix}").rename(path)  # keep the single .mcap / .db3 file
     shutil.rmtree(bagdir)
     return path
+
+
+def run(*args):
+    """``reccodec ARGS`` in process (click's runner; exceptions propagate)."""
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def one_error_line(res) -> str:
+    """The single stderr line of a failed run (no traceback, nothing else printed)."""
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in res.stderr and len(lines) == 1, res.stderr
+    return lines[0]

@@ -6,10 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
-from bagdata import make_msg, tf_message, typestore, write_bag
-from reccodec.cli import main
+from bagdata import make_msg, one_error_line, run, tf_message, typestore, write_bag
 from reccodec.formats.bag import PC2_TYPE
 from reccodec.formats.bagconvert import COMPRESSED_TYPE
 from reccodec.formats.pointcloud2 import parse_pointcloud2, split_stamp
@@ -20,16 +18,6 @@ MAX_ERROR = 0.01
 N_SCANS = 6
 IMU_TYPE = "sensor_msgs/msg/Imu"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
-
-
-def run(*args):
-    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-
-
-def one_error_line(res) -> str:
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert "Traceback" not in res.stderr and len(lines) == 1, res.stderr
-    return lines[0]
 
 
 def scan(i: int, n: int = 4000) -> dict:

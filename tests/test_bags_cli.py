@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from bagdata import lidar_points, make_msg, odometry, tf_message, write_bag
+from bagdata import lidar_points, make_msg, odometry, one_error_line, run, tf_message, write_bag
 from reccodec import api
 from reccodec.cli import main
 from reccodec.container import RecFile
@@ -20,16 +20,6 @@ T0 = 1_700_000_000_000_000_001
 DT = 100_000_000  # 10 Hz
 FAST = ["--codec", "range", "--sensor", "vlp16", "--no-latent", "-q"]
 MAX_ERROR = 0.01
-
-
-def run(*args):
-    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-
-
-def one_error_line(res) -> str:
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert "Traceback" not in res.stderr and len(lines) == 1, res.stderr
-    return lines[0]
 
 
 def grid_cloud(seed: int, n: int = 300) -> tuple[dict, np.ndarray]:

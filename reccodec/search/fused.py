@@ -14,7 +14,7 @@ from .entries import expand_paths, frame_entry
 from .place import (PLACE_CANDIDATES, STEP, fused_score, place_int8, place_score, place_similarity, ring_nearest,
                     ring_sums)
 from .scancontext import RINGS, SECTORS, shift_to_yaw
-from .types import Match, Query, pose_distance
+from .types import Match, Query, candidate_positions, pose_distance
 
 __all__ = ["PlaceIndex", "PlaceDB", "place_query", "place_rank"]
 
@@ -83,12 +83,7 @@ def place_rank(ring_keys: np.ndarray, rows, place: np.ndarray, k: int, candidate
     (a boolean mask or positions; default all), scored by ĉ = σ(a₀·s + b₀) of the Scan Context
     similarity. ``rows(idx)``: the int8 place codes of entries ``idx``. Returns (positions,
     ĉ, yaw in degrees), best first."""
-    n = len(ring_keys)
-    if candidates is None:
-        cand = np.arange(n)
-    else:
-        c = np.asarray(candidates)
-        cand = np.flatnonzero(c) if c.dtype == bool else np.unique(c.astype(np.int64))
+    cand = candidate_positions(candidates, len(ring_keys))
     kk = int(place_candidates)
     if len(cand) > kk:
         cand = np.sort(cand[ring_nearest(ring_keys[cand], place, kk)])

@@ -11,7 +11,7 @@ import numpy as np
 
 from .align import cum_energy
 
-__all__ = ["Entry", "Match", "Query", "Scores", "pose_distance"]
+__all__ = ["Entry", "Match", "Query", "Scores", "pose_distance", "candidate_positions"]
 
 
 @dataclass(slots=True)
@@ -116,3 +116,12 @@ class Scores:
     def rank_key(self) -> np.ndarray:
         k = np.where(np.isnan(self.score), self.prefilter - 4.0, self.score)
         return np.where(np.isnan(self.prefilter) & np.isnan(self.score), -np.inf, k)
+
+
+def candidate_positions(candidates, n: int) -> np.ndarray:
+    """Database positions from ``candidates``: None (all ``n``), a boolean mask, or positions
+    (sorted, duplicates dropped)."""
+    if candidates is None:
+        return np.arange(n)
+    c = np.asarray(candidates)
+    return np.flatnonzero(c) if c.dtype == bool else np.unique(c.astype(np.int64))

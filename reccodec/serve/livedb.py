@@ -37,7 +37,7 @@ from ..search.fused import place_rank
 from ..search.descriptors import CoarseIndex, running_stats, to_half, to_single
 from ..search.place import STEP, place_int8, ring_sums
 from ..search.scancontext import RINGS, SECTORS
-from ..search.types import Entry, Match, pose_distance
+from ..search.types import Entry, Match, candidate_positions, pose_distance
 from ..threads import search_threads
 
 __all__ = ["LiveLatentDB", "LivePlaceDB"]
@@ -293,11 +293,7 @@ class LiveLatentDB(LatentDB):
         """Cosine of standardised pooled descriptors, max over rolls (as LatentDB.prefilter),
         from the float32 descriptors of ``candidates`` (default: every entry; others are NaN)."""
         n = len(self)
-        if candidates is None:
-            idx = np.arange(n)
-        else:
-            c = np.asarray(candidates)
-            idx = np.flatnonzero(c) if c.dtype == bool else np.unique(c.astype(np.int64))
+        idx = candidate_positions(candidates, n)
         per = np.full((n, len(query.latents)), np.nan, np.float32)
         per[idx] = self.exact_prefilter(query, idx)[1]
         with np.errstate(invalid="ignore"):
