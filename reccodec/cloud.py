@@ -6,7 +6,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Cloud"]
+__all__ = ["Cloud", "stamp_seconds"]
+
+
+def stamp_seconds(meta: dict) -> float | None:
+    """Acquisition time in seconds of a frame's meta (or an archive index entry): ``stamp_ns``
+    (exact integer nanoseconds, as bags record it) first, else ``timestamp``; None when neither."""
+    ns = meta.get("stamp_ns")
+    if isinstance(ns, int) and not isinstance(ns, bool):
+        return ns * 1e-9
+    t = meta.get("timestamp")
+    return float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) else None
 
 
 @dataclass
@@ -54,12 +64,8 @@ class Cloud:
 
     @property
     def stamp(self) -> float | None:
-        """Acquisition time in seconds (``stamp_ns`` or ``timestamp`` of the frame's meta), when known."""
-        m = self._meta()
-        if isinstance(m.get("stamp_ns"), int) and not isinstance(m.get("stamp_ns"), bool):
-            return m["stamp_ns"] * 1e-9
-        t = m.get("timestamp")
-        return float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) else None
+        """Acquisition time in seconds of the frame's meta (:func:`stamp_seconds`), when known."""
+        return stamp_seconds(self._meta())
 
     @property
     def pose(self) -> np.ndarray | None:

@@ -8,7 +8,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..cloud import Cloud
+from ..cloud import Cloud, stamp_seconds
 from ..container import RecFile
 from ..errors import InputError, RecError, one_line
 from .decode import decompress
@@ -111,7 +111,7 @@ class Archive:
     ``len(a)`` frames; ``a[i]`` or ``a.frame(i)`` decodes frame i (``a[2:5]`` a list);
     iterating decodes them in order; ``a.header(i)`` reads a header alone; ``a.poses`` is an
     N×4×4 array (NaN where a frame has none); ``a.search(query)`` ranks the frames by place
-    (never decoding geometry); ``a.merge()`` is every frame moved by its pose into one cloud.
+    (from their headers' descriptors, never decoding the frames it ranks); ``a.merge()`` is every frame moved by its pose into one cloud.
     """
 
     def __init__(self, rec: RecFile):
@@ -177,14 +177,7 @@ class Archive:
     @property
     def timestamps(self) -> np.ndarray:
         """Seconds per frame (NaN where unknown)."""
-        out = np.full(len(self), np.nan)
-        for i, e in enumerate(self.rec.entries):
-            t = e.get("timestamp")
-            if t is None and isinstance(e.get("stamp_ns"), int):
-                t = e["stamp_ns"] * 1e-9
-            if isinstance(t, (int, float)) and not isinstance(t, bool):
-                out[i] = float(t)
-        return out
+        return np.array([np.nan if (t := stamp_seconds(e)) is None else t for e in self.rec.entries], np.float64)
 
     def search(self, query, k: int = 5, exclude_self: bool = True) -> list:
         """The ``k`` frames most like ``query`` (best first, as :class:`reccodec.search.Match`:

@@ -48,13 +48,6 @@ class CompressOptions:
     def replace(self, **changes) -> "CompressOptions":
         return replace(self, **changes)
 
-    def to_dict(self) -> dict:
-        """Plain values (picklable, for worker processes); a Sensor becomes its dict."""
-        d = {f.name: getattr(self, f.name) for f in fields(self)}
-        if hasattr(self.sensor, "to_dict"):
-            d["sensor"] = self.sensor.to_dict()
-        return d
-
     @classmethod
     def build(cls, options: "CompressOptions | None" = None, **kw) -> "CompressOptions":
         """``options`` (or the defaults) with the keyword arguments that are not None applied;
