@@ -26,6 +26,8 @@ N_DC, N_R, N_O, N_IB, N_IR = 5, 8 * 3 * 3 * 6 + 6, 8 * 4 * 3, 6 * 8 * 4, 8
 N_I = N_IB + 8 * 4
 LIMIT = 1 << 31  # columns, ranges and offsets
 K_LIMIT = 1 << 33
+LEVELS = range(1, 10)
+DEFAULT_LEVEL = 5
 
 
 class CoreError(Exception):
@@ -81,6 +83,14 @@ def warn_if_slow() -> None:
         warnings.warn(SLOW_CORE_MESSAGE, SlowCoreWarning, stacklevel=3)
 
 
+def check_level(level) -> int:
+    """The level as an int, or ValueError when it is not one of :data:`LEVELS`."""
+    if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or int(level) not in LEVELS:
+        raise ValueError(f"points coder level must be an integer from {LEVELS.start} to {LEVELS.stop - 1}, "
+                         f"got {level!r}")
+    return int(level)
+
+
 def _ptr(a):
     return None if a is None else a.ctypes.data
 
@@ -89,8 +99,11 @@ def _i64(a):
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
-def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, python: bool = False) -> bytes:
-    """The coded stream of ring points (coding order, rings of ``counts`` points) and intensities."""
+def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, python: bool = False, *,
+           level: int = DEFAULT_LEVEL) -> bytes:
+    """The coded stream of ring points (coding order, rings of ``counts`` points) and intensities,
+    at ``level`` (1 fastest .. 9 smallest, see :data:`LEVELS`); decode with the same level."""
+    level = check_level(level)
     counts, c, R, X, Y = map(_i64, (counts, c, R, X, Y))
     K = None if K is None else _i64(K)
     Krest = None if Krest is None else _i64(Krest)
@@ -110,8 +123,10 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
     raise AssertionError("points coder output bound")
 
 
-def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, python: bool = False):
-    """(c, R, X, Y, K or None, Krest or None) from a stream of :func:`encode`."""
+def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, python: bool = False, *,
+           level: int = DEFAULT_LEVEL):
+    """(c, R, X, Y, K or None, Krest or None) from a stream of :func:`encode` at ``level``."""
+    level = check_level(level)
     counts = _i64(counts)
     nr = int(counts.sum())
     c, R, X, Y = (np.zeros(nr, np.int64) for _ in range(4))
