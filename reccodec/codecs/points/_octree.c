@@ -1,0 +1,368 @@
+/* Octree geometry and attribute coding core (octree.py is the pure-Python reference giving the
+ * same bytes). Called through ctypes; only integer arithmetic decides anything.
+ *
+ * Geometry: sorted distinct Morton keys (x bit above y bit above z bit at every level) of a
+ * depth-D octree, coded breadth first. Each occupied node codes its eight child bits with an
+ * adaptive binary range coder (LZMA-style carry, two-rate probabilities) under a context of
+ * the six face neighbours of the node at its depth, the child position, the occupancy of the
+ * child's three lower face neighbours one level down (siblings coded before it, or children of
+ * the node's lower neighbours, which precede it in Morton order), how many bits are already
+ * set and whether the children are leaves. A node without face neighbours and two levels or
+ * more above the leaves first codes a direct flag: one or two points then follow as raw bits.
+ * Every point (leaf or direct) codes its duplicate count as a flag and an integer.
+ *
+ * Attributes: one integer per point in Morton order, predicted as the inverse-distance mean of
+ * the three nearest of the previous KW points, the residual coded under a context of the
+ * nearest distance, the neighbours' spread and the previous residual.
+ */
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#define NEXP 41
+#define HALF 32768
+#define TOP (1u << 24)
+#define DMAX 2          /* most distinct points of a direct node */
+#define KW 32           /* attribute look-back window */
+#define KLIM ((int64_t)1 << 40)
+#define N_OCC (2 * 3 * 64 * 8 * 8)
+#define N_KM (1 + 6 * 8 * 4)
+
+typedef struct { uint16_t a, b; } Bit;
+typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
+typedef struct { Bit occ[N_OCC]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; } GModels;
+
+static void init_bits(void *p, size_t bytes) {
+    uint16_t *q = (uint16_t *)p;
+    for (size_t i = 0; i < bytes / 2; i++) q[i] = HALF;
+}
+static inline int lg(int64_t v) {
+    uint64_t u = (uint64_t)(v < 0 ? -v : v) + 1;
+    return 63 - __builtin_clzll(u);
+}
+static inline int imin(int a, int b) { return a < b ? a : b; }
+static inline uint32_t prob(const Bit *b) { return ((uint32_t)b->a + b->b) >> 1; }
+static inline void adapt(Bit *b, int bit) {
+    if (bit) { b->a -= b->a >> 4; b->b -= b->b >> 7; }
+    else { b->a += (65536 - b->a) >> 4; b->b += (65536 - b->b) >> 7; }
+}
+
+/* ------------------------------------------------------------------ range coder */
+typedef struct { uint64_t low; uint32_t range; uint8_t cache; int64_t csize; uint8_t *out; int64_t pos, cap; } Enc;
+typedef struct { uint32_t code, range; const uint8_t *in; int64_t pos, len; } Dec;
+
+static void shift_low(Enc *e) {
+    if ((uint32_t)e->low < 0xFF000000u || (e->low >> 32) != 0) {
+        uint8_t carry = (uint8_t)(e->low >> 32), t = e->cache;
+        do { if (e->pos < e->cap) e->out[e->pos] = (uint8_t)(t + carry); e->pos++; t = 0xFF; } while (--e->csize != 0);
+        e->cache = (uint8_t)(e->low >> 24);
+    }
+    e->csize++;
+    e->low = (e->low & 0x00FFFFFFu) << 8;
+}
+static inline uint8_t get_byte(Dec *d) { return d->pos < d->len ? d->in[d->pos++] : (d->pos++, 0); }
+
+/* one adaptive bit: encodes bit (enc) or returns the decoded one */
+static inline int cbit(Enc *e, Dec *d, Bit *b, int bit) {
+    if (e) {
+        uint32_t bound = (e->range >> 16) * prob(b);
+        if (!bit) e->range = bound;
+        else { e->low += bound; e->range -= bound; }
+        while (e->range < TOP) { e->range <<= 8; shift_low(e); }
+    } else {
+        uint32_t bound = (d->range >> 16) * prob(b);
+        if (d->code < bound) { d->range = bound; bit = 0; }
+        else { d->code -= bound; d->range -= bound; bit = 1; }
+        while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
+    }
+    adapt(b, bit);
+    return bit;
+}
+/* n raw bits of v, most significant first */
+static uint64_t cdirect(Enc *e, Dec *d, uint64_t v, int n) {
+    uint64_t out = 0;
+    for (int k = n - 1; k >= 0; k--) {
+        int bit;
+        if (e) {
+            e->range >>= 1;
+            bit = (int)((v >> k) & 1);
+            if (bit) e->low += e->range;
+            while (e->range < TOP) { e->range <<= 8; shift_low(e); }
+        } else {
+            d->range >>= 1;
+            bit = d->code >= d->range;
+            if (bit) d->code -= d->range;
+            while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
+        }
+        out = (out << 1) | (uint64_t)bit;
+    }
+    return out;
+}
+/* v < 2^41 - 1: unary exponent, two modelled mantissa bits, the rest raw; -1 when malformed */
+static int cuint(Enc *e, Dec *d, Model *m, uint64_t *v) {
+    uint64_t w = e ? *v + 1 : 0;
+    int n = 0;
+    if (e) {
+        n = 63 - __builtin_clzll(w);
+        for (int k = 0; k < n; k++) cbit(e, d, &m->exp[k], 1);
+        cbit(e, d, &m->exp[n], 0);
+    } else {
+        while (cbit(e, d, &m->exp[n], 0)) if (++n >= NEXP) return -1;
+    }
+    uint64_t r = 1;
+    if (n >= 1) {
+        int b1 = cbit(e, d, &m->mant[n][0], (int)((w >> (n - 1)) & 1));
+        r = (r << 1) | (uint64_t)b1;
+        if (n >= 2) {
+            r = (r << 1) | (uint64_t)cbit(e, d, &m->mant[n][1 + b1], (int)((w >> (n - 2)) & 1));
+            r = (r << (n - 2)) | cdirect(e, d, w, n - 2);
+        }
+    }
+    *v = r - 1;
+    return 0;
+}
+static int csint(Enc *e, Dec *d, Model *m, int64_t *v) {
+    int nz = cbit(e, d, &m->zero, e ? *v != 0 : 0);
+    if (!nz) { *v = 0; return 0; }
+    int neg = cbit(e, d, &m->sign, e ? *v < 0 : 0);
+    uint64_t u = e ? (uint64_t)(*v < 0 ? -*v : *v) - 1 : 0;
+    if (cuint(e, d, m, &u)) return -1;
+    *v = neg ? -(int64_t)(u + 1) : (int64_t)(u + 1);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ geometry */
+typedef struct { uint64_t *key; int32_t *nb, *fc; uint8_t *occ, *dir, *ppc; int64_t *st, *en; int64_t cnt; } Level;
+
+static void free_level(Level *L) {
+    free(L->key); free(L->nb); free(L->fc); free(L->occ); free(L->dir); free(L->ppc); free(L->st); free(L->en);
+}
+static int alloc_level(Level *L, int64_t cap) {
+    size_t c = (size_t)cap + 1;
+    L->key = malloc(c * 8); L->nb = malloc(c * 24); L->fc = malloc(c * 4);
+    L->occ = malloc(c); L->dir = malloc(c); L->ppc = malloc(c); L->st = malloc(c * 8); L->en = malloc(c * 8);
+    L->cnt = 0;
+    return L->key && L->nb && L->fc && L->occ && L->dir && L->ppc && L->st && L->en ? 0 : -1;
+}
+static inline int32_t child_at(const Level *A, int32_t q, int c) {
+    if (q < 0 || A->dir[q] || !((A->occ[q] >> c) & 1)) return -1;
+    return A->fc[q] + __builtin_popcount(A->occ[q] & ((1u << c) - 1));
+}
+
+/* duplicate count of one point: a flag after the previous point's flag, then count - 2 */
+static int code_dup(Enc *e, Dec *d, GModels *g, int *prev, int64_t *cnt, int64_t left) {
+    int f = cbit(e, d, &g->dupf[*prev], e ? *cnt > 1 : 0);
+    *prev = f;
+    if (!f) { *cnt = 1; return left >= 1 ? 0 : -1; }
+    uint64_t u = e ? (uint64_t)(*cnt - 2) : 0;
+    if (cuint(e, d, &g->dup, &u)) return -1;
+    if (!e && (int64_t)u > left - 2) return -1;
+    *cnt = (int64_t)u + 2;
+    return 0;
+}
+
+/* Encoder (e != NULL): nd sorted distinct keys U with counts C. Decoder: up to cap distinct
+ * points into okey/ocnt, n points in all. Returns the number of points written (decoder), 0
+ * (encoder), -1 malformed, -2 out of memory, -3 more than cap distinct points. */
+static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, int64_t nd, int64_t n,
+                    int64_t cap, uint64_t *okey, int64_t *ocnt) {
+    static const int AX[3] = {4, 2, 1};
+    GModels *g = malloc(sizeof(GModels));
+    Level lv[2];
+    memset(lv, 0, sizeof lv);
+    int64_t rc = 0, nout = 0, total = 0;
+    if (e) cap = nd;
+    if (!g || alloc_level(&lv[0], cap) || alloc_level(&lv[1], cap)) { rc = -2; goto done; }
+    init_bits(g, sizeof(GModels));
+    int prevdup = 0;
+    Level *A = &lv[0];
+    A->cnt = 1; A->key[0] = 0; A->ppc[0] = 1; A->st[0] = 0; A->en[0] = nd;
+    for (int k = 0; k < 6; k++) A->nb[k] = -1;
+    for (int l = 0; l <= D; l++) {
+        int r = D - l;
+        A = &lv[l & 1];
+        if (r == 0) { /* leaves */
+            for (int64_t i = 0; i < A->cnt; i++) {
+                int64_t c = e ? C[A->st[i]] : 0;
+                if (code_dup(e, d, g, &prevdup, &c, n - total)) { rc = -1; goto done; }
+                total += c;
+                if (!e) { if (nout >= cap) { rc = -3; goto done; } okey[nout] = A->key[i]; ocnt[nout++] = c; }
+            }
+            break;
+        }
+        int shift = 3 * (r - 1), rb = r > 1;
+        for (int64_t i = 0; i < A->cnt; i++) {
+            if (d && d->pos > d->len + 8) { rc = -1; goto done; }
+            const int32_t *nb = A->nb + 6 * i;
+            int n6 = 0;
+            for (int k = 0; k < 6; k++) n6 |= (nb[k] >= 0) << k;
+            A->dir[i] = 0;
+            if (r >= 2 && n6 == 0) {
+                int64_t s = e ? A->st[i] : 0, ndi = e ? A->en[i] - s : 0;
+                if (cbit(e, d, &g->dflag[(imin(A->ppc[i], 3) - 1) * 4 + imin(r - 2, 3)], e ? ndi <= DMAX : 0)) {
+                    int two = cbit(e, d, &g->two, e ? ndi == 2 : 0), vocc = 0;
+                    uint64_t prev = 0;
+                    for (int p = 0; p <= two; p++) {
+                        uint64_t rel = cdirect(e, d, e ? U[s + p] : 0, 3 * r) & ((((uint64_t)1) << (3 * r)) - 1);
+                        if (p && rel <= prev) { rc = -1; goto done; }
+                        prev = rel;
+                        vocc |= 1 << (rel >> shift);
+                        int64_t c = e ? C[s + p] : 0;
+                        if (code_dup(e, d, g, &prevdup, &c, n - total)) { rc = -1; goto done; }
+                        total += c;
+                        if (!e) {
+                            if (nout >= cap) { rc = -3; goto done; }
+                            okey[nout] = (A->key[i] << (3 * r)) | rel; ocnt[nout++] = c;
+                        }
+                    }
+                    A->dir[i] = 1; A->occ[i] = (uint8_t)vocc;
+                    continue;
+                }
+            }
+            int occ = 0, part = 0, pc = 0;
+            if (e) for (int64_t j = A->st[i]; j < A->en[i]; j++) occ |= 1 << ((U[j] >> shift) & 7);
+            Bit *base = g->occ + (size_t)((rb * 3) * 64 + n6) * 64;
+            for (int c = 0; c < 8; c++) {
+                int l3 = 0;
+                for (int a = 0; a < 3; a++) {
+                    int m = AX[a], lo;
+                    if (c & m) lo = (part >> (c ^ m)) & 1;
+                    else { int32_t q = nb[2 * a]; lo = q >= 0 && ((A->occ[q] >> (c | m)) & 1); }
+                    l3 |= lo << a;
+                }
+                int bit = 1;
+                if (c < 7 || part) bit = cbit(e, d, base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, (occ >> c) & 1);
+                part |= bit << c;
+                pc += bit;
+            }
+            A->occ[i] = (uint8_t)part;
+        }
+        /* the next level: children in Morton order, with their face neighbours */
+        Level *B = &lv[(l + 1) & 1];
+        int64_t tot = 0;
+        for (int64_t i = 0; i < A->cnt; i++) {
+            A->fc[i] = (int32_t)tot;
+            if (!A->dir[i]) tot += __builtin_popcount(A->occ[i]);
+        }
+        if (tot > cap) { rc = e ? -1 : -3; goto done; }
+        B->cnt = tot;
+        for (int64_t i = 0; i < A->cnt; i++) {
+            if (A->dir[i]) continue;
+            int64_t j = e ? A->st[i] : 0, k = A->fc[i];
+            int occ = A->occ[i], pcnt = __builtin_popcount(occ);
+            for (int c = 0; c < 8; c++) {
+                if (!((occ >> c) & 1)) continue;
+                B->key[k] = (A->key[i] << 3) | (uint64_t)c;
+                B->ppc[k] = (uint8_t)pcnt;
+                if (e) { B->st[k] = j; while (j < A->en[i] && (int)((U[j] >> shift) & 7) == c) j++; B->en[k] = j; }
+                int32_t *bn = B->nb + 6 * k;
+                for (int a = 0; a < 3; a++) {
+                    int m = AX[a];
+                    bn[2 * a] = (c & m) ? child_at(A, (int32_t)i, c ^ m) : child_at(A, A->nb[6 * i + 2 * a], c | m);
+                    bn[2 * a + 1] = (c & m) ? child_at(A, A->nb[6 * i + 2 * a + 1], c ^ m) : child_at(A, (int32_t)i, c | m);
+                }
+                k++;
+            }
+        }
+    }
+    if (total != n) rc = -1;
+    else if (!e) rc = nout;
+done:
+    free_level(&lv[0]); free_level(&lv[1]); free(g);
+    return rc;
+}
+
+static void enc_init(Enc *e, uint8_t *out, int64_t cap) {
+    e->low = 0; e->range = 0xFFFFFFFFu; e->cache = 0; e->csize = 1; e->out = out; e->pos = 0; e->cap = cap;
+}
+static void dec_init(Dec *d, const uint8_t *in, int64_t len) {
+    d->in = in; d->len = len; d->pos = 0; d->range = 0xFFFFFFFFu; d->code = 0;
+    for (int k = 0; k < 5; k++) d->code = (d->code << 8) | get_byte(d);
+}
+static int64_t enc_finish(Enc *e) {
+    for (int k = 0; k < 5; k++) shift_low(e);
+    return e->pos > e->cap ? -3 : e->pos;
+}
+
+/* bytes written, -2 out of memory, -3 output over cap */
+int64_t oct_geom_encode(int D, int64_t nd, const uint64_t *U, const int64_t *C, int64_t n, uint8_t *out, int64_t cap) {
+    Enc e;
+    enc_init(&e, out, cap);
+    int64_t rc = geom(&e, NULL, D, U, C, nd, n, nd, NULL, NULL);
+    return rc < 0 ? (rc == -1 ? -4 : rc) : enc_finish(&e);
+}
+/* distinct points decoded (keys in okey, counts in ocnt), -1 malformed (or not every byte read),
+ * -2 out of memory, -3 more than cap distinct points */
+int64_t oct_geom_decode(int D, int64_t n, const uint8_t *in, int64_t len, int64_t cap, uint64_t *okey, int64_t *ocnt) {
+    Dec d;
+    dec_init(&d, in, len);
+    int64_t rc = geom(NULL, &d, D, NULL, NULL, 0, n, cap, okey, ocnt);
+    if (rc >= 0 && d.pos != len) return -1;
+    return rc;
+}
+
+/* ------------------------------------------------------------------ attributes */
+static int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K) {
+    Model *M = malloc(N_KM * sizeof(Model));
+    if (!M) return -2;
+    init_bits(M, N_KM * sizeof(Model));
+    int64_t pe = 0;
+    for (int64_t i = 0; i < n; i++) {
+        if (d && d->pos > d->len + 8) { free(M); return -1; }
+        int64_t bd[3], bk[3];
+        int nb = 0;
+        const int64_t *p = xyz + 3 * i;
+        for (int64_t j = i - 1; j >= 0 && j >= i - KW; j--) {
+            const int64_t *q = xyz + 3 * j;
+            int64_t dd = llabs(p[0] - q[0]) + llabs(p[1] - q[1]) + llabs(p[2] - q[2]);
+            int s = nb;
+            while (s > 0 && bd[s - 1] > dd) s--;
+            if (s >= 3) continue;
+            for (int t = (nb < 3 ? nb : 2); t > s; t--) { bd[t] = bd[t - 1]; bk[t] = bk[t - 1]; }
+            bd[s] = dd; bk[s] = K[j];
+            if (nb < 3) nb++;
+        }
+        int64_t pred = 0;
+        int ctx = 0;
+        if (nb) {
+            int64_t sw = 0, swk = 0, lo = bk[0], hi = bk[0];
+            for (int t = 0; t < nb; t++) {
+                int64_t w = 65536 / (1 + bd[t]) + 1;
+                sw += w; swk += w * bk[t];
+                if (bk[t] < lo) lo = bk[t];
+                if (bk[t] > hi) hi = bk[t];
+            }
+            pred = (swk + sw / 2) / sw;
+            ctx = 1 + (imin(lg(bd[0]), 5) * 8 + imin(lg(hi - lo), 7)) * 4 + imin(lg(pe), 3);
+        }
+        int64_t r = e ? K[i] - pred : 0;
+        if (csint(e, d, &M[ctx], &r)) { free(M); return -1; }
+        if (!e) {
+            if (pred + r < 0 || pred + r >= KLIM) { free(M); return -1; }
+            K[i] = pred + r;
+        }
+        pe = r;
+    }
+    free(M);
+    return 0;
+}
+
+int64_t oct_k_encode(int64_t n, const int64_t *xyz, const int64_t *K, uint8_t *out, int64_t cap) {
+    Enc e;
+    enc_init(&e, out, cap);
+    int64_t rc = attrs(&e, NULL, n, xyz, (int64_t *)K);
+    return rc < 0 ? rc : enc_finish(&e);
+}
+int64_t oct_k_decode(int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
+    Dec d;
+    dec_init(&d, in, len);
+    int64_t rc = attrs(NULL, &d, n, xyz, K);
+    if (rc >= 0 && d.pos != len) return -1;
+    return rc;
+}
+
+/* A Python extension module only so that setuptools builds and installs it; ctypes calls the functions above. */
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_octree", "octree geometry coding core (ctypes)", -1, NULL};
+PyMODINIT_FUNC PyInit__octree(void) { return PyModule_Create(&moddef); }

@@ -1,0 +1,585 @@
+"""Octree coding of integer voxel cells and optional integer attributes, for clouds no laser model fits.
+
+Geometry follows MPEG G-PCC's octree: breadth first over a depth-``D`` octree, each occupied node
+codes its eight child bits with an adaptive binary range coder (LZMA-style carry handling, two-rate
+probabilities) whose context is the occupancy of the node's six face neighbours at its depth, the
+child position, the occupancy of the child's three lower face neighbours one level down (coded
+before it in Morton order), the number of bits already set and whether the children are leaves.
+A node with no face neighbours, two levels or more above the leaves, codes a direct flag; a direct
+node sends its one or two points as raw bits. Each point codes its duplicate count (a flag, then
+the count). Attributes are coded per point in Morton order: the prediction is the inverse-distance
+mean of the three nearest of the previous 32 points, the residual is coded adaptively.
+
+Stream: one byte ``D``; with attributes, a varint byte length of the geometry stream; the geometry
+range-coder stream; the attribute range-coder stream. The decoded order is Morton order of the
+cells (x bit above y bit above z bit), duplicates kept in input order.
+
+The compiled core (``_octree.c``) and the pure-Python reference below give the same bytes; the
+reference runs when the compiled core is missing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+
+import numpy as np
+
+from reccodec.codecs.varint import read_varint, write_varint
+
+__all__ = ["OctreeError", "encode", "decode", "compiled", "estimate_bits", "MAX_DEPTH"]
+
+MAX_DEPTH = 21
+MAX_POINTS = (1 << 40) - 1
+MAX_DISTINCT = (1 << 31) - 2
+K_LIMIT = 1 << 40
+NEXP = 41
+HALF = 32768
+TOP = 1 << 24
+NBITS = 2 + (NEXP + 1) * 4
+DMAX = 2
+KW = 32
+N_OCC = 2 * 3 * 64 * 8 * 8
+N_KM = 1 + 6 * 8 * 4
+AX = (4, 2, 1)
+
+
+class OctreeError(ValueError):
+    """A malformed octree stream (truncated, corrupted, or inconsistent with the expected count)."""
+
+
+def _load():
+    try:
+        spec = importlib.util.find_spec("reccodec.codecs.points._octree")
+        if spec is None or not spec.origin:
+            return None
+        lib = ctypes.CDLL(spec.origin)
+    except (OSError, ImportError):
+        return None
+    P, I, C = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+    lib.oct_geom_encode.argtypes = [C, I, P, P, I, P, I]
+    lib.oct_geom_decode.argtypes = [C, I, P, I, I, P, P]
+    lib.oct_k_encode.argtypes = [I, P, P, P, I]
+    lib.oct_k_decode.argtypes = [I, P, P, P, I]
+    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode):
+        f.restype = I
+    return lib
+
+
+_LIB = _load()
+
+
+def compiled() -> bool:
+    """Whether the compiled core is loaded (else the pure-Python reference runs)."""
+    return _LIB is not None
+
+
+# --------------------------------------------------------------------------- Morton keys
+def _spread(v):
+    v = v.astype(np.uint64) & np.uint64(0x1FFFFF)
+    for s, m in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                 (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        v = (v | (v << np.uint64(s))) & np.uint64(m)
+    return v
+
+
+def _compact(v):
+    v = v & np.uint64(0x1249249249249249)
+    for s, m in ((2, 0x10C30C30C30C30C3), (4, 0x100F00F00F00F00F), (8, 0x1F0000FF0000FF),
+                 (16, 0x1F00000000FFFF), (32, 0x1FFFFF)):
+        v = (v ^ (v >> np.uint64(s))) & np.uint64(m)
+    return v.astype(np.int64)
+
+
+def morton(cells) -> np.ndarray:
+    """Morton keys (uint64) of N×3 cells with coordinates in [0, 2^21)."""
+    c = np.asarray(cells)
+    return (_spread(c[:, 0]) << np.uint64(2)) | (_spread(c[:, 1]) << np.uint64(1)) | _spread(c[:, 2])
+
+
+def unmorton(keys) -> np.ndarray:
+    """N×3 int64 cells of Morton keys."""
+    k = np.asarray(keys, dtype=np.uint64)
+    out = np.empty((len(k), 3), np.int64)
+    out[:, 0] = _compact(k >> np.uint64(2))
+    out[:, 1] = _compact(k >> np.uint64(1))
+    out[:, 2] = _compact(k)
+    return out
+
+
+def _check_cells(cells, depth):
+    c = np.asarray(cells)
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise ValueError("cells must be N x 3")
+    if len(c) and not np.issubdtype(c.dtype, np.integer):
+        raise ValueError("cells must be integers")
+    c = np.ascontiguousarray(c, dtype=np.int64)
+    if len(c) > MAX_POINTS:
+        raise ValueError("too many points")
+    mx = int(c.max()) if len(c) else 0
+    if len(c) and int(c.min()) < 0:
+        raise ValueError("cells must be non-negative")
+    D = mx.bit_length() if depth is None else int(depth)
+    if not 0 <= D <= MAX_DEPTH or mx >= (1 << D):
+        raise ValueError(f"cells need a depth in [0, {MAX_DEPTH}] with every coordinate below 2^depth")
+    return c, D
+
+
+def _sorted_distinct(c):
+    keys = morton(c)
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+    first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
+    counts = np.diff(np.r_[first, len(sk)]).astype(np.int64)
+    return order, np.ascontiguousarray(sk[first]), counts
+
+
+# --------------------------------------------------------------------------- public API
+def encode(cells, K=None, depth=None, python: bool = False):
+    """(stream, order) of the N×3 non-negative integer ``cells`` (coordinates below 2^depth; the
+    depth defaults to the bit length of the largest coordinate) and optional integer attributes
+    ``K`` (N values in [0, 2^40)). ``order`` lists the input rows in decoding order."""
+    c, D = _check_cells(cells, depth)
+    n = len(c)
+    if K is not None:
+        K = np.asarray(K)
+        if K.shape != (n,) or (n and not np.issubdtype(K.dtype, np.integer)):
+            raise ValueError("K must be N integers")
+        K = K.astype(np.int64)
+        if n and (int(K.min()) < 0 or int(K.max()) >= K_LIMIT):
+            raise ValueError("K must lie in [0, 2^40)")
+    if n == 0:
+        return b"", np.zeros(0, np.int64)
+    order, U, counts = _sorted_distinct(c)
+    if len(U) > MAX_DISTINCT:
+        raise ValueError("too many distinct cells")
+    g = _geom_encode(D, U, counts, n, python)
+    if K is None:
+        return bytes([D]) + g, order
+    kb = _k_encode(np.ascontiguousarray(c[order]), np.ascontiguousarray(K[order]), python)
+    return bytes([D]) + write_varint(len(g)) + g + kb, order
+
+
+def decode(buf, n: int, has_k: bool, python: bool = False):
+    """(cells N×3 int64, K int64 or None) of a stream of :func:`encode` holding ``n`` points, in
+    decoding order. Raises :class:`OctreeError` on a malformed stream."""
+    buf = bytes(buf)
+    n = int(n)
+    if not 0 <= n <= MAX_POINTS:
+        raise OctreeError("point count out of range")
+    if n == 0:
+        if buf:
+            raise OctreeError("stream of an empty cloud is not empty")
+        return np.zeros((0, 3), np.int64), (np.zeros(0, np.int64) if has_k else None)
+    if not buf:
+        raise OctreeError("empty stream")
+    D, pos = buf[0], 1
+    if D > MAX_DEPTH:
+        raise OctreeError("depth out of range")
+    if has_k:
+        glen, pos = read_varint(buf, 1, max_bytes=8, canonical=True, error=OctreeError)
+        if pos + glen > len(buf):
+            raise OctreeError("truncated stream")
+    else:
+        glen = len(buf) - 1
+    keys, counts = _geom_decode(D, n, buf[pos:pos + glen], python)
+    srt = np.argsort(keys, kind="stable")
+    keys, counts = keys[srt], counts[srt]
+    if len(keys) > 1 and not bool(np.all(keys[1:] > keys[:-1])):
+        raise OctreeError("repeated cell")
+    if int(counts.sum()) != n:
+        raise OctreeError("point count mismatch")
+    cells = np.repeat(unmorton(keys), counts, axis=0)
+    if not has_k:
+        return cells, None
+    return cells, _k_decode(cells, buf[pos + glen:], python)
+
+
+def estimate_bits(cells, depth=None) -> float:
+    """A cheap estimate of :func:`encode`'s geometry size in bits, from the occupied nodes per
+    level (no coding): each child bit costs the binary entropy of that level's fill rate, scaled
+    by the typical gain of the neighbour contexts, plus a few bits per duplicate run."""
+    c, D = _check_cells(cells, depth)
+    if len(c) == 0:
+        return 0.0
+    _, U, counts = _sorted_distinct(c)
+    nodes = np.ones(D + 1)
+    if len(U) > 1:
+        x = U[1:] ^ U[:-1]
+        top = np.floor(np.log2(x.astype(np.float64))).astype(np.int64) // 3  # highest differing triple
+        split = D - 1 - top  # the level whose node's children first separate the two keys
+        hist = np.bincount(split, minlength=D)[:D]
+        nodes[1:] += np.cumsum(hist)
+    bits = 8.0
+    for lv in range(D):
+        p = min(max(nodes[lv + 1] / (8 * nodes[lv]), 1e-9), 1 - 1e-9)
+        h = -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
+        bits += 0.55 * 8 * nodes[lv] * h
+    dup = int(np.count_nonzero(counts > 1))
+    return float(bits + 0.1 * len(U) + 4.0 * dup)
+
+
+# --------------------------------------------------------------------------- compiled core calls
+def _ptr(a):
+    return a.ctypes.data
+
+
+def _geom_encode(D, U, counts, n, python):
+    if _LIB is None or python:
+        return _py_geom(True, D, U.tolist(), counts.tolist(), n)
+    nd = len(U)
+    for cap in (4096 + 16 * nd, 4096 + 16 * nd + 64 * nd * max(D, 1)):
+        out = np.empty(cap, np.uint8)
+        r = _LIB.oct_geom_encode(D, nd, _ptr(U), _ptr(counts), n, _ptr(out), cap)
+        if r >= 0:
+            return out[:r].tobytes()
+        if r == -2:
+            raise MemoryError("octree coder")
+        if r != -3:
+            raise AssertionError("octree encoder state")
+    raise AssertionError("octree coder output bound")
+
+
+def _geom_decode(D, n, g, python):
+    if _LIB is None or python:
+        keys, counts = _py_geom(False, D, None, None, n, g)
+        return np.array(keys, np.uint64), np.array(counts, np.int64)
+    src = np.frombuffer(g, np.uint8) if g else np.zeros(1, np.uint8)
+    cap = min(n, MAX_DISTINCT, max(65536, 64 * len(g)))
+    while True:
+        okey = np.empty(cap + 1, np.uint64)
+        ocnt = np.empty(cap + 1, np.int64)
+        r = _LIB.oct_geom_decode(D, n, _ptr(src), len(g), cap, _ptr(okey), _ptr(ocnt))
+        if r >= 0:
+            return okey[:r], ocnt[:r]
+        if r == -2:
+            raise MemoryError("octree coder")
+        if r == -3 and cap < min(n, MAX_DISTINCT):
+            cap = min(n, MAX_DISTINCT, cap * 8)
+            continue
+        raise OctreeError("malformed octree stream")
+
+
+def _k_encode(cells, K, python):
+    if _LIB is None or python:
+        return _py_attrs(True, cells.tolist(), K.tolist())
+    n = len(K)
+    for cap in (4096 + 8 * n, 4096 + 32 * n):
+        out = np.empty(cap, np.uint8)
+        r = _LIB.oct_k_encode(n, _ptr(cells), _ptr(K), _ptr(out), cap)
+        if r >= 0:
+            return out[:r].tobytes()
+        if r == -2:
+            raise MemoryError("octree coder")
+    raise AssertionError("octree coder output bound")
+
+
+def _k_decode(cells, kb, python):
+    n = len(cells)
+    if _LIB is None or python:
+        return np.array(_py_attrs(False, cells.tolist(), [0] * n, kb), np.int64)
+    cells = np.ascontiguousarray(cells, dtype=np.int64)
+    K = np.zeros(n, np.int64)
+    src = np.frombuffer(kb, np.uint8) if kb else np.zeros(1, np.uint8)
+    r = _LIB.oct_k_decode(n, _ptr(cells), _ptr(K), _ptr(src), len(kb))
+    if r == -2:
+        raise MemoryError("octree coder")
+    if r < 0:
+        raise OctreeError("malformed attribute stream")
+    return K
+
+
+# --------------------------------------------------------------------------- reference
+class _RC:
+    """Adaptive binary range coder over a flat probability table, encoding (buf None) or decoding."""
+
+    def __init__(self, nbits: int, buf: bytes | None = None):
+        self.pa, self.pb = [HALF] * nbits, [HALF] * nbits
+        self.enc = buf is None
+        self.range = 0xFFFFFFFF
+        if self.enc:
+            self.low, self.cache, self.csize, self.out = 0, 0, 1, bytearray()
+        else:
+            self.buf, self.pos, self.code = buf, 0, 0
+            for _ in range(5):
+                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+
+    def byte(self) -> int:
+        p = self.pos
+        self.pos += 1
+        return self.buf[p] if p < len(self.buf) else 0
+
+    def shift_low(self):
+        if (self.low & 0xFFFFFFFF) < 0xFF000000 or (self.low >> 32) != 0:
+            carry, t = self.low >> 32, self.cache
+            while True:
+                self.out.append((t + carry) & 0xFF)
+                t = 0xFF
+                self.csize -= 1
+                if self.csize == 0:
+                    break
+            self.cache = (self.low >> 24) & 0xFF
+        self.csize += 1
+        self.low = (self.low & 0x00FFFFFF) << 8
+
+    def finish(self) -> bytes:
+        for _ in range(5):
+            self.shift_low()
+        return bytes(self.out)
+
+    def bit(self, k: int, bit: int = 0) -> int:
+        a, b = self.pa[k], self.pb[k]
+        bound = (self.range >> 16) * ((a + b) >> 1)
+        if self.enc:
+            if not bit:
+                self.range = bound
+            else:
+                self.low += bound
+                self.range -= bound
+            while self.range < TOP:
+                self.range = (self.range << 8) & 0xFFFFFFFF
+                self.shift_low()
+        else:
+            if self.code < bound:
+                self.range, bit = bound, 0
+            else:
+                self.code -= bound
+                self.range -= bound
+                bit = 1
+            while self.range < TOP:
+                self.range = (self.range << 8) & 0xFFFFFFFF
+                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+        if bit:
+            self.pa[k], self.pb[k] = a - (a >> 4), b - (b >> 7)
+        else:
+            self.pa[k], self.pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
+        return bit
+
+    def direct(self, v: int, n: int) -> int:
+        out = 0
+        for k in range(n - 1, -1, -1):
+            self.range >>= 1
+            if self.enc:
+                bit = (v >> k) & 1
+                if bit:
+                    self.low += self.range
+                while self.range < TOP:
+                    self.range = (self.range << 8) & 0xFFFFFFFF
+                    self.shift_low()
+            else:
+                bit = int(self.code >= self.range)
+                if bit:
+                    self.code -= self.range
+                while self.range < TOP:
+                    self.range = (self.range << 8) & 0xFFFFFFFF
+                    self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+            out = (out << 1) | bit
+        return out
+
+    def uint(self, m: int, v: int = 0) -> int:
+        ex, mt = m + 2, m + 2 + NEXP + 1
+        w = v + 1
+        if self.enc:
+            n = w.bit_length() - 1
+            for k in range(n):
+                self.bit(ex + k, 1)
+            self.bit(ex + n, 0)
+        else:
+            n = 0
+            while self.bit(ex + n):
+                n += 1
+                if n >= NEXP:
+                    raise OctreeError("integer too long")
+        r = 1
+        if n >= 1:
+            b1 = self.bit(mt + 3 * n, (w >> (n - 1)) & 1)
+            r = (r << 1) | b1
+            if n >= 2:
+                r = (r << 1) | self.bit(mt + 3 * n + 1 + b1, (w >> (n - 2)) & 1)
+                r = (r << (n - 2)) | self.direct(w, n - 2)
+        return r - 1
+
+    def sint(self, m: int, v: int = 0) -> int:
+        if not self.bit(m, int(v != 0)):
+            return 0
+        neg = self.bit(m + 1, int(v < 0))
+        u = self.uint(m, abs(v) - 1) + 1
+        return -u if neg else u
+
+    def overrun(self) -> bool:
+        return not self.enc and self.pos > len(self.buf) + 8
+
+
+O_DFLAG, O_TWO, O_DUPF = N_OCC, N_OCC + 12, N_OCC + 13
+O_DUP = N_OCC + 15
+
+
+def _py_dup(rc, prev, cnt, left):
+    """Mirrors ``code_dup``: (flag, count)."""
+    f = rc.bit(O_DUPF + prev, int(cnt > 1))
+    if not f:
+        if left < 1:
+            raise OctreeError("more points than expected")
+        return 0, 1
+    u = rc.uint(O_DUP, cnt - 2)
+    if u > left - 2:
+        raise OctreeError("more points than expected")
+    return 1, u + 2
+
+
+def _child_at(occ, dr, fc, q, c):
+    if q < 0 or dr[q] or not (occ[q] >> c) & 1:
+        return -1
+    return fc[q] + bin(occ[q] & ((1 << c) - 1)).count("1")
+
+
+def _py_geom(enc, D, U, C, n, buf=None):
+    """The reference of ``geom`` in _octree.c: the stream (enc), or (keys, counts) decoded."""
+    rc = _RC(O_DUP + NBITS, None if enc else bytes(buf))
+    okey, ocnt = [], []
+    total = prevdup = 0
+    key, ppc, nbs, st, en = [0], [1], [[-1] * 6], [0], [len(U) if enc else 0]
+    for lv in range(D + 1):
+        r = D - lv
+        cnt = len(key)
+        if r == 0:
+            for i in range(cnt):
+                prevdup, c = _py_dup(rc, prevdup, C[st[i]] if enc else 0, n - total)
+                total += c
+                okey.append(key[i])
+                ocnt.append(c)
+            break
+        shift = 3 * (r - 1)
+        rb = int(r > 1)
+        occ, dr = [0] * cnt, [0] * cnt
+        for i in range(cnt):
+            if rc.overrun():
+                raise OctreeError("truncated stream")
+            nb = nbs[i]
+            n6 = sum(1 << k for k in range(6) if nb[k] >= 0)
+            if r >= 2 and n6 == 0:
+                s = st[i] if enc else 0
+                ndi = en[i] - s if enc else 0
+                if rc.bit(O_DFLAG + (min(ppc[i], 3) - 1) * 4 + min(r - 2, 3), int(ndi <= DMAX)):
+                    two = rc.bit(O_TWO, int(ndi == 2))
+                    vocc, prev = 0, 0
+                    for p in range(two + 1):
+                        rel = rc.direct(U[s + p] if enc else 0, 3 * r) & ((1 << (3 * r)) - 1)
+                        if p and rel <= prev:
+                            raise OctreeError("direct points out of order")
+                        prev = rel
+                        vocc |= 1 << (rel >> shift)
+                        prevdup, c = _py_dup(rc, prevdup, C[s + p] if enc else 0, n - total)
+                        total += c
+                        okey.append((key[i] << (3 * r)) | rel)
+                        ocnt.append(c)
+                    dr[i], occ[i] = 1, vocc
+                    continue
+            o = 0
+            if enc:
+                for j in range(st[i], en[i]):
+                    o |= 1 << ((U[j] >> shift) & 7)
+            base = ((rb * 3) * 64 + n6) * 64
+            part = pc = 0
+            for c in range(8):
+                l3 = 0
+                for a in range(3):
+                    m = AX[a]
+                    if c & m:
+                        lo = (part >> (c ^ m)) & 1
+                    else:
+                        q = nb[2 * a]
+                        lo = int(q >= 0 and (occ[q] >> (c | m)) & 1)
+                    l3 |= lo << a
+                bit = 1
+                if c < 7 or part:
+                    bit = rc.bit(base + min(pc, 2) * 4096 + c * 8 + l3, (o >> c) & 1)
+                part |= bit << c
+                pc += bit
+            occ[i] = part
+        fc, tot = [0] * cnt, 0
+        for i in range(cnt):
+            fc[i] = tot
+            if not dr[i]:
+                tot += bin(occ[i]).count("1")
+        if tot > n:
+            raise OctreeError("more cells than points")
+        nkey, nppc, nnbs, nst, nen = [], [], [], [], []
+        for i in range(cnt):
+            if dr[i]:
+                continue
+            j = st[i] if enc else 0
+            pcnt = bin(occ[i]).count("1")
+            for c in range(8):
+                if not (occ[i] >> c) & 1:
+                    continue
+                nkey.append((key[i] << 3) | c)
+                nppc.append(pcnt)
+                if enc:
+                    nst.append(j)
+                    while j < en[i] and (U[j] >> shift) & 7 == c:
+                        j += 1
+                    nen.append(j)
+                bn = [0] * 6
+                for a in range(3):
+                    m = AX[a]
+                    if c & m:
+                        bn[2 * a] = _child_at(occ, dr, fc, i, c ^ m)
+                        bn[2 * a + 1] = _child_at(occ, dr, fc, nbs[i][2 * a + 1], c ^ m)
+                    else:
+                        bn[2 * a] = _child_at(occ, dr, fc, nbs[i][2 * a], c | m)
+                        bn[2 * a + 1] = _child_at(occ, dr, fc, i, c | m)
+                nnbs.append(bn)
+        key, ppc, nbs, st, en = nkey, nppc, nnbs, nst, nen
+    if total != n:
+        raise OctreeError("point count mismatch")
+    if enc:
+        return rc.finish()
+    if rc.pos != len(rc.buf):
+        raise OctreeError("stream length does not match")
+    return okey, ocnt
+
+
+def _py_attrs(enc, xyz, K, buf=None):
+    """The reference of ``attrs`` in _octree.c: the stream (enc), or the decoded values."""
+    rc = _RC(N_KM * NBITS, None if enc else bytes(buf))
+    pe = 0
+    for i in range(len(K)):
+        if rc.overrun():
+            raise OctreeError("truncated stream")
+        px, py, pz = xyz[i]
+        best = []  # (distance, value), nearest first, ties to the later point
+        for j in range(i - 1, max(-1, i - KW - 1), -1):
+            qx, qy, qz = xyz[j]
+            dd = abs(px - qx) + abs(py - qy) + abs(pz - qz)
+            s = len(best)
+            while s > 0 and best[s - 1][0] > dd:
+                s -= 1
+            if s < 3:
+                best.insert(s, (dd, K[j]))
+                del best[3:]
+        pred = ctx = 0
+        if best:
+            sw = swk = 0
+            for dd, k in best:
+                w = 65536 // (1 + dd) + 1
+                sw += w
+                swk += w * k
+            vals = [k for _, k in best]
+            pred = (swk + sw // 2) // sw
+            ctx = 1 + (min(_lg(best[0][0]), 5) * 8 + min(_lg(max(vals) - min(vals)), 7)) * 4 + min(_lg(pe), 3)
+        r = rc.sint(ctx * NBITS, K[i] - pred if enc else 0)
+        if not enc:
+            if not 0 <= pred + r < K_LIMIT:
+                raise OctreeError("attribute out of range")
+            K[i] = pred + r
+        pe = r
+    if enc:
+        return rc.finish()
+    if rc.pos != len(rc.buf):
+        raise OctreeError("stream length does not match")
+    return K
+
+
+def _lg(v: int) -> int:
+    return (abs(v) + 1).bit_length() - 1
