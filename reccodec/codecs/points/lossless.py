@@ -1,0 +1,609 @@
+"""Bit-exact (lossless) coding of a point cloud: float32 xyz and any extra numeric per-point fields.
+
+``encode(xyz, fields)`` gives bytes that ``decode`` turns back into the same bits (NaN payloads,
+-0.0, infinities and denormals included), the same dtypes and shapes, and **the input order** of
+the points: nothing is sorted, so the points come back in the order they went in.
+
+xyz is coded in file order, which for LiDAR scans is the sensor's firing order. Each point is
+predicted from the one before it, rotated by the cloud's median azimuth step (an integer Q30
+rotation stored in the header), in Q32 fixed point: the coordinate dominant in the previous point
+first, the other one from the ratio it implies, z from the change of the horizontal L1 norm.
+Residuals are differences of monotone float32 ordinals (the float bits with sign-magnitude
+flipped) between the actual value and the prediction, coded with an adaptive binary range coder
+under contexts of the previous residuals' bit lengths.
+
+Each extra field (and xyz too, when that is smaller) is coded as a column by the smallest of:
+its integers (float bits as ordinals) predicted from the previous one or two values modulo
+2^bits; a palette of its distinct values with the indices coded the same way (grids such as
+KITTI's 0.01 intensity steps); byte planes compressed by zstd; the raw bytes. So a shuffled cloud
+or random floats cost about what zstd does on byte planes.
+
+Every coding decision is integer arithmetic; the compiled core (``_lossless.c``) and the
+pure-Python reference here give the same bytes (``python=True`` runs the reference, slowly).
+Malformed input raises :class:`LosslessError`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+
+import numpy as np
+import zstandard
+
+MAGIC = b"RCLL"
+VERSION = 1
+HALF = 32768
+TOP = 1 << 24
+MS = 2 + 64 + 64 * 3  # probabilities of one model: zero, sign, bit-length tree, mantissa
+NCTX = 33  # xyz contexts: bit lengths 0..32 of a residual
+LIM62 = 1 << 62
+RAW, PLANES, INTS, PALETTE = 0, 1, 2, 3
+XYZ_MODEL, XYZ_COLUMNS = 0, 1
+VALUES_PER_BYTE = 8192  # above the best ratio the range coder can reach (about 0.0015 bits a value)
+MAX_VALUES = 1 << 36
+MAX_FIELDS = 4096
+INT_KINDS = "biumM"  # mapped to integers; floats of 2, 4 and 8 bytes too
+
+
+class LosslessError(ValueError):
+    """Malformed or truncated lossless stream."""
+
+
+# --------------------------------------------------------------------------- compiled core
+def _load():
+    try:
+        spec = importlib.util.find_spec("reccodec.codecs.points._lossless")
+        if spec is None or not spec.origin:
+            return None
+        lib = ctypes.CDLL(spec.origin)
+    except (OSError, ImportError):
+        return None
+    P, I = ctypes.c_void_p, ctypes.c_int64
+    for name in ("rll_xyz_encode", "rll_xyz_decode"):
+        getattr(lib, name).argtypes = [I, P, P, P, I, I, P, I]
+        getattr(lib, name).restype = I
+    for name in ("rll_ints_encode", "rll_ints_decode"):
+        getattr(lib, name).argtypes = [I, P, I, I, P, I]
+        getattr(lib, name).restype = I
+    return lib
+
+
+_LIB = _load()
+
+
+def compiled() -> bool:
+    """Whether the compiled core is loaded (else the pure-Python reference runs)."""
+    return _LIB is not None
+
+
+# --------------------------------------------------------------------------- reference coder
+class _Coder:
+    """The range coder of _lossless.c: encodes when ``buf`` is None, else decodes ``buf``."""
+
+    def __init__(self, nmodels: int, buf: bytes | None = None):
+        self.pa = [HALF] * (nmodels * MS)
+        self.pb = [HALF] * (nmodels * MS)
+        self.enc = buf is None
+        self.range = 0xFFFFFFFF
+        if self.enc:
+            self.low, self.cache, self.csize, self.out = 0, 0, 1, bytearray()
+        else:
+            self.buf, self.pos, self.code = buf, 0, 0
+            for _ in range(5):
+                self.code = ((self.code << 8) | self._byte()) & 0xFFFFFFFF
+
+    def _byte(self) -> int:
+        p = self.pos
+        self.pos += 1
+        return self.buf[p] if p < len(self.buf) else 0
+
+    def _shift_low(self):
+        if (self.low & 0xFFFFFFFF) < 0xFF000000 or (self.low >> 32) != 0:
+            carry, t = self.low >> 32, self.cache
+            while True:
+                self.out.append((t + carry) & 0xFF)
+                t = 0xFF
+                self.csize -= 1
+                if self.csize == 0:
+                    break
+            self.cache = (self.low >> 24) & 0xFF
+        self.csize += 1
+        self.low = (self.low & 0x00FFFFFF) << 8
+
+    def _norm(self):
+        while self.range < TOP:
+            self.range = (self.range << 8) & 0xFFFFFFFF
+            if self.enc:
+                self._shift_low()
+            else:
+                self.code = ((self.code << 8) | self._byte()) & 0xFFFFFFFF
+
+    def bit(self, k: int, bit: int) -> int:
+        a, b = self.pa[k], self.pb[k]
+        bound = (self.range >> 16) * ((a + b) >> 1)
+        if self.enc:
+            if bit:
+                self.low += bound
+                self.range -= bound
+            else:
+                self.range = bound
+        elif self.code < bound:
+            self.range, bit = bound, 0
+        else:
+            self.code -= bound
+            self.range -= bound
+            bit = 1
+        self._norm()
+        if bit:
+            self.pa[k], self.pb[k] = a - (a >> 4), b - (b >> 7)
+        else:
+            self.pa[k], self.pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
+        return bit
+
+    def direct(self, v: int, n: int) -> int:
+        out = 0
+        for k in range(n - 1, -1, -1):
+            self.range >>= 1
+            if self.enc:
+                bit = (v >> k) & 1
+                if bit:
+                    self.low += self.range
+            else:
+                bit = int(self.code >= self.range)
+                if bit:
+                    self.code -= self.range
+            self._norm()
+            out = (out << 1) | bit
+        return out
+
+    def res(self, m: int, v: int = 0) -> tuple[int, int]:
+        """code_res of _lossless.c: (the residual, its bit length)."""
+        base = m * MS
+        if not self.bit(base, int(v != 0)):
+            return 0, 0
+        neg = self.bit(base + 1, int(v < 0))
+        mag = abs(v)
+        n = mag.bit_length() - 1 if self.enc else 0
+        node = 1
+        for k in range(5, -1, -1):
+            node = 2 * node + self.bit(base + 2 + node, (n >> k) & 1)
+        n = node - 64
+        w = 1
+        if n >= 1:
+            mt = base + 66 + 3 * n
+            b1 = self.bit(mt, (mag >> (n - 1)) & 1)
+            w = (w << 1) | b1
+            if n >= 2:
+                w = (w << 1) | self.bit(mt + 1 + b1, (mag >> (n - 2)) & 1)
+                w = (w << (n - 2)) | self.direct(mag, n - 2)
+        return (-w if neg else w), n + 1
+
+    def finish(self) -> bytes:
+        for _ in range(5):
+            self._shift_low()
+        return bytes(self.out)
+
+
+def _clamp62(v: int) -> int:
+    return LIM62 if v > LIM62 else (-LIM62 if v < -LIM62 else v)
+
+
+def _ord_fix(s: int) -> int:
+    u = s if s >= 0 else (-(s + 1)) | 0x80000000
+    E, m = (u >> 23) & 255, (u & 0x7FFFFF) | (1 << 23)
+    if E == 255 or E - 118 > 38:
+        mag = LIM62
+    elif E == 0:
+        mag = 0
+    elif E >= 118:
+        mag = m << (E - 118)
+    else:
+        mag = 0 if 118 - E >= 24 else m >> (118 - E)
+    return -mag if s < 0 else mag
+
+
+def _fix_ord(v: int) -> int:
+    mag = abs(v)
+    if not mag:
+        return 0
+    bl = mag.bit_length()
+    m = mag >> (bl - 24) if bl >= 24 else mag << (24 - bl)
+    u = ((bl + 94) << 23) | (m & 0x7FFFFF)
+    return -u - 1 if v < 0 else u
+
+
+def _ratio(a: int, b: int, den: int) -> int:
+    if not den:
+        return a
+    q = abs(a * b) // abs(den)
+    return _clamp62(q if (a * b < 0) == (den < 0) else -q)
+
+
+def _wrap(v: int, w: int) -> int:
+    v &= (1 << w) - 1
+    return v - (1 << w) if v >> (w - 1) else v
+
+
+def _py_xyz(o: list, C: int, S: int, buf: bytes | None = None):
+    """xyz of _lossless.c over ordinal lists o = [ox, oy, oz]: bytes, or decodes into o."""
+    rc = _Coder(3 * NCTX, buf)
+    A = B = Z = c1 = 0
+    ox, oy, oz = o
+    for i in range(len(ox)):
+        RA = _clamp62((C * A - S * B) >> 30)
+        RB = _clamp62((S * A + C * B) >> 30)
+        dom = abs(A) >= abs(B)
+        f, g = (ox, oy) if dom else (oy, ox)
+        Rf, Rg = (RA, RB) if dom else (RB, RA)
+        vals = []
+        for col, pred, m in ((f, Rf, None), (g, None, NCTX), (oz, None, 2 * NCTX)):
+            if m is None:
+                p, m = _fix_ord(pred), c1
+            elif m == NCTX:
+                p, m = _fix_ord(_ratio(Rg, vals[0], Rf)), NCTX + b1
+            else:
+                p, m = _fix_ord(_ratio(Z, abs(vals[0]) + abs(vals[1]), abs(RA) + abs(RB))), 2 * NCTX + b1
+            r, bl = rc.res(m, _wrap(col[i] - p, 32) if rc.enc else 0)
+            if not rc.enc:
+                col[i] = _wrap(p + r, 32)
+            if len(vals) == 0:
+                b1 = min(bl, NCTX - 1)
+            vals.append(_ord_fix(col[i]))
+        A, B = (vals[0], vals[1]) if dom else (vals[1], vals[0])
+        Z, c1 = vals[2], b1
+    return rc.finish() if rc.enc else rc.pos
+
+
+def _py_ints(s: list, w: int, pred: int, buf: bytes | None = None):
+    """ints of _lossless.c over the list s: bytes, or decodes into s."""
+    rc = _Coder(65, buf)
+    p1 = p2 = ctx = 0
+    for i in range(len(s)):
+        p = 0 if pred == 0 else (p1 if pred == 1 else 2 * p1 - p2)
+        r, ctx = rc.res(ctx, _wrap(s[i] - p, w) if rc.enc else 0)
+        if not rc.enc:
+            s[i] = _wrap(p + r, w)
+        p2, p1 = p1, s[i]
+    return rc.finish() if rc.enc else rc.pos
+
+
+# --------------------------------------------------------------------------- core calls
+def _run_encode(fn, n_values: int, args: list) -> bytes:
+    for cap in (2 * 8 * n_values + 4096, 24 * n_values + 4096):
+        out = np.empty(cap, np.uint8)
+        n = fn(*args, out.ctypes.data, cap)
+        if n >= 0:
+            return out[:n].tobytes()
+        if n != -3:
+            raise MemoryError("lossless coder")
+    raise AssertionError("lossless coder output bound")
+
+
+def _check_consumed(n: int, length: int):
+    if n == -2:
+        raise MemoryError("lossless coder")
+    if n != length:
+        raise LosslessError("coded stream length does not match")
+
+
+def _check_count(count: int, length: int):
+    if count > VALUES_PER_BYTE * length:
+        raise LosslessError("more values than the coded stream can hold")
+
+
+def xyz_encode(o: np.ndarray, C: int, S: int, python: bool = False) -> bytes:
+    """The coded stream of float32 ordinals ``o`` (3 × N int32)."""
+    o = np.ascontiguousarray(o, np.int32)
+    if _LIB is None or python:
+        return _py_xyz([r.tolist() for r in o], C, S)
+    return _run_encode(_LIB.rll_xyz_encode, 3 * o.shape[1], [o.shape[1], *(r.ctypes.data for r in o), C, S])
+
+
+def xyz_decode(buf: bytes, n: int, C: int, S: int, python: bool = False) -> np.ndarray:
+    """The 3 × n int32 ordinals of an :func:`xyz_encode` stream."""
+    _check_count(n, len(buf))
+    if _LIB is None or python:
+        o = [[0] * n for _ in range(3)]
+        _check_consumed(_py_xyz(o, C, S, buf), len(buf))
+        return np.array(o, np.int32).reshape(3, n)
+    o = np.zeros((3, n), np.int32)
+    src = np.frombuffer(buf, np.uint8) if buf else np.zeros(1, np.uint8)
+    _check_consumed(_LIB.rll_xyz_decode(n, *(r.ctypes.data for r in o), C, S, src.ctypes.data, len(buf)), len(buf))
+    return o
+
+
+def ints_encode(s: np.ndarray, w: int, pred: int, python: bool = False) -> bytes:
+    """The coded stream of w-bit integers ``s`` (int64), each predicted by ``pred`` (0: zero,
+    1: the previous one, 2: linear from the previous two)."""
+    s = np.ascontiguousarray(s, np.int64)
+    if _LIB is None or python:
+        return _py_ints(s.tolist(), w, pred)
+    return _run_encode(_LIB.rll_ints_encode, len(s), [len(s), s.ctypes.data, w, pred])
+
+
+def ints_decode(buf: bytes, n: int, w: int, pred: int, python: bool = False) -> np.ndarray:
+    """The n int64 values of an :func:`ints_encode` stream."""
+    _check_count(n, len(buf))
+    if _LIB is None or python:
+        s = [0] * n
+        _check_consumed(_py_ints(s, w, pred, buf), len(buf))
+        return np.array(s, np.int64)
+    s = np.zeros(n, np.int64)
+    src = np.frombuffer(buf, np.uint8) if buf else np.zeros(1, np.uint8)
+    _check_consumed(_LIB.rll_ints_decode(n, s.ctypes.data, w, pred, src.ctypes.data, len(buf)), len(buf))
+    return s
+
+
+# --------------------------------------------------------------------------- byte streams
+class _Reader:
+    def __init__(self, buf: bytes):
+        self.buf, self.pos = memoryview(buf), 0
+
+    def take(self, n: int) -> bytes:
+        if n < 0 or self.pos + n > len(self.buf):
+            raise LosslessError("truncated lossless stream")
+        self.pos += n
+        return bytes(self.buf[self.pos - n:self.pos])
+
+    def u8(self) -> int:
+        return self.take(1)[0]
+
+    def uvar(self) -> int:
+        v = 0
+        for k in range(10):
+            b = self.u8()
+            v |= (b & 0x7F) << (7 * k)
+            if not b & 0x80:
+                return v
+        raise LosslessError("overlong integer")
+
+    def svar(self) -> int:
+        v = self.uvar()
+        return (v >> 1) ^ -(v & 1)
+
+    def block(self) -> bytes:
+        return self.take(self.uvar())
+
+
+def _uvar(v: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = v & 0x7F
+        v >>= 7
+        out.append(b | (0x80 if v else 0))
+        if not v:
+            return bytes(out)
+
+
+def _svar(v: int) -> bytes:
+    return _uvar((v << 1) ^ (v >> 63))
+
+
+def _block(b: bytes) -> bytes:
+    return _uvar(len(b)) + b
+
+
+# --------------------------------------------------------------------------- columns
+def _int_width(dt: np.dtype) -> int:
+    """Bits of the integers a column of dtype ``dt`` maps to (0: byte planes only)."""
+    if dt.kind in INT_KINDS and dt.itemsize in (1, 2, 4, 8):
+        return 8 * dt.itemsize
+    if dt.kind == "f" and dt.itemsize in (2, 4, 8):
+        return 8 * dt.itemsize
+    return 0
+
+
+def to_ints(a: np.ndarray) -> np.ndarray:
+    """The int64 integers of a flat native-order column: integers as they are (unsigned ones
+    wrapped to signed), float bits as monotone ordinals (-0.0 is -1, +0.0 is 0)."""
+    w = 8 * a.dtype.itemsize
+    s = a.view(f"i{a.dtype.itemsize}").astype(np.int64)
+    if a.dtype.kind == "f":
+        s = np.where(s < 0, -(s & ((1 << (w - 1)) - 1)) - 1, s)
+    return s
+
+
+def from_ints(s: np.ndarray, dt: np.dtype) -> np.ndarray:
+    """The inverse of :func:`to_ints` (``dt`` native order)."""
+    w = 8 * dt.itemsize
+    if dt.kind == "f":
+        s = np.where(s < 0, (-(s + 1)) | np.int64(-1 << (w - 1)), s)
+    return s.astype(f"i{dt.itemsize}").view(dt)
+
+
+def _planes(a: np.ndarray, level: int) -> bytes:
+    b = a.view(np.uint8).reshape(len(a), a.dtype.itemsize)
+    return zstandard.ZstdCompressor(level=level).compress(np.ascontiguousarray(b.T).tobytes())
+
+
+def _ints_best(s: np.ndarray, w: int, python: bool) -> tuple[int, bytes]:
+    best = None
+    for pred in (0, 1, 2):
+        b = ints_encode(s, w, pred, python)
+        if best is None or len(b) < len(best[1]):
+            best = (pred, b)
+    return best
+
+
+def encode_column(a: np.ndarray, python: bool = False, level: int = 19) -> bytes:
+    """A column block: the smallest of the integer model, a palette, zstd byte planes and raw
+    bytes for the flat native-order array ``a``."""
+    raw = a.tobytes()
+    if not len(a):
+        return bytes([RAW]) + _block(b"")
+    cands = [bytes([RAW]) + _block(raw)]
+    w = _int_width(a.dtype)
+    if w:
+        s = to_ints(a)
+        pred, b = _ints_best(s, w, python)
+        cands.append(bytes([INTS, pred]) + _block(b))
+        if len(s) >= 16:
+            uniq, idx = np.unique(s, return_inverse=True)
+            if len(uniq) <= max(1, len(s) // 8):
+                pred, b = _ints_best(idx.reshape(-1), 32, python)
+                table = from_ints(uniq, a.dtype).tobytes()
+                cands.append(bytes([PALETTE]) + _uvar(len(uniq)) + table + bytes([pred]) + _block(b))
+    fast = bytes([PLANES]) + _block(_planes(a, 3))
+    best = min(cands, key=len)
+    if len(fast) < 1.1 * len(best):
+        cands += [fast, bytes([PLANES]) + _block(_planes(a, level))]
+    return min(cands, key=len)
+
+
+def decode_column(r: _Reader, dt: np.dtype, count: int, python: bool = False) -> np.ndarray:
+    """The flat native-order array of ``count`` values of a column block."""
+    mode, size = r.u8(), count * dt.itemsize
+    if mode == RAW:
+        b = r.block()
+        if len(b) != size:
+            raise LosslessError("raw column of the wrong length")
+        return np.frombuffer(b, dt).copy()
+    if mode == PLANES:
+        z = r.block()
+        try:
+            b = zstandard.ZstdDecompressor().decompressobj().decompress(z)
+        except zstandard.ZstdError as exc:
+            raise LosslessError(f"bad zstd column: {exc}") from None
+        if len(b) != size:
+            raise LosslessError("zstd column of the wrong length")
+        return np.ascontiguousarray(np.frombuffer(b, np.uint8).reshape(dt.itemsize, count).T).view(dt).reshape(-1)
+    w = _int_width(dt)
+    if mode == INTS and w:
+        pred = r.u8()
+        if pred > 2:
+            raise LosslessError("unknown predictor")
+        return from_ints(ints_decode(r.block(), count, w, pred, python), dt)
+    if mode == PALETTE and w:
+        nu = r.uvar()
+        if not 1 <= nu <= count:
+            raise LosslessError("bad palette size")
+        table = np.frombuffer(r.take(nu * dt.itemsize), dt)
+        pred = r.u8()
+        if pred > 2:
+            raise LosslessError("unknown predictor")
+        idx = ints_decode(r.block(), count, 32, pred, python)
+        if count and (idx.min() < 0 or idx.max() >= nu):
+            raise LosslessError("palette index out of range")
+        return table[idx]
+    raise LosslessError(f"unknown column mode {mode}")
+
+
+# --------------------------------------------------------------------------- xyz
+def rotation(xyz: np.ndarray) -> tuple[int, int]:
+    """(C, S): cos and sin of the median azimuth step between consecutive points in Q30, from
+    IEEE-exact float64 arithmetic only (the same on every machine); (2^30, 0) with no steps."""
+    p = xyz.astype(np.float64)
+    x0, y0, x1, y1 = p[:-1, 0], p[:-1, 1], p[1:, 0], p[1:, 1]
+    with np.errstate(all="ignore"):
+        cr, dt = x0 * y1 - y0 * x1, x0 * x1 + y0 * y1
+        t = cr / dt
+        t = t[np.isfinite(t) & (dt > 0) & (np.abs(t) < 0.05)]
+    if len(t) < 8:
+        return 1 << 30, 0
+    t = float(np.median(t))
+    c = 1.0 / np.sqrt(1.0 + t * t)
+    return int(np.rint(c * (1 << 30))), int(np.rint(t * c * (1 << 30)))
+
+
+def _encode_xyz(xyz: np.ndarray, python: bool, level: int) -> bytes:
+    o = to_ints(np.ascontiguousarray(xyz.T).reshape(-1)).astype(np.int32).reshape(3, -1)
+    C, S = rotation(xyz)
+    model = bytes([XYZ_MODEL]) + _svar(C) + _svar(S) + _block(xyz_encode(o, C, S, python))
+    if len(xyz) and len(_planes(xyz.reshape(-1), 3)) >= 1.1 * len(model):
+        return model
+    cols = bytes([XYZ_COLUMNS]) + b"".join(encode_column(np.ascontiguousarray(xyz[:, j]), python, level)
+                                           for j in range(3))
+    return min(model, cols, key=len)
+
+
+def _decode_xyz(r: _Reader, n: int, python: bool) -> np.ndarray:
+    kind = r.u8()
+    if kind == XYZ_MODEL:
+        C, S = r.svar(), r.svar()
+        if abs(C) > 1 << 31 or abs(S) > 1 << 31:
+            raise LosslessError("bad rotation")
+        o = xyz_decode(r.block(), n, C, S, python)
+        return np.ascontiguousarray(from_ints(o.reshape(-1).astype(np.int64), np.dtype(np.float32)).reshape(3, n).T)
+    if kind == XYZ_COLUMNS:
+        f32 = np.dtype(np.float32)
+        return np.stack([decode_column(r, f32, n, python) for _ in range(3)], axis=1) if n else np.zeros((0, 3), f32)
+    raise LosslessError(f"unknown xyz mode {kind}")
+
+
+# --------------------------------------------------------------------------- public API
+def _native(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    return a if a.dtype.isnative else a.astype(a.dtype.newbyteorder("="))
+
+
+def encode(xyz: np.ndarray, fields: dict | None = None, python: bool = False, level: int = 19) -> bytes:
+    """Bit-exact coding of ``xyz`` (float32, N × 3) and ``fields`` (name -> array whose first
+    dimension is N, any bool, integer, float or complex dtype). ``level`` is zstd's for the byte
+    plane fallback; ``python`` runs the pure-Python reference (the same bytes)."""
+    xyz = np.asarray(xyz)
+    if xyz.dtype != np.float32 or xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"xyz must be float32 N x 3, not {xyz.dtype} {xyz.shape}")
+    xyz = _native(xyz)
+    n = len(xyz)
+    fields = dict(fields or {})
+    if len(fields) > MAX_FIELDS:
+        raise ValueError("too many fields")
+    out = [MAGIC, bytes([VERSION]), _uvar(n), _uvar(len(fields)), _encode_xyz(xyz, python, level)]
+    for name, arr in fields.items():
+        arr = np.asarray(arr)
+        if not isinstance(name, str):
+            raise ValueError("field names must be strings")
+        if arr.dtype.kind not in "biufcmM" or arr.dtype.itemsize > 16:
+            raise ValueError(f"field {name!r}: dtype {arr.dtype} is not numeric")
+        if arr.ndim < 1 or arr.shape[0] != n:
+            raise ValueError(f"field {name!r}: first dimension must be {n}, not {arr.shape}")
+        out += [_block(name.encode()), _block(arr.dtype.str.encode()), _uvar(arr.ndim - 1)]
+        out += [_uvar(d) for d in arr.shape[1:]]
+        out.append(encode_column(_native(arr).reshape(-1), python, level))
+    return b"".join(out)
+
+
+def _dtype(s: bytes) -> np.dtype:
+    try:
+        dt = np.dtype(s.decode("ascii"))
+    except (TypeError, ValueError, UnicodeDecodeError):
+        raise LosslessError("bad field dtype") from None
+    if dt.kind not in "biufcmM" or dt.itemsize > 16 or dt.itemsize == 0 or dt.shape or dt.str.encode() != s:
+        raise LosslessError("bad field dtype")
+    return dt
+
+
+def decode(buf: bytes, python: bool = False) -> tuple[np.ndarray, dict]:
+    """(xyz float32 N × 3, fields) of an :func:`encode` stream, bit for bit, in the input order."""
+    r = _Reader(bytes(buf))
+    if r.take(4) != MAGIC:
+        raise LosslessError("not a lossless point stream")
+    if r.u8() != VERSION:
+        raise LosslessError("unknown lossless stream version")
+    n, nf = r.uvar(), r.uvar()
+    if n > VALUES_PER_BYTE * len(buf) or nf > MAX_FIELDS:
+        raise LosslessError("implausible point or field count")
+    xyz = _decode_xyz(r, n, python)
+    fields = {}
+    for _ in range(nf):
+        try:
+            name = r.block().decode()
+        except UnicodeDecodeError:
+            raise LosslessError("bad field name") from None
+        dt = _dtype(r.block())
+        nd = r.uvar()
+        if nd > 8:
+            raise LosslessError("too many field dimensions")
+        shape = (n, *(r.uvar() for _ in range(nd)))
+        count = int(np.prod(shape, dtype=object))
+        if count > MAX_VALUES or name in fields:
+            raise LosslessError("implausible field")
+        ndt = dt.newbyteorder("=")
+        a = decode_column(r, ndt, count, python)
+        if dt.kind == "b" and count and a.view(np.uint8).max() > 1:
+            raise LosslessError("bool field out of range")
+        fields[name] = a.astype(dt, copy=False).reshape(shape)
+    if r.pos != len(r.buf):
+        raise LosslessError("trailing bytes after the lossless stream")
+    return xyz, fields
