@@ -277,6 +277,8 @@ static int64_t run(Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t
     return rc;
 }
 
+#include "_rans.h"
+
 /* Returns the number of bytes written, -3 when cap is too small, -2 out of memory. */
 int64_t rpt_encode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
                    int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
@@ -297,6 +299,21 @@ int64_t rpt_decode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t trese
     return d.pos;
 }
 
+/* rpt_encode / rpt_decode at a level 1..9 (5: the two above); -4 for a level out of range. */
+int64_t rpt_encode_level(int64_t level, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
+                         int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out,
+                         int64_t cap) {
+    if (level >= 1 && level <= 4) return rs_encode((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
+    if (level >= 5 && level <= 9) return rpt_encode(L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
+    return -4;
+}
+int64_t rpt_decode_level(int64_t level, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
+                         int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest,
+                         const uint8_t *in, int64_t len) {
+    if (level >= 1 && level <= 4) return rs_decode((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
+    if (level >= 5 && level <= 9) return rpt_decode(L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
+    return -4;
+}
 
 /* ------------------------------------------------------------------ geometry (geometry.py's Frame) */
 

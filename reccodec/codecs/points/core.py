@@ -49,6 +49,10 @@ def _load():
         f = getattr(lib, name)
         f.argtypes = [I, P, I, I, P, P, P, P, P, I, P] + last
         f.restype = I
+    for name, last in (("rpt_encode_level", [P, I]), ("rpt_decode_level", [P, I])):
+        f = getattr(lib, name)
+        f.argtypes = [I, I, P, I, I, P, P, P, P, P, I, P] + last
+        f.restype = I
     lib.rpt_quantize.argtypes = [I, P, P, P, P, P, P, P, P, D, D, D, D, D, I, P, P, P, P, P]
     lib.rpt_quantize.restype = None
     lib.rpt_xyz.argtypes = [I, P, P, P, P, P, P, D, D, D, D, D, P, P, P, P, P, P]
@@ -110,11 +114,11 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
     if _LIB is None or python:
         if not python:
             warn_if_slow()
-        return _py_run(True, counts, dtyp, treset, c, R, X, Y, K, Krest)
+        return _py_level(level).run(True, counts, dtyp, treset, c, R, X, Y, K, Krest)
     nv = len(c) * (5 if K is not None else 4) + (0 if Krest is None else len(Krest))
-    for cap in (2 * nv + 4096, 100 * nv + 4096):
+    for cap in (2 * nv + 65536, 100 * nv + 65536):
         out = np.empty(cap, np.uint8)
-        n = _LIB.rpt_encode(len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
+        n = _LIB.rpt_encode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
                             _ptr(K), 0 if Krest is None else len(Krest), _ptr(Krest), _ptr(out), cap)
         if n >= 0:
             return out[:n].tobytes()
@@ -135,10 +139,10 @@ def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, 
     if _LIB is None or python:
         if not python:
             warn_if_slow()
-        _py_run(False, counts, dtyp, treset, c, R, X, Y, K, Kr, buf)
+        _py_level(level).run(False, counts, dtyp, treset, c, R, X, Y, K, Kr, buf)
     else:
         src = np.frombuffer(buf, np.uint8) if len(buf) else np.zeros(1, np.uint8)
-        n = _LIB.rpt_decode(len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
+        n = _LIB.rpt_decode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
                             _ptr(K), nrest if has_k else 0, _ptr(Kr), _ptr(src), len(buf))
         if n == -2:
             raise MemoryError("points coder")
@@ -181,7 +185,8 @@ def xyz(fr, counts, ringid, c, R, X, Y, out):
 
 
 # --------------------------------------------------------------------------- reference
-def _lg(v: int) -> int:
+def lg(v: int) -> int:
+    """floor(log2(1 + |v|))."""
     return (abs(v) + 1).bit_length() - 1
 
 
@@ -343,7 +348,7 @@ class _Coder:
         return e
 
 
-def _dc_ctx(t, pdc, dtyp, treset):
+def dc_ctx(t, pdc, dtyp, treset):
     if t == 0:
         return 4
     if pdc == dtyp:
@@ -353,19 +358,27 @@ def _dc_ctx(t, pdc, dtyp, treset):
     return 2 if pdc <= treset else 3
 
 
+def nearest(cl, pend, j, ci):
+    """(j, jr): the walk position and the reference point of the previous ring (ending at pend) nearest
+    to column ci (ties: the left one), as ``nearest`` in _core.c."""
+    while j + 1 < pend and cl[j + 1] <= ci:
+        j += 1
+    return j, (j + 1 if j + 1 < pend and abs(cl[j + 1] - ci) < abs(cl[j] - ci) else j)
+
+
 def _r_ctx(hasB, B, Bp, reset, dc, dtyp, peR):
-    q = min(_lg(peR), 5)
+    q = min(lg(peR), 5)
     if not hasB:
         return 8 * 3 * 3 * 6 + q
-    act = min(_lg(B - Bp), 7)
+    act = min(lg(B - Bp), 7)
     dcb = 2 if reset else int(dc > dtyp)
     rb = int(B >= 512) + int(B >= 2048)
     return ((act * 3 + dcb) * 3 + rb) * 6 + q
 
 
 def _o_ctx(eR, reset, R, prev):
-    rb = min(max(_lg(R) - 8, 0), 3)
-    return ((min(_lg(eR), 3) + 4 * reset) * 4 + rb) * 3 + min(_lg(prev), 2)
+    rb = min(max(lg(R) - 8, 0), 3)
+    return ((min(lg(eR), 3) + 4 * reset) * 4 + rb) * 3 + min(lg(prev), 2)
 
 
 def _py_intensity(cd, counts, Kl, g, oI):
@@ -375,7 +388,7 @@ def _py_intensity(cd, counts, Kl, g, oI):
         prev = pd = 0
         for t in range(0, n, 8):
             i = start + t
-            pd = cd.value(oI + N_IB + g[i] * 4 + min(_lg(pd), 3), Kl, i, prev, 0, K_LIMIT)
+            pd = cd.value(oI + N_IB + g[i] * 4 + min(lg(pd), 3), Kl, i, prev, 0, K_LIMIT)
             prev = Kl[i]
         for h in (4, 2, 1):
             for t in range(h, n, 2 * h):
@@ -383,7 +396,7 @@ def _py_intensity(cd, counts, Kl, g, oI):
                 ka = Kl[i - h]
                 kb = Kl[i + h] if t + h < n else ka
                 pk = (ka + kb) >> 1
-                m = oI + (min(_lg(ka - kb), 5) * 8 + min(_lg(pk), 7)) * 4 + (g[i] >> 2) * 2 + int((g[i] & 3) != 0)
+                m = oI + (min(lg(ka - kb), 5) * 8 + min(lg(pk), 7)) * 4 + (g[i] >> 2) * 2 + int((g[i] & 3) != 0)
                 cd.value(m, Kl, i, pk, 0, K_LIMIT)
         start += n
 
@@ -407,7 +420,7 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
         pdc, Bp, peR, peX = dtyp, 0, 0, 0
         for i in range(start, end):
             t = i - start
-            md = _dc_ctx(t, pdc, dtyp, treset)
+            md = dc_ctx(t, pdc, dtyp, treset)
             if enc_mode:
                 dc = cl[i] - cl[i - 1] if t else cl[i]
                 cd.uint(md, dc)
@@ -417,12 +430,7 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
                 if cl[i] >= LIMIT:
                     raise CoreError("column out of range")
             reset = int(t == 0 or dc > treset)
-            jr = -1
-            if hasref:
-                ci = cl[i]
-                while j + 1 < pend and cl[j + 1] <= ci:
-                    j += 1
-                jr = j + 1 if j + 1 < pend and abs(cl[j + 1] - ci) < abs(cl[j] - ci) else j
+            j, jr = nearest(cl, pend, j, cl[i]) if hasref else (j, -1)
             B = Rl[jr] if hasref else 0
             if t == 0:
                 Bp = B
@@ -432,7 +440,7 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
             eX = cd.value(oX + _o_ctx(eR, reset, Rl[i], peX), Xl, i, px, 1 - LIMIT, LIMIT)
             cd.value(oY + _o_ctx(eR, reset, Rl[i], eX), Yl, i, py, 1 - LIMIT, LIMIT)
             if Kl is not None:
-                g[i] = min(_lg(eR), 3) + 4 * reset
+                g[i] = min(lg(eR), 3) + 4 * reset
             pdc, Bp, peR, peX = (dc if t else dtyp), B, eR, eX
         if n:
             pstart, pend = start, end
@@ -443,7 +451,7 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
         kr = Krest.tolist()
         prev = pd = 0
         for i in range(len(kr)):
-            pd = cd.value(oIR + min(_lg(pd), N_IR - 1), kr, i, prev, 0, K_LIMIT)
+            pd = cd.value(oIR + min(lg(pd), N_IR - 1), kr, i, prev, 0, K_LIMIT)
             prev = kr[i]
         if not enc_mode:
             Krest[:] = kr
@@ -454,3 +462,17 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
     if d.pos != len(d.buf):
         raise CoreError("ring stream length does not match")
     return None
+
+
+class _Level5:
+    run = staticmethod(_py_run)
+
+
+def _py_level(level: int):
+    """The pure-Python reference of a level: a module or object with ``run(enc_mode, counts, dtyp,
+    treset, c, R, X, Y, K, Krest, buf=b"")``."""
+    if level <= 4:
+        from . import levels_rans
+
+        return levels_rans.Level(level)
+    return _Level5
