@@ -1,6 +1,6 @@
 /* Bit-exact (lossless) coding of point clouds, see lossless.py. Called through ctypes.
  *
- * rll_xyz: float32 x, y, z (as monotone ordinals) predicted from the previous point, rotated by
+ * rll_xyz: float32 x, y, z (N x 3 bits, as monotone ordinals) predicted from the previous point, rotated by
  * one azimuth step, in Q32 fixed point; the coordinate dominant in the previous point first, the
  * other from the ratio it implies, z from the change of the horizontal L1 norm. Residuals are
  * taken between the actual ordinal and the ordinal of the predicted value.
@@ -70,23 +70,25 @@ static inline int code_bit(Enc *e, Dec *d, Bit *b, int bit) {
     adapt(b, bit);
     return bit;
 }
-/* n raw bits of v, most significant first. */
+/* n raw bits of v, most significant first, in chunks of up to 16 bits. */
 static inline uint64_t code_direct(Enc *e, Dec *d, uint64_t v, int n) {
     uint64_t out = 0;
-    for (int k = n - 1; k >= 0; k--) {
-        int bit;
+    while (n > 0) {
+        int k = n > 16 ? 16 : n;
+        n -= k;
+        uint32_t c = (uint32_t)(v >> n) & ((1u << k) - 1);
         if (e) {
-            e->range >>= 1;
-            bit = (int)((v >> k) & 1);
-            if (bit) e->low += e->range;
+            e->range >>= k;
+            e->low += (uint64_t)c * e->range;
             while (e->range < TOP) { e->range <<= 8; shift_low(e); }
         } else {
-            d->range >>= 1;
-            bit = d->code >= d->range;
-            if (bit) d->code -= d->range;
+            d->range >>= k;
+            c = d->code / d->range;
+            if (c >> k) c = (1u << k) - 1; /* only in a hostile stream */
+            d->code -= c * d->range;
             while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
         }
-        out = (out << 1) | (uint64_t)bit;
+        out = (out << k) | c;
     }
     return out;
 }
@@ -145,7 +147,21 @@ static inline int64_t ratio(int64_t a, __int128 b, __int128 den) { /* a * b / de
 
 /* ------------------------------------------------------------------ xyz */
 #define NCTX 33
-static int64_t xyz(Enc *e, Dec *d, int64_t n, int32_t *ox, int32_t *oy, int32_t *oz, int64_t C, int64_t S) {
+static inline int32_t bits_ord(uint32_t u) { return u >> 31 ? -(int32_t)(u & 0x7FFFFFFFu) - 1 : (int32_t)u; }
+static inline uint32_t ord_bits(int32_t s) { return s >= 0 ? (uint32_t)s : ((uint32_t)(-(s + 1)) | 0x80000000u); }
+
+/* One coordinate: ordinal *o predicted by the value v (Q32) under model m; returns the residual's
+ * bit length (at most NCTX - 1). */
+static inline int code_coord(Enc *e, Dec *d, Model *m, int32_t *o, int64_t v) {
+    int32_t p = fix_ord(v);
+    int64_t r = e ? (int32_t)((uint32_t)*o - (uint32_t)p) : 0;
+    int bl = code_res(e, d, m, &r);
+    if (!e) *o = (int32_t)((uint32_t)p + (uint32_t)r);
+    return bl > NCTX - 1 ? NCTX - 1 : bl; /* only a hostile stream decodes a residual past 32 bits */
+}
+
+/* xyz: N x 3 float32 bits, read when encoding, written when decoding. */
+static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t C, int64_t S) {
     Model *M = (Model *)malloc(3 * NCTX * sizeof(Model));
     if (!M) return -2;
     init_models(M, 3 * NCTX);
@@ -153,27 +169,21 @@ static int64_t xyz(Enc *e, Dec *d, int64_t n, int32_t *ox, int32_t *oy, int32_t 
     int64_t A = 0, B = 0, Z = 0;
     int c1 = 0;
     for (int64_t i = 0; i < n; i++) {
+        uint32_t *q = xyz + 3 * i;
+        int32_t o[3] = {0, 0, 0};
+        if (e) for (int k = 0; k < 3; k++) o[k] = bits_ord(q[k]);
         int64_t RA = clamp62(((__int128)C * A - (__int128)S * B) >> 30);
         int64_t RB = clamp62(((__int128)S * A + (__int128)C * B) >> 30);
         int dom = abs64(A) >= abs64(B);
-        int32_t *f = dom ? ox : oy, *g = dom ? oy : ox;
-        int64_t Rf = dom ? RA : RB, Rg = dom ? RB : RA, r = 0;
-        int32_t p = fix_ord(Rf);
-        if (e) r = (int32_t)((uint32_t)f[i] - (uint32_t)p);
-        int b1 = code_res(e, d, &m1[c1], &r);
-        if (b1 > NCTX - 1) b1 = NCTX - 1; /* only a hostile stream decodes a residual past 32 bits */
-        if (!e) f[i] = (int32_t)((uint32_t)p + (uint32_t)r);
-        int64_t Vf = ord_fix(f[i]);
-        p = fix_ord(ratio(Rg, Vf, Rf));
-        if (e) r = (int32_t)((uint32_t)g[i] - (uint32_t)p);
-        code_res(e, d, &m2[b1], &r);
-        if (!e) g[i] = (int32_t)((uint32_t)p + (uint32_t)r);
-        int64_t Vg = ord_fix(g[i]);
-        p = fix_ord(ratio(Z, (__int128)abs64(Vf) + abs64(Vg), (__int128)abs64(RA) + abs64(RB)));
-        if (e) r = (int32_t)((uint32_t)oz[i] - (uint32_t)p);
-        code_res(e, d, &mz[b1], &r);
-        if (!e) oz[i] = (int32_t)((uint32_t)p + (uint32_t)r);
-        A = dom ? Vf : Vg; B = dom ? Vg : Vf; Z = ord_fix(oz[i]);
+        int32_t *f = dom ? &o[0] : &o[1], *g = dom ? &o[1] : &o[0];
+        int64_t Rf = dom ? RA : RB, Rg = dom ? RB : RA;
+        int b1 = code_coord(e, d, &m1[c1], f, Rf);
+        int64_t Vf = ord_fix(*f);
+        code_coord(e, d, &m2[b1], g, ratio(Rg, Vf, Rf));
+        int64_t Vg = ord_fix(*g);
+        code_coord(e, d, &mz[b1], &o[2], ratio(Z, (__int128)abs64(Vf) + abs64(Vg), (__int128)abs64(RA) + abs64(RB)));
+        if (!e) for (int k = 0; k < 3; k++) q[k] = ord_bits(o[k]);
+        A = dom ? Vf : Vg; B = dom ? Vg : Vf; Z = ord_fix(o[2]);
         c1 = b1;
     }
     free(M);
@@ -212,14 +222,14 @@ static void dec_init(Dec *d, const uint8_t *in, int64_t len) {
     for (int k = 0; k < 5; k++) d->code = (d->code << 8) | get_byte(d);
 }
 
-int64_t rll_xyz_encode(int64_t n, int32_t *ox, int32_t *oy, int32_t *oz, int64_t C, int64_t S, uint8_t *out, int64_t cap) {
+int64_t rll_xyz_encode(int64_t n, uint32_t *bits, int64_t C, int64_t S, uint8_t *out, int64_t cap) {
     Enc e = {0, 0xFFFFFFFFu, 0, 1, out, 0, cap, 0};
-    return finish(&e, xyz(&e, NULL, n, ox, oy, oz, C, S));
+    return finish(&e, xyz(&e, NULL, n, bits, C, S));
 }
-int64_t rll_xyz_decode(int64_t n, int32_t *ox, int32_t *oy, int32_t *oz, int64_t C, int64_t S, const uint8_t *in, int64_t len) {
+int64_t rll_xyz_decode(int64_t n, uint32_t *bits, int64_t C, int64_t S, const uint8_t *in, int64_t len) {
     Dec d;
     dec_init(&d, in, len);
-    int64_t rc = xyz(NULL, &d, n, ox, oy, oz, C, S);
+    int64_t rc = xyz(NULL, &d, n, bits, C, S);
     return rc ? rc : d.pos;
 }
 int64_t rll_ints_encode(int64_t n, int64_t *s, int64_t w, int64_t pred, uint8_t *out, int64_t cap) {

@@ -61,7 +61,7 @@ def _load():
         return None
     P, I = ctypes.c_void_p, ctypes.c_int64
     for name in ("rll_xyz_encode", "rll_xyz_decode"):
-        getattr(lib, name).argtypes = [I, P, P, P, I, I, P, I]
+        getattr(lib, name).argtypes = [I, P, I, I, P, I]
         getattr(lib, name).restype = I
     for name in ("rll_ints_encode", "rll_ints_decode"):
         getattr(lib, name).argtypes = [I, P, I, I, P, I]
@@ -143,18 +143,18 @@ class _Coder:
 
     def direct(self, v: int, n: int) -> int:
         out = 0
-        for k in range(n - 1, -1, -1):
-            self.range >>= 1
+        while n > 0:
+            k = min(n, 16)
+            n -= k
+            c = (v >> n) & ((1 << k) - 1)
+            self.range >>= k
             if self.enc:
-                bit = (v >> k) & 1
-                if bit:
-                    self.low += self.range
+                self.low += c * self.range
             else:
-                bit = int(self.code >= self.range)
-                if bit:
-                    self.code -= self.range
+                c = min(self.code // self.range, (1 << k) - 1)
+                self.code -= c * self.range
             self._norm()
-            out = (out << 1) | bit
+            out = (out << k) | c
         return out
 
     def res(self, m: int, v: int = 0) -> tuple[int, int]:
@@ -292,25 +292,27 @@ def _check_count(count: int, length: int):
         raise LosslessError("more values than the coded stream can hold")
 
 
-def xyz_encode(o: np.ndarray, C: int, S: int, python: bool = False) -> bytes:
-    """The coded stream of float32 ordinals ``o`` (3 × N int32)."""
-    o = np.ascontiguousarray(o, np.int32)
+def xyz_encode(xyz: np.ndarray, C: int, S: int, python: bool = False) -> bytes:
+    """The coded stream of float32 points ``xyz`` (N × 3) under the rotation (C, S)."""
+    bits = np.ascontiguousarray(xyz, np.float32).view(np.uint32)
     if _LIB is None or python:
+        o = to_ints(np.ascontiguousarray(bits.T).reshape(-1).view(np.float32)).reshape(3, -1)
         return _py_xyz([r.tolist() for r in o], C, S)
-    return _run_encode(_LIB.rll_xyz_encode, 3 * o.shape[1], [o.shape[1], *(r.ctypes.data for r in o), C, S])
+    return _run_encode(_LIB.rll_xyz_encode, bits.size, [len(bits), bits.ctypes.data, C, S])
 
 
 def xyz_decode(buf: bytes, n: int, C: int, S: int, python: bool = False) -> np.ndarray:
-    """The 3 × n int32 ordinals of an :func:`xyz_encode` stream."""
+    """The float32 points (n × 3) of an :func:`xyz_encode` stream."""
     _check_count(n, len(buf))
     if _LIB is None or python:
         o = [[0] * n for _ in range(3)]
         _check_consumed(_py_xyz(o, C, S, buf), len(buf))
-        return np.array(o, np.int32).reshape(3, n)
-    o = np.zeros((3, n), np.int32)
+        f = from_ints(np.array(o, np.int64).reshape(-1), np.dtype(np.float32)).reshape(3, n)
+        return np.ascontiguousarray(f.T)
+    out = np.zeros((n, 3), np.float32)
     src = np.frombuffer(buf, np.uint8) if buf else np.zeros(1, np.uint8)
-    _check_consumed(_LIB.rll_xyz_decode(n, *(r.ctypes.data for r in o), C, S, src.ctypes.data, len(buf)), len(buf))
-    return o
+    _check_consumed(_LIB.rll_xyz_decode(n, out.ctypes.data, C, S, src.ctypes.data, len(buf)), len(buf))
+    return out
 
 
 def ints_encode(s: np.ndarray, w: int, pred: int, python: bool = False) -> bytes:
@@ -417,18 +419,40 @@ def _planes(a: np.ndarray, level: int) -> bytes:
     return zstandard.ZstdCompressor(level=level).compress(np.ascontiguousarray(b.T).tobytes())
 
 
-def _ints_best(s: np.ndarray, w: int, python: bool) -> tuple[int, bytes]:
-    best = None
-    for pred in (0, 1, 2):
-        b = ints_encode(s, w, pred, python)
-        if best is None or len(b) < len(best[1]):
-            best = (pred, b)
-    return best
+def residual_bits(s: np.ndarray, w: int, pred: int) -> int:
+    """About the bits the residuals of predictor ``pred`` take: their summed bit lengths (exact
+    for values below 2^53; the same on every machine)."""
+    p = np.zeros_like(s)
+    if pred and len(s) > 1:
+        p[1:] = s[:-1]
+        if pred == 2:
+            p[2:] = 2 * s[1:-1] - s[:-2]
+    sh = np.int64(64 - w)
+    r = ((s - p) << sh) >> sh
+    return int(np.frexp(np.abs(r.astype(np.float64)))[1].sum(dtype=np.int64) + np.count_nonzero(r))
+
+
+def _best_pred(s: np.ndarray, w: int) -> tuple[int, int]:
+    """(estimated bits, predictor) of the predictor whose residuals have the fewest bits."""
+    with np.errstate(over="ignore"):
+        return min((residual_bits(s, w, q), q) for q in (0, 1, 2))
+
+
+def _ints_block(s: np.ndarray, w: int, pred: int, python: bool) -> bytes:
+    """(predictor, coded stream) of the smaller of ``pred`` and no prediction, whose adaptive
+    contexts often capture what the bit counts miss."""
+    b = ints_encode(s, w, pred, python)
+    if pred:
+        b0 = ints_encode(s, w, 0, python)
+        if len(b0) <= len(b):
+            pred, b = 0, b0
+    return bytes([pred]) + _block(b)
 
 
 def encode_column(a: np.ndarray, python: bool = False, level: int = 19) -> bytes:
-    """A column block: the smallest of the integer model, a palette, zstd byte planes and raw
-    bytes for the flat native-order array ``a``."""
+    """A column block for the flat native-order array ``a``: the integer model or a palette
+    (whichever the residual bit counts favour), else zstd byte planes or the raw bytes, the
+    smallest."""
     raw = a.tobytes()
     if not len(a):
         return bytes([RAW]) + _block(b"")
@@ -436,18 +460,25 @@ def encode_column(a: np.ndarray, python: bool = False, level: int = 19) -> bytes
     w = _int_width(a.dtype)
     if w:
         s = to_ints(a)
-        pred, b = _ints_best(s, w, python)
-        cands.append(bytes([INTS, pred]) + _block(b))
+        cost, pred = _best_pred(s, w)
+        pal = None
         if len(s) >= 16:
             uniq, idx = np.unique(s, return_inverse=True)
             if len(uniq) <= max(1, len(s) // 8):
-                pred, b = _ints_best(idx.reshape(-1), 32, python)
-                table = from_ints(uniq, a.dtype).tobytes()
-                cands.append(bytes([PALETTE]) + _uvar(len(uniq)) + table + bytes([pred]) + _block(b))
+                pc, pp = _best_pred(idx.reshape(-1), 32)
+                if pc + 8 * len(uniq) * a.dtype.itemsize < cost:
+                    pal = (uniq, idx.reshape(-1), pp)
+        if pal is None:
+            cands.append(bytes([INTS]) + _ints_block(s, w, pred, python))
+        else:
+            uniq, idx, pp = pal
+            table = from_ints(uniq, a.dtype).tobytes()
+            cands.append(bytes([PALETTE]) + _uvar(len(uniq)) + table + _ints_block(idx, 32, pp, python))
     fast = bytes([PLANES]) + _block(_planes(a, 3))
-    best = min(cands, key=len)
-    if len(fast) < 1.1 * len(best):
-        cands += [fast, bytes([PLANES]) + _block(_planes(a, level))]
+    if len(fast) < 1.1 * min(map(len, cands)):
+        cands.append(fast)
+        if len(fast) < 0.99 * len(raw):  # else the bytes are about incompressible
+            cands.append(bytes([PLANES]) + _block(_planes(a, level)))
     return min(cands, key=len)
 
 
@@ -493,9 +524,10 @@ def decode_column(r: _Reader, dt: np.dtype, count: int, python: bool = False) ->
 def rotation(xyz: np.ndarray) -> tuple[int, int]:
     """(C, S): cos and sin of the median azimuth step between consecutive points in Q30, from
     IEEE-exact float64 arithmetic only (the same on every machine); (2^30, 0) with no steps."""
-    p = xyz.astype(np.float64)
-    x0, y0, x1, y1 = p[:-1, 0], p[:-1, 1], p[1:, 0], p[1:, 1]
+    step = max(1, (len(xyz) - 1) // 32768)
     with np.errstate(all="ignore"):
+        p = xyz.astype(np.float64)
+        x0, y0, x1, y1 = p[:-1:step, 0], p[:-1:step, 1], p[1::step, 0], p[1::step, 1]
         cr, dt = x0 * y1 - y0 * x1, x0 * x1 + y0 * y1
         t = cr / dt
         t = t[np.isfinite(t) & (dt > 0) & (np.abs(t) < 0.05)]
@@ -507,9 +539,8 @@ def rotation(xyz: np.ndarray) -> tuple[int, int]:
 
 
 def _encode_xyz(xyz: np.ndarray, python: bool, level: int) -> bytes:
-    o = to_ints(np.ascontiguousarray(xyz.T).reshape(-1)).astype(np.int32).reshape(3, -1)
     C, S = rotation(xyz)
-    model = bytes([XYZ_MODEL]) + _svar(C) + _svar(S) + _block(xyz_encode(o, C, S, python))
+    model = bytes([XYZ_MODEL]) + _svar(C) + _svar(S) + _block(xyz_encode(xyz, C, S, python))
     if len(xyz) and len(_planes(xyz.reshape(-1), 3)) >= 1.1 * len(model):
         return model
     cols = bytes([XYZ_COLUMNS]) + b"".join(encode_column(np.ascontiguousarray(xyz[:, j]), python, level)
@@ -523,8 +554,7 @@ def _decode_xyz(r: _Reader, n: int, python: bool) -> np.ndarray:
         C, S = r.svar(), r.svar()
         if abs(C) > 1 << 31 or abs(S) > 1 << 31:
             raise LosslessError("bad rotation")
-        o = xyz_decode(r.block(), n, C, S, python)
-        return np.ascontiguousarray(from_ints(o.reshape(-1).astype(np.int64), np.dtype(np.float32)).reshape(3, n).T)
+        return xyz_decode(r.block(), n, C, S, python)
     if kind == XYZ_COLUMNS:
         f32 = np.dtype(np.float32)
         return np.stack([decode_column(r, f32, n, python) for _ in range(3)], axis=1) if n else np.zeros((0, 3), f32)
