@@ -106,7 +106,7 @@ def test_kitti_firing_order(kitti):
     assert 0.16 < fit.table.azimuth_step < 0.19
     s = estimate_sensor(kitti)
     assert s.name == "kitti-hdl64" and s.shape == (64, 900) and not s.laser_rows
-    assert "rings from firing order" in s.description and "% of points on a ring" in s.description
+    assert "64 rings of preset kitti-hdl64" in s.description and "% of them on a ring" in s.description
 
 
 def test_first_look_on_a_subsample_agrees_with_the_full_fit(kitti):
@@ -120,9 +120,10 @@ def test_first_look_on_a_subsample_agrees_with_the_full_fit(kitti):
     assert abs(first.table.azimuth_step - full.table.azimuth_step) < 0.01  # scaled back to one firing
     assert np.count_nonzero(first.row >= 0) < 0.1 * len(kitti)
     s = estimate_sensor(kitti)
-    assert s.name == "kitti-hdl64" and "fitted on 1 in" in s.description
-    xyz, _ = spin(NONUNIFORM_128, columns=1024)  # 128 beams: the first look must keep its rings apart
-    assert "fitted on 1 in" not in estimate_sensor(xyz).description
+    assert s.name == "kitti-hdl64" and "rings of preset kitti-hdl64 in the elevations of 4000" in s.description
+    xyz, _ = spin(NONUNIFORM_128, columns=1024)  # 128 beams no preset has: the full fit's table
+    s = estimate_sensor(xyz)
+    assert s.name == "auto" and s.laser_rows and "128 rings from firing order" in s.description
     # an unordered cloud's first look clusters the elevation histogram of its subsample
     look = fit_lasers(xyz[np.random.default_rng(0).permutation(len(xyz))], stride=4)
     assert look.method == "clustering" and "fitted on 1 in 4 points" in look.notes

@@ -76,7 +76,7 @@ def test_fit_quality_on_the_kitti_fixtures(path):
     xyz = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3]
     # file order: the first look snaps to the preset, and the full fit keeps nearly every point
     s = estimate_sensor(xyz)
-    assert s.name == "kitti-hdl64" and "fitted on 1 in" in s.description
+    assert s.name == "kitti-hdl64" and "rings of preset kitti-hdl64" in s.description
     full = fit_lasers(xyz)
     assert full.method == "firing order" and 62 <= full.rings <= 66 and full.share > 0.96
     # shuffled: the elevation histogram's peaks (no ring ids, no firing order)

@@ -83,10 +83,12 @@ def _subsample(p: np.ndarray, m: int) -> np.ndarray:
     return p[np.sort(np.random.default_rng(len(p)).integers(0, len(p), m))]
 
 
-def _search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 10.0):
+def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0):
     """The tilt (roll, pitch) whose removal lines the sectors' elevation histograms up, or None
     below :data:`MIN_TILT`: the shift of each sector's coarse histogram against the cloud's, a
-    sinusoid fitted to the shifts, three rounds."""
+    sinusoid fitted to the shifts, up to four rounds. The histograms are smoothed in the Fourier
+    domain, where they are correlated. The shift is first order in the tilt; past a few degrees
+    rotating by it and searching again (:func:`cluster` does) takes the rest."""
     el = np.degrees(np.arctan2(z, rho))
     s, c = np.sin(phi), np.cos(phi)
     sec = np.minimum(((phi + math.pi) / (2 * math.pi) * sectors).astype(np.int64), sectors - 1)
@@ -95,29 +97,36 @@ def _search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 10.0):
         return None
     ms = np.bincount(sec, s, sectors) / np.maximum(cnt, 1)
     mc = np.bincount(sec, c, sectors) / np.maximum(cnt, 1)
+    w = (cnt >= 50).astype(np.float64)
+    A = np.stack([ms, mc], 1) * w[:, None]
+    AtA = A.T @ A
+    if abs(np.linalg.det(AtA)) < 1e-9:
+        return None
+    AtA_inv = np.linalg.inv(AtA)
     coarse = 0.1
     lo = float(el.min()) - max_deg - 1.0
     nb = int(math.ceil((float(el.max()) + max_deg + 1.0 - lo) / coarse))
     nf = 1 << int(math.ceil(math.log2(2 * nb)))
     lag = np.fft.fftfreq(nf, 1.0 / nf)
+    far = np.abs(lag) > max_deg / coarse
+    # |G|^2 of a Gaussian of 0.3 deg, both histograms smoothed by it
+    g2 = np.exp(-((2 * math.pi * np.fft.rfftfreq(nf)) ** 2) * (0.3 / coarse) ** 2)
+    rows = np.arange(sectors)
     a = b = 0.0
     for _ in range(4):
         e = el - a * s - b * c
         k = np.clip(((e - lo) / coarse).astype(np.int64), 0, nb - 1)
         h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
-        h = _smooth(h, 0.3 / coarse)
-        ref = h.sum(axis=0)
-        xc = np.fft.irfft(np.fft.rfft(h, nf, axis=1) * np.conj(np.fft.rfft(ref, nf))[None], nf, axis=1)
-        xc[:, np.abs(lag) > max_deg / coarse] = -np.inf
+        fh = np.fft.rfft(h, nf, axis=1)
+        xc = np.fft.irfft(fh * (np.conj(fh.sum(axis=0)) * g2)[None], nf, axis=1)
+        xc[:, far] = -np.inf
         i = np.argmax(xc, axis=1)
         # parabola through the peak and its neighbours: the shift to a fraction of a bin
-        y0, y1, y2 = (xc[np.arange(sectors), (i + d) % nf] for d in (-1, 0, 1))
+        y0, y1, y2 = (xc[rows, (i + d) % nf] for d in (-1, 0, 1))
         with np.errstate(invalid="ignore", divide="ignore"):
             frac = np.where(np.isfinite(y0 + y2) & (y0 - 2 * y1 + y2 < 0), 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), 0.0)
         shift = (lag[i] + np.clip(frac, -0.5, 0.5)) * coarse
-        w = (cnt >= 50).astype(np.float64)
-        A = np.stack([ms, mc], 1) * w[:, None]
-        sol, *_ = np.linalg.lstsq(A, shift * w, rcond=None)
+        sol = AtA_inv @ (A.T @ (shift * w))
         a, b = a + float(sol[0]), b + float(sol[1])
         if math.hypot(*sol) < 0.02:
             break
@@ -159,16 +168,18 @@ def _histogram_peaks(rho, z, origins, sigma, min_count, w=None):
     return lo + (pk + 0.5) * BIN, np.asarray(origins, dtype=np.float64)[j[pk]]
 
 
-def cluster(p) -> LaserFit | None:
+def cluster(p, tilt=None, search: bool = True) -> LaserFit | None:
     """Rings of the N×3 cloud ``p`` from its elevation histogram (tilt removed first), at the
     smoothing that puts the most points on a ring; then refined like ring ids. None when fewer
     than four rings stand out. The one elevation clusterer: ``--sensor auto`` and the ``points``
-    codec (a cloud with no table) both use it."""
+    codec (a cloud with no table) both use it. ``tilt`` (roll, pitch) is the mount's where
+    known; else, with ``search``, it is searched for."""
     p = np.asarray(p, dtype=np.float64)
     sub = _subsample(p, PEAK_POINTS)
     rho, z = np.hypot(sub[:, 0], sub[:, 1]), sub[:, 2]
     t = slice(None, None, max(1, len(sub) // TILT_POINTS))
-    tilt = _search_tilt(rho[t], z[t], np.arctan2(sub[t, 1], sub[t, 0]))
+    if tilt is None and search:
+        tilt = search_tilt(rho[t], z[t], np.arctan2(sub[t, 1], sub[t, 0]))
     if tilt is not None:
         q = rotate(sub, tilt_matrix(tilt))
         rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]

@@ -7,21 +7,25 @@ simulator and the command line all resolve sensors here.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..errors import SensorError
-from ..numeric import median
 from .core import PRESETS, Sensor
 from .lasers import LaserTable, neighbour_gaps, rotate, tilt_matrix
+from .cluster import cluster
 from .fit import fit_lasers
+from .quick import SMALL_TILT, Look, first_look, sample
+from .refine import MIN_POINTS, LaserFit
 from .presets import ALIASES
 from .snap import matching_preset, uniform_estimate
 
 __all__ = ["get_sensor", "estimate_sensor", "estimate_table", "preset_names", "ring_share", "needs_refit"]
 
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
-QUICK_POINTS = 4000  # about this many points, in file order, try the presets first
-QUICK_SPAN = 4.0  # degrees of azimuth at most between two of them along a ring (firing order)
+QUICK_POINTS = 4000  # about this many points, in file order, a first look of a fit takes
+CLUSTER_POINTS = 8000  # points the elevation histogram of a cloud with no preset and no order is fitted on
 # the once-per-stream check (ring_share): a later frame's far points on the stream's rings
 CHECK_POINTS = 1000  # points looked at
 CHECK_RANGE = 12.0  # metres of horizontal range at least (near returns smear: origin offsets, motion)
@@ -51,41 +55,65 @@ def get_sensor(spec: "str | Sensor | dict", points: np.ndarray | None = None, ri
     raise SensorError(f"unknown sensor {spec!r}; choose one of: auto, {', '.join(PRESETS)}")
 
 
-def quick_preset(points: np.ndarray, ring: np.ndarray | None = None):
-    """(preset name, fit) when a fit on a subsample of ``points`` agrees with a preset's table,
-    else (None, that fit or None)."""
+def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
+    """The laser fit of a cloud no preset fits: from its ring field or its firing order where it
+    has them (``full``: on every point, else on every k-th), else from the elevation histogram
+    of a sample of :data:`CLUSTER_POINTS` points with the first look's tilt."""
     k = _quick_stride(points)
-    if k < 2:
-        return None, None
-    try:
-        quick = fit_lasers(points, ring, stride=k)
-    except SensorError:
-        return None, None
-    return matching_preset(quick), quick
+    if ring is not None or k == 0:
+        try:
+            return fit_lasers(points, ring, stride=1 if full or k == 0 else max(1, k // 4))
+        except SensorError:
+            if ring is None:
+                raise
+    if len(look.sample) < MIN_POINTS:
+        raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
+    p = look.sample if len(look.sample) >= CLUSTER_POINTS or len(look.sample) == len(points) else sample(points, CLUSTER_POINTS)
+    fit = cluster(p, tilt=look.tilt, search=False)
+    if fit is None:
+        raise SensorError("--sensor auto found no laser rings in this cloud")
+    # the azimuth gaps of a random 1-in-m sample are about m·ln 2 firings (median of a geometric)
+    m = len(points) / max(len(p), 1)
+    t = fit.table
+    if m > 1.5:
+        step = min(max(t.azimuth_step / (m * math.log(2.0)), 0.001), 10.0)
+        fit.table = LaserTable(t.elevations, t.offsets, step, t.tilt)
+        fit.notes.append(f"fitted on {len(p)} of {len(points)} points")
+    return fit
+
+
+def _check(points) -> np.ndarray:
+    xyz = np.asarray(points)
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise SensorError("--sensor auto needs an N×3 point array")
+    return xyz
 
 
 def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Sensor:
-    """The sensor of a cloud: a preset whose table agrees with the fit, else the fitted table
-    with one range-image row per laser, else (no rings found) uniform rows over the FOV."""
-    # a fit on every k-th point decides most scans (a preset agrees); the full fit runs only
-    # when none does, since then its table becomes the sensor
-    match, quick = quick_preset(points, ring)
-    if match is not None:
-        return _preset(PRESETS[match], quick.summary())
+    """The sensor of a cloud: a preset whose table agrees with its elevations
+    (:func:`.quick.first_look`), else the fitted table with one range-image row per laser, else
+    (no rings found) uniform rows over the FOV."""
+    xyz = _check(points)
+    look = first_look(xyz)
+    if look.preset is not None:
+        s = PRESETS[look.preset]
+        if look.tilt is None or math.hypot(*look.tilt) <= SMALL_TILT:
+            return _preset(s, look.summary())
+        return _rows(s.lasers.with_tilt(look.tilt), f"{look.summary()}; the preset's lasers, tilted")
     try:
-        # an unordered cloud's first look is its clustering already; more points add little
-        fit = quick if quick is not None and quick.method == "clustering" else fit_lasers(points, ring)
+        fit = _fit(xyz, ring, look, full=True)
     except SensorError as exc:
-        if "N×3" in str(exc):
-            raise
-        return uniform_estimate(points, str(exc))
+        return uniform_estimate(xyz, str(exc))
     desc = fit.summary()
     match = matching_preset(fit)
     if match is not None:
         return _preset(PRESETS[match], desc)
     if fit.share < MIN_SHARE or fit.rings < 4:
-        return uniform_estimate(points, desc)
-    t = fit.table
+        return uniform_estimate(xyz, desc)
+    return _rows(fit.table, desc)
+
+
+def _rows(t: LaserTable, desc: str) -> Sensor:
     top, bottom = t.edges
     width = int(min(max(t.columns, 256), 4096))
     return Sensor("auto", round(float(top), 4), round(float(bottom), 4), t.lasers, width,
@@ -94,13 +122,15 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
 
 def estimate_table(points: np.ndarray, ring: np.ndarray | None = None) -> LaserTable | None:
     """The laser table of a cloud that comes without one (the ``points`` codec's case): a
-    preset's where the fitted rings agree with it, else the fitted table whatever its share;
-    None where no rings are found."""
-    match, quick = quick_preset(points, ring)
-    if match is not None:
-        return PRESETS[match].lasers
+    preset's (tilted where the mount is) where the cloud's elevations agree with it, else the
+    fitted table whatever its share; None where no rings are found."""
+    xyz = _check(points)
+    look = first_look(xyz)
+    if look.preset is not None:
+        t = PRESETS[look.preset].lasers
+        return t if look.tilt is None or math.hypot(*look.tilt) <= SMALL_TILT else t.with_tilt(look.tilt)
     try:
-        fit = quick if quick is not None and quick.method == "clustering" else fit_lasers(points, ring)
+        fit = _fit(xyz, ring, look, full=False)
     except SensorError:
         return None
     match = matching_preset(fit)
@@ -157,19 +187,17 @@ def needs_refit(share: float, fitted: float) -> bool:
 
 
 def _quick_stride(points) -> int:
-    """Every how many points in file order the first fit looks: about QUICK_POINTS of them, in
-    a file in firing order no more than QUICK_SPAN degrees of azimuth apart along a ring."""
+    """0 where the file is in firing order (consecutive points close in azimuth along a ring),
+    else every how many points a first look takes for about QUICK_POINTS of them (1: few points)."""
     xyz = np.asarray(points)
-    k = len(xyz) // QUICK_POINTS
-    if k < 2 or xyz.ndim != 2 or xyz.shape[1] < 3:
-        return 1
+    k = max(1, len(xyz) // QUICK_POINTS)
+    if len(xyz) < 256 or xyz.ndim != 2 or xyz.shape[1] < 3:
+        return k
     head = xyz[:4096, :2].astype(np.float64)
     with np.errstate(invalid="ignore"):
         d = np.abs(np.diff(np.degrees(np.arctan2(head[:, 1], head[:, 0]))))
     d = d[d < 5.0]
-    if len(d) < 0.8 * (len(head) - 1):
-        return k  # no firing order: any k-th point will do
-    return max(1, min(k, int(QUICK_SPAN / max(median(d), 1e-6))))
+    return 0 if len(d) >= 0.8 * (len(head) - 1) else k
 
 
 def _preset(s: Sensor, desc: str) -> Sensor:

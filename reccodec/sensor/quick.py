@@ -1,0 +1,202 @@
+"""The first look of ``--sensor auto`` and of the ``points`` codec: which preset's laser table a
+cloud's elevations agree with, from a few thousand points and no ring ids.
+
+Points are drawn at random (:data:`SAMPLE` of them, a fixed draw for a given cloud, so no
+period of the file's order aliases with it) and their elevations compared with each preset's
+lasers: a point's residual to its nearest laser, as a share ``r`` of that laser's neighbour
+spacing, scores ``1 − 12 r²``. Points between lasers score −2, points on them +1, an elevation
+spread that knows nothing of the table 0 on average. Far points weigh most (near returns smear:
+laser origin offsets, motion in a de-skewed scan). A preset wins when its score stands out
+(:data:`MIN_SCORE`, :data:`MARGIN` over the runner-up) and its lasers within the cloud's
+elevation span hold points (:data:`COVERAGE`). Where none wins, the mount's tilt is searched
+(:func:`.cluster.search_tilt`) and the presets are scored again with it removed.
+
+No per-point Python, no clustering: a handful of vectorised passes over the sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .core import PRESETS
+from .cluster import search_tilt
+from .lasers import neighbour_gaps, rotate, tilt_matrix
+
+__all__ = ["Look", "first_look", "sample", "preset_scores", "SAMPLE", "MIN_SCORE", "MARGIN", "COVERAGE"]
+
+#: Points a first look draws.
+SAMPLE = 4000
+#: The least score a preset wins with ...
+MIN_SCORE = 0.15
+#: ... at this multiple of the runner-up's at least.
+MARGIN = 1.6
+#: Share of a preset's lasers within the cloud's elevation span that must hold points.
+COVERAGE = 0.7
+#: Horizontal range (m) beyond which points carry the score (where 300 or more are).
+FAR = 12.0
+#: Tilts below this (degrees) leave a preset's table as it is; above, the table carries it.
+SMALL_TILT = 1.0
+
+
+@dataclass
+class Look:
+    """What a first look found: ``preset`` (a name or None), its ``score`` and the runner-up's,
+    the share of the sampled points on the preset's lasers (``share``), the mount's ``tilt``
+    (roll, pitch degrees, or None) and the ``sample`` it looked at (N×3 float64, finite)."""
+
+    preset: str | None
+    score: float
+    runner_up: float
+    share: float
+    tilt: tuple[float, float] | None
+    sample: np.ndarray
+    points: int
+
+    def summary(self) -> str:
+        if self.preset is None:
+            return f"no preset's lasers agree (best score {self.score:.2f})"
+        n = len(PRESETS[self.preset].lasers)
+        s = (f"{n} rings of preset {self.preset} in the elevations of {len(self.sample)} of {self.points} points, "
+             f"{100 * self.share:.1f}% of them on a ring (score {self.score:.2f}, next {self.runner_up:.2f})")
+        if self.tilt is not None:
+            s += f", tilt {self.tilt[0]:+.2f}/{self.tilt[1]:+.2f} deg"
+        return s
+
+
+def sample(points: np.ndarray, m: int = SAMPLE) -> np.ndarray:
+    """About ``m`` finite points of the N×3 (or wider) array ``points`` away from the origin, as
+    float64: the same draw for the same cloud."""
+    xyz = np.asarray(points)
+    n = len(xyz)
+    idx = np.random.default_rng(n).integers(0, n, m) if n > m else np.arange(n)
+    with np.errstate(invalid="ignore", over="ignore"):
+        p = xyz[idx, :3].astype(np.float64)
+        r2 = np.einsum("ij,ij->i", p, p)
+    return p[np.isfinite(r2) & (r2 > 1e-6)]
+
+
+_TABLES: dict = {}
+#: Elevation grid (degrees) of the nearest-laser lookup.
+_BIN = 0.005
+_NBIN = int(180.0 / _BIN) + 1
+
+
+def _tables() -> dict:
+    """Per preset with a table (one per distinct table): elevations (ascending), offsets (or
+    None), neighbour gaps, fan edges, and the nearest laser of every cell of a fine elevation
+    grid over ±90 degrees."""
+    if not _TABLES:
+        seen = set()
+        centres = -90.0 + (np.arange(_NBIN) + 0.5) * _BIN
+        for name, s in PRESETS.items():
+            t = s.lasers
+            if t is None or t in seen:
+                continue
+            seen.add(t)
+            o = np.argsort(np.asarray(t.elevations))  # ascending
+            e = np.asarray(t.elevations, dtype=np.float64)[o]
+            off = t.offset_array()[o]
+            g = neighbour_gaps(e)
+            lut = np.searchsorted(0.5 * (e[1:] + e[:-1]), centres).astype(np.int32)
+            _TABLES[name] = (e, off if np.any(off) else None, g, e[0] - 0.5 * g[0], e[-1] + 0.5 * g[-1], lut)
+    return _TABLES
+
+
+def _cell(el: np.ndarray) -> np.ndarray:
+    return np.clip(((el + 90.0) * (1.0 / _BIN)).astype(np.int64), 0, _NBIN - 1)
+
+
+def preset_scores(p: np.ndarray) -> list[tuple[float, float, bool, str]]:
+    """(score, share on a laser, coverage met, name) per preset table for the points ``p`` (N×3,
+    sensor frame), best first. The score's kernel is 1 − 12 r² (r: the residual as a share of
+    the laser's spacing, |r| ≤ ½), whose mean over a spread uniform across the lasers is 0."""
+    rho = np.hypot(p[:, 0], p[:, 1])
+    z = p[:, 2]
+    el = np.degrees(np.arctan2(z, rho))
+    cell = _cell(el)
+    far = rho > FAR
+    w = np.minimum(rho, 60.0) ** 2
+    if np.count_nonzero(far) >= 300:
+        w = w * far
+    wsum = max(float(w.sum()), 1e-12)
+    srt = np.sort(el[:: max(1, len(el) // 512)])
+    lo_el, hi_el = (float(srt[int(0.01 * (len(srt) - 1))]), float(srt[int(0.99 * (len(srt) - 1))])) if len(srt) else (0, 0)
+    # the apparent elevation seen from a laser origin o above: el − o·ρ/(ρ² + z²) to first order
+    dodeg = np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
+    out = []
+    for name, (e, off, g, lo, hi, lut) in _tables().items():
+        k = lut[cell]
+        a = el
+        if off is not None:
+            a = el - off[k] * dodeg
+            k = lut[_cell(a)]
+        r = (a - e[k]) / g[k]
+        inside = (a > lo) & (a < hi)
+        r2 = np.minimum(r * r, 0.25)
+        score = float((w * inside) @ (1.0 - 12.0 * r2)) / wsum
+        on = inside & (r2 <= 0.0625)
+        share = float(np.count_nonzero(on)) / max(len(p), 1)
+        # the lasers inside the cloud's span hold points (a table with twice the lasers of the
+        # sensor would score as well, with every other laser empty)
+        span = (e >= lo_el) & (e <= hi_el)
+        held = np.bincount(k[on], minlength=len(e)) > 0
+        ns = int(np.count_nonzero(span))
+        cov = bool(ns == 0 or np.count_nonzero(held & span) >= COVERAGE * ns)
+        out.append((score, share, cov, name))
+    out.sort(key=lambda v: -v[0])
+    return out
+
+
+def _winner(scores) -> tuple[str | None, float, float, float]:
+    best = scores[0]
+    second = scores[1][0] if len(scores) > 1 else 0.0
+    ok = best[0] >= MIN_SCORE and best[0] >= MARGIN * max(second, 0.0) and best[2]
+    return (best[3] if ok else None), best[0], second, best[1]
+
+
+def first_look(points: np.ndarray, tilted: bool = True) -> Look:
+    """The preset whose lasers a cloud's elevations agree with, if any (:class:`Look`). With
+    ``tilted``, a cloud no preset fits straight is looked at again with its mount's tilt
+    removed; the tilt is returned where it is found, whether or not a preset then fits."""
+    p = sample(points)
+    n = len(np.asarray(points))
+    if len(p) < 50:
+        return Look(None, 0.0, 0.0, 0.0, None, p, n)
+    name, score, second, share = _winner(preset_scores(p))
+    if name is not None or not tilted:
+        return Look(name, score, second, share, None, p, n)
+    tilt = _tilt(p)
+    if tilt is None:
+        return Look(None, score, second, share, None, p, n)
+    name, score, second, share = _winner(preset_scores(rotate(p, tilt_matrix(tilt))))
+    return Look(name, score, second, share, tilt, p, n)
+
+
+def _tilt(p: np.ndarray):
+    """The mount's tilt (roll, pitch degrees) from the sampled points, or None: the first-order
+    search, then once more with that rotation removed (the shift is first order in the tilt)."""
+    rho = np.hypot(p[:, 0], p[:, 1])
+    tilt = search_tilt(rho, p[:, 2], np.arctan2(p[:, 1], p[:, 0]))
+    if tilt is None or math.hypot(*tilt) < 2.0:
+        return tilt
+    R = tilt_matrix(tilt)
+    q = rotate(p, R)
+    more = search_tilt(np.hypot(q[:, 0], q[:, 1]), q[:, 2], np.arctan2(q[:, 1], q[:, 0]))
+    if more is None:
+        return tilt
+    # compose: the residual rotation after the first, as (roll, pitch) of the product
+    return rotation_tilt(tilt_matrix(more) @ R)
+
+
+def rotation_tilt(R: np.ndarray) -> tuple[float, float]:
+    """(roll, pitch) degrees of the R_y(pitch)·R_x(roll) that takes the cloud's up axis where
+    ``R`` does (a spinning sensor's yaw is immaterial: only its spin axis counts)."""
+    # the sensor's spin axis in the cloud frame is R^T·ẑ; R_y(b)·R_x(a) maps the axis
+    # (sin b·cos a... ) solved from its last row: R[2] = (-sin b, cos b·sin a, cos b·cos a)
+    n = R[2] / np.linalg.norm(R[2])
+    pitch = -math.asin(max(-1.0, min(1.0, float(n[0]))))
+    roll = math.atan2(float(n[1]), float(n[2]))
+    return (math.degrees(roll), math.degrees(pitch))
