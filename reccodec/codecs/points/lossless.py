@@ -557,7 +557,7 @@ def _decode_xyz(r: _Reader, n: int, python: bool) -> np.ndarray:
         return xyz_decode(r.block(), n, C, S, python)
     if kind == XYZ_COLUMNS:
         f32 = np.dtype(np.float32)
-        return np.stack([decode_column(r, f32, n, python) for _ in range(3)], axis=1) if n else np.zeros((0, 3), f32)
+        return np.stack([decode_column(r, f32, n, python) for _ in range(3)], axis=1)
     raise LosslessError(f"unknown xyz mode {kind}")
 
 
