@@ -1,7 +1,7 @@
 """The map-sharing peer over loopback: send throughput, query latency, server RSS, kill -9.
 
     python benchmarks/bench_serve.py [--frames 1000] [--map 10000] [--queries 200] [--steps 1,4] [--window 4]
-    python benchmarks/bench_serve.py --reopen 100000   # reopen times alone, the map written through MapStore
+    python benchmarks/bench_serve.py --reopen 100000 [--reopen-fault] [--no-rebuild]   # a big map: reopen, uploads/s, query p99, kill -9
 
 1. Throughput: 2 concurrent senders × ``--frames`` range frames each (KITTI fixture scans,
    every STEP-th point, renumbered so every frame is distinct), each frame verified (and
@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
+import json
 import os
 import shutil
 import signal
@@ -38,6 +40,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +169,8 @@ def main() -> None:
     ap.add_argument("--reopen", type=int, default=0, help="only time reopening a map of this many frames, written "
                     "through MapStore directly (e.g. 100000)")
     ap.add_argument("--no-rebuild", action="store_true", help="with --reopen: skip timing the reopen without index")
+    ap.add_argument("--uploads", type=int, default=500, help="with --reopen: frames per sender (2 senders) uploaded "
+                    "onto the reopened map")
     ap.add_argument("--reopen-fault", action="store_true", help="with --reopen: then kill -9 the peer mid-stream "
                     "on that map and restart it")
     args = ap.parse_args()
@@ -173,12 +178,12 @@ def main() -> None:
         tmp = tempfile.mkdtemp(prefix="bench_serve_")
         _DIRS.append(tmp)
         db = os.path.join(tmp, "map.rec")
-        t0 = time.perf_counter()
         small = build_direct(db, args.reopen)
-        print(f"[map] {args.reopen} synthetic-latent frames written through MapStore in {time.perf_counter() - t0:.0f} s")
-        reopen_times(db, args.reopen, without=not args.no_rebuild)
+        reopen_report(db, args.reopen, small, latent_pool(small, 1000), args.queries, args.uploads)
         if args.reopen_fault:
-            kill9(db, small, args.reopen)
+            kill9(db, small, args.reopen + 2 * args.uploads)
+        if not args.no_rebuild:
+            reopen_without_index(db)
         return
     if args.fleet_only:
         mixed_fleet([int(v) for v in args.fleet.split(",") if v])
@@ -235,36 +240,11 @@ def main() -> None:
               f"{(i1 - i0) / (m1 - m0) / 1024:.1f} KiB/frame; frames and latents are not held")
 
     # 3. query latency ------------------------------------------------------------------
-    qframes = base_frames(2)
-    qheads = []  # distinct queries: new noise around the same places (not in the map)
-    for i in range(args.queries):
-        z = lat[i % len(lat)] + 0.6 * rng.standard_normal(lat[0].shape).astype(np.float32)
-        params, blob = pack_latent(z, 6, level=3)
-        qheads.append(header_part(renumber(small[i % len(small)], N + i, dict(params, encoding="zstd", data=blob))))
-    with Peer(url) as c:
-        c.query(qheads[0])
-        c.query(qframes[0])  # warm: first search standardises the descriptors
-        base_q = _baseline()  # the machine's speed now (it drifts on shared hosts)
-        lat_h, srv_h = [], []
-        for i in range(args.queries):
-            t = time.perf_counter()
-            r = c.query(qheads[i % len(qheads)], k=5)
-            lat_h.append(time.perf_counter() - t)
-            srv_h.append(r["search_ms"] / 1e3)
-        lat_f = []
-        for i in range(max(10, args.queries // 4)):
-            t = time.perf_counter()
-            c.query(qframes[i % len(qframes)], k=5)
-            lat_f.append(time.perf_counter() - t)
-    base_q = min(base_q, _baseline())
-    print(f"\n[query] {len(lat_h)} distinct header-only queries (stored latent, 1 roll), k=5, against {N} frames: "
-          f"p50 {pct(lat_h, 50):.1f} ms, p99 {pct(lat_h, 99):.1f} ms (search alone p99 {pct(srv_h, 99):.1f} ms) "
-          f"[target p99 <= 50 ms] [p99 {pct(lat_h, 99) / 1e3 / base_q:.1f} baselines; baseline around the queries "
-          f"{base_q * 1e3:.1f} ms]")
-    print(f"[query] {len(lat_f)} whole-frame queries (KITTI fixture scans, decoded, 8 yaw rolls), k=5: p50 {pct(lat_f, 50):.1f} ms, "
-          f"p99 {pct(lat_f, 99):.1f} ms")
+    print()
+    query_latency(url, small, args.queries, N)
     stop(proc)
-    reopen_times(os.path.join(tmp, "map.rec"), N)
+    reopen_report(os.path.join(tmp, "map.rec"), N, small, latent_pool(small, 60), 0, 0)
+    reopen_without_index(os.path.join(tmp, "map.rec"))
 
     # 4. kill -9 mid-stream -------------------------------------------------------------
     kill9(os.path.join(tmp, "fault.rec"), small, 0)
@@ -275,8 +255,12 @@ def main() -> None:
 
 def kill9(db: str, small: list[bytes], n0: int, m: int = 300) -> None:
     """kill -9 the peer while 2 senders × ``m`` frames are in flight on ``db`` (``n0`` frames
-    already), restart it on the same map: every acknowledged frame is there, retries lose and
-    duplicate nothing, ``reccodec test`` passes."""
+    already), restart it on the same map: every acknowledged frame is there, the reopen index
+    was used (not rebuilt: no checksum failed), retries lose and duplicate nothing; after a clean
+    stop the index lists exactly the archive's frames (each one's content hash recomputed from
+    its bytes) and ``reccodec test`` passes."""
+    from reccodec.serve.store import MapStore
+
     proc, port = serve(db)
     url = f"http://127.0.0.1:{port}"
     fstreams = [[(f"k{j}-{i}", renumber(small[i % len(small)], 10**7 + j * m + i)) for i in range(m)] for j in range(2)]
@@ -296,9 +280,8 @@ def kill9(db: str, small: list[bytes], n0: int, m: int = 300) -> None:
     proc.wait()
     at_kill = set(acked)
     time.sleep(1.0)
-    t0 = time.perf_counter()
-    proc, _ = serve(db, port)
-    t_restart = time.perf_counter() - t0
+    proc, _, t_restart, st = time_to_status(db, port)
+    rec = st["recovered"]
     with Peer(url) as c:
         after = {x["hash"] for x in c.summaries(since=n0, limit=100000)["frames"]}
     t.join()
@@ -307,80 +290,250 @@ def kill9(db: str, small: list[bytes], n0: int, m: int = 300) -> None:
         final = [x["hash"] for x in c.summaries(since=n0, limit=100000)["frames"]]
     stop(proc)
     want = {frame_hash(d) for s in fstreams for _, d in s}
+    with MapStore(db) as s:
+        listed = [s.frames[i].hash for i in range(len(s.frames))]
+        same = sum(frame_hash(s.frame_bytes(i)) == h for i, h in enumerate(listed))
+        clean = s.recovered["index"], bool(s.recovered.get("index_sealed"))
     test = subprocess.run([sys.executable, "-m", "reccodec", "test", db], capture_output=True, text=True, env=ENV)
-    print(f"\n[fault] {n0}-frame map: kill -9 after {len(at_kill)} acknowledged frames of {2 * m}; restart in "
-          f"{t_restart:.2f} s (unsealed index: every listed frame's CRC read): "
-          f"{len(at_kill & after)}/{len(at_kill)} acknowledged frames present; senders reconnected "
-          f"{sum(s.retries for s in stats)} times; new frames {len(final)}, {len(set(final))} distinct, "
-          f"missing {len(want - set(final))}, duplicated {len(final) - len(set(final))}; "
-          f"reccodec test: {'passes' if test.returncode == 0 else 'FAILS'} ({test.stderr.strip()})")
+    ok = (at_kill <= after and rec["index"] == "used" and not want - set(final) and len(final) == len(set(final))
+          and same == len(listed) == n0 + len(want) and clean == ("used", True) and test.returncode == 0)
+    print(f"\n[fault] {n0}-frame map: kill -9 after {len(at_kill)} acknowledged frames of {2 * m}; restart to the first "
+          f"/status in {t_restart:.2f} s (index {rec['index']}, sealed {rec.get('index_sealed')}: every listed frame's "
+          f"CRC read, the frames after it walked): {len(at_kill & after)}/{len(at_kill)} acknowledged frames present; "
+          f"senders reconnected {sum(s.retries for s in stats)} times; new frames {len(final)}, {len(set(final))} "
+          f"distinct, missing {len(want - set(final))}, duplicated {len(final) - len(set(final))}; after a clean stop "
+          f"the index ({clean[0]}, sealed {clean[1]}) lists {len(listed)} frames, {same} of them matching the archive's "
+          f"bytes; reccodec test: {'passes' if test.returncode == 0 else 'FAILS'} ({test.stderr.strip()}) "
+          f"[{'OK' if ok else 'FAILED'}]")
+    if not ok:
+        raise SystemExit("kill -9: an acknowledged frame is missing or the index disagrees with the map")
 
 
-def _rss() -> int:
+_OPEN = r"""
+import json, os, sys, time
+import torch  # the peer imports it before opening its map: not part of the open
+from reccodec.serve.store import MapStore
+
+def rss():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
+out = {}
+for name, path in (("little", sys.argv[2]), ("map", sys.argv[1])):  # the little map loads the model first
+    r0, t0 = rss(), time.perf_counter()
+    s = MapStore(path).open()
+    dt, r1 = time.perf_counter() - t0, rss()
+    out[name] = dict(open_s=dt, rss_added=r1 - r0, rss=r1, frames=len(s.frames), index=s.recovered["index"],
+                     sealed=bool(s.recovered.get("index_sealed")))
+    if name == "map":
+        print(json.dumps(out))
+    s.close()
+"""
 
-def reopen_times(db: str, n: int, without: bool = True) -> None:
-    """Reopening a map of ``n`` frames: ``MapStore.open`` in this process (time, RSS it adds per
-    frame) and the peer's start to listening (its RSS then, per frame over an empty peer's),
-    with its reopen index (map.rec.idx); then, unless ``without`` is False, without it (every
-    frame walked, decoded and described; the index rebuilt)."""
+
+def open_in_process(db: str, little: str) -> dict:
+    """``MapStore.open`` of ``db`` in a fresh process (torch already imported, as in the peer, and
+    the model loaded by opening the map ``little`` first): the time and RSS of that first open
+    (the RSS measured while ``db`` is open)."""
+    r = subprocess.run([sys.executable, "-c", _OPEN, db, little], capture_output=True, text=True, env=ENV, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def time_to_status(db: str, port: int = 0, *extra: str) -> tuple[subprocess.Popen, int, float, dict]:
+    """Start ``reccodec serve`` on ``db``: (process, port, seconds from the process's start to its
+    first ``/status`` answer, that answer)."""
+    t0 = time.perf_counter()
+    proc, port = serve(db, port, *extra)
+    while True:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=30) as r:
+                st = json.loads(r.read())
+            return proc, port, time.perf_counter() - t0, st
+        except OSError:
+            time.sleep(0.005)
+
+
+def synth_frame(small: list[bytes], i: int, latent: dict, robots: int = 4) -> bytes:
+    """Frame ``i`` of a synthetic fleet: scan ``i % len(small)`` with its own stamp, pose (robot
+    ``i % robots`` half a metre further each frame) and sender name, and ``latent``."""
+    f = container.unpack_frame(small[i % len(small)])[0]
+    j, k = i % robots, i // robots
+    pose = np.eye(4)
+    pose[:3, 3] = (0.5 * k, 40.0 * j, 0.0)
+    meta = dict(f.header.get("meta") or {}, frame=i, timestamp=1.7e9 + 0.1 * k, pose=pose.ravel().tolist())
+    h = dict(f.header, meta=meta, source={"name": f"robot{j}/{k:06d}.bin"}, latent=latent)
+    return container.pack_frame(h, f.payload)
+
+
+def latent_pool(small: list[bytes], pool: int, seed: int = 0) -> list[dict]:
+    """``pool`` noisy latents around the scans' own (latent i made from scan i % len(small))."""
+    lat = [parse_upload(f).latent[1] for f in small]
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(pool - pool % len(small)):
+        z = lat[i % len(lat)] + 0.6 * rng.standard_normal(lat[0].shape).astype(np.float32)
+        params, blob = pack_latent(z, 6, level=3)
+        out.append(dict(params, encoding="zstd", data=blob))
+    return out
+
+
+class _DescribeOnce:
+    """While active, the latent database computes a pool latent's prefilter descriptor once
+    (its own ``describe``, on that latent alone, as for every add) and reuses it for the frames
+    that carry the same latent; what it writes is unchanged (:func:`build_direct` checks it)."""
+
+    def __enter__(self):
+        from reccodec.serve.livedb import LiveLatentDB
+
+        self.cls, self.real, cache = LiveLatentDB, LiveLatentDB.describe, {}
+        real = self.real
+
+        def describe(db, latents):
+            if len(latents) != 1:
+                return real(db, latents)
+            key = latents.tobytes()
+            if key not in cache:
+                cache[key] = real(db, latents)
+            return cache[key].copy()
+
+        self.cls.describe = describe
+        return self
+
+    def __exit__(self, *exc):
+        self.cls.describe = self.real
+
+
+def write_map(db: str, small: list[bytes], pool: list[dict], n: int, start: int = 0, batch: int = 2000) -> None:
+    """Frames ``start`` … ``start + n - 1`` written through the peer's writer path (verified
+    uploads, then MapStore.plan / write (fdatasync) / apply, and the reopen index flushed after
+    each batch, as when appends pause)."""
     from reccodec.serve.store import MapStore
 
-    for _ in range(2):  # the second open: the page cache warm, as after a restart
-        r0, t0 = _rss(), time.perf_counter()
-        s = MapStore(db).open()
-        t_open, added = time.perf_counter() - t0, _rss() - r0
-        assert s.recovered["index"] == "used" and len(s.frames) == n, s.recovered
-        s.close()
-    empty = os.path.join(os.path.dirname(db), "empty.rec")
-    proc, port = serve(empty)
-    with Peer(f"http://127.0.0.1:{port}") as c:
-        rss_empty = c.status()["rss_bytes"]
-    stop(proc)
-    t0 = time.perf_counter()
-    proc, port = serve(db)
-    with_idx = time.perf_counter() - t0
-    with Peer(f"http://127.0.0.1:{port}") as c:
-        rss = c.status()["rss_bytes"]
-    stop(proc)
-    print(f"[restart] {n}-frame map with its index (map.rec.idx): MapStore.open {t_open:.2f} s (adds "
-          f"{added / 2**20:.1f} MiB RSS = {added / n:.0f} B/frame, model and database buffers included); peer start "
-          f"to listening {with_idx:.2f} s, RSS {rss / 2**20:.0f} MiB ({(rss - rss_empty) / n:.0f} B/frame over an "
-          f"empty peer's {rss_empty / 2**20:.0f} MiB) [target <= 1 s at 10k, <= 5 s at 100k]")
-    if not without:
-        return
-    os.remove(db + ".idx")
-    t0 = time.perf_counter()
-    proc, _ = serve(db)
-    t_without = time.perf_counter() - t0
-    stop(proc)
-    print(f"[restart] {n}-frame map without its index: {t_without:.1f} s (every frame walked, decoded and "
-          f"described; the index rebuilt)")
+    with MapStore(db) as s:
+        for b in range(start, start + n, batch):
+            ups = [parse_upload(synth_frame(small, i, pool[i % len(pool)])) for i in range(b, min(start + n, b + batch))]
+            p = s.plan(ups)
+            s.write(p)
+            assert all(not r["duplicate"] for r in s.apply(p))
+            s.flush_index()
 
 
 def build_direct(db: str, n: int, pool: int = 1000) -> list[bytes]:
-    """A map of ``n`` synthetic-latent frames written through MapStore in batches of 2,000 (no
-    HTTP): ``pool`` noisy latents, reused, each frame renumbered (distinct content hashes)."""
-    from reccodec.serve.store import MapStore
+    """A map of ``n`` distinct synthetic-latent frames (see :func:`write_map`; ``pool`` latents
+    reused); their descriptors computed once per pool latent. First, 1.5 pools of frames are
+    written both ways and the two maps compared byte for byte (archive, index records, latent rows)."""
+    from reccodec.serve.index import read_records
 
     small = base_frames(16)
+    packed = latent_pool(small, pool)
+    d = os.path.dirname(db)
+    m = len(packed) * 3 // 2
+    for name, once in (("plain.rec", False), ("once.rec", True)):
+        with _DescribeOnce() if once else contextlib.nullcontext():
+            write_map(os.path.join(d, name), small, packed, m)
+    got = []
+    for name in ("plain.rec", "once.rec"):
+        p = os.path.join(d, name)
+        fd = os.open(p + ".idx", os.O_RDONLY)
+        rows, blobs, _, _ = read_records(fd)
+        os.close(fd)
+        got.append((Path(p).read_bytes(), Path(p + ".idx.latents").read_bytes(), rows.tobytes(), blobs))
+        for suffix in ("", ".idx", ".idx.latents", ".headers", ".lock"):
+            os.remove(p + suffix)
+    if got[0] != got[1]:
+        raise SystemExit("a map written with descriptors computed once differs from one written plainly")
+    t0 = time.perf_counter()
+    with _DescribeOnce():
+        write_map(db, small, packed, n)
+    dt = time.perf_counter() - t0
+    print(f"[map] {n} distinct frames ({os.path.getsize(db) / n / 1e3:.1f} kB each, {len(packed)} latents reused, "
+          f"4 robots' stamps and poses) written through the peer's writer path in {dt:.0f} s "
+          f"({dt / n * 1e3:.1f} ms/frame); the same {m} frames written with and without the descriptor reuse: "
+          f"identical archive, index and latent rows")
+    return small
+
+
+def reopen_report(db: str, n: int, small: list[bytes], pool: list[dict], queries: int, uploads: int) -> None:
+    """On a map of ``n`` frames: MapStore.open in a fresh process (time, RSS added); ``reccodec
+    serve`` from its process start to the first /status answer (and the same for an empty map
+    and a 100-frame map: the start-up floor, the RSS baseline); then uploads/s and query p99 on it."""
+    d = os.path.dirname(db)
+    little = os.path.join(d, "little.rec")
+    write_map(little, small, pool, 100, start=10**8)
+    got = open_in_process(db, little)
+    o, lo = got["map"], got["little"]
+    assert o["index"] == "used" and o["frames"] == n, o
+    print(f"[reopen] {n}-frame map, MapStore.open in a fresh process (its first open; page cache warm): {o['open_s']:.2f} s, "
+          f"adds {o['rss_added'] / 2**20:.1f} MiB RSS = {o['rss_added'] / n:.0f} B/frame (index {o['index']}, sealed "
+          f"{o['sealed']}; a 100-frame map opened before it, loading the model: {lo['open_s']:.2f} s, "
+          f"{lo['rss_added'] / 2**20:.0f} MiB) [target <= 1 s at 10k, <= 5 s at 100k]")
+    floor = {}
+    for name, path in (("empty", os.path.join(d, "empty.rec")), ("100-frame", little)):
+        proc, _, dt, st = time_to_status(path)
+        floor[name] = (dt, st["rss_bytes"])
+        stop(proc)
+    proc, port, dt, st = time_to_status(db)
+    assert st["frames"] == n, st
+    rss_frame = (st["rss_bytes"] - floor["100-frame"][1]) / (n - 100)
+    print(f"[reopen] reccodec serve, process start to the first /status answer: {dt:.2f} s with {st['frames']} frames "
+          f"(empty map {floor['empty'][0]:.2f} s, 100-frame map {floor['100-frame'][0]:.2f} s: imports and model); "
+          f"RSS {st['rss_bytes'] / 2**20:.0f} MiB = {rss_frame:.0f} B/frame over a 100-frame map's "
+          f"{floor['100-frame'][1] / 2**20:.0f} MiB [target <= 1 s at 10k, <= 5 s at 100k]")
+    url = f"http://127.0.0.1:{port}"
+    if uploads:
+        streams = [[(f"u{j}-{i}", synth_frame(small, n + 2 * i + j, pool[(2 * i + j) % len(pool)]))
+                    for i in range(uploads)] for j in range(2)]
+        up_s, stats = send_parallel(url, streams)
+        with Peer(url) as c:
+            st = c.status()
+        print(f"[reopen] uploads onto it over HTTP: 2 senders x {uploads} frames in {up_s:.1f} s = "
+              f"{sum(x.new for x in stats) / up_s:.0f} frames/s (each verified, decoded, fsynced before its reply; "
+              f"{st['commits']} group commits); {st['frames']} frames now")
+    if queries:
+        query_latency(url, small, queries, n)
+    stop(proc)
+
+
+def query_latency(url: str, small: list[bytes], queries: int, n: int) -> None:
+    """Round trips of distinct header-only queries (k=5) and whole-frame queries against the peer."""
     lat = [parse_upload(f).latent[1] for f in small]
-    rng = np.random.default_rng(0)
-    packed, pool = [], pool - pool % len(small)  # latent i made from scan i % len(small), as frame i
-    for i in range(min(n, pool)):
+    rng = np.random.default_rng(1)
+    qframes = base_frames(2)
+    qheads = []  # distinct queries: new noise around the same places (not in the map)
+    for i in range(queries):
         z = lat[i % len(lat)] + 0.6 * rng.standard_normal(lat[0].shape).astype(np.float32)
         params, blob = pack_latent(z, 6, level=3)
-        packed.append(dict(params, encoding="zstd", data=blob))
-    with MapStore(db) as s:
-        for b in range(0, n, 2000):
-            ups = [parse_upload(renumber(small[i % len(small)], i, packed[i % len(packed)]))
-                   for i in range(b, min(n, b + 2000))]
-            p = s.plan(ups)
-            s.write(p)
-            s.apply(p)
-    return small
+        qheads.append(header_part(renumber(small[i % len(small)], -1 - i, dict(params, encoding="zstd", data=blob))))
+    with Peer(url) as c:
+        c.query(qheads[0])
+        c.query(qframes[0])  # warm: first search standardises the descriptors
+        base_q = _baseline()  # the machine's speed now (it drifts on shared hosts)
+        lat_h, srv_h = [], []
+        for i in range(queries):
+            t = time.perf_counter()
+            r = c.query(qheads[i % len(qheads)], k=5)
+            lat_h.append(time.perf_counter() - t)
+            srv_h.append(r["search_ms"] / 1e3)
+        lat_f = []
+        for i in range(max(10, queries // 4)):
+            t = time.perf_counter()
+            c.query(qframes[i % len(qframes)], k=5)
+            lat_f.append(time.perf_counter() - t)
+    base_q = min(base_q, _baseline())
+    print(f"[query] {len(lat_h)} distinct header-only queries (stored latent, 1 roll), k=5, against {n} frames: "
+          f"p50 {pct(lat_h, 50):.1f} ms, p99 {pct(lat_h, 99):.1f} ms (search alone p99 {pct(srv_h, 99):.1f} ms) "
+          f"[target p99 <= 50 ms] [p99 {pct(lat_h, 99) / 1e3 / base_q:.1f} baselines; baseline around the queries "
+          f"{base_q * 1e3:.1f} ms]")
+    print(f"[query] {len(lat_f)} whole-frame queries (KITTI fixture scans, decoded, 8 yaw rolls), k=5: p50 {pct(lat_f, 50):.1f} ms, "
+          f"p99 {pct(lat_f, 99):.1f} ms")
+
+
+def reopen_without_index(db: str) -> None:
+    os.remove(db + ".idx")
+    proc, _, dt, st = time_to_status(db)
+    stop(proc)
+    print(f"[reopen] {st['frames']}-frame map without its index: {dt:.1f} s to the first /status (every frame walked, "
+          f"decoded and described; the index rebuilt)")
 
 
 def mixed_fleet(seeds: list[int]) -> None:

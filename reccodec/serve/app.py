@@ -523,7 +523,7 @@ async def status(request: web.Request) -> web.Response:
         0 if store.places is None else store.places.memory_bytes())
     out.update(rss_bytes=_rss(), cpu_s=round(t.user + t.system, 3), index_bytes=index_bytes,
                rejected=st.rejected, uptime_s=round(time.time() - st.started, 1),
-               commits=st.committer.batches if st.committer else 0)
+               commits=st.committer.batches if st.committer else 0, recovered=dict(store.recovered))
     return web.json_response(out)
 
 
