@@ -1,0 +1,192 @@
+"""The octree coder: exact round trips in the stated order, compiled core and pure-Python reference
+give the same bytes, hostile streams raise OctreeError quickly."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from reccodec.codecs.points import octree
+from reccodec.codecs.points.octree import OctreeError
+
+
+def _planar(rng, n=400):
+    xy = rng.integers(0, 200, (n, 2))
+    return np.c_[xy, 7 + (xy[:, 0] // 50)]  # a staircase of flat steps
+
+
+def _clouds():
+    rng = np.random.default_rng(7)
+    top = (1 << octree.MAX_DEPTH) - 1
+    return {
+        "random": rng.integers(0, 1000, (300, 3)),
+        "duplicates": rng.integers(0, 3, (400, 3)),
+        "single": np.array([[5, 9, 2]]),
+        "all equal": np.full((60, 3), 123),
+        "origin only": np.zeros((5, 3), np.int64),
+        "planar": _planar(rng),
+        "max depth": np.array([[top, top, top], [0, 0, 0], [top, 0, 1], [top - 1, top, top], [0, top, 0]]),
+        "isolated pairs": np.r_[rng.integers(0, 1 << 18, (20, 3)), rng.integers(0, 1 << 18, (20, 3)) | 1],
+        "line": np.c_[np.arange(0, 3000, 7), np.full(429, 40), np.arange(429) // 3],
+    }
+
+
+CLOUDS = _clouds()
+
+
+def _attrs(cells, seed=1):
+    rng = np.random.default_rng(seed)
+    return (cells.sum(1) % 97 + rng.integers(0, 4, len(cells))).astype(np.int64)
+
+
+def test_compiled_core_is_built():
+    assert octree.compiled()
+
+
+@pytest.mark.parametrize("name", list(CLOUDS))
+@pytest.mark.parametrize("with_k", [False, True])
+def test_round_trip_in_the_stated_order(name, with_k):
+    cells = CLOUDS[name]
+    K = _attrs(cells) if with_k else None
+    buf, order = octree.encode(cells, K)
+    assert sorted(order.tolist()) == list(range(len(cells)))
+    got, gk = octree.decode(buf, len(cells), with_k)
+    assert got.dtype == np.int64 and got.shape == cells.shape
+    np.testing.assert_array_equal(got, cells[order])
+    # the same multiset of rows, whatever the order
+    np.testing.assert_array_equal(np.unique(got, axis=0, return_counts=True)[1],
+                                  np.unique(cells, axis=0, return_counts=True)[1])
+    if with_k:
+        np.testing.assert_array_equal(gk, K[order])
+    else:
+        assert gk is None
+
+
+@pytest.mark.parametrize("name", ["random", "duplicates", "planar", "max depth", "isolated pairs", "line", "single"])
+def test_reference_and_compiled_core_agree(name):
+    cells = CLOUDS[name]
+    K = _attrs(cells, 3)
+    for k in (None, K):
+        fast, o1 = octree.encode(cells, k)
+        slow, o2 = octree.encode(cells, k, python=True)
+        assert fast == slow
+        np.testing.assert_array_equal(o1, o2)
+        for py in (False, True):
+            got, gk = octree.decode(fast, len(cells), k is not None, python=py)
+            np.testing.assert_array_equal(got, cells[o1])
+            if k is not None:
+                np.testing.assert_array_equal(gk, k[o1])
+
+
+def test_empty_cloud():
+    buf, order = octree.encode(np.zeros((0, 3), np.int64), np.zeros(0, np.int64))
+    assert buf == b"" and len(order) == 0
+    cells, K = octree.decode(b"", 0, True)
+    assert cells.shape == (0, 3) and K.shape == (0,)
+    with pytest.raises(OctreeError):
+        octree.decode(b"\x00", 0, False)
+
+
+def test_duplicates_and_structure_are_cheap():
+    many = np.full((100000, 3), 77)
+    buf, _ = octree.encode(many)
+    assert len(buf) < 40
+    assert np.array_equal(octree.decode(buf, len(many), False)[0], many)
+    rng = np.random.default_rng(2)
+    sparse = rng.integers(0, 1 << 16, (2000, 3))
+    dense = np.stack(np.meshgrid(*[np.arange(13)] * 3, indexing="ij"), -1).reshape(-1, 3)[:2000]
+    assert len(octree.encode(dense)[0]) < len(octree.encode(sparse)[0]) / 10
+
+
+def test_explicit_depth_and_invalid_input():
+    cells = CLOUDS["random"]
+    b10, _ = octree.encode(cells, depth=10)
+    b21, _ = octree.encode(cells, depth=21)
+    assert b10[0] == 10 and b21[0] == 21
+    for b in (b10, b21):
+        np.testing.assert_array_equal(np.unique(octree.decode(b, len(cells), False)[0], axis=0), np.unique(cells, axis=0))
+    for bad in (np.array([[-1, 0, 0]]), np.array([[1 << 21, 0, 0]]), np.zeros((3, 2), np.int64), np.zeros((2, 3)) + 0.5):
+        with pytest.raises(ValueError):
+            octree.encode(bad)
+    with pytest.raises(ValueError):
+        octree.encode(cells, depth=9)  # 999 needs 10 bits
+    with pytest.raises(ValueError):
+        octree.encode(cells, np.full(len(cells), -1))
+    with pytest.raises(ValueError):
+        octree.encode(cells, np.zeros(len(cells) - 1, np.int64))
+
+
+def test_estimate_bits_tracks_the_coded_size():
+    rng = np.random.default_rng(4)
+    for cells in (CLOUDS["planar"], rng.integers(0, 4096, (3000, 3)), _planar(rng, 3000)):
+        actual = 8 * len(octree.encode(cells)[0])
+        est = octree.estimate_bits(cells)
+        assert 0.5 * actual < est < 2 * actual, (est, actual)
+    assert octree.estimate_bits(np.zeros((0, 3), np.int64)) == 0.0
+
+
+def _expect_clean(buf, n, has_k, python=False):
+    """Decoding raises OctreeError or returns n points; 1 for an error, 0 for a decode."""
+    try:
+        cells, K = octree.decode(buf, n, has_k, python=python)
+    except OctreeError:
+        return 1
+    assert cells.shape == (n, 3)
+    assert (cells >= 0).all() and (cells < (1 << octree.MAX_DEPTH)).all()
+    assert (K is not None) == has_k
+    return 0
+
+
+@pytest.mark.parametrize("has_k", [False, True])
+def test_hostile_streams_raise_cleanly_and_quickly(has_k):
+    rng = np.random.default_rng(11)
+    cells = np.r_[CLOUDS["planar"], CLOUDS["random"]]
+    K = _attrs(cells) if has_k else None
+    buf, _ = octree.encode(cells, K)
+    n = len(cells)
+    t0 = time.perf_counter()
+    errors = 0
+    for cut in range(0, len(buf), max(1, len(buf) // 60)):
+        assert _expect_clean(buf[:cut], n, has_k) == 1
+    for _ in range(200):
+        b = bytearray(buf)
+        i = int(rng.integers(len(b)))
+        b[i] ^= 1 << int(rng.integers(8))
+        errors += _expect_clean(bytes(b), n, has_k)
+    assert errors > 150  # nearly every flip is caught by the count and length checks
+    for size in (1, 5, 40, 3000):
+        for _ in range(10):
+            _expect_clean(rng.integers(0, 256, size, dtype=np.uint8).tobytes(), n, has_k)
+    assert _expect_clean(buf + b"\x00", n, has_k) == 1
+    for wrong in (n - 1, n + 1, 1, 10**12, (1 << 40) - 1):
+        assert _expect_clean(buf, wrong, has_k) == 1
+    assert time.perf_counter() - t0 < 30
+
+
+def test_hostile_streams_in_the_reference():
+    rng = np.random.default_rng(12)
+    cells = CLOUDS["random"][:80]
+    buf, _ = octree.encode(cells, _attrs(cells))
+    for cut in (0, 1, 2, len(buf) // 2, len(buf) - 1):
+        assert _expect_clean(buf[:cut], len(cells), True, python=True) == 1
+    for _ in range(20):
+        b = bytearray(buf)
+        b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+        _expect_clean(bytes(b), len(cells), True, python=True)
+        _expect_clean(rng.integers(0, 256, 64, dtype=np.uint8).tobytes(), len(cells), bool(rng.integers(2)), python=True)
+
+
+def test_bad_counts_and_headers():
+    buf, _ = octree.encode(CLOUDS["random"])
+    for n in (-1, 1 << 41):
+        with pytest.raises(OctreeError):
+            octree.decode(buf, n, False)
+    with pytest.raises(OctreeError):
+        octree.decode(bytes([22]) + buf[1:], 300, False)
+    with pytest.raises(OctreeError):
+        octree.decode(b"", 5, False)
+    kb, _ = octree.encode(CLOUDS["random"], _attrs(CLOUDS["random"]))
+    with pytest.raises(OctreeError):
+        octree.decode(kb[:1] + b"\xff\xff\xff\xff\x0f" + kb[2:], 300, True)  # geometry longer than the stream
