@@ -83,11 +83,13 @@ def _subsample(p: np.ndarray, m: int) -> np.ndarray:
     return p[np.sort(np.random.default_rng(len(p)).integers(0, len(p), m))]
 
 
-def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0):
+def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt: float = MIN_TILT,
+                sigmas: tuple = (0.3,)):
     """The tilt (roll, pitch) whose removal lines the sectors' elevation histograms up, or None
-    below :data:`MIN_TILT`: the shift of each sector's coarse histogram against the cloud's, a
+    below ``min_tilt`` degrees: the shift of each sector's coarse histogram against the cloud's, a
     sinusoid fitted to the shifts, up to four rounds. The histograms are smoothed in the Fourier
-    domain, where they are correlated. The shift is first order in the tilt; past a few degrees
+    domain, where they are correlated, by ``sigmas`` degrees in the rounds in turn (a wide one
+    first sees the fan's envelope rather than a comb of lasers). The shift is first order in the tilt; past a few degrees
     rotating by it and searching again (:func:`cluster` does) takes the rest."""
     el = np.degrees(np.arctan2(z, rho))
     s, c = np.sin(phi), np.cos(phi)
@@ -109,11 +111,12 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0):
     nf = 1 << int(math.ceil(math.log2(2 * nb)))
     lag = np.fft.fftfreq(nf, 1.0 / nf)
     far = np.abs(lag) > max_deg / coarse
-    # |G|^2 of a Gaussian of 0.3 deg, both histograms smoothed by it
-    g2 = np.exp(-((2 * math.pi * np.fft.rfftfreq(nf)) ** 2) * (0.3 / coarse) ** 2)
+    f2 = (2 * math.pi * np.fft.rfftfreq(nf)) ** 2
     rows = np.arange(sectors)
     a = b = 0.0
-    for _ in range(4):
+    for it in range(4):
+        # |G|^2 of a Gaussian, both histograms smoothed by it
+        g2 = np.exp(-f2 * (sigmas[min(it, len(sigmas) - 1)] / coarse) ** 2)
         e = el - a * s - b * c
         k = np.clip(((e - lo) / coarse).astype(np.int64), 0, nb - 1)
         h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
@@ -128,10 +131,12 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0):
         shift = (lag[i] + np.clip(frac, -0.5, 0.5)) * coarse
         sol = AtA_inv @ (A.T @ (shift * w))
         a, b = a + float(sol[0]), b + float(sol[1])
-        if math.hypot(*sol) < 0.02:
+        if math.hypot(*sol) < 0.02 and it >= len(sigmas) - 1:
             break
-    if math.hypot(a, b) < MIN_TILT or math.hypot(a, b) > 2 * max_deg:
+    if math.hypot(a, b) < min_tilt or math.hypot(a, b) > 2 * max_deg:
         return None
+    if min_tilt <= 0:
+        return (-a, b)
     # kept only where it sharpens the histogram (a scene's content shifts sectors too)
     def sharpness(e):
         h = np.bincount(np.clip(((e - lo) / 0.05).astype(np.int64), 0, int(nb * coarse / 0.05)), minlength=1)

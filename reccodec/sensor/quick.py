@@ -24,8 +24,9 @@ import numpy as np
 from .core import PRESETS
 from .cluster import search_tilt
 from .lasers import neighbour_gaps, rotate, tilt_matrix
+from .refine import sinusoid
 
-__all__ = ["Look", "first_look", "sample", "preset_scores", "SAMPLE", "MIN_SCORE", "MARGIN", "COVERAGE"]
+__all__ = ["Look", "first_look", "sample", "preset_scores", "refine_tilt", "rotation_tilt", "SAMPLE", "MIN_SCORE", "MARGIN", "COVERAGE", "STRONG"]
 
 #: Points a first look draws.
 SAMPLE = 4000
@@ -33,10 +34,14 @@ SAMPLE = 4000
 MIN_SCORE = 0.15
 #: ... at this multiple of the runner-up's at least.
 MARGIN = 1.6
+#: A straight look this sure is taken without looking for a tilt.
+STRONG = 0.5
 #: Share of a preset's lasers within the cloud's elevation span that must hold points.
 COVERAGE = 0.7
 #: Horizontal range (m) beyond which points carry the score (where 300 or more are).
 FAR = 12.0
+#: The tilt search's smoothing (degrees) round by round.
+TILT_SIGMAS = (2.0, 1.0, 0.5, 0.3)
 #: Tilts below this (degrees) leave a preset's table as it is; above, the table carries it.
 SMALL_TILT = 1.0
 
@@ -109,38 +114,52 @@ def _cell(el: np.ndarray) -> np.ndarray:
     return np.clip(((el + 90.0) * (1.0 / _BIN)).astype(np.int64), 0, _NBIN - 1)
 
 
-def preset_scores(p: np.ndarray) -> list[tuple[float, float, bool, str]]:
-    """(score, share on a laser, coverage met, name) per preset table for the points ``p`` (N×3,
-    sensor frame), best first. The score's kernel is 1 − 12 r² (r: the residual as a share of
-    the laser's spacing, |r| ≤ ½), whose mean over a spread uniform across the lasers is 0."""
-    rho = np.hypot(p[:, 0], p[:, 1])
-    z = p[:, 2]
-    el = np.degrees(np.arctan2(z, rho))
-    cell = _cell(el)
-    far = rho > FAR
-    w = np.minimum(rho, 60.0) ** 2
-    if np.count_nonzero(far) >= 300:
-        w = w * far
-    wsum = max(float(w.sum()), 1e-12)
-    srt = np.sort(el[:: max(1, len(el) // 512)])
-    lo_el, hi_el = (float(srt[int(0.01 * (len(srt) - 1))]), float(srt[int(0.99 * (len(srt) - 1))])) if len(srt) else (0, 0)
-    # the apparent elevation seen from a laser origin o above: el − o·ρ/(ρ² + z²) to first order
-    dodeg = np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
-    out = []
-    for name, (e, off, g, lo, hi, lut) in _tables().items():
-        k = lut[cell]
-        a = el
+class _View:
+    """A sample's elevations as the scores see them: per point the horizontal range, height,
+    elevation (degrees), its cell of the lookup grid and its weight."""
+
+    def __init__(self, p: np.ndarray):
+        self.p = p
+        self.rho = rho = np.hypot(p[:, 0], p[:, 1])
+        self.z = z = p[:, 2]
+        self.el = np.degrees(np.arctan2(z, rho))
+        self.cell = _cell(self.el)
+        far = rho > FAR
+        w = np.minimum(rho, 60.0) ** 2
+        self.w = w * far if np.count_nonzero(far) >= 300 else w
+        self.wsum = max(float(self.w.sum()), 1e-12)
+        # the apparent elevation seen from a laser origin o above: el − o·ρ/(ρ² + z²), first order
+        self.dodeg = np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
+
+    def residuals(self, name: str):
+        """(nearest laser, residual as a share of its spacing, inside the fan) per point."""
+        e, off, g, lo, hi, lut = _tables()[name]
+        k = lut[self.cell]
+        a = self.el
         if off is not None:
-            a = el - off[k] * dodeg
+            a = self.el - off[k] * self.dodeg
             k = lut[_cell(a)]
-        r = (a - e[k]) / g[k]
-        inside = (a > lo) & (a < hi)
+        return k, (a - e[k]) / g[k], (a > lo) & (a < hi)
+
+
+def preset_scores(p: np.ndarray, names=None) -> list[tuple[float, float, bool, str]]:
+    """(score, share on a laser, coverage met, name) per preset table (``names``: these only)
+    for the points ``p`` (N×3, sensor frame), best first. The score's kernel is 1 − 12 r² (r: the
+    residual as a share of the laser's spacing, |r| ≤ ½), whose mean over a spread uniform
+    across the lasers is 0."""
+    v = _View(p)
+    srt = np.sort(v.el[:: max(1, len(v.el) // 512)])
+    lo_el, hi_el = (float(srt[int(0.01 * (len(srt) - 1))]), float(srt[int(0.99 * (len(srt) - 1))])) if len(srt) else (0, 0)
+    out = []
+    for name in names or _tables():
+        k, r, inside = v.residuals(name)
         r2 = np.minimum(r * r, 0.25)
-        score = float((w * inside) @ (1.0 - 12.0 * r2)) / wsum
+        score = float((v.w * inside) @ (1.0 - 12.0 * r2)) / v.wsum
         on = inside & (r2 <= 0.0625)
         share = float(np.count_nonzero(on)) / max(len(p), 1)
         # the lasers inside the cloud's span hold points (a table with twice the lasers of the
         # sensor would score as well, with every other laser empty)
+        e = _tables()[name][0]
         span = (e >= lo_el) & (e <= hi_el)
         held = np.bincount(k[on], minlength=len(e)) > 0
         ns = int(np.count_nonzero(span))
@@ -159,32 +178,87 @@ def _winner(scores) -> tuple[str | None, float, float, float]:
 
 def first_look(points: np.ndarray, tilted: bool = True) -> Look:
     """The preset whose lasers a cloud's elevations agree with, if any (:class:`Look`). With
-    ``tilted``, a cloud no preset fits straight is looked at again with its mount's tilt
-    removed; the tilt is returned where it is found, whether or not a preset then fits."""
+    ``tilted``, a cloud no preset fits clearly straight (:data:`STRONG`) is looked at again with
+    its mount's tilt removed, and the better of the two looks is taken; the tilt is returned
+    where it is found, whether or not a preset then fits."""
     p = sample(points)
     n = len(np.asarray(points))
     if len(p) < 50:
         return Look(None, 0.0, 0.0, 0.0, None, p, n)
     name, score, second, share = _winner(preset_scores(p))
-    if name is not None or not tilted:
-        return Look(name, score, second, share, None, p, n)
+    straight = Look(name, score, second, share, None, p, n)
+    if (name is not None and score >= STRONG) or not tilted:
+        return straight
+    if (name is not None and score >= 0.5 * STRONG
+            and math.hypot(*refine_tilt(p, (0.0, 0.0), name, rounds=1)) < 0.5 * SMALL_TILT):
+        return straight  # a fair score, and its residuals show no tilt
     tilt = _tilt(p)
     if tilt is None:
-        return Look(None, score, second, share, None, p, n)
-    name, score, second, share = _winner(preset_scores(rotate(p, tilt_matrix(tilt))))
-    return Look(name, score, second, share, tilt, p, n)
+        return straight
+    # the search's tilt is good to a few tenths of a degree; each preset's lasers whose fan
+    # spans the cloud's elevations take it the rest
+    q = rotate(p, tilt_matrix(tilt))
+    el = np.degrees(np.arctan2(q[:, 2], np.hypot(q[:, 0], q[:, 1])))
+    srt = np.sort(el[:: max(1, len(el) // 512)])
+    lo_el, hi_el = float(srt[int(0.02 * (len(srt) - 1))]), float(srt[int(0.98 * (len(srt) - 1))])
+    best = None
+    for cand, (_, _, _, lo, hi, _) in _tables().items():
+        if lo_el < lo - 1.0 or hi_el > hi + 1.0 or (hi_el - lo_el) < 0.6 * (hi - lo):
+            continue
+        t = refine_tilt(p, tilt, cand)
+        sc = preset_scores(rotate(p, tilt_matrix(t)), [cand])[0]
+        if best is None or sc[0] > best[0][0]:
+            best = (sc, t)
+    if best is None:
+        return straight if name is not None else Look(None, score, second, share, tilt, p, n)
+    (top, share_t, cov, cand), t = best
+    if name is not None and top <= score:
+        return straight
+    others = preset_scores(rotate(p, tilt_matrix(t)))
+    second = max([o[0] for o in others if o[3] != cand] + [0.0])
+    ok = top >= MIN_SCORE and top >= MARGIN * max(second, 0.0) and cov
+    return Look(cand if ok else None, top, second, share_t, t, p, n)
+
+
+def refine_tilt(p: np.ndarray, tilt, name: str, rounds: int = 3):
+    """``tilt`` (roll, pitch degrees) refined against preset ``name``'s lasers: the sinusoid in
+    azimuth that the sample's residuals to their nearest lasers share, taken off, up to
+    ``rounds`` times (the points within a third of a spacing of a laser, far ones only)."""
+    roll, pitch = tilt
+    e, off, g, lo, hi, lut = _tables()[name]
+    for _ in range(rounds):
+        q = rotate(p, tilt_matrix((roll, pitch)))
+        x, y, z = q[:, 0], q[:, 1], q[:, 2]
+        rho = np.hypot(x, y)
+        el = np.degrees(np.arctan2(z, rho))
+        k = lut[_cell(el)]
+        if off is not None:
+            el = el - off[k] * np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
+            k = lut[_cell(el)]
+        res = el - e[k]
+        near = np.flatnonzero((np.abs(res) <= 0.35 * g[k]) & (rho > FAR) & (el > lo) & (el < hi))
+        if len(near) < 50:
+            break
+        ab = sinusoid(x[near], y[near], rho[near], res[near])
+        if ab is None:
+            break
+        roll, pitch = roll - float(ab[0]), pitch + float(ab[1])
+        if math.hypot(*ab) < 0.01:
+            break
+    return (roll, pitch)
 
 
 def _tilt(p: np.ndarray):
     """The mount's tilt (roll, pitch degrees) from the sampled points, or None: the first-order
     search, then once more with that rotation removed (the shift is first order in the tilt)."""
     rho = np.hypot(p[:, 0], p[:, 1])
-    tilt = search_tilt(rho, p[:, 2], np.arctan2(p[:, 1], p[:, 0]))
+    tilt = search_tilt(rho, p[:, 2], np.arctan2(p[:, 1], p[:, 0]), sigmas=TILT_SIGMAS)
     if tilt is None or math.hypot(*tilt) < 2.0:
         return tilt
     R = tilt_matrix(tilt)
     q = rotate(p, R)
-    more = search_tilt(np.hypot(q[:, 0], q[:, 1]), q[:, 2], np.arctan2(q[:, 1], q[:, 0]))
+    more = search_tilt(np.hypot(q[:, 0], q[:, 1]), q[:, 2], np.arctan2(q[:, 1], q[:, 0]), min_tilt=0.0,
+                        sigmas=TILT_SIGMAS[-2:])
     if more is None:
         return tilt
     # compose: the residual rotation after the first, as (roll, pitch) of the product

@@ -18,7 +18,7 @@ import numpy as np
 from ..numeric import median
 from .lasers import LaserTable, LaserTableError, rotate, tilt_matrix
 
-__all__ = ["LaserFit", "refine_rings", "fit_cones", "ring_tolerance", "MIN_POINTS", "SUBSAMPLE", "TOL", "TOL_MIN",
+__all__ = ["LaserFit", "refine_rings", "fit_cones", "sinusoid", "ring_tolerance", "MIN_POINTS", "SUBSAMPLE", "TOL", "TOL_MIN",
            "TOL_MAX"]
 
 #: Fewest valid points a fit is tried on.
@@ -193,7 +193,7 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
         with np.errstate(invalid="ignore"):
             near = (row >= 0) & (np.abs(resid) <= np.maximum(thr, 2.0)[np.maximum(row, 0)])
         if it < iterations - 1 and np.count_nonzero(near) > 50:
-            ab = _sinusoid(q[:, 0][near], q[:, 1][near], rho[near], resid[near])
+            ab = sinusoid(q[:, 0][near], q[:, 1][near], rho[near], resid[near])
             if ab is not None and math.hypot(*ab) > 0.01:
                 roll, pitch = tilt if tilt is not None else (0.0, 0.0)
                 tilt = (roll - float(ab[0]), pitch + float(ab[1]))
@@ -233,7 +233,7 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
     return LaserFit(table, row, method, len(full_p), int(np.count_nonzero(on)), ranges=ranges)
 
 
-def _sinusoid(x, y, h, v):
+def sinusoid(x, y, h, v):
     """Least squares v ≈ α sin φ + β cos φ over the azimuths φ of points (x, y), h = hypot(x, y)
     (normal equations)."""
     ok = h > 0
