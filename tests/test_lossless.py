@@ -133,6 +133,26 @@ def test_fields_of_many_dtypes(kitti):
     assert len(buf) < xyz[:n].nbytes + sum(np.asarray(a).nbytes for a in fields.values())
 
 
+def organised(lasers: int, cols: int, seed: int = 8) -> np.ndarray:
+    """A synthetic organised scan, column by column (each column all lasers at one azimuth)."""
+    rng = np.random.default_rng(seed)
+    az = np.linspace(0, 2 * np.pi, cols, endpoint=False)[:, None]
+    el = np.radians(np.linspace(-15, 15, lasers))[None, :]
+    r = 8 + 3 * np.sin(3 * az) + 0.5 * np.cos(5 * el) + rng.normal(scale=0.01, size=(cols, lasers))
+    p = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], axis=-1)
+    return p.reshape(-1, 3).astype(np.float32)
+
+
+def test_column_by_column_files_use_the_laser_lag():
+    xyz = organised(32, 512)
+    assert lossless.lag(xyz) == 32
+    buf = roundtrip(xyz)
+    one = lossless.xyz_encode(xyz, 1, *lossless.rotation(xyz, 1))
+    assert len(buf) < 0.9 * len(one)
+    ring_by_ring = np.ascontiguousarray(xyz.reshape(512, 32, 3).transpose(1, 0, 2)).reshape(-1, 3)
+    assert lossless.lag(ring_by_ring) == 1
+
+
 def test_grid_intensity_is_cheap(kitti):
     xyz, inten = kitti
     a = lossless.encode(xyz[:20000])
@@ -153,8 +173,11 @@ def test_python_reference_gives_the_same_bytes(kitti, n):
 def test_reference_core_streams_agree():
     rng = np.random.default_rng(5)
     xyz = np.cumsum(rng.normal(size=(300, 3)), axis=0).astype(np.float32) * 7
-    C, S = lossless.rotation(xyz)
-    assert lossless.xyz_encode(xyz, C, S) == lossless.xyz_encode(xyz, C, S, python=True)
+    for K in (1, 3):
+        C, S = lossless.rotation(xyz, K)
+        b = lossless.xyz_encode(xyz, K, C, S)
+        assert b == lossless.xyz_encode(xyz, K, C, S, python=True)
+        assert np.array_equal(bits(lossless.xyz_decode(b, len(xyz), K, C, S)), bits(xyz))
     s = rng.integers(-2**63, 2**63 - 1, 300, dtype=np.int64)
     for w, pred in ((64, 0), (64, 1), (64, 2), (16, 2), (8, 1)):
         v = ((s << (64 - w)) >> (64 - w)).astype(np.int64)

@@ -1,9 +1,10 @@
 /* Bit-exact (lossless) coding of point clouds, see lossless.py. Called through ctypes.
  *
- * rll_xyz: float32 x, y, z (N x 3 bits, as monotone ordinals) predicted from the previous point, rotated by
- * one azimuth step, in Q32 fixed point; the coordinate dominant in the previous point first, the
- * other from the ratio it implies, z from the change of the horizontal L1 norm. Residuals are
- * taken between the actual ordinal and the ordinal of the predicted value.
+ * rll_xyz: float32 x, y, z (N x 3 bits, as monotone ordinals), each point predicted from the one
+ * K before it (1 for files ring by ring, the laser count for files column by column) rotated by
+ * the azimuth step, in Q32 fixed point: the coordinate dominant in that point first, the other
+ * from the ratio it implies, z from the change of the horizontal L1 norm. Residuals are taken
+ * between the actual ordinal and the ordinal of the predicted value.
  * rll_ints: one column of w-bit integers, each predicted from the previous one or two (mod 2^w).
  *
  * Residuals go to an LZMA-style adaptive binary range coder: zero flag, sign, a 6-level bit tree
@@ -161,15 +162,16 @@ static inline int code_coord(Enc *e, Dec *d, Model *m, int32_t *o, int64_t v) {
 }
 
 /* xyz: N x 3 float32 bits, read when encoding, written when decoding. */
-static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t C, int64_t S) {
+static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t K, int64_t C, int64_t S) {
     Model *M = (Model *)malloc(3 * NCTX * sizeof(Model));
     if (!M) return -2;
     init_models(M, 3 * NCTX);
     Model *m1 = M, *m2 = M + NCTX, *mz = M + 2 * NCTX;
-    int64_t A = 0, B = 0, Z = 0;
     int c1 = 0;
     for (int64_t i = 0; i < n; i++) {
         uint32_t *q = xyz + 3 * i;
+        int64_t A = 0, B = 0, Z = 0, j = i >= K ? i - K : i - 1; /* the reference point */
+        if (j >= 0) { A = ord_fix(bits_ord(xyz[3 * j])); B = ord_fix(bits_ord(xyz[3 * j + 1])); Z = ord_fix(bits_ord(xyz[3 * j + 2])); }
         int32_t o[3] = {0, 0, 0};
         if (e) for (int k = 0; k < 3; k++) o[k] = bits_ord(q[k]);
         int64_t RA = clamp62(((__int128)C * A - (__int128)S * B) >> 30);
@@ -183,7 +185,6 @@ static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t C, int64_t 
         int64_t Vg = ord_fix(*g);
         code_coord(e, d, &mz[b1], &o[2], ratio(Z, (__int128)abs64(Vf) + abs64(Vg), (__int128)abs64(RA) + abs64(RB)));
         if (!e) for (int k = 0; k < 3; k++) q[k] = ord_bits(o[k]);
-        A = dom ? Vf : Vg; B = dom ? Vg : Vf; Z = ord_fix(o[2]);
         c1 = b1;
     }
     free(M);
@@ -222,14 +223,14 @@ static void dec_init(Dec *d, const uint8_t *in, int64_t len) {
     for (int k = 0; k < 5; k++) d->code = (d->code << 8) | get_byte(d);
 }
 
-int64_t rll_xyz_encode(int64_t n, uint32_t *bits, int64_t C, int64_t S, uint8_t *out, int64_t cap) {
+int64_t rll_xyz_encode(int64_t n, uint32_t *bits, int64_t K, int64_t C, int64_t S, uint8_t *out, int64_t cap) {
     Enc e = {0, 0xFFFFFFFFu, 0, 1, out, 0, cap, 0};
-    return finish(&e, xyz(&e, NULL, n, bits, C, S));
+    return finish(&e, xyz(&e, NULL, n, bits, K, C, S));
 }
-int64_t rll_xyz_decode(int64_t n, uint32_t *bits, int64_t C, int64_t S, const uint8_t *in, int64_t len) {
+int64_t rll_xyz_decode(int64_t n, uint32_t *bits, int64_t K, int64_t C, int64_t S, const uint8_t *in, int64_t len) {
     Dec d;
     dec_init(&d, in, len);
-    int64_t rc = xyz(NULL, &d, n, bits, C, S);
+    int64_t rc = xyz(NULL, &d, n, bits, K, C, S);
     return rc ? rc : d.pos;
 }
 int64_t rll_ints_encode(int64_t n, int64_t *s, int64_t w, int64_t pred, uint8_t *out, int64_t cap) {

@@ -61,7 +61,7 @@ def _load():
         return None
     P, I = ctypes.c_void_p, ctypes.c_int64
     for name in ("rll_xyz_encode", "rll_xyz_decode"):
-        getattr(lib, name).argtypes = [I, P, I, I, P, I]
+        getattr(lib, name).argtypes = [I, P, I, I, I, P, I]
         getattr(lib, name).restype = I
     for name in ("rll_ints_encode", "rll_ints_decode"):
         getattr(lib, name).argtypes = [I, P, I, I, P, I]
@@ -225,12 +225,14 @@ def _wrap(v: int, w: int) -> int:
     return v - (1 << w) if v >> (w - 1) else v
 
 
-def _py_xyz(o: list, C: int, S: int, buf: bytes | None = None):
+def _py_xyz(o: list, K: int, C: int, S: int, buf: bytes | None = None):
     """xyz of _lossless.c over ordinal lists o = [ox, oy, oz]: bytes, or decodes into o."""
     rc = _Coder(3 * NCTX, buf)
-    A = B = Z = c1 = 0
+    c1 = 0
     ox, oy, oz = o
     for i in range(len(ox)):
+        j = i - K if i >= K else i - 1
+        A, B, Z = (_ord_fix(ox[j]), _ord_fix(oy[j]), _ord_fix(oz[j])) if j >= 0 else (0, 0, 0)
         RA = _clamp62((C * A - S * B) >> 30)
         RB = _clamp62((S * A + C * B) >> 30)
         dom = abs(A) >= abs(B)
@@ -250,8 +252,7 @@ def _py_xyz(o: list, C: int, S: int, buf: bytes | None = None):
             if len(vals) == 0:
                 b1 = min(bl, NCTX - 1)
             vals.append(_ord_fix(col[i]))
-        A, B = (vals[0], vals[1]) if dom else (vals[1], vals[0])
-        Z, c1 = vals[2], b1
+        c1 = b1
     return rc.finish() if rc.enc else rc.pos
 
 
@@ -292,26 +293,27 @@ def _check_count(count: int, length: int):
         raise LosslessError("more values than the coded stream can hold")
 
 
-def xyz_encode(xyz: np.ndarray, C: int, S: int, python: bool = False) -> bytes:
-    """The coded stream of float32 points ``xyz`` (N × 3) under the rotation (C, S)."""
+def xyz_encode(xyz: np.ndarray, K: int, C: int, S: int, python: bool = False) -> bytes:
+    """The coded stream of float32 points ``xyz`` (N × 3), each predicted from the point ``K``
+    before it under the rotation (C, S)."""
     bits = np.ascontiguousarray(xyz, np.float32).view(np.uint32)
     if _LIB is None or python:
         o = to_ints(np.ascontiguousarray(bits.T).reshape(-1).view(np.float32)).reshape(3, -1)
-        return _py_xyz([r.tolist() for r in o], C, S)
-    return _run_encode(_LIB.rll_xyz_encode, bits.size, [len(bits), bits.ctypes.data, C, S])
+        return _py_xyz([r.tolist() for r in o], K, C, S)
+    return _run_encode(_LIB.rll_xyz_encode, bits.size, [len(bits), bits.ctypes.data, K, C, S])
 
 
-def xyz_decode(buf: bytes, n: int, C: int, S: int, python: bool = False) -> np.ndarray:
+def xyz_decode(buf: bytes, n: int, K: int, C: int, S: int, python: bool = False) -> np.ndarray:
     """The float32 points (n × 3) of an :func:`xyz_encode` stream."""
     _check_count(n, len(buf))
     if _LIB is None or python:
         o = [[0] * n for _ in range(3)]
-        _check_consumed(_py_xyz(o, C, S, buf), len(buf))
+        _check_consumed(_py_xyz(o, K, C, S, buf), len(buf))
         f = from_ints(np.array(o, np.int64).reshape(-1), np.dtype(np.float32)).reshape(3, n)
         return np.ascontiguousarray(f.T)
     out = np.zeros((n, 3), np.float32)
     src = np.frombuffer(buf, np.uint8) if buf else np.zeros(1, np.uint8)
-    _check_consumed(_LIB.rll_xyz_decode(n, out.ctypes.data, C, S, src.ctypes.data, len(buf)), len(buf))
+    _check_consumed(_LIB.rll_xyz_decode(n, out.ctypes.data, K, C, S, src.ctypes.data, len(buf)), len(buf))
     return out
 
 
@@ -521,13 +523,50 @@ def decode_column(r: _Reader, dt: np.dtype, count: int, python: bool = False) ->
 
 
 # --------------------------------------------------------------------------- xyz
-def rotation(xyz: np.ndarray) -> tuple[int, int]:
-    """(C, S): cos and sin of the median azimuth step between consecutive points in Q30, from
-    IEEE-exact float64 arithmetic only (the same on every machine); (2^30, 0) with no steps."""
-    step = max(1, (len(xyz) - 1) // 32768)
+MAX_LAG = 256  # the most lasers a column-by-column file may have
+
+
+def _step_bits(d: np.ndarray) -> np.ndarray:
+    """Bit lengths of the integers (exact in float64) ``d``, summed over the first axis."""
+    e = (np.abs(d).view(np.int64) >> 52) - 1022  # zeros at -1022
+    return np.maximum(e, 0).sum(axis=0)
+
+
+def lag(xyz: np.ndarray) -> int:
+    """The reference lag K of the points, 1 to MAX_LAG: 1 for files ring by ring, the laser count
+    for organised files column by column. The four lags after which z changes least over 512
+    points, then of those and 1 the one after which x, y and z change least over 8192 points
+    (summed bit lengths of the float32 ordinal steps: exact integers, the same everywhere)."""
+    o = to_ints(np.ascontiguousarray(xyz[:8192 + MAX_LAG]).reshape(-1)).astype(np.float64).reshape(-1, 3)
+    m = min(512, len(o) - MAX_LAG)
+    if m < 64:
+        return 1
+    win = np.lib.stride_tricks.sliding_window_view(o[:m + MAX_LAG, 2], MAX_LAG + 1)[:m]
+    first = np.argsort(_step_bits((win[:, 1:] - win[:, :1])), kind="stable")[:4] + 1
+    m = len(o) - MAX_LAG
+    cost = [(int(_step_bits(o[k:k + m] - o[:m]).sum()), int(k)) for k in sorted({1, *first.tolist()})]
+    return min(cost)[1]
+
+
+def _predictor(xyz: np.ndarray, python: bool) -> tuple[int, int, int]:
+    """(K, C, S) for :func:`xyz_encode`: the lag of :func:`lag` or 1, whichever codes the first
+    4096 points smaller, and its rotation."""
+    K = lag(xyz)
+    if K == 1:
+        return (K, *rotation(xyz, K))
+    head = np.ascontiguousarray(xyz[:4096])
+    best = min((len(xyz_encode(head, k, *rotation(xyz, k), python)), k) for k in (1, K))[1]
+    return (best, *rotation(xyz, best))
+
+
+def rotation(xyz: np.ndarray, K: int = 1) -> tuple[int, int]:
+    """(C, S): cos and sin of the median azimuth step from a point to the one ``K`` after it, in
+    Q30, from IEEE-exact float64 arithmetic only (the same on every machine); (2^30, 0) with no
+    steps."""
+    step = max(1, (len(xyz) - K) // 32768)
     with np.errstate(all="ignore"):
         p = xyz.astype(np.float64)
-        x0, y0, x1, y1 = p[:-1:step, 0], p[:-1:step, 1], p[1::step, 0], p[1::step, 1]
+        x0, y0, x1, y1 = p[:-K:step, 0], p[:-K:step, 1], p[K::step, 0], p[K::step, 1]
         cr, dt = x0 * y1 - y0 * x1, x0 * x1 + y0 * y1
         t = cr / dt
         t = t[np.isfinite(t) & (dt > 0) & (np.abs(t) < 0.05)]
@@ -539,8 +578,8 @@ def rotation(xyz: np.ndarray) -> tuple[int, int]:
 
 
 def _encode_xyz(xyz: np.ndarray, python: bool, level: int) -> bytes:
-    C, S = rotation(xyz)
-    model = bytes([XYZ_MODEL]) + _svar(C) + _svar(S) + _block(xyz_encode(xyz, C, S, python))
+    K, C, S = _predictor(xyz, python)
+    model = bytes([XYZ_MODEL]) + _uvar(K) + _svar(C) + _svar(S) + _block(xyz_encode(xyz, K, C, S, python))
     if len(xyz) and len(_planes(xyz.reshape(-1), 3)) >= 1.1 * len(model):
         return model
     cols = bytes([XYZ_COLUMNS]) + b"".join(encode_column(np.ascontiguousarray(xyz[:, j]), python, level)
@@ -551,10 +590,10 @@ def _encode_xyz(xyz: np.ndarray, python: bool, level: int) -> bytes:
 def _decode_xyz(r: _Reader, n: int, python: bool) -> np.ndarray:
     kind = r.u8()
     if kind == XYZ_MODEL:
-        C, S = r.svar(), r.svar()
-        if abs(C) > 1 << 31 or abs(S) > 1 << 31:
-            raise LosslessError("bad rotation")
-        return xyz_decode(r.block(), n, C, S, python)
+        K, C, S = r.uvar(), r.svar(), r.svar()
+        if not 1 <= K <= max(n, 1) or abs(C) > 1 << 31 or abs(S) > 1 << 31:
+            raise LosslessError("bad xyz predictor")
+        return xyz_decode(r.block(), n, K, C, S, python)
     if kind == XYZ_COLUMNS:
         f32 = np.dtype(np.float32)
         return np.stack([decode_column(r, f32, n, python) for _ in range(3)], axis=1)
