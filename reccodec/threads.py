@@ -10,7 +10,7 @@ import threading
 from contextlib import contextmanager
 
 __all__ = ["THREAD_VARS", "TORCH_SEARCH_THREADS", "one_thread_env", "blas_threads", "blas_one_thread",
-           "torch_threads", "search_threads", "limit_process_threads"]
+           "torch_threads", "search_threads", "limit_process_threads", "codec_threads", "set_codec_threads"]
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 TORCH_SEARCH_THREADS = 2  # torch's share of a search: the tail's batched convolutions gain from a second thread
@@ -119,3 +119,17 @@ def search_threads(n: int = 1):
         _POOLS.depth = 0
         if prev != want:
             torch.set_num_threads(prev)
+
+
+_CODEC = [1]
+
+
+def set_codec_threads(n: int) -> None:
+    """Threads one cloud's encoder and decoder may use (``-T`` on a single file): the ``points``
+    codec codes its ring segments in parallel. The bytes never depend on it."""
+    _CODEC[0] = max(1, int(n))
+
+
+def codec_threads() -> int:
+    """The count :func:`set_codec_threads` set (1 by default)."""
+    return _CODEC[0]

@@ -63,8 +63,7 @@ def test_choose_codec():
     for name in ("kitti-hdl64", "vlp16"):
         assert api.choose_codec(get_sensor(name)) == ("points", every)  # KITTI too: no recnet by default
         assert api.choose_codec(get_sensor(name), max_error=0.02) == ("points", every)
-        codec, why = api.choose_codec(get_sensor(name), level=3)
-        assert codec == "range" and "--level" in why  # only the range image takes a level
+        assert api.choose_codec(get_sensor(name), level=3) == ("points", every)  # points has levels 1..9
     assert api.choose_codec(get_sensor("kitti-hdl64"), latent_bits=6)[0] == "recnet"
     codec, why = api.choose_codec(get_sensor("kitti-hdl64"), rate=1)
     assert codec == "recnet" and "--rate" in why and "recnet-kitti-v1" in why

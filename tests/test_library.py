@@ -57,7 +57,11 @@ def test_options_pick_the_codec_and_travel_as_one_value():
     scan = _kitti()[:, :3]
     assert reccodec.decompress(reccodec.compress(scan, codec="recnet")).codec == "recnet"
     assert reccodec.decompress(reccodec.compress(scan, rate=1)).codec == "recnet"
-    assert reccodec.decompress(reccodec.compress(scan, level=3)).codec == "range"
+    c3 = reccodec.decompress(reccodec.compress(scan, level=3))
+    assert c3.codec == "points" and c3.header["codec_params"]["level"] == 3  # points has zstd-style levels
+    assert reccodec.decompress(reccodec.compress(scan, codec="range", level=3)).codec == "range"
+    with pytest.raises(reccodec.RecError, match="1..9"):
+        reccodec.compress(scan, level=10)
     opts = reccodec.CompressOptions(codec="range", max_error=0.05, latent=False)
     a = reccodec.compress(scan, options=opts)
     assert a == reccodec.compress(scan, codec="range", max_error=0.05, latent=False)

@@ -274,20 +274,24 @@ def test_archive_and_merge(tmp_path):
 
 
 # --------------------------------------------------------------------------- fuzz
-def _fuzz_blob(version):
-    if version == 1:  # the released reader vector: the decoder keeps version 1 payloads
-        with RecFile.open(ROOT / "fixtures" / "golden" / "points_writer_v1.rec") as rf:
+def _fuzz_blob(kind):
+    if kind in ("v1", "v2"):  # released reader vectors: the decoder keeps version 1 and 2 payloads
+        with RecFile.open(ROOT / "fixtures" / "golden" / f"points_writer_{kind}.rec") as rf:
             return rf.read_frame(0).payload
     a = load(SCAN90)[::8]
     blob, _ = payload.encode(a[:, :3], a[:, 3], 0.01, LaserTable.coerce(
-        {"elevations": list(np.linspace(2, -24, 64)), "azimuth_step": 0.09}))
+        {"elevations": list(np.linspace(2, -24, 64)), "azimuth_step": 0.09}), level=kind)
     return blob
 
 
-@pytest.mark.parametrize("version", [1, 2])
-def test_decoder_fuzz_only_recerror(version):
-    blob = _fuzz_blob(version)
-    assert blob[3] == version
+@pytest.mark.parametrize("kind", ["v1", "v2", 1, 2, 3, 5, 7, 9])
+def test_decoder_fuzz_only_recerror(kind):
+    """Truncations, bit flips and insertions (behind a valid checksum too) of every payload
+    version and of each level's stream give a clean error or finite points, quickly."""
+    blob = _fuzz_blob(kind)
+    assert blob[3] == (int(kind[1]) if isinstance(kind, str) else 3)
+    if not isinstance(kind, str):
+        assert blob[5] == kind
     rng = random.Random(7)
     import struct, zlib
 

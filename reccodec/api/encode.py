@@ -7,7 +7,7 @@ descriptor) and place code → `.rec` frame (:mod:`reccodec.container`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -38,14 +38,16 @@ REPROJECT_MIN_ROWS = 64  # sensors this tall get a re-projected latent (16 and 3
 @dataclass
 class CompressInfo:
     """What :func:`compress` chose and measured: the frame's ``header`` (codec, sensor, counts,
-    descriptors), the ``sensor`` used, drop counts in ``stats`` and, for ``auto``, ``choice``
-    (why that codec)."""
+    descriptors), the ``sensor`` used, drop counts in ``stats``, for ``auto``, ``choice``
+    (why that codec), and ``stream_options``: codec options a stream passes to its later frames
+    (``points``: the laser table it refitted)."""
 
     header: dict
     sensor: Sensor
     stats: ProjectionStats
     choice: str | None = None
     size: int = 0
+    stream_options: dict = field(default_factory=dict)
 
     @property
     def codec(self) -> str:
@@ -193,7 +195,7 @@ def encode_frame(cloud: Cloud, opts: CompressOptions, source: dict | None = None
 
         header.update(place_header(pts))
     data = container.pack_frame(header, payload)
-    return data, CompressInfo(header, sens, stats, choice, len(data))
+    return data, CompressInfo(header, sens, stats, choice, len(data), dict(enc.stream_options))
 
 
 def latent_descriptor(image, points=None, sensor=None) -> dict:

@@ -20,8 +20,10 @@ class Encoder:
     fraction of a millisecond); a frame whose share falls well below the fitted frame's
     (:func:`~reccodec.sensor.needs_refit`: the sensor changed) gets a fit of its own, which the
     stream keeps, and ``refits`` lists it as ``{"frame": i, "sensor": name}`` where it gave
-    another sensor. :meth:`reset` forgets the sensor. ``sensor`` says which sensor the stream
-    is using. Options as :func:`reccodec.compress`.
+    another sensor. The codec's own state goes forward too (``points``: the laser table it
+    refitted on the fitted frame, which levels 1–2 then code against as it is). :meth:`reset`
+    forgets both. ``sensor`` says which sensor the stream is using. Options as
+    :func:`reccodec.compress`.
     """
 
     def __init__(self, options: CompressOptions | None = None, **kw):
@@ -30,10 +32,12 @@ class Encoder:
         self.fitted_share: float | None = None  # ring_share of the frame it was fitted on
         self.refits: list[dict] = []
         self.frames = 0
+        self.carry: dict = {}  # the codec's stream options from the fitted frame
 
     def reset(self) -> None:
         self.sensor = None
         self.fitted_share = None
+        self.carry = {}
 
     def compress(self, cloud, *, intensity=None, attrs=None, source=None, meta=None, return_info=False):
         c = as_cloud(cloud, intensity, attrs)
@@ -42,8 +46,14 @@ class Encoder:
         if auto and before is not None and self.fitted_share is not None and len(c.xyz):
             if needs_refit(ring_share(before, c.xyz), self.fitted_share):
                 self.sensor = None  # this frame fits its own
+                self.carry = {}
         opts = self.options if self.sensor is None else self.options.replace(sensor=self.sensor)
+        carry = {k: v for k, v in self.carry.items() if getattr(opts, k, None) is None}
+        if carry:
+            opts = opts.replace(**carry)
         data, info = encode_frame(c, opts, source=source, meta=meta)
+        if info.stream_options:  # a fit of the codec's own (the first frame, or the carried table failed)
+            self.carry = dict(info.stream_options)
         if self.sensor is None and auto:
             if info.stats.input > info.stats.nonfinite and info.choice != "no sensor fits the cloud":
                 self.sensor = info.sensor

@@ -34,6 +34,9 @@ class Codec(ABC):
 
     stats: ProjectionStats | None = None
     image: RangeImage | None = None
+    #: after :meth:`encode`, codec options for the later frames of a stream (``points``: the
+    #: laser table it refitted on this frame); empty when there is nothing to carry
+    stream_options: dict = {}
 
     @abstractmethod
     def encode(self, cloud: Cloud) -> tuple[dict, bytes]:

@@ -25,10 +25,11 @@ from ...projection import ProjectionStats
 from ...sensor import LaserTable, Sensor
 from .. import register_codec
 from ..base import Codec
-from .payload import decode as decode_payload, encode as encode_payload
+from ...threads import codec_threads
+from .payload import DEFAULT_LEVEL, check_level, decode as decode_payload, encode as encode_payload
 from .ring import table_for
 
-__all__ = ["PointsCodec", "table_for", "DEFAULT_MAX_ERROR", "MAX_ERROR_LIMIT"]
+__all__ = ["PointsCodec", "table_for", "DEFAULT_MAX_ERROR", "MAX_ERROR_LIMIT", "DEFAULT_LEVEL"]
 
 DEFAULT_MAX_ERROR = 0.01
 MAX_ERROR_LIMIT = 10.0  # metres; coarser bounds are not a point cloud any more
@@ -37,11 +38,11 @@ MIN_ERROR = 1e-5
 
 @register_codec("points")
 class PointsCodec(Codec):
-    options = ("max_error", "intensity_bits", "no_intensity", "table")
+    options = ("max_error", "intensity_bits", "no_intensity", "table", "level")
     needs_sensor = False
 
     def __init__(self, max_error: float = DEFAULT_MAX_ERROR, intensity_bits: int | None = None,
-                 no_intensity: bool = False, table=None):
+                 no_intensity: bool = False, table=None, level: int | None = None):
         try:
             e = float(max_error)
         except (TypeError, ValueError):
@@ -58,22 +59,26 @@ class PointsCodec(Codec):
         self.intensity_bits = intensity_bits
         self.keep_intensity = not no_intensity
         self.table = None if table is None else LaserTable.coerce(table, ordered=False)
+        self.level = DEFAULT_LEVEL if level is None else check_level(level)
 
     def encode(self, cloud: Cloud) -> tuple[dict, bytes]:
         xyz = cloud.xyz
         table = self.table if self.table is not None else table_for(cloud, cloud.sensor)
         inten = cloud.intensity if self.keep_intensity else None
         payload, st = encode_payload(xyz, inten, self.max_error, table, cloud.attrs.get("ring"),
-                                     intensity_bits=self.intensity_bits)
+                                     intensity_bits=self.intensity_bits, level=self.level, threads=codec_threads(),
+                                     fixed=self.table is not None)
+        # a stream codes its later frames against this frame's refitted table
+        self.stream_options = {"table": st["table"]} if "table" in st else {}
         self.stats = ProjectionStats(input=len(xyz), kept=len(xyz))
-        params = {"max_error": self.max_error, "ring_coded": st["ring_coded"], "fallback": st["fallback"],
+        params = {"max_error": self.max_error, "level": self.level, "ring_coded": st["ring_coded"], "fallback": st["fallback"],
                   "raw": st["raw"], "lasers": st["lasers"], "intensity": inten is not None}
         if st["intensity_lossy"]:  # --intensity-bits on values off a grid of that many levels
             params["intensity_bits"] = self.intensity_bits
         return params, payload
 
     def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
-        xyz, inten, info = decode_payload(payload)
+        xyz, inten, info = decode_payload(payload, threads=codec_threads())
         attrs = {}
         if "ring" in info:
             attrs["ring"] = info["ring"].astype(np.int16)

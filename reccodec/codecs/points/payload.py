@@ -17,14 +17,19 @@ import zstandard
 from ...errors import CodecError
 from ...numeric import median_int
 from ..varint import read_varint, read_varints, write_varint, write_varints
-from . import core, fallback, intensity as inten
+from . import core, fallback, intensity as inten, path
 from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
 from ...sensor import LaserTable
-from .ring import assign, azimuth_step
+from .ring import GIVEN_TOL, assign, azimuth_step, firing_rings, lookup_tolerance, valid_ring
 
 MAGIC = b"RPT"
-VERSION = 2  # the writer's; version 1 payloads still decode
+VERSION = 3  # the writer's; versions 1 and 2 still decode
+DEFAULT_LEVEL = 5
+FIXED_TABLE_MAX = 2  # levels that code against the given table without refitting it
+FIXED_MIN_SHARE = 0.9  # ... when this share of the points lands on its rings
+#: independently coded ring segments per level (1..9): parallel coding, never set by the thread count
+SEGMENTS = (None, 4, 4, 4, 2, 2, 2, 1, 1, 1)
 MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm differences use the rest
 MAX_POINTS = 1 << 26
 R_LIMIT = 1 << 31
@@ -104,43 +109,52 @@ def encode(
     ring_attr=None,
     intensity_bits: int | None = None,
     split: float = 1.5,
+    level: int = DEFAULT_LEVEL,
+    threads: int = 1,
+    fixed: bool = False,
 ) -> tuple[bytes, dict]:
-    """Encode finite points; returns (payload, stats)."""
+    """Encode finite points at ``level`` (1 fastest … 9 smallest); returns (payload, stats).
+
+    With ``fixed`` (a table the caller trusts: a stream's table from an earlier frame, a user's)
+    levels up to FIXED_TABLE_MAX code against ``table`` as it is (a ring lookup, no refit);
+    otherwise the table is refitted to the cloud, and ``stats["table"]`` is the refitted one.
+    ``threads`` codes the level's ring segments in parallel; the bytes do not depend on it.
+    """
+    level = check_level(level)
     p = np.asarray(xyz, dtype=np.float64)
     n = len(p)
     if n > MAX_POINTS:
         raise CodecError(f"too many points ({n}) for one frame")
     out32 = np.asarray(xyz).dtype != np.float64
     s_r, s_t, s_f = steps(max_error, split)
-    lim = max_error - _slack(p, max_error) if out32 else np.full(n, max_error * (1 - 1e-9))
     phi = np.arctan2(p[:, 1], p[:, 0])
 
     # ---- rings
     L = 0
     fr = None
+    refit = False
     rp = np.zeros(0, np.int64)
     c = R = X = Y = np.zeros(0, np.int64)
+    counts = np.zeros(0, np.int64)
     if n >= 16:
-        ring, tab, tilt = assign(p, table, ring_attr, phi=phi)
-        if tab is not None:
+        use_fixed = fixed and level <= FIXED_TABLE_MAX
+        while True:
+            ring, tab, tilt, daz, refit, tol = _rings(p, table, ring_attr, phi, use_fixed)
+            if tab is None:
+                break
             L = len(tab)
-            # fitted floats the header carries are rounded to float32: their last float64 bits
-            # differ between maths libraries, and the bitstream must not
-            tilt = np.asarray(tilt, np.float64).astype(np.float32).astype(np.float64)
-            daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step, phi))))
-            ph = phases(p, np.maximum(ring, 0), L, daz, phi)
+            cs, sn = path.phase_sums(phi, ring, L, daz)
+            ph = np.where((cs != 0) | (sn != 0), np.arctan2(sn, cs) * (daz / (2 * np.pi)), 0.0)
+            ph = ph.astype(np.float32).astype(np.float64)
             lq = _quantize_lasers(np.asarray(tab.elevations), tab.offset_array(), ph, daz)
             fr = Frame(*_dequantize_lasers(*lq, daz), tilt, s_r, s_t, daz)
-            rp = np.flatnonzero(ring >= 0)
-    if len(rp):
-        if core.compiled():
-            c, R, X, Y, err = core.quantize(fr, p, rp, ring, phi)
-        else:
-            c, R, X, Y, err = fr.quantize(p[rp], ring[rp])
-        ok = (R < R_LIMIT) & (np.abs(X) < R_LIMIT) & (np.abs(Y) < R_LIMIT) & (err <= lim[rp])
-        if not ok.all():
-            keep = np.flatnonzero(ok)
-            rp, c, R, X, Y = rp[keep], c[keep], R[keep], X[keep], Y[keep]
+            rank = np.empty(L, np.int64)
+            rank[np.argsort(-fr.el, kind="stable")] = np.arange(L)
+            slack = None if path.compiled() or not out32 else _slack(p, max_error)
+            rp, c, R, X, Y, counts = path.ring_points(p, phi, ring, rank, fr, max_error, out32, slack, tol)
+            if not use_fixed or len(rp) >= FIXED_MIN_SHARE * n:
+                break
+            use_fixed = False  # the stream's table no longer fits: refit on this cloud
     taken = np.zeros(n, bool)
     taken[rp] = True
     rest = np.flatnonzero(~taken)
@@ -149,44 +163,43 @@ def encode(
     origin = p[rest].min(axis=0) if len(rest) else np.zeros(3)
     gq, gok = fallback.grid(p[rest], s_f, origin)
     if len(rest):
+        lim = max_error - _slack(p[rest], max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
         q = fallback.cells_xyz(gq, s_f, origin)
         if out32:
             q = q.astype(np.float32).astype(np.float64)
-        gok &= _dist(q, p[rest].astype(np.float32).astype(np.float64) if out32 else p[rest]) <= lim[rest]
+        gok &= _dist(q, p[rest].astype(np.float32).astype(np.float64) if out32 else p[rest]) <= lim
     gp, rawp = rest[gok], rest[~gok]
     gq = gq[gok]
     go = fallback.sort_order(gq)
     gp, gq = gp[go], gq[go]
 
-    # ---- ring order
-    if len(rp):
-        el = np.asarray(fr.el)
-        rank = np.empty(L, np.int64)
-        rank[np.argsort(-el, kind="stable")] = np.arange(L)
-        rk = rank[ring[rp]]
-        key = (rk << 44) | (c << 24) | np.clip(Y + (1 << 23), 0, (1 << 24) - 1)
-        o = np.argsort(key, kind="stable")
-        rp, c, R, X, Y, rk = rp[o], c[o], R[o], X[o], Y[o], rk[o]
-        counts = np.bincount(rk, minlength=L)
-    else:
-        counts = np.zeros(L, np.int64)
-    first = np.zeros(len(rp), bool)
-    first[(np.cumsum(counts) - counts)[counts > 0]] = True  # ring starts
-    dc = c - np.concatenate([[0], c[:-1]])
-    dc[first] = c[first]
+    # ---- column steps
+    nr = len(rp)
+    ends = np.cumsum(counts)
+    first = np.zeros(nr, bool)
+    first[(ends - counts)[counts > 0]] = True  # ring starts
+    dc = np.diff(c, prepend=0)
     pos_dc = dc[~first]
-    dtyp = int(median_int(pos_dc)) if len(pos_dc) else 1
-    dtyp = max(dtyp, 1)
+    dtyp = max(int(median_int(pos_dc)) if len(pos_dc) else 1, 1)
     treset = 4 * dtyp
 
     # ---- intensity (output order: ring, grid, raw)
-    order = np.concatenate([rp, gp, rawp])
     has_i = intensity is not None
     K = None
     if has_i:
+        order = np.concatenate([rp, gp, rawp])
         imode, iscale, ioff, K = inten.to_ints(np.asarray(intensity)[order] if n else np.zeros(0), intensity_bits)
-    nr = len(rp)
-    stream = core.encode(counts, dtyp, treset, c, R, X, Y, K[:nr] if has_i else None, K[nr:] if has_i else None)
+
+    # ---- ring segments, coded independently (in parallel with threads > 1)
+    seg = segments(counts, level)
+    cuts = np.concatenate([[0], ends])[seg]
+    jobs = []
+    for s in range(len(seg) - 1):
+        a, b = cuts[s], cuts[s + 1]
+        last = s == len(seg) - 2
+        jobs.append((counts[seg[s]:seg[s + 1]], c[a:b], R[a:b], X[a:b], Y[a:b],
+                     K[a:b] if has_i else None, K[nr:] if has_i and last else None))
+    streams = _run(lambda j: core.encode(j[0], dtyp, treset, *j[1:], level=level), jobs, threads)
 
     t_F = fallback.fit_tables(gq)
     enc = Encoder()
@@ -196,37 +209,116 @@ def encode(
     # ---- side section (zstd): laser table, fallback model tables
     side = bytearray()
     if L:
-        side += _pack_lasers(*lq, np.bincount(ring[rp], minlength=L))  # counts per laser, table order
+        side += _pack_lasers(*lq, counts[rank])  # counts per laser, table order
     for t in t_F:
         side += t.to_bytes()
     zside = zstandard.ZstdCompressor(level=19).compress(bytes(side))
 
     raw = p[rawp].astype("<f4" if out32 else "<f8").tobytes()
     flags = (1 if has_i else 0) | (0 if out32 else 2)
-    head = bytearray(MAGIC + bytes([VERSION, flags]))
-    for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(stream)):
+    head = bytearray(MAGIC + bytes([VERSION, flags, level]))
+    for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(streams)):
         head += write_varint(int(v))
+    for s, st in enumerate(streams):
+        head += write_varint(int(seg[s + 1] - seg[s])) + write_varint(len(st))
     tilt = fr.tilt if fr is not None else np.zeros(2)
     daz = fr.daz if fr is not None else 0.0
     head += _HEAD.pack(max_error, s_r, s_t, s_f, daz, float(tilt[0]), float(tilt[1]), *[float(v) for v in origin])
     if has_i:
         head += struct.pack("<Bdd", imode, iscale, ioff)
     head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K))
-    body = bytes(head) + zside + words + stream + raw
+    body = b"".join([bytes(head), zside, words, *streams, raw])
     blob = body + struct.pack("<I", zlib.crc32(body))
     stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L,
-             "intensity_lossy": bool(has_i and imode == inten.LOSSY)}
+             "intensity_lossy": bool(has_i and imode == inten.LOSSY), "level": level}
+    if refit and nr and (not fixed or level <= FIXED_TABLE_MAX):  # a first fit, or the fixed table failed
+        stats["table"] = refined_table(tab, fr.tilt, fr.daz)
     return blob, stats
+
+
+def check_level(level) -> int:
+    """The level as an int in 1..9, else a CodecError."""
+    if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or not 1 <= int(level) <= 9:
+        raise CodecError(f"--level must be an integer 1..9 for points (1 fastest, 9 smallest), got {level!r}")
+    return int(level)
+
+
+def segments(counts: np.ndarray, level: int) -> np.ndarray:
+    """Ring boundaries (coding order) of the level's independently coded segments: SEGMENTS[level]
+    runs of consecutive rings, cut where the running point count passes each equal share (no
+    empty segment; fewer segments when there are fewer rings)."""
+    L = len(counts)
+    k = min(SEGMENTS[level], max(L, 1))
+    if k <= 1 or L == 0:
+        return np.array([0, L], np.int64)
+    cum = np.cumsum(counts)
+    total = int(cum[-1])
+    cuts = [0]
+    for s in range(1, k):
+        j = int(np.searchsorted(cum, (total * s) // k, side="right")) + 1
+        cuts.append(min(max(j, cuts[-1] + 1), L - (k - s)))
+    cuts.append(L)
+    return np.array(cuts, np.int64)
+
+
+def _run(fn, jobs, threads: int):
+    if threads <= 1 or len(jobs) <= 1:
+        return [fn(j) for j in jobs]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(threads, len(jobs))) as ex:
+        return list(ex.map(fn, jobs))
+
+
+def head_tilt(table: LaserTable) -> np.ndarray:
+    """The first-order head tilt (a, b) of a table's tilt (roll, pitch): θ + a·cos φ + b·sin φ."""
+    if table.tilt is None:
+        return np.zeros(2)
+    roll, pitch = table.tilt
+    return np.array([np.radians(pitch), -np.radians(roll)]).astype(np.float32).astype(np.float64)
+
+
+def refined_table(tab: LaserTable, tilt, daz: float) -> LaserTable:
+    """The table a frame was coded with (refitted lasers, head tilt, measured azimuth step), for
+    the later frames of a stream to code against as it is (:data:`FIXED_TABLE_MAX`)."""
+    t = None if not np.any(tilt) else (float(-np.degrees(tilt[1])), float(np.degrees(tilt[0])))
+    return LaserTable(tab.elevations, tab.offsets, float(np.degrees(daz)), t, ordered=False)
+
+
+def _rings(p, table, ring_attr, phi, fixed: bool):
+    """(ring per point, table, head tilt (a, b), azimuth step in radians, refitted, tolerance):
+    with ``fixed``, the table as it is, rings from the cloud's ring ids or firing order when
+    they count its lasers, else by elevation; otherwise refitted to the cloud."""
+    if fixed and table is not None and len(table) >= 2:
+        tilt = head_tilt(table)
+        if np.all(np.abs(tilt) < 0.2):
+            daz = float(np.float32(np.radians(table.azimuth_step)))
+            given = valid_ring(ring_attr, len(p))
+            if given is None:
+                given = firing_rings(p, phi=phi)
+            if given is not None and int(given.max()) + 1 == len(table):
+                return given, table, tilt, daz, False, GIVEN_TOL
+            lk = path.Lookup(table.elevations, table.offset_array(), lookup_tolerance(table))
+            return lk.rings(p, tilt), table, tilt, daz, False, 0.0
+    ring, tab, tilt = assign(p, table, ring_attr, phi=phi)
+    if tab is None:
+        return ring, None, np.zeros(2), 0.0, False, 0.0
+    # fitted floats the header carries are rounded to float32: their last float64 bits
+    # differ between maths libraries, and the bitstream must not
+    tilt = np.asarray(tilt, np.float64).astype(np.float32).astype(np.float64)
+    daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step, phi))))
+    return ring, tab, tilt, daz, True, 0.0
 
 
 # =========================================================================== decoder
 
 
-def decode(blob: bytes) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    """(xyz N×3 float32 or float64, intensity float32 or None, info)."""
+def decode(blob: bytes, threads: int = 1) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """(xyz N×3 float32 or float64, intensity float32 or None, info); ``threads`` decodes the
+    ring segments in parallel."""
     try:
         with np.errstate(all="ignore"):
-            return _decode(bytes(blob))
+            return _decode(bytes(blob), threads)
     except (KeyboardInterrupt, SystemExit, MemoryError):
         raise
     except CodecError:
@@ -237,11 +329,11 @@ def decode(blob: bytes) -> tuple[np.ndarray, np.ndarray | None, dict]:
         raise CodecError(f"corrupt points payload ({type(exc).__name__})") from None
 
 
-def _decode(buf: bytes):
+def _decode(buf: bytes, threads: int = 1):
     if len(buf) < 9 or buf[:3] != MAGIC:
         raise CodingError("bad magic")
     ver = buf[3]
-    if ver not in (1, 2):
+    if ver not in (1, 2, 3):
         raise CodingError(f"unsupported version {ver}")
     if zlib.crc32(buf[:-4]) != struct.unpack_from("<I", buf, len(buf) - 4)[0]:
         raise CodingError("checksum mismatch")
@@ -250,14 +342,33 @@ def _decode(buf: bytes):
         raise CodingError("reserved flag bits set")
     has_i, out32 = bool(flags & 1), not flags & 2
     pos = 5
+    level = core.DEFAULT_LEVEL
+    if ver == 3:
+        level = buf[5]
+        if not 1 <= level <= 9:
+            raise CodingError(f"bad level {level}")
+        pos = 6
     vals = []
     for _ in range(9 if ver == 1 else 10):
         v, pos = read_varint(buf, pos, error=CodingError)
         vals.append(v)
     n, nr, ng, nraw, L, dtyp, treset, nside, nwords = vals[:9]
-    ncore = vals[9] if ver == 2 else 0
     if n > MAX_POINTS or nr + ng + nraw != n or L > 1024 or treset > 1 << 20:
         raise CodingError("inconsistent header")
+    seg_rings, seg_len = [L], [vals[9] if ver == 2 else 0]
+    if ver == 3:
+        nseg = vals[9]
+        if not 1 <= nseg <= max(L, 1) or nseg > 64:
+            raise CodingError("bad segment count")
+        seg_rings, seg_len = [], []
+        for _ in range(nseg):
+            a, pos = read_varint(buf, pos, error=CodingError)
+            b, pos = read_varint(buf, pos, error=CodingError)
+            seg_rings.append(a)
+            seg_len.append(b)
+        if sum(seg_rings) != L or (L and min(seg_rings) < 1):
+            raise CodingError("bad segments")
+    ncore = sum(seg_len)
     if pos + _HEAD.size > len(buf):
         raise CodingError("truncated header")
     e, s_r, s_t, s_f, daz, ta, tb, ox, oy, oz = _HEAD.unpack_from(buf, pos)
@@ -310,12 +421,8 @@ def _decode(buf: bytes):
             raise CodingError("trailing bytes in side section")
         if dtyp < 1 or treset < dtyp:
             raise CodingError("inconsistent header")
-        try:
-            c, R, X, Y, K, Kr = core.decode(stream, counts, dtyp, treset, has_i, ng + nraw)
-        except core.CoreError as exc:
-            raise CodingError(str(exc)) from None
-        if has_i:
-            K = np.concatenate([K, Kr])
+        c, R, X, Y, K = _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i, ng + nraw,
+                                         level, threads)
         gq = np.zeros((0, 3), np.int64)
         if ng:
             dec = Decoder(words)
@@ -346,10 +453,32 @@ def _decode(buf: bytes):
     out[nr + ng :] = raw
     if not np.isfinite(out).all():
         raise CodingError("decoded point not finite")
-    info = {"ring_coded": nr, "fallback": ng, "raw": nraw, "lasers": L, "max_error": e}
+    info = {"ring_coded": nr, "fallback": ng, "raw": nraw, "lasers": L, "max_error": e, "level": level}
     if nr:
         info["ring"] = np.concatenate([ringid, np.full(ng + nraw, -1)])
     return out, I, info
+
+
+def _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i, nrest, level, threads):
+    """(c, R, X, Y, K) of the ring segments (the last one also holds the other points' intensity)."""
+    jobs, a, p = [], 0, 0
+    for s, (k, m) in enumerate(zip(seg_rings, seg_len)):
+        last = s == len(seg_rings) - 1
+        jobs.append((stream[p:p + m], counts[a:a + k], nrest if last else 0))
+        a, p = a + k, p + m
+
+    def one(j):
+        try:
+            return core.decode(j[0], j[1], dtyp, treset, has_i, j[2], level=level)
+        except core.CoreError as exc:
+            raise CodingError(str(exc)) from None
+
+    parts = _run(one, jobs, threads)
+    cat = [np.concatenate([q[i] for q in parts]) if len(parts) > 1 else parts[0][i] for i in range(4)]
+    K = None
+    if has_i:
+        K = np.concatenate([q[4] for q in parts] + [parts[-1][5]])
+    return (*cat, K)
 
 
 def _decode_v1(side, sp, words, counts, dtyp, treset, ng, nraw, has_i):

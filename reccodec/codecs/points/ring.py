@@ -74,6 +74,14 @@ def _spacing(el: np.ndarray) -> np.ndarray:
     return np.maximum(neighbour_gaps(el), np.radians(0.05))
 
 
+def lookup_tolerance(table: LaserTable) -> np.ndarray:
+    """Per laser, how far (radians) a point may sit from the laser's elevation and still be coded
+    on its ring against a fixed table: three quarters of the gap to the nearest laser, at least
+    0.02 degrees (the refitted tables' threshold)."""
+    el = np.radians(np.asarray(table.elevations, dtype=np.float64))
+    return np.maximum(0.75 * _spacing(el), np.radians(0.02))
+
+
 GIVEN_TOL = np.radians(3.0)  # a given ring may stray this far from its laser's fitted elevation
 
 
@@ -116,7 +124,7 @@ def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations
     rxy = np.sqrt(x * x + y * y)
     with np.errstate(divide="ignore", invalid="ignore"):
         cphi, sphi = np.where(rxy > 0, x / rxy, 1.0), np.where(rxy > 0, y / rxy, 0.0)
-    given = _valid_ring(ring_attr, len(p))
+    given = valid_ring(ring_attr, len(p))
     if given is None:
         given = firing_rings(p, phi=phi)
     if given is not None:
@@ -214,7 +222,7 @@ def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
     return ring.astype(np.int64), _table(el, off, table.azimuth_step), tilt
 
 
-def _valid_ring(ring_attr, n: int):
+def valid_ring(ring_attr, n: int):
     """The ring field as int64 when it is usable (integers within 0..MAX_LASERS-1), else None."""
     if ring_attr is None:
         return None

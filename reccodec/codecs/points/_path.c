@@ -1,0 +1,209 @@
+/* The points encoder's per-point path before the entropy coder (path.py has the numpy reference):
+ *
+ * rpt_lookup:      ring of each point from a fixed laser table (slopes against mid-laser slopes);
+ * rpt_phases:      per ring, the circular mean of the azimuth on the column grid;
+ * rpt_ring_points: quantize every ring point (geometry.py's Frame), keep those within their
+ *                  error limit, and put them in coding order (ring rank, column, azimuth offset,
+ *                  input order) with a counting sort by ring and a radix sort within a ring.
+ * Called through ctypes.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <math.h>
+
+static inline double p_rint(double v) { /* round half to even; default rounding mode */
+    const double m = 6755399441055744.0; /* 1.5 * 2^52 */
+    return fabs(v) < 1e15 ? (v + m) - m : nearbyint(v);
+}
+static inline int64_t p_i64(double v) { return (int64_t)(v > 9.2e18 ? 9.2e18 : (v < -9.2e18 ? -9.2e18 : (v == v ? v : 0))); }
+
+static inline void p_sincos(double d, double *sn, double *cs) { /* |d| small: series; else libm */
+    double d2 = d * d;
+    if (d2 < 1e-4) {
+        *sn = d * (1 - d2 * (1.0 / 6) * (1 - d2 * (1.0 / 20) * (1 - d2 * (1.0 / 42))));
+        *cs = 1 - d2 * 0.5 * (1 - d2 * (1.0 / 12) * (1 - d2 * (1.0 / 30)));
+        return;
+    }
+    *sn = sin(d); *cs = cos(d);
+}
+static inline double p_atan(double num, double den) {
+    if (den > 0 && fabs(num) < 0.08 * den) {
+        double t = num / den, t2 = t * t;
+        return t * (1 - t2 * (1.0 / 3 - t2 * (1.0 / 5 - t2 * (1.0 / 7 - t2 * (1.0 / 9 - t2 * (1.0 / 11 - t2 * (1.0 / 13 - t2 * (1.0 / 15))))))));
+    }
+    return atan2(num, den);
+}
+
+/* count of asc[0..m) <= v (asc ascending), as numpy's searchsorted(asc, v, side="right") */
+static inline int64_t p_right(const double *asc, int64_t m, double v) {
+    int64_t lo = 0, hi = m;
+    while (lo < hi) { int64_t mid = (lo + hi) >> 1; if (asc[mid] <= v) lo = mid + 1; else hi = mid; }
+    return lo;
+}
+
+/* ring[i] = the table laser of point i or -1. Lasers by rank (decreasing elevation); masc the L-1
+ * slopes between neighbouring ranks, ascending (rank L-1 .. 0); orank, lo, hi per rank: the
+ * offset and the accepted slope interval; lid[rank] the table index. */
+void rpt_lookup(int64_t n, const double *p, double ta, double tb, int64_t L, const double *masc,
+                const double *orank, const double *lo, const double *hi, const int64_t *lid, int64_t *ring) {
+    for (int64_t i = 0; i < n; i++) {
+        double x = p[3 * i], y = p[3 * i + 1], z = p[3 * i + 2];
+        double rxy = sqrt(x * x + y * y);
+        ring[i] = -1;
+        if (!(rxy > 1e-3) || !(rxy < 1e30) || !(fabs(z) < 1e30)) continue;
+        double s = (ta * x + tb * y) / rxy;
+        double v = z / rxy - s;
+        int64_t k = (L - 1) - p_right(masc, L - 1, v);
+        v = (z - orank[k]) / rxy - s;
+        k = (L - 1) - p_right(masc, L - 1, v);
+        if (v >= lo[k] && v <= hi[k]) ring[i] = lid[k];
+    }
+}
+
+/* Per ring (table index), the grid phase from every 4th point: the circular mean of phi / daz. */
+void rpt_phases(int64_t n, const double *phi, const int64_t *ring, int64_t L, double daz, double *cs, double *sn) {
+    const double w = 2 * M_PI / daz;
+    memset(cs, 0, (size_t)L * sizeof(double));
+    memset(sn, 0, (size_t)L * sizeof(double));
+    for (int64_t i = 0; i < n; i += 4) {
+        int64_t k = ring[i] < 0 ? 0 : ring[i];
+        double a = phi[i] * w;
+        cs[k] += cos(a); sn[k] += sin(a);
+    }
+}
+
+static void radix_ring(uint64_t *key, int64_t *idx, uint64_t *tk, int64_t *ti, int64_t m, int bits) {
+    /* stable LSD radix sort of (key, idx) by key, 11 bits a pass */
+    for (int sh = 0; sh < bits; sh += 11) {
+        int64_t cnt[2049] = {0};
+        for (int64_t i = 0; i < m; i++) cnt[((key[i] >> sh) & 2047) + 1]++;
+        for (int b = 0; b < 2048; b++) cnt[b + 1] += cnt[b];
+        for (int64_t i = 0; i < m; i++) { int64_t d = cnt[(key[i] >> sh) & 2047]++; tk[d] = key[i]; ti[d] = idx[i]; }
+        memcpy(key, tk, (size_t)m * sizeof(uint64_t));
+        memcpy(idx, ti, (size_t)m * sizeof(int64_t));
+    }
+}
+
+/* Quantize the points with ring[i] >= 0 (table index), keep those whose error bound is within the
+ * limit (e minus float32 rounding room when out32) and, with tol > 0, whose elevation residual is
+ * within tol (|X|·s_t <= tol·ρ), and write them in coding order: rp (input
+ * index), c, R, X, Y; counts per rank. Returns the number kept, or -2 out of memory. */
+int64_t rpt_ring_points(int64_t n, const double *p, const double *phi, const int64_t *ring, int64_t L,
+                        const int64_t *rank, const double *el, const double *off, const double *phase,
+                        const double *cos_el, double ta, double tb, double s_r, double s_t, double daz, int64_t ncol,
+                        double e, int64_t out32, double tol, int64_t *rp, int64_t *c, int64_t *R, int64_t *X, int64_t *Y,
+                        int64_t *counts) {
+    const double two_pi = 2 * M_PI, tilt = hypot(ta, tb), isr = 1 / s_r, ist = 1 / s_t, idaz = 1 / daz;
+    const double slack_k = 2.0 * sqrt(3.0), lim64 = e * (1 - 1e-9);
+    double *sin_el = (double *)malloc((size_t)L * sizeof(double)), *ice = (double *)malloc((size_t)L * sizeof(double));
+    int64_t *qc = (int64_t *)malloc((size_t)(n ? n : 1) * 5 * sizeof(int64_t));
+    int64_t *start = (int64_t *)calloc((size_t)L + 1, sizeof(int64_t));
+    if (!sin_el || !ice || !qc || !start) { free(sin_el); free(ice); free(qc); free(start); return -2; }
+    for (int64_t k = 0; k < L; k++) { sin_el[k] = sin(el[k]); ice[k] = 1 / cos_el[k]; }
+    memset(counts, 0, (size_t)L * sizeof(int64_t));
+    int64_t m = 0; /* kept points, input order, in qc: idx, c, R, X, Y */
+    for (int64_t j = 0; j < n; j++) {
+        int64_t k = ring[j];
+        if (k < 0) continue;
+        double x = p[3 * j], y = p[3 * j + 1], z = p[3 * j + 2], zz = z - off[k];
+        double rxy2 = x * x + y * y, rxy = sqrt(rxy2), r = sqrt(rxy2 + zz * zz), irxy = 1 / rxy;
+        double cphi = x * irxy, sphi = y * irxy;
+        double Rq = p_rint(r * isr), rho = (Rq + 0.5) * s_r, irho = 1 / rho;
+        double u = phi[j] - phase[k] + daz / 2;
+        if (u < 0) u += two_pi;
+        if (u >= two_pi) u -= two_pi;
+        u -= daz / 2;
+        double cq = p_rint(u * idaz);
+        if (!(cq >= 0)) cq = 0;
+        if (cq > (double)(ncol - 1)) cq = (double)(ncol - 1);
+        double sy = rho * cos_el[k] * ist, du = u - cq * daz;
+        double Yq = p_rint(du * sy), dphi = du - Yq * s_t * irho * ice[k];
+        double sd, cd;
+        p_sincos(ta * cphi + tb * sphi, &sd, &cd);
+        double se = sin_el[k], ce = cos_el[k];
+        double sm = se * cd + ce * sd, cm = ce * cd - se * sd;
+        double dth = p_atan(zz * cm - rxy * sm, rxy * cm + zz * sm);
+        double Xq = p_rint(dth * rho * ist);
+        double eth = fabs(dth - Xq * s_t * irho) + tilt * fabs(dphi);
+        double rh = Rq * s_r, cth = r > 1e-300 ? rxy / r : 0, mm = cth + eth;
+        double err = sqrt((r - rh) * (r - rh) + r * rh * (eth * eth + cth * (mm < 1.0 ? mm : 1.0) * dphi * dphi));
+        double lim = lim64;
+        if (out32) {
+            double a = fabs(x), b = fabs(y), cz = fabs(z), mx = (a > b ? a : b);
+            mx = (mx > cz ? mx : cz) + e;
+            float f = (float)mx; /* its float32 spacing, 2^(exponent - 23) */
+            uint32_t fb;
+            memcpy(&fb, &f, 4);
+            uint64_t db = (uint64_t)((fb >> 23) & 255) + 1023 - 127 - 23;
+            double sp;
+            db <<= 52;
+            memcpy(&sp, &db, 8);
+            lim = e - slack_k * sp;
+        }
+        if (tol > 0 && fabs(Xq) * s_t > tol * rho) continue; /* too far from its laser */
+        int64_t Ri = p_i64(Rq), Xi = p_i64(Xq), Yi = p_i64(Yq);
+        const int64_t L31 = (int64_t)1 << 31;
+        if (!(err <= lim) || Ri >= L31 || Xi >= L31 || Xi <= -L31 || Yi >= L31 || Yi <= -L31) continue;
+        int64_t *q = qc + 5 * m++;
+        q[0] = j; q[1] = (int64_t)cq; q[2] = Ri; q[3] = Xi; q[4] = Yi;
+        counts[rank[k]]++;
+    }
+    /* counting sort by rank, then per ring by (column, clipped azimuth offset), stable */
+    for (int64_t k = 0; k < L; k++) start[k + 1] = start[k] + counts[k];
+    int64_t *pos = (int64_t *)malloc((size_t)(L ? L : 1) * sizeof(int64_t));
+    int64_t *ord = (int64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(int64_t));
+    uint64_t *key = (uint64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(uint64_t));
+    if (!pos || !ord || !key) { free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key); return -2; }
+    memcpy(pos, start, (size_t)L * sizeof(int64_t));
+    for (int64_t i = 0; i < m; i++) {
+        int64_t *q = qc + 5 * i, d = pos[rank[ring[q[0]]]]++;
+        int64_t yc = q[4] + ((int64_t)1 << 23);
+        yc = yc < 0 ? 0 : (yc > ((int64_t)1 << 24) - 1 ? ((int64_t)1 << 24) - 1 : yc);
+        key[d] = ((uint64_t)q[1] << 24) | (uint64_t)yc;
+        ord[d] = i;
+    }
+    int64_t *cc = NULL; /* column counts for the counting sort, ncol + 1 */
+    for (int64_t k = 0; k < L; k++) {
+        int64_t a = start[k], b = start[k + 1], sorted = 1;
+        for (int64_t i = a + 1; i < b && sorted; i++) sorted = key[i - 1] <= key[i];
+        if (sorted) continue;
+        if (ncol <= 4 * (b - a) + 65536) {
+            /* stable counting sort by column, then insertion sort of equal columns by the full key */
+            if (!cc && !(cc = (int64_t *)malloc((size_t)(ncol + 1) * sizeof(int64_t)))) { m = -2; break; }
+            memset(cc, 0, (size_t)(ncol + 1) * sizeof(int64_t));
+            for (int64_t i = a; i < b; i++) cc[(key[i] >> 24) + 1]++;
+            for (int64_t v = 0; v < ncol; v++) cc[v + 1] += cc[v];
+            uint64_t *tk = key + m;
+            int64_t *ti = ord + m;
+            for (int64_t i = a; i < b; i++) { int64_t d = cc[key[i] >> 24]++; tk[d] = key[i]; ti[d] = ord[i]; }
+            for (int64_t i = 1; i < b - a; i++) {
+                uint64_t kv = tk[i];
+                int64_t ov = ti[i], j = i;
+                while (j > 0 && tk[j - 1] > kv) { tk[j] = tk[j - 1]; ti[j] = ti[j - 1]; j--; }
+                tk[j] = kv; ti[j] = ov;
+            }
+            memcpy(key + a, tk, (size_t)(b - a) * sizeof(uint64_t));
+            memcpy(ord + a, ti, (size_t)(b - a) * sizeof(int64_t));
+        } else {
+            uint64_t mx = 0;
+            for (int64_t i = a; i < b; i++) mx = key[i] > mx ? key[i] : mx;
+            int bits = 64 - __builtin_clzll(mx | 1);
+            radix_ring(key + a, ord + a, key + m, ord + m, b - a, bits);
+        }
+    }
+    free(cc);
+    if (m < 0) { free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key); return m; }
+    for (int64_t d = 0; d < m; d++) {
+        int64_t *q = qc + 5 * ord[d];
+        rp[d] = q[0]; c[d] = q[1]; R[d] = q[2]; X[d] = q[3]; Y[d] = q[4];
+    }
+    free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key);
+    return m;
+}
+
+/* A Python extension module only so that setuptools builds and installs it; ctypes calls the functions above. */
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_path", "points encoder path (ctypes)", -1, NULL};
+PyMODINIT_FUNC PyInit__path(void) { return PyModule_Create(&moddef); }

@@ -1,0 +1,136 @@
+"""The encoder's per-point path before the entropy coder: ring lookup, grid phases, quantization
+and coding order (``_path.c``, a compiled library; the numpy functions here are its reference
+and give the same integers).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+
+import numpy as np
+
+from .geometry import Frame
+
+
+def _load():
+    try:
+        spec = importlib.util.find_spec("reccodec.codecs.points._path")
+        if spec is None or not spec.origin:
+            return None
+        lib = ctypes.CDLL(spec.origin)
+        P, I, D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+        lib.rpt_lookup.argtypes = [I, P, D, D, I, P, P, P, P, P, P]
+        lib.rpt_lookup.restype = None
+        lib.rpt_phases.argtypes = [I, P, P, I, D, P, P]
+        lib.rpt_phases.restype = None
+        lib.rpt_ring_points.argtypes = [I, P, P, P, I, P, P, P, P, P, D, D, D, D, D, I, D, I, D, P, P, P, P, P, P]
+        lib.rpt_ring_points.restype = I
+    except (OSError, ImportError, AttributeError):
+        return None
+    return lib
+
+
+_LIB = _load()
+
+
+def compiled() -> bool:
+    return _LIB is not None
+
+
+def _p(a):
+    return a.ctypes.data
+
+
+def _f64(a):
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _i64(a):
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+class Lookup:
+    """A fixed table's ring lookup: lasers by rank (decreasing elevation), the slopes halfway
+    between neighbours, and per laser the accepted slope interval (``tol`` radians about it)."""
+
+    def __init__(self, el_deg, off, tol):
+        el = np.radians(np.asarray(el_deg, np.float64))
+        self.L = len(el)
+        self.lid = np.argsort(-el, kind="stable").astype(np.int64)
+        er = el[self.lid]
+        self.orank = np.asarray(off, np.float64)[self.lid].copy()
+        self.masc = np.ascontiguousarray(np.tan(0.5 * (er[1:] + er[:-1]))[::-1])
+        t = np.asarray(tol, np.float64)[self.lid]
+        self.lo, self.hi = np.tan(er - t), np.tan(er + t)
+
+    def rings(self, p: np.ndarray, tilt=(0.0, 0.0), python: bool = False) -> np.ndarray:
+        """Table index of every point of ``p`` (N×3 float64), -1 off every laser."""
+        p = _f64(p)
+        ta, tb = float(tilt[0]), float(tilt[1])
+        if _LIB is not None and not python:
+            out = np.empty(len(p), np.int64)
+            _LIB.rpt_lookup(len(p), _p(p), ta, tb, self.L, _p(self.masc), _p(self.orank), _p(self.lo), _p(self.hi),
+                            _p(self.lid), _p(out))
+            return out
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        with np.errstate(all="ignore"):
+            rxy = np.sqrt(x * x + y * y)
+            good = (rxy > 1e-3) & (rxy < 1e30) & (np.abs(z) < 1e30)
+            rxy = np.where(good, rxy, 1.0)
+            s = (ta * x + tb * y) / rxy
+            v = z / rxy - s
+            k = (self.L - 1) - np.searchsorted(self.masc, v, side="right")
+            v = (z - self.orank[k]) / rxy - s
+            k = (self.L - 1) - np.searchsorted(self.masc, v, side="right")
+            ok = good & (v >= self.lo[k]) & (v <= self.hi[k])
+        return np.where(ok, self.lid[k], -1).astype(np.int64)
+
+
+def phase_sums(phi: np.ndarray, ring: np.ndarray, L: int, daz: float, python: bool = False):
+    """Per ring (ring -1 counts as ring 0), the sums of cos and sin of phi·2π/daz over every 4th point."""
+    phi, ring = _f64(phi), _i64(ring)
+    if _LIB is not None and not python:
+        cs, sn = np.empty(L), np.empty(L)
+        _LIB.rpt_phases(len(phi), _p(phi), _p(ring), L, float(daz), _p(cs), _p(sn))
+        return cs, sn
+    a = phi[::4] * (2 * np.pi / daz)
+    r = np.maximum(ring[::4], 0)
+    return np.bincount(r, weights=np.cos(a), minlength=L), np.bincount(r, weights=np.sin(a), minlength=L)
+
+
+def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarray, fr: Frame, e: float,
+                out32: bool, slack=None, tol: float = 0.0, python: bool = False):
+    """The ring-coded points in coding order: (rp input index, c, R, X, Y, counts per rank).
+
+    A point of ring ``ring[i] >= 0`` is kept when its error bound is within ``e`` (less the
+    float32 rounding room ``slack`` when the output is float32), its integers fit 31 bits and,
+    with ``tol`` > 0, its elevation residual is within ``tol`` radians (|X|·s_t ≤ tol·ρ); the
+    order is rank (``rank[ring]``), column, azimuth offset, input order.
+    """
+    p, phi, ring, rank = _f64(p), _f64(phi), _i64(ring), _i64(rank)
+    L = len(rank)
+    if _LIB is not None and not python:
+        n = len(p)
+        rp, c, R, X, Y = (np.empty(n, np.int64) for _ in range(5))
+        counts = np.empty(max(L, 1), np.int64)
+        consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
+        m = _LIB.rpt_ring_points(n, _p(p), _p(phi), _p(ring), L, _p(rank), *map(_p, consts), float(fr.tilt[0]),
+                                 float(fr.tilt[1]), fr.s_r, fr.s_t, fr.daz, fr.ncol, float(e), int(out32),
+                                 float(tol), _p(rp), _p(c), _p(R), _p(X), _p(Y), _p(counts))
+        if m < 0:
+            raise MemoryError("points encoder")
+        return rp[:m], c[:m], R[:m], X[:m], Y[:m], counts[:L]
+    idx = np.flatnonzero(ring >= 0)
+    c, R, X, Y, err = fr.quantize(p[idx], ring[idx])
+    lim = e - slack[idx] if out32 else np.full(len(idx), e * (1 - 1e-9))
+    lim31 = 1 << 31
+    ok = (R < lim31) & (np.abs(X) < lim31) & (np.abs(Y) < lim31) & (err <= lim)
+    if tol > 0:
+        ok &= np.abs(X) * fr.s_t <= tol * ((R + 0.5) * fr.s_r)
+    keep = np.flatnonzero(ok)
+    idx, c, R, X, Y = idx[keep], c[keep], R[keep], X[keep], Y[keep]
+    rk = rank[ring[idx]]
+    key = (rk << 44) | (c << 24) | np.clip(Y + (1 << 23), 0, (1 << 24) - 1)
+    o = np.argsort(key, kind="stable")
+    return idx[o], c[o], R[o], X[o], Y[o], np.bincount(rk, minlength=L)[:L]
