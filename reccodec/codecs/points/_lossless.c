@@ -169,6 +169,7 @@ static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t K, int64_t 
     Model *m1 = M, *m2 = M + NCTX, *mz = M + 2 * NCTX;
     int c1 = 0;
     for (int64_t i = 0; i < n; i++) {
+        if (d && d->pos > d->len) { free(M); return -1; } /* past the end: a valid stream ends exactly there */
         uint32_t *q = xyz + 3 * i;
         int64_t A = 0, B = 0, Z = 0, j = i >= K ? i - K : i - 1; /* the reference point */
         if (j >= 0) { A = ord_fix(bits_ord(xyz[3 * j])); B = ord_fix(bits_ord(xyz[3 * j + 1])); Z = ord_fix(bits_ord(xyz[3 * j + 2])); }
@@ -199,6 +200,7 @@ static int64_t ints(Enc *e, Dec *d, int64_t n, int64_t *s, int w, int pred) {
     uint64_t mask = w >= 64 ? ~(uint64_t)0 : (((uint64_t)1 << w) - 1), p1 = 0, p2 = 0;
     int sh = 64 - w, ctx = 0;
     for (int64_t i = 0; i < n; i++) {
+        if (d && d->pos > d->len) { free(M); return -1; }
         uint64_t p = pred == 0 ? 0 : (pred == 1 ? p1 : 2 * p1 - p2);
         int64_t r = 0;
         if (e) r = (int64_t)((((uint64_t)s[i] - p) & mask) << sh) >> sh;
@@ -212,7 +214,7 @@ static int64_t ints(Enc *e, Dec *d, int64_t n, int64_t *s, int w, int pred) {
 
 /* ------------------------------------------------------------------ entry points */
 /* Encoders return the number of bytes written, -3 when cap is too small, -2 out of memory;
- * decoders the number of bytes consumed, -2 out of memory. */
+ * decoders the number of bytes consumed, -1 when they read past the end, -2 out of memory. */
 static int64_t finish(Enc *e, int64_t rc) {
     if (rc) return rc;
     for (int k = 0; k < 5; k++) shift_low(e);

@@ -40,7 +40,10 @@ NCTX = 33  # xyz contexts: bit lengths 0..32 of a residual
 LIM62 = 1 << 62
 RAW, PLANES, INTS, PALETTE = 0, 1, 2, 3
 XYZ_MODEL, XYZ_COLUMNS = 0, 1
-VALUES_PER_BYTE = 8192  # above the best ratio the range coder can reach (about 0.0015 bits a value)
+# Above the best ratios the range coder can reach: a decision costs at least 0.00156 bits, a value
+# takes one decision, a point three.
+VALUES_PER_BYTE, POINTS_PER_BYTE = 8192, 2048
+ZSTD_RATIO = 65536  # above zstd's best (a 128 kB block as 4 bytes)
 MAX_VALUES = 1 << 36
 MAX_FIELDS = 4096
 INT_KINDS = "biumM"  # mapped to integers; floats of 2, 4 and 8 bytes too
@@ -231,6 +234,8 @@ def _py_xyz(o: list, K: int, C: int, S: int, buf: bytes | None = None):
     c1 = 0
     ox, oy, oz = o
     for i in range(len(ox)):
+        if not rc.enc and rc.pos > len(buf):
+            return -1
         j = i - K if i >= K else i - 1
         A, B, Z = (_ord_fix(ox[j]), _ord_fix(oy[j]), _ord_fix(oz[j])) if j >= 0 else (0, 0, 0)
         RA = _clamp62((C * A - S * B) >> 30)
@@ -261,6 +266,8 @@ def _py_ints(s: list, w: int, pred: int, buf: bytes | None = None):
     rc = _Coder(65, buf)
     p1 = p2 = ctx = 0
     for i in range(len(s)):
+        if not rc.enc and rc.pos > len(buf):
+            return -1
         p = 0 if pred == 0 else (p1 if pred == 1 else 2 * p1 - p2)
         r, ctx = rc.res(ctx, _wrap(s[i] - p, w) if rc.enc else 0)
         if not rc.enc:
@@ -284,12 +291,14 @@ def _run_encode(fn, n_values: int, args: list) -> bytes:
 def _check_consumed(n: int, length: int):
     if n == -2:
         raise MemoryError("lossless coder")
+    if n == -1:
+        raise LosslessError("coded stream ends early")
     if n != length:
         raise LosslessError("coded stream length does not match")
 
 
-def _check_count(count: int, length: int):
-    if count > VALUES_PER_BYTE * length:
+def _check_count(count: int, length: int, per_byte: int = VALUES_PER_BYTE):
+    if count > per_byte * length:
         raise LosslessError("more values than the coded stream can hold")
 
 
@@ -305,7 +314,7 @@ def xyz_encode(xyz: np.ndarray, K: int, C: int, S: int, python: bool = False) ->
 
 def xyz_decode(buf: bytes, n: int, K: int, C: int, S: int, python: bool = False) -> np.ndarray:
     """The float32 points (n × 3) of an :func:`xyz_encode` stream."""
-    _check_count(n, len(buf))
+    _check_count(n, len(buf), POINTS_PER_BYTE)
     if _LIB is None or python:
         o = [[0] * n for _ in range(3)]
         _check_consumed(_py_xyz(o, K, C, S, buf), len(buf))
@@ -421,17 +430,23 @@ def _planes(a: np.ndarray, level: int) -> bytes:
     return zstandard.ZstdCompressor(level=level).compress(np.ascontiguousarray(b.T).tobytes())
 
 
+def _step_bits(d: np.ndarray) -> np.ndarray:
+    """Bit lengths of the integers (exact in float64) ``d``, summed over the first axis."""
+    e = (np.abs(d).view(np.int64) >> 52) - 1022  # zeros at -1022
+    return np.maximum(e, 0).sum(axis=0)
+
+
 def residual_bits(s: np.ndarray, w: int, pred: int) -> int:
-    """About the bits the residuals of predictor ``pred`` take: their summed bit lengths (exact
-    for values below 2^53; the same on every machine)."""
-    p = np.zeros_like(s)
+    """About the bits the residuals of predictor ``pred`` take: their summed bit lengths (from
+    their float64 exponents: exact below 2^53, the same on every machine)."""
+    r = s.copy()
     if pred and len(s) > 1:
-        p[1:] = s[:-1]
-        if pred == 2:
-            p[2:] = 2 * s[1:-1] - s[:-2]
-    sh = np.int64(64 - w)
-    r = ((s - p) << sh) >> sh
-    return int(np.frexp(np.abs(r.astype(np.float64)))[1].sum(dtype=np.int64) + np.count_nonzero(r))
+        r[1:] -= s[:-1]
+        if pred == 2 and len(s) > 2:
+            r[2:] -= s[1:-1] - s[:-2]
+    if w < 64:
+        r = (r << np.int64(64 - w)) >> np.int64(64 - w)
+    return int(_step_bits(r.astype(np.float64)))
 
 
 def _best_pred(s: np.ndarray, w: int) -> tuple[int, int]:
@@ -494,8 +509,10 @@ def decode_column(r: _Reader, dt: np.dtype, count: int, python: bool = False) ->
         return np.frombuffer(b, dt).copy()
     if mode == PLANES:
         z = r.block()
+        if size > ZSTD_RATIO * len(z) + 4096:
+            raise LosslessError("more bytes than the zstd column can hold")
         try:
-            b = zstandard.ZstdDecompressor().decompressobj().decompress(z)
+            b = zstandard.ZstdDecompressor().stream_reader(z).read(size + 1)
         except zstandard.ZstdError as exc:
             raise LosslessError(f"bad zstd column: {exc}") from None
         if len(b) != size:
@@ -524,12 +541,6 @@ def decode_column(r: _Reader, dt: np.dtype, count: int, python: bool = False) ->
 
 # --------------------------------------------------------------------------- xyz
 MAX_LAG = 256  # the most lasers a column-by-column file may have
-
-
-def _step_bits(d: np.ndarray) -> np.ndarray:
-    """Bit lengths of the integers (exact in float64) ``d``, summed over the first axis."""
-    e = (np.abs(d).view(np.int64) >> 52) - 1022  # zeros at -1022
-    return np.maximum(e, 0).sum(axis=0)
 
 
 def lag(xyz: np.ndarray) -> int:
