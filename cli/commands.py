@@ -35,6 +35,22 @@ def _common(fn):
     return fn
 
 
+def _level_flags(fn):
+    """-1 … -9, as zstd's: the points codec's level (the same as --level N)."""
+    for k in range(9, 0, -1):
+        fn = click.option(f"-{k}", f"level_{k}", is_flag=True, hidden=k != 1,
+                          help="-1 (fastest) … -9 (smallest): points level, as --level N." if k == 1 else None)(fn)
+    return fn
+
+
+def _merge_level_flags(kw: dict) -> None:
+    picked = [k for k in range(1, 10) if kw.pop(f"level_{k}")]
+    if len(picked) > 1 or (picked and kw.get("level") is not None and kw["level"] != picked[0]):
+        raise click.UsageError("give one level: -1 … -9 or --level N")
+    if picked:
+        kw["level"] = picked[0]
+
+
 # --------------------------------------------------------------------------- compress
 @click.command("compress")
 @click.argument("files", nargs=-1, required=True)
@@ -46,7 +62,8 @@ def _common(fn):
 @click.option("--max-error", type=float, default=None, help="range: max range error; points: max point error, Euclidean (metres, default 0.01).")
 @click.option("--intensity-bits", type=int, default=None, help="points: keep intensity at N bits (lossy; default lossless).")
 @click.option("--no-intensity", is_flag=True, help="points: leave intensity out.")
-@click.option("--level", type=int, default=None, help="range: coder effort 0..9 (default 3); recnet --latent-bits: zstd level 1..22.")
+@click.option("--level", type=int, default=None, help="points: 1 (fastest) .. 9 (smallest), default 5; range: coder "
+              "effort 0..9 (default 3); recnet --latent-bits: zstd level 1..22.")
 @click.option("--latent-bits", type=click.Choice(["16", "8", "6", "4"]), default=None, help="recnet: pack the latent as float16 or per-channel integers + zstd instead of the prior.")
 @click.option("--rate", type=click.Choice(["1", "2", "3", "4", "5"]), default=None, help="recnet: latent prior rate, 1 (smallest) to 5 (default 3).")
 @click.option("--model", "model_id", default=None, metavar="ID",
@@ -62,13 +79,15 @@ def _common(fn):
 @click.option("--archive", "as_archive", is_flag=True, help="Pack several input files into one archive (-o FILE.rec).")
 @click.option("--poses", default=None, help="Archive: KITTI poses file (overrides a KITTI layout's own poses).")
 @click.option("--calib", default=None, help="Archive: calib.txt with Tr for --poses ('identity': poses are sensor poses).")
-@click.option("-T", "--threads", type=int, default=1, show_default=True, help="Archive: worker processes (0: all cores).")
+@click.option("-T", "--threads", type=int, default=1, show_default=True,
+              help="Archive: worker processes (0: all cores); one file: threads for one cloud (the same bytes for any -T).")
 @click.option("--engine", type=click.Choice(["local", "dask"]), default="local", show_default=True, help="Archive: process pool or Dask cluster.")
 @click.option("--scheduler", default=None, help="Archive, --engine dask: scheduler address (default: a LocalCluster).")
 @click.option("--resume", is_flag=True, help="Archive: continue the partial OUTPUT.part of an interrupted run.")
 @click.option("--topic", default=None, help="Bag: the PointCloud2 topic (needed when the bag has several; bag to bag: only this one, default all).")
 @click.option("--pose-topic", default=None, help="Bag: poses from this nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped or tf topic.")
 @click.option("--frames", "tf_frames", default=None, help="Bag: the tf transform to use as pose, parent:child (topic /tf by default).")
+@_level_flags
 @_common
 def compress_cmd(files, quiet, verbose, **kw):
     """Compress point files (.bin .pcd .ply .npy .las) into .rec files.
@@ -82,6 +101,7 @@ def compress_cmd(files, quiet, verbose, **kw):
     from reccodec.formats import format_for_path
 
     run = Run(quiet, verbose)
+    _merge_level_flags(kw)
     opts = compress_options(kw)
     job = CompressJob(**kw)
     if job.keep and job.remove:
@@ -129,9 +149,14 @@ def compress_cmd(files, quiet, verbose, **kw):
 
         guard(run, job.output, compress_archive, run, files, opts, job, wanted)
         run.exit()
-    if job.as_archive or job.poses or job.calib or job.resume or job.scheduler or job.engine != "local" or job.threads != 1:
-        raise click.UsageError("--archive, --poses, --calib, -T, --engine, --scheduler and --resume make an archive: "
+    if job.as_archive or job.poses or job.calib or job.resume or job.scheduler or job.engine != "local":
+        raise click.UsageError("--archive, --poses, --calib, --engine, --scheduler and --resume make an archive: "
                                "give -o FILE.rec and a directory (-r) or --archive")
+    if job.threads < 0:
+        raise click.UsageError("-T/--threads must be >= 0")
+    from reccodec.threads import set_codec_threads
+
+    set_codec_threads(job.threads or os.cpu_count() or 1)
     inputs = expand_inputs(files, job.recursive, wanted, run)
     if (job.output or job.to_stdout) and len(inputs) > 1:
         raise click.UsageError("-o/--output and -c/--stdout take a single input file (--archive packs them into one .rec)")

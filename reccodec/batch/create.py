@@ -64,8 +64,24 @@ def resolve_sensor(items: Iterable, cfg: EncodeConfig) -> dict:
         if ok.any():
             s = get_sensor("auto", points=cloud.xyz[ok], ring=None if ring is None else ring[ok])
             cfg.fitted_share = ring_share(s, cloud.xyz[ok])
+            _fixed_table(cfg, cloud.xyz[ok], s, None if ring is None else ring[ok])
             return s.to_dict()
     return get_sensor("kitti-hdl64").to_dict()
+
+
+def _fixed_table(cfg: EncodeConfig, xyz, sensor, ring) -> None:
+    """At the ``points`` levels that code against a fixed table, the table refitted on the first
+    scan goes into ``cfg.options`` for every frame (workers and ``-T`` alike)."""
+    from ..codecs.points import DEFAULT_LEVEL, FIXED_TABLE_MAX, fit_table, table_for
+
+    opts = cfg.options
+    level = opts.get("level") or DEFAULT_LEVEL
+    if cfg.codec not in ("points", "auto") or opts.get("table") is not None or not isinstance(level, int) \
+            or level > FIXED_TABLE_MAX or any(opts.get(k) is not None for k in ("rate", "latent_bits", "model")):
+        return
+    t = fit_table(xyz, table_for(xyz, sensor), ring)
+    if t is not None:
+        cfg.options = dict(opts, table=t)
 
 
 def peek_sensor(items: Iterator, cfg: EncodeConfig) -> tuple[dict, Iterator]:

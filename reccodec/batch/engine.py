@@ -45,6 +45,11 @@ class EncodeConfig:
                                      **{k: v for k, v in self.options.items() if v is not None})
 
 
+def without_table(options: dict) -> dict:
+    """Codec options less a laser table fitted on the stream's first scan (the sensor changed)."""
+    return {k: v for k, v in options.items() if k != "table"}
+
+
 _WORKER_LOCK = threading.Lock()
 _WORKER_READY: set = set()
 
@@ -96,7 +101,7 @@ def _encode_checked(item, cfg: EncodeConfig) -> tuple[bytes, dict, list[str], tu
                 d = own.to_dict()
                 refit = (d, ring_share(own, cloud.xyz))
                 if d != cfg.sensor:
-                    cfg = replace(cfg, sensor=d)
+                    cfg = replace(cfg, sensor=d, options=without_table(cfg.options))
     single, info = encode_frame(cloud, cfg.compress_options(), source=source, meta=meta)
     frame, _ = container.unpack_frame(single)
     data = container.pack_frame(frame.header, frame.payload, FLAG_ARCHIVE_MEMBER)
@@ -131,7 +136,8 @@ class SensorTrack:
         data, entry, notes, refit = res
         if refit is not None:
             changed = refit[0] != self.cfg.sensor
-            self.cfg = replace(self.cfg, sensor=refit[0], fitted_share=refit[1])
+            self.cfg = replace(self.cfg, sensor=refit[0], fitted_share=refit[1],
+                               options=without_table(self.cfg.options) if changed else self.cfg.options)
             if changed:
                 self.refits.append({"frame": self.frame, "sensor": refit[0].get("name")})
                 if self.report is not None:
@@ -163,7 +169,8 @@ def _encode_batch(items: list[Item], cfg: EncodeConfig) -> list:
         r = _encode_safe(it, cfg)
         out.append((r, cfg))
         if not isinstance(r, str) and r[3] is not None:
-            cfg = replace(cfg, sensor=r[3][0], fitted_share=r[3][1])
+            opts = without_table(cfg.options) if r[3][0] != cfg.sensor else cfg.options
+            cfg = replace(cfg, sensor=r[3][0], fitted_share=r[3][1], options=opts)
     return out
 
 

@@ -26,10 +26,11 @@ from ...sensor import LaserTable, Sensor
 from .. import register_codec
 from ..base import Codec
 from ...threads import codec_threads
-from .payload import DEFAULT_LEVEL, check_level, decode as decode_payload, encode as encode_payload
+from .payload import DEFAULT_LEVEL, FIXED_TABLE_MAX, check_level, decode as decode_payload, encode as encode_payload, fit_table
 from .ring import table_for
 
-__all__ = ["PointsCodec", "table_for", "DEFAULT_MAX_ERROR", "MAX_ERROR_LIMIT", "DEFAULT_LEVEL"]
+__all__ = ["PointsCodec", "table_for", "fit_table", "DEFAULT_MAX_ERROR", "MAX_ERROR_LIMIT", "DEFAULT_LEVEL",
+           "FIXED_TABLE_MAX"]
 
 DEFAULT_MAX_ERROR = 0.01
 MAX_ERROR_LIMIT = 10.0  # metres; coarser bounds are not a point cloud any more

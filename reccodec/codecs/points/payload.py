@@ -285,6 +285,19 @@ def refined_table(tab: LaserTable, tilt, daz: float) -> LaserTable:
     return LaserTable(tab.elevations, tab.offsets, float(np.degrees(daz)), t, ordered=False)
 
 
+def fit_table(xyz: np.ndarray, table: LaserTable | None, ring_attr=None) -> LaserTable | None:
+    """The table the codec refits to a cloud (lasers, head tilt, measured azimuth step), for a
+    stream's later frames to code against as it is at levels up to FIXED_TABLE_MAX; None when
+    no laser fits."""
+    p = np.asarray(xyz, dtype=np.float64)[:, :3]
+    if len(p) < 16:
+        return None
+    ring, tab, tilt, daz, _, _ = _rings(p, table, ring_attr, np.arctan2(p[:, 1], p[:, 0]), False)
+    if tab is None or not np.any(ring >= 0):
+        return None
+    return refined_table(tab, tilt, daz)
+
+
 def _rings(p, table, ring_attr, phi, fixed: bool):
     """(ring per point, table, head tilt (a, b), azimuth step in radians, refitted, tolerance):
     with ``fixed``, the table as it is, rings from the cloud's ring ids or firing order when
