@@ -222,8 +222,11 @@ static int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const int64_t
     return 0;
 }
 
-/* One routine for both directions: enc != NULL encodes the given arrays, else decodes into them. */
-static int64_t run(Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset,
+#include "_rans_cm.h"
+
+/* One routine for both directions: enc != NULL encodes the given arrays, else decodes into them.
+ * lv 5, or 6-9 for intensity_cm. */
+static int64_t run(int lv, Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset,
                    int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest) {
     Models M;
     if (alloc_models(&M)) return -2;
@@ -263,7 +266,7 @@ static int64_t run(Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t
         if (n) { pstart = start; pend = end; }
         start = end;
     }
-    if (!rc && K) rc = intensity(enc, dec, &M, L, counts, K, gcls);
+    if (!rc && K) rc = lv >= 6 ? intensity_cm(enc, dec, lv, L, counts, K, gcls, R, c) : intensity(enc, dec, &M, L, counts, K, gcls);
     free(gcls);
     if (!rc && Krest) {
         int64_t prev = 0, pd = 0;
@@ -279,24 +282,33 @@ static int64_t run(Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t
 
 #include "_rans.h"
 
-/* Returns the number of bytes written, -3 when cap is too small, -2 out of memory. */
-int64_t rpt_encode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
-                   int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
+static int64_t encode_ac(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
+                         int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
     Enc e = {0, 0xFFFFFFFFu, 0, 1, out, 0, cap, 0};
-    int64_t rc = run(&e, NULL, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
+    int64_t rc = run(lv, &e, NULL, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
     if (rc) return rc;
     for (int k = 0; k < 5; k++) shift_low(&e);
     return e.over ? -3 : e.pos;
+}
+static int64_t decode_ac(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
+                         int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
+    Dec d = {0, 0xFFFFFFFFu, in, 0, len};
+    for (int k = 0; k < 5; k++) d.code = (d.code << 8) | get_byte(&d);
+    int64_t rc = run(lv, NULL, &d, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
+    if (rc) return rc;
+    return d.pos;
+}
+
+/* Returns the number of bytes written, -3 when cap is too small, -2 out of memory. */
+int64_t rpt_encode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
+                   int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
+    return encode_ac(5, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
 }
 
 /* Returns the number of bytes consumed, -1 for a malformed stream, -2 out of memory. */
 int64_t rpt_decode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
                    int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
-    Dec d = {0, 0xFFFFFFFFu, in, 0, len};
-    for (int k = 0; k < 5; k++) d.code = (d.code << 8) | get_byte(&d);
-    int64_t rc = run(NULL, &d, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
-    if (rc) return rc;
-    return d.pos;
+    return decode_ac(5, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
 }
 
 /* rpt_encode / rpt_decode at a level 1..9 (5: the two above); -4 for a level out of range. */
@@ -304,14 +316,14 @@ int64_t rpt_encode_level(int64_t level, int64_t L, const int64_t *counts, int64_
                          int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out,
                          int64_t cap) {
     if (level >= 1 && level <= 4) return rs_encode((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
-    if (level >= 5 && level <= 9) return rpt_encode(L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
+    if (level >= 5 && level <= 9) return encode_ac((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
     return -4;
 }
 int64_t rpt_decode_level(int64_t level, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
                          int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest,
                          const uint8_t *in, int64_t len) {
     if (level >= 1 && level <= 4) return rs_decode((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
-    if (level >= 5 && level <= 9) return rpt_decode(L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
+    if (level >= 5 && level <= 9) return decode_ac((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
     return -4;
 }
 

@@ -190,7 +190,7 @@ def lg(v: int) -> int:
     return (abs(v) + 1).bit_length() - 1
 
 
-class _Enc:
+class RangeEncoder:
     def __init__(self):
         self.low, self.range, self.cache, self.csize = 0, 0xFFFFFFFF, 0, 1
         self.out = bytearray()
@@ -215,7 +215,7 @@ class _Enc:
         return bytes(self.out)
 
 
-class _Dec:
+class RangeDecoder:
     def __init__(self, buf: bytes):
         self.buf, self.pos, self.range, self.code = buf, 0, 0xFFFFFFFF, 0
         for _ in range(5):
@@ -227,10 +227,10 @@ class _Dec:
         return self.buf[p] if p < len(self.buf) else 0
 
 
-class _Coder:
+class BitCoder:
     """Bit and integer coding over flat probability arrays (model k's bits at k·NBITS)."""
 
-    def __init__(self, enc: _Enc | None, dec: _Dec | None, nmodels: int):
+    def __init__(self, enc: RangeEncoder | None, dec: RangeDecoder | None, nmodels: int):
         self.e, self.d = enc, dec
         self.pa = [HALF] * (nmodels * NBITS)
         self.pb = [HALF] * (nmodels * NBITS)
@@ -401,12 +401,13 @@ def _py_intensity(cd, counts, Kl, g, oI):
         start += n
 
 
-def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
-    """The reference: mirrors ``run`` in _core.c. Encodes from, or decodes into, the arrays."""
+def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b"", level=5):
+    """The reference: mirrors ``run`` in _core.c. Encodes from, or decodes into, the arrays; level 5,
+    or 6-9 with levels_cm.py's intensity."""
     dtyp, treset = int(dtyp), int(treset)
-    e = _Enc() if enc_mode else None
-    d = None if enc_mode else _Dec(bytes(buf))
-    cd = _Coder(e, d, N_DC + N_R + 2 * N_O + N_I + N_IR)
+    e = RangeEncoder() if enc_mode else None
+    d = None if enc_mode else RangeDecoder(bytes(buf))
+    cd = BitCoder(e, d, N_DC + N_R + 2 * N_O + N_I + N_IR)
     oR, oX = N_DC, N_DC + N_R
     oY, oI = oX + N_O, oX + 2 * N_O
     oIR = oI + N_I
@@ -445,7 +446,11 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
         if n:
             pstart, pend = start, end
         start = end
-    if Kl is not None:
+    if Kl is not None and level >= 6:
+        from . import levels_cm
+
+        levels_cm.intensity(cd, level, counts.tolist(), Kl, g, Rl, cl)
+    elif Kl is not None:
         _py_intensity(cd, counts, Kl, g, oI)
     if Krest is not None:
         kr = Krest.tolist()
@@ -464,8 +469,12 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b""):
     return None
 
 
-class _Level5:
-    run = staticmethod(_py_run)
+class _Adaptive:
+    def __init__(self, level: int):
+        self.level = level
+
+    def run(self, *args):
+        return _py_run(*args, level=self.level)
 
 
 def _py_level(level: int):
@@ -475,4 +484,4 @@ def _py_level(level: int):
         from . import levels_rans
 
         return levels_rans.Level(level)
-    return _Level5
+    return _Adaptive(level)
