@@ -436,40 +436,20 @@ def _step_bits(d: np.ndarray) -> np.ndarray:
     return np.maximum(e, 0).sum(axis=0)
 
 
-def residual_bits(s: np.ndarray, w: int, pred: int) -> int:
-    """About the bits the residuals of predictor ``pred`` take: their summed bit lengths (from
-    their float64 exponents: exact below 2^53, the same on every machine)."""
-    r = s.copy()
-    if pred and len(s) > 1:
-        r[1:] -= s[:-1]
-        if pred == 2 and len(s) > 2:
-            r[2:] -= s[1:-1] - s[:-2]
-    if w < 64:
-        r = (r << np.int64(64 - w)) >> np.int64(64 - w)
-    return int(_step_bits(r.astype(np.float64)))
+TRIAL = 8192  # values of a column coded under each candidate model to choose one
 
 
-def _best_pred(s: np.ndarray, w: int) -> tuple[int, int]:
-    """(estimated bits, predictor) of the predictor whose residuals have the fewest bits."""
-    with np.errstate(over="ignore"):
-        return min((residual_bits(s, w, q), q) for q in (0, 1, 2))
-
-
-def _ints_block(s: np.ndarray, w: int, pred: int, python: bool) -> bytes:
-    """(predictor, coded stream) of the smaller of ``pred`` and no prediction, whose adaptive
-    contexts often capture what the bit counts miss."""
-    b = ints_encode(s, w, pred, python)
-    if pred:
-        b0 = ints_encode(s, w, 0, python)
-        if len(b0) <= len(b):
-            pred, b = 0, b0
-    return bytes([pred]) + _block(b)
+def _trial(s: np.ndarray, w: int, python: bool) -> tuple[int, int]:
+    """(bytes, predictor) of the predictor that codes the first TRIAL values smallest."""
+    head = s[:TRIAL]
+    return min((len(ints_encode(head, w, q, python)), q) for q in (0, 1, 2))
 
 
 def encode_column(a: np.ndarray, python: bool = False, level: int = 19) -> bytes:
-    """A column block for the flat native-order array ``a``: the integer model or a palette
-    (whichever the residual bit counts favour), else zstd byte planes or the raw bytes, the
-    smallest."""
+    """A column block for the flat native-order array ``a``: the integers or a palette of the
+    distinct values, under the predictor that codes the first TRIAL values smallest (whichever
+    of the two codes them smaller with the table), else zstd byte planes or the raw bytes,
+    whichever is smallest."""
     raw = a.tobytes()
     if not len(a):
         return bytes([RAW]) + _block(b"")
@@ -477,20 +457,18 @@ def encode_column(a: np.ndarray, python: bool = False, level: int = 19) -> bytes
     w = _int_width(a.dtype)
     if w:
         s = to_ints(a)
-        cost, pred = _best_pred(s, w)
-        pal = None
-        if len(s) >= 16:
+        cost, pred = _trial(s, w, python)
+        block = None
+        n, m = len(s), min(len(s), TRIAL)
+        if n >= 16 and len(np.unique(s[:TRIAL])) <= m // 8:
             uniq, idx = np.unique(s, return_inverse=True)
-            if len(uniq) <= max(1, len(s) // 8):
-                pc, pp = _best_pred(idx.reshape(-1), 32)
-                if pc + 8 * len(uniq) * a.dtype.itemsize < cost:
-                    pal = (uniq, idx.reshape(-1), pp)
-        if pal is None:
-            cands.append(bytes([INTS]) + _ints_block(s, w, pred, python))
-        else:
-            uniq, idx, pp = pal
-            table = from_ints(uniq, a.dtype).tobytes()
-            cands.append(bytes([PALETTE]) + _uvar(len(uniq)) + table + _ints_block(idx, 32, pp, python))
+            idx = idx.reshape(-1)
+            if len(uniq) <= n // 8:
+                pc, pp = _trial(idx, 32, python)
+                table = from_ints(uniq, a.dtype).tobytes()
+                if pc * n // m + len(table) < cost * n // m:
+                    block = bytes([PALETTE]) + _uvar(len(uniq)) + table + bytes([pp]) + _block(ints_encode(idx, 32, pp, python))
+        cands.append(block or bytes([INTS, pred]) + _block(ints_encode(s, w, pred, python)))
     fast = bytes([PLANES]) + _block(_planes(a, 3))
     if len(fast) < 1.1 * min(map(len, cands)):
         cands.append(fast)
@@ -591,8 +569,8 @@ def rotation(xyz: np.ndarray, K: int = 1) -> tuple[int, int]:
 def _encode_xyz(xyz: np.ndarray, python: bool, level: int) -> bytes:
     K, C, S = _predictor(xyz, python)
     model = bytes([XYZ_MODEL]) + _uvar(K) + _svar(C) + _svar(S) + _block(xyz_encode(xyz, K, C, S, python))
-    if len(xyz) and len(_planes(xyz.reshape(-1), 3)) >= 1.1 * len(model):
-        return model
+    if len(model) <= 0.6 * xyz.nbytes or (len(xyz) and len(_planes(xyz.reshape(-1), 3)) >= 1.1 * len(model)):
+        return model  # zstd does not come near
     cols = bytes([XYZ_COLUMNS]) + b"".join(encode_column(np.ascontiguousarray(xyz[:, j]), python, level)
                                            for j in range(3))
     return min(model, cols, key=len)
