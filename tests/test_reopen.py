@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import threading
+import time
 
 import numpy as np
 import pytest
 
 from reccodec import api, container
 from reccodec.serve import store as storemod
-from reccodec.serve.client import frame_hash, header_part
+from reccodec.serve.client import Peer, frame_hash, header_part, send_frames
 from reccodec.serve.frames import parse_upload
 from reccodec.serve.store import MapStore
 
@@ -74,12 +79,37 @@ def test_a_valid_index_is_used_and_reads_no_frame_headers(tmp_path, frames, monk
     with MapStore(path) as s:
         assert s.recovered["index"] == "used" and len(s.frames) == 20 and s.status()["headers_only"] == 1
         assert len(calls) <= 3  # the first and last frames listed, and a look past them
-        used = _state(s)
+        used, sums = _state(s), _sums(s)
     os.remove(path + ".idx")
     calls.clear()
     with MapStore(path) as s:  # missing: rebuilt by walking every frame
         assert s.recovered["index"] == "rebuilt" and len(calls) >= 20
-        assert _state(s) == used
+        assert _state(s) == used and _sums(s) == sums
+
+
+def _sums(s: MapStore) -> bytes:
+    """The latent database's running sums (its standardisation), as bytes."""
+    return s.db._sum.tobytes() + s.db._sq.tobytes()
+
+
+def test_the_running_sums_come_from_the_index(tmp_path, frames, monkeypatch):
+    """A reopen adopts the sums the last block recorded (no descriptor summed again); a block
+    without them (an older writer) has them summed in order: the same bits either way."""
+    from reccodec.serve import livedb
+
+    path = str(tmp_path / "map.rec")
+    _build(path, frames)
+    with MapStore(path) as s:
+        want = _sums(s)
+    summed = []
+    real = livedb._sequential_sums
+    monkeypatch.setattr(livedb, "_sequential_sums", lambda *a: summed.append(len(a[0])) or real(*a))
+    with MapStore(path) as s:
+        assert s.recovered["index"] == "used" and _sums(s) == want and summed == []
+    monkeypatch.setattr(storemod._idx, "read_records", lambda fd, real=storemod._idx.read_records: (
+        lambda got: (got[0], dict(got[1], sums=b""), *got[2:]))(real(fd)))
+    with MapStore(path) as s:
+        assert s.recovered["index"] == "used" and _sums(s) == want and summed == [len(s.db)]
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "garbage", "rows"])
@@ -191,3 +221,52 @@ def test_many_events_replay_column_by_column(tmp_path, frames):
     with MapStore(path) as s:  # walked: the same frames and hashes (record ids in walking order)
         assert s.recovered["index"] == "rebuilt"
         assert _state(s)[2:] == live[0][2:] and s.status()["headers_only"] == 3
+
+
+def _serve(db: str, port: int = 0) -> tuple[subprocess.Popen, int]:
+    proc = subprocess.Popen([sys.executable, "-m", "reccodec", "serve", "--db", db, "--port", str(port), "-q"],
+                            stderr=subprocess.PIPE, text=True)
+    line = proc.stderr.readline()
+    if not line.startswith("listening on http://"):
+        proc.kill()
+        raise AssertionError(f"serve did not start: {line}{proc.stderr.read()}")
+    threading.Thread(target=proc.stderr.read, daemon=True).start()
+    return proc, int(line.strip().rsplit(":", 1)[1])
+
+
+def test_kill9_mid_upload_keeps_every_acknowledged_frame_and_the_index(tmp_path, frames):
+    """kill -9 while frames stream in: every acknowledged frame is in the map after reopen, the
+    index is used (no checksum failed: it is not rebuilt) and gives the state a rebuild gives."""
+    db = str(tmp_path / "map.rec")
+    with MapStore(db) as s:  # a map with a sealed index to start from
+        for f in frames[:6]:
+            s.add(parse_upload(f))
+    stream = [(f"f{i}", frames[i]) for i in range(6, 24)]
+    proc, port = _serve(db)
+    acked, out = [], {}
+
+    def sender():
+        with Peer(f"http://127.0.0.1:{port}", retry_s=1.0) as c:
+            try:
+                out["stats"] = send_frames(c, stream, on_reply=lambda label, r: acked.append(r["hash"]), window=1)
+            except Exception as exc:  # the peer is gone for good
+                out["error"] = exc
+
+    t = threading.Thread(target=sender)
+    t.start()
+    deadline = time.monotonic() + 120
+    while len(acked) < 8 and t.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    at_kill = set(acked)
+    t.join(timeout=120)
+    assert len(at_kill) >= 8
+    with MapStore(db) as s:
+        assert s.recovered["index"] == "used" and s.recovered["index_sealed"] is False
+        assert at_kill <= set(s.by_hash) and {frame_hash(f) for f in frames[:6]} <= set(s.by_hash)
+        assert all(frame_hash(s.frame_bytes(i)) == s.frames[i].hash for i in range(len(s.frames)))
+        used, sums = _state(s), _sums(s)
+    os.remove(db + ".idx")
+    with MapStore(db) as s:
+        assert s.recovered["index"] == "rebuilt" and _state(s) == used and _sums(s) == sums

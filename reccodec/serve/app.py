@@ -25,6 +25,7 @@ from .. import container
 from ..errors import RecError
 from ..search.database import DEFAULT_PREFILTER
 from .frames import Rejected, check_decodes, frame_latent, parse_upload
+from .index import abandon_index
 from .page import SENDER_HEADER, PageState, html_page, unauthorized_page
 from .store import MapStore
 
@@ -33,6 +34,7 @@ __all__ = ["make_app", "PeerConfig", "ThreadedPeer", "DEFAULT_PORT", "HASH_HEADE
 DEFAULT_PORT = 7433
 HASH_HEADER = "X-Rec-Hash"
 MAX_K = 100
+INDEX_EVERY_S = 1.0  # while uploads go on, the reopen index is appended at least this often
 MAP_POINTS, MAX_MAP_POINTS = 2000, 20_000  # rows of one GET /map reply: default, most (a stride thins the rest)
 _STORE = web.AppKey("store", MapStore)
 _STATE = web.AppKey("state", object)
@@ -67,6 +69,7 @@ class _Committer:
         self.io = ThreadPoolExecutor(1, thread_name_prefix="rec-io")
         self.task = asyncio.get_running_loop().create_task(self._run())
         self.batches = 0
+        self.flushed = time.monotonic()
 
     async def submit(self, up) -> dict:
         fut = asyncio.get_running_loop().create_future()
@@ -107,6 +110,12 @@ class _Committer:
             for (_, fut), r in zip(batch, replies):
                 if not fut.done():
                     fut.set_result(r)
+            if time.monotonic() - self.flushed >= INDEX_EVERY_S:  # uploads that never pause: the reopen index keeps up
+                self.flushed = time.monotonic()
+                try:
+                    await loop.run_in_executor(self.io, self.store.flush_index)
+                except OSError:  # events lost from it: never trusted again (the next open rebuilds it)
+                    abandon_index(self.store)
 
     async def close(self) -> None:
         self.task.cancel()

@@ -6,15 +6,18 @@ instead of walking, decoding and describing every frame of the archive.
 ``map.rec.idx`` is ``MAGIC`` then append-only records, each ``u32 length | u8 kind | body |
 u32 CRC-32`` (the CRC over length, kind and body):
 
-- ``B`` a block, written each time appends pause, of the store's events since the last one,
-  in order, as columns: ``u32 count``, then ``count`` fixed-size rows (:data:`ROW`: event kind
+- ``B`` a block, written each time appends pause (and every second while they go on), of the
+  store's events since the last one, in order, as columns: ``u32 count``, ``u32`` the length
+  of the running sums at the end, then ``count`` fixed-size rows (:data:`ROW`: event kind
   (``N`` a new record, ``U`` a header-only record whose whole frame arrived), journal flag,
   searchable kind (0 none, 1 latent, 2 place only), whether a latent frame has a place code,
   byte offset (archive or journal), frame length, content hash, and the lengths of the row's
   packed index entry, descriptor (or place code), ring sums and coarse row), then the
   concatenated packed index entries (archive frames), model sha256s, prefilter descriptors
   (float16), ring sums (int16), coarse rows (float16, none for a learned descriptor tail) of
-  the latent frames, and the place codes (int8) of the place-only frames;
+  the latent frames, and the place codes (int8) of the place-only frames, then the latent
+  database's running sums (float64) after the block's last latent frame, if it has one (so a
+  reopen adopts them instead of summing every descriptor again);
 - ``S`` a seal, written when the map is closed: the archive's and the journal's size and
   modification time (ns) then.
 
@@ -46,9 +49,9 @@ from ..container import frame as fmt
 from .frames import Rejected, model_of
 
 __all__ = ["MAGIC", "IDX_SUFFIX", "ROWS_SUFFIX", "ROW", "Pending", "new_record", "upgrade_record",
-           "read_records", "replay", "Bad"]
+           "read_records", "replay", "abandon_index", "Bad"]
 
-MAGIC = b"RECIDX\x00\x02"
+MAGIC = b"RECIDX\x00\x03"
 IDX_SUFFIX = ".idx"
 ROWS_SUFFIX = ".idx.latents"
 _HEAD = struct.Struct("<IB")
@@ -78,23 +81,24 @@ class Pending:
     """The events not yet written, as a block's columns (no object per event)."""
 
     def __init__(self):
-        self.n, self.rows, self.blobs = 0, bytearray(), {k: bytearray() for k in _BLOBS}
+        self.n, self.rows, self.blobs, self.sums = 0, bytearray(), {k: bytearray() for k in _BLOBS}, b""
 
     def encode(self) -> bytes:
         """One ``B`` record of the events, in order."""
-        return _record(b"B", b"".join([_U32.pack(self.n), self.rows] + [self.blobs[k] for k in _BLOBS]))
+        head = [_U32.pack(self.n), _U32.pack(len(self.sums)), self.rows]
+        return _record(b"B", b"".join(head + [self.blobs[k] for k in _BLOBS] + [self.sums]))
 
 
 def new_record(buf: Pending, journal: bool, offset: int, length: int, h: bytes, entry: bytes | None,
                search: tuple | None) -> None:
     """Add a new record to ``buf``. ``search``: None (not searchable), ("latent", sha, has_place,
-    desc, rkeys, coarse) or ("place", code)."""
+    desc, rkeys, coarse, running sums) or ("place", code)."""
     entry = entry or b""
     bl = buf.blobs
     bl["entries"] += entry
     sk = has_place = dlen = rlen = clen = 0
     if search is not None and search[0] == "latent":
-        _, sha, has_place, desc, rkeys, coarse = search
+        _, sha, has_place, desc, rkeys, coarse, buf.sums = search
         sk, has_place, dlen, rlen, clen = 1, bool(has_place), len(desc), len(rkeys), len(coarse)
         bl["shas"] += bytes.fromhex(sha)
         bl["desc"] += desc
@@ -119,6 +123,19 @@ def seal_record(fd: int, jfd: int) -> bytes:
     return _record(b"S", _SEAL.pack(a.st_size, a.st_mtime_ns, j.st_size, j.st_mtime_ns))
 
 
+def abandon_index(self) -> None:
+    """After a failed append to the reopen index of ``self`` (a MapStore), whose events are then
+    lost to it: empty it, so the next open rebuilds it, and append nothing more."""
+    with self._idx_lock:
+        fd, self._idxfd = self._idxfd, None
+        if fd is not None:
+            try:
+                os.ftruncate(fd, 0)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+
+
 def _blob_sizes(rows: np.ndarray) -> list[int]:
     lat, pl = rows["sk"] == 1, rows["sk"] == 2
     return [int(rows["elen"].sum()), 32 * int(lat.sum()), int(rows["dlen"][lat].sum()), int(rows["rlen"][lat].sum()),
@@ -127,7 +144,8 @@ def _blob_sizes(rows: np.ndarray) -> list[int]:
 
 def read_records(fd: int):
     """(rows, blobs, seal, good end): the events of an index file's valid blocks (memory-mapped)
-    as one :data:`ROW` array and the concatenated blobs by name; ``seal`` the last record's
+    as one :data:`ROW` array and the concatenated blobs by name (and under "sums" the last
+    running sums a block gave, b"" when none did); ``seal`` the last record's
     sizes and times when it is a seal, else None. Raises :class:`Bad` when the file is not an
     index of this layout."""
     size = os.fstat(fd).st_size
@@ -138,7 +156,7 @@ def read_records(fd: int):
     try:
         if bytes(mv[: len(MAGIC)]) != MAGIC:
             raise Bad("not an index file of this layout")
-        rows, blobs, seal, off = [], {k: [] for k in _BLOBS}, None, len(MAGIC)
+        rows, blobs, seal, off, sums = [], {k: [] for k in _BLOBS}, None, len(MAGIC), b""
         crc = fmt.crc
         while off + _HEAD.size + 4 <= size:
             n, kind = _HEAD.unpack_from(mv, off)
@@ -147,17 +165,19 @@ def read_records(fd: int):
                 break
             b = off + _HEAD.size
             if kind == ord("B"):
-                count = _U32.unpack_from(mv, b)[0]
-                at = b + 4 + count * ROW.itemsize
-                if at > end:
+                count, slen = _U32.unpack_from(mv, b)[0], _U32.unpack_from(mv, b + 4)[0]
+                at = b + 8 + count * ROW.itemsize
+                if at + slen > end:
                     raise Bad("a block shorter than its rows")
-                r = np.frombuffer(mm, ROW, count, b + 4).copy()
+                r = np.frombuffer(mm, ROW, count, b + 8).copy()
                 sizes = _blob_sizes(r)
-                if at + sum(sizes) != end or not np.isin(r["kind"], (_N, _U)).all():
+                if at + sum(sizes) + slen != end or not np.isin(r["kind"], (_N, _U)).all():
                     raise Bad("a block that disagrees with its rows")
                 for k, s in zip(_BLOBS, sizes):
                     blobs[k].append(bytes(mv[at : at + s]))
                     at += s
+                if slen:
+                    sums = bytes(mv[at : at + slen])
                 rows.append(r)
                 seal = None
             elif kind == ord("S"):
@@ -169,7 +189,7 @@ def read_records(fd: int):
         mv.release()
         mm.close()
     rows = np.concatenate(rows) if rows else np.zeros(0, ROW)
-    return rows, {k: b"".join(v) for k, v in blobs.items()}, seal, off
+    return rows, dict({k: b"".join(v) for k, v in blobs.items()}, sums=sums), seal, off
 
 
 def _crcs_ok(fd: int, offs: np.ndarray, lens: np.ndarray) -> bool:
@@ -278,7 +298,7 @@ def _register_listed(self, rows: np.ndarray, blobs: dict) -> None:
         pos[rl[ok]] = np.arange(int(ok.sum()), dtype=np.int32)
         self._by_pos.frombytes(rl[ok].astype(np.int32).tobytes())
         got = [_pick(blobs[k], new[c][lat], ok) for k, c in (("desc", "dlen"), ("rkeys", "rlen"), ("coarse", "clen"))]
-        self.db.load(*got, bool(new["has_place"][rl[ok]].all()))
+        self.db.load(*got, bool(new["has_place"][rl[ok]].all()), blobs["sums"] if ok.all() else b"")
     if pl.any():
         rp = np.flatnonzero(pl)
         ppos[rp] = np.arange(len(rp), dtype=np.int32)

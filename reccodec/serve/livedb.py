@@ -129,7 +129,7 @@ class LiveLatentDB(LatentDB):
         else:  # a kept row file (the peer's reopen index): rows are adopted by ``load``
             self._file = open(os.open(rows_path, os.O_RDWR | os.O_CREAT, 0o644), "r+b", buffering=0)
         self._fd = self._file.fileno()
-        self.last = None  # (descriptor, ring sums, coarse row) bytes of the latest ``add``
+        self.last = None  # (descriptor, ring sums, coarse row, running sums) bytes of the latest ``add``
         self._dim = self.describe(np.zeros((1, c, w), np.float32)).shape[1]
         self._desc_bytes = self._dim * 2
         # scratch row: latent, descriptor (float16), place code (int8)
@@ -162,9 +162,9 @@ class LiveLatentDB(LatentDB):
         if not self.learned:  # a learned descriptor needs no coarse pass
             self._coarse.add(z[None])
             coarse = to_half(self._coarse.describe(z[None])).tobytes()
-        self.last = (to_half(d).tobytes(), self._rkeys[n].tobytes(), coarse)
         self._sum += d
         self._sq += np.square(d, dtype=np.float64)
+        self.last = (to_half(d).tobytes(), self._rkeys[n].tobytes(), coarse, self._sums())
         self.entries.append(entry or Entry(f"#{n}", n))  # an entry view only counts it
         self._dirty = True
         return n
@@ -172,10 +172,16 @@ class LiveLatentDB(LatentDB):
     def sync(self) -> None:
         os.fdatasync(self._fd)
 
-    def load(self, desc: bytes, rkeys: bytes, coarse: bytes, all_places: bool) -> None:
+    def _sums(self) -> bytes:
+        """The running sums (descriptors', then the coarse rows' when there is a coarse pass), float64."""
+        parts = [self._sum, self._sq] if self.learned else [self._sum, self._sq, self._coarse._sum, self._coarse._sq]
+        return np.concatenate(parts).tobytes()
+
+    def load(self, desc: bytes, rkeys: bytes, coarse: bytes, all_places: bool, sums: bytes = b"") -> None:
         """Adopt the first n rows of the kept row file (an empty database only), given their
-        descriptors, ring sums and coarse rows as ``add`` made them (``last``); the running sums
-        are rebuilt in ``add``'s order, so the standardisation is bit-identical."""
+        descriptors, ring sums and coarse rows as ``add`` made them (``last``). The running
+        sums are ``sums`` (as ``last`` gave them after the n-th row) when given, else rebuilt
+        in ``add``'s order; the standardisation is bit-identical either way."""
         d = np.frombuffer(desc, np.float16).reshape(-1, self._dim)
         n = len(d)
         if os.fstat(self._fd).st_size < n * self._row_bytes:
@@ -186,13 +192,22 @@ class LiveLatentDB(LatentDB):
         self._rkeys = np.zeros((max(64, 1 << max(n - 1, 0).bit_length()), RINGS), np.int16)
         self._rkeys[:n] = np.frombuffer(rkeys, np.int16).reshape(n, RINGS)
         self._all_places = all_places
-        self._sum, self._sq = _sequential_sums(d, self._sum, self._sq)
+        c = self._coarse
+        given = np.frombuffer(sums, np.float64) if n else np.zeros(0)
+        if len(given) != 2 * self._dim + (0 if self.learned else 2 * c._dim):
+            given = None
+        if given is not None:
+            self._sum, self._sq = given[: self._dim].copy(), given[self._dim : 2 * self._dim].copy()
+        else:
+            self._sum, self._sq = _sequential_sums(d, self._sum, self._sq)
         if not self.learned and n:
             rows = np.frombuffer(coarse, np.float16).reshape(n, -1)
-            c = self._coarse
             c._store(rows)
             c._n = n
-            c._sum, c._sq = _sequential_sums(rows, c._sum, c._sq)
+            if given is not None:
+                c._sum, c._sq = given[2 * self._dim : 2 * self._dim + c._dim].copy(), given[2 * self._dim + c._dim :].copy()
+            else:
+                c._sum, c._sq = _sequential_sums(rows, c._sum, c._sq)
             c._norm = None
         self.entries._n = n
         self._dirty = True
@@ -317,10 +332,15 @@ def _sequential_sums(rows: np.ndarray, total: np.ndarray, sq: np.ndarray) -> tup
     """``total`` and ``sq`` plus the float64 sums of ``rows`` (and their squares) added row by
     row, in order, as appends do (a cumulative sum, in chunks)."""
     total, sq = total.copy(), sq.copy()
+    buf = np.empty((4097, rows.shape[1]), np.float64, order="F")  # column-major: each column's sum runs contiguously
     for s in range(0, len(rows), 4096):
-        r = rows[s : s + 4096].astype(np.float64)
-        total = np.cumsum(np.vstack([total[None], r]), axis=0)[-1]
-        sq = np.cumsum(np.vstack([sq[None], np.square(r)]), axis=0)[-1]
+        k = min(4096, len(rows) - s)
+        for acc in (total, sq):
+            buf[0] = acc
+            buf[1 : k + 1] = rows[s : s + k]
+            if acc is sq:
+                np.square(buf[1 : k + 1], out=buf[1 : k + 1])
+            acc[:] = np.cumsum(buf[: k + 1], axis=0)[-1]
     return total, sq
 
 

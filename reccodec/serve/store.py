@@ -520,10 +520,7 @@ class MapStore:
         return Entry(self.path, -1 if i is None else i, pose, ts, codec, True)
 
     def _entry_of(self, pos: int) -> Entry:
-        rec = self.record_at(pos)
-        _, pose, ts, codec = rec.meta()
-        i = rec.index
-        return Entry(self.path, -1 if i is None else i, pose, ts, codec, True)
+        return self._record_entry(self.record_at(pos))
 
     def record_at(self, pos: int) -> Record:
         return Record(self, self._by_pos[pos])
@@ -790,8 +787,13 @@ def _index_frames(fd: int, size: int) -> tuple[int, int] | None:
     block = _pread(fd, idx_off, idx_len)
     if _CRC.unpack(block[-4:])[0] != fmt.crc(block[:-4]) or block[:4] != container.INDEX_MAGIC:
         return None
-    try:
-        index = msgpack.unpackb(block[8:-4], raw=False, strict_map_key=True)
-        return idx_off, len(index["frames"])
+    try:  # the frame count alone: the entries are not decoded
+        u = msgpack.Unpacker(raw=False, max_buffer_size=len(block))
+        u.feed(memoryview(block)[8:-4])
+        for _ in range(u.read_map_header()):
+            if u.unpack() == "frames":
+                return idx_off, u.read_array_header()
+            u.skip()
     except Exception:
-        return None
+        pass
+    return None
