@@ -32,7 +32,11 @@
 
 typedef struct { uint16_t a, b; } Bit;
 typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
-typedef struct { Bit occ[N_OCC]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; } GModels;
+#define N_PART (256 * 64)
+#define N_LVL (32 * 3 * 64)
+#define NIN 3            /* models mixed for an occupancy bit */
+#define WMAX (1 << 22)   /* mixing weights stay within +-WMAX */
+typedef struct { Bit occ[N_OCC], part[N_PART], lvl[N_LVL]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; } GModels;
 
 static void init_bits(void *p, size_t bytes) {
     uint16_t *q = (uint16_t *)p;
@@ -78,6 +82,56 @@ static inline int cbit(Enc *e, Dec *d, Bit *b, int bit) {
         while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
     }
     adapt(b, bit);
+    return bit;
+}
+/* ------------------------------------------------------------------ logistic mixing (12-bit probabilities of a 1) */
+static int16_t STRETCH[4096];
+static int squash(int x) {
+    static const int t[33] = {1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047, 2549, 2994,
+                              3348, 3607, 3785, 3901, 3975, 4024, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094};
+    if (x > 2047) return 4095;
+    if (x < -2047) return 1;
+    int w = x & 127, k = (x >> 7) + 16;
+    return (t[k] * (128 - w) + t[k + 1] * w + 64) >> 7;
+}
+static void make_stretch(void) {
+    int pi = 0;
+    for (int x = -2047; x <= 2047; x++) {
+        int v = squash(x);
+        for (int i = pi; i <= v; i++) STRETCH[i] = (int16_t)x;
+        pi = v + 1;
+    }
+    for (int i = pi; i < 4096; i++) STRETCH[i] = 2047;
+}
+/* one bit under NIN adaptive models mixed in the logistic domain by the weight set w */
+static inline int mbit(Enc *e, Dec *d, Bit **b, int32_t *w, int bit) {
+    int st[NIN];
+    int64_t dot = 0;
+    for (int k = 0; k < NIN; k++) {
+        int p1 = (int)((65536 - prob(b[k])) >> 4);
+        st[k] = STRETCH[p1 < 1 ? 1 : (p1 > 4095 ? 4095 : p1)];
+        dot += (int64_t)w[k] * st[k];
+    }
+    dot >>= 16;
+    int p1 = squash((int)(dot < -2047 ? -2047 : (dot > 2047 ? 2047 : dot)));
+    uint32_t p0 = (uint32_t)(4096 - p1) << 4;
+    if (e) {
+        uint32_t bound = (e->range >> 16) * p0;
+        if (!bit) e->range = bound;
+        else { e->low += bound; e->range -= bound; }
+        while (e->range < TOP) { e->range <<= 8; shift_low(e); }
+    } else {
+        uint32_t bound = (d->range >> 16) * p0;
+        if (d->code < bound) { d->range = bound; bit = 0; }
+        else { d->code -= bound; d->range -= bound; bit = 1; }
+        while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
+    }
+    int err = (bit << 12) - p1;
+    for (int k = 0; k < NIN; k++) {
+        int32_t v = w[k] + ((st[k] * err) >> 11);
+        w[k] = v < -WMAX ? -WMAX : (v > WMAX ? WMAX : v);
+        adapt(b[k], bit);
+    }
     return bit;
 }
 /* n raw bits of v, most significant first */
@@ -176,6 +230,9 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
     if (e) cap = nd;
     if (!g || alloc_level(&lv[0], cap) || alloc_level(&lv[1], cap)) { rc = -2; goto done; }
     init_bits(g, sizeof(GModels));
+    make_stretch();
+    int32_t W[NIN];
+    for (int k = 0; k < NIN; k++) W[k] = 65536 / NIN;
     int prevdup = 0;
     Level *A = &lv[0];
     A->cnt = 1; A->key[0] = 0; A->ppc[0] = 1; A->st[0] = 0; A->en[0] = nd;
@@ -233,7 +290,11 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
                     l3 |= lo << a;
                 }
                 int bit = 1;
-                if (c < 7 || part) bit = cbit(e, d, base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, (occ >> c) & 1);
+                if (c < 7 || part) {
+                    Bit *bs[NIN] = {base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, g->part + (part * 8 + c) * 8 + l3,
+                                    g->lvl + (size_t)((imin(r, 31) * 3 + imin(pc, 2)) * 8 + c) * 8 + l3};
+                    bit = mbit(e, d, bs, W, (occ >> c) & 1);
+                }
                 part |= bit << c;
                 pc += bit;
             }

@@ -40,6 +40,10 @@ NBITS = 2 + (NEXP + 1) * 4
 DMAX = 2
 KW = 32
 N_OCC = 2 * 3 * 64 * 8 * 8
+N_PART = 256 * 64
+N_LVL = 32 * 3 * 64
+NIN = 3
+WMAX = 1 << 22
 N_KM = 1 + 6 * 8 * 4
 AX = (4, 2, 1)
 
@@ -355,6 +359,48 @@ class _RC:
             self.pa[k], self.pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
         return bit
 
+    def mix(self, ks, w, bit: int = 0) -> int:
+        """One bit under the models ks mixed in the logistic domain by the weights w (``mbit``)."""
+        pa, pb = self.pa, self.pb
+        st = []
+        dot = 0
+        for j, k in enumerate(ks):
+            p1 = (65536 - ((pa[k] + pb[k]) >> 1)) >> 4
+            s = _STRETCH[min(max(p1, 1), 4095)]
+            st.append(s)
+            dot += w[j] * s
+        dot >>= 16
+        p1 = _squash(min(max(dot, -2047), 2047))
+        bound = (self.range >> 16) * ((4096 - p1) << 4)
+        if self.enc:
+            if not bit:
+                self.range = bound
+            else:
+                self.low += bound
+                self.range -= bound
+            while self.range < TOP:
+                self.range = (self.range << 8) & 0xFFFFFFFF
+                self.shift_low()
+        else:
+            if self.code < bound:
+                self.range, bit = bound, 0
+            else:
+                self.code -= bound
+                self.range -= bound
+                bit = 1
+            while self.range < TOP:
+                self.range = (self.range << 8) & 0xFFFFFFFF
+                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+        err = (bit << 12) - p1
+        for j, k in enumerate(ks):
+            w[j] = min(max(w[j] + ((st[j] * err) >> 11), -WMAX), WMAX)
+            a, b = pa[k], pb[k]
+            if bit:
+                pa[k], pb[k] = a - (a >> 4), b - (b >> 7)
+            else:
+                pa[k], pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
+        return bit
+
     def direct(self, v: int, n: int) -> int:
         out = 0
         for k in range(n - 1, -1, -1):
@@ -410,8 +456,33 @@ class _RC:
         return not self.enc and self.pos > len(self.buf) + 8
 
 
-O_DFLAG, O_TWO, O_DUPF = N_OCC, N_OCC + 12, N_OCC + 13
-O_DUP = N_OCC + 15
+O_PART, O_LVL = N_OCC, N_OCC + N_PART
+O_DFLAG = O_LVL + N_LVL
+O_TWO, O_DUPF, O_DUP = O_DFLAG + 12, O_DFLAG + 13, O_DFLAG + 15
+_SQ = (1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047, 2549, 2994, 3348, 3607, 3785, 3901,
+       3975, 4024, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094)
+
+
+def _squash(x: int) -> int:
+    if x > 2047:
+        return 4095
+    if x < -2047:
+        return 1
+    w, k = x & 127, (x >> 7) + 16
+    return (_SQ[k] * (128 - w) + _SQ[k + 1] * w + 64) >> 7
+
+
+def _make_stretch():
+    out, pi = [2047] * 4096, 0
+    for x in range(-2047, 2048):
+        v = _squash(x)
+        for i in range(pi, v + 1):
+            out[i] = x
+        pi = v + 1
+    return out
+
+
+_STRETCH = _make_stretch()
 
 
 def _py_dup(rc, prev, cnt, left):
@@ -437,6 +508,7 @@ def _py_geom(enc, D, U, C, n, buf=None):
     """The reference of ``geom`` in _octree.c: the stream (enc), or (keys, counts) decoded."""
     rc = _RC(O_DUP + NBITS, None if enc else bytes(buf))
     okey, ocnt = [], []
+    W = [65536 // NIN] * NIN
     total = prevdup = 0
     key, ppc, nbs, st, en = [0], [1], [[-1] * 6], [0], [len(U) if enc else 0]
     for lv in range(D + 1):
@@ -493,7 +565,9 @@ def _py_geom(enc, D, U, C, n, buf=None):
                     l3 |= lo << a
                 bit = 1
                 if c < 7 or part:
-                    bit = rc.bit(base + min(pc, 2) * 4096 + c * 8 + l3, (o >> c) & 1)
+                    ks = (base + min(pc, 2) * 4096 + c * 8 + l3, O_PART + (part * 8 + c) * 8 + l3,
+                          O_LVL + ((min(r, 31) * 3 + min(pc, 2)) * 8 + c) * 8 + l3)
+                    bit = rc.mix(ks, W, (o >> c) & 1)
                 part |= bit << c
                 pc += bit
             occ[i] = part
