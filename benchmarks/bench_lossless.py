@@ -47,7 +47,8 @@ def codecs():
         xyz, f = lossless.decode(blob)
         return np.column_stack([xyz, f["intensity"]]).astype(np.float32).tobytes()
 
-    out = {"lossless": (ll_enc, ll_dec), "zstd-19": (z19.compress, zd.decompress), "zstd-3": (z3.compress, zd.decompress)}
+    out = {"lossless": (ll_enc, ll_dec), "zstd-19": (z19.compress, zd.decompress),
+           "zstd-3": (z3.compress, zd.decompress)}
     try:
         import pureini
     except ImportError:
@@ -103,12 +104,13 @@ def report(title: str, clouds: list[bytes], rows: dict):
     print(f"\n{title}: {len(clouds)} clouds, {np.mean([len(c) for c in clouds]) / 16:.0f} points, "
           f"{np.mean([len(c) for c in clouds]) / 1e3:.0f} kB raw")
     ref = np.mean(rows["zstd-19"]["bytes"])
-    print(f"  {'codec':<18} {'bytes':>10} {'x zstd-19':>9} {'bits/pt':>8} {'enc ms':>8} {'dec ms':>8} {'wall enc':>9} {'wall dec':>9}")
+    cols = ("bytes", "x zstd-19", "bits/pt", "enc ms", "dec ms", "wall enc", "wall dec")
+    print(f"  {'codec':<18} " + " ".join(f"{c:>9}" for c in cols))
     for name, r in rows.items():
         b = np.mean(r["bytes"])
         med = [statistics.median(r[k]) for k in ("enc", "dec", "wenc", "wdec")]
-        print(f"  {name:<18} {b:>10.0f} {b / ref:>9.3f} {8 * b / (np.mean([len(c) for c in clouds]) / 16):>8.2f} "
-              f"{med[0]:>8.1f} {med[1]:>8.1f} {med[2]:>9.1f} {med[3]:>9.1f}")
+        bits = 8 * b / (np.mean([len(c) for c in clouds]) / 16)
+        print(f"  {name:<18} {b:>9.0f} {b / ref:>9.3f} {bits:>9.2f} " + " ".join(f"{v:>9.1f}" for v in med))
 
 
 def sim_clouds(folder: str | None) -> list[bytes]:

@@ -172,7 +172,11 @@ static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t K, int64_t 
         if (d && d->pos > d->len) { free(M); return -1; } /* past the end: a valid stream ends exactly there */
         uint32_t *q = xyz + 3 * i;
         int64_t A = 0, B = 0, Z = 0, j = i >= K ? i - K : i - 1; /* the reference point */
-        if (j >= 0) { A = ord_fix(bits_ord(xyz[3 * j])); B = ord_fix(bits_ord(xyz[3 * j + 1])); Z = ord_fix(bits_ord(xyz[3 * j + 2])); }
+        if (j >= 0) {
+            A = ord_fix(bits_ord(xyz[3 * j]));
+            B = ord_fix(bits_ord(xyz[3 * j + 1]));
+            Z = ord_fix(bits_ord(xyz[3 * j + 2]));
+        }
         int32_t o[3] = {0, 0, 0};
         if (e) for (int k = 0; k < 3; k++) o[k] = bits_ord(q[k]);
         int64_t RA = clamp62(((__int128)C * A - (__int128)S * B) >> 30);

@@ -228,6 +228,16 @@ def _wrap(v: int, w: int) -> int:
     return v - (1 << w) if v >> (w - 1) else v
 
 
+def _py_coord(rc: _Coder, m: int, col: list, i: int, v: int) -> int:
+    """code_coord of _lossless.c: col[i] predicted by the Q32 value v under model m; returns
+    the residual's bit length (at most NCTX - 1)."""
+    p = _fix_ord(v)
+    r, bl = rc.res(m, _wrap(col[i] - p, 32) if rc.enc else 0)
+    if not rc.enc:
+        col[i] = _wrap(p + r, 32)
+    return min(bl, NCTX - 1)
+
+
 def _py_xyz(o: list, K: int, C: int, S: int, buf: bytes | None = None):
     """xyz of _lossless.c over ordinal lists o = [ox, oy, oz]: bytes, or decodes into o."""
     rc = _Coder(3 * NCTX, buf)
@@ -243,20 +253,11 @@ def _py_xyz(o: list, K: int, C: int, S: int, buf: bytes | None = None):
         dom = abs(A) >= abs(B)
         f, g = (ox, oy) if dom else (oy, ox)
         Rf, Rg = (RA, RB) if dom else (RB, RA)
-        vals = []
-        for col, pred, m in ((f, Rf, None), (g, None, NCTX), (oz, None, 2 * NCTX)):
-            if m is None:
-                p, m = _fix_ord(pred), c1
-            elif m == NCTX:
-                p, m = _fix_ord(_ratio(Rg, vals[0], Rf)), NCTX + b1
-            else:
-                p, m = _fix_ord(_ratio(Z, abs(vals[0]) + abs(vals[1]), abs(RA) + abs(RB))), 2 * NCTX + b1
-            r, bl = rc.res(m, _wrap(col[i] - p, 32) if rc.enc else 0)
-            if not rc.enc:
-                col[i] = _wrap(p + r, 32)
-            if len(vals) == 0:
-                b1 = min(bl, NCTX - 1)
-            vals.append(_ord_fix(col[i]))
+        b1 = _py_coord(rc, c1, f, i, Rf)
+        Vf = _ord_fix(f[i])
+        _py_coord(rc, NCTX + b1, g, i, _ratio(Rg, Vf, Rf))
+        Vg = _ord_fix(g[i])
+        _py_coord(rc, 2 * NCTX + b1, oz, i, _ratio(Z, abs(Vf) + abs(Vg), abs(RA) + abs(RB)))
         c1 = b1
     return rc.finish() if rc.enc else rc.pos
 
@@ -467,7 +468,8 @@ def encode_column(a: np.ndarray, python: bool = False, level: int = 19) -> bytes
                 pc, pp = _trial(idx, 32, python)
                 table = from_ints(uniq, a.dtype).tobytes()
                 if pc * n // m + len(table) < cost * n // m:
-                    block = bytes([PALETTE]) + _uvar(len(uniq)) + table + bytes([pp]) + _block(ints_encode(idx, 32, pp, python))
+                    coded = ints_encode(idx, 32, pp, python)
+                    block = bytes([PALETTE]) + _uvar(len(uniq)) + table + bytes([pp]) + _block(coded)
         cands.append(block or bytes([INTS, pred]) + _block(ints_encode(s, w, pred, python)))
     fast = bytes([PLANES]) + _block(_planes(a, 3))
     if len(fast) < 1.1 * min(map(len, cands)):
