@@ -8,8 +8,10 @@ stable names and carry their laser tables; ``auto`` fits the table from a cloud
 Modules, each importing only those before it: :mod:`.lasers` (:class:`LaserTable`, the one
 ring assigner), :mod:`.presets` (data), :mod:`.core` (:class:`Sensor`, :data:`PRESETS`),
 :mod:`.refine` (fitting a table to ring labels), :mod:`.cluster` (the elevation clusterer),
-:mod:`.fit` (:func:`fit_lasers`), :mod:`.snap` (matching a fit to a preset) and
-:mod:`.estimate` (:func:`get_sensor`, :func:`estimate_sensor`).
+:mod:`.fit` (:func:`fit_lasers`), :mod:`.snap` (matching a fit to a preset), :mod:`.quick`
+(the first look: which preset's lasers a sample's elevations agree with, tilt included) and
+:mod:`.estimate` (:func:`get_sensor`, :func:`estimate_sensor`). Solid-state sensors with a
+non-repetitive pattern (:data:`.presets.PATTERN_SPECS`) have no table: the fit finds no rings.
 """
 
 from __future__ import annotations

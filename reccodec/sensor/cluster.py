@@ -173,12 +173,13 @@ def _histogram_peaks(rho, z, origins, sigma, min_count, w=None):
     return lo + (pk + 0.5) * BIN, np.asarray(origins, dtype=np.float64)[j[pk]]
 
 
-def cluster(p, tilt=None, search: bool = True) -> LaserFit | None:
+def cluster(p, tilt=None, search: bool = True, refine: bool = True) -> LaserFit | None:
     """Rings of the N×3 cloud ``p`` from its elevation histogram (tilt removed first), at the
     smoothing that puts the most points on a ring; then refined like ring ids. None when fewer
     than four rings stand out. The one elevation clusterer: ``--sensor auto`` and the ``points``
     codec (a cloud with no table) both use it. ``tilt`` (roll, pitch) is the mount's where
-    known; else, with ``search``, it is searched for."""
+    known; else, with ``search``, it is searched for. Without ``refine`` the histogram's table is
+    returned as it is (no rows: every point's row is −1; the share is the test points')."""
     p = np.asarray(p, dtype=np.float64)
     sub = _subsample(p, PEAK_POINTS)
     rho, z = np.hypot(sub[:, 0], sub[:, 1]), sub[:, 2]
@@ -209,6 +210,9 @@ def cluster(p, tilt=None, search: bool = True) -> LaserFit | None:
     if best is None:
         return None
     table = best[1]
+    if not refine:
+        n_on = int(round(best[0] * len(p)))
+        return LaserFit(table, np.full(len(p), -1, dtype=np.int64), "clustering", len(p), n_on)
     # label the points refine_rings iterates on (every k-th); it assigns every point at the end
     k = max(1, len(p) // SUBSAMPLE)
     a = table.assign(p[::k])

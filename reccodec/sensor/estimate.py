@@ -16,9 +16,9 @@ from .core import PRESETS, Sensor
 from .lasers import LaserTable, neighbour_gaps, rotate, tilt_matrix
 from .cluster import cluster
 from .fit import fit_lasers
-from .quick import SMALL_TILT, Look, first_look, sample
+from .quick import MIN_SCORE, SMALL_TILT, Look, comb_score, first_look, sample
 from .refine import MIN_POINTS, LaserFit
-from .presets import ALIASES
+from .presets import ALIASES, PATTERN_SPECS
 from .snap import matching_preset, uniform_estimate
 
 __all__ = ["get_sensor", "estimate_sensor", "estimate_table", "preset_names", "ring_share", "needs_refit"]
@@ -52,33 +52,51 @@ def get_sensor(spec: "str | Sensor | dict", points: np.ndarray | None = None, ri
         return estimate_sensor(points, ring=ring)
     if name in PRESETS:
         return PRESETS[name]
+    if any(p["name"] == name for p in PATTERN_SPECS):
+        raise SensorError(f"{name} scans a non-repetitive pattern with no laser rings, so it has no range-image "
+                          "geometry; use --sensor auto (the points codec needs no sensor)")
     raise SensorError(f"unknown sensor {spec!r}; choose one of: auto, {', '.join(PRESETS)}")
 
 
 def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
     """The laser fit of a cloud no preset fits: from its ring field or its firing order where it
-    has them (``full``: on every point, else on every k-th), else from the elevation histogram
-    of a sample of :data:`CLUSTER_POINTS` points with the first look's tilt."""
-    k = _quick_stride(points)
-    if ring is not None or k == 0:
+    has them (a first look on every k-th point; ``full``: then on every point), else from the
+    elevation histogram of a sample of :data:`CLUSTER_POINTS` points with the first look's
+    tilt. SensorError where no rings are found, or where the fitted lasers explain the sample's
+    elevations no better than chance (:func:`.quick.comb_score`: a solid-state sensor's pattern)."""
+    fit = None
+    if ring is not None or _quick_stride(points) == 0:
+        k = max(1, len(points) // QUICK_POINTS)
         try:
-            return fit_lasers(points, ring, stride=1 if full or k == 0 else max(1, k // 4))
+            fit = fit_lasers(points, ring, stride=k) if k > 1 else fit_lasers(points, ring)
         except SensorError:
-            if ring is None:
-                raise
-    if len(look.sample) < MIN_POINTS:
-        raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
-    p = look.sample if len(look.sample) >= CLUSTER_POINTS or len(look.sample) == len(points) else sample(points, CLUSTER_POINTS)
-    fit = cluster(p, tilt=look.tilt, search=False)
+            fit = None
+        if fit is not None and fit.method == "clustering":
+            fit = None  # no ring ids and no firing order after all: the sample's histogram
+        elif fit is not None and full and k > 1:
+            fit = fit_lasers(points, ring)
     if fit is None:
-        raise SensorError("--sensor auto found no laser rings in this cloud")
-    # the azimuth gaps of a random 1-in-m sample are about m·ln 2 firings (median of a geometric)
-    m = len(points) / max(len(p), 1)
-    t = fit.table
-    if m > 1.5:
-        step = min(max(t.azimuth_step / (m * math.log(2.0)), 0.001), 10.0)
-        fit.table = LaserTable(t.elevations, t.offsets, step, t.tilt)
-        fit.notes.append(f"fitted on {len(p)} of {len(points)} points")
+        if len(look.sample) < MIN_POINTS:
+            raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
+        rough = cluster(look.sample, tilt=look.tilt, search=False, refine=False)
+        if rough is None or comb_score(look.sample, rough.table) < MIN_SCORE:
+            raise SensorError("--sensor auto found no laser rings in this cloud (its elevation histogram's "
+                              "peaks explain its elevations no better than chance)")
+        p = look.sample if len(look.sample) >= CLUSTER_POINTS or len(look.sample) == len(points) else sample(points, CLUSTER_POINTS)
+        fit = cluster(p, tilt=look.tilt, search=False)
+        if fit is None:
+            raise SensorError("--sensor auto found no laser rings in this cloud")
+        # the azimuth gaps of a random 1-in-m sample are about m·ln 2 firings (median of a geometric)
+        m = len(points) / max(len(p), 1)
+        t = fit.table
+        if m > 1.5:
+            step = min(max(t.azimuth_step / (m * math.log(2.0)), 0.001), 10.0)
+            fit.table = LaserTable(t.elevations, t.offsets, step, t.tilt)
+            fit.notes.append(f"fitted on {len(p)} of {len(points)} points")
+    score = comb_score(look.sample, fit.table) if len(look.sample) >= MIN_POINTS else 1.0
+    if score < MIN_SCORE:
+        raise SensorError(f"--sensor auto found no laser rings in this cloud ({fit.rings} candidate rings explain "
+                          f"its elevations no better than chance, score {score:.2f})")
     return fit
 
 
@@ -187,17 +205,26 @@ def needs_refit(share: float, fitted: float) -> bool:
 
 
 def _quick_stride(points) -> int:
-    """0 where the file is in firing order (consecutive points close in azimuth along a ring),
-    else every how many points a first look takes for about QUICK_POINTS of them (1: few points)."""
+    """0 where the file is in firing order (consecutive points close in azimuth, and the azimuth
+    running one way along a ring, or standing still down a column of an organised cloud; a
+    solid-state pattern sweeps to and fro), else every how many points a first look takes for
+    about QUICK_POINTS of them (1: few points)."""
     xyz = np.asarray(points)
     k = max(1, len(xyz) // QUICK_POINTS)
     if len(xyz) < 256 or xyz.ndim != 2 or xyz.shape[1] < 3:
         return k
-    head = xyz[:4096, :2].astype(np.float64)
+    head = xyz[:4096, :3].astype(np.float64)
     with np.errstate(invalid="ignore"):
-        d = np.abs(np.diff(np.degrees(np.arctan2(head[:, 1], head[:, 0]))))
-    d = d[d < 5.0]
-    return 0 if len(d) >= 0.8 * (len(head) - 1) else k
+        d = np.diff(np.degrees(np.arctan2(head[:, 1], head[:, 0])))
+        de = np.abs(np.diff(np.degrees(np.arctan2(head[:, 2], np.hypot(head[:, 0], head[:, 1])))))
+    near = np.abs(d) < 5.0
+    d, de = d[near], de[near]
+    if len(d) < 0.8 * (len(head) - 1):
+        return k
+    one_way = max(np.count_nonzero(d > 0), np.count_nonzero(d < 0)) >= 0.9 * len(d)
+    # down a column the azimuth stands still while the elevation steps from laser to laser
+    columns = np.count_nonzero((np.abs(d) < 0.01) & (de > 0.05)) >= 0.5 * len(d)
+    return 0 if one_way or columns else k
 
 
 def _preset(s: Sensor, desc: str) -> Sensor:

@@ -10,7 +10,7 @@ import numpy as np
 
 from .lasers import LaserTable
 
-__all__ = ["PRESET_SPECS", "ALIASES", "HDL64E_TABLE", "HDL32E_TABLE", "VLP16_TABLE"]
+__all__ = ["PRESET_SPECS", "PATTERN_SPECS", "ALIASES", "HDL64E_TABLE", "HDL32E_TABLE", "VLP16_TABLE"]
 
 
 # Velodyne HDL-64E S2 as in KITTI, fitted to KITTI 00's rings (firing order, cone fits of
@@ -75,4 +75,23 @@ PRESET_SPECS: tuple[dict, ...] = (
 )
 
 #: Other spellings of preset names.
-ALIASES = {"kitti": "kitti-hdl64", "hdl64e": "hdl64", "hdl-64e": "hdl64", "hdl32e": "hdl32", "vlp-16": "vlp16"}
+ALIASES = {"kitti": "kitti-hdl64", "hdl64e": "hdl64", "hdl-64e": "hdl64", "hdl32e": "hdl32", "vlp-16": "vlp16",
+           "avia": "livox-avia", "mid40": "livox-mid40", "mid-40": "livox-mid40"}
+
+
+#: Solid-state sensors with a non-repetitive scan pattern: no lasers, no rings, so no
+#: :class:`~reccodec.sensor.Sensor` (a range image of rows) and no laser table; the simulator
+#: draws their rays from this data, and ``--sensor auto`` finds no rings in their clouds.
+#: ``rosette``: a Risley-prism pair, the beam deflected by the sum of two vectors turning at
+#: ``prism_hz`` (opposite senses, an irrational ratio: the petals never repeat), scaled to the
+#: ``fov`` (horizontal, vertical degrees) about the forward axis; ``rays`` per frame at
+#: ``rate_hz`` (a frame integrates the pattern over 1/rate_hz s; the real units fire
+#: 100-240 k points/s, their drivers publish frames integrated as long as asked).
+PATTERN_SPECS: tuple[dict, ...] = (
+    {"name": "livox-avia", "pattern": "rosette", "fov": (70.4, 77.2), "rays": 240000, "rate_hz": 10.0,
+     "prism_hz": (153.31, -97.13), "max_range": 190.0, "min_range": 1.0,
+     "description": "Livox Avia-like solid state, non-repetitive rosette, 70.4x77.2 deg"},
+    {"name": "livox-mid40", "pattern": "rosette", "fov": (38.4, 38.4), "rays": 100000, "rate_hz": 10.0,
+     "prism_hz": (121.57, -77.73), "max_range": 260.0, "min_range": 1.0,
+     "description": "Livox Mid-40-like solid state, rosette, 38.4 deg circular"},
+)

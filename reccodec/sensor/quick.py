@@ -26,7 +26,7 @@ from .cluster import search_tilt
 from .lasers import neighbour_gaps, rotate, tilt_matrix
 from .refine import sinusoid
 
-__all__ = ["Look", "first_look", "sample", "preset_scores", "refine_tilt", "rotation_tilt", "SAMPLE", "MIN_SCORE", "MARGIN", "COVERAGE", "STRONG"]
+__all__ = ["Look", "first_look", "sample", "preset_scores", "comb_score", "refine_tilt", "rotation_tilt", "SAMPLE", "MIN_SCORE", "MARGIN", "COVERAGE", "STRONG"]
 
 #: Points a first look draws.
 SAMPLE = 4000
@@ -167,6 +167,22 @@ def preset_scores(p: np.ndarray, names=None) -> list[tuple[float, float, bool, s
         out.append((score, share, cov, name))
     out.sort(key=lambda v: -v[0])
     return out
+
+
+def comb_score(p: np.ndarray, table) -> float:
+    """The score of :func:`preset_scores` for any :class:`~reccodec.sensor.LaserTable` (tilt and
+    offsets applied): about 0 for elevations that know nothing of its lasers (a solid-state
+    sensor's pattern), well above :data:`MIN_SCORE` for a spinning sensor's rings."""
+    a = table.assign(p)
+    rho = np.hypot(a.xyz[:, 0], a.xyz[:, 1])
+    far = rho > FAR
+    w = np.minimum(rho, 60.0) ** 2
+    if np.count_nonzero(far) >= 300:
+        w = w * far
+    g = table.spacing()
+    ok = a.row >= 0
+    r = np.where(ok, a.residual, 0.0) / g[np.maximum(a.row, 0)]
+    return float((w * ok) @ (1.0 - 12.0 * np.minimum(r * r, 0.25))) / max(float(w.sum()), 1e-12)
 
 
 def _winner(scores) -> tuple[str | None, float, float, float]:

@@ -21,7 +21,7 @@ camera poses, ``T_world_cam = T_world_velo · Tr⁻¹``), ``sequences/XX/calib.t
 calibration) and ``sequences/XX/times.txt``. Everything is a pure function of the seed.
 """
 
-from .beams import BeamModel, HDL64E, beam_model, Simulator
+from .beams import BeamModel, HDL64E, PatternModel, beam_model, pattern_model, Simulator
 from .kitti import KITTI00_CALIB, KITTI00_TR
 from .scene import CityLayout, Scene, build_scene, MATERIALS
 from .trajectory import plan_trajectory, Trajectory, loop_summary
@@ -29,6 +29,8 @@ from .writer import write_sequence, check_target, SimResult
 
 __all__ = [
     "BeamModel",
+    "PatternModel",
+    "pattern_model",
     "HDL64E",
     "beam_model",
     "CityLayout",

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import RecError, SensorError
 from ..sensor import HDL64E_TABLE, Sensor, get_sensor
+from ..sensor.presets import ALIASES, PATTERN_SPECS
 from .scene import Scene, MAT_BUMP, MAT_DROP, MAT_PEN, MAT_ROUGH, ground_bumps
 from .trajectory import rot_exp, rot_log
 
@@ -67,6 +68,62 @@ HDL64E = BeamModel(
 )
 
 
+@dataclass(frozen=True)
+class PatternModel:
+    """A solid-state LiDAR with a non-repetitive scan pattern (:data:`~reccodec.sensor.presets.PATTERN_SPECS`):
+    ``rays`` per frame along a Risley-prism ``rosette`` over ``fov`` (horizontal, vertical
+    degrees) about the forward (x) axis. Each frame starts where the pattern stands at a time
+    drawn from the scan's generator, so no two frames share their rays. ``slots``: the time
+    steps of the frame's rolling shutter."""
+
+    name: str
+    fov: tuple[float, float]
+    rays: int
+    rate_hz: float = 10.0
+    prism_hz: tuple[float, float] = (121.57, -77.73)
+    pattern: str = "rosette"
+    max_range: float = 190.0
+    min_range: float = 1.0
+    range_sigma: float = 0.02
+    dropout: float = 0.01
+    ego_occluder: bool = False
+    slots: int = 200
+    description: str = field(default="", compare=False)
+
+    @property
+    def beams(self) -> int:
+        return 0
+
+    def directions(self, start: float) -> tuple[np.ndarray, np.ndarray]:
+        """Unit ray directions (rays × 3) of a frame starting ``start`` seconds into the pattern,
+        and each ray's time slot."""
+        if self.pattern != "rosette":
+            raise SensorError(f"unknown scan pattern {self.pattern!r}")
+        n = int(self.rays)
+        t = start + np.arange(n) / (n * self.rate_hz)
+        w1, w2 = (2 * np.pi * f for f in self.prism_hz)
+        # two prisms of equal deflection: the sum of two turning unit vectors spans radius 2
+        u = 0.5 * (np.cos(w1 * t) + np.cos(w2 * t))
+        v = 0.5 * (np.sin(w1 * t) + np.sin(w2 * t))
+        az = np.radians(0.5 * self.fov[0]) * u
+        el = np.radians(0.5 * self.fov[1]) * v
+        ce = np.cos(el)
+        d = np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], 1)
+        slot = np.minimum((np.arange(n) * self.slots) // n, self.slots - 1)
+        return d, slot
+
+
+def pattern_model(name: str) -> PatternModel | None:
+    """The :class:`PatternModel` of a solid-state preset name, or None."""
+    key = ALIASES.get(name.strip().lower(), name.strip().lower())
+    for spec in PATTERN_SPECS:
+        if spec["name"] == key:
+            return PatternModel(spec["name"], tuple(spec["fov"]), int(spec["rays"]), float(spec["rate_hz"]),
+                                tuple(spec["prism_hz"]), spec["pattern"], float(spec["max_range"]),
+                                float(spec["min_range"]), description=spec["description"])
+    return None
+
+
 def _from_table(sensor: Sensor, max_range: float) -> BeamModel:
     # the preset's laser table: published Velodyne angles; Ouster beams at the image's row centres
     t = sensor.lasers
@@ -74,10 +131,13 @@ def _from_table(sensor: Sensor, max_range: float) -> BeamModel:
                      description=f"{sensor.description}, {len(t)} beams")
 
 
-def beam_model(sensor: "str | Sensor | BeamModel") -> BeamModel:
-    """The beam model for a sensor preset name (``kitti-hdl64`` and ``hdl64`` give the HDL-64E)."""
-    if isinstance(sensor, BeamModel):
+def beam_model(sensor: "str | Sensor | BeamModel | PatternModel") -> "BeamModel | PatternModel":
+    """The beam model for a sensor preset name (``kitti-hdl64`` and ``hdl64`` give the HDL-64E;
+    ``livox-avia`` and ``livox-mid40`` a solid-state :class:`PatternModel`)."""
+    if isinstance(sensor, (BeamModel, PatternModel)):
         return sensor
+    if isinstance(sensor, str) and pattern_model(sensor) is not None:
+        return pattern_model(sensor)
     if isinstance(sensor, str) and sensor.strip().lower() in ("hdl64e", "hdl-64e", "kitti", "kitti-hdl64", "hdl64"):
         return HDL64E
     s = get_sensor(sensor)
@@ -103,11 +163,15 @@ class Simulator:
     ahead, like KITTI's clouds.
     """
 
-    def __init__(self, scene: Scene, beams: "BeamModel | str" = HDL64E, nthreads: int = 0):
+    def __init__(self, scene: Scene, beams: "BeamModel | PatternModel | str" = HDL64E, nthreads: int = 0):
         self.scene = scene
         self.beams = beam_model(beams)
         self.nthreads = int(nthreads)
         bm = self.beams
+        if isinstance(bm, PatternModel):
+            # the head does not spin: a frame's rays sweep the pattern over its period, slot by slot
+            self._s = (np.arange(bm.slots) + 0.5) / bm.slots - 0.5
+            return
         el = np.radians(np.asarray(bm.elevations, float))
         A = bm.azimuth_steps
         az = bm.azimuths()
@@ -119,13 +183,17 @@ class Simulator:
         o = o.reshape(-1, 3)
         col = np.broadcast_to(np.arange(A)[None], (len(el), A)).reshape(-1)
         keep = ~self._ego_blocked(o, d) if bm.ego_occluder else np.ones(len(d), bool)
-        self._d = np.ascontiguousarray(d[keep])
-        self._o = np.ascontiguousarray(o[keep])
-        self._col = col[keep]
+        self._set_rays(d[keep], o[keep], col[keep])
         # the head spins clockwise, from the rear through the front (the frame's time) to the rear
         phi = np.angle(np.exp(1j * az))
         phi[np.isclose(phi, -np.pi)] = np.pi
         self._s = -phi / (2 * np.pi)  # fraction of a frame period relative to the frame time
+
+    def _set_rays(self, d: np.ndarray, o: np.ndarray, col: np.ndarray) -> None:
+        """The rays to cast: directions, origins (sensor frame) and each ray's column (time step)."""
+        self._d = np.ascontiguousarray(d)
+        self._o = np.ascontiguousarray(o)
+        self._col = col
         if np.any(self._o[:, :2]):
             raise RecError("laser origins may only be offset vertically")
         self._dc = [np.ascontiguousarray(self._d[:, k], dtype=np.float32) for k in range(3)]
@@ -175,6 +243,10 @@ class Simulator:
         import open3d as o3d
 
         bm = self.beams
+        if isinstance(bm, PatternModel):
+            # a non-repetitive pattern: each frame starts where the prisms stand at a drawn time
+            d, slot = bm.directions(float(rng.uniform(0.0, 3600.0)))
+            self._set_rays(d, np.zeros_like(d), slot)
         R = np.asarray(pose[:3, :3], float)
         t = np.asarray(pose[:3, 3], float)
         rays = self._rays
