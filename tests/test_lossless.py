@@ -109,6 +109,23 @@ def test_special_values_exact():
     roundtrip(big, {"i": big[:, 0].copy()})
 
 
+def test_runs_of_nan_and_inf_points_are_cheap(kitti):
+    xyz = kitti[0][:20000].copy()
+    plain = len(lossless.encode(xyz))
+    xyz[3000:13000] = np.nan
+    xyz[15000:15500] = -np.inf
+    xyz[::101, 1] = np.float32(np.nan)
+    buf = roundtrip(xyz)
+    assert len(buf) < 0.75 * plain
+    assert lossless.encode(xyz[2900:3300]) == lossless.encode(xyz[2900:3300], python=True)
+
+
+def test_big_endian_xyz():
+    xyz = organised(8, 64).astype(">f4")
+    x2, _ = lossless.decode(lossless.encode(xyz))
+    assert x2.dtype == np.float32 and np.array_equal(x2, xyz.astype(np.float32))
+
+
 def test_empty_and_one_point():
     for n in (0, 1, 2):
         xyz = np.arange(3 * n, dtype=np.float32).reshape(n, 3) - 1.5

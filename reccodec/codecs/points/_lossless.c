@@ -3,8 +3,9 @@
  * rll_xyz: float32 x, y, z (N x 3 bits, as monotone ordinals), each point predicted from the one
  * K before it (1 for files ring by ring, the laser count for files column by column) rotated by
  * the azimuth step, in Q32 fixed point: the coordinate dominant in that point first, the other
- * from the ratio it implies, z from the change of the horizontal L1 norm. Residuals are taken
- * between the actual ordinal and the ordinal of the predicted value.
+ * from the ratio it implies, z from the change of the horizontal L1 norm (after a point with a
+ * NaN or an infinity: that point's ordinals). Residuals are taken between the actual ordinal and
+ * the ordinal of the predicted value.
  * rll_ints: one column of w-bit integers, each predicted from the previous one or two (mod 2^w).
  *
  * Residuals go to an LZMA-style adaptive binary range coder: zero flag, sign, a 6-level bit tree
@@ -151,15 +152,15 @@ static inline int64_t ratio(int64_t a, __int128 b, __int128 den) { /* a * b / de
 static inline int32_t bits_ord(uint32_t u) { return u >> 31 ? -(int32_t)(u & 0x7FFFFFFFu) - 1 : (int32_t)u; }
 static inline uint32_t ord_bits(int32_t s) { return s >= 0 ? (uint32_t)s : ((uint32_t)(-(s + 1)) | 0x80000000u); }
 
-/* One coordinate: ordinal *o predicted by the value v (Q32) under model m; returns the residual's
- * bit length (at most NCTX - 1). */
-static inline int code_coord(Enc *e, Dec *d, Model *m, int32_t *o, int64_t v) {
-    int32_t p = fix_ord(v);
+/* One coordinate: ordinal *o predicted by the ordinal p under model m; returns the residual's bit
+ * length (at most NCTX - 1). */
+static inline int code_coord(Enc *e, Dec *d, Model *m, int32_t *o, int32_t p) {
     int64_t r = e ? (int32_t)((uint32_t)*o - (uint32_t)p) : 0;
     int bl = code_res(e, d, m, &r);
     if (!e) *o = (int32_t)((uint32_t)p + (uint32_t)r);
     return bl > NCTX - 1 ? NCTX - 1 : bl; /* only a hostile stream decodes a residual past 32 bits */
 }
+static inline int finite_bits(uint32_t u) { return ((u >> 23) & 255) != 255; }
 
 /* xyz: N x 3 float32 bits, read when encoding, written when decoding. */
 static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t K, int64_t C, int64_t S) {
@@ -171,24 +172,31 @@ static int64_t xyz(Enc *e, Dec *d, int64_t n, uint32_t *xyz, int64_t K, int64_t 
     for (int64_t i = 0; i < n; i++) {
         if (d && d->pos > d->len) { free(M); return -1; } /* past the end: a valid stream ends exactly there */
         uint32_t *q = xyz + 3 * i;
-        int64_t A = 0, B = 0, Z = 0, j = i >= K ? i - K : i - 1; /* the reference point */
-        if (j >= 0) {
-            A = ord_fix(bits_ord(xyz[3 * j]));
-            B = ord_fix(bits_ord(xyz[3 * j + 1]));
-            Z = ord_fix(bits_ord(xyz[3 * j + 2]));
-        }
+        int64_t j = i >= K ? i - K : i - 1; /* the reference point */
+        const uint32_t *ref = j >= 0 ? xyz + 3 * j : NULL;
         int32_t o[3] = {0, 0, 0};
         if (e) for (int k = 0; k < 3; k++) o[k] = bits_ord(q[k]);
-        int64_t RA = clamp62(((__int128)C * A - (__int128)S * B) >> 30);
-        int64_t RB = clamp62(((__int128)S * A + (__int128)C * B) >> 30);
-        int dom = abs64(A) >= abs64(B);
-        int32_t *f = dom ? &o[0] : &o[1], *g = dom ? &o[1] : &o[0];
-        int64_t Rf = dom ? RA : RB, Rg = dom ? RB : RA;
-        int b1 = code_coord(e, d, &m1[c1], f, Rf);
-        int64_t Vf = ord_fix(*f);
-        code_coord(e, d, &m2[b1], g, ratio(Rg, Vf, Rf));
-        int64_t Vg = ord_fix(*g);
-        code_coord(e, d, &mz[b1], &o[2], ratio(Z, (__int128)abs64(Vf) + abs64(Vg), (__int128)abs64(RA) + abs64(RB)));
+        int b1;
+        if (ref && !(finite_bits(ref[0]) && finite_bits(ref[1]) && finite_bits(ref[2]))) {
+            /* after a point with a NaN or an infinity: its ordinals as they are */
+            b1 = code_coord(e, d, &m1[c1], &o[0], bits_ord(ref[0]));
+            code_coord(e, d, &m2[b1], &o[1], bits_ord(ref[1]));
+            code_coord(e, d, &mz[b1], &o[2], bits_ord(ref[2]));
+        } else {
+            int64_t A = ref ? ord_fix(bits_ord(ref[0])) : 0, B = ref ? ord_fix(bits_ord(ref[1])) : 0;
+            int64_t Z = ref ? ord_fix(bits_ord(ref[2])) : 0;
+            int64_t RA = clamp62(((__int128)C * A - (__int128)S * B) >> 30);
+            int64_t RB = clamp62(((__int128)S * A + (__int128)C * B) >> 30);
+            int dom = abs64(A) >= abs64(B);
+            int32_t *f = dom ? &o[0] : &o[1], *g = dom ? &o[1] : &o[0];
+            int64_t Rf = dom ? RA : RB, Rg = dom ? RB : RA;
+            b1 = code_coord(e, d, &m1[c1], f, fix_ord(Rf));
+            int64_t Vf = ord_fix(*f);
+            code_coord(e, d, &m2[b1], g, fix_ord(ratio(Rg, Vf, Rf)));
+            int64_t Vg = ord_fix(*g);
+            __int128 L1 = (__int128)abs64(Vf) + abs64(Vg), L1r = (__int128)abs64(RA) + abs64(RB);
+            code_coord(e, d, &mz[b1], &o[2], fix_ord(ratio(Z, L1, L1r)));
+        }
         if (!e) for (int k = 0; k < 3; k++) q[k] = ord_bits(o[k]);
         c1 = b1;
     }

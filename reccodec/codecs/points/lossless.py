@@ -5,12 +5,14 @@
 the points: nothing is sorted, so the points come back in the order they went in.
 
 xyz is coded in file order, which for LiDAR scans is the sensor's firing order. Each point is
-predicted from the one before it, rotated by the cloud's median azimuth step (an integer Q30
-rotation stored in the header), in Q32 fixed point: the coordinate dominant in the previous point
-first, the other one from the ratio it implies, z from the change of the horizontal L1 norm.
-Residuals are differences of monotone float32 ordinals (the float bits with sign-magnitude
-flipped) between the actual value and the prediction, coded with an adaptive binary range coder
-under contexts of the previous residuals' bit lengths.
+predicted from the point K before it (K = 1 for files ring by ring such as KITTI's; the laser
+count for organised files column by column; chosen per cloud, see :func:`lag`), rotated by the
+median azimuth step between such points (an integer Q30 rotation stored in the header), in Q32
+fixed point: the coordinate dominant in that point first, the other one from the ratio it
+implies, z from the change of the horizontal L1 norm; after a point with a NaN or an infinity,
+that point's bits as they are. Residuals are differences of monotone float32 ordinals (the float
+bits with sign-magnitude flipped) between the actual value and the prediction, coded with an
+adaptive binary range coder under contexts of the residuals' bit lengths.
 
 Each extra field (and xyz too, when that is smaller) is coded as a column by the smallest of:
 its integers (float bits as ordinals) predicted from the previous one or two values modulo
@@ -228,14 +230,18 @@ def _wrap(v: int, w: int) -> int:
     return v - (1 << w) if v >> (w - 1) else v
 
 
-def _py_coord(rc: _Coder, m: int, col: list, i: int, v: int) -> int:
-    """code_coord of _lossless.c: col[i] predicted by the Q32 value v under model m; returns
-    the residual's bit length (at most NCTX - 1)."""
-    p = _fix_ord(v)
+def _py_coord(rc: _Coder, m: int, col: list, i: int, p: int) -> int:
+    """code_coord of _lossless.c: col[i] predicted by the ordinal p under model m; returns the
+    residual's bit length (at most NCTX - 1)."""
     r, bl = rc.res(m, _wrap(col[i] - p, 32) if rc.enc else 0)
     if not rc.enc:
         col[i] = _wrap(p + r, 32)
     return min(bl, NCTX - 1)
+
+
+def _finite(s: int) -> bool:
+    u = s if s >= 0 else -(s + 1)
+    return (u >> 23) & 255 != 255
 
 
 def _py_xyz(o: list, K: int, C: int, S: int, buf: bytes | None = None):
@@ -247,17 +253,23 @@ def _py_xyz(o: list, K: int, C: int, S: int, buf: bytes | None = None):
         if not rc.enc and rc.pos > len(buf):
             return -1
         j = i - K if i >= K else i - 1
+        if j >= 0 and not (_finite(ox[j]) and _finite(oy[j]) and _finite(oz[j])):
+            b1 = _py_coord(rc, c1, ox, i, ox[j])
+            _py_coord(rc, NCTX + b1, oy, i, oy[j])
+            _py_coord(rc, 2 * NCTX + b1, oz, i, oz[j])
+            c1 = b1
+            continue
         A, B, Z = (_ord_fix(ox[j]), _ord_fix(oy[j]), _ord_fix(oz[j])) if j >= 0 else (0, 0, 0)
         RA = _clamp62((C * A - S * B) >> 30)
         RB = _clamp62((S * A + C * B) >> 30)
         dom = abs(A) >= abs(B)
         f, g = (ox, oy) if dom else (oy, ox)
         Rf, Rg = (RA, RB) if dom else (RB, RA)
-        b1 = _py_coord(rc, c1, f, i, Rf)
+        b1 = _py_coord(rc, c1, f, i, _fix_ord(Rf))
         Vf = _ord_fix(f[i])
-        _py_coord(rc, NCTX + b1, g, i, _ratio(Rg, Vf, Rf))
+        _py_coord(rc, NCTX + b1, g, i, _fix_ord(_ratio(Rg, Vf, Rf)))
         Vg = _ord_fix(g[i])
-        _py_coord(rc, 2 * NCTX + b1, oz, i, _ratio(Z, abs(Vf) + abs(Vg), abs(RA) + abs(RB)))
+        _py_coord(rc, 2 * NCTX + b1, oz, i, _fix_ord(_ratio(Z, abs(Vf) + abs(Vg), abs(RA) + abs(RB))))
         c1 = b1
     return rc.finish() if rc.enc else rc.pos
 
@@ -598,13 +610,14 @@ def _native(a: np.ndarray) -> np.ndarray:
 
 
 def encode(xyz: np.ndarray, fields: dict | None = None, python: bool = False, level: int = 19) -> bytes:
-    """Bit-exact coding of ``xyz`` (float32, N × 3) and ``fields`` (name -> array whose first
-    dimension is N, any bool, integer, float or complex dtype). ``level`` is zstd's for the byte
+    """Bit-exact coding of ``xyz`` (float32 of either byte order, N × 3; decoded as native
+    float32) and ``fields`` (name -> array whose first dimension is N, of any bool, integer,
+    float, complex, datetime or timedelta dtype, given back as it is). ``level`` is zstd's for the byte
     plane fallback; ``python`` runs the pure-Python reference (the same bytes)."""
     xyz = np.asarray(xyz)
-    if xyz.dtype != np.float32 or xyz.ndim != 2 or xyz.shape[1] != 3:
+    if xyz.dtype.kind != "f" or xyz.dtype.itemsize != 4 or xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"xyz must be float32 N x 3, not {xyz.dtype} {xyz.shape}")
-    xyz = _native(xyz)
+    xyz = _native(xyz).view(np.float32)
     n = len(xyz)
     fields = dict(fields or {})
     if len(fields) > MAX_FIELDS:
