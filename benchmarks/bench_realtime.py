@@ -184,23 +184,35 @@ class Codec:
 
 
 class Points(Codec):
-    def __init__(self, passed: bool):
-        import reccodec
+    """``points`` at a level: per file (``sensor="auto"``, the table fitted on every scan), or
+    as a stream codes its later frames (the sensor fitted once and passed in; at the levels
+    that code against a fixed table, the table the codec refitted on the scan passed in too)."""
 
-        self.rc, self.passed = reccodec, passed
-        self.name = "points, sensor passed in" if passed else "points, sensor=auto"
-        self.sensor = "auto"
+    def __init__(self, passed: bool, level: int):
+        import reccodec
+        from reccodec.codecs.points import DEFAULT_LEVEL, FIXED_TABLE_MAX
+
+        self.rc, self.passed, self.level = reccodec, passed, level
+        self.fixed = passed and level <= FIXED_TABLE_MAX
+        tag = f"-{level}" + (" (default)" if level == DEFAULT_LEVEL else "")
+        self.name = f"points {tag}, " + ("stream" if passed else "per file")
+        self.sensor, self.table = "auto", None
         self.fitted: list[str] = []
 
     def prepare(self, a):
         if self.passed:
+            from reccodec.codecs.points import fit_table, table_for
             from reccodec.sensor import get_sensor
 
-            self.sensor = get_sensor("auto", points=np.ascontiguousarray(a[:, :3]))
+            xyz = np.ascontiguousarray(a[:, :3])
+            self.sensor = get_sensor("auto", points=xyz)
             self.fitted.append(self.sensor.name)
+            if self.fixed:
+                self.table = fit_table(xyz, table_for(xyz, self.sensor))
 
     def encode(self, a):
-        return self.rc.compress(a, codec="points", max_error=E, sensor=self.sensor, latent=False)
+        kw = {"table": self.table} if self.table is not None else {}
+        return self.rc.compress(a, codec="points", max_error=E, sensor=self.sensor, latent=False, level=self.level, **kw)
 
     def decode(self, blob):
         c = self.rc.decompress(blob)
@@ -405,20 +417,23 @@ def _stage_hooks():
     from reccodec import container
     from reccodec.api import encode as api_encode
     from reccodec.codecs import points
-    from reccodec.codecs.points import core, fallback, intensity, payload, ring
+    from reccodec.codecs.points import core, fallback, intensity, path, payload, ring
     from reccodec.search import place
 
     return [
         (api_encode, "get_sensor", "sensor fit (get_sensor auto)", None),
         (points, "table_for", "laser table (table_for)", None),
         (points, "encode_payload", "payload.encode", None),
-        (payload, "assign", "ring assignment + table refit", "payload.encode"),
+        (payload, "_rings", "rings (table lookup, or assignment + refit)", "payload.encode"),
+        (payload, "assign", "ring assignment + table refit", "rings (table lookup, or assignment + refit)"),
         (ring, "firing_rings", "firing order rings", "ring assignment + table refit"),
+        (payload, "firing_rings", "firing order rings (fixed table)", "rings (table lookup, or assignment + refit)"),
+        (path.Lookup, "rings", "elevation lookup (fixed table)", "rings (table lookup, or assignment + refit)"),
         (ring, "_fit_given", "fit to given rings", "ring assignment + table refit"),
         (ring, "_assign_nearest", "nearest-laser assignment", "ring assignment + table refit"),
         (payload, "azimuth_step", "azimuth step", "payload.encode"),
-        (payload, "phases", "laser phases", "payload.encode"),
-        (core, "quantize", "quantize (core)", "payload.encode"),
+        (path, "phase_sums", "laser phases", "payload.encode"),
+        (path, "ring_points", "quantize + coding order (path)", "payload.encode"),
         (fallback, "grid", "fallback grid", "payload.encode"),
         (fallback, "sort_order", "fallback sort", "payload.encode"),
         (intensity, "to_ints", "intensity to integers", "payload.encode"),
@@ -462,25 +477,35 @@ def stage_breakdown(files: list[Path], repeat: int) -> dict:
     import reccodec
     from reccodec.sensor import get_sensor
 
-    configs = {"sensor=auto, latent=False": ("auto", False), "sensor passed in, latent=False": ("fit", False),
-               "sensor=auto, latent=True": ("auto", True)}
+    configs = {"-5, sensor=auto, latent=False": ("auto", False, 5), "-5, sensor passed in, latent=False": ("fit", False, 5),
+               "-1, sensor and table passed in, latent=False": ("fit", False, 1),
+               "-1, sensor and table passed in, latent=True": ("fit", True, 1),
+               "-5, sensor=auto, latent=True": ("auto", True, 5)}
     per: dict = {k: {} for k in configs}
     fit_alone = []
+    from reccodec.codecs.points import fit_table, table_for
+
     for f in files:
         a = load(f)
         xyz = np.ascontiguousarray(a[:, :3])
         sens, t_fit, _ = timed(lambda: get_sensor("auto", points=xyz), repeat)
         fit_alone.append(t_fit)
-        runs = {key: (sens if sensor == "fit" else "auto", latent) for key, (sensor, latent) in configs.items()}
+        table = fit_table(xyz, table_for(xyz, sens))
+        runs = {}
+        for key, (sensor, latent, level) in configs.items():
+            kw = {"level": level, "latent": latent, "sensor": sens if sensor == "fit" else "auto"}
+            if sensor == "fit" and level == 1 and table is not None:
+                kw["table"] = table
+            runs[key] = kw
         best: dict = {key: {} for key in runs}
-        for s, latent in runs.values():
-            reccodec.compress(a, codec="points", max_error=E, sensor=s, latent=latent)  # warm-up (model load)
+        for kw in runs.values():
+            reccodec.compress(a, codec="points", max_error=E, **kw)  # warm-up (model load)
         for _ in range(repeat):
-            for key, (s, latent) in runs.items():
+            for key, kw in runs.items():
                 acc: dict = {}
                 with stage_timer(acc):
                     t = time.thread_time()
-                    reccodec.compress(a, codec="points", max_error=E, sensor=s, latent=latent)
+                    reccodec.compress(a, codec="points", max_error=E, **kw)
                     acc["total"] = time.thread_time() - t
                 for k, v in acc.items():
                     best[key][k] = min(best[key].get(k, float("inf")), v)
@@ -649,8 +674,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="simulation seed")
     ap.add_argument("--no-archive", action="store_true", help="skip the archive-path comparison")
     ap.add_argument("--no-stages", action="store_true", help="skip the encode-stage breakdown")
+    ap.add_argument("--levels", default="1,5,9", help="points levels to run (comma-separated, 1..9)")
     ap.add_argument("--json", metavar="OUT", help="also write every figure to this JSON file")
     args = ap.parse_args()
+    args.levels = [int(v) for v in args.levels.split(",") if v.strip()]
     sources = [s.strip().lower() for s in args.sensors.split(",") if s.strip()]
     unknown = [s for s in sources if s not in SOURCES]
     if unknown:
@@ -666,7 +693,7 @@ def main() -> None:
     limit_process_threads(1, load_torch=True)
     keep_freed_memory()  # as the reccodec command does
 
-    codecs: list[Codec] = [Points(False), Points(True), Cloudini(pureini)]
+    codecs: list[Codec] = [Points(passed, lv) for passed in (True, False) for lv in args.levels] + [Cloudini(pureini)]
     if draco is not None:
         codecs.append(Draco(draco))
     codecs += [Zstd(3), Zstd(19)]

@@ -204,6 +204,43 @@ int64_t rpt_ring_points(int64_t n, const double *p, const double *phi, const int
     return m;
 }
 
+/* Decoded points (geometry.py's Frame.xyz) of rings in coding order (counts points each, laser
+ * ids ringid), written as float64 or float32 rows. The column angles come from one table of
+ * cos/sin(c·daz) rotated by each laser's phase, and one division a point. Returns 0, or -2. */
+int64_t rpt_xyz_fast(int64_t L, const int64_t *counts, const int64_t *ringid, const double *el, const double *off,
+                     const double *phase, double ta, double tb, double s_r, double s_t, double daz, int64_t ncol,
+                     const int64_t *c, const int64_t *R, const int64_t *X, const int64_t *Y, double *out64, float *out32) {
+    double *tc = (double *)malloc((size_t)(ncol > 0 ? ncol : 1) * 2 * sizeof(double));
+    if (!tc) return -2;
+    double *ts = tc + ncol;
+    for (int64_t k = 0; k < ncol; k++) { tc[k] = cos((double)k * daz); ts[k] = sin((double)k * daz); }
+    int tilted = ta != 0 || tb != 0;
+    int64_t i = 0;
+    for (int64_t a = 0; a < L; a++) {
+        int64_t k = ringid[a];
+        double se = sin(el[k]), ce = cos(el[k]), cp0 = cos(phase[k]), sp0 = sin(phase[k]), yk = s_t / ce, ok = off[k];
+        for (int64_t e = i + counts[a]; i < e; i++) {
+            int64_t col = c[i];
+            if (col < 0 || col >= ncol) col = 0; /* the payload checked the columns */
+            double Rd = (double)R[i], irho = 1.0 / ((Rd + 0.5) * s_r);
+            double ca = cp0 * tc[col] - sp0 * ts[col], sa = sp0 * tc[col] + cp0 * ts[col];
+            double sdp, cdp;
+            p_sincos((double)Y[i] * yk * irho, &sdp, &cdp);
+            double cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
+            double dt = (double)X[i] * s_t * irho;
+            if (tilted) dt += ta * cp + tb * sp;
+            double sdt, cdt;
+            p_sincos(dt, &sdt, &cdt);
+            double r = Rd * s_r, rxy = r * (ce * cdt - se * sdt);
+            double x = rxy * cp, y = rxy * sp, z = ok + r * (se * cdt + ce * sdt);
+            if (out64) { out64[3 * i] = x; out64[3 * i + 1] = y; out64[3 * i + 2] = z; }
+            else { out32[3 * i] = (float)x; out32[3 * i + 1] = (float)y; out32[3 * i + 2] = (float)z; }
+        }
+    }
+    free(tc);
+    return 0;
+}
+
 /* A Python extension module only so that setuptools builds and installs it; ctypes calls the functions above. */
 static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_path", "points encoder path (ctypes)", -1, NULL};
 PyMODINIT_FUNC PyInit__path(void) { return PyModule_Create(&moddef); }

@@ -26,6 +26,8 @@ def _load():
         lib.rpt_phases.restype = None
         lib.rpt_ring_points.argtypes = [I, P, P, P, I, P, P, P, P, P, D, D, D, D, D, I, D, I, D, P, P, P, P, P, P]
         lib.rpt_ring_points.restype = I
+        lib.rpt_xyz_fast.argtypes = [I, P, P, P, P, P, D, D, D, D, D, I, P, P, P, P, P, P]
+        lib.rpt_xyz_fast.restype = I
     except (OSError, ImportError, AttributeError):
         return None
     return lib
@@ -134,3 +136,21 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
     key = (rk << 44) | (c << 24) | np.clip(Y + (1 << 23), 0, (1 << 24) - 1)
     o = np.argsort(key, kind="stable")
     return idx[o], c[o], R[o], X[o], Y[o], np.bincount(rk, minlength=L)[:L]
+
+
+def xyz(fr: Frame, counts: np.ndarray, lasers: np.ndarray, c, R, X, Y, out: np.ndarray, python: bool = False) -> None:
+    """The decoded ring points (Frame.xyz) written into ``out`` (N×3, float32 or float64, C order):
+    rings in coding order of ``counts`` points each, ``lasers`` the table index of each ring."""
+    counts, lasers, c, R, X, Y = map(_i64, (counts, lasers, c, R, X, Y))
+    if _LIB is None or python:
+        out[:] = fr.xyz(np.repeat(lasers, counts), c, R, X, Y)
+        return
+    if not out.flags.c_contiguous or out.shape != (len(c), 3) or out.dtype not in (np.float32, np.float64):
+        raise ValueError("xyz needs a C-contiguous N x 3 float32 or float64 output")
+    o64 = out.ctypes.data if out.dtype == np.float64 else None
+    o32 = out.ctypes.data if out.dtype == np.float32 else None
+    rc = _LIB.rpt_xyz_fast(len(counts), _p(counts), _p(lasers), _p(_f64(fr.el)), _p(_f64(fr.off)), _p(_f64(fr.phase)),
+                           float(fr.tilt[0]), float(fr.tilt[1]), fr.s_r, fr.s_t, fr.daz, fr.ncol,
+                           _p(c), _p(R), _p(X), _p(Y), o64, o32)
+    if rc:
+        raise MemoryError("points decoder")

@@ -455,10 +455,7 @@ def _decode(buf: bytes, threads: int = 1):
         fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
         lasers = np.argsort(-fr.el, kind="stable")
         ringid = np.repeat(lasers, counts)
-        if core.compiled():
-            core.xyz(fr, counts, lasers, c, R, X, Y, out[:nr])
-        else:
-            out[:nr] = fr.xyz(ringid, c, R, X, Y)
+        path.xyz(fr, counts, lasers, c, R, X, Y, out[:nr])
     if ng:
         if gq.min() < 0 or gq.max() >= fallback.LIMIT:
             raise CodingError("decoded grid cell out of range")
