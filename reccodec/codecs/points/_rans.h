@@ -33,7 +33,7 @@ static inline int rs_tok(uint64_t u) {
 
 typedef struct {
     /* encoder: the values to code */
-    uint8_t *ctx; uint64_t *u; int64_t n;
+    uint8_t *ctx; uint64_t *u; int64_t n; int over;
     /* decoder */
     const uint8_t *in; int64_t pos, len; int bad;
     uint32_t x[RS_NS]; int64_t k;
@@ -53,7 +53,7 @@ static inline uint32_t rs_dec_raw(RS *r, int b) { /* b in 1..12 */
 
 /* encoding appends (ctx, *u); decoding writes u of context ctx to *u */
 static inline void rs_code(RS *r, int ctx, uint64_t *u) {
-    if (r->ctx) { r->ctx[r->n] = (uint8_t)ctx; r->u[r->n++] = *u; return; }
+    if (r->ctx) { r->over |= *u >> 35 != 0; r->ctx[r->n] = (uint8_t)ctx; r->u[r->n++] = *u; return; }
     uint32_t *x = &r->x[r->k++ & (RS_NS - 1)];
     uint32_t slot = *x & (RS_M - 1);
     int s = r->sym[ctx][slot];
@@ -213,7 +213,7 @@ static inline void rs_put_raw(uint32_t *x, uint8_t **p, uint32_t val, int b) { /
     *x = ((v >> sh) << RS_BITS) + (v & ((1u << sh) - 1)) + (val << sh);
 }
 
-/* Returns bytes written, -3 when cap is too small, -2 out of memory. */
+/* Returns bytes written, -3 when cap is too small, -2 out of memory, -5 for values out of range. */
 static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
                          int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
     int64_t nr = 0;
@@ -231,6 +231,7 @@ static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     int64_t rc = -2;
     if (!r.ctx || !r.u || (K && !gcls) || !tok || !hist || !fr || !es) goto done;
     rs_run(&r, lv, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls);
+    if (r.over) { rc = -5; goto done; } /* a value the format cannot hold: columns must not decrease */
     int64_t nel = 0;
     for (int64_t v = 0; v < r.n; v++) {
         int t = rs_tok(r.u[v]);

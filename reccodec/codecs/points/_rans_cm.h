@@ -146,7 +146,7 @@ static int cm_sint(Cm *m, int64_t *ev) {
 
 static inline int cm_clampi(int v, int lo, int hi) { return v < lo ? lo : (v > hi ? hi : v); }
 static inline int cm_kq(int64_t k) { /* fine intensity bucket, 0..23 */
-    if (k < 64) return (int)(k >> 2);
+    if (k < 64) return k < 0 ? 0 : (int)(k >> 2);
     return imin(16 + lg(k) - 6, 23);
 }
 

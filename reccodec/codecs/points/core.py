@@ -122,6 +122,8 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
                             _ptr(K), 0 if Krest is None else len(Krest), _ptr(Krest), _ptr(out), cap)
         if n >= 0:
             return out[:n].tobytes()
+        if n == -5:
+            raise ValueError("points coder: a value out of range (columns must not decrease within a ring)")
         if n != -3:
             raise MemoryError("points coder")
     raise AssertionError("points coder output bound")

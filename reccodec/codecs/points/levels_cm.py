@@ -46,7 +46,9 @@ RT = [131072 // (2 * n + 3) for n in range(256)]
 
 def kq(k: int) -> int:
     """Fine intensity bucket, 0..23 (``cm_kq``)."""
-    return k >> 2 if k < 64 else min(16 + lg(k) - 6, 23)
+    if k < 64:
+        return 0 if k < 0 else k >> 2
+    return min(16 + lg(k) - 6, 23)
 
 
 def _clamp(v, lo, hi):

@@ -254,6 +254,8 @@ def _traverse(cd, lv, counts, dtyp, treset, cl, Rl, Xl, Yl, Kl, kr):
 
 
 def _encode(lv, items) -> bytes:
+    if any(u >> 35 for _, u in items):
+        raise ValueError("points coder: a value out of range (columns must not decrease within a ring)")
     nctx = OFF[lv][7]
     hist = [[0] * ALPH for _ in range(nctx)]
     toks = [token(u) for _, u in items]
