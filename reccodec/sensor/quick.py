@@ -223,6 +223,12 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
             continue
         t = refine_tilt(p, tilt, cand)
         sc = preset_scores(rotate(p, tilt_matrix(t)), [cand])[0]
+        if sc[0] < STRONG:
+            # the search missed by more than the lasers' spacing: the best of a grid around it
+            t2 = refine_tilt(p, grid_tilt(p, tilt, cand), cand)
+            sc2 = preset_scores(rotate(p, tilt_matrix(t2)), [cand])[0]
+            if sc2[0] > sc[0]:
+                sc, t = sc2, t2
         if best is None or sc[0] > best[0][0]:
             best = (sc, t)
     if best is None:
@@ -262,6 +268,35 @@ def refine_tilt(p: np.ndarray, tilt, name: str, rounds: int = 3):
         if math.hypot(*ab) < 0.01:
             break
     return (roll, pitch)
+
+
+def grid_tilt(p: np.ndarray, tilt, name: str, span: float = 0.8, step: float = 0.1, m: int = 1000):
+    """The tilt of a grid (±``span`` degrees in ``step``s of roll and pitch about ``tilt``) that
+    scores best against preset ``name``'s lasers, on ``m`` of the far points: a small change of
+    tilt moves a point's elevation by Δroll·sin φ − Δpitch·cos φ, so one rotation serves the
+    whole grid."""
+    q = rotate(p, tilt_matrix(tilt))
+    rho = np.hypot(q[:, 0], q[:, 1])
+    far = np.flatnonzero(rho > FAR)
+    if len(far) < 100:
+        far = np.arange(len(q))
+    far = far[:: max(1, len(far) // m)]
+    q, rho = q[far], rho[far]
+    el = np.degrees(np.arctan2(q[:, 2], rho))
+    s, c = q[:, 1] / rho, q[:, 0] / rho
+    e, off, g, lo, hi, lut = _tables()[name]
+    if off is not None:
+        k0 = lut[_cell(el)]
+        el = el - off[k0] * np.degrees(rho / (rho * rho + q[:, 2] ** 2))
+    d = np.arange(-span, span + 1e-9, step)
+    dr, dp = (v.ravel() for v in np.meshgrid(d, d, indexing="ij"))
+    a = el[None, :] + dr[:, None] * s[None, :] - dp[:, None] * c[None, :]
+    k = lut[_cell(a)]
+    r = (a - e[k]) / g[k]
+    inside = (a > lo) & (a < hi)
+    score = np.sum(inside * (1.0 - 12.0 * np.minimum(r * r, 0.25)), axis=1)
+    i = int(np.argmax(score))
+    return rotation_tilt(tilt_matrix((float(dr[i]), float(dp[i]))) @ tilt_matrix(tilt))
 
 
 def _tilt(p: np.ndarray):
