@@ -26,6 +26,7 @@ from ...sensor import LaserTable, Sensor
 from .. import register_codec
 from ..base import Codec
 from ...threads import codec_threads
+from . import lossless
 from .payload import DEFAULT_LEVEL, FIXED_TABLE_MAX, check_level, decode as decode_payload, encode as encode_payload, fit_table
 from .ring import table_for
 
@@ -35,6 +36,8 @@ __all__ = ["PointsCodec", "table_for", "fit_table", "DEFAULT_MAX_ERROR", "MAX_ER
 DEFAULT_MAX_ERROR = 0.01
 MAX_ERROR_LIMIT = 10.0  # metres; coarser bounds are not a point cloud any more
 MIN_ERROR = 1e-5
+#: zstd level of the lossless coder's byte-plane fallback, per points level
+LOSSLESS_ZSTD = (None, 3, 3, 6, 9, 12, 15, 17, 19, 19)
 
 
 @register_codec("points")
@@ -48,10 +51,11 @@ class PointsCodec(Codec):
             e = float(max_error)
         except (TypeError, ValueError):
             raise CodecError(f"--max-error must be a number of metres, got {max_error!r}") from None
-        if not math.isfinite(e) or e <= 0:
-            raise CodecError(f"--max-error must be a positive number of metres, got {max_error}")
-        if not MIN_ERROR <= e <= MAX_ERROR_LIMIT:
-            raise CodecError(f"--max-error must lie in [{MIN_ERROR:g}, {MAX_ERROR_LIMIT:g}] m, got {max_error}")
+        if not math.isfinite(e) or e < 0:
+            raise CodecError(f"--max-error must be 0 (lossless) or a positive number of metres, got {max_error}")
+        if e != 0 and not MIN_ERROR <= e <= MAX_ERROR_LIMIT:
+            raise CodecError(f"--max-error must be 0 (lossless) or lie in [{MIN_ERROR:g}, {MAX_ERROR_LIMIT:g}] m, "
+                             f"got {max_error}")
         self.max_error = e
         if intensity_bits is not None:
             if isinstance(intensity_bits, bool) or int(intensity_bits) != intensity_bits or not 1 <= int(intensity_bits) <= 16:
@@ -63,6 +67,8 @@ class PointsCodec(Codec):
         self.level = DEFAULT_LEVEL if level is None else check_level(level)
 
     def encode(self, cloud: Cloud) -> tuple[dict, bytes]:
+        if self.max_error == 0:
+            return self._encode_lossless(cloud)
         xyz = cloud.xyz
         table = self.table if self.table is not None else table_for(cloud, cloud.sensor)
         inten = cloud.intensity if self.keep_intensity else None
@@ -78,7 +84,29 @@ class PointsCodec(Codec):
             params["intensity_bits"] = self.intensity_bits
         return params, payload
 
+    def _encode_lossless(self, cloud: Cloud) -> tuple[dict, bytes]:
+        """``--max-error 0``: the cloud's float32 xyz, intensity and every numeric field bit for
+        bit, in input order (:mod:`.lossless`)."""
+        xyz = np.asarray(cloud.xyz)
+        fields = {}
+        if cloud.intensity is not None and self.keep_intensity:
+            fields["intensity"] = np.asarray(cloud.intensity)
+        for k, v in (cloud.attrs or {}).items():
+            if k != "intensity" and isinstance(k, str) and np.asarray(v).dtype.kind in "biufcmM":
+                fields[f"attr:{k}"] = np.asarray(v)
+        payload = lossless.encode(xyz.astype(np.float32, copy=False), fields, level=LOSSLESS_ZSTD[self.level])
+        self.stats = ProjectionStats(input=len(xyz), kept=len(xyz))
+        return {"max_error": 0.0, "level": self.level, "lossless": True, "intensity": "intensity" in fields}, payload
+
     def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
+        if bytes(payload[:4]) == lossless.MAGIC:
+            try:
+                xyz, fields = lossless.decode(payload)
+            except lossless.LosslessError as exc:
+                raise CodecError(f"corrupt lossless points payload: {exc}") from None
+            inten = fields.pop("intensity", None)
+            attrs = {k[5:]: v for k, v in fields.items() if k.startswith("attr:")}
+            return Cloud(xyz, inten, attrs, sensor)
         xyz, inten, info = decode_payload(payload, threads=codec_threads())
         attrs = {}
         if "ring" in info:

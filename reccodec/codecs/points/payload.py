@@ -43,7 +43,7 @@ def steps(e: float, split: float = 1.5) -> tuple[float, float, float]:
     return float(split * s_t), float(s_t), float(b / np.sqrt(3))
 
 
-def _slack(p: np.ndarray, e: float) -> np.ndarray:
+def slack(p: np.ndarray, e: float) -> np.ndarray:
     """Per point: room for float32 rounding flips of its decoded coordinates (two ulps each)."""
     a = np.abs(p)
     m = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2]) + e
@@ -150,8 +150,8 @@ def encode(
             fr = Frame(*_dequantize_lasers(*lq, daz), tilt, s_r, s_t, daz)
             rank = np.empty(L, np.int64)
             rank[np.argsort(-fr.el, kind="stable")] = np.arange(L)
-            slack = None if path.compiled() or not out32 else _slack(p, max_error)
-            rp, c, R, X, Y, counts = path.ring_points(p, phi, ring, rank, fr, max_error, out32, slack, tol)
+            room = None if path.compiled() or not out32 else slack(p, max_error)
+            rp, c, R, X, Y, counts = path.ring_points(p, phi, ring, rank, fr, max_error, out32, room, tol)
             if not use_fixed or len(rp) >= FIXED_MIN_SHARE * n:
                 break
             use_fixed = False  # the stream's table no longer fits: refit on this cloud
@@ -163,7 +163,7 @@ def encode(
     origin = p[rest].min(axis=0) if len(rest) else np.zeros(3)
     gq, gok = fallback.grid(p[rest], s_f, origin)
     if len(rest):
-        lim = max_error - _slack(p[rest], max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
+        lim = max_error - slack(p[rest], max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
         q = fallback.cells_xyz(gq, s_f, origin)
         if out32:
             q = q.astype(np.float32).astype(np.float64)
@@ -255,7 +255,7 @@ def segments(counts: np.ndarray, level: int) -> np.ndarray:
     total = int(cum[-1])
     cuts = [0]
     for s in range(1, k):
-        j = int(np.searchsorted(cum, (total * s) // k, side="right")) + 1
+        j = int(np.searchsorted(cum, (total * s) // k, side="right"))
         cuts.append(min(max(j, cuts[-1] + 1), L - (k - s)))
     cuts.append(L)
     return np.array(cuts, np.int64)
