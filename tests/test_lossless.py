@@ -214,33 +214,64 @@ def test_bad_arguments():
         lossless.encode(np.zeros((4, 3), np.float32), {"x": np.array(["a"] * 4)})
 
 
-def decode_or_error(buf):
+def decode_or_error(buf, body=False):
+    """Whether ``buf`` decodes; only LosslessError may stop it."""
     try:
-        lossless.decode(buf)
+        (lossless.decode_body if body else lossless.decode)(buf)
     except LosslessError:
         return False
     return True
 
 
-def test_fuzz_truncations_flips_garbage(kitti):
+def sample_stream(kitti, n=2000):
     xyz, inten = kitti
-    n = 2000
-    buf = lossless.encode(xyz[:n], {"intensity": inten[:n], "ring": np.arange(n, dtype=np.uint16)})
+    rng = np.random.default_rng(9)
+    fields = {"intensity": inten[:n], "ring": np.arange(n, dtype=np.uint16), "t": np.arange(n) * 1e-5,
+              "c": (rng.normal(size=n) + 1j).astype(np.complex64), "flag": rng.integers(0, 2, n).astype(bool)}
+    return lossless.encode(xyz[:n], fields)
+
+
+def test_damage_is_caught_by_the_checksum(kitti):
+    buf = sample_stream(kitti)
     rng = np.random.default_rng(6)
-    t0 = time.perf_counter()
-    for cut in [0, 1, 3, 4, 5, 6, 8, 12, 20] + sorted(rng.integers(0, len(buf), 60).tolist()):
+    for cut in [0, 1, 3, 4, 5, 6, 8, 12, 20, len(buf) - 1] + sorted(rng.integers(0, len(buf), 40).tolist()):
         assert not decode_or_error(buf[:cut])
-    decoded = 0
-    for _ in range(300):
+    for _ in range(200):
         b = bytearray(buf)
         for _ in range(int(rng.integers(1, 4))):
             b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
-        decoded += decode_or_error(bytes(b))
-    assert decoded < 30  # a flipped bit almost always breaks the stream's exact length
+        assert not decode_or_error(bytes(b))
+    assert not decode_or_error(buf + b"\x00")
+    assert not decode_or_error(b"RCLX" + buf[4:])
+
+
+def test_fuzzed_bodies_give_clean_errors_fast(kitti):
+    body = sample_stream(kitti)[:-4]
+    assert decode_or_error(body, body=True)
+    rng = np.random.default_rng(7)
+    t0 = time.perf_counter()
+    decoded = 0
+    for it in range(600):
+        b = bytearray(body)
+        op = it % 4
+        if op == 0:
+            b = b[: int(rng.integers(0, len(b)))]
+        elif op == 1:
+            for _ in range(int(rng.integers(1, 4))):
+                b[int(rng.integers(0, len(b)))] ^= 1 << int(rng.integers(0, 8))
+        elif op == 2:
+            k = int(rng.integers(0, len(b)))
+            b[k:k + 8] = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
+        else:
+            b[int(rng.integers(5, 40))] = int(rng.integers(0, 256))  # the header and the first columns
+        decoded += decode_or_error(bytes(b), body=True)
+    assert decoded < 250  # most damage is caught even without the checksum (about 1 in 4 decodes)
+    garbage = 0
     for _ in range(200):
         g = rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8).tobytes()
         assert not decode_or_error(g)
-        assert not decode_or_error(lossless.MAGIC + bytes([lossless.VERSION]) + g)
+        garbage += decode_or_error(lossless.MAGIC + bytes([lossless.VERSION]) + g, body=True)
+    assert garbage < 10
     assert time.perf_counter() - t0 < 30
 
 
@@ -248,13 +279,12 @@ def test_hostile_counts_are_rejected_fast():
     head = lossless.MAGIC + bytes([lossless.VERSION])
     t0 = time.perf_counter()
     for body in (b"\xff\xff\xff\xff\x0f\x00\x00", b"\x80\x80\x80\x80\x80\x80\x80\x80\x80\x80\x01",
-                 b"\x10\x01\x00" + b"\x00" * 20, b"\x02\x01\x01\x00\x00\x00\x00\x00\x00\x00\x00"):
+                 b"\x10\x01\x00" + b"\x00" * 20, b"\x02\x01\x01\x00\x00\x00\x00\x00\x00\x00\x00",
+                 b"\xff\xff\x07\x00\x00\x01\x00\x00\x00" + b"\x00" * 12):
         with pytest.raises(LosslessError):
-            lossless.decode(head + body)
-    xyz = np.zeros((3, 3), np.float32)
-    good = lossless.encode(xyz, {"f": np.zeros(3)})
+            lossless.decode_body(head + body)
+    good = lossless.encode(np.zeros((3, 3), np.float32), {"f": np.zeros(3)})[:-4]
+    lossless.decode_body(good)
     with pytest.raises(LosslessError):
-        lossless.decode(good + b"\x00")
-    with pytest.raises(LosslessError):
-        lossless.decode(b"RCLX" + good[4:])
+        lossless.decode_body(good + b"\x00")
     assert time.perf_counter() - t0 < 5

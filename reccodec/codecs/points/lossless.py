@@ -20,6 +20,8 @@ its integers (float bits as ordinals) predicted from the previous one or two val
 KITTI's 0.01 intensity steps); byte planes compressed by zstd; the raw bytes. So a shuffled cloud
 or random floats cost about what zstd does on byte planes.
 
+The stream ends with the CRC-32 of the rest, checked before anything is decoded.
+
 Every coding decision is integer arithmetic; the compiled core (``_lossless.c``) and the
 pure-Python reference here give the same bytes (``python=True`` runs the reference, slowly).
 Malformed input raises :class:`LosslessError`.
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib.util
+import zlib
 
 import numpy as np
 import zstandard
@@ -634,13 +637,14 @@ def encode(xyz: np.ndarray, fields: dict | None = None, python: bool = False, le
         out += [_block(name.encode()), _block(arr.dtype.str.encode()), _uvar(arr.ndim - 1)]
         out += [_uvar(d) for d in arr.shape[1:]]
         out.append(encode_column(_native(arr).reshape(-1), python, level))
-    return b"".join(out)
+    body = b"".join(out)
+    return body + zlib.crc32(body).to_bytes(4, "little")
 
 
 def _dtype(s: bytes) -> np.dtype:
     try:
         dt = np.dtype(s.decode("ascii"))
-    except (TypeError, ValueError, UnicodeDecodeError):
+    except Exception:  # numpy parses dtype strings with its own grammar (SyntaxError and all)
         raise LosslessError("bad field dtype") from None
     if dt.kind not in "biufcmM" or dt.itemsize > 16 or dt.itemsize == 0 or dt.shape or dt.str.encode() != s:
         raise LosslessError("bad field dtype")
@@ -649,11 +653,21 @@ def _dtype(s: bytes) -> np.dtype:
 
 def decode(buf: bytes, python: bool = False) -> tuple[np.ndarray, dict]:
     """(xyz float32 N × 3, fields) of an :func:`encode` stream, bit for bit, in the input order."""
-    r = _Reader(bytes(buf))
-    if r.take(4) != MAGIC:
+    buf = bytes(buf)
+    if buf[:4] != MAGIC:
         raise LosslessError("not a lossless point stream")
-    if r.u8() != VERSION:
+    if buf[4:5] != bytes([VERSION]):
         raise LosslessError("unknown lossless stream version")
+    if len(buf) < 9 or zlib.crc32(buf[:-4]) != int.from_bytes(buf[-4:], "little"):
+        raise LosslessError("lossless stream damaged (checksum)")
+    return decode_body(buf[:-4], python)
+
+
+def decode_body(buf: bytes, python: bool = False) -> tuple[np.ndarray, dict]:
+    """:func:`decode` of a stream without its checksum (the same checks on everything else)."""
+    r = _Reader(buf)
+    if r.take(4) != MAGIC or r.u8() != VERSION:
+        raise LosslessError("not a lossless point stream")
     n, nf = r.uvar(), r.uvar()
     if n > VALUES_PER_BYTE * len(buf) or nf > MAX_FIELDS:
         raise LosslessError("implausible point or field count")
