@@ -81,7 +81,8 @@ _LIB = _load()
 
 
 def compiled() -> bool:
-    """Whether the compiled core is loaded (else the pure-Python reference runs)."""
+    """Whether the compiled core is loaded (else the pure-Python reference runs, with the same
+    bytes, some 100 to 300 times slower)."""
     return _LIB is not None
 
 
@@ -615,8 +616,9 @@ def _native(a: np.ndarray) -> np.ndarray:
 def encode(xyz: np.ndarray, fields: dict | None = None, python: bool = False, level: int = 19) -> bytes:
     """Bit-exact coding of ``xyz`` (float32 of either byte order, N × 3; decoded as native
     float32) and ``fields`` (name -> array whose first dimension is N, of any bool, integer,
-    float, complex, datetime or timedelta dtype, given back as it is). ``level`` is zstd's for the byte
-    plane fallback; ``python`` runs the pure-Python reference (the same bytes)."""
+    float, complex, datetime or timedelta dtype; decoded with the same dtype and shape), the
+    points in their input order. ``level`` is zstd's for the byte-plane fallback; ``python``
+    runs the pure-Python reference (the same bytes). Raises ValueError for other input."""
     xyz = np.asarray(xyz)
     if xyz.dtype.kind != "f" or xyz.dtype.itemsize != 4 or xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"xyz must be float32 N x 3, not {xyz.dtype} {xyz.shape}")
