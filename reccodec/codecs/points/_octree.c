@@ -32,11 +32,11 @@
 
 typedef struct { uint16_t a, b; } Bit;
 typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
-#define N_PART (256 * 64)
-#define N_LVL (32 * 3 * 64)
-#define NIN 3            /* models mixed for an occupancy bit */
+#define N_PART (256 * 8)
+#define NIN 5            /* models mixed for an occupancy bit */
+#define N_NBO (257 * 256)
 #define WMAX (1 << 22)   /* mixing weights stay within +-WMAX */
-typedef struct { Bit occ[N_OCC], part[N_PART], lvl[N_LVL]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; } GModels;
+typedef struct { Bit occ[N_OCC], part[N_PART], nbo[3][N_NBO]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; } GModels;
 
 static void init_bits(void *p, size_t bytes) {
     uint16_t *q = (uint16_t *)p;
@@ -47,6 +47,10 @@ static inline int lg(int64_t v) {
     return 63 - __builtin_clzll(u);
 }
 static inline int imin(int a, int b) { return a < b ? a : b; }
+static inline int pop8(unsigned v) { /* bits set in a byte (no popcount instruction without -march) */
+    static const uint8_t t[16] = {0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4};
+    return t[v & 15] + t[(v >> 4) & 15];
+}
 static inline uint32_t prob(const Bit *b) { return ((uint32_t)b->a + b->b) >> 1; }
 static inline void adapt(Bit *b, int bit) {
     if (bit) { b->a -= b->a >> 4; b->b -= b->b >> 7; }
@@ -202,7 +206,7 @@ static int alloc_level(Level *L, int64_t cap) {
 }
 static inline int32_t child_at(const Level *A, int32_t q, int c) {
     if (q < 0 || A->dir[q] || !((A->occ[q] >> c) & 1)) return -1;
-    return A->fc[q] + __builtin_popcount(A->occ[q] & ((1u << c) - 1));
+    return A->fc[q] + pop8(A->occ[q] & ((1u << c) - 1));
 }
 
 /* duplicate count of one point: a flag after the previous point's flag, then count - 2 */
@@ -231,8 +235,8 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
     if (!g || alloc_level(&lv[0], cap) || alloc_level(&lv[1], cap)) { rc = -2; goto done; }
     init_bits(g, sizeof(GModels));
     make_stretch();
-    int32_t W[NIN];
-    for (int k = 0; k < NIN; k++) W[k] = 65536 / NIN;
+    int32_t W[6 * NIN]; /* weight sets by bits set so far and whether the node has face neighbours */
+    for (int k = 0; k < 6 * NIN; k++) W[k] = 65536 / NIN;
     int prevdup = 0;
     Level *A = &lv[0];
     A->cnt = 1; A->key[0] = 0; A->ppc[0] = 1; A->st[0] = 0; A->en[0] = nd;
@@ -281,6 +285,8 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
             int occ = 0, part = 0, pc = 0;
             if (e) for (int64_t j = A->st[i]; j < A->en[i]; j++) occ |= 1 << ((U[j] >> shift) & 7);
             Bit *base = g->occ + (size_t)((rb * 3) * 64 + n6) * 64;
+            /* the lower face neighbours' occupancy (256: no such neighbour) */
+            int ox = nb[0] >= 0 ? A->occ[nb[0]] : 256, oy = nb[2] >= 0 ? A->occ[nb[2]] : 256, oz = nb[4] >= 0 ? A->occ[nb[4]] : 256;
             for (int c = 0; c < 8; c++) {
                 int l3 = 0;
                 for (int a = 0; a < 3; a++) {
@@ -291,9 +297,10 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
                 }
                 int bit = 1;
                 if (c < 7 || part) {
-                    Bit *bs[NIN] = {base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, g->part + (part * 8 + c) * 8 + l3,
-                                    g->lvl + (size_t)((imin(r, 31) * 3 + imin(pc, 2)) * 8 + c) * 8 + l3};
-                    bit = mbit(e, d, bs, W, (occ >> c) & 1);
+                    int tn = (1 << c) | part; /* the bits coded so far and their count, as one index */
+                    Bit *bs[NIN] = {base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, g->part + (tn * 8 + l3),
+                                    g->nbo[0] + ox * 256 + tn, g->nbo[1] + oy * 256 + tn, g->nbo[2] + oz * 256 + tn};
+                    bit = mbit(e, d, bs, W + (imin(pc, 2) * 2 + (n6 == 0)) * NIN, (occ >> c) & 1);
                 }
                 part |= bit << c;
                 pc += bit;
@@ -305,14 +312,14 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
         int64_t tot = 0;
         for (int64_t i = 0; i < A->cnt; i++) {
             A->fc[i] = (int32_t)tot;
-            if (!A->dir[i]) tot += __builtin_popcount(A->occ[i]);
+            if (!A->dir[i]) tot += pop8(A->occ[i]);
         }
         if (tot > cap) { rc = e ? -1 : -3; goto done; }
         B->cnt = tot;
         for (int64_t i = 0; i < A->cnt; i++) {
             if (A->dir[i]) continue;
             int64_t j = e ? A->st[i] : 0, k = A->fc[i];
-            int occ = A->occ[i], pcnt = __builtin_popcount(occ);
+            int occ = A->occ[i], pcnt = pop8(occ);
             for (int c = 0; c < 8; c++) {
                 if (!((occ >> c) & 1)) continue;
                 B->key[k] = (A->key[i] << 3) | (uint64_t)c;

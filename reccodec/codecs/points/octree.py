@@ -40,9 +40,9 @@ NBITS = 2 + (NEXP + 1) * 4
 DMAX = 2
 KW = 32
 N_OCC = 2 * 3 * 64 * 8 * 8
-N_PART = 256 * 64
-N_LVL = 32 * 3 * 64
-NIN = 3
+N_PART = 256 * 8
+NIN = 5
+N_NBO = 257 * 256
 WMAX = 1 << 22
 N_KM = 1 + 6 * 8 * 4
 AX = (4, 2, 1)
@@ -456,8 +456,9 @@ class _RC:
         return not self.enc and self.pos > len(self.buf) + 8
 
 
-O_PART, O_LVL = N_OCC, N_OCC + N_PART
-O_DFLAG = O_LVL + N_LVL
+O_PART = N_OCC
+O_NBO = O_PART + N_PART
+O_DFLAG = O_NBO + 3 * N_NBO
 O_TWO, O_DUPF, O_DUP = O_DFLAG + 12, O_DFLAG + 13, O_DFLAG + 15
 _SQ = (1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047, 2549, 2994, 3348, 3607, 3785, 3901,
        3975, 4024, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094)
@@ -508,7 +509,7 @@ def _py_geom(enc, D, U, C, n, buf=None):
     """The reference of ``geom`` in _octree.c: the stream (enc), or (keys, counts) decoded."""
     rc = _RC(O_DUP + NBITS, None if enc else bytes(buf))
     okey, ocnt = [], []
-    W = [65536 // NIN] * NIN
+    W = [[65536 // NIN] * NIN for _ in range(6)]
     total = prevdup = 0
     key, ppc, nbs, st, en = [0], [1], [[-1] * 6], [0], [len(U) if enc else 0]
     for lv in range(D + 1):
@@ -553,6 +554,7 @@ def _py_geom(enc, D, U, C, n, buf=None):
                     o |= 1 << ((U[j] >> shift) & 7)
             base = ((rb * 3) * 64 + n6) * 64
             part = pc = 0
+            ox, oy, oz = (occ[q] if q >= 0 else 256 for q in (nb[0], nb[2], nb[4]))
             for c in range(8):
                 l3 = 0
                 for a in range(3):
@@ -565,9 +567,10 @@ def _py_geom(enc, D, U, C, n, buf=None):
                     l3 |= lo << a
                 bit = 1
                 if c < 7 or part:
-                    ks = (base + min(pc, 2) * 4096 + c * 8 + l3, O_PART + (part * 8 + c) * 8 + l3,
-                          O_LVL + ((min(r, 31) * 3 + min(pc, 2)) * 8 + c) * 8 + l3)
-                    bit = rc.mix(ks, W, (o >> c) & 1)
+                    tn = (1 << c) | part
+                    ks = (base + min(pc, 2) * 4096 + c * 8 + l3, O_PART + tn * 8 + l3,
+                          O_NBO + ox * 256 + tn, O_NBO + N_NBO + oy * 256 + tn, O_NBO + 2 * N_NBO + oz * 256 + tn)
+                    bit = rc.mix(ks, W[min(pc, 2) * 2 + int(n6 == 0)], (o >> c) & 1)
                 part |= bit << c
                 pc += bit
             occ[i] = part
