@@ -1,6 +1,7 @@
 """Benchmark ``--sensor auto``: what the laser fit finds, and how long it takes.
 
-    python benchmarks/bench_sensor_fit.py [--kitti DIR] [--repeat 5] [--no-sim]
+    python benchmarks/bench_sensor_fit.py [--kitti DIR] [--repeat 5] [--no-sim] [--timings-only]
+        [--sim-root DIR] [--bytes]
 
 Cases, each printed with the rings found, the lasers' elevation span, the azimuth steps per
 turn, the share of points assigned to a ring, the sensor chosen (a preset when the data agrees
@@ -17,6 +18,13 @@ with its table, else ``auto`` with a row per laser) and the fit time:
 Times are single-threaded; the fit time is the median of --repeat runs, with the time of
 projecting the same scan to the kitti-hdl64 range image (eq. 1) in the same process beside it,
 since a shared machine inflates wall-clock times.
+
+The timing table (first) gives the minimum of --repeat runs of ``estimate_sensor`` and
+``estimate_table`` (wall clock, and process CPU time, which a busy machine inflates less) on the
+first KITTI scan and on frame 1 of simulated vlp16, hdl32, os1-64, os1-128 and livox-avia
+drives (``reccodec sim --scans 2 --seed 1 --sensor NAME``, written under --sim-root unless
+there already), each in file order, shuffled and tilted by 10/-7 deg (roll/pitch); with
+--bytes also the ``points`` codec's bytes for the fitted sensor.
 """
 
 import os
@@ -131,12 +139,75 @@ def sim_cases(repeat):
             row(f"sim {name} {variant}", fit, sen, ms)
 
 
+TIMING_SIMS = ("vlp16", "hdl32", "os1-64", "os1-128", "livox-avia")
+
+
+def _sim_frame(root, name):
+    from reccodec import sim
+
+    d = os.path.join(root, name)
+    f = os.path.join(d, "sequences", "00", "velodyne", "000001.bin")
+    if not os.path.exists(f):
+        sim.write_sequence(d, 2, seed=1, sensor=name, nthreads=1, force=True)
+    return np.fromfile(f, dtype="<f4").reshape(-1, 4)
+
+
+def min_ms(fn, repeat):
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return 1e3 * min(wall), 1e3 * min(cpu)
+
+
+def timing_cases(kitti_dir, sim_root, repeat, with_bytes):
+    from reccodec.sensor import estimate_table
+
+    files = sorted(glob.glob(os.path.join(kitti_dir, "*.bin")))
+    scans = {}
+    if files:
+        scans["KITTI 000000"] = np.fromfile(files[0], dtype="<f4").reshape(-1, 4)
+    for name in TIMING_SIMS:
+        scans[f"sim {name}"] = _sim_frame(sim_root, name)
+    rng = np.random.default_rng(0)
+    R = tilt_matrix((10.0, -7.0))
+    print(f"{'scan':<22} {'variant':<9} {'points':>8} {'sensor ms':>10} {'(cpu)':>6} {'table ms':>9} {'(cpu)':>6}  "
+          f"{'fit':<40}" + ("  points bytes" if with_bytes else ""))
+    for case, q in scans.items():
+        tilted = q.copy()
+        tilted[:, :3] = (q[:, :3].astype(np.float64) @ R.T).astype(np.float32)
+        for variant, c in (("order", q), ("shuffled", q[rng.permutation(len(q))]), ("tilted", tilted)):
+            xyz = c[:, :3]
+            sw, sc = min_ms(lambda: estimate_sensor(xyz), repeat)
+            tw, tc = min_ms(lambda: estimate_table(xyz), repeat)
+            s = estimate_sensor(xyz)
+            t = s.lasers
+            what = s.name + (f" {len(t)} lasers" if t is not None else " no lasers")
+            if t is not None and t.tilt is not None:
+                what += f" tilt {t.tilt[0]:+.2f}/{t.tilt[1]:+.2f}"
+            line = f"{case:<22} {variant:<9} {len(c):>8,} {sw:>10.1f} {sc:>6.1f} {tw:>9.1f} {tc:>6.1f}  {what:<40}"
+            if with_bytes:
+                import reccodec
+
+                line += f"  {len(reccodec.compress(c, codec='points', latent=False)):>12,}"
+            print(line, flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--kitti", default=KITTI)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-sim", action="store_true")
+    ap.add_argument("--timings-only", action="store_true", help="only the timing table")
+    ap.add_argument("--sim-root", default="/tmp/reccodec_bench_sensor_fit", help="where the simulated drives are")
+    ap.add_argument("--bytes", action="store_true", help="the points codec's bytes in the timing table")
     a = ap.parse_args()
+    timing_cases(a.kitti, a.sim_root, a.repeat, a.bytes)
+    if a.timings_only:
+        return
+    print()
     header()
     kitti_cases(a.kitti, a.repeat)
     if not a.no_sim:

@@ -118,7 +118,7 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt:
         # |G|^2 of a Gaussian, both histograms smoothed by it
         g2 = np.exp(-f2 * (sigmas[min(it, len(sigmas) - 1)] / coarse) ** 2)
         e = el - a * s - b * c
-        k = np.clip(((e - lo) / coarse).astype(np.int64), 0, nb - 1)
+        k = np.minimum(np.maximum((e - lo) * (1.0 / coarse), 0.0), nb - 1.0).astype(np.int64)
         h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
         fh = np.fft.rfft(h, nf, axis=1)
         xc = np.fft.irfft(fh * (np.conj(fh.sum(axis=0)) * g2)[None], nf, axis=1)

@@ -111,7 +111,8 @@ def _tables() -> dict:
 
 
 def _cell(el: np.ndarray) -> np.ndarray:
-    return np.clip(((el + 90.0) * (1.0 / _BIN)).astype(np.int64), 0, _NBIN - 1)
+    c = np.minimum(np.maximum((el + 90.0) * (1.0 / _BIN), 0.0), _NBIN - 1.0)
+    return c.astype(np.int64)
 
 
 class _View:
@@ -217,20 +218,25 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
     el = np.degrees(np.arctan2(q[:, 2], np.hypot(q[:, 0], q[:, 1])))
     srt = np.sort(el[:: max(1, len(el) // 512)])
     lo_el, hi_el = float(srt[int(0.02 * (len(srt) - 1))]), float(srt[int(0.98 * (len(srt) - 1))])
-    best = None
+    cands = []
     for cand, (_, _, _, lo, hi, _) in _tables().items():
         if lo_el < lo - 1.0 or hi_el > hi + 1.0 or (hi_el - lo_el) < 0.6 * (hi - lo):
             continue
-        t = refine_tilt(p, tilt, cand)
-        sc = preset_scores(rotate(p, tilt_matrix(t)), [cand])[0]
-        if sc[0] < STRONG:
-            # the search missed by more than the lasers' spacing: the best of a grid around it
-            t2 = refine_tilt(p, grid_tilt(p, tilt, cand), cand)
-            sc2 = preset_scores(rotate(p, tilt_matrix(t2)), [cand])[0]
-            if sc2[0] > sc[0]:
-                sc, t = sc2, t2
-        if best is None or sc[0] > best[0][0]:
-            best = (sc, t)
+        cands.append((abs(lo_el - lo) + abs(hi_el - hi), cand))
+    cands = [c for _, c in sorted(cands)]  # the fans closest to the cloud's span first
+    best = None
+    # first each candidate from the search's tilt; then, where none is sure, from the best of a
+    # grid about it (the search missed by more than the lasers' spacing)
+    for start in ("search", "grid"):
+        for cand in cands:
+            t = refine_tilt(p, tilt if start == "search" else grid_tilt(p, tilt, cand), cand)
+            sc = preset_scores(rotate(p, tilt_matrix(t)), [cand])[0]
+            if best is None or sc[0] > best[0][0]:
+                best = (sc, t)
+            if best[0][0] >= STRONG:
+                break
+        if best is not None and best[0][0] >= STRONG:
+            break
     if best is None:
         return straight if name is not None else Look(None, score, second, share, tilt, p, n)
     (top, share_t, cov, cand), t = best
@@ -270,7 +276,7 @@ def refine_tilt(p: np.ndarray, tilt, name: str, rounds: int = 3):
     return (roll, pitch)
 
 
-def grid_tilt(p: np.ndarray, tilt, name: str, span: float = 0.8, step: float = 0.1, m: int = 1000):
+def grid_tilt(p: np.ndarray, tilt, name: str, span: float = 0.9, step: float = 0.15, m: int = 400):
     """The tilt of a grid (±``span`` degrees in ``step``s of roll and pitch about ``tilt``) that
     scores best against preset ``name``'s lasers, on ``m`` of the far points: a small change of
     tilt moves a point's elevation by Δroll·sin φ − Δpitch·cos φ, so one rotation serves the
@@ -308,8 +314,8 @@ def _tilt(p: np.ndarray):
         return tilt
     R = tilt_matrix(tilt)
     q = rotate(p, R)
-    more = search_tilt(np.hypot(q[:, 0], q[:, 1]), q[:, 2], np.arctan2(q[:, 1], q[:, 0]), min_tilt=0.0,
-                        sigmas=TILT_SIGMAS[-2:])
+    more = search_tilt(np.hypot(q[:, 0], q[:, 1]), q[:, 2], np.arctan2(q[:, 1], q[:, 0]), max_deg=3.0,
+                        min_tilt=0.0, sigmas=TILT_SIGMAS[-2:])
     if more is None:
         return tilt
     # compose: the residual rotation after the first, as (roll, pitch) of the product
