@@ -215,7 +215,7 @@ def test_huge_coordinates_mixed_with_a_scan():
     assert_matched(xyz, cloud.xyz, 0.01, a[:, 3], cloud.intensity)
 
 
-@pytest.mark.parametrize("bad", ["0", "-1", "nan", "inf", "1e9"])
+@pytest.mark.parametrize("bad", ["-1", "1e-7", "nan", "inf", "1e9"])  # 0 is lossless
 def test_bad_max_error_is_one_line(tmp_path, bad):
     src = tmp_path / "scan.bin"
     shutil.copy(SCAN90, src)

@@ -78,7 +78,7 @@ class PointsCodec(Codec):
         # a stream codes its later frames against this frame's refitted table
         self.stream_options = {"table": st["table"]} if "table" in st else {}
         self.stats = ProjectionStats(input=len(xyz), kept=len(xyz))
-        params = {"max_error": self.max_error, "level": self.level, "ring_coded": st["ring_coded"], "fallback": st["fallback"],
+        params = {"max_error": self.max_error, "level": self.level, "rest": st["rest"], "ring_coded": st["ring_coded"], "fallback": st["fallback"],
                   "raw": st["raw"], "lasers": st["lasers"], "intensity": inten is not None}
         if st["intensity_lossy"]:  # --intensity-bits on values off a grid of that many levels
             params["intensity_bits"] = self.intensity_bits

@@ -17,7 +17,8 @@ import zstandard
 from ...errors import CodecError
 from ...numeric import median_int
 from ..varint import read_varint, read_varints, write_varint, write_varints
-from . import core, fallback, intensity as inten, path
+from . import core, fallback, intensity as inten, octree, path
+from .grid import detect_grid, grid_indices, grid_values
 from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
 from ...sensor import LaserTable
@@ -30,6 +31,10 @@ FIXED_TABLE_MAX = 2  # levels that code against the given table without refittin
 FIXED_MIN_SHARE = 0.9  # ... when this share of the points lands on its rings
 #: independently coded ring segments per level (1..9): parallel coding, never set by the thread count
 SEGMENTS = (None, 4, 4, 4, 2, 2, 2, 1, 1, 1)
+REST_OCTREE, REST_EXACT = 1, 2  # rest-mode bits (version 3): octree cells, an exact grid the input sits on
+EXACT_MIN = 32  # fewest other points worth a grid search
+EXACT_FINEST = 0.25  # an exact grid finer than this share of the cubic step costs more than it saves
+OCTREE_MIN = 16
 MARGIN = 0.98  # steps use 98 % of the error budget; float32 rounding and libm differences use the rest
 MAX_POINTS = 1 << 26
 R_LIMIT = 1 << 31
@@ -159,19 +164,38 @@ def encode(
     taken[rp] = True
     rest = np.flatnonzero(~taken)
 
-    # ---- fallback grid and raw
-    origin = p[rest].min(axis=0) if len(rest) else np.zeros(3)
-    gq, gok = fallback.grid(p[rest], s_f, origin)
-    if len(rest):
-        lim = max_error - slack(p[rest], max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
-        q = fallback.cells_xyz(gq, s_f, origin)
-        if out32:
-            q = q.astype(np.float32).astype(np.float64)
-        gok &= _dist(q, p[rest].astype(np.float32).astype(np.float64) if out32 else p[rest]) <= lim
+    # ---- the other points: an exact grid the input sits on, else the cubic grid of step s_f
+    xin = np.asarray(xyz)
+    exact = _exact_grid(xin[rest], s_f) if len(rest) >= EXACT_MIN else None
+    if exact is not None:
+        qv, offv, kmin, gq = exact
+        gok = np.ones(len(rest), bool)
+        origin = offv
+    else:
+        qv = offv = kmin = None
+        origin = p[rest].min(axis=0) if len(rest) else np.zeros(3)
+        gq, gok = fallback.grid(p[rest], s_f, origin)
+        if len(rest):
+            lim = max_error - slack(p[rest], max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
+            q = fallback.cells_xyz(gq, s_f, origin)
+            if out32:
+                q = q.astype(np.float32).astype(np.float64)
+            gok &= _dist(q, p[rest].astype(np.float32).astype(np.float64) if out32 else p[rest]) <= lim
     gp, rawp = rest[gok], rest[~gok]
     gq = gq[gok]
     go = fallback.sort_order(gq)
     gp, gq = gp[go], gq[go]
+    t_F = fallback.fit_tables(gq)
+    words = b""
+    if len(gq):
+        enc = Encoder()
+        fallback.encode(enc, gq, t_F)
+        words = enc.finish().astype("<u4").tobytes()
+    # the octree where its estimate beats the sorted grid's deltas
+    use_octree = (len(gq) >= OCTREE_MIN and int(gq.max()) < 1 << octree.MAX_DEPTH
+                  and octree.estimate_bits(gq) < 8 * (len(words) + sum(len(t.to_bytes()) for t in t_F)))
+    if use_octree:
+        t_F, words = fallback.fit_tables(gq[:0]), b""
 
     # ---- column steps
     nr = len(rp)
@@ -186,9 +210,15 @@ def encode(
     # ---- intensity (output order: ring, grid, raw)
     has_i = intensity is not None
     K = None
+    octs = b""
     if has_i:
-        order = np.concatenate([rp, gp, rawp])
-        imode, iscale, ioff, K = inten.to_ints(np.asarray(intensity)[order] if n else np.zeros(0), intensity_bits)
+        imode, iscale, ioff, Kin = inten.to_ints(np.asarray(intensity) if n else np.zeros(0), intensity_bits)
+    if use_octree:
+        octs, oo = octree.encode(gq, Kin[gp] if has_i else None)
+        gp, gq = gp[oo], gq[oo]
+    if has_i:
+        K = Kin[np.concatenate([rp, gp, rawp])]
+    krest = K[nr + len(gp):] if use_octree and has_i else (K[nr:] if has_i else None)
 
     # ---- ring segments, coded independently (in parallel with threads > 1)
     seg = segments(counts, level)
@@ -198,13 +228,9 @@ def encode(
         a, b = cuts[s], cuts[s + 1]
         last = s == len(seg) - 2
         jobs.append((counts[seg[s]:seg[s + 1]], c[a:b], R[a:b], X[a:b], Y[a:b],
-                     K[a:b] if has_i else None, K[nr:] if has_i and last else None))
+                     K[a:b] if has_i else None, krest if last else None))
     streams = _run(lambda j: core.encode(j[0], dtyp, treset, *j[1:], level=level), jobs, threads)
 
-    t_F = fallback.fit_tables(gq)
-    enc = Encoder()
-    fallback.encode(enc, gq, t_F)
-    words = enc.finish().astype("<u4").tobytes() if len(gq) else b""
 
     # ---- side section (zstd): laser table, fallback model tables
     side = bytearray()
@@ -216,24 +242,49 @@ def encode(
 
     raw = p[rawp].astype("<f4" if out32 else "<f8").tobytes()
     flags = (1 if has_i else 0) | (0 if out32 else 2)
-    head = bytearray(MAGIC + bytes([VERSION, flags, level]))
-    for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(streams)):
+    rest_mode = (REST_OCTREE if use_octree else 0) | (REST_EXACT if exact is not None else 0)
+    head = bytearray(MAGIC + bytes([VERSION, flags, level, rest_mode]))
+    for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(octs), len(streams)):
         head += write_varint(int(v))
     for s, st in enumerate(streams):
         head += write_varint(int(seg[s + 1] - seg[s])) + write_varint(len(st))
     tilt = fr.tilt if fr is not None else np.zeros(2)
     daz = fr.daz if fr is not None else 0.0
     head += _HEAD.pack(max_error, s_r, s_t, s_f, daz, float(tilt[0]), float(tilt[1]), *[float(v) for v in origin])
+    if exact is not None:
+        head += struct.pack("<3d", *[float(v) for v in qv]) + write_varints(zigzag(np.asarray(kmin, np.int64)))
     if has_i:
         head += struct.pack("<Bdd", imode, iscale, ioff)
     head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K))
-    body = b"".join([bytes(head), zside, words, *streams, raw])
+    body = b"".join([bytes(head), zside, words, octs, *streams, raw])
     blob = body + struct.pack("<I", zlib.crc32(body))
     stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L,
-             "intensity_lossy": bool(has_i and imode == inten.LOSSY), "level": level}
+             "intensity_lossy": bool(has_i and imode == inten.LOSSY), "level": level,
+             "rest": ("octree" if use_octree else "grid") + (", exact" if exact is not None else "")}
     if refit and nr and (not fixed or level <= FIXED_TABLE_MAX):  # a first fit, or the fixed table failed
         stats["table"] = refined_table(tab, fr.tilt, fr.daz)
     return blob, stats
+
+
+def _exact_grid(v: np.ndarray, s_f: float):
+    """(q, offset, kmin, cells) when every point of ``v`` sits exactly on a per-axis grid
+    (:func:`~.grid.detect_grid`) not much finer than the cubic grid's step: the cells are the
+    grid indices less their minimum, and decode to the input bit for bit."""
+    g = detect_grid(v)
+    if any(a is None for a in g) or min(q for q, _ in g) < EXACT_FINEST * s_f:
+        return None
+    qv = np.array([q for q, _ in g])
+    offv = np.array([o for _, o in g])
+    k = np.stack([grid_indices(v[:, j], qv[j], offv[j]) for j in range(3)], axis=1)
+    kmin = k.min(axis=0)
+    cells = k - kmin
+    if cells.max() >= fallback.LIMIT or np.abs(kmin).max() >= 1 << 52:
+        return None
+    return qv, offv, kmin, cells
+
+
+def _exact_xyz(cells, qv, offv, kmin, dtype) -> np.ndarray:
+    return np.stack([grid_values(cells[:, j] + kmin[j], qv[j], offv[j], dtype) for j in range(3)], axis=1)
 
 
 def check_level(level) -> int:
@@ -355,22 +406,27 @@ def _decode(buf: bytes, threads: int = 1):
         raise CodingError("reserved flag bits set")
     has_i, out32 = bool(flags & 1), not flags & 2
     pos = 5
-    level = core.DEFAULT_LEVEL
+    level, rest_mode = core.DEFAULT_LEVEL, 0
     if ver == 3:
-        level = buf[5]
+        level, rest_mode = buf[5], buf[6]
         if not 1 <= level <= 9:
             raise CodingError(f"bad level {level}")
-        pos = 6
+        if rest_mode & ~(REST_OCTREE | REST_EXACT):
+            raise CodingError("reserved rest-mode bits set")
+        pos = 7
     vals = []
-    for _ in range(9 if ver == 1 else 10):
+    for _ in range((9, 10, 11)[ver - 1]):
         v, pos = read_varint(buf, pos, error=CodingError)
         vals.append(v)
     n, nr, ng, nraw, L, dtyp, treset, nside, nwords = vals[:9]
     if n > MAX_POINTS or nr + ng + nraw != n or L > 1024 or treset > 1 << 20:
         raise CodingError("inconsistent header")
     seg_rings, seg_len = [L], [vals[9] if ver == 2 else 0]
+    noct = vals[9] if ver == 3 else 0
+    if (rest_mode & REST_OCTREE and nwords) or (noct and not rest_mode & REST_OCTREE):
+        raise CodingError("inconsistent header")
     if ver == 3:
-        nseg = vals[9]
+        nseg = vals[10]
         if not 1 <= nseg <= max(L, 1) or nseg > 64:
             raise CodingError("bad segment count")
         seg_rings, seg_len = [], []
@@ -390,6 +446,14 @@ def _decode(buf: bytes, threads: int = 1):
         raise CodingError("bad geometry constants")
     if L and not (1e-6 < daz <= 0.2):
         raise CodingError("bad azimuth step")
+    if rest_mode & REST_EXACT:
+        if pos + 24 > len(buf):
+            raise CodingError("truncated header")
+        qv = np.array(struct.unpack_from("<3d", buf, pos))
+        kz, pos = read_varints(buf, pos + 24, 3, max_bits=64, error=CodingError, too_large="bad grid")
+        kmin = unzigzag(kz)
+        if not np.isfinite(qv).all() or qv.min() <= 0 or np.abs(kmin).max() >= 1 << 52:
+            raise CodingError("bad grid")
     if has_i:
         if pos + 17 > len(buf):
             raise CodingError("truncated header")
@@ -402,12 +466,14 @@ def _decode(buf: bytes, threads: int = 1):
     (vcrc,) = struct.unpack_from("<I", buf, pos)
     pos += 4
     rawsize = nraw * 3 * (4 if out32 else 8)
-    if pos + nside + 4 * nwords + ncore + rawsize + 4 != len(buf):
+    if pos + nside + 4 * nwords + noct + ncore + rawsize + 4 != len(buf):
         raise CodingError("payload length does not match its header")
     side = zstandard.ZstdDecompressor().decompress(buf[pos : pos + nside], max_output_size=1 << 22)
     pos += nside
     words = np.frombuffer(buf, dtype="<u4", count=nwords, offset=pos).astype(np.uint32)
     pos += 4 * nwords
+    octs = buf[pos : pos + noct]
+    pos += noct
     stream = buf[pos : pos + ncore]
     pos += ncore
     raw = np.frombuffer(buf, dtype="<f4" if out32 else "<f8", count=nraw * 3, offset=pos).reshape(-1, 3)
@@ -434,10 +500,18 @@ def _decode(buf: bytes, threads: int = 1):
             raise CodingError("trailing bytes in side section")
         if dtyp < 1 or treset < dtyp:
             raise CodingError("inconsistent header")
-        c, R, X, Y, K = _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i, ng + nraw,
-                                         level, threads)
+        oct_mode = bool(rest_mode & REST_OCTREE)
+        c, R, X, Y, K = _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i,
+                                         nraw if oct_mode else ng + nraw, level, threads)
         gq = np.zeros((0, 3), np.int64)
-        if ng:
+        if oct_mode:
+            try:
+                gq, Kg = octree.decode(octs, ng, has_i)
+            except (octree.OctreeError, ValueError) as exc:
+                raise CodingError(f"octree: {exc}") from None
+            if has_i:
+                K = np.concatenate([K[:len(c)], Kg, K[len(c):]])
+        elif ng:
             dec = Decoder(words)
             gq = fallback.decode(dec, ng, t_F)
             if not dec.done():
@@ -459,7 +533,10 @@ def _decode(buf: bytes, threads: int = 1):
     if ng:
         if gq.min() < 0 or gq.max() >= fallback.LIMIT:
             raise CodingError("decoded grid cell out of range")
-        out[nr : nr + ng] = fallback.cells_xyz(gq, s_f, np.array([ox, oy, oz]))
+        if rest_mode & REST_EXACT:
+            out[nr : nr + ng] = _exact_xyz(gq, qv, np.array([ox, oy, oz]), kmin, out.dtype)
+        else:
+            out[nr : nr + ng] = fallback.cells_xyz(gq, s_f, np.array([ox, oy, oz]))
     out[nr + ng :] = raw
     if not np.isfinite(out).all():
         raise CodingError("decoded point not finite")
