@@ -7,7 +7,7 @@ through ``reccodec.compress(..., codec="points")`` once with ``core.encode`` wra
 the ring arrays (columns, ranges, offsets, intensities) in coding order; the payload's calls are
 joined into one. Then, per level: the coded bytes (all five streams), the geometry-only bytes, the
 intensity bits per point (the difference over all intensity values), and the encode and decode
-times of the compiled core on one thread (minimum of ``--repeat`` runs), with the size against
+thread-CPU times of the compiled core (minimum of ``--repeat`` runs), with the size against
 level 5.
 """
 
@@ -51,9 +51,9 @@ def ring_arrays(scan: np.ndarray) -> tuple:
 def best(fn, repeat: int) -> tuple[float, object]:
     out, t = None, float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         out = fn()
-        t = min(t, time.perf_counter() - t0)
+        t = min(t, time.thread_time() - t0)
     return t * 1e3, out
 
 

@@ -176,16 +176,21 @@ def test_absurd_tables_are_rejected(level):
     args = _toy()
     blob = core.encode(*args, level=level)
     for bad in (bytes([200]) + blob[1:],  # more symbols than the alphabet
-                bytes([1, 5]) + blob[2:],  # frequencies that do not sum to 4096
-                bytes([1, 0xFF, 0x7F]) + blob[3:]):  # a frequency above 4096
+                bytes([1, 13, 0x80, 0x40]) + blob[4:],  # a precision above 12 bits
+                bytes([1, 7, 5]) + blob[3:],  # frequencies that do not sum to 2^7
+                bytes([1, 12, 0xFF, 0x7F]) + blob[4:]):  # a frequency above 4096
         for py in (False, True):
             with pytest.raises(core.CoreError):
                 _decode(bad, args, level, python=py)
-    pos = 0  # past the tables: the four states
+    pos = 0  # past the tables and the length: the four states
     for _ in range(levels_rans.OFF[level][7]):
         ns, pos = blob[pos], pos + 1
+        pos += 1 if ns else 0
         for _ in range(ns):
             pos += 2 if blob[pos] >= 128 else 1
+    while blob[pos] >= 128:
+        pos += 1
+    pos += 1
     for state in (b"\x00\x00\x00\x00", b"\xff\xff\xff\xff"):
         for py in (False, True):
             with pytest.raises(core.CoreError):

@@ -4,14 +4,15 @@
  *
  * The traversal and predictions of level 5 give, per value, a context and an unsigned integer u
  * (the zigzag of a signed residual, or the column step). u is sent as a token: u itself below 16,
- * else 16 + 2 (n - 4) + the bit under the leading one (n = floor(log2 u)), followed by the n - 1
- * lower bits raw in chunks of at most 12 bits (most significant first). Tokens use the frame's
- * table of their context, raw chunks a uniform distribution; element k of the stream (tokens and
- * chunks in coding order) uses state k mod 4.
+ * else 16 + 2 (n - 4) + the bit under the leading one (n = floor(log2 u)); the token is coded with
+ * its context's table by rANS state (value index mod 4), and the n - 1 lower bits go raw to a bit
+ * stream (least significant bit first, packed from each byte's low bit).
  *
- * Stream: per context, a byte nsym (0: unused) and nsym frequencies as 1- or 2-byte varints
- * (sum 4096); the four 32-bit states, little-endian; the rANS bytes. The decoder requires every
- * state to end at 2^23 and every byte to be used. */
+ * Stream: per context, a byte nsym (0: unused) and, when nsym > 0, a byte b (7..12) and nsym
+ * frequencies summing to 2^b as 1- or 2-byte varints (used as f * 2^(12 - b)); the length of the
+ * rANS part (LEB128); the rANS part: the four 32-bit states, little-endian, then the renormalisation
+ * bytes; the raw bits, zero-padded to a byte. The decoder requires every state to end at 2^23 and
+ * every byte to be used. */
 #define RS_BITS 12
 #define RS_M (1u << RS_BITS)
 #define RS_L (1u << 23)
@@ -25,35 +26,59 @@ static const int rs_off[5][8] = {{0}, {0, 2, 5, 7, 9, 10, 11, 12}, {0, 5, 17, 23
 
 static inline uint64_t rs_zz(int64_t e) { return e >= 0 ? (uint64_t)e << 1 : (((uint64_t)(-(e + 1))) << 1) | 1; }
 static inline int64_t rs_unzz(uint64_t u) { return (u & 1) ? -(int64_t)(u >> 1) - 1 : (int64_t)(u >> 1); }
-static inline int rs_tok(uint64_t u) {
-    if (u < 16) return (int)u;
-    int n = 63 - __builtin_clzll(u);
-    return 16 + 2 * (n - 4) + (int)((u >> (n - 1)) & 1);
-}
 
 typedef struct {
-    /* encoder: the values to code */
-    uint8_t *ctx; uint64_t *u; int64_t n; int over;
+    /* encoder: contexts and tokens, raw bits */
+    uint8_t *ctx, *tok; int64_t n; int over;
+    uint32_t (*hist)[RS_ALPH];
+    uint8_t *bits; int64_t bpos, bcap; uint64_t acc; int nacc;
     /* decoder */
-    const uint8_t *in; int64_t pos, len; int bad;
+    const uint8_t *in; int64_t pos, end; int bad;
+    const uint8_t *rin; int64_t rpos, rlen; /* raw bits */
     uint32_t x[RS_NS]; int64_t k;
     uint16_t (*freq)[RS_ALPH], (*cum)[RS_ALPH];
     uint8_t (*sym)[RS_M];
 } RS;
 
-static inline uint8_t rs_byte(RS *r) { if (r->pos < r->len) return r->in[r->pos++]; r->bad = 1; return 0; }
+static inline uint8_t rs_byte(RS *r) { if (r->pos < r->end) return r->in[r->pos++]; r->bad = 1; return 0; }
 
-static inline uint32_t rs_dec_raw(RS *r, int b) { /* b in 1..12 */
-    uint32_t *x = &r->x[r->k++ & (RS_NS - 1)];
-    uint32_t slot = *x & (RS_M - 1), sh = RS_BITS - b;
-    *x = (*x >> RS_BITS << sh) + (slot & ((1u << sh) - 1));
-    while (*x < RS_L) *x = (*x << 8) | rs_byte(r);
-    return slot >> sh;
+static inline void rs_put_bits(RS *r, uint64_t v, int nb) { /* nb <= 34 */
+    r->acc |= v << r->nacc;
+    r->nacc += nb;
+    while (r->nacc >= 8) {
+        if (r->bpos < r->bcap) r->bits[r->bpos] = (uint8_t)r->acc; else r->over = 1;
+        r->bpos++; r->acc >>= 8; r->nacc -= 8;
+    }
+}
+static inline uint64_t rs_get_bits(RS *r, int nb) {
+    while (r->nacc < nb) {
+        uint64_t b = 0;
+        if (r->rpos < r->rlen) b = r->rin[r->rpos]; else r->bad = 1;
+        r->rpos++;
+        r->acc |= b << r->nacc;
+        r->nacc += 8;
+    }
+    uint64_t v = r->acc & ((1ull << nb) - 1);
+    r->acc >>= nb; r->nacc -= nb;
+    return v;
 }
 
-/* encoding appends (ctx, *u); decoding writes u of context ctx to *u */
-static inline void rs_code(RS *r, int ctx, uint64_t *u) {
-    if (r->ctx) { r->over |= *u >> 35 != 0; r->ctx[r->n] = (uint8_t)ctx; r->u[r->n++] = *u; return; }
+/* encoding records (ctx, token) and writes the raw bits; decoding writes u of context ctx to *u */
+#define RS_INLINE static inline __attribute__((always_inline))
+RS_INLINE void rs_code(RS *r, int enc, int ctx, uint64_t *u) {
+    if (enc) {
+        uint64_t v = *u;
+        int t = (int)v;
+        if (v >= 16) {
+            int n = 63 - __builtin_clzll(v);
+            t = 16 + 2 * (n - 4) + (int)((v >> (n - 1)) & 1);
+            r->over |= n > 34;
+            rs_put_bits(r, v & ((1ull << (n - 1)) - 1), n - 1);
+        }
+        r->ctx[r->n] = (uint8_t)ctx; r->tok[r->n++] = (uint8_t)t;
+        r->hist[ctx][t < RS_ALPH ? t : 0]++;
+        return;
+    }
     uint32_t *x = &r->x[r->k++ & (RS_NS - 1)];
     uint32_t slot = *x & (RS_M - 1);
     int s = r->sym[ctx][slot];
@@ -61,15 +86,13 @@ static inline void rs_code(RS *r, int ctx, uint64_t *u) {
     while (*x < RS_L) *x = (*x << 8) | rs_byte(r);
     if (s < 16) { *u = (uint64_t)s; return; }
     int nb = (s - 16) / 2 + 3;
-    uint64_t v = (uint64_t)(2 | ((s - 16) & 1));
-    while (nb > 0) { int b = nb < 12 ? nb : 12; v = (v << b) | rs_dec_raw(r, b); nb -= b; }
-    *u = v;
+    *u = ((uint64_t)(2 | ((s - 16) & 1)) << nb) | rs_get_bits(r, nb);
 }
 
-static inline int rs_value(RS *r, int ctx, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
+RS_INLINE int rs_value(RS *r, int enc, int ctx, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
     uint64_t u;
-    if (r->ctx) { *e = *v - pred; u = rs_zz(*e); rs_code(r, ctx, &u); return 0; }
-    rs_code(r, ctx, &u);
+    if (enc) { *e = *v - pred; u = rs_zz(*e); rs_code(r, 1, ctx, &u); return 0; }
+    rs_code(r, 0, ctx, &u);
     *e = rs_unzz(u);
     *v = pred + *e;
     return *v >= lo && *v < hi ? 0 : -1;
@@ -106,7 +129,7 @@ static inline int rs_kl_ctx(int lv, int hl, int g, int64_t ka, int64_t kb, int64
 }
 
 /* The traversal of run() (level 5) with these contexts. */
-static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
+RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
                       int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *gcls) {
     const int *o = rs_off[lv];
     int64_t start = 0, pstart = -1, pend = -1;
@@ -118,23 +141,23 @@ static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t d
             int t = (int)(i - start);
             int64_t dc, eR, eX, eY;
             uint64_t u = t ? (uint64_t)(c[i] - c[i - 1]) : (uint64_t)c[i];
-            rs_code(r, o[0] + (lv == 1 ? t != 0 : dc_ctx(t, pdc, dtyp, treset)), &u);
-            if (!r->ctx) {
+            rs_code(r, enc, o[0] + (lv == 1 ? t != 0 : dc_ctx(t, pdc, dtyp, treset)), &u);
+            if (!enc) {
                 if (u >= (uint64_t)LIM31) return -1;
                 c[i] = t ? c[i - 1] + (int64_t)u : (int64_t)u;
                 if (c[i] >= LIM31) return -1;
             }
             dc = (int64_t)u;
             int reset = t == 0 || dc > treset;
-            int64_t jr = hasref ? nearest(c, pend, &j, c[i]) : -1;
-            int64_t B = hasref ? R[jr] : 0;
+            /* levels 1-2 need the reference only at a reset (the walk gives the same point either way) */
+            int64_t B = hasref && (lv >= 3 || reset) ? R[nearest(c, pend, &j, c[i])] : 0;
             if (t == 0) Bp = B;
             int64_t pred = reset ? B : R[i - 1];
-            if (rs_value(r, o[1] + rs_r_ctx(lv, hasref, B, Bp, reset, dc, dtyp, peR), &R[i], pred, 0, LIM31, &eR)) return -1;
+            if (rs_value(r, enc, o[1] + rs_r_ctx(lv, hasref, B, Bp, reset, dc, dtyp, peR), &R[i], pred, 0, LIM31, &eR)) return -1;
             int64_t px = reset ? 0 : X[i - 1], py = reset ? 0 : Y[i - 1];
-            if (rs_value(r, o[2] + rs_o_ctx(lv, eR, reset, peX), &X[i], px, 1 - LIM31, LIM31, &eX)) return -1;
-            if (rs_value(r, o[3] + rs_o_ctx(lv, eR, reset, eX), &Y[i], py, 1 - LIM31, LIM31, &eY)) return -1;
-            if (gcls) gcls[i] = (uint8_t)(imin(lg(eR), 3) + 4 * reset);
+            if (rs_value(r, enc, o[2] + rs_o_ctx(lv, eR, reset, peX), &X[i], px, 1 - LIM31, LIM31, &eX)) return -1;
+            if (rs_value(r, enc, o[3] + rs_o_ctx(lv, eR, reset, eX), &Y[i], py, 1 - LIM31, LIM31, &eY)) return -1;
+            if (lv >= 3 && gcls) gcls[i] = (uint8_t)(imin(lg(eR), 3) + 4 * reset);
             pdc = t ? dc : dtyp; Bp = B; peR = eR; peX = eX;
         }
         if (n) { pstart = start; pend = end; }
@@ -146,13 +169,13 @@ static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t d
             int64_t n = counts[a], prev = 0, pd = 0, e;
             for (int64_t t = 0; t < n; t += 8) {
                 int64_t i = start + t;
-                if (rs_value(r, o[4] + rs_kb_ctx(lv, gcls[i], pd), &K[i], prev, 0, LIM33, &e)) return -1;
+                if (rs_value(r, enc, o[4] + rs_kb_ctx(lv, lv >= 3 ? gcls[i] : 0, pd), &K[i], prev, 0, LIM33, &e)) return -1;
                 prev = K[i]; pd = e;
             }
             for (int h = 4, hl = 0; h >= 1; h >>= 1, hl++) {
                 for (int64_t t = h; t < n; t += 2 * h) {
                     int64_t i = start + t, ka = K[i - h], kb = t + h < n ? K[i + h] : ka, pk = (ka + kb) >> 1;
-                    if (rs_value(r, o[5] + rs_kl_ctx(lv, hl, gcls[i], ka, kb, pk), &K[i], pk, 0, LIM33, &e)) return -1;
+                    if (rs_value(r, enc, o[5] + rs_kl_ctx(lv, hl, lv >= 3 ? gcls[i] : 0, ka, kb, pk), &K[i], pk, 0, LIM33, &e)) return -1;
                 }
             }
             start += n;
@@ -161,31 +184,46 @@ static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t d
     if (Krest) {
         int64_t prev = 0, pd = 0, e;
         for (int64_t i = 0; i < nrest; i++) {
-            if (rs_value(r, o[6] + (lv == 1 ? 0 : imin(lg(pd), 1)), &Krest[i], prev, 0, LIM33, &e)) return -1;
+            if (rs_value(r, enc, o[6] + (lv == 1 ? 0 : imin(lg(pd), 1)), &Krest[i], prev, 0, LIM33, &e)) return -1;
             prev = Krest[i]; pd = e;
         }
     }
     return 0;
 }
 
-/* Frequencies summing to 4096 for the counts h[0..ns) (total > 0): floor(h * 4096 / total), at
- * least 1 where h > 0; the difference to 4096 goes to, or comes one at a time from, the largest
- * (first of equals). */
-static void rs_normalize(const uint32_t *h, int ns, uint32_t *f) {
+/* rs_run_of specialised per direction and level */
+static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
+                      int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *gcls) {
+#define RS_CASE(e, l) if (enc == e && lv == l) return rs_run_of(r, e, l, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls)
+    int enc = r->ctx != NULL;
+    RS_CASE(1, 1); RS_CASE(1, 2); RS_CASE(1, 3); RS_CASE(1, 4);
+    RS_CASE(0, 1); RS_CASE(0, 2); RS_CASE(0, 3); RS_CASE(0, 4);
+#undef RS_CASE
+    return -1;
+}
+
+/* Frequencies summing to m = 2^b for the counts h[0..ns) (total > 0, ns <= 128 <= m): floor(h m /
+ * total), at least 1 where h > 0; the difference to m goes to, or comes one at a time from, the
+ * largest (first of equals). */
+static void rs_normalize(const uint32_t *h, int ns, uint32_t m, uint32_t *f) {
     uint64_t tot = 0;
     for (int s = 0; s < ns; s++) tot += h[s];
     int64_t sum = 0;
     for (int s = 0; s < ns; s++) {
-        f[s] = h[s] ? (uint32_t)((uint64_t)h[s] * RS_M / tot) : 0;
+        f[s] = h[s] ? (uint32_t)((uint64_t)h[s] * m / tot) : 0;
         if (h[s] && !f[s]) f[s] = 1;
         sum += f[s];
     }
-    while (sum != RS_M) {
+    while (sum != (int64_t)m) {
         int b = 0;
         for (int s = 1; s < ns; s++) if (f[s] > f[b]) b = s;
-        if (sum < RS_M) { f[b] += (uint32_t)(RS_M - sum); sum = RS_M; }
+        if (sum < (int64_t)m) { f[b] += (uint32_t)((int64_t)m - sum); sum = m; }
         else { f[b]--; sum--; }
     }
+}
+static inline int rs_precision(uint64_t total) { /* b = bit length of total, within 7..12 */
+    int b = 64 - __builtin_clzll(total);
+    return b < 7 ? 7 : (b > 12 ? 12 : b);
 }
 
 /* An encoding symbol: x -> (x / freq) * 4096 + x % freq + start with the quotient from a
@@ -201,17 +239,9 @@ static void rs_sym(RSym *s, uint32_t start, uint32_t freq) {
     s->shift = (uint16_t)(sh - 1);
     s->bias = start;
 }
-static inline void rs_put(uint32_t *x, uint8_t **p, const RSym *s) {
-    uint32_t v = *x;
-    while (v >= s->xmax) { *--*p = (uint8_t)v; v >>= 8; }
-    uint32_t q = (uint32_t)(((uint64_t)v * s->rcp) >> 32) >> s->shift;
-    *x = v + s->bias + q * s->cmpl;
-}
-static inline void rs_put_raw(uint32_t *x, uint8_t **p, uint32_t val, int b) { /* b bits, 1..12 */
-    uint32_t v = *x, sh = RS_BITS - b, xmax = ((RS_L >> RS_BITS) << 8) << sh;
-    while (v >= xmax) { *--*p = (uint8_t)v; v >>= 8; }
-    *x = ((v >> sh) << RS_BITS) + (v & ((1u << sh) - 1)) + (val << sh);
-}
+#define RS_PUT(x, p, sy) do { uint32_t v_ = (x); const RSym *s_ = (sy); \
+    while (v_ >= s_->xmax) { *--(p) = (uint8_t)v_; v_ >>= 8; } \
+    (x) = v_ + s_->bias + (uint32_t)((((uint64_t)v_ * s_->rcp) >> 32) >> s_->shift) * s_->cmpl; } while (0)
 
 /* Returns bytes written, -3 when cap is too small, -2 out of memory, -5 for values out of range. */
 static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
@@ -219,74 +249,68 @@ static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     int64_t nr = 0;
     for (int64_t a = 0; a < L; a++) nr += counts[a];
     int64_t nv = 4 * nr + (K ? nr : 0) + (Krest ? nrest : 0);
+    int nctx = rs_off[lv][7];
     RS r = {0};
     r.ctx = (uint8_t *)malloc((size_t)(nv + 1));
-    r.u = (uint64_t *)malloc((size_t)(nv + 1) * sizeof(uint64_t));
+    r.tok = (uint8_t *)malloc((size_t)(nv + 1));
+    r.hist = calloc((size_t)nctx, sizeof *r.hist);
+    r.bcap = 5 * nv + 16;
+    r.bits = (uint8_t *)malloc((size_t)r.bcap);
     uint8_t *gcls = K ? (uint8_t *)malloc((size_t)(nr + 1)) : NULL;
-    uint8_t *tok = (uint8_t *)malloc((size_t)(nv + 1));
-    int nctx = rs_off[lv][7];
-    uint32_t (*hist)[RS_ALPH] = calloc((size_t)nctx, sizeof *hist), (*fr)[RS_ALPH] = calloc((size_t)nctx, sizeof *fr);
     RSym (*es)[RS_ALPH] = calloc((size_t)nctx, sizeof *es);
-    uint8_t *buf = NULL;
+    int64_t bufcap = 2 * nv + 64;
+    uint8_t *buf = (uint8_t *)malloc((size_t)bufcap);
+    uint32_t f[RS_ALPH];
     int64_t rc = -2;
-    if (!r.ctx || !r.u || (K && !gcls) || !tok || !hist || !fr || !es) goto done;
+    if (!r.ctx || !r.tok || !r.hist || !r.bits || (K && !gcls) || !es || !buf) goto done;
     rs_run(&r, lv, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls);
+    rs_put_bits(&r, 0, 7); /* flush */
     if (r.over) { rc = -5; goto done; } /* a value the format cannot hold: columns must not decrease */
-    int64_t nel = 0;
-    for (int64_t v = 0; v < r.n; v++) {
-        int t = rs_tok(r.u[v]);
-        tok[v] = (uint8_t)t;
-        hist[r.ctx[v]][t]++;
-        nel += 1 + (t < 16 ? 0 : ((t - 16) / 2 + 3 + 11) / 12);
-    }
     int64_t pos = 0;
     for (int x = 0; x < nctx; x++) {
         int ns = 0;
-        for (int s = 0; s < RS_ALPH; s++) if (hist[x][s]) ns = s + 1;
-        if (pos + 1 + 2 * ns > cap) { rc = -3; goto done; }
+        uint64_t tot = 0;
+        for (int s = 0; s < RS_ALPH; s++) if (r.hist[x][s]) { ns = s + 1; tot += r.hist[x][s]; }
+        if (pos + 2 + 2 * ns > cap) { rc = -3; goto done; }
         out[pos++] = (uint8_t)ns;
         if (!ns) continue;
-        rs_normalize(hist[x], ns, fr[x]);
+        int b = rs_precision(tot);
+        out[pos++] = (uint8_t)b;
+        rs_normalize(r.hist[x], ns, 1u << b, f);
         uint32_t acc = 0;
         for (int s = 0; s < ns; s++) {
-            uint32_t f = fr[x][s];
-            if (f) rs_sym(&es[x][s], acc, f);
-            acc += f;
-            if (f < 128) out[pos++] = (uint8_t)f;
-            else { out[pos++] = (uint8_t)(128 | (f & 127)); out[pos++] = (uint8_t)(f >> 7); }
+            if (f[s] < 128) out[pos++] = (uint8_t)f[s];
+            else { out[pos++] = (uint8_t)(128 | (f[s] & 127)); out[pos++] = (uint8_t)(f[s] >> 7); }
+            uint32_t f12 = f[s] << (12 - b);
+            if (f12) rs_sym(&es[x][s], acc, f12);
+            acc += f12;
         }
     }
-    int64_t bcap = 2 * nel + 64;
-    buf = (uint8_t *)malloc((size_t)bcap);
-    if (!buf) goto done;
-    uint8_t *p = buf + bcap;
-    uint32_t x[RS_NS];
-    for (int s = 0; s < RS_NS; s++) x[s] = RS_L;
-    int64_t k = nel;
-    for (int64_t v = r.n - 1; v >= 0; v--) {
-        int t = tok[v];
-        if (t >= 16) { /* chunks, last first */
-            int nb = (t - 16) / 2 + 3, nch = (nb + 11) / 12, last = nb - 12 * (nch - 1);
-            uint64_t w = r.u[v];
-            for (int ch = nch - 1; ch >= 0; ch--) {
-                int b = ch == nch - 1 ? last : 12, sh = ch == nch - 1 ? 0 : last + 12 * (nch - 2 - ch);
-                uint32_t val = (uint32_t)((w >> sh) & ((1u << b) - 1));
-                k--;
-                rs_put_raw(&x[k & (RS_NS - 1)], &p, val, b);
-            }
-        }
-        k--;
-        rs_put(&x[k & (RS_NS - 1)], &p, &es[r.ctx[v]][t]);
+    uint8_t *p = buf + bufcap;
+    uint32_t x0 = RS_L, x1 = RS_L, x2 = RS_L, x3 = RS_L;
+    int64_t v = r.n;
+    for (; v & 3; v--) { /* the last values, state (v - 1) mod 4 */
+        const RSym *sy = &es[r.ctx[v - 1]][r.tok[v - 1]];
+        switch ((v - 1) & 3) { case 0: RS_PUT(x0, p, sy); break; case 1: RS_PUT(x1, p, sy); break; default: RS_PUT(x2, p, sy); }
     }
+    for (; v > 0; v -= 4) {
+        RS_PUT(x3, p, &es[r.ctx[v - 1]][r.tok[v - 1]]);
+        RS_PUT(x2, p, &es[r.ctx[v - 2]][r.tok[v - 2]]);
+        RS_PUT(x1, p, &es[r.ctx[v - 3]][r.tok[v - 3]]);
+        RS_PUT(x0, p, &es[r.ctx[v - 4]][r.tok[v - 4]]);
+    }
+    uint32_t xs[RS_NS] = {x0, x1, x2, x3};
     for (int s = RS_NS - 1; s >= 0; s--) {
-        *--p = (uint8_t)(x[s] >> 24); *--p = (uint8_t)(x[s] >> 16); *--p = (uint8_t)(x[s] >> 8); *--p = (uint8_t)x[s];
+        *--p = (uint8_t)(xs[s] >> 24); *--p = (uint8_t)(xs[s] >> 16); *--p = (uint8_t)(xs[s] >> 8); *--p = (uint8_t)xs[s];
     }
-    int64_t nb = buf + bcap - p;
-    if (pos + nb > cap) { rc = -3; goto done; }
-    memcpy(out + pos, p, (size_t)nb);
-    rc = pos + nb;
+    uint64_t nb = (uint64_t)(buf + bufcap - p);
+    if (pos + 10 + (int64_t)nb + r.bpos > cap) { rc = -3; goto done; }
+    for (uint64_t w = nb; ; w >>= 7) { if (w < 128) { out[pos++] = (uint8_t)w; break; } out[pos++] = (uint8_t)(128 | (w & 127)); }
+    memcpy(out + pos, p, (size_t)nb); pos += (int64_t)nb;
+    memcpy(out + pos, r.bits, (size_t)r.bpos); pos += r.bpos;
+    rc = pos;
 done:
-    free(r.ctx); free(r.u); free(gcls); free(tok); free(hist); free(fr); free(es); free(buf);
+    free(r.ctx); free(r.tok); free(r.hist); free(r.bits); free(gcls); free(es); free(buf);
     return rc;
 }
 
@@ -297,10 +321,10 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     for (int64_t a = 0; a < L; a++) nr += counts[a];
     int nctx = rs_off[lv][7];
     RS r = {0};
-    r.in = in; r.len = len;
+    r.in = in; r.end = len;
     r.freq = calloc((size_t)nctx, sizeof *r.freq);
     r.cum = calloc((size_t)nctx, sizeof *r.cum);
-    r.sym = calloc((size_t)nctx, sizeof *r.sym);
+    r.sym = malloc((size_t)nctx * sizeof *r.sym);
     uint8_t *gcls = K ? (uint8_t *)malloc((size_t)(nr + 1)) : NULL;
     int64_t rc = -2;
     if (!r.freq || !r.cum || !r.sym || (K && !gcls)) goto done;
@@ -308,35 +332,41 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     for (int x = 0; x < nctx; x++) {
         int ns = rs_byte(&r);
         if (ns > RS_ALPH) goto done;
+        if (!ns) { r.freq[x][0] = 1; memset(r.sym[x], 0, RS_M); continue; } /* unused: decodes zeros, fails the end check */
+        int b = rs_byte(&r);
+        if (b < 7 || b > 12) goto done;
         uint32_t acc = 0;
         for (int s = 0; s < ns; s++) {
             uint32_t f = rs_byte(&r);
             if (f >= 128) f = (f & 127) | ((uint32_t)rs_byte(&r) << 7);
-            if (f > RS_M - acc) goto done;
+            if (f > (1u << b) || (f << (12 - b)) > RS_M - acc) goto done;
+            f <<= 12 - b;
             r.freq[x][s] = (uint16_t)f; r.cum[x][s] = (uint16_t)acc;
             memset(r.sym[x] + acc, s, f);
             acc += f;
         }
-        if (ns && acc != RS_M) goto done;
+        if (acc != RS_M) goto done;
     }
+    uint64_t nb = 0;
+    for (int sh = 0; ; sh += 7) {
+        uint8_t b = rs_byte(&r);
+        if (sh > 56) goto done;
+        nb |= (uint64_t)(b & 127) << sh;
+        if (!(b & 128)) break;
+    }
+    if (r.bad || nb > (uint64_t)(len - r.pos) || nb < 4 * RS_NS) goto done;
+    r.end = r.pos + (int64_t)nb;
+    r.rin = in + r.end; r.rlen = len - r.end;
     for (int s = 0; s < RS_NS; s++) {
         uint32_t v = rs_byte(&r);
         v |= (uint32_t)rs_byte(&r) << 8; v |= (uint32_t)rs_byte(&r) << 16; v |= (uint32_t)rs_byte(&r) << 24;
         if (v < RS_L || v >= (RS_L << 8)) goto done;
         r.x[s] = v;
     }
-    if (r.bad) goto done;
-    /* a context without a table is unused in a valid stream: give it one that decodes zeros and
-     * leaves the states where the end check rejects them */
-    for (int x = 0; x < nctx; x++) {
-        int used = 0;
-        for (int s = 0; s < RS_ALPH; s++) used |= r.freq[x][s] != 0;
-        if (!used) { r.freq[x][0] = 1; memset(r.sym[x], 0, RS_M); }
-    }
     if (rs_run(&r, lv, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls)) goto done;
-    if (r.bad) goto done;
+    if (r.bad || r.pos != r.end || r.rpos != r.rlen || r.acc != 0 || r.nacc >= 8) goto done;
     for (int s = 0; s < RS_NS; s++) if (r.x[s] != RS_L) goto done;
-    rc = r.pos;
+    rc = len;
 done:
     free(r.freq); free(r.cum); free(r.sym); free(gcls);
     return rc;

@@ -2,8 +2,9 @@
 tables and four interleaved rANS states (12-bit frequencies, byte renormalisation).
 
 The traversal and predictions are level 5's; each value becomes a token (the value below 16, else
-16 + 2 (n - 4) + the bit under the leading one, n = floor(log2 u)) coded with its context's table,
-and n - 1 raw bits in chunks of at most 12, coded uniformly. ``_rans.h`` describes the stream.
+16 + 2 (n - 4) + the bit under the leading one, n = floor(log2 u)) coded with its context's table
+by state (value index mod 4), and n - 1 raw bits in a separate bit stream. ``_rans.h`` describes
+the stream.
 """
 
 from __future__ import annotations
@@ -31,26 +32,22 @@ def token(u: int) -> int:
     return 16 + 2 * (n - 4) + ((u >> (n - 1)) & 1)
 
 
-def chunks(nb: int) -> list[int]:
-    """Sizes of the raw chunks of nb bits, most significant first."""
-    out = []
-    while nb > 0:
-        out.append(min(nb, 12))
-        nb -= out[-1]
-    return out
+def precision(total: int) -> int:
+    """Bits of a context's table: the bit length of its count, within 7..12."""
+    return min(12, max(7, total.bit_length()))
 
 
-def normalize(h: list[int]) -> list[int]:
-    """Frequencies summing to 4096 (see ``rs_normalize``)."""
+def normalize(h: list[int], m: int) -> list[int]:
+    """Frequencies summing to m (see ``rs_normalize``)."""
     tot = sum(h)
-    f = [(x * M) // tot if x else 0 for x in h]
+    f = [(x * m) // tot if x else 0 for x in h]
     f = [1 if x and not y else y for x, y in zip(h, f)]
     s = sum(f)
-    while s != M:
+    while s != m:
         b = max(range(len(f)), key=lambda i: (f[i], -i))
-        if s < M:
-            f[b] += M - s
-            s = M
+        if s < m:
+            f[b] += m - s
+            s = m
         else:
             f[b] -= 1
             s -= 1
@@ -114,60 +111,72 @@ class _Values:
 
 
 class _Reader:
-    """Decoding: tables, then the interleaved states."""
+    """Decoding: tables, then the interleaved states and the raw bits."""
 
     def __init__(self, buf: bytes, nctx: int):
-        self.buf, self.pos, self.bad, self.k = buf, 0, False, 0
+        self.buf, self.pos, self.end, self.bad, self.k = buf, 0, len(buf), False, 0
         self.freq, self.cum, self.sym = [], [], []
         for _ in range(nctx):
             ns = self.byte()
             if ns > ALPH:
                 raise CoreError("bad table")
             fr, cu, sy, acc = [0] * ALPH, [0] * ALPH, [0] * M, 0
-            for s in range(ns):
-                f = self.byte()
-                if f >= 128:
-                    f = (f & 127) | (self.byte() << 7)
-                if f > M - acc:
+            if ns:
+                b = self.byte()
+                if not 7 <= b <= 12:
                     raise CoreError("bad table")
-                fr[s], cu[s] = f, acc
-                sy[acc:acc + f] = [s] * f
-                acc += f
-            if ns and acc != M:
-                raise CoreError("bad table")
-            if not any(fr):
+                for s in range(ns):
+                    f = self.byte()
+                    if f >= 128:
+                        f = (f & 127) | (self.byte() << 7)
+                    if f > 1 << b or f << (12 - b) > M - acc:
+                        raise CoreError("bad table")
+                    f <<= 12 - b
+                    fr[s], cu[s] = f, acc
+                    sy[acc:acc + f] = [s] * f
+                    acc += f
+                if acc != M:
+                    raise CoreError("bad table")
+            else:
                 fr[0] = 1
             self.freq.append(fr)
             self.cum.append(cu)
             self.sym.append(sy)
+        nb, sh = 0, 0
+        while True:
+            b = self.byte()
+            if sh > 56:
+                raise CoreError("bad length")
+            nb |= (b & 127) << sh
+            sh += 7
+            if not b & 128:
+                break
+        if self.bad or nb > len(buf) - self.pos or nb < 4 * NS:
+            raise CoreError("bad length")
+        self.end = self.pos + nb
+        self.raw = int.from_bytes(buf[self.end:], "little")
+        self.rbits = 8 * (len(buf) - self.end)
+        self.rpos = 0
         self.x = []
         for _ in range(NS):
             v = self.byte() | (self.byte() << 8) | (self.byte() << 16) | (self.byte() << 24)
             if not L <= v < L << 8:
                 raise CoreError("bad state")
             self.x.append(v)
-        if self.bad:
-            raise CoreError("truncated")
 
     def byte(self) -> int:
-        if self.pos < len(self.buf):
+        if self.pos < self.end:
             self.pos += 1
             return self.buf[self.pos - 1]
         self.bad = True
         return 0
 
-    def _renorm(self, s, x):
-        while x < L:
-            x = ((x << 8) | self.byte()) & 0xFFFFFFFF
-        self.x[s] = x
-
-    def raw(self, b):
-        s = self.k & (NS - 1)
-        self.k += 1
-        x = self.x[s]
-        slot, sh = x & (M - 1), BITS - b
-        self._renorm(s, ((x >> BITS) << sh) + (slot & ((1 << sh) - 1)))
-        return slot >> sh
+    def bits(self, nb: int) -> int:
+        if self.rpos + nb > self.rbits:
+            self.bad = True
+        v = (self.raw >> self.rpos) & ((1 << nb) - 1)
+        self.rpos += nb
+        return v
 
     def code(self, ctx, u=0):
         s = self.k & (NS - 1)
@@ -175,13 +184,20 @@ class _Reader:
         x = self.x[s]
         slot = x & (M - 1)
         t = self.sym[ctx][slot]
-        self._renorm(s, self.freq[ctx][t] * (x >> BITS) + slot - self.cum[ctx][t])
+        x = self.freq[ctx][t] * (x >> BITS) + slot - self.cum[ctx][t]
+        while x < L:
+            x = ((x << 8) | self.byte()) & 0xFFFFFFFF
+        self.x[s] = x
         if t < 16:
             return t
-        v = 2 | ((t - 16) & 1)
-        for b in chunks((t - 16) // 2 + 3):
-            v = (v << b) | self.raw(b)
-        return v
+        nb = (t - 16) // 2 + 3
+        return ((2 | ((t - 16) & 1)) << nb) | self.bits(nb)
+
+    def finished(self) -> bool:
+        """Every state back at 2^23, every byte used, the padding bits zero."""
+        tail = self.rbits - self.rpos
+        return (not self.bad and all(v == L for v in self.x) and self.pos == self.end and 0 <= tail < 8
+                and self.raw >> self.rpos == 0)
 
 
 def _value(cd, ctx, arr, i, pred, lo, hi):
@@ -269,25 +285,27 @@ def _encode(lv, items) -> bytes:
         out.append(ns)
         if not ns:
             continue
-        f = normalize(hist[x][:ns])
-        acc, cu = 0, []
+        b = precision(sum(hist[x]))
+        out.append(b)
+        f = normalize(hist[x][:ns], 1 << b)
+        acc, cu, f12 = 0, [], []
         for v in f:
-            cu.append(acc)
-            acc += v
             out += bytes([v]) if v < 128 else bytes([128 | (v & 127), v >> 7])
-        freq[x], cum[x] = f, cu
-    elems = []  # (start, freq) in coding order
-    for (ctx, u), t in zip(items, toks):
-        elems.append((cum[ctx][t], freq[ctx][t]))
+            cu.append(acc)
+            f12.append(v << (12 - b))
+            acc += f12[-1]
+        freq[x], cum[x] = f12, cu
+    raw, nraw = 0, 0
+    for (_, u), t in zip(items, toks):
         if t >= 16:
             nb = (t - 16) // 2 + 3
-            for b in chunks(nb):
-                nb -= b
-                elems.append((((u >> nb) & ((1 << b) - 1)) << (BITS - b), 1 << (BITS - b)))
+            raw |= (u & ((1 << nb) - 1)) << nraw
+            nraw += nb
     x = [L] * NS
     rev = bytearray()
-    for k in range(len(elems) - 1, -1, -1):
-        st, f = elems[k]
+    for k in range(len(items) - 1, -1, -1):
+        ctx, t = items[k][0], toks[k]
+        st, f = cum[ctx][t], freq[ctx][t]
         s = k & (NS - 1)
         v = x[s]
         xmax = ((L >> BITS) << 8) * f
@@ -297,7 +315,14 @@ def _encode(lv, items) -> bytes:
         x[s] = ((v // f) << BITS) + (v % f) + st
     for s in range(NS - 1, -1, -1):
         rev += bytes([(x[s] >> 24) & 0xFF, (x[s] >> 16) & 0xFF, (x[s] >> 8) & 0xFF, x[s] & 0xFF])
-    return bytes(out) + bytes(rev[::-1])
+    n = len(rev)
+    while True:
+        if n < 128:
+            out.append(n)
+            break
+        out.append(128 | (n & 127))
+        n >>= 7
+    return bytes(out) + bytes(rev[::-1]) + raw.to_bytes((nraw + 7) // 8, "little")
 
 
 class Level:
@@ -315,7 +340,7 @@ class Level:
         _traverse(cd, lv, counts.tolist(), dtyp, treset, cl, Rl, Xl, Yl, Kl, kr)
         if enc_mode:
             return _encode(lv, cd.items)
-        if cd.bad or any(v != L for v in cd.x) or cd.pos != len(cd.buf):
+        if not cd.finished():
             raise CoreError("ring stream does not end where it should")
         for a, lst in ((c, cl), (R, Rl), (X, Xl), (Y, Yl), (K, Kl), (Krest, kr)):
             if a is not None:
