@@ -165,7 +165,8 @@ def test_the_page_shows_the_map_and_follows_uploads(peer, drives, tmp_path):
     assert dom.text["robots-count"] == "2 robots" and dom.text["live"].startswith("live")
     robots = dom.text["robots"]
     assert "robot-a" in robots and "robot-b" in robots
-    assert "frame 3" in dom.text["recent"]  # robot-b's upload
+    recent = dom.text["recent"]  # each upload's line: time, sender, what was stored
+    assert "robot-bframe 3" in recent and "robot-aframe 2" in recent and "robot-bframe 2" not in recent, recent
     assert int(dom.attrs["map"]["data-drawn-points"]) == n
     matches = dom.text["matches"]
     assert "scan000.bin" in matches and "scan001.bin" not in matches, matches  # frame 1 is not its own match
