@@ -171,27 +171,29 @@ def test_damaged_streams_fail_cleanly(level):
     assert rejected > 150
 
 
+def _tables(values):
+    """A stream whose tables hold the given (model, integer) pairs."""
+    te = core.RangeEncoder()
+    tc = core.BitCoder(te, None, levels_rans.TM)
+    for m, v in values:
+        tc.uint(m, v)
+    return te.finish() + bytes(64)
+
+
 @pytest.mark.parametrize("level", [1, 2, 3, 4])
 def test_absurd_tables_are_rejected(level):
     args = _toy()
+    for bad in ([(0, 200)],  # more symbols than the alphabet
+                [(0, 1), (1, 6)],  # a precision above 12 bits
+                [(0, 1), (1, 0), (2, 5)],  # frequencies that do not sum to 2^7
+                [(0, 1), (1, 5), (2, 5000)]):  # a frequency above 4096
+        for py in (False, True):
+            with pytest.raises(core.CoreError):
+                _decode(_tables(bad), args, level, python=py)
     blob = core.encode(*args, level=level)
-    for bad in (bytes([200]) + blob[1:],  # more symbols than the alphabet
-                bytes([1, 13, 0x80, 0x40]) + blob[4:],  # a precision above 12 bits
-                bytes([1, 7, 5]) + blob[3:],  # frequencies that do not sum to 2^7
-                bytes([1, 12, 0xFF, 0x7F]) + blob[4:]):  # a frequency above 4096
+    tables, rans, raw = levels_rans.sections(blob, level)
+    assert tables + rans + raw == len(blob) and rans > 16
+    for state in (b"\x00\x00\x00\x00", b"\xff\xff\xff\xff"):  # a state outside [2^23, 2^31)
         for py in (False, True):
             with pytest.raises(core.CoreError):
-                _decode(bad, args, level, python=py)
-    pos = 0  # past the tables and the length: the four states
-    for _ in range(levels_rans.OFF[level][7]):
-        ns, pos = blob[pos], pos + 1
-        pos += 1 if ns else 0
-        for _ in range(ns):
-            pos += 2 if blob[pos] >= 128 else 1
-    while blob[pos] >= 128:
-        pos += 1
-    pos += 1
-    for state in (b"\x00\x00\x00\x00", b"\xff\xff\xff\xff"):
-        for py in (False, True):
-            with pytest.raises(core.CoreError):
-                _decode(blob[:pos] + state + blob[pos + 4:], args, level, python=py)
+                _decode(blob[:tables] + state + blob[tables + 4:], args, level, python=py)

@@ -8,8 +8,9 @@
  * its context's table by rANS state (value index mod 4), and the n - 1 lower bits go raw to a bit
  * stream (least significant bit first, packed from each byte's low bit).
  *
- * Stream: per context, a byte nsym (0: unused) and, when nsym > 0, a byte b (7..12) and nsym
- * frequencies summing to 2^b as 1- or 2-byte varints (used as f * 2^(12 - b)); the length of the
+ * Stream: the tables, coded with level 5's range coder and integers (model 0: per context nsym,
+ * 0 when unused; model 1: b - 7, the table's precision b in 7..12; model 2 + min(s, 21): the
+ * frequency of symbol s, the nsym of them summing to 2^b and used as f * 2^(12 - b)); the length of the
  * rANS part (LEB128); the rANS part: the four 32-bit states, little-endian, then the renormalisation
  * bytes; the raw bits, zero-padded to a byte. The decoder requires every state to end at 2^23 and
  * every byte to be used. */
@@ -18,6 +19,7 @@
 #define RS_L (1u << 23)
 #define RS_NS 4
 #define RS_ALPH 78
+#define RS_TM 24 /* adaptive models of the tables */
 
 /* per level: first context of dc, R, X, Y, intensity base, intensity lifting, other intensity; total */
 static const int rs_off[5][8] = {{0}, {0, 2, 5, 7, 9, 10, 11, 12}, {0, 5, 17, 23, 29, 31, 40, 42},
@@ -266,26 +268,29 @@ static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     rs_run(&r, lv, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls);
     rs_put_bits(&r, 0, 7); /* flush */
     if (r.over) { rc = -5; goto done; } /* a value the format cannot hold: columns must not decrease */
-    int64_t pos = 0;
+    Model tm[RS_TM];
+    init_models(tm, RS_TM);
+    Enc te = {0, 0xFFFFFFFFu, 0, 1, out, 0, cap, 0};
     for (int x = 0; x < nctx; x++) {
         int ns = 0;
         uint64_t tot = 0;
         for (int s = 0; s < RS_ALPH; s++) if (r.hist[x][s]) { ns = s + 1; tot += r.hist[x][s]; }
-        if (pos + 2 + 2 * ns > cap) { rc = -3; goto done; }
-        out[pos++] = (uint8_t)ns;
+        euint(&te, &tm[0], (uint64_t)ns);
         if (!ns) continue;
         int b = rs_precision(tot);
-        out[pos++] = (uint8_t)b;
+        euint(&te, &tm[1], (uint64_t)(b - 7));
         rs_normalize(r.hist[x], ns, 1u << b, f);
         uint32_t acc = 0;
         for (int s = 0; s < ns; s++) {
-            if (f[s] < 128) out[pos++] = (uint8_t)f[s];
-            else { out[pos++] = (uint8_t)(128 | (f[s] & 127)); out[pos++] = (uint8_t)(f[s] >> 7); }
+            euint(&te, &tm[2 + imin(s, RS_TM - 3)], f[s]);
             uint32_t f12 = f[s] << (12 - b);
             if (f12) rs_sym(&es[x][s], acc, f12);
             acc += f12;
         }
     }
+    for (int k = 0; k < 5; k++) shift_low(&te);
+    if (te.over) { rc = -3; goto done; }
+    int64_t pos = te.pos;
     uint8_t *p = buf + bufcap;
     uint32_t x0 = RS_L, x1 = RS_L, x2 = RS_L, x3 = RS_L;
     int64_t v = r.n;
@@ -329,24 +334,28 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     int64_t rc = -2;
     if (!r.freq || !r.cum || !r.sym || (K && !gcls)) goto done;
     rc = -1;
+    Model tm[RS_TM];
+    init_models(tm, RS_TM);
+    Dec td = {0, 0xFFFFFFFFu, in, 0, len};
+    for (int k = 0; k < 5; k++) td.code = (td.code << 8) | get_byte(&td);
     for (int x = 0; x < nctx; x++) {
-        int ns = rs_byte(&r);
-        if (ns > RS_ALPH) goto done;
+        uint64_t ns, b, f;
+        if (duint(&td, &tm[0], &ns) || ns > RS_ALPH) goto done;
         if (!ns) { r.freq[x][0] = 1; memset(r.sym[x], 0, RS_M); continue; } /* unused: decodes zeros, fails the end check */
-        int b = rs_byte(&r);
-        if (b < 7 || b > 12) goto done;
+        if (duint(&td, &tm[1], &b) || b > 5) goto done;
+        b += 7;
         uint32_t acc = 0;
-        for (int s = 0; s < ns; s++) {
-            uint32_t f = rs_byte(&r);
-            if (f >= 128) f = (f & 127) | ((uint32_t)rs_byte(&r) << 7);
-            if (f > (1u << b) || (f << (12 - b)) > RS_M - acc) goto done;
+        for (int s = 0; s < (int)ns; s++) {
+            if (duint(&td, &tm[2 + imin(s, RS_TM - 3)], &f) || f > (1u << b) || (f << (12 - b)) > RS_M - acc) goto done;
             f <<= 12 - b;
             r.freq[x][s] = (uint16_t)f; r.cum[x][s] = (uint16_t)acc;
             memset(r.sym[x] + acc, s, f);
-            acc += f;
+            acc += (uint32_t)f;
         }
         if (acc != RS_M) goto done;
     }
+    if (td.pos > len) goto done;
+    r.pos = td.pos;
     uint64_t nb = 0;
     for (int sh = 0; ; sh += 7) {
         uint8_t b = rs_byte(&r);

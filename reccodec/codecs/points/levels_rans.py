@@ -9,9 +9,9 @@ the stream.
 
 from __future__ import annotations
 
-from .core import LIMIT, K_LIMIT, CoreError, dc_ctx, lg, nearest
+from .core import LIMIT, K_LIMIT, BitCoder, CoreError, RangeDecoder, RangeEncoder, dc_ctx, lg, nearest
 
-BITS, M, L, NS, ALPH = 12, 1 << 12, 1 << 23, 4, 78
+BITS, M, L, NS, ALPH, TM = 12, 1 << 12, 1 << 23, 4, 78, 24
 #: per level: first context of dc, R, X, Y, intensity base, intensity lifting, other intensity; total
 OFF = {1: (0, 2, 5, 7, 9, 10, 11, 12), 2: (0, 5, 17, 23, 29, 31, 40, 42),
        3: (0, 5, 57, 69, 81, 85, 109, 111), 4: (0, 5, 105, 129, 153, 161, 221, 223)}
@@ -114,21 +114,22 @@ class _Reader:
     """Decoding: tables, then the interleaved states and the raw bits."""
 
     def __init__(self, buf: bytes, nctx: int):
-        self.buf, self.pos, self.end, self.bad, self.k = buf, 0, len(buf), False, 0
+        self.buf, self.end, self.bad, self.k = buf, len(buf), False, 0
         self.freq, self.cum, self.sym = [], [], []
+        td = RangeDecoder(buf)
+        tc = BitCoder(None, td, TM)
         for _ in range(nctx):
-            ns = self.byte()
+            ns = tc.uint(0)
             if ns > ALPH:
                 raise CoreError("bad table")
             fr, cu, sy, acc = [0] * ALPH, [0] * ALPH, [0] * M, 0
             if ns:
-                b = self.byte()
-                if not 7 <= b <= 12:
+                b = tc.uint(1)
+                if b > 5:
                     raise CoreError("bad table")
+                b += 7
                 for s in range(ns):
-                    f = self.byte()
-                    if f >= 128:
-                        f = (f & 127) | (self.byte() << 7)
+                    f = tc.uint(2 + min(s, TM - 3))
                     if f > 1 << b or f << (12 - b) > M - acc:
                         raise CoreError("bad table")
                     f <<= 12 - b
@@ -142,6 +143,9 @@ class _Reader:
             self.freq.append(fr)
             self.cum.append(cu)
             self.sym.append(sy)
+        if td.pos > len(buf):
+            raise CoreError("truncated tables")
+        self.pos = td.pos
         nb, sh = 0, 0
         while True:
             b = self.byte()
@@ -277,24 +281,26 @@ def _encode(lv, items) -> bytes:
     toks = [token(u) for _, u in items]
     for (ctx, _), t in zip(items, toks):
         hist[ctx][t] += 1
-    out = bytearray()
+    te = RangeEncoder()
+    tc = BitCoder(te, None, TM)
     freq, cum = [None] * nctx, [None] * nctx
     for x in range(nctx):
         used = [s for s in range(ALPH) if hist[x][s]]
         ns = used[-1] + 1 if used else 0
-        out.append(ns)
+        tc.uint(0, ns)
         if not ns:
             continue
         b = precision(sum(hist[x]))
-        out.append(b)
+        tc.uint(1, b - 7)
         f = normalize(hist[x][:ns], 1 << b)
         acc, cu, f12 = 0, [], []
-        for v in f:
-            out += bytes([v]) if v < 128 else bytes([128 | (v & 127), v >> 7])
+        for s, v in enumerate(f):
+            tc.uint(2 + min(s, TM - 3), v)
             cu.append(acc)
             f12.append(v << (12 - b))
             acc += f12[-1]
         freq[x], cum[x] = f12, cu
+    out = bytearray(te.finish())
     raw, nraw = 0, 0
     for (_, u), t in zip(items, toks):
         if t >= 16:
@@ -346,3 +352,9 @@ class Level:
             if a is not None:
                 a[:] = lst
         return None
+
+
+def sections(buf: bytes, level: int) -> tuple[int, int, int]:
+    """Bytes of a level 1-4 stream's tables (with the rANS length), rANS part and raw bits."""
+    rd = _Reader(bytes(buf), OFF[level][7])
+    return rd.end - (rd.end - rd.pos + 4 * NS), rd.end - rd.pos + 4 * NS, len(buf) - rd.end
