@@ -37,6 +37,30 @@ static inline double p_atan(double num, double den) {
     return atan2(num, den);
 }
 
+/* atan2(y, x) by reduction to |u| <= tan(pi/16) and an odd series (error below 1e-15): the same
+ * IEEE operations as path.azimuth's numpy version, so both give the same bits on every machine. */
+static const double AZ_T1 = 0x1.975f5e0553158p-3, AZ_T2 = 0x1.561b82ab7f990p-1; /* tan(pi/16), tan(3pi/16) */
+static const double AZ_C1 = 0x1.a827999fcef32p-2, AZ_A1 = 0x1.921fb54442d18p-2, AZ_A2 = 0x1.921fb54442d18p-1;
+static inline double p_azimuth(double y, double x) {
+    double ax = fabs(x), ay = fabs(y);
+    int swap = ay > ax;
+    double num = swap ? ax : ay, den = swap ? ay : ax;
+    double t = num / (den > 0 ? den : 1.0);
+    int hi = t > AZ_T2, mid = t > AZ_T1;
+    double ck = hi ? 1.0 : (mid ? AZ_C1 : 0.0), base = hi ? AZ_A2 : (mid ? AZ_A1 : 0.0);
+    double u = (t - ck) / (1 + t * ck), u2 = u * u, s = 1.0 / 19;
+    s = 1.0 / 17 - u2 * s; s = 1.0 / 15 - u2 * s; s = 1.0 / 13 - u2 * s; s = 1.0 / 11 - u2 * s;
+    s = 1.0 / 9 - u2 * s; s = 1.0 / 7 - u2 * s; s = 1.0 / 5 - u2 * s; s = 1.0 / 3 - u2 * s;
+    double a = base + u * (1 - u2 * s);
+    a = swap ? M_PI / 2 - a : a;
+    a = x < 0 ? M_PI - a : a;
+    return y < 0 ? -a : a;
+}
+
+void rpt_azimuth(int64_t n, const double *p, double *phi) {
+    for (int64_t i = 0; i < n; i++) phi[i] = p_azimuth(p[3 * i + 1], p[3 * i]);
+}
+
 /* count of asc[0..m) <= v (asc ascending), as numpy's searchsorted(asc, v, side="right") */
 static inline int64_t p_right(const double *asc, int64_t m, double v) {
     int64_t lo = 0, hi = m;

@@ -34,9 +34,9 @@ class Frame:
         self.ncol = int(np.ceil(2 * np.pi / self.daz))
         self.cos_el = np.cos(self.el)
 
-    def quantize(self, p: np.ndarray, ring: np.ndarray):
-        """(c, R, X, Y, err) for points p (N×3 float64) of the given rings; err bounds each
-        point's distance to its decoded position (before float32 rounding)."""
+    def quantize(self, p: np.ndarray, ring: np.ndarray, phi: np.ndarray | None = None):
+        """(c, R, X, Y, err) for points p (N×3 float64) of the given rings (azimuths ``phi``);
+        err bounds each point's distance to its decoded position (before float32 rounding)."""
         x, y = p[:, 0], p[:, 1]
         zz = p[:, 2] - self.off[ring]
         rxy = np.sqrt(x * x + y * y)
@@ -44,7 +44,8 @@ class Frame:
         cphi, sphi = x / rxy, y / rxy
         R = np.round(r / self.s_r)
         rho = (R + 0.5) * self.s_r
-        u = np.mod(np.arctan2(y, x) - self.phase[ring] + self.daz / 2, 2 * np.pi) - self.daz / 2
+        phi = np.arctan2(y, x) if phi is None else phi
+        u = np.mod(phi - self.phase[ring] + self.daz / 2, 2 * np.pi) - self.daz / 2
         c = np.clip(np.floor(u / self.daz + 0.5), 0, self.ncol - 1)
         sy = rho * self.cos_el[ring] / self.s_t
         du = u - c * self.daz

@@ -28,6 +28,8 @@ def _load():
         lib.rpt_ring_points.restype = I
         lib.rpt_xyz_fast.argtypes = [I, P, P, P, P, P, D, D, D, D, D, I, P, P, P, P, P, P]
         lib.rpt_xyz_fast.restype = I
+        lib.rpt_azimuth.argtypes = [I, P, P]
+        lib.rpt_azimuth.restype = None
     except (OSError, ImportError, AttributeError):
         return None
     return lib
@@ -50,6 +52,38 @@ def _f64(a):
 
 def _i64(a):
     return np.ascontiguousarray(a, dtype=np.int64)
+
+
+_AZ_T1, _AZ_T2 = float.fromhex("0x1.975f5e0553158p-3"), float.fromhex("0x1.561b82ab7f990p-1")
+_AZ_C1, _AZ_A1, _AZ_A2 = (float.fromhex(h) for h in ("0x1.a827999fcef32p-2", "0x1.921fb54442d18p-2", "0x1.921fb54442d18p-1"))
+
+
+def azimuth(p: np.ndarray, python: bool = False) -> np.ndarray:
+    """atan2(y, x) of every row of ``p`` (N×3), to within 1e-15 rad, by the same IEEE operations
+    in C and numpy (no maths library), so the azimuths, and the codec's decisions on them, are
+    the same on every machine."""
+    p = _f64(p)
+    if _LIB is not None and not python:
+        out = np.empty(len(p))
+        _LIB.rpt_azimuth(len(p), _p(p), _p(out))
+        return out
+    x, y = p[:, 0], p[:, 1]
+    ax, ay = np.abs(x), np.abs(y)
+    swap = ay > ax
+    num, den = np.where(swap, ax, ay), np.where(swap, ay, ax)
+    t = num / np.where(den > 0, den, 1.0)
+    hi, mid = t > _AZ_T2, (t > _AZ_T1) & ~(t > _AZ_T2)
+    ck = np.where(hi, 1.0, np.where(mid, _AZ_C1, 0.0))
+    base = np.where(hi, _AZ_A2, np.where(mid, _AZ_A1, 0.0))
+    u = (t - ck) / (1 + t * ck)
+    u2 = u * u
+    s = np.full(len(u), 1.0 / 19)
+    for d in (17, 15, 13, 11, 9, 7, 5, 3):
+        s = 1.0 / d - u2 * s
+    a = base + u * (1 - u2 * s)
+    a = np.where(swap, np.pi / 2 - a, a)
+    a = np.where(x < 0, np.pi - a, a)
+    return np.where(y < 0, -a, a)
 
 
 class Lookup:
@@ -124,7 +158,7 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
             raise MemoryError("points encoder")
         return rp[:m], c[:m], R[:m], X[:m], Y[:m], counts[:L]
     idx = np.flatnonzero(ring >= 0)
-    c, R, X, Y, err = fr.quantize(p[idx], ring[idx])
+    c, R, X, Y, err = fr.quantize(p[idx], ring[idx], phi[idx])
     lim = e - slack[idx] if out32 else np.full(len(idx), e * (1 - 1e-9))
     lim31 = 1 << 31
     ok = (R < lim31) & (np.abs(X) < lim31) & (np.abs(Y) < lim31) & (err <= lim)

@@ -132,7 +132,7 @@ def encode(
         raise CodecError(f"too many points ({n}) for one frame")
     out32 = np.asarray(xyz).dtype != np.float64
     s_r, s_t, s_f = steps(max_error, split)
-    phi = np.arctan2(p[:, 1], p[:, 0])
+    phi = path.azimuth(p)
 
     # ---- rings
     L = 0
@@ -343,7 +343,7 @@ def fit_table(xyz: np.ndarray, table: LaserTable | None, ring_attr=None) -> Lase
     p = np.asarray(xyz, dtype=np.float64)[:, :3]
     if len(p) < 16:
         return None
-    ring, tab, tilt, daz, _, _ = _rings(p, table, ring_attr, np.arctan2(p[:, 1], p[:, 0]), False)
+    ring, tab, tilt, daz, _, _ = _rings(p, table, ring_attr, path.azimuth(p), False)
     if tab is None or not np.any(ring >= 0):
         return None
     return refined_table(tab, tilt, daz)
