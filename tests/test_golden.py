@@ -74,6 +74,40 @@ def _points_frame() -> bytes:
                         max_error=0.01, source=src, latent=False)
 
 
+def _points_level_frame(level: int):
+    """Level 1 against a fixed table (a stream's later frame), level 9 refitting it."""
+    def make() -> bytes:
+        from reccodec.codecs.points import fit_table, table_for
+
+        pts = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
+        xyz = pts[:, :3].copy()
+        kw = {"table": fit_table(xyz, table_for(xyz, "kitti-hdl64"))} if level == 1 else {}
+        return api.compress(xyz, intensity=pts[:, 3].copy(), codec="points", sensor="kitti-hdl64",
+                            max_error=0.01, level=level, latent=False, **kw)
+    return make
+
+
+def _points_octree_frame() -> bytes:
+    """Points no laser fits (a shuffled, shifted merge): the octree rest mode."""
+    pts = np.fromfile(KITTI_SCANS[1], np.float32).reshape(-1, 4)[::25]
+    rng = np.random.default_rng(5)
+    cloud = np.concatenate([pts, pts + np.array([3.0, 1.0, 0.5, 0.0], np.float32)])[rng.permutation(2 * len(pts))]
+    return api.compress(cloud[:, :3].copy(), intensity=cloud[:, 3].copy(), codec="points", max_error=0.01, latent=False)
+
+
+def _points_exact_frame() -> bytes:
+    """A cloud already on a 5 mm grid that no laser fits: the exact-grid rest mode."""
+    rng = np.random.default_rng(6)
+    xyz = (rng.integers(-4000, 4000, (3000, 3)) * 0.005).astype(np.float32)
+    return api.compress(xyz, intensity=rng.integers(0, 100, 3000).astype(np.float32), codec="points",
+                        max_error=0.01, latent=False)
+
+
+def _points_lossless_frame() -> bytes:
+    pts = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
+    return api.compress(pts[:, :3].copy(), intensity=pts[:, 3].copy(), codec="points", max_error=0, latent=False)
+
+
 def _place_frame() -> bytes:
     """A frame with a place code and no latent (no RecNet model fits a VLP-16): the header's ``place`` map."""
     return api.compress(_small_cloud(), codec="range", sensor="vlp16", max_error=0.05)
@@ -84,9 +118,14 @@ VECTORS = {
     "archive_v1.rec": _archive,
     "range_v1.rec": _range_frame,
     "range_lasers_v1.rec": _range_lasers_frame,
-    # points_v1.rec and points_writer_v1.rec (the same cloud, points payload version 1) stay
-    # reader vectors; this one pins the writer's payload version 2.
-    "points_writer_v2.rec": _points_frame,
+    # points_v1.rec, points_writer_v1.rec (payload version 1) and points_writer_v2.rec (version 2)
+    # stay reader vectors; these pin the writer's version 3: three levels and both rest modes.
+    "points_writer_v3.rec": _points_frame,
+    "points_level1_v3.rec": _points_level_frame(1),
+    "points_level9_v3.rec": _points_level_frame(9),
+    "points_octree_v3.rec": _points_octree_frame,
+    "points_exact_v3.rec": _points_exact_frame,
+    "points_lossless_v1.rec": _points_lossless_frame,
     "place_v1.rec": _place_frame,
 }
 
@@ -125,7 +164,8 @@ def test_reader_decodes_golden(regen_golden):
     pheader = cloud.header
     got["points_v1.rec"] = {"points": len(cloud), "sha256": _digest(cloud.xyz),
                             "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
-    for name in ("points_writer_v1.rec", "points_writer_v2.rec"):
+    for name in ("points_writer_v1.rec", "points_writer_v2.rec", "points_writer_v3.rec", "points_level1_v3.rec",
+                 "points_level9_v3.rec", "points_octree_v3.rec", "points_exact_v3.rec", "points_lossless_v1.rec"):
         wcloud = api.decompress((GOLDEN / name).read_bytes())
         got[name] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
                      "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
@@ -141,3 +181,11 @@ def test_reader_decodes_golden(regen_golden):
     p = pheader["codec_params"]
     assert pheader["codec"] == "points" and p["ring_coded"] + p["fallback"] + p["raw"] == len(cloud)
     assert p["ring_coded"] > 0 and p["fallback"] > 0 and p["raw"] > 0  # all three sections
+    for name, level, rest in (("points_writer_v3.rec", 5, "grid"), ("points_level1_v3.rec", 1, None),
+                              ("points_level9_v3.rec", 9, None), ("points_octree_v3.rec", 5, "octree"),
+                              ("points_exact_v3.rec", 5, "octree, exact")):
+        h = api.decompress((GOLDEN / name).read_bytes()).header
+        assert h["codec_params"]["level"] == level and (rest is None or h["codec_params"]["rest"] == rest), name
+    lossless = api.decompress((GOLDEN / "points_lossless_v1.rec").read_bytes())
+    src = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
+    assert np.array_equal(lossless.xyz, src[:, :3]) and np.array_equal(lossless.intensity, src[:, 3])
