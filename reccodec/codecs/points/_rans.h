@@ -38,8 +38,7 @@ typedef struct {
     const uint8_t *in; int64_t pos, end; int bad;
     const uint8_t *rin; int64_t rpos, rlen; /* raw bits */
     uint32_t x[RS_NS]; int64_t k;
-    uint16_t (*freq)[RS_ALPH], (*cum)[RS_ALPH];
-    uint8_t (*sym)[RS_M];
+    uint32_t **tab; /* per context and slot: frequency | (slot - start) << 13 | symbol << 25 */
 } RS;
 
 static inline uint8_t rs_byte(RS *r) { if (r->pos < r->end) return r->in[r->pos++]; r->bad = 1; return 0; }
@@ -83,8 +82,9 @@ RS_INLINE void rs_code(RS *r, int enc, int ctx, uint64_t *u) {
     }
     uint32_t *x = &r->x[r->k++ & (RS_NS - 1)];
     uint32_t slot = *x & (RS_M - 1);
-    int s = r->sym[ctx][slot];
-    *x = (uint32_t)r->freq[ctx][s] * (*x >> RS_BITS) + slot - r->cum[ctx][s];
+    uint32_t te = r->tab[ctx][slot];
+    int s = (int)(te >> 25);
+    *x = (te & 0x1FFF) * (*x >> RS_BITS) + ((te >> 13) & 0xFFF);
     while (*x < RS_L) *x = (*x << 8) | rs_byte(r);
     if (s < 16) { *u = (uint64_t)s; return; }
     int nb = (s - 16) / 2 + 3;
@@ -327,12 +327,12 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     int nctx = rs_off[lv][7];
     RS r = {0};
     r.in = in; r.end = len;
-    r.freq = calloc((size_t)nctx, sizeof *r.freq);
-    r.cum = calloc((size_t)nctx, sizeof *r.cum);
-    r.sym = malloc((size_t)nctx * sizeof *r.sym);
+    r.tab = (uint32_t **)malloc((size_t)nctx * sizeof *r.tab);
+    uint32_t *tabs = (uint32_t *)malloc((size_t)(nctx + 1) * RS_M * sizeof *tabs), *dummy = tabs + (size_t)nctx * RS_M;
     uint8_t *gcls = K ? (uint8_t *)malloc((size_t)(nr + 1)) : NULL;
     int64_t rc = -2;
-    if (!r.freq || !r.cum || !r.sym || (K && !gcls)) goto done;
+    if (!r.tab || !tabs || (K && !gcls)) goto done;
+    for (uint32_t k = 0; k < RS_M; k++) dummy[k] = 1 | k << 13; /* an unused context decodes zeros, fails the end check */
     rc = -1;
     Model tm[RS_TM];
     init_models(tm, RS_TM);
@@ -341,15 +341,16 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     for (int x = 0; x < nctx; x++) {
         uint64_t ns, b, f;
         if (duint(&td, &tm[0], &ns) || ns > RS_ALPH) goto done;
-        if (!ns) { r.freq[x][0] = 1; memset(r.sym[x], 0, RS_M); continue; } /* unused: decodes zeros, fails the end check */
+        r.tab[x] = dummy;
+        if (!ns) continue;
+        uint32_t *t = r.tab[x] = tabs + (size_t)x * RS_M;
         if (duint(&td, &tm[1], &b) || b > 5) goto done;
         b += 7;
         uint32_t acc = 0;
         for (int s = 0; s < (int)ns; s++) {
             if (duint(&td, &tm[2 + imin(s, RS_TM - 3)], &f) || f > (1u << b) || (f << (12 - b)) > RS_M - acc) goto done;
             f <<= 12 - b;
-            r.freq[x][s] = (uint16_t)f; r.cum[x][s] = (uint16_t)acc;
-            memset(r.sym[x] + acc, s, f);
+            for (uint32_t k = 0; k < f; k++) t[acc + k] = (uint32_t)f | k << 13 | (uint32_t)s << 25;
             acc += (uint32_t)f;
         }
         if (acc != RS_M) goto done;
@@ -377,6 +378,6 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     for (int s = 0; s < RS_NS; s++) if (r.x[s] != RS_L) goto done;
     rc = len;
 done:
-    free(r.freq); free(r.cum); free(r.sym); free(gcls);
+    free(r.tab); free(tabs); free(gcls);
     return rc;
 }
