@@ -16,7 +16,7 @@ from .core import PRESETS, Sensor
 from .lasers import LaserTable, neighbour_gaps, rotate, tilt_matrix
 from .cluster import cluster
 from .fit import fit_lasers
-from .quick import MIN_SCORE, SMALL_TILT, Look, comb_score, first_look, sample
+from .quick import SMALL_TILT, Look, azimuth_cover, first_look, sample
 from .refine import MIN_POINTS, LaserFit
 from .presets import ALIASES, PATTERN_SPECS
 from .snap import matching_preset, uniform_estimate
@@ -25,6 +25,7 @@ __all__ = ["get_sensor", "estimate_sensor", "estimate_table", "preset_names", "r
 
 MIN_SHARE = 0.8  # a fitted table gives the range image its rows only when it holds this share
 QUICK_POINTS = 4000  # about this many points, in file order, a first look of a fit takes
+MIN_TURN = 0.5  # share of a turn of azimuth a cloud fitted from its elevations alone must cover
 CLUSTER_POINTS = 8000  # points the elevation histogram of a cloud with no preset and no order is fitted on
 # the once-per-stream check (ring_share): a later frame's far points on the stream's rings
 CHECK_POINTS = 1000  # points looked at
@@ -62,8 +63,10 @@ def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
     """The laser fit of a cloud no preset fits: from its ring field or its firing order where it
     has them (a first look on every k-th point; ``full``: then on every point), else from the
     elevation histogram of a sample of :data:`CLUSTER_POINTS` points with the first look's
-    tilt. SensorError where no rings are found, or where the fitted lasers explain the sample's
-    elevations no better than chance (:func:`.quick.comb_score`: a solid-state sensor's pattern)."""
+    tilt. SensorError where no rings are found, or where a cloud with neither ring ids nor firing
+    order covers less than :data:`MIN_TURN` of a turn in azimuth (a solid-state sensor's
+    forward-looking pattern: a spinning sensor's rings go round, and a cropped scan of one still
+    shows a preset's lasers to the first look)."""
     fit = None
     if ring is not None or _quick_stride(points) == 0:
         k = max(1, len(points) // QUICK_POINTS)
@@ -78,10 +81,10 @@ def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
     if fit is None:
         if len(look.sample) < MIN_POINTS:
             raise SensorError(f"--sensor auto needs at least {MIN_POINTS} valid points to estimate a sensor")
-        rough = cluster(look.sample, tilt=look.tilt, search=False, refine=False)
-        if rough is None or comb_score(look.sample, rough.table) < MIN_SCORE:
-            raise SensorError("--sensor auto found no laser rings in this cloud (its elevation histogram's "
-                              "peaks explain its elevations no better than chance)")
+        turn = azimuth_cover(look.sample)
+        if turn < MIN_TURN:
+            raise SensorError(f"--sensor auto found no laser rings in this cloud (no ring ids, no firing order, no "
+                              f"preset's lasers, and {360 * turn:.0f} deg of azimuth: a forward-looking pattern)")
         p = look.sample if len(look.sample) >= CLUSTER_POINTS or len(look.sample) == len(points) else sample(points, CLUSTER_POINTS)
         fit = cluster(p, tilt=look.tilt, search=False)
         if fit is None:
@@ -93,10 +96,6 @@ def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
             step = min(max(t.azimuth_step / (m * math.log(2.0)), 0.001), 10.0)
             fit.table = LaserTable(t.elevations, t.offsets, step, t.tilt)
             fit.notes.append(f"fitted on {len(p)} of {len(points)} points")
-    score = comb_score(look.sample, fit.table) if len(look.sample) >= MIN_POINTS else 1.0
-    if score < MIN_SCORE:
-        raise SensorError(f"--sensor auto found no laser rings in this cloud ({fit.rings} candidate rings explain "
-                          f"its elevations no better than chance, score {score:.2f})")
     return fit
 
 

@@ -26,7 +26,7 @@ from .cluster import search_tilt
 from .lasers import neighbour_gaps, rotate, tilt_matrix
 from .refine import sinusoid
 
-__all__ = ["Look", "first_look", "sample", "preset_scores", "comb_score", "refine_tilt", "rotation_tilt", "SAMPLE", "MIN_SCORE", "MARGIN", "COVERAGE", "STRONG"]
+__all__ = ["Look", "first_look", "sample", "preset_scores", "comb_score", "azimuth_cover", "refine_tilt", "rotation_tilt", "SAMPLE", "MIN_SCORE", "MARGIN", "COVERAGE", "STRONG"]
 
 #: Points a first look draws.
 SAMPLE = 4000
@@ -168,6 +168,16 @@ def preset_scores(p: np.ndarray, names=None) -> list[tuple[float, float, bool, s
         out.append((score, share, cov, name))
     out.sort(key=lambda v: -v[0])
     return out
+
+
+def azimuth_cover(p: np.ndarray, sectors: int = 72) -> float:
+    """Share of a turn of azimuth the points ``p`` (N×3) cover: the share of ``sectors`` equal
+    sectors holding at least a fifth of their even share of the points."""
+    if len(p) == 0:
+        return 0.0
+    sec = ((np.arctan2(p[:, 1], p[:, 0]) + math.pi) * (sectors / (2 * math.pi))).astype(np.int64)
+    cnt = np.bincount(np.minimum(sec, sectors - 1), minlength=sectors)
+    return float(np.count_nonzero(cnt >= 0.2 * len(p) / sectors)) / sectors
 
 
 def comb_score(p: np.ndarray, table) -> float:
