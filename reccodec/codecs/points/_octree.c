@@ -3,13 +3,16 @@
  *
  * Geometry: sorted distinct Morton keys (x bit above y bit above z bit at every level) of a
  * depth-D octree, coded breadth first. Each occupied node codes its eight child bits with an
- * adaptive binary range coder (LZMA-style carry, two-rate probabilities) under a context of
- * the six face neighbours of the node at its depth, the child position, the occupancy of the
- * child's three lower face neighbours one level down (siblings coded before it, or children of
- * the node's lower neighbours, which precede it in Morton order), how many bits are already
- * set and whether the children are leaves. A node without face neighbours and two levels or
- * more above the leaves first codes a direct flag: one or two points then follow as raw bits.
- * Every point (leaf or direct) codes its duplicate count as a flag and an integer.
+ * adaptive binary range coder (LZMA-style carry). A bit's probability mixes NIN two-rate
+ * adaptive models in the logistic domain (weights learnt online, one set per count of bits
+ * already set and presence of face neighbours). Model contexts: the six face neighbours of the
+ * node at its depth, the child position, the occupancy of the child's three lower face
+ * neighbours one level down (siblings coded before it, or children of the node's lower
+ * neighbours, which precede it in Morton order), the bits already set and whether the children
+ * are leaves; the bits already coded with those child neighbours; and the full occupancy byte
+ * of each lower face neighbour with the bits already coded. A node without face neighbours and
+ * two levels or more above the leaves first codes a direct flag: one or two points then follow
+ * as raw bits. Every point (leaf or direct) codes its duplicate count as a flag and an integer.
  *
  * Attributes: one integer per point in Morton order, predicted as the inverse-distance mean of
  * the three nearest of the previous KW points, the residual coded under a context of the
@@ -89,7 +92,7 @@ static inline int cbit(Enc *e, Dec *d, Bit *b, int bit) {
     return bit;
 }
 /* ------------------------------------------------------------------ logistic mixing (12-bit probabilities of a 1) */
-static int16_t STRETCH[4096];
+static int16_t STRETCH[4096], SQUASH[4095]; /* SQUASH[x + 2047] = squash(x) */
 static int squash(int x) {
     static const int t[33] = {1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047, 2549, 2994,
                               3348, 3607, 3785, 3901, 3975, 4024, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094};
@@ -106,18 +109,19 @@ static void make_stretch(void) {
         pi = v + 1;
     }
     for (int i = pi; i < 4096; i++) STRETCH[i] = 2047;
+    STRETCH[0] = STRETCH[1]; /* probabilities below 1/4096 count as 1/4096 */
+    for (int x = -2047; x <= 2047; x++) SQUASH[x + 2047] = (int16_t)squash(x);
 }
 /* one bit under NIN adaptive models mixed in the logistic domain by the weight set w */
 static inline int mbit(Enc *e, Dec *d, Bit **b, int32_t *w, int bit) {
     int st[NIN];
     int64_t dot = 0;
     for (int k = 0; k < NIN; k++) {
-        int p1 = (int)((65536 - prob(b[k])) >> 4);
-        st[k] = STRETCH[p1 < 1 ? 1 : (p1 > 4095 ? 4095 : p1)];
+        st[k] = STRETCH[(65536 - prob(b[k])) >> 4]; /* prob is within [15, 65521] */
         dot += (int64_t)w[k] * st[k];
     }
     dot >>= 16;
-    int p1 = squash((int)(dot < -2047 ? -2047 : (dot > 2047 ? 2047 : dot)));
+    int p1 = SQUASH[(dot < -2047 ? -2047 : (dot > 2047 ? 2047 : dot)) + 2047];
     uint32_t p0 = (uint32_t)(4096 - p1) << 4;
     if (e) {
         uint32_t bound = (e->range >> 16) * p0;

@@ -1,14 +1,19 @@
 """Octree coding of integer voxel cells and optional integer attributes, for clouds no laser model fits.
 
 Geometry follows MPEG G-PCC's octree: breadth first over a depth-``D`` octree, each occupied node
-codes its eight child bits with an adaptive binary range coder (LZMA-style carry handling, two-rate
-probabilities) whose context is the occupancy of the node's six face neighbours at its depth, the
-child position, the occupancy of the child's three lower face neighbours one level down (coded
-before it in Morton order), the number of bits already set and whether the children are leaves.
-A node with no face neighbours, two levels or more above the leaves, codes a direct flag; a direct
-node sends its one or two points as raw bits. Each point codes its duplicate count (a flag, then
-the count). Attributes are coded per point in Morton order: the prediction is the inverse-distance
-mean of the three nearest of the previous 32 points, the residual is coded adaptively.
+codes its eight child bits, in child order, with an adaptive binary range coder (LZMA-style carry
+handling). Each bit's probability mixes five adaptive models (two-rate counters) in the logistic
+domain, with weights learnt online (one weight set per count of bits already set and presence of
+face neighbours); the models' contexts are: (1) the six face neighbours of the node at its depth,
+the child position, the occupancy of the child's three lower face neighbours one level down
+(siblings coded before it, or children of the node's lower neighbours, which precede it in Morton
+order), the bits already set and whether the children are leaves; (2) the bits already coded with
+those three child neighbours; (3)-(5) the full occupancy byte of the node's -x, -y or -z neighbour
+with the bits already coded. A node with no face neighbours, two levels or more above the leaves,
+codes a direct flag; a direct node sends its one or two points as raw bits. Each point codes its
+duplicate count (a flag, then the count). Attributes are coded per point in Morton order: the
+prediction is the inverse-distance mean of the three nearest of the previous 32 points, the
+residual is coded adaptively.
 
 Stream: one byte ``D``; with attributes, a varint byte length of the geometry stream; the geometry
 range-coder stream; the attribute range-coder stream. The decoded order is Morton order of the
