@@ -223,7 +223,7 @@ def estimate_bits(cells, depth=None) -> float:
     for lv in range(D):
         p = min(max(nodes[lv + 1] / (8 * nodes[lv]), 1e-9), 1 - 1e-9)
         h = -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
-        bits += 0.75 * 8 * nodes[lv] * h
+        bits += 0.68 * 8 * nodes[lv] * h
     dup = int(np.count_nonzero(counts > 1))
     return float(bits + 0.1 * len(U) + 4.0 * dup)
 
