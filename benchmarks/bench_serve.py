@@ -400,30 +400,39 @@ def latent_pool(small: list[bytes], pool: int, seed: int = 0) -> list[dict]:
     return out
 
 
-class _DescribeOnce:
-    """While active, the latent database computes a pool latent's prefilter descriptor once
-    (its own ``describe``, on that latent alone, as for every add) and reuses it for the frames
-    that carry the same latent; what it writes is unchanged (:func:`build_direct` checks it)."""
+class _ComputeOnce:
+    """While active, the peer computes what depends on a frame's latent or place code alone once
+    per distinct input and reuses it for the frames that carry the same one: the latent's
+    unpacking, its prefilter descriptor (the database's own ``describe``, on that latent alone,
+    as for every add) and the place code's unpacking. What it writes is unchanged
+    (:func:`build_direct` checks it byte for byte)."""
 
     def __enter__(self):
+        import msgpack
+
+        from reccodec.codecs.recnet import pack
+        from reccodec.serve import store
         from reccodec.serve.livedb import LiveLatentDB
 
-        self.cls, self.real, cache = LiveLatentDB, LiveLatentDB.describe, {}
-        real = self.real
+        self.saved = [(LiveLatentDB, "describe", LiveLatentDB.describe), (pack, "unpack_latent", pack.unpack_latent),
+                      (store, "header_place", store.header_place)]
+        describe, unpack, place = (f for _, _, f in self.saved)
+        memo: dict = {}
 
-        def describe(db, latents):
-            if len(latents) != 1:
-                return real(db, latents)
-            key = latents.tobytes()
-            if key not in cache:
-                cache[key] = real(db, latents)
-            return cache[key].copy()
+        def once(key, fn, *a):
+            if key not in memo:
+                memo[key] = fn(*a)
+            got = memo[key]
+            return None if got is None else got.copy()
 
-        self.cls.describe = describe
+        LiveLatentDB.describe = lambda db, z: describe(db, z) if len(z) != 1 else once(("d", z.tobytes()), describe, db, z)
+        pack.unpack_latent = lambda params, data: once(("z", msgpack.packb(params), bytes(data)), unpack, params, data)
+        store.header_place = lambda h: once(("p", msgpack.packb(h.get("place"))), place, h)
         return self
 
     def __exit__(self, *exc):
-        self.cls.describe = self.real
+        for owner, name, fn in self.saved:
+            setattr(owner, name, fn)
 
 
 def write_map(db: str, small: list[bytes], pool: list[dict], n: int, start: int = 0, batch: int = 2000) -> None:
@@ -443,17 +452,18 @@ def write_map(db: str, small: list[bytes], pool: list[dict], n: int, start: int 
 
 def build_direct(db: str, n: int, pool: int = 1000) -> list[bytes]:
     """A map of ``n`` distinct synthetic-latent frames (see :func:`write_map`; ``pool`` latents
-    reused); their descriptors computed once per pool latent. First, 1.5 pools of frames are
-    written both ways and the two maps compared byte for byte (archive, index records, latent rows)."""
+    reused), with :class:`_ComputeOnce`. First, 300 frames (a pool of 120 latents, so reused too)
+    are written with and without it and the two maps compared byte for byte (archive, index
+    records, latent rows)."""
     from reccodec.serve.index import read_records
 
     small = base_frames(16)
     packed = latent_pool(small, pool)
     d = os.path.dirname(db)
-    m = len(packed) * 3 // 2
+    m = 300
     for name, once in (("plain.rec", False), ("once.rec", True)):
-        with _DescribeOnce() if once else contextlib.nullcontext():
-            write_map(os.path.join(d, name), small, packed, m)
+        with _ComputeOnce() if once else contextlib.nullcontext():
+            write_map(os.path.join(d, name), small, packed[:120], m)
     got = []
     for name in ("plain.rec", "once.rec"):
         p = os.path.join(d, name)
@@ -466,13 +476,13 @@ def build_direct(db: str, n: int, pool: int = 1000) -> list[bytes]:
     if got[0] != got[1]:
         raise SystemExit("a map written with descriptors computed once differs from one written plainly")
     t0 = time.perf_counter()
-    with _DescribeOnce():
+    with _ComputeOnce():
         write_map(db, small, packed, n)
     dt = time.perf_counter() - t0
     print(f"[map] {n} distinct frames ({os.path.getsize(db) / n / 1e3:.1f} kB each, {len(packed)} latents reused, "
           f"4 robots' stamps and poses) written through the peer's writer path in {dt:.0f} s "
-          f"({dt / n * 1e3:.1f} ms/frame); the same {m} frames written with and without the descriptor reuse: "
-          f"identical archive, index and latent rows")
+          f"({dt / n * 1e3:.1f} ms/frame); {m} frames written with and without reusing what depends on a latent or "
+          f"place code alone: identical archive, index and latent rows")
     return small
 
 

@@ -125,7 +125,8 @@ def test_bad_input_is_refused_and_nothing_is_appended(peer_at, frames):
     p = peer_at(max_body=48 << 10)
     with Peer(p.url) as c:
         c.post_frame(frames[0])
-    before = os.path.getsize(p.path)
+        before = c.status()["frames_bytes"]  # the frame's bytes (the archive's index follows once appends pause)
+    assert before == len(frames[0])
     f = bytearray(frames[1])
     flip_payload = bytes(f[:-10]) + bytes([f[-10] ^ 0xFF]) + bytes(f[-9:])
     flip_header = bytes(f[:30]) + bytes([f[30] ^ 0x01]) + bytes(f[31:])
@@ -157,8 +158,9 @@ def test_bad_input_is_refused_and_nothing_is_appended(peer_at, frames):
     st, data = _raw(p.url, "GET", "/frames/notanumber")
     assert st == 400 and "index or a SHA-256" in _reason(data)
     with Peer(p.url) as c:  # still up, nothing half-appended
-        assert c.status()["frames"] == 1 and c.status()["rejected"] >= len(cases)
-    assert os.path.getsize(p.path) == before
+        st = c.status()
+        assert st["frames"] == 1 and st["rejected"] >= len(cases) and st["frames_bytes"] == before
+    assert os.path.getsize(p.path) >= before
     _stop(p)
     r = CliRunner().invoke(_cli(), ["test", p.path])
     assert r.exit_code == 0 and "OK (1 frame" in r.output
