@@ -1,23 +1,25 @@
 /* Levels 6-9 of the points core: level 5's geometry and range coder, and intensity coded with
- * several context models per binary decision mixed in the logistic domain (levels 6, 7, 8, 9: 2,
- * 3, 4, 5 models; level 9 adds a secondary estimation stage). Included by _core.c (it uses the
- * range coder, lg, imin and nearest defined there); levels_cm.py is the pure-Python reference.
+ * several context models per binary decision mixed in the logistic domain (levels 6, 7, 8, 9: the
+ * first 3, 4, 6, 10 models below). Included by _core.c (it uses the range coder, lg, imin and
+ * nearest defined there); levels_cm.py is the pure-Python reference.
  *
  * Intensity keeps level 5's lifting order and predictions (per ring: every 8th point from the
  * previous one, then levels h = 4, 2, 1 from the mean of the two neighbours). The residual is
  * binarised as zero flag, sign, unary exponent n, three modelled mantissa bits (a tree) and the
  * other n - 3 bits raw. Each decision's probability mixes the models' estimates: stretch (ln odds,
- * 12-bit table), a weighted sum with weights chosen by the decision kind and lifting level,
- * squash; the weights learn online. Every step is integer arithmetic. Model contexts come from the
- * decoded geometry and intensity: the neighbours' intensities, this point's range R, the range
- * steps to the neighbours (edges), the point of the ring coded before at the nearest column, and
- * the geometry class of level 5. */
+ * 12-bit table), a weighted sum with weights chosen by the decision kind, the lifting level and
+ * the neighbours' spread, squash; the weights learn online and every model slot adapts at a rate
+ * 1/(visits + 1.5) down to 1/31.5. Every step is integer arithmetic. Model contexts come from the
+ * decoded geometry and intensity: the neighbours' intensities and their spread, the residuals of
+ * the points coded before in the same pass and of the neighbours, this point's range R and the
+ * range steps to its neighbours (edges), the point of the ring coded before at the nearest column
+ * (intensity, range step), the laser (ring), and the geometry class of level 5. */
 #define CM_MB 3 /* modelled mantissa bits */
 #define CM_NEXP 16 /* exponent nodes; larger exponents share the last */
 #define CM_NMANT 12 /* exponents with modelled mantissa bits */
 #define CM_TREE ((1 << CM_MB) - 1)
 #define CM_NODES (2 + CM_NEXP + CM_NMANT * CM_TREE)
-#define CM_NM 8
+#define CM_NM 10
 #define CM_NSETS (10 * 4 * 4)
 
 typedef struct { uint16_t p; uint8_t n; } CmSlot; /* probability of a 1 in 1/65536, visits */
@@ -46,7 +48,7 @@ static void cm_init(void) {
 static inline int64_t cm_asr(int64_t v, int s) { return v >= 0 ? v >> s : -((-v - 1) >> s) - 1; } /* floor(v / 2^s) */
 
 /* per level: number of models, mixer learning rate, visit limit of the models */
-static const int cm_nm[10] = {0, 0, 0, 0, 0, 0, 3, 4, 6, 8};
+static const int cm_nm[10] = {0, 0, 0, 0, 0, 0, 3, 4, 6, 10};
 #define CM_LR 8
 #define CM_LIMIT 30
 #define CM_SH 16
@@ -60,7 +62,7 @@ typedef struct {
 } Cm;
 
 static int cm_alloc(Cm *m, int lv) {
-    static const int nctx[CM_NM] = {6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 9 * 24, 4 * 9 * 13 * 3, 128 * 4 * 3, 4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24};
+    static const int nctx[CM_NM] = {6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 9 * 24, 4 * 9 * 13 * 3, 128 * 4 * 3, 4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24, 4 * 24 * 24, 4 * 24 * 24};
     cm_init();
     memset(m, 0, sizeof *m);
     m->nm = cm_nm[lv];
@@ -190,6 +192,8 @@ static int64_t intensity_cm(Enc *enc, Dec *dec, int lv, int64_t L, const int64_t
                 m.ctx[5] = ((hl * 8 + cm_clampi(lg(R[i]) - 6, 0, 7)) * 6 + imin(lg(dn), 5)) * 3 + edge;
                 m.ctx[6] = (((hl * 9 + (du < 0 ? 4 - imin(lg(du), 4) : 4 + imin(lg(du), 4))) * 2 + (dup < 8)) * 2 + ((gi & 3) != 0)) * 16 + imin(cm_kq(up), 15);
                 m.ctx[7] = ring * 24 + kq;
+                m.ctx[8] = (hl * 24 + cm_kq(ka)) * 24 + cm_kq(kb);
+                m.ctx[9] = (hl * 24 + cm_kq(t >= step ? K[i - step] : pk)) * 24 + kq;
                 int64_t e = K[i] - pk;
                 if (cm_sint(&m, &e)) { rc = -1; break; }
                 if (!enc) { K[i] = pk + e; if (K[i] < 0 || K[i] >= LIM33) { rc = -1; break; } }
