@@ -190,3 +190,14 @@ def test_bad_counts_and_headers():
     kb, _ = octree.encode(CLOUDS["random"], _attrs(CLOUDS["random"]))
     with pytest.raises(OctreeError):
         octree.decode(kb[:1] + b"\xff\xff\xff\xff\x0f" + kb[2:], 300, True)  # geometry longer than the stream
+
+
+def test_direct_nodes_of_two_points_decode(monkeypatch):
+    # the encoder sends single points directly; the stream also allows pairs, which decode alike
+    cells = CLOUDS["isolated pairs"]
+    plain, _ = octree.encode(cells, python=True)
+    monkeypatch.setattr(octree, "DMAX", 2)
+    pairs, order = octree.encode(cells, python=True)
+    assert pairs != plain
+    for py in (False, True):
+        np.testing.assert_array_equal(octree.decode(pairs, len(cells), False, python=py)[0], cells[order])

@@ -27,7 +27,7 @@
 #define NEXP 41
 #define HALF 32768
 #define TOP (1u << 24)
-#define DMAX 2          /* most distinct points of a direct node */
+#define DMAX 1          /* most distinct points the encoder sends as a direct node (the stream allows 2) */
 #define KW 32           /* attribute look-back window */
 #define KLIM ((int64_t)1 << 40)
 #define N_OCC (2 * 3 * 64 * 8 * 8)
