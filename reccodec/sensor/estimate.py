@@ -16,7 +16,7 @@ from .core import PRESETS, Sensor
 from .lasers import LaserTable, neighbour_gaps, rotate, tilt_matrix
 from .cluster import cluster
 from .fit import fit_lasers
-from .quick import SMALL_TILT, Look, azimuth_cover, first_look, sample
+from .quick import MIN_SCORE, SMALL_TILT, Look, azimuth_cover, comb_score, first_look, sample
 from .refine import MIN_POINTS, LaserFit
 from .presets import ALIASES, PATTERN_SPECS
 from .snap import matching_preset, uniform_estimate
@@ -66,7 +66,9 @@ def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
     tilt. SensorError where no rings are found, or where a cloud with neither ring ids nor firing
     order covers less than :data:`MIN_TURN` of a turn in azimuth (a solid-state sensor's
     forward-looking pattern: a spinning sensor's rings go round, and a cropped scan of one still
-    shows a preset's lasers to the first look)."""
+    shows a preset's lasers to the first look), or where the lasers its elevation histogram
+    gives explain its elevations no better than chance (:func:`.quick.comb_score`: a merge of
+    scans, random points)."""
     fit = None
     if ring is not None or _quick_stride(points) == 0:
         k = max(1, len(points) // QUICK_POINTS)
@@ -85,10 +87,15 @@ def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
         if turn < MIN_TURN:
             raise SensorError(f"--sensor auto found no laser rings in this cloud (no ring ids, no firing order, no "
                               f"preset's lasers, and {360 * turn:.0f} deg of azimuth: a forward-looking pattern)")
+        rough = cluster(look.sample, tilt=look.tilt, search=False, refine=False)
+        if rough is None or comb_score(look.sample, rough.table) < MIN_SCORE:
+            raise SensorError("--sensor auto found no laser rings in this cloud (its elevation histogram's "
+                              "peaks explain its elevations no better than chance)")
         p = look.sample if len(look.sample) >= CLUSTER_POINTS or len(look.sample) == len(points) else sample(points, CLUSTER_POINTS)
         fit = cluster(p, tilt=look.tilt, search=False)
-        if fit is None:
-            raise SensorError("--sensor auto found no laser rings in this cloud")
+        if fit is None or comb_score(look.sample, fit.table) < MIN_SCORE:
+            raise SensorError("--sensor auto found no laser rings in this cloud (the fitted lasers explain its "
+                              "elevations no better than chance)")
         # the azimuth gaps of a random 1-in-m sample are about m·ln 2 firings (median of a geometric)
         m = len(points) / max(len(p), 1)
         t = fit.table
