@@ -13,10 +13,22 @@ from reccodec.container import RecFile
 from reccodec.errors import RecError
 
 
-@pytest.fixture(scope="module", params=["range", "recnet", "points"])
+@pytest.fixture(scope="module", params=["range", "recnet", "points", "points-1", "points-9", "points-octree",
+                                        "points-lossless"])
 def rec_bytes(request, kitti_points):
+    """A frame of each codec, and of the points levels, rest modes and lossless stream."""
     pts = kitti_points[::4, :3].copy()
-    return api.compress(pts, codec=request.param, sensor="kitti-hdl64")
+    codec, _, kind = request.param.partition("-")
+    kw = {}
+    if kind.isdigit():
+        kw["level"] = int(kind)
+    elif kind == "octree":  # no laser fits a shuffled two-scan merge
+        rng = np.random.default_rng(2)
+        pts = np.concatenate([pts[::2], pts[1::2] + np.float32(4.0)])[rng.permutation(len(pts))]
+    elif kind == "lossless":
+        kw["max_error"] = 0
+    inten = np.linspace(0, 1, len(pts), dtype=np.float32)
+    return api.compress(pts, codec=codec, sensor="kitti-hdl64", intensity=inten if codec == "points" else None, **kw)
 
 
 def _mutate(b: bytearray, rng: random.Random) -> bytearray:
