@@ -40,6 +40,8 @@ STRONG = 0.5
 COVERAGE = 0.7
 #: Horizontal range (m) beyond which points carry the score (where 300 or more are).
 FAR = 12.0
+#: Points of the sample the tilt is searched on (the refinement against a preset uses all).
+TILT_SEARCH_POINTS = 2000
 #: The tilt search's smoothing (degrees) round by round.
 TILT_SIGMAS = (2.0, 1.0, 0.5, 0.3)
 #: Tilts below this (degrees) leave a preset's table as it is; above, the table carries it.
@@ -318,6 +320,7 @@ def grid_tilt(p: np.ndarray, tilt, name: str, span: float = 0.9, step: float = 0
 def _tilt(p: np.ndarray):
     """The mount's tilt (roll, pitch degrees) from the sampled points, or None: the first-order
     search, then once more with that rotation removed (the shift is first order in the tilt)."""
+    p = p[:: max(1, len(p) // TILT_SEARCH_POINTS)]
     rho = np.hypot(p[:, 0], p[:, 1])
     tilt = search_tilt(rho, p[:, 2], np.arctan2(p[:, 1], p[:, 0]), sigmas=TILT_SIGMAS)
     if tilt is None or math.hypot(*tilt) < 2.0:
