@@ -62,7 +62,8 @@ typedef struct {
 } Cm;
 
 static int cm_alloc(Cm *m, int lv) {
-    static const int nctx[CM_NM] = {6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 9 * 24, 4 * 9 * 13 * 3, 128 * 4 * 3, 4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24, 4 * 24 * 24, 4 * 24 * 24};
+    static const int nctx[CM_NM] = {6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 24 * 24, 4 * 9 * 24, 4 * 9 * 13 * 3, 4 * 24 * 24,
+                                    128 * 4 * 3, 4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24};
     cm_init();
     memset(m, 0, sizeof *m);
     m->nm = cm_nm[lv];
@@ -183,17 +184,17 @@ static int64_t intensity_cm(Enc *enc, Dec *dec, int lv, int64_t L, const int64_t
                 int sp = pe < 0 ? 4 - imin(lg(pe), 4) : 4 + imin(lg(pe), 4);
                 m.hl = hl;
                 m.ws = hl * 4 + imin(act, 3);
+                int na = hl == 3 ? (t ? el[i - 8] : 0) : el[i - h], nb = hl == 3 ? na : (t + h < n ? el[i + h] : na);
                 m.ctx[0] = ((act * 8 + imin(lg(pk), 7)) * 4 + hl) * 4 + (gi >> 2) * 2 + ((gi & 3) != 0);
                 m.ctx[1] = (hl * 24 + kq) * 4 + imin(act, 3);
-                m.ctx[4] = (ring * 4 + hl) * 3 + imin(act, 2);
-                m.ctx[2] = (hl * 9 + sp) * 24 + kq;
-                int na = hl == 3 ? (t ? el[i - 8] : 0) : el[i - h], nb = hl == 3 ? na : (t + h < n ? el[i + h] : na);
-                m.ctx[3] = ((hl * 9 + sp) * 13 + imin(na + nb, 12)) * 3 + imin(act, 2);
-                m.ctx[5] = ((hl * 8 + cm_clampi(lg(R[i]) - 6, 0, 7)) * 6 + imin(lg(dn), 5)) * 3 + edge;
-                m.ctx[6] = (((hl * 9 + (du < 0 ? 4 - imin(lg(du), 4) : 4 + imin(lg(du), 4))) * 2 + (dup < 8)) * 2 + ((gi & 3) != 0)) * 16 + imin(cm_kq(up), 15);
-                m.ctx[7] = ring * 24 + kq;
-                m.ctx[8] = (hl * 24 + cm_kq(ka)) * 24 + cm_kq(kb);
-                m.ctx[9] = (hl * 24 + cm_kq(t >= step ? K[i - step] : pk)) * 24 + kq;
+                m.ctx[2] = (hl * 24 + cm_kq(t >= step ? K[i - step] : pk)) * 24 + kq;
+                m.ctx[3] = (hl * 9 + sp) * 24 + kq;
+                m.ctx[4] = ((hl * 9 + sp) * 13 + imin(na + nb, 12)) * 3 + imin(act, 2);
+                m.ctx[5] = (hl * 24 + cm_kq(ka)) * 24 + cm_kq(kb);
+                m.ctx[6] = (ring * 4 + hl) * 3 + imin(act, 2);
+                m.ctx[7] = ((hl * 8 + cm_clampi(lg(R[i]) - 6, 0, 7)) * 6 + imin(lg(dn), 5)) * 3 + edge;
+                m.ctx[8] = (((hl * 9 + (du < 0 ? 4 - imin(lg(du), 4) : 4 + imin(lg(du), 4))) * 2 + (dup < 8)) * 2 + ((gi & 3) != 0)) * 16 + imin(cm_kq(up), 15);
+                m.ctx[9] = ring * 24 + kq;
                 int64_t e = K[i] - pk;
                 if (cm_sint(&m, &e)) { rc = -1; break; }
                 if (!enc) { K[i] = pk + e; if (K[i] < 0 || K[i] >= LIM33) { rc = -1; break; } }

@@ -10,8 +10,8 @@ from __future__ import annotations
 from .core import K_LIMIT, NEXP, TOP, CoreError, lg, nearest
 
 NM = {6: 3, 7: 4, 8: 6, 9: 10}
-NCTX = (6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 9 * 24, 4 * 9 * 13 * 3, 128 * 4 * 3, 4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24,
-        4 * 24 * 24, 4 * 24 * 24)
+NCTX = (6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 24 * 24, 4 * 9 * 24, 4 * 9 * 13 * 3, 4 * 24 * 24, 128 * 4 * 3,
+        4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24)
 MB, C_NEXP, NMANT = 3, 16, 12
 TREE = (1 << MB) - 1
 NODES = 2 + C_NEXP + NMANT * TREE
@@ -178,14 +178,14 @@ def intensity(cd, level: int, counts: list, Kl: list, g: list, Rl: list, cl: lis
                 dub = 4 - min(lg(du), 4) if du < 0 else 4 + min(lg(du), 4)
                 ctx = (((act * 8 + min(lg(pk), 7)) * 4 + hl) * 4 + (gi >> 2) * 2 + int((gi & 3) != 0),
                        (hl * 24 + q) * 4 + min(act, 3),
+                       (hl * 24 + kq(Kl[i - step] if t >= step else pk)) * 24 + q,
                        (hl * 9 + sp) * 24 + q,
                        ((hl * 9 + sp) * 13 + min(na + nb, 12)) * 3 + min(act, 2),
+                       (hl * 24 + kq(ka)) * 24 + kq(kb),
                        (ring * 4 + hl) * 3 + min(act, 2),
                        ((hl * 8 + _clamp(lg(Rl[i]) - 6, 0, 7)) * 6 + min(lg(dn), 5)) * 3 + edge,
                        (((hl * 9 + dub) * 2 + int(dup < 8)) * 2 + int((gi & 3) != 0)) * 16 + min(kq(up), 15),
-                       ring * 24 + q,
-                       (hl * 24 + kq(ka)) * 24 + kq(kb),
-                       (hl * 24 + kq(Kl[i - step] if t >= step else pk)) * 24 + q)
+                       ring * 24 + q)
                 m.ctx = ctx[:nm]
                 if enc:
                     e = m.sint(Kl[i] - pk)
