@@ -122,11 +122,12 @@ def test_version_1_payloads_still_decode():
     assert np.isfinite(xyz).all() and len(inten) == len(xyz)
 
 
-def test_writer_emits_version_2_with_any_table():
+def test_writer_emits_the_current_version_with_any_table():
     a = load(SCAN90)[::30]
     table = LaserTable.coerce({"elevations": list(np.linspace(2, -24, 64)), "azimuth_step": 0.09})
     blob, st = payload.encode(a[:, :3], a[:, 3], 0.01, table)
-    assert blob[:4] == b"RPT\x02" and st["ring_coded"] > 0.9 * len(a)
+    assert blob[:4] == payload.MAGIC + bytes([payload.VERSION]) and payload.VERSION >= 2
+    assert st["ring_coded"] > 0.9 * len(a)
 
 
 def test_counting_median_matches_median():
