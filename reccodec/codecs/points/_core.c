@@ -1,8 +1,10 @@
 /* The points payload v2 core, see docs/FORMAT.md. Called through ctypes (core.py).
  *
- * rpt_encode / rpt_decode: adaptive context coding of ring-ordered points and intensity. The
- * same algorithm lives in core.py (pure Python, the reference); the two produce the same bytes,
- * and only integer arithmetic decides anything.
+ * rpt_encode / rpt_decode: adaptive context coding of ring-ordered points and intensity (level 5).
+ * rpt_encode_level / rpt_decode_level: the same at a level 1..9; levels 1-4 are in _rans.h
+ * (static tables, interleaved rANS), levels 6-9 add _rans_cm.h's intensity (mixed models). The
+ * same algorithms live in core.py, levels_rans.py and levels_cm.py (pure Python, the reference);
+ * both produce the same bytes, and only integer arithmetic decides anything.
  * rpt_quantize / rpt_xyz: the per-point geometry of geometry.py's Frame (floating point; the
  * error budget's margin covers rounding differences against the numpy version).
  */

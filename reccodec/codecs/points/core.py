@@ -1,14 +1,21 @@
-"""Adaptive context coding of ring-ordered points and their intensity (``points`` payload v2).
+"""Context coding of ring-ordered points and their intensity (``points`` payload v2 and later).
 
 One pass over the rings in coding order codes, per point: the column step, the range residual,
-the elevation and azimuth offset residuals, then the intensity residual, each with an adaptive
-binary range coder (LZMA-style carry handling, two-rate probabilities) under contexts built from
+the elevation and azimuth offset residuals, then the intensity residual, under contexts built from
 already coded neighbours: the previous point of the ring and the nearest-column point of the ring
-coded before it. Integers are binarised as zero flag, sign, unary exponent and two modelled
-mantissa bits; the other mantissa bits are sent raw. docs/FORMAT.md specifies it bit for bit.
+coded before it. ``level`` (1..9, :data:`LEVELS`; the caller records it) picks the coder:
 
-The compiled core (``_core.c``, built at install time) and the pure-Python reference below give the
-same bytes; the reference runs when the compiled core is missing (about 100× slower).
+- 1-4: static per-frame tables and four interleaved rANS states (``_rans.h``, reference
+  levels_rans.py), more contexts at the higher of them; the fastest.
+- 5 (:data:`DEFAULT_LEVEL`): an adaptive binary range coder (LZMA-style carry handling, two-rate
+  probabilities); integers are binarised as zero flag, sign, unary exponent and two modelled
+  mantissa bits, the other mantissa bits raw. docs/FORMAT.md specifies it bit for bit.
+- 6-9: level 5's geometry, and intensity from 3, 4, 6 or 10 context models per binary decision
+  mixed in the logistic domain (``_rans_cm.h``, reference levels_cm.py); the smallest.
+
+The compiled core (``_core.c`` and the headers it includes, built at install time) and the
+pure-Python reference give the same bytes at every level; the reference runs when the compiled
+core is missing (about 100x slower). Only integer arithmetic decides anything.
 """
 
 from __future__ import annotations
