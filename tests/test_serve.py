@@ -87,7 +87,7 @@ def _reason(data: bytes) -> str:
 
 def test_post_get_status_and_duplicates(peer_at, frames):
     p = peer_at()
-    with Peer(p.url) as c:
+    with Peer(p.url, timeout=120) as c:  # the first upload starts the decoder processes: no retry on a loaded machine
         got = [c.post_frame(f) for f in frames[:3]]
         assert [r["index"] for r in got] == [0, 1, 2] and not any(r["duplicate"] for r in got)
         again = c.post_frame(frames[1])
