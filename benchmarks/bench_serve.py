@@ -312,7 +312,8 @@ def kill9(db: str, small: list[bytes], n0: int, m: int = 300) -> None:
     if len(listed) <= 20000:
         test = subprocess.run([sys.executable, "-m", "reccodec", "test", db], capture_output=True, text=True, env=ENV)
     else:  # decoding every frame would take longer than the rest: the open above checked every frame's CRC
-        test = subprocess.CompletedProcess([], 0, "", f"not run on {len(listed)} frames: the restart after the kill checked every frame's CRC")
+        why = f"not run on {len(listed)} frames: the restart after the kill read every frame's CRC"
+        test = subprocess.CompletedProcess([], 0, "", why)
     ok = (at_kill <= after and rec["index"] == "used" and not want - set(final) and len(final) == len(set(final))
           and same == len(listed) == n0 + len(want) and clean == ("used", True) and test.returncode == 0)
     print(f"\n[fault] {n0}-frame map: kill -9 after {len(at_kill)} acknowledged frames of {2 * m}; restart to the first "
