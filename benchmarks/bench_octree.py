@@ -9,7 +9,8 @@ Each is quantized to a grid of step 2·bound/√3, so every voxel centre lies wi
 Rows: octree geometry bytes (and with the intensity on a 1/100 grid as attributes), the
 :func:`octree.estimate_bits` guess, Draco (level 7) at the smallest quantization bits whose
 measured max nearest-neighbour error is within the bound, and zstd-19 of the int32 cells. Times are
-the minimum of ``--repeat`` runs, in milliseconds.
+process CPU milliseconds (single-threaded, robust to other load on the machine), the minimum of
+``--repeat`` runs; the octree times include the Morton sort and the reordering.
 """
 
 import os
@@ -73,9 +74,9 @@ def clouds(data, nscans):
 def timed(f, repeat):
     best, out = None, None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = time.process_time()
         out = f()
-        dt = (time.perf_counter() - t) * 1e3
+        dt = (time.process_time() - t) * 1e3
         best = dt if best is None else min(best, dt)
     return out, best
 
