@@ -174,3 +174,19 @@ def test_lossless_keeps_every_field_and_dtype():
 def test_negative_max_error_is_refused():
     with pytest.raises(RecError, match="max-error"):
         reccodec.compress(load(SCANS[0])[:100], codec="points", max_error=-0.01)
+
+
+@pytest.mark.parametrize("tilt", [(10.0, -7.0), (5.0, 12.0)])
+def test_a_tilted_mount_codes_its_rings_in_the_sensor_frame(tilt):
+    """A scan from a tilted mount (NCLT's HDL-32E) codes about as small as the level one."""
+    from reccodec.sensor.lasers import rotate, tilt_matrix
+
+    a = load(SCANS[1])
+    tilted = np.c_[rotate(a[:, :3].astype(np.float64), tilt_matrix(tilt).T).astype(np.float32), a[:, 3]]
+    level = len(reccodec.compress(a, latent=False))
+    data = reccodec.compress(tilted, latent=False)
+    c = reccodec.decompress(data)
+    assert _within(tilted, c)
+    assert c.header["codec_params"]["ring_coded"] > 0.95 * len(a)
+    assert len(data) < 1.05 * level
+    assert data[data.index(b"RPT") + 6] & payload.MODE_ROTATED  # the mode byte says so

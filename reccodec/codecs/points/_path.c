@@ -57,8 +57,12 @@ static inline double p_azimuth(double y, double x) {
     return y < 0 ? -a : a;
 }
 
-void rpt_azimuth(int64_t n, const double *p, double *phi) {
-    for (int64_t i = 0; i < n; i++) phi[i] = p_azimuth(p[3 * i + 1], p[3 * i]);
+/* coordinate k of point i of an N x 3 float32 (f32) or float64 array */
+#define PT(i, k) (f32 ? (double)((const float *)pv)[3 * (i) + (k)] : ((const double *)pv)[3 * (i) + (k)])
+
+void rpt_azimuth(int64_t n, const void *pv, int64_t f32, double *phi) {
+    if (f32) { const float *p = (const float *)pv; for (int64_t i = 0; i < n; i++) phi[i] = p_azimuth(p[3 * i + 1], p[3 * i]); }
+    else { const double *p = (const double *)pv; for (int64_t i = 0; i < n; i++) phi[i] = p_azimuth(p[3 * i + 1], p[3 * i]); }
 }
 
 /* count of asc[0..m) <= v (asc ascending), as numpy's searchsorted(asc, v, side="right") */
@@ -71,10 +75,10 @@ static inline int64_t p_right(const double *asc, int64_t m, double v) {
 /* ring[i] = the table laser of point i or -1. Lasers by rank (decreasing elevation); masc the L-1
  * slopes between neighbouring ranks, ascending (rank L-1 .. 0); orank, lo, hi per rank: the
  * offset and the accepted slope interval; lid[rank] the table index. */
-void rpt_lookup(int64_t n, const double *p, double ta, double tb, int64_t L, const double *masc,
+void rpt_lookup(int64_t n, const void *pv, int64_t f32, double ta, double tb, int64_t L, const double *masc,
                 const double *orank, const double *lo, const double *hi, const int64_t *lid, int64_t *ring) {
     for (int64_t i = 0; i < n; i++) {
-        double x = p[3 * i], y = p[3 * i + 1], z = p[3 * i + 2];
+        double x = PT(i, 0), y = PT(i, 1), z = PT(i, 2);
         double rxy = sqrt(x * x + y * y);
         ring[i] = -1;
         if (!(rxy > 1e-3) || !(rxy < 1e30) || !(fabs(z) < 1e30)) continue;
@@ -115,7 +119,7 @@ static void radix_ring(uint64_t *key, int64_t *idx, uint64_t *tk, int64_t *ti, i
  * limit (e minus float32 rounding room when out32) and, with tol > 0, whose elevation residual is
  * within tol (|X|·s_t <= tol·ρ), and write them in coding order: rp (input
  * index), c, R, X, Y; counts per rank. Returns the number kept, or -2 out of memory. */
-int64_t rpt_ring_points(int64_t n, const double *p, const double *phi, const int64_t *ring, int64_t L,
+int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *phi, const int64_t *ring, int64_t L,
                         const int64_t *rank, const double *el, const double *off, const double *phase,
                         const double *cos_el, double ta, double tb, double s_r, double s_t, double daz, int64_t ncol,
                         double e, int64_t out32, double tol, int64_t *rp, int64_t *c, int64_t *R, int64_t *X, int64_t *Y,
@@ -132,7 +136,7 @@ int64_t rpt_ring_points(int64_t n, const double *p, const double *phi, const int
     for (int64_t j = 0; j < n; j++) {
         int64_t k = ring[j];
         if (k < 0) continue;
-        double x = p[3 * j], y = p[3 * j + 1], z = p[3 * j + 2], zz = z - off[k];
+        double x = PT(j, 0), y = PT(j, 1), z = PT(j, 2), zz = z - off[k];
         double rxy2 = x * x + y * y, rxy = sqrt(rxy2), r = sqrt(rxy2 + zz * zz), irxy = 1 / rxy;
         double cphi = x * irxy, sphi = y * irxy;
         double Rq = p_rint(r * isr), rho = (Rq + 0.5) * s_r, irho = 1 / rho;
@@ -155,9 +159,9 @@ int64_t rpt_ring_points(int64_t n, const double *p, const double *phi, const int
         double rh = Rq * s_r, cth = r > 1e-300 ? rxy / r : 0, mm = cth + eth;
         double err = sqrt((r - rh) * (r - rh) + r * rh * (eth * eth + cth * (mm < 1.0 ? mm : 1.0) * dphi * dphi));
         double lim = lim64;
-        if (out32) {
+        if (out32) { /* 1: from the largest coordinate; 2: from the norm (the point is rotated back) */
             double a = fabs(x), b = fabs(y), cz = fabs(z), mx = (a > b ? a : b);
-            mx = (mx > cz ? mx : cz) + e;
+            mx = out32 == 2 ? sqrt(x * x + y * y + z * z) + e : (mx > cz ? mx : cz) + e;
             float f = (float)mx; /* its float32 spacing, 2^(exponent - 23) */
             uint32_t fb;
             memcpy(&fb, &f, 4);

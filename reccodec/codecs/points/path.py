@@ -20,15 +20,15 @@ def _load():
             return None
         lib = ctypes.CDLL(spec.origin)
         P, I, D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-        lib.rpt_lookup.argtypes = [I, P, D, D, I, P, P, P, P, P, P]
+        lib.rpt_lookup.argtypes = [I, P, I, D, D, I, P, P, P, P, P, P]
         lib.rpt_lookup.restype = None
         lib.rpt_phases.argtypes = [I, P, P, I, D, P, P]
         lib.rpt_phases.restype = None
-        lib.rpt_ring_points.argtypes = [I, P, P, P, I, P, P, P, P, P, D, D, D, D, D, I, D, I, D, P, P, P, P, P, P]
+        lib.rpt_ring_points.argtypes = [I, P, I, P, P, I, P, P, P, P, P, D, D, D, D, D, I, D, I, D, P, P, P, P, P, P]
         lib.rpt_ring_points.restype = I
         lib.rpt_xyz_fast.argtypes = [I, P, P, P, P, P, D, D, D, D, D, I, P, P, P, P, P, P]
         lib.rpt_xyz_fast.restype = I
-        lib.rpt_azimuth.argtypes = [I, P, P]
+        lib.rpt_azimuth.argtypes = [I, P, I, P]
         lib.rpt_azimuth.restype = None
     except (OSError, ImportError, AttributeError):
         return None
@@ -54,6 +54,14 @@ def _i64(a):
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
+def _pts(p):
+    """(N×3 array for the compiled path, whether it is float32): float32 points go as they are."""
+    a = np.asarray(p)
+    if a.dtype == np.float32 and a.ndim == 2 and a.shape[1] == 3 and a.flags.c_contiguous:
+        return a, 1
+    return _f64(a), 0
+
+
 _AZ_T1, _AZ_T2 = float.fromhex("0x1.975f5e0553158p-3"), float.fromhex("0x1.561b82ab7f990p-1")
 _AZ_C1, _AZ_A1, _AZ_A2 = (float.fromhex(h) for h in ("0x1.a827999fcef32p-2", "0x1.921fb54442d18p-2", "0x1.921fb54442d18p-1"))
 
@@ -62,11 +70,12 @@ def azimuth(p: np.ndarray, python: bool = False) -> np.ndarray:
     """atan2(y, x) of every row of ``p`` (N×3), to within 1e-15 rad, by the same IEEE operations
     in C and numpy (no maths library), so the azimuths, and the codec's decisions on them, are
     the same on every machine."""
-    p = _f64(p)
     if _LIB is not None and not python:
-        out = np.empty(len(p))
-        _LIB.rpt_azimuth(len(p), _p(p), _p(out))
+        q, f32 = _pts(p)
+        out = np.empty(len(q))
+        _LIB.rpt_azimuth(len(q), _p(q), f32, _p(out))
         return out
+    p = _f64(p)
     x, y = p[:, 0], p[:, 1]
     ax, ay = np.abs(x), np.abs(y)
     swap = ay > ax
@@ -102,13 +111,14 @@ class Lookup:
 
     def rings(self, p: np.ndarray, tilt=(0.0, 0.0), python: bool = False) -> np.ndarray:
         """Table index of every point of ``p`` (N×3 float64), -1 off every laser."""
-        p = _f64(p)
         ta, tb = float(tilt[0]), float(tilt[1])
         if _LIB is not None and not python:
-            out = np.empty(len(p), np.int64)
-            _LIB.rpt_lookup(len(p), _p(p), ta, tb, self.L, _p(self.masc), _p(self.orank), _p(self.lo), _p(self.hi),
+            q, f32 = _pts(p)
+            out = np.empty(len(q), np.int64)
+            _LIB.rpt_lookup(len(q), _p(q), f32, ta, tb, self.L, _p(self.masc), _p(self.orank), _p(self.lo), _p(self.hi),
                             _p(self.lid), _p(out))
             return out
+        p = _f64(p)
         x, y, z = p[:, 0], p[:, 1], p[:, 2]
         with np.errstate(all="ignore"):
             rxy = np.sqrt(x * x + y * y)
@@ -140,23 +150,26 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
     """The ring-coded points in coding order: (rp input index, c, R, X, Y, counts per rank).
 
     A point of ring ``ring[i] >= 0`` is kept when its error bound is within ``e`` (less the
-    float32 rounding room ``slack`` when the output is float32), its integers fit 31 bits and,
+    float32 rounding room ``slack`` when the output is float32: ``out32`` 1 from the largest
+    coordinate, 2 from the norm), its integers fit 31 bits and,
     with ``tol`` > 0, its elevation residual is within ``tol`` radians (|X|·s_t ≤ tol·ρ); the
     order is rank (``rank[ring]``), column, azimuth offset, input order.
     """
-    p, phi, ring, rank = _f64(p), _f64(phi), _i64(ring), _i64(rank)
+    phi, ring, rank = _f64(phi), _i64(ring), _i64(rank)
     L = len(rank)
     if _LIB is not None and not python:
-        n = len(p)
+        q, f32 = _pts(p)
+        n = len(q)
         rp, c, R, X, Y = (np.empty(n, np.int64) for _ in range(5))
         counts = np.empty(max(L, 1), np.int64)
         consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
-        m = _LIB.rpt_ring_points(n, _p(p), _p(phi), _p(ring), L, _p(rank), *map(_p, consts), float(fr.tilt[0]),
+        m = _LIB.rpt_ring_points(n, _p(q), f32, _p(phi), _p(ring), L, _p(rank), *map(_p, consts), float(fr.tilt[0]),
                                  float(fr.tilt[1]), fr.s_r, fr.s_t, fr.daz, fr.ncol, float(e), int(out32),
                                  float(tol), _p(rp), _p(c), _p(R), _p(X), _p(Y), _p(counts))
         if m < 0:
             raise MemoryError("points encoder")
         return rp[:m], c[:m], R[:m], X[:m], Y[:m], counts[:L]
+    p = _f64(p)
     idx = np.flatnonzero(ring >= 0)
     c, R, X, Y, err = fr.quantize(p[idx], ring[idx], phi[idx])
     lim = e - slack[idx] if out32 else np.full(len(idx), e * (1 - 1e-9))

@@ -32,6 +32,8 @@ FIXED_MIN_SHARE = 0.9  # ... when this share of the points lands on its rings
 #: independently coded ring segments per level (1..9): parallel coding, never set by the thread count
 SEGMENTS = (None, 4, 4, 4, 2, 2, 2, 1, 1, 1)
 REST_OCTREE, REST_EXACT = 1, 2  # rest-mode bits (version 3): octree cells, an exact grid the input sits on
+MODE_ROTATED = 4  # ... and ring points coded in a tilted mount's sensor frame
+ROTATE_MIN, ROTATE_MAX = 1.0, 30.0  # degrees: smaller tilts are the first-order head tilt
 EXACT_MIN = 32  # fewest other points worth a grid search
 EXACT_FINEST = 0.25  # an exact grid finer than this share of the cubic step costs more than it saves
 OCTREE_MIN = 16
@@ -48,10 +50,15 @@ def steps(e: float, split: float = 1.5) -> tuple[float, float, float]:
     return float(split * s_t), float(s_t), float(b / np.sqrt(3))
 
 
-def slack(p: np.ndarray, e: float) -> np.ndarray:
-    """Per point: room for float32 rounding flips of its decoded coordinates (two ulps each)."""
-    a = np.abs(p)
-    m = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2]) + e
+def slack(p: np.ndarray, e: float, norm: bool = False) -> np.ndarray:
+    """Per point: room for float32 rounding flips of its decoded coordinates (two ulps each), from
+    its largest coordinate, or with ``norm`` from its length (a bound in every rotated frame)."""
+    p = np.asarray(p, dtype=np.float64)
+    if norm:
+        m = np.sqrt(p[:, 0] * p[:, 0] + p[:, 1] * p[:, 1] + p[:, 2] * p[:, 2]) + e
+    else:
+        a = np.abs(p)
+        m = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2]) + e
     return 2.0 * np.sqrt(3) * np.spacing(m.astype(np.float32)).astype(np.float64)
 
 
@@ -126,12 +133,20 @@ def encode(
     ``threads`` codes the level's ring segments in parallel; the bytes do not depend on it.
     """
     level = check_level(level)
-    p = np.asarray(xyz, dtype=np.float64)
+    xin = np.asarray(xyz)
+    out32 = xin.dtype != np.float64
+    # float32 points go to the compiled path as they are (no float64 copy of the cloud)
+    f32 = xin.dtype == np.float32 and xin.ndim == 2 and xin.shape[1:] == (3,) and xin.flags.c_contiguous
+    p = xin if f32 and path.compiled() else np.asarray(xyz, dtype=np.float64)
     n = len(p)
     if n > MAX_POINTS:
         raise CodecError(f"too many points ({n}) for one frame")
-    out32 = np.asarray(xyz).dtype != np.float64
     s_r, s_t, s_f = steps(max_error, split)
+    rot = mount_rotation(table)
+    pc = p  # the cloud frame: the other points are coded there
+    if rot is not None:  # a tilted mount: the rings are coded in the sensor frame
+        p = _rotate(p, rot[0])
+        table = LaserTable(table.elevations, table.offsets, table.azimuth_step, None, ordered=False)
     phi = path.azimuth(p)
 
     # ---- rings
@@ -155,8 +170,11 @@ def encode(
             fr = Frame(*_dequantize_lasers(*lq, daz), tilt, s_r, s_t, daz)
             rank = np.empty(L, np.int64)
             rank[np.argsort(-fr.el, kind="stable")] = np.arange(L)
-            room = None if path.compiled() or not out32 else slack(p, max_error)
-            rp, c, R, X, Y, counts = path.ring_points(p, phi, ring, rank, fr, max_error, out32, room, tol)
+            # the float32 room from the point's norm when it is rotated back: a bound in any frame
+            norm = rot is not None
+            room = None if path.compiled() or not out32 else slack(p, max_error, norm)
+            rp, c, R, X, Y, counts = path.ring_points(p, phi, ring, rank, fr, max_error, (1 + norm) if out32 else 0,
+                                                      room, tol)
             if not use_fixed or len(rp) >= FIXED_MIN_SHARE * n:
                 break
             use_fixed = False  # the stream's table no longer fits: refit on this cloud
@@ -165,7 +183,7 @@ def encode(
     rest = np.flatnonzero(~taken)
 
     # ---- the other points: an exact grid the input sits on, else the cubic grid of step s_f
-    xin = np.asarray(xyz)
+    pr = np.asarray(xin[rest], dtype=np.float64)
     exact = _exact_grid(xin[rest], s_f) if len(rest) >= EXACT_MIN else None
     if exact is not None:
         qv, offv, kmin, gq = exact
@@ -173,14 +191,14 @@ def encode(
         origin = offv
     else:
         qv = offv = kmin = None
-        origin = p[rest].min(axis=0) if len(rest) else np.zeros(3)
-        gq, gok = fallback.grid(p[rest], s_f, origin)
+        origin = pr.min(axis=0) if len(rest) else np.zeros(3)
+        gq, gok = fallback.grid(pr, s_f, origin)
         if len(rest):
-            lim = max_error - slack(p[rest], max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
+            lim = max_error - slack(pr, max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
             q = fallback.cells_xyz(gq, s_f, origin)
             if out32:
                 q = q.astype(np.float32).astype(np.float64)
-            gok &= _dist(q, p[rest].astype(np.float32).astype(np.float64) if out32 else p[rest]) <= lim
+            gok &= _dist(q, pr.astype(np.float32).astype(np.float64) if out32 else pr) <= lim
     gp, rawp = rest[gok], rest[~gok]
     gq = gq[gok]
     go = fallback.sort_order(gq)
@@ -238,11 +256,12 @@ def encode(
         side += _pack_lasers(*lq, counts[rank])  # counts per laser, table order
     for t in t_F:
         side += t.to_bytes()
-    zside = zstandard.ZstdCompressor(level=19).compress(bytes(side))
+    zside = zstandard.ZstdCompressor(level=19 if level > FIXED_TABLE_MAX else 3).compress(bytes(side))
 
-    raw = p[rawp].astype("<f4" if out32 else "<f8").tobytes()
+    raw = np.asarray(xin[rawp], dtype=np.float64).astype("<f4" if out32 else "<f8").tobytes()
     flags = (1 if has_i else 0) | (0 if out32 else 2)
-    rest_mode = (REST_OCTREE if use_octree else 0) | (REST_EXACT if exact is not None else 0)
+    rest_mode = (REST_OCTREE if use_octree else 0) | (REST_EXACT if exact is not None else 0) \
+        | (MODE_ROTATED if rot is not None and nr else 0)
     head = bytearray(MAGIC + bytes([VERSION, flags, level, rest_mode]))
     for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(octs), len(streams)):
         head += write_varint(int(v))
@@ -253,6 +272,8 @@ def encode(
     head += _HEAD.pack(max_error, s_r, s_t, s_f, daz, float(tilt[0]), float(tilt[1]), *[float(v) for v in origin])
     if exact is not None:
         head += struct.pack("<3d", *[float(v) for v in qv]) + write_varints(zigzag(np.asarray(kmin, np.int64)))
+    if rest_mode & MODE_ROTATED:
+        head += struct.pack("<2f", *rot[1])
     if has_i:
         head += struct.pack("<Bdd", imode, iscale, ioff)
     head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K))
@@ -262,7 +283,7 @@ def encode(
              "intensity_lossy": bool(has_i and imode == inten.LOSSY), "level": level,
              "rest": ("octree" if use_octree else "grid") + (", exact" if exact is not None else "")}
     if refit and nr and (not fixed or level <= FIXED_TABLE_MAX):  # a first fit, or the fixed table failed
-        stats["table"] = refined_table(tab, fr.tilt, fr.daz)
+        stats["table"] = refined_table(tab, fr.tilt, fr.daz, rot[1] if rot is not None else None)
     return blob, stats
 
 
@@ -321,18 +342,60 @@ def _run(fn, jobs, threads: int):
         return list(ex.map(fn, jobs))
 
 
+def _sincos(x: float) -> tuple[float, float]:
+    """sin and cos of |x| ≤ 0.6 by their series (no maths library: the same bits everywhere)."""
+    x2, s, c = x * x, 1.0, 1.0
+    for k in range(13, 0, -1):
+        s = 1.0 - x2 * s / ((2 * k) * (2 * k + 1))
+        c = 1.0 - x2 * c / ((2 * k - 1) * (2 * k))
+    return x * s, c
+
+
+def mount_rotation(table: LaserTable | None):
+    """(R, (roll, pitch) as float32 degrees) when a table's tilt is too large for the first-order
+    head tilt (over ROTATE_MIN degrees): R = R_y(pitch)·R_x(roll) takes cloud points into the
+    sensor frame, where its rings are level. Else None."""
+    if table is None or table.tilt is None:
+        return None
+    roll, pitch = (float(np.float32(v)) for v in table.tilt)
+    if max(abs(roll), abs(pitch)) <= ROTATE_MIN or max(abs(roll), abs(pitch)) > ROTATE_MAX:
+        return None
+    return rotation_matrix(roll, pitch), (roll, pitch)
+
+
+def rotation_matrix(roll: float, pitch: float) -> np.ndarray:
+    """R_y(pitch)·R_x(roll) (degrees) from series sines: encoder and decoder build the same R."""
+    sa, ca = _sincos(roll * (np.pi / 180))
+    sb, cb = _sincos(pitch * (np.pi / 180))
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]])
+    ry = np.array([[cb, 0.0, sb], [0.0, 1.0, 0.0], [-sb, 0.0, cb]])
+    return ry @ rx
+
+
+def _rotate(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float64)
+    out = np.empty((len(p), 3))
+    for i in range(3):
+        out[:, i] = R[i, 0] * p[:, 0] + R[i, 1] * p[:, 1] + R[i, 2] * p[:, 2]
+    return out
+
+
 def head_tilt(table: LaserTable) -> np.ndarray:
-    """The first-order head tilt (a, b) of a table's tilt (roll, pitch): θ + a·cos φ + b·sin φ."""
-    if table.tilt is None:
+    """The first-order head tilt (a, b) of a table's tilt (roll, pitch): θ + a·cos φ + b·sin φ
+    (zero when the tilt is coded as a rotation, :func:`mount_rotation`)."""
+    if table.tilt is None or mount_rotation(table) is not None:
         return np.zeros(2)
     roll, pitch = table.tilt
     return np.array([np.radians(pitch), -np.radians(roll)]).astype(np.float32).astype(np.float64)
 
 
-def refined_table(tab: LaserTable, tilt, daz: float) -> LaserTable:
-    """The table a frame was coded with (refitted lasers, head tilt, measured azimuth step), for
-    the later frames of a stream to code against as it is (:data:`FIXED_TABLE_MAX`)."""
-    t = None if not np.any(tilt) else (float(-np.degrees(tilt[1])), float(np.degrees(tilt[0])))
+def refined_table(tab: LaserTable, tilt, daz: float, mount=None) -> LaserTable:
+    """The table a frame was coded with (refitted lasers, head tilt, measured azimuth step, the
+    mount's rotation), for the later frames of a stream to code against as it is
+    (:data:`FIXED_TABLE_MAX`)."""
+    roll, pitch = mount if mount is not None else (0.0, 0.0)
+    roll, pitch = roll - float(np.degrees(tilt[1])), pitch + float(np.degrees(tilt[0]))
+    t = None if roll == 0 and pitch == 0 else (roll, pitch)
     return LaserTable(tab.elevations, tab.offsets, float(np.degrees(daz)), t, ordered=False)
 
 
@@ -343,10 +406,14 @@ def fit_table(xyz: np.ndarray, table: LaserTable | None, ring_attr=None) -> Lase
     p = np.asarray(xyz, dtype=np.float64)[:, :3]
     if len(p) < 16:
         return None
+    rot = mount_rotation(table)
+    if rot is not None:
+        p = _rotate(p, rot[0])
+        table = LaserTable(table.elevations, table.offsets, table.azimuth_step, None, ordered=False)
     ring, tab, tilt, daz, _, _ = _rings(p, table, ring_attr, path.azimuth(p), False)
     if tab is None or not np.any(ring >= 0):
         return None
-    return refined_table(tab, tilt, daz)
+    return refined_table(tab, tilt, daz, rot[1] if rot is not None else None)
 
 
 def _rings(p, table, ring_attr, phi, fixed: bool):
@@ -411,7 +478,7 @@ def _decode(buf: bytes, threads: int = 1):
         level, rest_mode = buf[5], buf[6]
         if not 1 <= level <= 9:
             raise CodingError(f"bad level {level}")
-        if rest_mode & ~(REST_OCTREE | REST_EXACT):
+        if rest_mode & ~(REST_OCTREE | REST_EXACT | MODE_ROTATED):
             raise CodingError("reserved rest-mode bits set")
         pos = 7
     vals = []
@@ -454,6 +521,15 @@ def _decode(buf: bytes, threads: int = 1):
         kmin = unzigzag(kz)
         if not np.isfinite(qv).all() or qv.min() <= 0 or np.abs(kmin).max() >= 1 << 52:
             raise CodingError("bad grid")
+    Rm = None
+    if rest_mode & MODE_ROTATED:
+        if pos + 8 > len(buf):
+            raise CodingError("truncated header")
+        roll, pitch = struct.unpack_from("<2f", buf, pos)
+        pos += 8
+        if not (np.isfinite(roll) and np.isfinite(pitch)) or max(abs(roll), abs(pitch)) > ROTATE_MAX:
+            raise CodingError("bad mount rotation")
+        Rm = rotation_matrix(float(roll), float(pitch))
     if has_i:
         if pos + 17 > len(buf):
             raise CodingError("truncated header")
@@ -529,7 +605,12 @@ def _decode(buf: bytes, threads: int = 1):
         fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
         lasers = np.argsort(-fr.el, kind="stable")
         ringid = np.repeat(lasers, counts)
-        path.xyz(fr, counts, lasers, c, R, X, Y, out[:nr])
+        if Rm is None:
+            path.xyz(fr, counts, lasers, c, R, X, Y, out[:nr])
+        else:  # sensor frame, then back into the cloud's: p = R^T p_s
+            ps = np.empty((nr, 3))
+            path.xyz(fr, counts, lasers, c, R, X, Y, ps)
+            out[:nr] = _rotate(ps, Rm.T)
     if ng:
         if gq.min() < 0 or gq.max() >= fallback.LIMIT:
             raise CodingError("decoded grid cell out of range")
