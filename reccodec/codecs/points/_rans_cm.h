@@ -24,8 +24,7 @@
 
 typedef struct { uint16_t p; uint8_t n; } CmSlot; /* probability of a 1 in 1/65536, visits */
 
-static int16_t cm_stretch_t[4096];
-static int cm_ready = 0;
+static int16_t cm_stretch_t[4096]; /* filled once when the library loads */
 static int cm_squash(int d) { /* 12-bit probability of ln odds d / 256 */
     static const int t[33] = {1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047,
                               2549, 2994, 3348, 3607, 3785, 3901, 3975, 4022, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094};
@@ -34,8 +33,7 @@ static int cm_squash(int d) { /* 12-bit probability of ln odds d / 256 */
     int w = d & 127, k = (d >> 7) + 16;
     return (t[k] * (128 - w) + t[k + 1] * w + 64) >> 7;
 }
-static void cm_init(void) {
-    if (cm_ready) return;
+__attribute__((constructor)) static void cm_init(void) {
     int pi = 0;
     for (int x = -2047; x <= 2047; x++) {
         int v = cm_squash(x);
@@ -43,7 +41,6 @@ static void cm_init(void) {
         pi = v + 1;
     }
     for (int i = pi; i < 4096; i++) cm_stretch_t[i] = 2047;
-    cm_ready = 1;
 }
 static inline int64_t cm_asr(int64_t v, int s) { return v >= 0 ? v >> s : -((-v - 1) >> s) - 1; } /* floor(v / 2^s) */
 
@@ -64,7 +61,6 @@ typedef struct {
 static int cm_alloc(Cm *m, int lv) {
     static const int nctx[CM_NM] = {6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 24 * 24, 4 * 9 * 24, 4 * 9 * 13 * 3, 4 * 24 * 24,
                                     128 * 4 * 3, 4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24};
-    cm_init();
     memset(m, 0, sizeof *m);
     m->nm = cm_nm[lv];
     for (int i = 0; i < m->nm; i++) {
