@@ -96,7 +96,8 @@ def main(argv=None) -> None:
         print(f"{'level':>5} {'bytes':>9} {'vs 5':>6} {'geometry':>9} {'I bits/pt':>9} {'enc ms':>8} {'dec ms':>8}")
         for r in rows:
             rel = f"{r['bytes'] / ref:6.3f}" if ref else "     -"
-            print(f"{r['level']:>5} {r['bytes']:>9} {rel} {r['geo']:>9} {r['ibpp']:>9.3f} {r['enc']:>8.2f} {r['dec']:>8.2f}")
+            print(f"{r['level']:>5} {r['bytes']:>9} {rel} {r['geo']:>9} {r['ibpp']:>9.3f} "
+                  f"{r['enc']:>8.2f} {r['dec']:>8.2f}")
 
 
 if __name__ == "__main__":

@@ -125,8 +125,9 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
     nv = len(c) * (5 if K is not None else 4) + (0 if Krest is None else len(Krest))
     for cap in (2 * nv + 65536, 100 * nv + 65536):
         out = np.empty(cap, np.uint8)
-        n = _LIB.rpt_encode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
-                            _ptr(K), 0 if Krest is None else len(Krest), _ptr(Krest), _ptr(out), cap)
+        n = _LIB.rpt_encode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R),
+                                  _ptr(X), _ptr(Y), _ptr(K), 0 if Krest is None else len(Krest), _ptr(Krest),
+                                  _ptr(out), cap)
         if n >= 0:
             return out[:n].tobytes()
         if n == -5:
@@ -151,8 +152,8 @@ def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, 
         _py_level(level).run(False, counts, dtyp, treset, c, R, X, Y, K, Kr, buf)
     else:
         src = np.frombuffer(buf, np.uint8) if len(buf) else np.zeros(1, np.uint8)
-        n = _LIB.rpt_decode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R), _ptr(X), _ptr(Y),
-                            _ptr(K), nrest if has_k else 0, _ptr(Kr), _ptr(src), len(buf))
+        n = _LIB.rpt_decode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R),
+                                  _ptr(X), _ptr(Y), _ptr(K), nrest if has_k else 0, _ptr(Kr), _ptr(src), len(buf))
         if n == -2:
             raise MemoryError("points coder")
         if n < 0:
