@@ -201,3 +201,12 @@ def test_direct_nodes_of_two_points_decode(monkeypatch):
     assert pairs != plain
     for py in (False, True):
         np.testing.assert_array_equal(octree.decode(pairs, len(cells), False, python=py)[0], cells[order])
+
+
+def test_dense_block_round_trip():
+    # below a bit a point: the decoder grows its first guess of the distinct count
+    cells = np.stack(np.meshgrid(*[np.arange(64)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    cells = np.r_[cells, cells[::4999]]
+    buf, order = octree.encode(cells)
+    assert 64 * len(buf) < 65536 < len(np.unique(cells, axis=0))
+    np.testing.assert_array_equal(octree.decode(buf, len(cells), False)[0], cells[order])

@@ -147,7 +147,8 @@ def _sorted_distinct(c):
 def encode(cells, K=None, depth=None, python: bool = False):
     """(stream, order) of the N×3 non-negative integer ``cells`` (coordinates below 2^depth; the
     depth defaults to the bit length of the largest coordinate) and optional integer attributes
-    ``K`` (N values in [0, 2^40)). ``order`` lists the input rows in decoding order."""
+    ``K`` (N values in [0, 2^40)). ``order`` lists the input rows in decoding order: the cells'
+    Morton order, duplicates in input order. ``python`` runs the pure-Python reference."""
     c, D = _check_cells(cells, depth)
     n = len(c)
     if K is not None:
@@ -171,7 +172,8 @@ def encode(cells, K=None, depth=None, python: bool = False):
 
 def decode(buf, n: int, has_k: bool, python: bool = False):
     """(cells N×3 int64, K int64 or None) of a stream of :func:`encode` holding ``n`` points, in
-    decoding order. Raises :class:`OctreeError` on a malformed stream."""
+    decoding order. Raises :class:`OctreeError` on a malformed stream or one that does not hold
+    exactly ``n`` points. ``python`` runs the pure-Python reference."""
     buf = bytes(buf)
     n = int(n)
     if not 0 <= n <= MAX_POINTS:
