@@ -210,3 +210,16 @@ def test_dense_block_round_trip():
     buf, order = octree.encode(cells)
     assert 64 * len(buf) < 65536 < len(np.unique(cells, axis=0))
     np.testing.assert_array_equal(octree.decode(buf, len(cells), False)[0], cells[order])
+
+
+def test_concurrent_calls_agree():
+    from concurrent.futures import ThreadPoolExecutor
+
+    cells = CLOUDS["planar"]
+    K = _attrs(cells)
+    want = octree.encode(cells, K)[0]
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda _: octree.encode(cells, K)[0], range(16)))
+        dec = list(pool.map(lambda b: octree.decode(b, len(cells), True)[1], got))
+    assert all(b == want for b in got)
+    assert all(np.array_equal(k, dec[0]) for k in dec)

@@ -39,7 +39,9 @@ typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
 #define NIN 5            /* models mixed for an occupancy bit */
 #define N_NBO (257 * 256)
 #define WMAX (1 << 22)   /* mixing weights stay within +-WMAX */
-typedef struct { Bit occ[N_OCC], part[N_PART], nbo[3][N_NBO]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; } GModels;
+/* per call, so that concurrent calls share no state: SQUASH[x + 2047] = squash(x) */
+typedef struct { int16_t STRETCH[4096], SQUASH[4095]; } Mix;
+typedef struct { Bit occ[N_OCC], part[N_PART], nbo[3][N_NBO]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; Mix mix; } GModels;
 
 static void init_bits(void *p, size_t bytes) {
     uint16_t *q = (uint16_t *)p;
@@ -92,7 +94,6 @@ static inline int cbit(Enc *e, Dec *d, Bit *b, int bit) {
     return bit;
 }
 /* ------------------------------------------------------------------ logistic mixing (12-bit probabilities of a 1) */
-static int16_t STRETCH[4096], SQUASH[4095]; /* SQUASH[x + 2047] = squash(x) */
 static int squash(int x) {
     static const int t[33] = {1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047, 2549, 2994,
                               3348, 3607, 3785, 3901, 3975, 4024, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094};
@@ -101,7 +102,8 @@ static int squash(int x) {
     int w = x & 127, k = (x >> 7) + 16;
     return (t[k] * (128 - w) + t[k + 1] * w + 64) >> 7;
 }
-static void make_stretch(void) {
+static void make_mix(Mix *t) {
+    int16_t *STRETCH = t->STRETCH, *SQUASH = t->SQUASH;
     int pi = 0;
     for (int x = -2047; x <= 2047; x++) {
         int v = squash(x);
@@ -113,15 +115,15 @@ static void make_stretch(void) {
     for (int x = -2047; x <= 2047; x++) SQUASH[x + 2047] = (int16_t)squash(x);
 }
 /* one bit under NIN adaptive models mixed in the logistic domain by the weight set w */
-static inline int mbit(Enc *e, Dec *d, Bit **b, int32_t *w, int bit) {
+static inline int mbit(Enc *e, Dec *d, const Mix *t, Bit **b, int32_t *w, int bit) {
     int st[NIN];
     int64_t dot = 0;
     for (int k = 0; k < NIN; k++) {
-        st[k] = STRETCH[(65536 - prob(b[k])) >> 4]; /* prob is within [15, 65521] */
+        st[k] = t->STRETCH[(65536 - prob(b[k])) >> 4]; /* prob is within [15, 65521] */
         dot += (int64_t)w[k] * st[k];
     }
     dot >>= 16;
-    int p1 = SQUASH[(dot < -2047 ? -2047 : (dot > 2047 ? 2047 : dot)) + 2047];
+    int p1 = t->SQUASH[(dot < -2047 ? -2047 : (dot > 2047 ? 2047 : dot)) + 2047];
     uint32_t p0 = (uint32_t)(4096 - p1) << 4;
     if (e) {
         uint32_t bound = (e->range >> 16) * p0;
@@ -238,7 +240,7 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
     if (e) cap = nd;
     if (!g || alloc_level(&lv[0], cap) || alloc_level(&lv[1], cap)) { rc = -2; goto done; }
     init_bits(g, sizeof(GModels));
-    make_stretch();
+    make_mix(&g->mix);
     int32_t W[6 * NIN]; /* weight sets by bits set so far and whether the node has face neighbours */
     for (int k = 0; k < 6 * NIN; k++) W[k] = 65536 / NIN;
     int prevdup = 0;
@@ -304,7 +306,7 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
                     int tn = (1 << c) | part; /* the bits coded so far and their count, as one index */
                     Bit *bs[NIN] = {base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, g->part + (tn * 8 + l3),
                                     g->nbo[0] + ox * 256 + tn, g->nbo[1] + oy * 256 + tn, g->nbo[2] + oz * 256 + tn};
-                    bit = mbit(e, d, bs, W + (imin(pc, 2) * 2 + (n6 == 0)) * NIN, (occ >> c) & 1);
+                    bit = mbit(e, d, &g->mix, bs, W + (imin(pc, 2) * 2 + (n6 == 0)) * NIN, (occ >> c) & 1);
                 }
                 part |= bit << c;
                 pc += bit;
