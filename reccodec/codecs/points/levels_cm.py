@@ -7,7 +7,7 @@ level 5's lifting order. ``_rans_cm.h`` describes the models.
 
 from __future__ import annotations
 
-from .core import K_LIMIT, NEXP, TOP, CoreError, lg, nearest
+from .rangecoder import K_LIMIT, NEXP, TOP, CoreError, lg, nearest
 
 NM = {6: 3, 7: 4, 8: 6, 9: 10}
 NCTX = (6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 24 * 24, 4 * 9 * 24, 4 * 9 * 13 * 3, 4 * 24 * 24, 128 * 4 * 3,

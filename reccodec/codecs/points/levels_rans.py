@@ -9,7 +9,7 @@ the stream.
 
 from __future__ import annotations
 
-from .core import LIMIT, K_LIMIT, BitCoder, CoreError, RangeDecoder, RangeEncoder, dc_ctx, lg, nearest
+from .rangecoder import LIMIT, K_LIMIT, BitCoder, CoreError, RangeDecoder, RangeEncoder, dc_ctx, lg, nearest
 
 BITS, M, L, NS, ALPH, TM = 12, 1 << 12, 1 << 23, 4, 78, 24
 #: per level: first context of dc, R, X, Y, intensity base, intensity lifting, other intensity; total
