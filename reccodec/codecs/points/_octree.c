@@ -41,7 +41,7 @@ typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
 #define WMAX (1 << 22)   /* mixing weights stay within +-WMAX */
 /* per call, so that concurrent calls share no state: SQUASH[x + 2047] = squash(x) */
 typedef struct { int16_t STRETCH[4096], SQUASH[4095]; } Mix;
-typedef struct { Bit occ[N_OCC], part[N_PART], nbo[3][N_NBO]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; Mix mix; } GModels;
+typedef struct { Bit occ[N_OCC], part[N_PART], nbo[3][N_NBO]; Bit sfl[128], spf[2 * 64 * 8], spn[3][257 * 8]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; Mix mix; } GModels;
 
 static void init_bits(void *p, size_t bytes) {
     uint16_t *q = (uint16_t *)p;
@@ -115,10 +115,10 @@ static void make_mix(Mix *t) {
     for (int x = -2047; x <= 2047; x++) SQUASH[x + 2047] = (int16_t)squash(x);
 }
 /* one bit under NIN adaptive models mixed in the logistic domain by the weight set w */
-static inline int mbit(Enc *e, Dec *d, const Mix *t, Bit **b, int32_t *w, int bit) {
+static inline int mbit(Enc *e, Dec *d, const Mix *t, Bit **b, int32_t *w, int bit, const int nin) {
     int st[NIN];
     int64_t dot = 0;
-    for (int k = 0; k < NIN; k++) {
+    for (int k = 0; k < nin; k++) {
         st[k] = t->STRETCH[(65536 - prob(b[k])) >> 4]; /* prob is within [15, 65521] */
         dot += (int64_t)w[k] * st[k];
     }
@@ -137,7 +137,7 @@ static inline int mbit(Enc *e, Dec *d, const Mix *t, Bit **b, int32_t *w, int bi
         while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
     }
     int err = (bit << 12) - p1;
-    for (int k = 0; k < NIN; k++) {
+    for (int k = 0; k < nin; k++) {
         int32_t v = w[k] + ((st[k] * err) >> 11);
         w[k] = v < -WMAX ? -WMAX : (v > WMAX ? WMAX : v);
         adapt(b[k], bit);
@@ -243,6 +243,9 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
     make_mix(&g->mix);
     int32_t W[6 * NIN]; /* weight sets by bits set so far and whether the node has face neighbours */
     for (int k = 0; k < 6 * NIN; k++) W[k] = 65536 / NIN;
+    int32_t WS[8], WP[12];
+    for (int k = 0; k < 8; k++) WS[k] = 65536 / 4;
+    for (int k = 0; k < 12; k++) WP[k] = 65536 / 4;
     int prevdup = 0;
     Level *A = &lv[0];
     A->cnt = 1; A->key[0] = 0; A->ppc[0] = 1; A->st[0] = 0; A->en[0] = nd;
@@ -293,6 +296,22 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
             Bit *base = g->occ + (size_t)((rb * 3) * 64 + n6) * 64;
             /* the lower face neighbours' occupancy (256: no such neighbour) */
             int ox = nb[0] >= 0 ? A->occ[nb[0]] : 256, oy = nb[2] >= 0 ? A->occ[nb[2]] : 256, oz = nb[4] >= 0 ? A->occ[nb[4]] : 256;
+            int single = pop8(occ) == 1;
+            {
+                Bit *bs[4] = {g->sfl + rb * 64 + n6, g->nbo[0] + ox * 256, g->nbo[1] + oy * 256, g->nbo[2] + oz * 256};
+                single = mbit(e, d, &g->mix, bs, WS + (n6 == 0) * 4, single, 4);
+            }
+            if (single) {
+                int tn2 = 1;
+                for (int j = 0; j < 3; j++) {
+                    Bit *bs[4] = {g->spf + (rb * 64 + n6) * 8 + tn2, g->spn[0] + ox * 8 + tn2, g->spn[1] + oy * 8 + tn2, g->spn[2] + oz * 8 + tn2};
+                    int cc = e ? __builtin_ctz(occ) : 0;
+                    int b = mbit(e, d, &g->mix, bs, WP + j * 4, (cc >> (2 - j)) & 1, 4);
+                    tn2 = (tn2 << 1) | b;
+                }
+                A->occ[i] = (uint8_t)(1 << (tn2 & 7));
+                continue;
+            }
             for (int c = 0; c < 8; c++) {
                 int l3 = 0;
                 for (int a = 0; a < 3; a++) {
@@ -302,11 +321,11 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
                     l3 |= lo << a;
                 }
                 int bit = 1;
-                if (c < 7 || part) {
+                if (pc >= 2 || 8 - c > 2 - pc) {
                     int tn = (1 << c) | part; /* the bits coded so far and their count, as one index */
                     Bit *bs[NIN] = {base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, g->part + (tn * 8 + l3),
                                     g->nbo[0] + ox * 256 + tn, g->nbo[1] + oy * 256 + tn, g->nbo[2] + oz * 256 + tn};
-                    bit = mbit(e, d, &g->mix, bs, W + (imin(pc, 2) * 2 + (n6 == 0)) * NIN, (occ >> c) & 1);
+                    bit = mbit(e, d, &g->mix, bs, W + (imin(pc, 2) * 2 + (n6 == 0)) * NIN, (occ >> c) & 1, NIN);
                 }
                 part |= bit << c;
                 pc += bit;

@@ -465,7 +465,10 @@ class _RC:
 
 O_PART = N_OCC
 O_NBO = O_PART + N_PART
-O_DFLAG = O_NBO + 3 * N_NBO
+O_SFL = O_NBO + 3 * N_NBO
+O_SPF = O_SFL + 128
+O_SPN = O_SPF + 2 * 64 * 8
+O_DFLAG = O_SPN + 3 * 257 * 8
 O_TWO, O_DUPF, O_DUP = O_DFLAG + 12, O_DFLAG + 13, O_DFLAG + 15
 _SQ = (1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047, 2549, 2994, 3348, 3607, 3785, 3901,
        3975, 4024, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094)
@@ -517,6 +520,8 @@ def _py_geom(enc, D, U, C, n, buf=None):
     rc = _RC(O_DUP + NBITS, None if enc else bytes(buf))
     okey, ocnt = [], []
     W = [[65536 // NIN] * NIN for _ in range(6)]
+    WS = [[65536 // 4] * 4 for _ in range(2)]
+    WP = [[65536 // 4] * 4 for _ in range(3)]
     total = prevdup = 0
     key, ppc, nbs, st, en = [0], [1], [[-1] * 6], [0], [len(U) if enc else 0]
     for lv in range(D + 1):
@@ -562,6 +567,16 @@ def _py_geom(enc, D, U, C, n, buf=None):
             base = ((rb * 3) * 64 + n6) * 64
             part = pc = 0
             ox, oy, oz = (occ[q] if q >= 0 else 256 for q in (nb[0], nb[2], nb[4]))
+            ks = (O_SFL + rb * 64 + n6, O_NBO + ox * 256, O_NBO + N_NBO + oy * 256, O_NBO + 2 * N_NBO + oz * 256)
+            if rc.mix(ks, WS[int(n6 == 0)], int(o != 0 and o & (o - 1) == 0)):
+                tn2 = 1
+                cc = (o & -o).bit_length() - 1 if enc else 0
+                for j in range(3):
+                    ks = (O_SPF + (rb * 64 + n6) * 8 + tn2, O_SPN + ox * 8 + tn2, O_SPN + 2056 + oy * 8 + tn2,
+                          O_SPN + 4112 + oz * 8 + tn2)
+                    tn2 = (tn2 << 1) | rc.mix(ks, WP[j], (cc >> (2 - j)) & 1)
+                occ[i] = 1 << (tn2 & 7)
+                continue
             for c in range(8):
                 l3 = 0
                 for a in range(3):
@@ -573,7 +588,7 @@ def _py_geom(enc, D, U, C, n, buf=None):
                         lo = int(q >= 0 and (occ[q] >> (c | m)) & 1)
                     l3 |= lo << a
                 bit = 1
-                if c < 7 or part:
+                if pc >= 2 or 8 - c > 2 - pc:
                     tn = (1 << c) | part
                     ks = (base + min(pc, 2) * 4096 + c * 8 + l3, O_PART + tn * 8 + l3,
                           O_NBO + ox * 256 + tn, O_NBO + N_NBO + oy * 256 + tn, O_NBO + 2 * N_NBO + oz * 256 + tn)
