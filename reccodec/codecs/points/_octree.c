@@ -2,17 +2,17 @@
  * same bytes). Called through ctypes; only integer arithmetic decides anything.
  *
  * Geometry: sorted distinct Morton keys (x bit above y bit above z bit at every level) of a
- * depth-D octree, coded breadth first. Each occupied node codes its eight child bits with an
- * adaptive binary range coder (LZMA-style carry). A bit's probability mixes NIN two-rate
- * adaptive models in the logistic domain (weights learnt online, one set per count of bits
- * already set and presence of face neighbours). Model contexts: the six face neighbours of the
- * node at its depth, the child position, the occupancy of the child's three lower face
- * neighbours one level down (siblings coded before it, or children of the node's lower
- * neighbours, which precede it in Morton order), the bits already set and whether the children
- * are leaves; the bits already coded with those child neighbours; and the full occupancy byte
- * of each lower face neighbour with the bits already coded. A node without face neighbours and
- * two levels or more above the leaves first codes a direct flag: one or two points then follow
- * as raw bits. Every point (leaf or direct) codes its duplicate count as a flag and an integer.
+ * depth-D octree, coded breadth first. Each occupied node codes a single-child flag, then the
+ * child's x, y and z bits, or else its eight child bits, with an adaptive binary range coder
+ * (LZMA-style carry). Each decision's probability mixes two-rate adaptive models in the
+ * logistic domain (weights learnt online). Model contexts: the six face neighbours of the node
+ * at its depth, the full occupancy byte of each lower face neighbour (coded before the node in
+ * Morton order), whether the children are leaves and the bits already coded; for the eight-bit
+ * form also the child position, the bits already set and the occupancy of the child's three
+ * lower face neighbours one level down (siblings coded before it, or children of the node's
+ * lower neighbours). A node without face neighbours and two levels or more above the leaves
+ * first codes a direct flag: one or two points then follow as raw bits. Every point (leaf or
+ * direct) codes its duplicate count as a flag and an integer.
  *
  * Attributes: one integer per point in Morton order, predicted as the inverse-distance mean of
  * the three nearest of the previous KW points, the residual coded under a context of the
@@ -41,7 +41,13 @@ typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
 #define WMAX (1 << 22)   /* mixing weights stay within +-WMAX */
 /* per call, so that concurrent calls share no state: SQUASH[x + 2047] = squash(x) */
 typedef struct { int16_t STRETCH[4096], SQUASH[4095]; } Mix;
-typedef struct { Bit occ[N_OCC], part[N_PART], nbo[3][N_NBO]; Bit sfl[128], spf[2 * 64 * 8], spn[3][257 * 8]; Bit dflag[12]; Bit two; Bit dupf[2]; Model dup; Mix mix; } GModels;
+typedef struct {
+    Bit occ[N_OCC], part[N_PART], nbo[3][N_NBO]; /* the eight-bit form */
+    Bit sfl[128], spf[2 * 64 * 8], spn[3][257 * 8]; /* the single-child flag and position bits */
+    Bit dflag[12], two, dupf[2];
+    Model dup;
+    Mix mix;
+} GModels;
 
 static void init_bits(void *p, size_t bytes) {
     uint16_t *q = (uint16_t *)p;
@@ -243,7 +249,7 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
     make_mix(&g->mix);
     int32_t W[6 * NIN]; /* weight sets by bits set so far and whether the node has face neighbours */
     for (int k = 0; k < 6 * NIN; k++) W[k] = 65536 / NIN;
-    int32_t WS[8], WP[12];
+    int32_t WS[2 * 4], WP[3 * 4]; /* single-child flag (by face neighbours present), position bits (by axis) */
     for (int k = 0; k < 8; k++) WS[k] = 65536 / 4;
     for (int k = 0; k < 12; k++) WP[k] = 65536 / 4;
     int prevdup = 0;
@@ -295,7 +301,9 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
             if (e) for (int64_t j = A->st[i]; j < A->en[i]; j++) occ |= 1 << ((U[j] >> shift) & 7);
             Bit *base = g->occ + (size_t)((rb * 3) * 64 + n6) * 64;
             /* the lower face neighbours' occupancy (256: no such neighbour) */
-            int ox = nb[0] >= 0 ? A->occ[nb[0]] : 256, oy = nb[2] >= 0 ? A->occ[nb[2]] : 256, oz = nb[4] >= 0 ? A->occ[nb[4]] : 256;
+            int ox = nb[0] >= 0 ? A->occ[nb[0]] : 256, oy = nb[2] >= 0 ? A->occ[nb[2]] : 256;
+            int oz = nb[4] >= 0 ? A->occ[nb[4]] : 256;
+            /* one child: a flag, then its x, y and z bits (tn2: the bits so far under a leading 1) */
             int single = pop8(occ) == 1;
             {
                 Bit *bs[4] = {g->sfl + rb * 64 + n6, g->nbo[0] + ox * 256, g->nbo[1] + oy * 256, g->nbo[2] + oz * 256};
@@ -304,7 +312,8 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
             if (single) {
                 int tn2 = 1;
                 for (int j = 0; j < 3; j++) {
-                    Bit *bs[4] = {g->spf + (rb * 64 + n6) * 8 + tn2, g->spn[0] + ox * 8 + tn2, g->spn[1] + oy * 8 + tn2, g->spn[2] + oz * 8 + tn2};
+                    Bit *bs[4] = {g->spf + (rb * 64 + n6) * 8 + tn2, g->spn[0] + ox * 8 + tn2, g->spn[1] + oy * 8 + tn2,
+                                  g->spn[2] + oz * 8 + tn2};
                     int cc = e ? __builtin_ctz(occ) : 0;
                     int b = mbit(e, d, &g->mix, bs, WP + j * 4, (cc >> (2 - j)) & 1, 4);
                     tn2 = (tn2 << 1) | b;
@@ -312,6 +321,7 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
                 A->occ[i] = (uint8_t)(1 << (tn2 & 7));
                 continue;
             }
+            /* two children or more: the eight bits, the last ones forced where they must be set */
             for (int c = 0; c < 8; c++) {
                 int l3 = 0;
                 for (int a = 0; a < 3; a++) {

@@ -1,17 +1,17 @@
 """Octree coding of integer voxel cells and optional integer attributes, for clouds no laser model fits.
 
 Geometry follows MPEG G-PCC's octree: breadth first over a depth-``D`` octree, each occupied node
-codes its eight child bits, in child order, with an adaptive binary range coder (LZMA-style carry
-handling). Each bit's probability mixes five adaptive models (two-rate counters) in the logistic
-domain, with weights learnt online (one weight set per count of bits already set and presence of
-face neighbours); the models' contexts are: (1) the six face neighbours of the node at its depth,
-the child position, the occupancy of the child's three lower face neighbours one level down
-(siblings coded before it, or children of the node's lower neighbours, which precede it in Morton
-order), the bits already set and whether the children are leaves; (2) the bits already coded with
-those three child neighbours; (3)-(5) the full occupancy byte of the node's -x, -y or -z neighbour
-with the bits already coded. A node with no face neighbours, two levels or more above the leaves,
-codes a direct flag; a direct node sends its one or two points as raw bits. Each point codes its
-duplicate count (a flag, then the count). Attributes are coded per point in Morton order: the
+codes its occupancy with an adaptive binary range coder (LZMA-style carry handling): a flag for a
+single child, then that child's x, y and z bits; otherwise the eight child bits in child order.
+Each decision's probability mixes adaptive models (two-rate counters) in the logistic domain, with
+weights learnt online. The contexts are the six face neighbours of the node at its depth (known
+from the level above), the full occupancy of its -x, -y and -z neighbours (coded before it in
+Morton order), whether the children are leaves and the bits already coded; for the eight-bit
+form also the child position, the bits already set and the occupancy of the child's three lower
+face neighbours one level down (siblings coded before it, or children of the lower neighbours).
+A node with no face neighbours, two levels or more above the leaves, codes a direct flag; a
+direct node sends its point (the stream allows two) as raw bits. Each point codes its duplicate
+count (a flag, then the count). Attributes are coded per point in Morton order: the
 prediction is the inverse-distance mean of the three nearest of the previous 32 points, the
 residual is coded adaptively.
 
