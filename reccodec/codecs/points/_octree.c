@@ -406,6 +406,44 @@ int64_t oct_geom_decode(int D, int64_t n, const uint8_t *in, int64_t len, int64_
     return rc;
 }
 
+/* ------------------------------------------------------------------ Morton order */
+static inline uint64_t spread3(uint64_t v) {
+    v &= 0x1FFFFF;
+    v = (v | (v << 32)) & 0x1F00000000FFFFull;
+    v = (v | (v << 16)) & 0x1F0000FF0000FFull;
+    v = (v | (v << 8)) & 0x100F00F00F00F00Full;
+    v = (v | (v << 4)) & 0x10C30C30C30C30C3ull;
+    return (v | (v << 2)) & 0x1249249249249249ull;
+}
+/* keys (sorted) and order: the Morton keys of n cells (coordinates below 2^D) in stable sorted
+ * order, by an LSD radix sort. Returns 0, or -2 out of memory. */
+int64_t oct_morton_sort(int64_t n, int D, const int64_t *xyz, uint64_t *keys, int64_t *order) {
+    uint64_t *k2 = malloc((size_t)(n ? n : 1) * 8);
+    int64_t *o2 = malloc((size_t)(n ? n : 1) * 8);
+    if (!k2 || !o2) { free(k2); free(o2); return -2; }
+    for (int64_t i = 0; i < n; i++) {
+        const uint64_t *p = (const uint64_t *)xyz + 3 * i;
+        keys[i] = (spread3(p[0]) << 2) | (spread3(p[1]) << 1) | spread3(p[2]);
+        order[i] = i;
+    }
+    uint64_t *ka = keys, *kb = k2;
+    int64_t *oa = order, *ob = o2;
+    for (int sh = 0; sh < 3 * D; sh += 8) {
+        int64_t cnt[257] = {0};
+        for (int64_t i = 0; i < n; i++) cnt[((ka[i] >> sh) & 255) + 1]++;
+        for (int v = 0; v < 256; v++) cnt[v + 1] += cnt[v];
+        for (int64_t i = 0; i < n; i++) {
+            int64_t t = cnt[(ka[i] >> sh) & 255]++;
+            kb[t] = ka[i]; ob[t] = oa[i];
+        }
+        uint64_t *tk = ka; ka = kb; kb = tk;
+        int64_t *to = oa; oa = ob; ob = to;
+    }
+    if (ka != keys) { memcpy(keys, ka, (size_t)n * 8); memcpy(order, oa, (size_t)n * 8); }
+    free(k2); free(o2);
+    return 0;
+}
+
 /* ------------------------------------------------------------------ attributes */
 static int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K) {
     Model *M = malloc(N_KM * sizeof(Model));

@@ -70,7 +70,8 @@ def _load():
     lib.oct_geom_decode.argtypes = [C, I, P, I, I, P, P]
     lib.oct_k_encode.argtypes = [I, P, P, P, I]
     lib.oct_k_decode.argtypes = [I, P, P, P, I]
-    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode):
+    lib.oct_morton_sort.argtypes = [I, C, P, P, P]
+    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_morton_sort):
         f.restype = I
     return lib
 
@@ -134,10 +135,17 @@ def _check_cells(cells, depth):
     return c, D
 
 
-def _sorted_distinct(c):
-    keys = morton(c)
-    order = np.argsort(keys, kind="stable")
-    sk = keys[order]
+def _sorted_distinct(c, D=MAX_DEPTH, python=False):
+    """(order, distinct keys, counts): the stable Morton order of the cells, its distinct keys."""
+    if _LIB is None or python or len(c) == 0:
+        keys = morton(c)
+        order = np.argsort(keys, kind="stable")
+        sk = keys[order]
+    else:
+        sk = np.empty(len(c), np.uint64)
+        order = np.empty(len(c), np.int64)
+        if _LIB.oct_morton_sort(len(c), D, _ptr(c), _ptr(sk), _ptr(order)) != 0:
+            raise MemoryError("octree sort")
     first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
     counts = np.diff(np.r_[first, len(sk)]).astype(np.int64)
     return order, np.ascontiguousarray(sk[first]), counts
@@ -160,7 +168,7 @@ def encode(cells, K=None, depth=None, python: bool = False):
             raise ValueError("K must lie in [0, 2^40)")
     if n == 0:
         return b"", np.zeros(0, np.int64)
-    order, U, counts = _sorted_distinct(c)
+    order, U, counts = _sorted_distinct(c, D, python)
     if len(U) > MAX_DISTINCT:
         raise ValueError("too many distinct cells")
     g = _geom_encode(D, U, counts, n, python)
@@ -213,7 +221,7 @@ def estimate_bits(cells, depth=None) -> float:
     c, D = _check_cells(cells, depth)
     if len(c) == 0:
         return 0.0
-    _, U, counts = _sorted_distinct(c)
+    _, U, counts = _sorted_distinct(c, D)
     nodes = np.ones(D + 1)
     if len(U) > 1:
         x = U[1:] ^ U[:-1]
