@@ -208,7 +208,7 @@ def test_dense_block_round_trip():
     cells = np.stack(np.meshgrid(*[np.arange(64)] * 3, indexing="ij"), -1).reshape(-1, 3)
     cells = np.r_[cells, cells[::4999]]
     buf, order = octree.encode(cells)
-    assert 64 * len(buf) < 65536 < len(np.unique(cells, axis=0))
+    assert 8 * len(buf) < 65536 < len(np.unique(cells, axis=0))
     np.testing.assert_array_equal(octree.decode(buf, len(cells), False)[0], cells[order])
 
 

@@ -264,7 +264,7 @@ def _geom_decode(D, n, g, python):
         keys, counts = _py_geom(False, D, None, None, n, g)
         return np.array(keys, np.uint64), np.array(counts, np.int64)
     src = np.frombuffer(g, np.uint8) if g else np.zeros(1, np.uint8)
-    cap = min(n, MAX_DISTINCT, max(65536, 64 * len(g)))
+    cap = min(n, MAX_DISTINCT, max(65536, 8 * len(g)))  # grown below for streams under a bit a point
     while True:
         okey = np.empty(cap + 1, np.uint64)
         ocnt = np.empty(cap + 1, np.int64)
