@@ -127,7 +127,7 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
     const double two_pi = 2 * M_PI, tilt = hypot(ta, tb), isr = 1 / s_r, ist = 1 / s_t, idaz = 1 / daz;
     const double slack_k = 2.0 * sqrt(3.0), lim64 = e * (1 - 1e-9);
     double *sin_el = (double *)malloc((size_t)L * sizeof(double)), *ice = (double *)malloc((size_t)L * sizeof(double));
-    int64_t *qc = (int64_t *)malloc((size_t)(n ? n : 1) * 5 * sizeof(int64_t));
+    int32_t *qc = (int32_t *)malloc((size_t)(n ? n : 1) * 5 * sizeof(int32_t));
     int64_t *start = (int64_t *)calloc((size_t)L + 1, sizeof(int64_t));
     if (!sin_el || !ice || !qc || !start) { free(sin_el); free(ice); free(qc); free(start); return -2; }
     for (int64_t k = 0; k < L; k++) { sin_el[k] = sin(el[k]); ice[k] = 1 / cos_el[k]; }
@@ -175,60 +175,69 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
         int64_t Ri = p_i64(Rq), Xi = p_i64(Xq), Yi = p_i64(Yq);
         const int64_t L31 = (int64_t)1 << 31;
         if (!(err <= lim) || Ri >= L31 || Xi >= L31 || Xi <= -L31 || Yi >= L31 || Yi <= -L31) continue;
-        int64_t *q = qc + 5 * m++;
-        q[0] = j; q[1] = (int64_t)cq; q[2] = Ri; q[3] = Xi; q[4] = Yi;
+        int32_t *q = qc + 5 * m++; /* every value fits 31 bits, the index too (n < 2^26) */
+        q[0] = (int32_t)j; q[1] = (int32_t)cq; q[2] = (int32_t)Ri; q[3] = (int32_t)Xi; q[4] = (int32_t)Yi;
         counts[rank[k]]++;
     }
-    /* counting sort by rank, then per ring by (column, clipped azimuth offset), stable */
+    /* coding order: a stable counting sort by (rank, column) straight into the outputs, then
+     * insertion sort of equal (rank, column) runs by the clipped azimuth offset */
     for (int64_t k = 0; k < L; k++) start[k + 1] = start[k] + counts[k];
-    int64_t *pos = (int64_t *)malloc((size_t)(L ? L : 1) * sizeof(int64_t));
-    int64_t *ord = (int64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(int64_t));
-    uint64_t *key = (uint64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(uint64_t));
-    if (!pos || !ord || !key) { free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key); return -2; }
-    memcpy(pos, start, (size_t)L * sizeof(int64_t));
-    for (int64_t i = 0; i < m; i++) {
-        int64_t *q = qc + 5 * i, d = pos[rank[ring[q[0]]]]++;
-        int64_t yc = q[4] + ((int64_t)1 << 23);
-        yc = yc < 0 ? 0 : (yc > ((int64_t)1 << 24) - 1 ? ((int64_t)1 << 24) - 1 : yc);
-        key[d] = ((uint64_t)q[1] << 24) | (uint64_t)yc;
-        ord[d] = i;
-    }
-    int64_t *cc = NULL; /* column counts for the counting sort, ncol + 1 */
-    for (int64_t k = 0; k < L; k++) {
-        int64_t a = start[k], b = start[k + 1], sorted = 1;
-        for (int64_t i = a + 1; i < b && sorted; i++) sorted = key[i - 1] <= key[i];
-        if (sorted) continue;
-        if (ncol <= 4 * (b - a) + 65536) {
-            /* stable counting sort by column, then insertion sort of equal columns by the full key */
-            if (!cc && !(cc = (int64_t *)malloc((size_t)(ncol + 1) * sizeof(int64_t)))) { m = -2; break; }
-            memset(cc, 0, (size_t)(ncol + 1) * sizeof(int64_t));
-            for (int64_t i = a; i < b; i++) cc[(key[i] >> 24) + 1]++;
-            for (int64_t v = 0; v < ncol; v++) cc[v + 1] += cc[v];
-            uint64_t *tk = key + m;
-            int64_t *ti = ord + m;
-            for (int64_t i = a; i < b; i++) { int64_t d = cc[key[i] >> 24]++; tk[d] = key[i]; ti[d] = ord[i]; }
-            for (int64_t i = 1; i < b - a; i++) {
-                uint64_t kv = tk[i];
-                int64_t ov = ti[i], j = i;
-                while (j > 0 && tk[j - 1] > kv) { tk[j] = tk[j - 1]; ti[j] = ti[j - 1]; j--; }
-                tk[j] = kv; ti[j] = ov;
-            }
-            memcpy(key + a, tk, (size_t)(b - a) * sizeof(uint64_t));
-            memcpy(ord + a, ti, (size_t)(b - a) * sizeof(int64_t));
-        } else {
+    int64_t nb = L * ncol;
+    if (m && nb <= 4 * m + (1 << 22)) {
+        int64_t *cnt = (int64_t *)calloc((size_t)nb + 1, sizeof(int64_t));
+        if (!cnt) { free(sin_el); free(ice); free(qc); free(start); return -2; }
+        for (int64_t i = 0; i < m; i++) { const int32_t *q = qc + 5 * i; cnt[rank[ring[q[0]]] * ncol + q[1] + 1]++; }
+        for (int64_t b = 0; b < nb; b++) cnt[b + 1] += cnt[b];
+        for (int64_t i = 0; i < m; i++) {
+            const int32_t *q = qc + 5 * i;
+            int64_t d = cnt[rank[ring[q[0]]] * ncol + q[1]]++;
+            rp[d] = q[0]; c[d] = q[1]; R[d] = q[2]; X[d] = q[3]; Y[d] = q[4];
+        }
+        free(cnt);
+    } else {
+        /* a very fine azimuth grid: by rank, then a stable radix sort of each ring's keys */
+        int64_t *pos = (int64_t *)malloc((size_t)(L ? L : 1) * sizeof(int64_t));
+        int64_t *ord = (int64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(int64_t));
+        uint64_t *key = (uint64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(uint64_t));
+        if (!pos || !ord || !key) { free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key); return -2; }
+        memcpy(pos, start, (size_t)L * sizeof(int64_t));
+        for (int64_t i = 0; i < m; i++) {
+            const int32_t *q = qc + 5 * i;
+            int64_t d = pos[rank[ring[q[0]]]]++;
+            key[d] = (uint64_t)q[1] << 24; /* the column; the offsets are ordered below */
+            ord[d] = i;
+        }
+        for (int64_t k = 0; k < L; k++) {
+            int64_t a = start[k], b = start[k + 1];
             uint64_t mx = 0;
             for (int64_t i = a; i < b; i++) mx = key[i] > mx ? key[i] : mx;
-            int bits = 64 - __builtin_clzll(mx | 1);
-            radix_ring(key + a, ord + a, key + m, ord + m, b - a, bits);
+            radix_ring(key + a, ord + a, key + m, ord + m, b - a, 64 - __builtin_clzll(mx | 1));
+        }
+        for (int64_t d = 0; d < m; d++) {
+            const int32_t *q = qc + 5 * ord[d];
+            rp[d] = q[0]; c[d] = q[1]; R[d] = q[2]; X[d] = q[3]; Y[d] = q[4];
+        }
+        free(pos); free(ord); free(key);
+    }
+    /* ties of (rank, column): by the clipped offset Y + 2^23, then input order (stable) */
+    for (int64_t k = 0; k < L; k++) {
+        for (int64_t i = start[k] + 1; i < start[k + 1]; i++) {
+            if (c[i] != c[i - 1]) continue;
+            int64_t j = i, y0 = Y[i] + ((int64_t)1 << 23);
+            y0 = y0 < 0 ? 0 : (y0 > ((int64_t)1 << 24) - 1 ? ((int64_t)1 << 24) - 1 : y0);
+            while (j > start[k] && c[j - 1] == c[i]) {
+                int64_t y1 = Y[j - 1] + ((int64_t)1 << 23);
+                y1 = y1 < 0 ? 0 : (y1 > ((int64_t)1 << 24) - 1 ? ((int64_t)1 << 24) - 1 : y1);
+                if (y1 <= y0) break;
+                j--;
+            }
+            if (j == i) continue;
+            int64_t t0 = rp[i], t1 = c[i], t2 = R[i], t3 = X[i], t4 = Y[i];
+            for (int64_t h = i; h > j; h--) { rp[h] = rp[h - 1]; c[h] = c[h - 1]; R[h] = R[h - 1]; X[h] = X[h - 1]; Y[h] = Y[h - 1]; }
+            rp[j] = t0; c[j] = t1; R[j] = t2; X[j] = t3; Y[j] = t4;
         }
     }
-    free(cc);
-    if (m < 0) { free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key); return m; }
-    for (int64_t d = 0; d < m; d++) {
-        int64_t *q = qc + 5 * ord[d];
-        rp[d] = q[0]; c[d] = q[1]; R[d] = q[2]; X[d] = q[3]; Y[d] = q[4];
-    }
-    free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key);
+    free(sin_el); free(ice); free(qc); free(start);
     return m;
 }
 
