@@ -30,6 +30,10 @@ static inline void p_sincos(double d, double *sn, double *cs) { /* |d| small: se
     *sn = sin(d); *cs = cos(d);
 }
 static inline double p_atan(double num, double den) {
+    if (den > 0 && fabs(num) < 0.01 * den) { /* five terms: error below 1e-23 */
+        double t = num / den, t2 = t * t;
+        return t * (1 - t2 * (1.0 / 3 - t2 * (1.0 / 5 - t2 * (1.0 / 7 - t2 * (1.0 / 9)))));
+    }
     if (den > 0 && fabs(num) < 0.08 * den) {
         double t = num / den, t2 = t * t;
         return t * (1 - t2 * (1.0 / 3 - t2 * (1.0 / 5 - t2 * (1.0 / 7 - t2 * (1.0 / 9 - t2 * (1.0 / 11 - t2 * (1.0 / 13 - t2 * (1.0 / 15))))))));
