@@ -21,7 +21,7 @@ class Encoder:
     (:func:`~reccodec.sensor.needs_refit`: the sensor changed) gets a fit of its own, which the
     stream keeps, and ``refits`` lists it as ``{"frame": i, "sensor": name}`` where it gave
     another sensor. The codec's own state goes forward too (``points``: the laser table it
-    refitted on the fitted frame, which levels 1–2 then code against as it is). :meth:`reset`
+    refitted on the fitted frame, which the later frames code against as it is). :meth:`reset`
     forgets both. ``sensor`` says which sensor the stream is using. Options as
     :func:`reccodec.compress`.
     """

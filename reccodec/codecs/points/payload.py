@@ -27,7 +27,7 @@ from .ring import GIVEN_TOL, assign, azimuth_step, firing_rings, lookup_toleranc
 MAGIC = b"RPT"
 VERSION = 3  # the writer's; versions 1 and 2 still decode
 DEFAULT_LEVEL = 5
-FIXED_TABLE_MAX = 2  # levels that code against the given table without refitting it
+FIXED_TABLE_MAX = 9  # levels that code against a trusted table without refitting it (all: +0.1 % bytes)
 FIXED_MIN_SHARE = 0.9  # ... when this share of the points lands on its rings
 #: independently coded ring segments per level (1..9): parallel coding, never set by the thread count
 SEGMENTS = (None, 4, 4, 4, 2, 2, 2, 1, 1, 1)
@@ -256,7 +256,7 @@ def encode(
         side += _pack_lasers(*lq, counts[rank])  # counts per laser, table order
     for t in t_F:
         side += t.to_bytes()
-    zside = zstandard.ZstdCompressor(level=19 if level > FIXED_TABLE_MAX else 3).compress(bytes(side))
+    zside = zstandard.ZstdCompressor(level=19 if level > 2 else 3).compress(bytes(side))
 
     raw = np.asarray(xin[rawp], dtype=np.float64).astype("<f4" if out32 else "<f8").tobytes()
     flags = (1 if has_i else 0) | (0 if out32 else 2)
