@@ -144,7 +144,8 @@ def test_encoder_fits_the_sensor_once():
     assert info.sensor == enc.sensor
     dec = reccodec.Decoder()
     assert len(dec.decompress(a)) == len(scans[0]) and len(dec.decompress(b)) == len(scans[1])
-    assert b == reccodec.compress(scans[1], sensor=enc.sensor)
+    # the stream's state is its sensor and the laser table its first frame refitted
+    assert "table" in enc.carry and b == reccodec.compress(scans[1], sensor=enc.sensor, **enc.carry)
 
 
 def test_readme_library_example_runs_as_written(tmp_path):

@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reccodec.codecs.points import core, geometry, payload
-from reccodec.codecs.points.ring import assign, azimuth_step
+from reccodec.codecs.points import core, payload
 from reccodec.container import RecFile
 from reccodec.sensor import LaserTable
 
@@ -87,30 +86,6 @@ def test_payload_decodes_without_the_compiled_core(monkeypatch):
     assert np.array_equal(inten, inten2)
     assert np.abs(xyz.astype(np.float64) - xyz2).max() < 1e-5  # float32 rounding of one ulp at most
     assert payload.encode(a[:, :3], a[:, 3], 0.01, None)[0] == blob
-
-
-def test_compiled_geometry_matches_the_numpy_frame():
-    if not core.compiled():
-        pytest.skip("needs the compiled core")
-    p = load(SCAN90)[:, :3].astype(np.float64)
-    ring, tab, tilt = assign(p, None)
-    L = len(tab)
-    daz = float(np.float32(np.radians(azimuth_step(p, ring, tab.azimuth_step))))
-    ph = geometry.phases(p, np.maximum(ring, 0), L, daz)
-    fr = geometry.Frame(np.asarray(tab.elevations), tab.offset_array(), ph, np.float32(tilt).astype(np.float64),
-                        0.0143, 0.0095, daz)
-    rp = np.flatnonzero(ring >= 0)
-    want = fr.quantize(p[rp], ring[rp])
-    got = core.quantize(fr, p, rp, ring)
-    for a, b in zip(got[:4], want[:4]):
-        assert np.mean(a == b) > 0.9999
-    assert np.abs(got[4] - want[4]).max() < 1e-9
-    c, R, X, Y = want[:4]
-    o = np.lexsort((c, ring[rp]))
-    counts = np.bincount(ring[rp], minlength=L)
-    out = np.empty((len(rp), 3))
-    core.xyz(fr, counts, np.arange(L), c[o], R[o], X[o], Y[o], out)
-    assert np.abs(out - fr.xyz(ring[rp][o], c[o], R[o], X[o], Y[o])).max() < 1e-9
 
 
 def test_version_1_payloads_still_decode():

@@ -5,8 +5,6 @@
  * (static tables, interleaved rANS), levels 6-9 add _rans_cm.h's intensity (mixed models). The
  * same algorithms live in core.py, levels_rans.py and levels_cm.py (pure Python, the reference);
  * both produce the same bytes, and only integer arithmetic decides anything.
- * rpt_quantize / rpt_xyz: the per-point geometry of geometry.py's Frame (floating point; the
- * error budget's margin covers rounding differences against the numpy version).
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -327,104 +325,6 @@ int64_t rpt_decode_level(int64_t level, int64_t L, const int64_t *counts, int64_
     if (level >= 1 && level <= 4) return rs_decode((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
     if (level >= 5 && level <= 9) return decode_ac((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
     return -4;
-}
-
-/* ------------------------------------------------------------------ geometry (geometry.py's Frame) */
-
-/* sin and cos of a small angle |d| <= 0.25 by Taylor series (error below 1e-17), else libm. */
-static inline void sincos_small(double d, double *sn, double *cs) {
-    double d2 = d * d;
-    if (d2 < 1e-4) { /* |d| < 0.01: four terms (error below 1e-18) */
-        *sn = d * (1 - d2 * (1.0 / 6) * (1 - d2 * (1.0 / 20) * (1 - d2 * (1.0 / 42))));
-        *cs = 1 - d2 * 0.5 * (1 - d2 * (1.0 / 12) * (1 - d2 * (1.0 / 30)));
-        return;
-    }
-    if (d2 > 0.0625) { *sn = sin(d); *cs = cos(d); return; }
-    *sn = d * (1 - d2 * (1.0 / 6) * (1 - d2 * (1.0 / 20) * (1 - d2 * (1.0 / 42) * (1 - d2 * (1.0 / 72) * (1 - d2 * (1.0 / 110) * (1 - d2 * (1.0 / 156)))))));
-    *cs = 1 - d2 * 0.5 * (1 - d2 * (1.0 / 12) * (1 - d2 * (1.0 / 30) * (1 - d2 * (1.0 / 56) * (1 - d2 * (1.0 / 90) * (1 - d2 * (1.0 / 132) * (1 - d2 * (1.0 / 182)))))));
-}
-/* atan(num / den) for den > 0 and a small ratio by series, else atan2. */
-static inline double atan_small(double num, double den) {
-    if (den > 0 && fabs(num) < 0.08 * den) {
-        double t = num / den, t2 = t * t;
-        return t * (1 - t2 * (1.0 / 3 - t2 * (1.0 / 5 - t2 * (1.0 / 7 - t2 * (1.0 / 9 - t2 * (1.0 / 11 - t2 * (1.0 / 13 - t2 * (1.0 / 15))))))));
-    }
-    return atan2(num, den);
-}
-static inline int64_t to_i64(double v) { return (int64_t)(v > 9.2e18 ? 9.2e18 : (v < -9.2e18 ? -9.2e18 : (v == v ? v : 0))); }
-
-static inline double rint_fast(double v) { /* round half to even; default rounding mode */
-    const double m = 6755399441055744.0; /* 1.5 * 2^52 */
-    return fabs(v) < 1e15 ? (v + m) - m : nearbyint(v);
-}
-
-/* quantize: (c, R, X, Y, err) for the points idx[i] of p (N x 3), as Frame.quantize; phi is the
- * azimuth atan2(y, x) of every point of p. The elevation residual is taken in the laser's
- * rotated frame, so no other inverse trigonometry is needed. */
-void rpt_quantize(int64_t n, const double *p, const int64_t *idx, const double *phi, const int64_t *ring,
-                  const double *el, const double *off, const double *phase, const double *cos_el, double ta,
-                  double tb, double s_r, double s_t, double daz, int64_t ncol, int64_t *c, int64_t *R, int64_t *X,
-                  int64_t *Y, double *err) {
-    const double two_pi = 2 * M_PI, tilt = hypot(ta, tb), isr = 1 / s_r, ist = 1 / s_t, idaz = 1 / daz;
-    double sin_el[1024], ice[1024];
-    uint8_t have[1024] = {0};
-    for (int64_t i = 0; i < n; i++) {
-        int64_t j = idx[i], k = ring[j]; /* 0 <= k < L <= 1024 */
-        if (!have[k]) { sin_el[k] = sin(el[k]); ice[k] = 1 / cos_el[k]; have[k] = 1; }
-        double x = p[3 * j], y = p[3 * j + 1], zz = p[3 * j + 2] - off[k];
-        double rxy2 = x * x + y * y, rxy = sqrt(rxy2), r = sqrt(rxy2 + zz * zz), irxy = 1 / rxy;
-        double cphi = x * irxy, sphi = y * irxy;
-        double Rq = rint_fast(r * isr), rho = (Rq + 0.5) * s_r, irho = 1 / rho;
-        double u = phi[j] - phase[k] + daz / 2;
-        if (u < 0) u += two_pi;
-        if (u >= two_pi) u -= two_pi;
-        u -= daz / 2;
-        double cq = rint_fast(u * idaz);
-        if (!(cq >= 0)) cq = 0; /* NaN too */
-        if (cq > (double)(ncol - 1)) cq = (double)(ncol - 1);
-        double sy = rho * cos_el[k] * ist, du = u - cq * daz;
-        double Yq = rint_fast(du * sy), dphi = du - Yq * s_t * irho * ice[k];
-        double sd, cd;
-        sincos_small(ta * cphi + tb * sphi, &sd, &cd);
-        double se = sin_el[k], ce = cos_el[k];
-        double sm = se * cd + ce * sd, cm = ce * cd - se * sd; /* the laser's elevation at this azimuth */
-        double dth = atan_small(zz * cm - rxy * sm, rxy * cm + zz * sm);
-        double Xq = rint_fast(dth * rho * ist);
-        double eth = fabs(dth - Xq * s_t * irho) + tilt * fabs(dphi);
-        double rh = Rq * s_r, cth = r > 1e-300 ? rxy / r : 0, m = cth + eth;
-        double e2 = (r - rh) * (r - rh) + r * rh * (eth * eth + cth * (m < 1.0 ? m : 1.0) * dphi * dphi);
-        c[i] = (int64_t)cq; R[i] = to_i64(Rq); X[i] = to_i64(Xq); Y[i] = to_i64(Yq);
-        err[i] = sqrt(e2); /* NaN or infinite for points that cannot be ring coded: the caller rejects them */
-    }
-}
-
-/* Decoded points, as Frame.xyz; rings in coding order (counts points each, laser ids ringid). */
-void rpt_xyz(int64_t L, const int64_t *counts, const int64_t *ringid, const double *el, const double *off,
-             const double *phase, const double *cos_el, double ta, double tb, double s_r, double s_t, double daz,
-             const int64_t *c, const int64_t *R, const int64_t *X, const int64_t *Y, double *out64, float *out32) {
-    int64_t i = 0;
-    int tilted = ta != 0 || tb != 0;
-    for (int64_t a = 0; a < L; a++) {
-        int64_t k = ringid[a];
-        double se = sin(el[k]), ce = cos_el[k];
-        int64_t pc = -1;
-        double sa = 0, ca = 1;
-        for (int64_t e = i + counts[a]; i < e; i++) {
-            double Rd = (double)R[i], rho = (Rd + 0.5) * s_r, sy = rho * ce / s_t;
-            if (c[i] != pc) { pc = c[i]; double al = phase[k] + (double)pc * daz; sa = sin(al); ca = cos(al); }
-            double sdp, cdp;
-            sincos_small((double)Y[i] / sy, &sdp, &cdp);
-            double cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
-            double dt = (double)X[i] * s_t / rho;
-            if (tilted) dt += ta * cp + tb * sp;
-            double sdt, cdt;
-            sincos_small(dt, &sdt, &cdt);
-            double r = Rd * s_r, rxy = r * (ce * cdt - se * sdt);
-            double x = rxy * cp, y = rxy * sp, z = off[k] + r * (se * cdt + ce * sdt);
-            if (out64) { out64[3 * i] = x; out64[3 * i + 1] = y; out64[3 * i + 2] = z; }
-            else { out32[3 * i] = (float)x; out32[3 * i + 1] = (float)y; out32[3 * i + 2] = (float)z; }
-        }
-    }
 }
 
 /* A Python extension module only so that setuptools builds and installs it; ctypes calls the functions above. */

@@ -25,8 +25,8 @@ import importlib.util
 
 import numpy as np
 
-from .rangecoder import (HALF, K_LIMIT, LIMIT, NBITS, NEXP, TOP, BitCoder, CoreError, RangeDecoder, RangeEncoder,
-                         dc_ctx, lg, nearest)
+from .rangecoder import (HALF, K_LIMIT, LIMIT, NBITS, NEXP, TOP, BitCoder, CoreError, RangeDecoder,  # noqa: F401
+                         RangeEncoder, dc_ctx, lg, nearest)
 
 N_DC, N_R, N_O, N_IB, N_IR = 5, 8 * 3 * 3 * 6 + 6, 8 * 4 * 3, 6 * 8 * 4, 8
 N_I = N_IB + 8 * 4
@@ -44,7 +44,6 @@ def _load():
     except (OSError, ImportError):
         return None
     P, I = ctypes.c_void_p, ctypes.c_int64
-    D = ctypes.c_double
     for name, last in (("rpt_encode", [P, I]), ("rpt_decode", [P, I])):
         f = getattr(lib, name)
         f.argtypes = [I, P, I, I, P, P, P, P, P, I, P] + last
@@ -53,10 +52,6 @@ def _load():
         f = getattr(lib, name)
         f.argtypes = [I, I, P, I, I, P, P, P, P, P, I, P] + last
         f.restype = I
-    lib.rpt_quantize.argtypes = [I, P, P, P, P, P, P, P, P, D, D, D, D, D, I, P, P, P, P, P]
-    lib.rpt_quantize.restype = None
-    lib.rpt_xyz.argtypes = [I, P, P, P, P, P, P, D, D, D, D, D, P, P, P, P, P, P]
-    lib.rpt_xyz.restype = None
     return lib
 
 
@@ -154,37 +149,6 @@ def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, 
         if n != len(buf):
             raise CoreError("ring stream length does not match")
     return c, R, X, Y, K, Kr
-
-
-def _f64(a):
-    return np.ascontiguousarray(a, dtype=np.float64)
-
-
-def quantize(fr, p, idx, ring, phi=None):
-    """Frame.quantize in the compiled core for the points ``p[idx]`` (rings ``ring[idx]``):
-    (c, R, X, Y, err). ``phi`` is the azimuth of every point of ``p``."""
-    p, idx, ring = _f64(p), _i64(idx), _i64(ring)
-    phi = _f64(np.arctan2(p[:, 1], p[:, 0]) if phi is None else phi)
-    n = len(idx)
-    c, R, X, Y = (np.empty(n, np.int64) for _ in range(4))
-    err = np.empty(n, np.float64)
-    consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
-    _LIB.rpt_quantize(n, _ptr(p), _ptr(idx), _ptr(phi), _ptr(ring), *map(_ptr, consts), float(fr.tilt[0]),
-                      float(fr.tilt[1]), fr.s_r, fr.s_t, fr.daz, fr.ncol, _ptr(c), _ptr(R), _ptr(X), _ptr(Y), _ptr(err))
-    return c, R, X, Y, err
-
-
-def xyz(fr, counts, ringid, c, R, X, Y, out):
-    """Frame.xyz in the compiled core, written into ``out`` (N×3 float32 or float64); rings in
-    coding order, ``ringid`` the laser of each."""
-    counts, ringid, c, R, X, Y = map(_i64, (counts, ringid, c, R, X, Y))
-    if not out.flags.c_contiguous or out.shape != (len(c), 3) or out.dtype not in (np.float32, np.float64):
-        raise ValueError("xyz needs a C-contiguous N x 3 float32 or float64 output")
-    consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
-    o64 = out if out.dtype == np.float64 else None
-    o32 = out if out.dtype == np.float32 else None
-    _LIB.rpt_xyz(len(counts), _ptr(counts), _ptr(ringid), *map(_ptr, consts), float(fr.tilt[0]), float(fr.tilt[1]),
-                 fr.s_r, fr.s_t, fr.daz, _ptr(c), _ptr(R), _ptr(X), _ptr(Y), _ptr(o64), _ptr(o32))
 
 
 # --------------------------------------------------------------------------- reference

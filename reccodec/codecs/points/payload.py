@@ -20,7 +20,7 @@ from ..varint import read_varint, read_varints, write_varint, write_varints
 from . import core, fallback, intensity as inten, octree, path
 from .grid import detect_grid, grid_indices, grid_values
 from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
-from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, phases, range_contexts, reference_index
+from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, range_contexts, reference_index
 from ...sensor import LaserTable
 from .ring import GIVEN_TOL, assign, azimuth_step, firing_rings, lookup_tolerance, valid_ring
 
@@ -143,7 +143,6 @@ def encode(
         raise CodecError(f"too many points ({n}) for one frame")
     s_r, s_t, s_f = steps(max_error, split)
     rot = mount_rotation(table)
-    pc = p  # the cloud frame: the other points are coded there
     if rot is not None:  # a tilted mount: the rings are coded in the sensor frame
         p = _rotate(p, rot[0])
         table = LaserTable(table.elevations, table.offsets, table.azimuth_step, None, ordered=False)
