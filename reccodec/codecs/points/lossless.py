@@ -36,10 +36,10 @@ import zlib
 import numpy as np
 import zstandard
 
+from .rangecoder import AdaptiveCoder
+
 MAGIC = b"RCLL"
 VERSION = 1
-HALF = 32768
-TOP = 1 << 24
 MS = 2 + 64 + 64 * 3  # probabilities of one model: zero, sign, bit-length tree, mantissa
 NCTX = 33  # xyz contexts: bit lengths 0..32 of a residual
 LIM62 = 1 << 62
@@ -87,68 +87,12 @@ def compiled() -> bool:
 
 
 # --------------------------------------------------------------------------- reference coder
-class _Coder:
-    """The range coder of _lossless.c: encodes when ``buf`` is None, else decodes ``buf``."""
+class _Coder(AdaptiveCoder):
+    """The range coder of _lossless.c (the shared adaptive binary coder, ``MS`` models a context)
+    with its 16-bit direct chunks and residuals: encodes when ``buf`` is None, else decodes."""
 
     def __init__(self, nmodels: int, buf: bytes | None = None):
-        self.pa = [HALF] * (nmodels * MS)
-        self.pb = [HALF] * (nmodels * MS)
-        self.enc = buf is None
-        self.range = 0xFFFFFFFF
-        if self.enc:
-            self.low, self.cache, self.csize, self.out = 0, 0, 1, bytearray()
-        else:
-            self.buf, self.pos, self.code = buf, 0, 0
-            for _ in range(5):
-                self.code = ((self.code << 8) | self._byte()) & 0xFFFFFFFF
-
-    def _byte(self) -> int:
-        p = self.pos
-        self.pos += 1
-        return self.buf[p] if p < len(self.buf) else 0
-
-    def _shift_low(self):
-        if (self.low & 0xFFFFFFFF) < 0xFF000000 or (self.low >> 32) != 0:
-            carry, t = self.low >> 32, self.cache
-            while True:
-                self.out.append((t + carry) & 0xFF)
-                t = 0xFF
-                self.csize -= 1
-                if self.csize == 0:
-                    break
-            self.cache = (self.low >> 24) & 0xFF
-        self.csize += 1
-        self.low = (self.low & 0x00FFFFFF) << 8
-
-    def _norm(self):
-        while self.range < TOP:
-            self.range = (self.range << 8) & 0xFFFFFFFF
-            if self.enc:
-                self._shift_low()
-            else:
-                self.code = ((self.code << 8) | self._byte()) & 0xFFFFFFFF
-
-    def bit(self, k: int, bit: int) -> int:
-        a, b = self.pa[k], self.pb[k]
-        bound = (self.range >> 16) * ((a + b) >> 1)
-        if self.enc:
-            if bit:
-                self.low += bound
-                self.range -= bound
-            else:
-                self.range = bound
-        elif self.code < bound:
-            self.range, bit = bound, 0
-        else:
-            self.code -= bound
-            self.range -= bound
-            bit = 1
-        self._norm()
-        if bit:
-            self.pa[k], self.pb[k] = a - (a >> 4), b - (b >> 7)
-        else:
-            self.pa[k], self.pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
-        return bit
+        super().__init__(nmodels * MS, buf)
 
     def direct(self, v: int, n: int) -> int:
         out = 0
@@ -162,7 +106,7 @@ class _Coder:
             else:
                 c = min(self.code // self.range, (1 << k) - 1)
                 self.code -= c * self.range
-            self._norm()
+            self.norm()
             out = (out << k) | c
         return out
 
@@ -188,10 +132,6 @@ class _Coder:
                 w = (w << (n - 2)) | self.direct(mag, n - 2)
         return (-w if neg else w), n + 1
 
-    def finish(self) -> bytes:
-        for _ in range(5):
-            self._shift_low()
-        return bytes(self.out)
 
 
 def _clamp62(v: int) -> int:

@@ -30,6 +30,7 @@ import importlib.util
 
 import numpy as np
 
+from reccodec.codecs.points.rangecoder import AdaptiveCoder
 from reccodec.codecs.varint import read_varint, write_varint
 
 __all__ = ["OctreeError", "encode", "decode", "compiled", "estimate_bits", "MAX_DEPTH"]
@@ -39,8 +40,6 @@ MAX_POINTS = (1 << 40) - 1
 MAX_DISTINCT = (1 << 31) - 2
 K_LIMIT = 1 << 40
 NEXP = 41
-HALF = 32768
-TOP = 1 << 24
 NBITS = 2 + (NEXP + 1) * 4
 DMAX = 1  # the encoder's choice; the stream allows direct nodes of 2 points
 KW = 32
@@ -309,70 +308,8 @@ def _k_decode(cells, kb, python):
 
 
 # --------------------------------------------------------------------------- reference
-class _RC:
-    """Adaptive binary range coder over a flat probability table, encoding (buf None) or decoding."""
-
-    def __init__(self, nbits: int, buf: bytes | None = None):
-        self.pa, self.pb = [HALF] * nbits, [HALF] * nbits
-        self.enc = buf is None
-        self.range = 0xFFFFFFFF
-        if self.enc:
-            self.low, self.cache, self.csize, self.out = 0, 0, 1, bytearray()
-        else:
-            self.buf, self.pos, self.code = buf, 0, 0
-            for _ in range(5):
-                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
-
-    def byte(self) -> int:
-        p = self.pos
-        self.pos += 1
-        return self.buf[p] if p < len(self.buf) else 0
-
-    def shift_low(self):
-        if (self.low & 0xFFFFFFFF) < 0xFF000000 or (self.low >> 32) != 0:
-            carry, t = self.low >> 32, self.cache
-            while True:
-                self.out.append((t + carry) & 0xFF)
-                t = 0xFF
-                self.csize -= 1
-                if self.csize == 0:
-                    break
-            self.cache = (self.low >> 24) & 0xFF
-        self.csize += 1
-        self.low = (self.low & 0x00FFFFFF) << 8
-
-    def finish(self) -> bytes:
-        for _ in range(5):
-            self.shift_low()
-        return bytes(self.out)
-
-    def bit(self, k: int, bit: int = 0) -> int:
-        a, b = self.pa[k], self.pb[k]
-        bound = (self.range >> 16) * ((a + b) >> 1)
-        if self.enc:
-            if not bit:
-                self.range = bound
-            else:
-                self.low += bound
-                self.range -= bound
-            while self.range < TOP:
-                self.range = (self.range << 8) & 0xFFFFFFFF
-                self.shift_low()
-        else:
-            if self.code < bound:
-                self.range, bit = bound, 0
-            else:
-                self.code -= bound
-                self.range -= bound
-                bit = 1
-            while self.range < TOP:
-                self.range = (self.range << 8) & 0xFFFFFFFF
-                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
-        if bit:
-            self.pa[k], self.pb[k] = a - (a >> 4), b - (b >> 7)
-        else:
-            self.pa[k], self.pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
-        return bit
+class _RC(AdaptiveCoder):
+    """The shared adaptive binary coder with the octree's mixed bits, direct bits and integers."""
 
     def mix(self, ks, w, bit: int = 0) -> int:
         """One bit under the models ks mixed in the logistic domain by the weights w (``mbit``)."""
@@ -386,34 +323,11 @@ class _RC:
             dot += w[j] * s
         dot >>= 16
         p1 = _squash(min(max(dot, -2047), 2047))
-        bound = (self.range >> 16) * ((4096 - p1) << 4)
-        if self.enc:
-            if not bit:
-                self.range = bound
-            else:
-                self.low += bound
-                self.range -= bound
-            while self.range < TOP:
-                self.range = (self.range << 8) & 0xFFFFFFFF
-                self.shift_low()
-        else:
-            if self.code < bound:
-                self.range, bit = bound, 0
-            else:
-                self.code -= bound
-                self.range -= bound
-                bit = 1
-            while self.range < TOP:
-                self.range = (self.range << 8) & 0xFFFFFFFF
-                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+        bit = self.decide((self.range >> 16) * ((4096 - p1) << 4), bit)
         err = (bit << 12) - p1
         for j, k in enumerate(ks):
             w[j] = min(max(w[j] + ((st[j] * err) >> 11), -WMAX), WMAX)
-            a, b = pa[k], pb[k]
-            if bit:
-                pa[k], pb[k] = a - (a >> 4), b - (b >> 7)
-            else:
-                pa[k], pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
+            self.adapt(k, bit)
         return bit
 
     def direct(self, v: int, n: int) -> int:
@@ -424,16 +338,11 @@ class _RC:
                 bit = (v >> k) & 1
                 if bit:
                     self.low += self.range
-                while self.range < TOP:
-                    self.range = (self.range << 8) & 0xFFFFFFFF
-                    self.shift_low()
             else:
                 bit = int(self.code >= self.range)
                 if bit:
                     self.code -= self.range
-                while self.range < TOP:
-                    self.range = (self.range << 8) & 0xFFFFFFFF
-                    self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+            self.norm()
             out = (out << 1) | bit
         return out
 

@@ -60,6 +60,65 @@ class RangeDecoder:
         return self.buf[p] if p < len(self.buf) else 0
 
 
+class AdaptiveCoder:
+    """One object that encodes (``buf`` None) or decodes ``buf`` with the same range coder and the
+    same two-rate binary models (``nbits`` of them), for the references that code their own
+    symbols on top (the octree, the lossless stream): :meth:`decide` codes one binary decision
+    of a given bound, :meth:`bit` one under model k, :meth:`norm` renormalises."""
+
+    shift_low = RangeEncoder.shift_low
+    finish = RangeEncoder.finish
+    byte = RangeDecoder.byte
+
+    def __init__(self, nbits: int, buf: bytes | None = None):
+        self.pa, self.pb = [HALF] * nbits, [HALF] * nbits
+        self.enc = buf is None
+        self.range = 0xFFFFFFFF
+        if self.enc:
+            self.low, self.cache, self.csize, self.out = 0, 0, 1, bytearray()
+        else:
+            self.buf, self.pos, self.code = buf, 0, 0
+            for _ in range(5):
+                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+
+    def norm(self) -> None:
+        while self.range < TOP:
+            self.range = (self.range << 8) & 0xFFFFFFFF
+            if self.enc:
+                self.shift_low()
+            else:
+                self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+
+    def decide(self, bound: int, bit: int = 0) -> int:
+        """A 0 takes ``bound`` of the range, a 1 the rest; returns the bit (decoded when decoding)."""
+        if self.enc:
+            if bit:
+                self.low += bound
+                self.range -= bound
+            else:
+                self.range = bound
+        elif self.code < bound:
+            self.range, bit = bound, 0
+        else:
+            self.code -= bound
+            self.range -= bound
+            bit = 1
+        self.norm()
+        return bit
+
+    def adapt(self, k: int, bit: int) -> None:
+        a, b = self.pa[k], self.pb[k]
+        if bit:
+            self.pa[k], self.pb[k] = a - (a >> 4), b - (b >> 7)
+        else:
+            self.pa[k], self.pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
+
+    def bit(self, k: int, bit: int = 0) -> int:
+        bit = self.decide((self.range >> 16) * ((self.pa[k] + self.pb[k]) >> 1), bit)
+        self.adapt(k, bit)
+        return bit
+
+
 class BitCoder:
     """Bit and integer coding over flat probability arrays (model k's bits at k·NBITS)."""
 
