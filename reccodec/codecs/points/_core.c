@@ -14,10 +14,8 @@
 #include <Python.h>
 
 #define NEXP 41          /* integers coded below 2^41 - 1 */
-#define HALF 32768
-#define TOP (1u << 24)
+#include "_rangecoder.h"
 
-typedef struct { uint16_t a, b; } Bit; /* two adaptation rates, probability of a 0 in 1/65536 */
 typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
 
 /* context counts (core.py mirrors these) */
@@ -41,29 +39,8 @@ static inline int lg(int64_t v) { /* floor(log2(1 + |v|)) */
 static inline int imin(int a, int b) { return a < b ? a : b; }
 static inline int64_t i64abs(int64_t v) { return v < 0 ? -v : v; }
 
-static inline uint32_t prob(const Bit *b) { return ((uint32_t)b->a + b->b) >> 1; }
-static inline void adapt(Bit *b, int bit) {
-    if (bit) { b->a -= b->a >> 4; b->b -= b->b >> 7; }
-    else { b->a += (65536 - b->a) >> 4; b->b += (65536 - b->b) >> 7; }
-}
 
 /* ------------------------------------------------------------------ encoder */
-typedef struct { uint64_t low; uint32_t range; uint8_t cache; int64_t csize; uint8_t *out; int64_t pos, cap; int over; } Enc;
-
-static inline void put_byte(Enc *e, uint8_t v) {
-    if (e->pos < e->cap) e->out[e->pos] = v; else e->over = 1;
-    e->pos++;
-}
-static void shift_low(Enc *e) {
-    if ((uint32_t)e->low < 0xFF000000u || (e->low >> 32) != 0) {
-        uint8_t carry = (uint8_t)(e->low >> 32);
-        uint8_t t = e->cache;
-        do { put_byte(e, (uint8_t)(t + carry)); t = 0xFF; } while (--e->csize != 0);
-        e->cache = (uint8_t)(e->low >> 24);
-    }
-    e->csize++;
-    e->low = (e->low & 0x00FFFFFFu) << 8;
-}
 static inline void ebit(Enc *e, Bit *b, int bit) {
     uint32_t bound = (e->range >> 16) * prob(b);
     if (!bit) e->range = bound;
@@ -100,9 +77,6 @@ static void esint(Enc *e, Model *m, int64_t v) {
 }
 
 /* ------------------------------------------------------------------ decoder */
-typedef struct { uint32_t code, range; const uint8_t *in; int64_t pos, len; } Dec;
-
-static inline uint8_t get_byte(Dec *d) { return d->pos < d->len ? d->in[d->pos++] : (d->pos++, 0); }
 static inline int dbit(Dec *d, Bit *b) {
     uint32_t bound = (d->range >> 16) * prob(b);
     int bit;

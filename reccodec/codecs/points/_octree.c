@@ -25,15 +25,13 @@
 #include <Python.h>
 
 #define NEXP 41
-#define HALF 32768
-#define TOP (1u << 24)
+#include "_rangecoder.h"
 #define DMAX 1          /* most distinct points the encoder sends as a direct node (the stream allows 2) */
 #define KW 32           /* attribute look-back window */
 #define KLIM ((int64_t)1 << 40)
 #define N_OCC (2 * 3 * 64 * 8 * 8)
 #define N_KM (1 + 6 * 8 * 4)
 
-typedef struct { uint16_t a, b; } Bit;
 typedef struct { Bit zero, sign, exp[NEXP + 1], mant[NEXP + 1][3]; } Model;
 #define N_PART (256 * 8)
 #define NIN 5            /* models mixed for an occupancy bit */
@@ -62,43 +60,9 @@ static inline int pop8(unsigned v) { /* bits set in a byte (no popcount instruct
     static const uint8_t t[16] = {0, 1, 1, 2, 1, 2, 2, 3, 1, 2, 2, 3, 2, 3, 3, 4};
     return t[v & 15] + t[(v >> 4) & 15];
 }
-static inline uint32_t prob(const Bit *b) { return ((uint32_t)b->a + b->b) >> 1; }
-static inline void adapt(Bit *b, int bit) {
-    if (bit) { b->a -= b->a >> 4; b->b -= b->b >> 7; }
-    else { b->a += (65536 - b->a) >> 4; b->b += (65536 - b->b) >> 7; }
-}
 
 /* ------------------------------------------------------------------ range coder */
-typedef struct { uint64_t low; uint32_t range; uint8_t cache; int64_t csize; uint8_t *out; int64_t pos, cap; } Enc;
-typedef struct { uint32_t code, range; const uint8_t *in; int64_t pos, len; } Dec;
 
-static void shift_low(Enc *e) {
-    if ((uint32_t)e->low < 0xFF000000u || (e->low >> 32) != 0) {
-        uint8_t carry = (uint8_t)(e->low >> 32), t = e->cache;
-        do { if (e->pos < e->cap) e->out[e->pos] = (uint8_t)(t + carry); e->pos++; t = 0xFF; } while (--e->csize != 0);
-        e->cache = (uint8_t)(e->low >> 24);
-    }
-    e->csize++;
-    e->low = (e->low & 0x00FFFFFFu) << 8;
-}
-static inline uint8_t get_byte(Dec *d) { return d->pos < d->len ? d->in[d->pos++] : (d->pos++, 0); }
-
-/* one adaptive bit: encodes bit (enc) or returns the decoded one */
-static inline int cbit(Enc *e, Dec *d, Bit *b, int bit) {
-    if (e) {
-        uint32_t bound = (e->range >> 16) * prob(b);
-        if (!bit) e->range = bound;
-        else { e->low += bound; e->range -= bound; }
-        while (e->range < TOP) { e->range <<= 8; shift_low(e); }
-    } else {
-        uint32_t bound = (d->range >> 16) * prob(b);
-        if (d->code < bound) { d->range = bound; bit = 0; }
-        else { d->code -= bound; d->range -= bound; bit = 1; }
-        while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
-    }
-    adapt(b, bit);
-    return bit;
-}
 /* ------------------------------------------------------------------ logistic mixing (12-bit probabilities of a 1) */
 static int squash(int x) {
     static const int t[33] = {1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047, 2549, 2994,
@@ -176,17 +140,17 @@ static int cuint(Enc *e, Dec *d, Model *m, uint64_t *v) {
     int n = 0;
     if (e) {
         n = 63 - __builtin_clzll(w);
-        for (int k = 0; k < n; k++) cbit(e, d, &m->exp[k], 1);
-        cbit(e, d, &m->exp[n], 0);
+        for (int k = 0; k < n; k++) code_bit(e, d, &m->exp[k], 1);
+        code_bit(e, d, &m->exp[n], 0);
     } else {
-        while (cbit(e, d, &m->exp[n], 0)) if (++n >= NEXP) return -1;
+        while (code_bit(e, d, &m->exp[n], 0)) if (++n >= NEXP) return -1;
     }
     uint64_t r = 1;
     if (n >= 1) {
-        int b1 = cbit(e, d, &m->mant[n][0], (int)((w >> (n - 1)) & 1));
+        int b1 = code_bit(e, d, &m->mant[n][0], (int)((w >> (n - 1)) & 1));
         r = (r << 1) | (uint64_t)b1;
         if (n >= 2) {
-            r = (r << 1) | (uint64_t)cbit(e, d, &m->mant[n][1 + b1], (int)((w >> (n - 2)) & 1));
+            r = (r << 1) | (uint64_t)code_bit(e, d, &m->mant[n][1 + b1], (int)((w >> (n - 2)) & 1));
             r = (r << (n - 2)) | cdirect(e, d, w, n - 2);
         }
     }
@@ -194,9 +158,9 @@ static int cuint(Enc *e, Dec *d, Model *m, uint64_t *v) {
     return 0;
 }
 static int csint(Enc *e, Dec *d, Model *m, int64_t *v) {
-    int nz = cbit(e, d, &m->zero, e ? *v != 0 : 0);
+    int nz = code_bit(e, d, &m->zero, e ? *v != 0 : 0);
     if (!nz) { *v = 0; return 0; }
-    int neg = cbit(e, d, &m->sign, e ? *v < 0 : 0);
+    int neg = code_bit(e, d, &m->sign, e ? *v < 0 : 0);
     uint64_t u = e ? (uint64_t)(*v < 0 ? -*v : *v) - 1 : 0;
     if (cuint(e, d, m, &u)) return -1;
     *v = neg ? -(int64_t)(u + 1) : (int64_t)(u + 1);
@@ -223,7 +187,7 @@ static inline int32_t child_at(const Level *A, int32_t q, int c) {
 
 /* duplicate count of one point: a flag after the previous point's flag, then count - 2 */
 static int code_dup(Enc *e, Dec *d, GModels *g, int *prev, int64_t *cnt, int64_t left) {
-    int f = cbit(e, d, &g->dupf[*prev], e ? *cnt > 1 : 0);
+    int f = code_bit(e, d, &g->dupf[*prev], e ? *cnt > 1 : 0);
     *prev = f;
     if (!f) { *cnt = 1; return left >= 1 ? 0 : -1; }
     uint64_t u = e ? (uint64_t)(*cnt - 2) : 0;
@@ -277,8 +241,8 @@ static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, 
             A->dir[i] = 0;
             if (r >= 2 && n6 == 0) {
                 int64_t s = e ? A->st[i] : 0, ndi = e ? A->en[i] - s : 0;
-                if (cbit(e, d, &g->dflag[(imin(A->ppc[i], 3) - 1) * 4 + imin(r - 2, 3)], e ? ndi <= DMAX : 0)) {
-                    int two = cbit(e, d, &g->two, e ? ndi == 2 : 0), vocc = 0;
+                if (code_bit(e, d, &g->dflag[(imin(A->ppc[i], 3) - 1) * 4 + imin(r - 2, 3)], e ? ndi <= DMAX : 0)) {
+                    int two = code_bit(e, d, &g->two, e ? ndi == 2 : 0), vocc = 0;
                     uint64_t prev = 0;
                     for (int p = 0; p <= two; p++) {
                         uint64_t rel = cdirect(e, d, e ? U[s + p] : 0, 3 * r) & ((((uint64_t)1) << (3 * r)) - 1);
@@ -378,7 +342,7 @@ done:
 }
 
 static void enc_init(Enc *e, uint8_t *out, int64_t cap) {
-    e->low = 0; e->range = 0xFFFFFFFFu; e->cache = 0; e->csize = 1; e->out = out; e->pos = 0; e->cap = cap;
+    e->low = 0; e->range = 0xFFFFFFFFu; e->cache = 0; e->csize = 1; e->out = out; e->pos = 0; e->cap = cap; e->over = 0;
 }
 static void dec_init(Dec *d, const uint8_t *in, int64_t len) {
     d->in = in; d->len = len; d->pos = 0; d->range = 0xFFFFFFFFu; d->code = 0;
