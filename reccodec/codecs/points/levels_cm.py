@@ -7,7 +7,7 @@ level 5's lifting order. ``_rans_cm.h`` describes the models.
 
 from __future__ import annotations
 
-from .rangecoder import K_LIMIT, NEXP, TOP, CoreError, lg, nearest
+from .rangecoder import K_LIMIT, NEXP, CoreError, lg, nearest
 
 NM = {6: 3, 7: 4, 8: 6, 9: 10}
 NCTX = (6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 24 * 24, 4 * 9 * 24, 4 * 9 * 13 * 3, 4 * 24 * 24, 128 * 4 * 3,
@@ -73,28 +73,7 @@ class Mixer:
         dd = sum(w[i] * st[i] for i in range(self.nm)) >> 16
         p1 = squash(_clamp(dd, -2047, 2047))
         p0 = (4096 - p1) << 4
-        e, d = self.cd.e, self.cd.d
-        if e is not None:
-            bound = (e.range >> 16) * p0
-            if not bit:
-                e.range = bound
-            else:
-                e.low += bound
-                e.range -= bound
-            while e.range < TOP:
-                e.range = (e.range << 8) & 0xFFFFFFFF
-                e.shift_low()
-        else:
-            bound = (d.range >> 16) * p0
-            if d.code < bound:
-                d.range, bit = bound, 0
-            else:
-                d.code -= bound
-                d.range -= bound
-                bit = 1
-            while d.range < TOP:
-                d.range = (d.range << 8) & 0xFFFFFFFF
-                d.code = ((d.code << 8) | d.byte()) & 0xFFFFFFFF
+        bit = self.cd.decide(p0, bit)
         err = ((bit << 12) - p1) * LR
         for i in range(self.nm):
             w[i] = _clamp(w[i] + ((st[i] * err) >> SH), -(1 << 22), 1 << 22)

@@ -127,14 +127,11 @@ class BitCoder:
         self.pa = [HALF] * (nmodels * NBITS)
         self.pb = [HALF] * (nmodels * NBITS)
 
-    def bit(self, k: int, bit: int = 0) -> int:
-        pa, pb = self.pa, self.pb
-        a, b = pa[k], pb[k]
-        p = (a + b) >> 1
-        s = self.e if self.e is not None else self.d
-        bound = (s.range >> 16) * p
+    def decide(self, p: int, bit: int = 0) -> int:
+        """One binary decision with a 0 of chance ``p``/65536: encodes bit, or decodes and returns it."""
         if self.e is not None:
             e = self.e
+            bound = (e.range >> 16) * p
             if not bit:
                 e.range = bound
             else:
@@ -143,17 +140,24 @@ class BitCoder:
             while e.range < TOP:
                 e.range = (e.range << 8) & 0xFFFFFFFF
                 e.shift_low()
+            return bit
+        d = self.d
+        bound = (d.range >> 16) * p
+        if d.code < bound:
+            d.range, bit = bound, 0
         else:
-            d = self.d
-            if d.code < bound:
-                d.range, bit = bound, 0
-            else:
-                d.code -= bound
-                d.range -= bound
-                bit = 1
-            while d.range < TOP:
-                d.range = (d.range << 8) & 0xFFFFFFFF
-                d.code = ((d.code << 8) | d.byte()) & 0xFFFFFFFF
+            d.code -= bound
+            d.range -= bound
+            bit = 1
+        while d.range < TOP:
+            d.range = (d.range << 8) & 0xFFFFFFFF
+            d.code = ((d.code << 8) | d.byte()) & 0xFFFFFFFF
+        return bit
+
+    def bit(self, k: int, bit: int = 0) -> int:
+        pa, pb = self.pa, self.pb
+        a, b = pa[k], pb[k]
+        bit = self.decide((a + b) >> 1, bit)
         if bit:
             pa[k], pb[k] = a - (a >> 4), b - (b >> 7)
         else:
