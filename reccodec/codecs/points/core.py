@@ -21,9 +21,10 @@ core is missing (about 100x slower). Only integer arithmetic decides anything.
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 
 import numpy as np
+
+from .native import native_library
 
 from .rangecoder import (HALF, K_LIMIT, LIMIT, NBITS, NEXP, TOP, BitCoder, CoreError, RangeDecoder,  # noqa: F401
                          RangeEncoder, dc_ctx, lg, nearest)
@@ -36,12 +37,8 @@ DEFAULT_LEVEL = 5
 
 # --------------------------------------------------------------------------- compiled core
 def _load():
-    try:
-        spec = importlib.util.find_spec("reccodec.codecs.points._core")
-        if spec is None or not spec.origin:
-            return None
-        lib = ctypes.CDLL(spec.origin)
-    except (OSError, ImportError):
+    lib = native_library("_core")
+    if lib is None:
         return None
     P, I = ctypes.c_void_p, ctypes.c_int64
     for name, last in (("rpt_encode", [P, I]), ("rpt_decode", [P, I])):

@@ -30,12 +30,12 @@ Malformed input raises :class:`LosslessError`.
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 import zlib
 
 import numpy as np
 import zstandard
 
+from .native import native_library
 from .rangecoder import AdaptiveCoder
 
 MAGIC = b"RCLL"
@@ -60,12 +60,8 @@ class LosslessError(ValueError):
 
 # --------------------------------------------------------------------------- compiled core
 def _load():
-    try:
-        spec = importlib.util.find_spec("reccodec.codecs.points._lossless")
-        if spec is None or not spec.origin:
-            return None
-        lib = ctypes.CDLL(spec.origin)
-    except (OSError, ImportError):
+    lib = native_library("_lossless")
+    if lib is None:
         return None
     P, I = ctypes.c_void_p, ctypes.c_int64
     for name in ("rll_xyz_encode", "rll_xyz_decode"):

@@ -26,10 +26,10 @@ reference runs when the compiled core is missing.
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 
 import numpy as np
 
+from reccodec.codecs.points.native import native_library
 from reccodec.codecs.points.rangecoder import AdaptiveCoder
 from reccodec.codecs.varint import read_varint, write_varint
 
@@ -57,12 +57,8 @@ class OctreeError(ValueError):
 
 
 def _load():
-    try:
-        spec = importlib.util.find_spec("reccodec.codecs.points._octree")
-        if spec is None or not spec.origin:
-            return None
-        lib = ctypes.CDLL(spec.origin)
-    except (OSError, ImportError):
+    lib = native_library("_octree")
+    if lib is None:
         return None
     P, I, C = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
     lib.oct_geom_encode.argtypes = [C, I, P, P, I, P, I]

@@ -6,19 +6,18 @@ and give the same integers).
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 
 import numpy as np
 
 from .geometry import Frame
+from .native import native_library
 
 
 def _load():
+    lib = native_library("_path")
+    if lib is None:
+        return None
     try:
-        spec = importlib.util.find_spec("reccodec.codecs.points._path")
-        if spec is None or not spec.origin:
-            return None
-        lib = ctypes.CDLL(spec.origin)
         P, I, D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
         lib.rpt_lookup.argtypes = [I, P, I, D, D, I, P, P, P, P, P, P]
         lib.rpt_lookup.restype = None
@@ -30,7 +29,7 @@ def _load():
         lib.rpt_xyz_fast.restype = I
         lib.rpt_azimuth.argtypes = [I, P, I, P]
         lib.rpt_azimuth.restype = None
-    except (OSError, ImportError, AttributeError):
+    except AttributeError:  # a library of an older build, without these functions
         return None
     return lib
 

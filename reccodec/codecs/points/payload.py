@@ -22,6 +22,7 @@ from .grid import detect_grid, grid_indices, grid_values
 from .coder import CodingError, Decoder, Encoder, Tables, unzigzag, zigzag
 from .geometry import N_OCTX, N_RCTX, Frame, RingLayout, lg, offset_contexts, range_contexts, reference_index
 from ...sensor import LaserTable
+from ...sensor.lasers import rotate
 from .ring import GIVEN_TOL, assign, azimuth_step, firing_rings, lookup_tolerance, valid_ring
 
 MAGIC = b"RPT"
@@ -144,7 +145,7 @@ def encode(
     s_r, s_t, s_f = steps(max_error, split)
     rot = mount_rotation(table)
     if rot is not None:  # a tilted mount: the rings are coded in the sensor frame
-        p = _rotate(p, rot[0])
+        p = rotate(p, rot[0])
         table = LaserTable(table.elevations, table.offsets, table.azimuth_step, None, ordered=False)
     phi = path.azimuth(p)
 
@@ -371,14 +372,6 @@ def rotation_matrix(roll: float, pitch: float) -> np.ndarray:
     return ry @ rx
 
 
-def _rotate(p: np.ndarray, R: np.ndarray) -> np.ndarray:
-    p = np.asarray(p, dtype=np.float64)
-    out = np.empty((len(p), 3))
-    for i in range(3):
-        out[:, i] = R[i, 0] * p[:, 0] + R[i, 1] * p[:, 1] + R[i, 2] * p[:, 2]
-    return out
-
-
 def head_tilt(table: LaserTable) -> np.ndarray:
     """The first-order head tilt (a, b) of a table's tilt (roll, pitch): θ + a·cos φ + b·sin φ
     (zero when the tilt is coded as a rotation, :func:`mount_rotation`)."""
@@ -407,7 +400,7 @@ def fit_table(xyz: np.ndarray, table: LaserTable | None, ring_attr=None) -> Lase
         return None
     rot = mount_rotation(table)
     if rot is not None:
-        p = _rotate(p, rot[0])
+        p = rotate(p, rot[0])
         table = LaserTable(table.elevations, table.offsets, table.azimuth_step, None, ordered=False)
     ring, tab, tilt, daz, _, _ = _rings(p, table, ring_attr, path.azimuth(p), False)
     if tab is None or not np.any(ring >= 0):
@@ -609,7 +602,7 @@ def _decode(buf: bytes, threads: int = 1):
         else:  # sensor frame, then back into the cloud's: p = R^T p_s
             ps = np.empty((nr, 3))
             path.xyz(fr, counts, lasers, c, R, X, Y, ps)
-            out[:nr] = _rotate(ps, Rm.T)
+            out[:nr] = rotate(ps, Rm.T)
     if ng:
         if gq.min() < 0 or gq.max() >= fallback.LIMIT:
             raise CodingError("decoded grid cell out of range")
