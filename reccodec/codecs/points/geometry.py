@@ -81,17 +81,6 @@ class Frame:
         return out
 
 
-def phases(p: np.ndarray, ring: np.ndarray, L: int, daz: float, phi: np.ndarray | None = None) -> np.ndarray:
-    """Per ring, the grid phase that centres the points' azimuths on the columns (circular mean).
-    ``phi``: the points' azimuths, when known."""
-    p, ring = p[::4], ring[::4]
-    a = (np.arctan2(p[:, 1], p[:, 0]) if phi is None else phi[::4]) * (2 * np.pi / daz)  # azimuth in turns of the grid, as an angle
-    cs = np.bincount(ring, weights=np.cos(a), minlength=L)
-    sn = np.bincount(ring, weights=np.sin(a), minlength=L)
-    ph = np.arctan2(sn, cs) * (daz / (2 * np.pi))
-    return np.where((cs != 0) | (sn != 0), ph, 0.0).astype(np.float32).astype(np.float64)
-
-
 # --------------------------------------------------------------------------- contexts
 
 
