@@ -59,13 +59,15 @@ class RangeImage:
         return self.range > 0
 
 
-def project(points: np.ndarray, sensor: Sensor) -> RangeImage:
-    """Project an N×3 (or N×≥3) array to ``sensor``'s range image by eq. (1)."""
+def project(points: np.ndarray, sensor: Sensor, azimuth: np.ndarray | None = None) -> RangeImage:
+    """Project an N×3 (or N×≥3) array to ``sensor``'s range image by eq. (1). ``azimuth``:
+    atan2(y, x) of every point when the caller has it (the points coder's, to 1e-15 rad), used
+    for the columns of eq. (1) instead of computing it again."""
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        return _project(points, sensor)
+        return _project(points, sensor, azimuth)
 
 
-def _project(points: np.ndarray, sensor: Sensor) -> RangeImage:
+def _project(points: np.ndarray, sensor: Sensor, azimuth=None) -> RangeImage:
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError("points must be an N×3 array")
@@ -95,7 +97,7 @@ def _project(points: np.ndarray, sensor: Sensor) -> RangeImage:
         yaw = np.arctan2(a.xyz[:, 1], a.xyz[:, 0]).astype(ft)
         r = np.where(ok, a.range, r).astype(ft)
     else:
-        yaw = np.arctan2(y, x)
+        yaw = np.arctan2(y, x) if azimuth is None else np.asarray(azimuth).astype(ft)
         pitch = np.arcsin(np.clip(z / r, -1.0, 1.0))
         vf = (ft(1.0) - (pitch - ft(np.radians(sensor.fov_down))) / ft(np.radians(sensor.fov))) * ft(H)
         inside = (vf >= 0.0) & (vf < H)  # NaN compares False

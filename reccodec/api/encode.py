@@ -189,20 +189,21 @@ def encode_frame(cloud: Cloud, opts: CompressOptions, source: dict | None = None
         header["meta"] = dict(meta)
     header.update(enc.header_extras())
     if opts.latent and "latent" not in header and (enc.image is not None or len(pts)):
-        header.update(latent_descriptor(enc.image, pts, sens))
+        header.update(latent_descriptor(enc.image, pts, sens, enc.azimuth))
     if opts.latent and len(pts):
         from ..search.place import place_header
 
-        header.update(place_header(pts))
+        header.update(place_header(pts, enc.azimuth))
     data = container.pack_frame(header, payload)
     return data, CompressInfo(header, sens, stats, choice, len(data), dict(enc.stream_options))
 
 
-def latent_descriptor(image, points=None, sensor=None) -> dict:
+def latent_descriptor(image, points=None, sensor=None, azimuth=None) -> dict:
     """Header keys ``latent`` and ``model`` for a range image, or {}: the latent coded with the
     model's latent prior at rate 3 (as recnet payloads), or 6-bit + zstd without a prior.
     ``image`` may be None, given ``points`` and their ``sensor``: the scan is then projected
-    only when a model serves the sensor.
+    only when a model serves the sensor; ``azimuth`` (atan2(y, x) of ``points``, when the codec
+    computed it) saves the projection that work.
 
     A sensor no model was trained for but with at least ``REPROJECT_MIN_ROWS`` rows gets the
     latent of ``points`` re-projected into the grid of the model with the most rows up to its
@@ -220,7 +221,7 @@ def latent_descriptor(image, points=None, sensor=None) -> dict:
             return {}  # no model for this sensor: the frame simply has no latent (its place code serves)
         image = None  # the scan goes into the model's grid
     if image is None:
-        image = project(points, model.sensor)
+        image = project(points, model.sensor, azimuth)
     if not image.mask.any():
         return {}  # an empty scan has nothing to recognise
     z = model.encode(image.range)

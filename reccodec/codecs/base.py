@@ -34,6 +34,9 @@ class Codec(ABC):
 
     stats: ProjectionStats | None = None
     image: RangeImage | None = None
+    #: after :meth:`encode`, atan2(y, x) of every input point when the codec computed it (the
+    #: place code and the latent's projection reuse it); None otherwise
+    azimuth: np.ndarray | None = None
     #: after :meth:`encode`, codec options for the later frames of a stream (``points``: the
     #: laser table it refitted on this frame); empty when there is nothing to carry
     stream_options: dict = {}

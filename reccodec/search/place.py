@@ -33,9 +33,10 @@ PLACE_CANDIDATES = 100  # nearest ring keys a search reranks beside the latent p
 _LEVEL = 19
 
 
-def place_code(xyz: np.ndarray) -> np.ndarray:
-    """RINGS×SECTORS int8 place code of an N×3 cloud (sensor frame): round(height / STEP), clipped to ±127."""
-    d = scan_context(xyz, RINGS, SECTORS, MAX_RADIUS, LIDAR_HEIGHT)
+def place_code(xyz: np.ndarray, azimuth: np.ndarray | None = None) -> np.ndarray:
+    """RINGS×SECTORS int8 place code of an N×3 cloud (sensor frame): round(height / STEP), clipped
+    to ±127. ``azimuth``: atan2(y, x) of every point when the caller has it."""
+    d = scan_context(xyz, RINGS, SECTORS, MAX_RADIUS, LIDAR_HEIGHT, azimuth)
     return np.clip(np.rint(d / STEP), -127, 127).astype(np.int8)
 
 
@@ -54,9 +55,9 @@ def pack_place(code: np.ndarray) -> dict:
             "data": zstandard.ZstdCompressor(level=_LEVEL).compress(code.tobytes())}
 
 
-def place_header(xyz: np.ndarray) -> dict:
-    """Header key ``place`` for a cloud."""
-    return {"place": pack_place(place_code(xyz))}
+def place_header(xyz: np.ndarray, azimuth: np.ndarray | None = None) -> dict:
+    """Header key ``place`` for a cloud (``azimuth`` as :func:`place_code`)."""
+    return {"place": pack_place(place_code(xyz, azimuth))}
 
 
 def unpack_place(m) -> np.ndarray:

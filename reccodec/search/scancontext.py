@@ -25,9 +25,10 @@ LIDAR_HEIGHT = 2.0
 
 
 def scan_context(points: np.ndarray, rings: int = RINGS, sectors: int = SECTORS, max_radius: float = MAX_RADIUS,
-                 lidar_height: float = LIDAR_HEIGHT) -> np.ndarray:
+                 lidar_height: float = LIDAR_HEIGHT, azimuth: np.ndarray | None = None) -> np.ndarray:
     """rings×sectors float32 descriptor of an N×≥3 scan (sensor frame); non-finite points and points
-    outside (0, max_radius) are left out (binned to a spare cell, so nothing is gathered)."""
+    outside (0, max_radius) are left out (binned to a spare cell, so nothing is gathered).
+    ``azimuth``: atan2(y, x) of every point when the caller has it (the points coder's)."""
     p = np.asarray(points)
     if p.ndim != 2 or p.shape[1] < 3:
         raise ValueError("points must be an N×3 array")
@@ -37,7 +38,7 @@ def scan_context(points: np.ndarray, rings: int = RINGS, sectors: int = SECTORS,
     ok = (r < max_radius) & (r > 0) & np.isfinite(z)
     with np.errstate(invalid="ignore"):
         ri = np.minimum((r * (rings / max_radius)).astype(np.int64), rings - 1)
-        th = np.arctan2(y, x)
+        th = np.arctan2(y, x) if azimuth is None else np.array(azimuth, dtype=np.float64)
         th += (th < 0) * (2 * np.pi)
         si = np.minimum((th * (sectors / (2 * np.pi))).astype(np.int64), sectors - 1)
     n = rings * sectors

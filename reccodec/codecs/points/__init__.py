@@ -77,6 +77,7 @@ class PointsCodec(Codec):
                                      fixed=self.table is not None)
         # a stream codes its later frames against this frame's refitted table
         self.stream_options = {"table": st["table"]} if "table" in st else {}
+        self.azimuth = st["azimuth"]
         self.stats = ProjectionStats(input=len(xyz), kept=len(xyz))
         params = {"max_error": self.max_error, "level": self.level, "rest": st["rest"], "ring_coded": st["ring_coded"], "fallback": st["fallback"],
                   "raw": st["raw"], "lasers": st["lasers"], "intensity": inten is not None}
@@ -95,6 +96,7 @@ class PointsCodec(Codec):
             if k != "intensity" and isinstance(k, str) and np.asarray(v).dtype.kind in "biufcmM":
                 fields[f"attr:{k}"] = np.asarray(v)
         payload = lossless.encode(xyz.astype(np.float32, copy=False), fields, level=LOSSLESS_ZSTD[self.level])
+        self.azimuth = None
         self.stats = ProjectionStats(input=len(xyz), kept=len(xyz))
         return {"max_error": 0.0, "level": self.level, "lossless": True, "intensity": "intensity" in fields}, payload
 

@@ -281,7 +281,8 @@ def encode(
     blob = body + struct.pack("<I", zlib.crc32(body))
     stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L,
              "intensity_lossy": bool(has_i and imode == inten.LOSSY), "level": level,
-             "rest": ("octree" if use_octree else "grid") + (", exact" if exact is not None else "")}
+             "rest": ("octree" if use_octree else "grid") + (", exact" if exact is not None else ""),
+             "azimuth": phi if rot is None else None}  # atan2(y, x) of the input points, for the descriptors
     if refit and nr and (not fixed or level <= FIXED_TABLE_MAX):  # a first fit, or the fixed table failed
         stats["table"] = refined_table(tab, fr.tilt, fr.daz, rot[1] if rot is not None else None)
     return blob, stats

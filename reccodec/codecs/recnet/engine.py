@@ -78,8 +78,8 @@ def _conv_t(x: np.ndarray, w: np.ndarray, b: np.ndarray, stride, out_pad) -> np.
 
 
 def _prelu(x: np.ndarray, slope: np.ndarray) -> np.ndarray:
-    """PReLU in place: x·a where x < 0 (the same products as np.where(x >= 0, x, x·a))."""
-    return np.multiply(x, slope, out=x, where=x < 0)
+    """PReLU in place: x·a where x < 0, x·1 elsewhere (the same bits as np.where(x >= 0, x, x·a))."""
+    return np.multiply(x, np.where(x < 0, slope, np.float32(1)), out=x)
 
 
 class NumpyRecNet:
