@@ -14,6 +14,8 @@ fitted, so the residuals the codec sees are small. Points too far from every las
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ...errors import SensorError
@@ -110,7 +112,7 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS, phi: np.ndarray |
     ids = np.cumsum(keep) - 1
     if not 2 <= ids[-1] + 1 <= max_rings:
         return None
-    return np.repeat(ids, seg).astype(np.int64)
+    return np.repeat(ids, seg).astype(np.int64, copy=False)
 
 
 def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations: int = 2, phi=None):
@@ -122,20 +124,25 @@ def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations
     p = np.asarray(xyz, dtype=np.float64)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     rxy = np.sqrt(x * x + y * y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cphi, sphi = np.where(rxy > 0, x / rxy, 1.0), np.where(rxy > 0, y / rxy, 0.0)
     given = valid_ring(ring_attr, len(p))
     if given is None:
         given = firing_rings(p, phi=phi)
     if given is not None:
-        out = _fit_given(given, rxy, z, cphi, sphi)
+        out = _fit_given(given, rxy, x, y, z)
         if out is not None:
             ring, el, off, tilt = out
             step = table.azimuth_step if table is not None else 0.1
             return ring, _table(el, off, step), tilt
     if table is None:
         return np.full(len(p), -1, np.int64), None, np.zeros(2)
+    cphi, sphi = _direction(rxy, x, y)
     return _assign_nearest(table, rxy, z, cphi, sphi, iterations)
+
+
+def _direction(rxy, x, y):
+    """(cos φ, sin φ) of the points' azimuths; (1, 0) on the axis."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(rxy > 0, x / rxy, 1.0), np.where(rxy > 0, y / rxy, 0.0)
 
 
 def _table(el, off, step) -> LaserTable:
@@ -152,19 +159,22 @@ def _res(el, off, tilt, ring, rxy, z, cphi, sphi):
     return np.arctan2(z - off[ring], rxy) - el[ring] - tilt[0] * cphi - tilt[1] * sphi
 
 
-def _fit_given(ring, rxy, z, cphi, sphi):
+def _fit_given(ring, rxy, x, y, z):
     """Lasers fitted to given ring ids (on every 4th point); None when the ids disagree with the elevations."""
     L = int(ring.max()) + 1
     sub = slice(None, None, 4) if len(ring) >= 4096 else slice(None)
-    rg, rx, zs, cs, ss = ring[sub], rxy[sub], z[sub], cphi[sub], sphi[sub]
+    rg, rx, zs = ring[sub], rxy[sub], z[sub]
+    cs, ss = _direction(rx, x[sub], y[sub])
     w = (rx > 1.0).astype(np.float64)
     el, off = _refit(rg, L, rx, zs, w)
     el = np.radians(el)
     bad = ~np.isfinite(el) | ~(np.abs(off) < 2.0)
     if bad.any():  # too few points for a line: mean elevation from the sensor origin
-        th = np.arctan2(z, np.maximum(rxy, 1e-9))
+        # the points of those rings only (bincount adds a bin's points in order: the same sums)
+        sel = np.flatnonzero(bad[ring])
+        th = np.arctan2(z[sel], np.maximum(rxy[sel], 1e-9))
         n = np.maximum(np.bincount(ring, minlength=L), 1)
-        el = np.where(bad, np.clip(np.bincount(ring, weights=th, minlength=L) / n, -1.5, 1.5), el)
+        el = np.where(bad, np.clip(np.bincount(ring[sel], weights=th, minlength=L) / n, -1.5, 1.5), el)
         off = np.where(bad, 0.0, off)
     tilt = np.zeros(2)
     res = _res(el, off, tilt, rg, rx, zs, cs, ss)
@@ -179,11 +189,30 @@ def _fit_given(ring, rxy, z, cphi, sphi):
         el = np.clip(el, -1.55, 1.55)
     el = np.radians(np.degrees(el).astype(np.float32).astype(np.float64))
     off = off.astype(np.float32).astype(np.float64)
-    res = _res(el, off, tilt, ring, rxy, z, cphi, sphi)
-    ok = (np.abs(res) <= GIVEN_TOL) & (rxy > 1e-3)
+    ok = _within(el, off, tilt, ring, rxy, x, y, z, GIVEN_TOL)
     if ok.mean() < 0.8:
         return None
-    return np.where(ok, ring, -1).astype(np.int64), el, off, tilt
+    return np.where(ok, ring, -1).astype(np.int64, copy=False), el, off, tilt
+
+
+def _within(el, off, tilt, ring, rxy, x, y, z, tol):
+    """|_res| <= ``tol`` and rxy > 1e-3 per point, as :func:`_res` decides it, with arctan2 taken
+    only where the bound |atan u − atan v| <= |u − v| leaves the answer open: a point whose slope
+    u = (z − o)/ρ lies within ``tol`` − |tilt| of its laser's tan(el) is within ``tol``."""
+    d = z - off[ring]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = d / rxy
+    margin = tol - math.hypot(float(tilt[0]), float(tilt[1])) - 1e-7
+    ok = np.abs(u - np.tan(el)[ring]) <= margin
+    ok &= rxy > 1e-3
+    rest = np.flatnonzero(~ok)
+    if len(rest):
+        rr = rxy[rest]
+        cs, ss = _direction(rr, x[rest], y[rest])
+        r = ring[rest]
+        res = np.arctan2(d[rest], rr) - el[r] - tilt[0] * cs - tilt[1] * ss
+        ok[rest] = (np.abs(res) <= tol) & (rr > 1e-3)
+    return ok
 
 
 def _fit_tilt_cs(res, c, s, w):
@@ -245,7 +274,7 @@ def azimuth_step(xyz: np.ndarray, ring: np.ndarray, default_deg: float, phi: np.
     L = int(ring.max()) + 1 if len(ring) and ring.max() >= 0 else 0
     if L == 0:
         return default_deg
-    cnt = np.bincount(ring[ring >= 0], minlength=L)
+    cnt = np.bincount(ring + 1, minlength=L + 1)[1:]  # ring -1 counts in no ring
     top = np.argsort(cnt)[::-1][:8]
     top = top[cnt[top] >= 64]
     if len(top) == 0:
