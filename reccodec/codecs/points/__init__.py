@@ -112,5 +112,5 @@ class PointsCodec(Codec):
         xyz, inten, info = decode_payload(payload, threads=codec_threads())
         attrs = {}
         if "ring" in info:
-            attrs["ring"] = info["ring"].astype(np.int16)
+            attrs["ring"] = info["ring"].astype(np.int16, copy=False)
         return Cloud(xyz, inten, attrs, sensor)

@@ -95,10 +95,12 @@ def _unpack_lasers(buf: bytes, pos: int, L: int):
     return np.cumsum(vals[:, 0]), np.cumsum(vals[:, 1]), vals[:, 2], vals[:, 3], pos
 
 
-def _value_crc(c, R, X, Y, gq, K) -> int:
-    """CRC-32 of the decoded integers (int32 little-endian, decoding order): c, R, X, Y, grid cells, intensity."""
+def _value_crc(rings, gq, K) -> int:
+    """CRC-32 of the decoded integers (int32 little-endian, decoding order): c, R, X, Y, grid
+    cells, intensity. ``rings``: the c, R, X and Y arrays, each a list of consecutive pieces (the
+    ring segments), and ``K`` the intensity's pieces (or None), so that nothing is concatenated."""
     crc = 0
-    for a in (c, R, X, Y, gq.reshape(-1)) + ((K,) if K is not None else ()):
+    for a in [v for piece in rings for v in piece] + [gq.reshape(-1)] + (list(K) if K is not None else []):
         crc = zlib.crc32(np.ascontiguousarray(a, dtype="<i4"), crc)
     return crc
 
@@ -276,7 +278,7 @@ def encode(
         head += struct.pack("<2f", *rot[1])
     if has_i:
         head += struct.pack("<Bdd", imode, iscale, ioff)
-    head += struct.pack("<I", _value_crc(c, R, X, Y, gq, K))
+    head += struct.pack("<I", _value_crc([[c], [R], [X], [Y]], gq, None if K is None else [K]))
     body = b"".join([bytes(head), zside, words, octs, *streams, raw])
     blob = body + struct.pack("<I", zlib.crc32(body))
     stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L,
@@ -560,6 +562,9 @@ def _decode(buf: bytes, threads: int = 1):
         counts = np.zeros(0, np.int64)
     if ver == 1:
         c, R, X, Y, gq, K = _decode_v1(side, sp, words, counts, dtyp, treset, ng, nraw, has_i)
+        parts = [(c, R, X, Y, K[:len(c)] if has_i else None)]
+        krest = K[len(c):] if has_i else None
+        kg = None
     else:
         t_F = []
         for k in (1, 2, 3):
@@ -570,16 +575,14 @@ def _decode(buf: bytes, threads: int = 1):
         if dtyp < 1 or treset < dtyp:
             raise CodingError("inconsistent header")
         oct_mode = bool(rest_mode & REST_OCTREE)
-        c, R, X, Y, K = _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i,
-                                         nraw if oct_mode else ng + nraw, level, threads)
-        gq = np.zeros((0, 3), np.int64)
+        parts, krest = _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i,
+                                        nraw if oct_mode else ng + nraw, level, threads)
+        gq, kg = np.zeros((0, 3), np.int64), None
         if oct_mode:
             try:
-                gq, Kg = octree.decode(octs, ng, has_i)
+                gq, kg = octree.decode(octs, ng, has_i)
             except (octree.OctreeError, ValueError) as exc:
                 raise CodingError(f"octree: {exc}") from None
-            if has_i:
-                K = np.concatenate([K[:len(c)], Kg, K[len(c):]])
         elif ng:
             dec = Decoder(words)
             gq = fallback.decode(dec, ng, t_F)
@@ -587,23 +590,41 @@ def _decode(buf: bytes, threads: int = 1):
                 raise CodingError("trailing data in the entropy stream")
         elif nwords:
             raise CodingError("entropy stream without fallback points")
-    if _value_crc(c, R, X, Y, gq, K if has_i else None) != vcrc:
+    # intensity in output order: the ring segments', the octree's, the other points'
+    ks = [q[4] for q in parts] + [kg, krest] if has_i else []
+    if _value_crc([[q[i] for q in parts] for i in range(4)], gq, [k for k in ks if k is not None] if has_i else None) != vcrc:
         raise CodingError("decoded values fail their checksum")
-    I = inten.from_ints(imode, iscale, ioff, K) if has_i else None
-    nr = len(c)
+    I = None
+    if has_i:
+        I = np.empty(n, np.float32)
+        o = 0
+        for k in ks:
+            if k is not None and len(k):
+                I[o:o + len(k)] = inten.from_ints(imode, iscale, ioff, k)
+                o += len(k)
+    nr = sum(len(q[0]) for q in parts)
     out = np.empty((n, 3), dtype=np.float32 if out32 else np.float64)
+    ring = None
     if nr:
-        if c.max() >= np.ceil(2 * np.pi / daz) or R.min() < 0 or R.max() >= R_LIMIT or np.abs(X).max() >= R_LIMIT or np.abs(Y).max() >= R_LIMIT:
-            raise CodingError("decoded ring value out of range")
+        ncol = np.ceil(2 * np.pi / daz)
+        for c, R, X, Y, _ in parts:
+            if len(c) and (c.max() >= ncol or R.min() < 0 or R.max() >= R_LIMIT or X.min() <= -R_LIMIT
+                           or X.max() >= R_LIMIT or Y.min() <= -R_LIMIT or Y.max() >= R_LIMIT):
+                raise CodingError("decoded ring value out of range")
         fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
         lasers = np.argsort(-fr.el, kind="stable")
-        ringid = np.repeat(lasers, counts)
-        if Rm is None:
-            path.xyz(fr, counts, lasers, c, R, X, Y, out[:nr])
-        else:  # sensor frame, then back into the cloud's: p = R^T p_s
-            ps = np.empty((nr, 3))
-            path.xyz(fr, counts, lasers, c, R, X, Y, ps)
-            out[:nr] = rotate(ps, Rm.T)
+        ring = np.full(n, -1, np.int16)
+        ring[:nr] = np.repeat(lasers.astype(np.int16), counts)
+        a = o = 0
+        for k, (c, R, X, Y, _) in zip(seg_rings, parts):
+            m = len(c)
+            if Rm is None:
+                path.xyz(fr, counts[a:a + k], lasers[a:a + k], c, R, X, Y, out[o:o + m])
+            else:  # sensor frame, then back into the cloud's: p = R^T p_s
+                ps = np.empty((m, 3))
+                path.xyz(fr, counts[a:a + k], lasers[a:a + k], c, R, X, Y, ps)
+                out[o:o + m] = rotate(ps, Rm.T)
+            a, o = a + k, o + m
     if ng:
         if gq.min() < 0 or gq.max() >= fallback.LIMIT:
             raise CodingError("decoded grid cell out of range")
@@ -615,13 +636,14 @@ def _decode(buf: bytes, threads: int = 1):
     if not np.isfinite(out).all():
         raise CodingError("decoded point not finite")
     info = {"ring_coded": nr, "fallback": ng, "raw": nraw, "lasers": L, "max_error": e, "level": level}
-    if nr:
-        info["ring"] = np.concatenate([ringid, np.full(ng + nraw, -1)])
+    if ring is not None:
+        info["ring"] = ring
     return out, I, info
 
 
 def _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i, nrest, level, threads):
-    """(c, R, X, Y, K) of the ring segments (the last one also holds the other points' intensity)."""
+    """([(c, R, X, Y, K) per ring segment], the other points' intensity or None): the last
+    segment's stream also holds the other points' intensity."""
     jobs, a, p = [], 0, 0
     for s, (k, m) in enumerate(zip(seg_rings, seg_len)):
         last = s == len(seg_rings) - 1
@@ -635,11 +657,7 @@ def _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i, nr
             raise CodingError(str(exc)) from None
 
     parts = _run(one, jobs, threads)
-    cat = [np.concatenate([q[i] for q in parts]) if len(parts) > 1 else parts[0][i] for i in range(4)]
-    K = None
-    if has_i:
-        K = np.concatenate([q[4] for q in parts] + [parts[-1][5]])
-    return (*cat, K)
+    return [tuple(q[:4]) + ((q[4] if has_i else None),) for q in parts], (parts[-1][5] if has_i else None)
 
 
 def _decode_v1(side, sp, words, counts, dtyp, treset, ng, nraw, has_i):
