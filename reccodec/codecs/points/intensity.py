@@ -57,21 +57,34 @@ def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndar
     return FLOAT, 1.0, float(m), k - m
 
 
+_CHUNK = 1 << 15  # values a pass takes at a time: the temporaries stay small
+
+
+def _on_grid(v32: np.ndarray, s: float, base: float, k: np.ndarray | None = None) -> bool:
+    """Whether every value is offset + k·s exactly (offset = base·s, k = round(v/s) − base),
+    writing k into ``k`` when given; chunk by chunk, the same values as one pass."""
+    for a in range(0, len(v32), _CHUNK):
+        v = v32[a:a + _CHUNK]
+        kc = (np.round(v.astype(np.float64) / s) - base).astype(np.int64)
+        if not (from_ints(GRID, s, base * s, kc) == v).all():
+            return False
+        if k is not None:
+            k[a:a + len(v)] = kc
+    return True
+
+
 def _grid(v32: np.ndarray, lo: float, hi: float, max_steps: float):
     """(GRID, scale, offset, k) for finite values exactly on offset + k·scale (one of _SCALES,
     at most ``max_steps`` steps from the lowest to the highest value), else None."""
-    v64 = v32.astype(np.float64)
-    head = v64[:256]
     for s in _SCALES:
         if (hi - lo) / s > max_steps:
             continue
         base = np.round(lo / s)
-        kh = np.round(head / s) - base
-        if not (from_ints(GRID, s, base * s, kh.astype(np.int64)) == v32[:256]).all():
+        if not _on_grid(v32[:256], s, base):
             continue  # off the grid already in the first values
-        k = np.round(v64 / s) - base
-        if (from_ints(GRID, s, base * s, k.astype(np.int64)) == v32).all():
-            return GRID, s, float(base * s), k.astype(np.int64)
+        k = np.empty(len(v32), np.int64)
+        if _on_grid(v32, s, base, k):
+            return GRID, s, float(base * s), k
     return None
 
 

@@ -155,6 +155,7 @@ def encode(
     L = 0
     fr = None
     refit = False
+    ring = None
     rp = np.zeros(0, np.int64)
     c = R = X = Y = np.zeros(0, np.int64)
     counts = np.zeros(0, np.int64)
@@ -183,6 +184,7 @@ def encode(
     taken = np.zeros(n, bool)
     taken[rp] = True
     rest = np.flatnonzero(~taken)
+    del taken, ring
 
     # ---- the other points: an exact grid the input sits on, else the cubic grid of step s_f
     pr = np.asarray(xin[rest], dtype=np.float64)
@@ -222,10 +224,10 @@ def encode(
     ends = np.cumsum(counts)
     first = np.zeros(nr, bool)
     first[(ends - counts)[counts > 0]] = True  # ring starts
-    dc = np.diff(c, prepend=0)
-    pos_dc = dc[~first]
+    pos_dc = np.diff(c, prepend=0)[~first]
     dtyp = max(int(median_int(pos_dc)) if len(pos_dc) else 1, 1)
     treset = 4 * dtyp
+    del pos_dc, first
 
     # ---- intensity (output order: ring, grid, raw)
     has_i = intensity is not None
@@ -237,7 +239,10 @@ def encode(
         octs, oo = octree.encode(gq, Kin[gp] if has_i else None)
         gp, gq = gp[oo], gq[oo]
     if has_i:
-        K = Kin[np.concatenate([rp, gp, rawp])]
+        K = np.empty(n, np.int64)
+        for o, idx in ((0, rp), (nr, gp), (nr + len(gp), rawp)):
+            np.take(Kin, idx, out=K[o:o + len(idx)])
+        del Kin
     krest = K[nr + len(gp):] if use_octree and has_i else (K[nr:] if has_i else None)
 
     # ---- ring segments, coded independently (in parallel with threads > 1)
