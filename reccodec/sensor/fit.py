@@ -63,17 +63,17 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int =
     gave_up = False
     rounds = LOOK_ROUNDS if stride > 1 else 10
     if fit is None:
-        labels, how = _labels_from_order(p, idx, 5.0 * stride ** 0.5 if stride > 1 else 5.0)
+        labels, how, phi = _labels_from_order(p, idx, 5.0 * stride ** 0.5 if stride > 1 else 5.0)
         if labels is not None:
-            fit = refine_rings(p, labels, how, iterations=rounds)
+            fit = refine_rings(p, labels, how, iterations=rounds, phi=phi)
             tilted = fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5
             if tilted and stride > 1:
                 fit, gave_up = None, True
             elif tilted:
                 # a tilted sensor: cut the turns again with the tilt removed
                 tilt = fit.table.tilt
-                labels, how = _labels_from_order(rotate(p, tilt_matrix(tilt)), idx)
-                fit = None if labels is None else refine_rings(p, labels, how, tilt=tilt)
+                labels, how, _ = _labels_from_order(rotate(p, tilt_matrix(tilt)), idx)
+                fit = None if labels is None else refine_rings(p, labels, how, tilt=tilt, phi=phi)
             if fit is not None and fit.share < 0.5:
                 fit = None
     if fit is None and not gave_up:
@@ -111,9 +111,10 @@ def _labels_from_field(ring, idx, n, notes) -> np.ndarray | None:
     return iv
 
 
-def _labels_from_order(p, idx, gap: float = 5.0) -> tuple[np.ndarray | None, str]:
-    """Ring ids from the file order: ring after ring (azimuth wraps), or column after column;
-    consecutive points of a ring lie within ``gap`` degrees of azimuth."""
+def _labels_from_order(p, idx, gap: float = 5.0) -> tuple[np.ndarray | None, str, np.ndarray]:
+    """(ring ids, how, azimuths in degrees) from the file order: ring after ring (azimuth
+    wraps), or column after column; consecutive points of a ring lie within ``gap`` degrees of
+    azimuth."""
     phi = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
     d = np.diff(phi)
     cont = np.abs(d) < gap
@@ -130,7 +131,7 @@ def _labels_from_order(p, idx, gap: float = 5.0) -> tuple[np.ndarray | None, str
             if 4 <= np.count_nonzero(cnt >= 20) <= MAX_LASERS:
                 full = np.full(len(p), -1, dtype=np.int64)
                 full[~alone] = lab
-                return full, "firing order"
+                return full, "firing order", phi
         # organised clouds: one column of all lasers after another
         best = None
         el = np.degrees(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])))
@@ -143,8 +144,8 @@ def _labels_from_order(p, idx, gap: float = 5.0) -> tuple[np.ndarray | None, str
             if sdv < 0.25 * span / k and (best is None or sdv < best[0]):
                 best = (sdv, g)
         if best is not None:
-            return best[1].astype(np.int64), "firing order (columns)"
-    return None, ""
+            return best[1].astype(np.int64), "firing order (columns)", phi
+    return None, "", phi
 
 
 def _cut_rings(p, u) -> np.ndarray:

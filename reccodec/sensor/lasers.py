@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import CodecError, SensorError
 
-__all__ = ["LaserTable", "LaserTableError", "Assignment", "nearest_lasers", "tilt_matrix", "rotate", "MAX_LASERS"]
+__all__ = ["LaserTable", "LaserTableError", "Assignment", "nearest_lasers", "nearest_laser_angles", "tilt_matrix", "rotate", "MAX_LASERS"]
 
 #: The most lasers a table may have (the ``points`` payload's limit too).
 MAX_LASERS = 1024
@@ -65,21 +65,90 @@ def nearest_lasers(el: np.ndarray, off: np.ndarray, rxy: np.ndarray, z: np.ndarr
     laser index per point (every point gets one, non-finite ones included; the caller sets its
     own tolerance or fan edges) and ``atan2(z − o_k, ρ)`` in degrees.
     """
+    k, a = nearest_laser_angles(el, off, rxy, z, iterations)
+    return k, np.degrees(a)
+
+
+def nearest_laser_angles(el, off, rxy, z, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`nearest_lasers` with the angle ``atan2(z − o_k, ρ)`` in radians."""
     el = np.asarray(el, dtype=np.float64)
     off = np.asarray(off, dtype=np.float64)
     order = np.argsort(-el, kind="stable")  # top first; the identity for a sorted table
     e, o = el[order], off[order]
-    asc = e[::-1]
-    mids = 0.5 * (asc[1:] + asc[:-1])
-    n = len(e)
+    cells = _Cells(e)
     with np.errstate(invalid="ignore"):
-        a = np.degrees(np.arctan2(z, rxy))
-        k = n - 1 - np.searchsorted(mids, a)
-        for _ in range(iterations if np.any(o) else 0):
-            a = np.degrees(np.arctan2(z - o[k], rxy))
-            k = n - 1 - np.searchsorted(mids, a)
-        a = np.degrees(np.arctan2(z - o[k], rxy))
-    return order[k], a
+        r = np.arctan2(z, rxy)
+        k = cells.find(np.degrees(r))
+        if not iterations and np.any(o):
+            r = np.arctan2(z - o[k], rxy)
+        elif np.any(o):
+            # a point whose laser stays the same keeps its angle: only the others are looked at
+            # again (the same laser and angle as every point's every round)
+            idx = None
+            for _ in range(iterations):
+                if idx is None:
+                    r = np.arctan2(z - o[k], rxy)
+                    kn = cells.find(np.degrees(r))
+                    idx = np.flatnonzero(kn != k)
+                    k = kn
+                else:
+                    ri = np.arctan2(z[idx] - o[k[idx]], rxy[idx])
+                    kn = cells.find(np.degrees(ri))
+                    r[idx] = ri
+                    moved = kn != k[idx]
+                    k[idx] = kn
+                    idx = idx[moved]
+                if len(idx) == 0:
+                    break
+            if len(idx):
+                r[idx] = np.arctan2(z[idx] - o[k[idx]], rxy[idx])
+    return order[k], r
+
+
+class _Cells:
+    """The elevation cell of laser elevations ``e`` (top first) holding each apparent elevation:
+    ``len(e) - 1 - searchsorted(mids, a)`` (mids: halfway between neighbours). Where the lasers
+    are distinct, a lookup on a grid of a quarter of the closest mids' gap gives the count of
+    mids below a quarter cell under a value's cell, and one comparison with the next mid the
+    rest (NaN goes to the last cell and past every mid, as the search puts it); otherwise a
+    binary search."""
+
+    GRID = 1 << 16  # the most grid cells
+
+    def __init__(self, e: np.ndarray):
+        asc = e[::-1]
+        self.mids = mids = 0.5 * (asc[1:] + asc[:-1])
+        self.n = n = len(e)
+        self.lut = None
+        m = len(mids)
+        if m < 2:
+            return
+        gap = float(np.min(np.diff(mids)))
+        lo, hi = float(mids[0]), float(mids[-1])
+        if not gap > 0 or not np.isfinite(lo + hi):
+            return
+        step = gap / 4.0
+        cells = int((hi - lo) / step) + 9
+        if cells > self.GRID:
+            return
+        self.lo = lo - 4.0 * step
+        self.inv = 1.0 / step
+        self.top = cells - 1.0
+        below = np.searchsorted(mids, self.lo + (np.arange(cells) - 0.25) * step)
+        self.lut = (n - 1 - below).astype(np.intp)
+        self.next = np.concatenate([mids, [np.inf]])[below]
+
+    def find(self, a: np.ndarray) -> np.ndarray:
+        if self.lut is None:
+            return self.n - 1 - np.searchsorted(self.mids, a)
+        c = a - self.lo
+        c *= self.inv
+        np.fmin(c, self.top, out=c)  # NaN: the last cell
+        np.fmax(c, 0.0, out=c)
+        c = c.astype(np.intp)
+        k = self.lut[c]
+        k -= self.next[c] < a
+        return k
 
 
 def neighbour_gaps(e: np.ndarray) -> np.ndarray:

@@ -96,10 +96,12 @@ def fit_cones(sums, lab, n, w=None, prior=0.05):
     return t, o, S
 
 
-def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None, iterations=10) -> LaserFit | None:
+def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None, iterations=10,
+                 phi=None) -> LaserFit | None:
     """Fit a cone per label (−1: no ring) of the N×3 cloud ``p``, then the shared tilt, and
     assign points; None when too few rings. ``method`` names the labels' source in the fit's
-    summary; ``tilt`` starts the tilt search; ``min_pts`` is the fewest points a ring needs.
+    summary; ``tilt`` starts the tilt search; ``min_pts`` is the fewest points a ring needs;
+    ``phi`` is the points' azimuths (degrees) where known.
 
     With ``authoritative`` labels (a ring field, the firing order) a point stays on its own
     ring unless it lies beyond 3 σ of it (σ: the ring's spread after clipping); otherwise
@@ -219,7 +221,8 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
         on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
     row = np.where(on, row, -1)
     order_lab = full_lab if method.startswith("firing order") else None
-    table = LaserTable(table.elevations, table.offsets, _azimuth_step(q, row, order_lab), table.tilt)
+    phi = phi if table.tilt is None and q is full_p else None  # azimuths of the unrotated points only
+    table = LaserTable(table.elevations, table.offsets, _azimuth_step(q, row, order_lab, phi), table.tilt)
     ranges = np.full(len(table), 20.0)
     sub = slice(None, None, k)  # each ring's median range, from the subsample
     on_s = on[sub]
@@ -274,15 +277,16 @@ def _no_offset(rho, z, lab, n, w):
     return t, np.zeros(n)
 
 
-def _azimuth_step(q, row, order_lab=None) -> float:
+def _azimuth_step(q, row, order_lab=None, phi=None) -> float:
     """Degrees per firing: the mean single-step azimuth gap between consecutive returns of one
     turn in file order (``order_lab``: the turn of each point), else the median gap between
-    azimuth-sorted returns of the fullest rings."""
+    azimuth-sorted returns of the fullest rings. ``phi``: the azimuths of ``q`` (degrees), when known."""
     on = row >= 0
     if np.count_nonzero(on) < 10:
         return 0.2
     if order_lab is not None:
-        phi = np.degrees(np.arctan2(q[:, 1], q[:, 0]))
+        if phi is None:
+            phi = np.degrees(np.arctan2(q[:, 1], q[:, 0]))
         d = np.abs(np.diff(phi))
         same = on[1:] & on[:-1] & (order_lab[1:] == order_lab[:-1]) & (d > 1e-4) & (d < 5.0)
         if np.count_nonzero(same) >= 10:
@@ -292,7 +296,7 @@ def _azimuth_step(q, row, order_lab=None) -> float:
     cnt = np.bincount(row[on])
     full = np.argsort(-cnt, kind="stable")[:6]
     on &= np.isin(row, full)
-    phi = np.degrees(np.arctan2(q[on, 1], q[on, 0]))
+    phi = np.degrees(np.arctan2(q[on, 1], q[on, 0])) if phi is None else phi[on]
     r = row[on]
     o = np.lexsort((phi, r))
     d = np.diff(phi[o])

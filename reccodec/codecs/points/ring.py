@@ -21,7 +21,7 @@ import numpy as np
 from ...errors import SensorError
 from ...numeric import median
 from ...sensor import LaserTable, estimate_table, get_sensor
-from ...sensor.lasers import MAX_LASERS, nearest_lasers, neighbour_gaps
+from ...sensor.lasers import MAX_LASERS, nearest_laser_angles, neighbour_gaps
 
 #: Fewest points a table is fitted to when the cloud comes without one.
 MIN_FIT_POINTS = 64
@@ -163,7 +163,7 @@ def _fit_given(ring, rxy, x, y, z):
     """Lasers fitted to given ring ids (on every 4th point); None when the ids disagree with the elevations."""
     L = int(ring.max()) + 1
     sub = slice(None, None, 4) if len(ring) >= 4096 else slice(None)
-    rg, rx, zs = ring[sub], rxy[sub], z[sub]
+    rg, rx, zs = (np.ascontiguousarray(v[sub]) for v in (ring, rxy, z))  # bincount copies strided input per call
     cs, ss = _direction(rx, x[sub], y[sub])
     w = (rx > 1.0).astype(np.float64)
     el, off = _refit(rg, L, rx, zs, w)
@@ -189,29 +189,31 @@ def _fit_given(ring, rxy, x, y, z):
         el = np.clip(el, -1.55, 1.55)
     el = np.radians(np.degrees(el).astype(np.float32).astype(np.float64))
     off = off.astype(np.float32).astype(np.float64)
-    ok = _within(el, off, tilt, ring, rxy, x, y, z, GIVEN_TOL)
+    ok = _within(el, off, tilt, ring, rxy, z, GIVEN_TOL, lambda i: _direction(rxy[i], x[i], y[i]))
     if ok.mean() < 0.8:
         return None
     return np.where(ok, ring, -1).astype(np.int64, copy=False), el, off, tilt
 
 
-def _within(el, off, tilt, ring, rxy, x, y, z, tol):
-    """|_res| <= ``tol`` and rxy > 1e-3 per point, as :func:`_res` decides it, with arctan2 taken
-    only where the bound |atan u − atan v| <= |u − v| leaves the answer open: a point whose slope
-    u = (z − o)/ρ lies within ``tol`` − |tilt| of its laser's tan(el) is within ``tol``."""
+def _within(el, off, tilt, ring, rxy, z, tol, direction):
+    """|_res| <= ``tol`` (radians, one value or one per laser) and rxy > 1e-3 per point, as
+    :func:`_res` decides it, with arctan2 taken only where the bound |atan u − atan v| <= |u − v|
+    leaves the answer open: a point whose slope u = (z − o)/ρ lies within ``tol`` − |tilt| of
+    its laser's tan(el) is within ``tol``. ``direction(idx)`` gives (cos φ, sin φ) of points ``idx``."""
     d = z - off[ring]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = d / rxy
-    margin = tol - math.hypot(float(tilt[0]), float(tilt[1])) - 1e-7
-    ok = np.abs(u - np.tan(el)[ring]) <= margin
+    lim = np.asarray(tol, dtype=np.float64)
+    margin = lim - math.hypot(float(tilt[0]), float(tilt[1])) - 1e-7
+    ok = np.abs(u - np.tan(el)[ring]) <= (margin[ring] if margin.ndim else margin)
     ok &= rxy > 1e-3
     rest = np.flatnonzero(~ok)
     if len(rest):
         rr = rxy[rest]
-        cs, ss = _direction(rr, x[rest], y[rest])
+        cs, ss = direction(rest)
         r = ring[rest]
         res = np.arctan2(d[rest], rr) - el[r] - tilt[0] * cs - tilt[1] * ss
-        ok[rest] = (np.abs(res) <= tol) & (rr > 1e-3)
+        ok[rest] = (np.abs(res) <= (lim[r] if lim.ndim else lim)) & (rr > 1e-3)
     return ok
 
 
@@ -229,26 +231,28 @@ def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
     el = np.radians(np.asarray(table.elevations, dtype=np.float64))
     off = table.offset_array().copy()
     tilt = np.zeros(2)
+    zc = z  # the heights with the head tilt (first order in elevation) taken off; it is fitted once
     for it in range(iterations + 1):
-        # the nearest laser once the head tilt (first order in elevation) is taken off the heights
-        zt = z - rxy * np.tan(tilt[0] * cphi + tilt[1] * sphi) if it else z
-        ring = nearest_lasers(np.degrees(el), off, rxy, zt)[0]
-        res = _res(el, off, tilt, ring, rxy, z, cphi, sphi)
+        ring, raw = nearest_laser_angles(np.degrees(el), off, rxy, zc)
         if it == iterations:
             break
+        # no tilt yet: the residual is the nearest lasers' own angle less their elevation
+        res = raw - el[ring] if it == 0 else _res(el, off, tilt, ring, rxy, z, cphi, sphi)
         sp = _spacing(el)
         w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)
         if it == 0 and w.sum() > 1000:
             tilt = tilt + _fit_tilt_cs(res, cphi, sphi, w)
             res = res - tilt[0] * cphi - tilt[1] * sphi
-        zc = z - rxy * np.tan(tilt[0] * cphi + tilt[1] * sphi)
+        if it == 0:
+            zc = z - rxy * np.tan(tilt[0] * cphi + tilt[1] * sphi)
         e2, o2 = _refit(ring, L, rxy, zc, w)
         good = np.isfinite(e2) & (np.abs(o2) < 2.0)
         el = np.where(good, np.radians(np.where(good, e2, 0)), el)
         off = np.where(good, o2, off)
-    tol = np.maximum(0.75 * _spacing(el)[ring], np.radians(0.02))
-    ring = np.where((np.abs(res) <= tol) & (rxy > 1e-3), ring, -1)
-    return ring.astype(np.int64), _table(el, off, table.azimuth_step), tilt
+    tol = np.maximum(0.75 * _spacing(el), np.radians(0.02))
+    ok = _within(el, off, tilt, ring, rxy, z, tol, lambda i: (cphi[i], sphi[i]))
+    ring = np.where(ok, ring, -1)
+    return ring.astype(np.int64, copy=False), _table(el, off, table.azimuth_step), tilt
 
 
 def valid_ring(ring_attr, n: int):
