@@ -45,14 +45,14 @@ def grid_indices(values: np.ndarray, q: float, offset: float) -> np.ndarray:
     return np.round((np.asarray(values, dtype=np.float64) - float(offset)) / float(q)).astype(np.int64)
 
 
-def detect_grid(values: np.ndarray):
+def detect_grid(values: np.ndarray, min_step: float = 0.0):
     """Per axis, ``(q, offset)`` where every value is exactly on the grid ``offset + k·q``
     (:func:`grid_values` in the input's dtype), else None. ``values``: an (N,) array (one
-    result) or an (N, D) array (a list of D results)."""
+    result) or an (N, D) array (a list of D results). ``min_step``: see :func:`detect_axis`."""
     a = np.asarray(values)
     if a.ndim == 2:
-        return [detect_axis(a[:, j]) for j in range(a.shape[1])]
-    return detect_axis(a)
+        return [detect_axis(a[:, j], min_step) for j in range(a.shape[1])]
+    return detect_axis(a, min_step)
 
 
 def _decimals(x: float) -> list[float]:
@@ -69,10 +69,12 @@ def _decimals(x: float) -> list[float]:
     return out
 
 
-def detect_axis(v: np.ndarray):
+def detect_axis(v: np.ndarray, min_step: float = 0.0):
     """``(q, offset)`` for one axis (float32 or float64 values; others are taken as float64),
     or None: too few distinct values (fewer than 2), non-finite values, no grid, or a grid no
-    coarser than :data:`MIN_ULPS` units in the last place."""
+    coarser than :data:`MIN_ULPS` units in the last place. Candidate steps below half of
+    ``min_step`` (for a caller that refuses grids finer than it) are not searched: the answer
+    differs only where the search would have ended on a grid finer than ``min_step``."""
     v = np.asarray(v)
     if v.ndim != 1 or len(v) < 2:
         return None
@@ -102,7 +104,7 @@ def detect_axis(v: np.ndarray):
         if g is not None and g < dmin / MAX_DIVISOR:
             tries.append(g)
     for c in tries:
-        if c < floor_q:
+        if c < floor_q or c < 0.5 * min_step:  # a step refined from it stays below min_step
             continue
         # the step refined on the gaps of up to 64, 10^4 steps, then all (their rounding averages out), then
         # every gap must be a whole number of steps

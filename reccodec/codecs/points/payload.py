@@ -299,7 +299,7 @@ def _exact_grid(v: np.ndarray, s_f: float):
     """(q, offset, kmin, cells) when every point of ``v`` sits exactly on a per-axis grid
     (:func:`~.grid.detect_grid`) not much finer than the cubic grid's step: the cells are the
     grid indices less their minimum, and decode to the input bit for bit."""
-    g = detect_grid(v)
+    g = detect_grid(v, EXACT_FINEST * s_f)
     if any(a is None for a in g) or min(q for q, _ in g) < EXACT_FINEST * s_f:
         return None
     qv = np.array([q for q, _ in g])
