@@ -29,42 +29,53 @@ static const int rs_off[5][8] = {{0}, {0, 2, 5, 7, 9, 10, 11, 12}, {0, 5, 17, 23
 static inline uint64_t rs_zz(int64_t e) { return e >= 0 ? (uint64_t)e << 1 : (((uint64_t)(-(e + 1))) << 1) | 1; }
 static inline int64_t rs_unzz(uint64_t u) { return (u & 1) ? -(int64_t)(u >> 1) - 1 : (int64_t)(u >> 1); }
 
-typedef struct {
-    /* encoder: contexts and tokens, raw bits */
-    uint8_t *ctx, *tok; int64_t n; int over;
-    uint32_t (*hist)[RS_ALPH];
-    uint8_t *bits; int64_t bpos, bcap; uint64_t acc; int nacc;
-    /* decoder */
-    const uint8_t *in; int64_t pos, end; int bad;
-    const uint8_t *rin; int64_t rpos, rlen; /* raw bits */
-    uint32_t x[RS_NS]; int64_t k;
-    uint32_t **tab; /* per context and slot: frequency | (slot - start) << 13 | symbol << 25 */
-} RS;
-
-static inline uint8_t rs_byte(RS *r) { if (r->pos < r->end) return r->in[r->pos++]; r->bad = 1; return 0; }
-
-static inline void rs_put_bits(RS *r, uint64_t v, int nb) { /* nb <= 34 */
-    r->acc |= v << r->nacc;
-    r->nacc += nb;
-    while (r->nacc >= 8) {
-        if (r->bpos < r->bcap) r->bits[r->bpos] = (uint8_t)r->acc; else r->over = 1;
-        r->bpos++; r->acc >>= 8; r->nacc -= 8;
-    }
-}
-static inline uint64_t rs_get_bits(RS *r, int nb) {
-    while (r->nacc < nb) {
-        uint64_t b = 0;
-        if (r->rpos < r->rlen) b = r->rin[r->rpos]; else r->bad = 1;
-        r->rpos++;
-        r->acc |= b << r->nacc;
-        r->nacc += 8;
-    }
-    uint64_t v = r->acc & ((1ull << nb) - 1);
-    r->acc >>= nb; r->nacc -= nb;
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
+static inline uint64_t rs_load64(const uint8_t *p) { uint64_t v; memcpy(&v, p, 8); return v; }
+static inline void rs_store64(uint8_t *p, uint64_t v) { memcpy(p, &v, 8); }
+#else
+static inline uint64_t rs_load64(const uint8_t *p) {
+    uint64_t v = 0;
+    for (int k = 7; k >= 0; k--) v = (v << 8) | p[k];
     return v;
 }
+static inline void rs_store64(uint8_t *p, uint64_t v) { for (int k = 0; k < 8; k++) p[k] = (uint8_t)(v >> (8 * k)); }
+#endif
 
-/* encoding records (ctx, token) and writes the raw bits; decoding writes u of context ctx to *u */
+typedef struct {
+    /* encoder: per value its symbol (context * RS_ALPH + token), the token counts, the raw bits */
+    uint16_t *sym; int64_t n; int over;
+    uint32_t *hist;
+    uint8_t *bits; int64_t bpos; uint64_t acc; int nacc; /* bits: 8 bytes to spare past the last */
+    /* decoder: the rANS part in[pos, end) (pos runs on past end on a corrupt stream, zero bytes),
+     * the raw bits from bit bp of rin[0, rlen) (zero bits past the end), x0 the state of the next value */
+    const uint8_t *in; int64_t pos, end;
+    const uint8_t *rin; uint64_t bp; int64_t rlen;
+    uint32_t x0, x1, x2, x3;
+    const uint32_t *const *tab; /* per context and slot: frequency | (slot - start) << 13 | symbol << 25 */
+} RS;
+
+static inline void rs_put_bits(RS *r, uint64_t v, int nb) { /* nb <= 34, r->nacc < 8 */
+    r->acc |= v << r->nacc;
+    r->nacc += nb;
+    rs_store64(r->bits + r->bpos, r->acc);
+    int k = r->nacc >> 3;
+    r->bpos += k;
+    r->acc >>= 8 * k;
+    r->nacc &= 7;
+}
+static inline uint64_t rs_get_bits(RS *r, int nb) { /* nb <= 33 */
+    uint64_t at = r->bp >> 3, w;
+    if (__builtin_expect(at + 8 <= (uint64_t)r->rlen, 1)) w = rs_load64(r->rin + at);
+    else {
+        w = 0;
+        for (int k = 0; k < 8; k++) if (at + k < (uint64_t)r->rlen) w |= (uint64_t)r->rin[at + k] << (8 * k);
+    }
+    w >>= r->bp & 7;
+    r->bp += (uint64_t)nb;
+    return w & ((1ull << nb) - 1);
+}
+
+/* encoding records the symbol and writes the raw bits; decoding writes u of context ctx to *u */
 #define RS_INLINE static inline __attribute__((always_inline))
 RS_INLINE void rs_code(RS *r, int enc, int ctx, uint64_t *u) {
     if (enc) {
@@ -73,22 +84,29 @@ RS_INLINE void rs_code(RS *r, int enc, int ctx, uint64_t *u) {
         if (v >= 16) {
             int n = 63 - __builtin_clzll(v);
             t = 16 + 2 * (n - 4) + (int)((v >> (n - 1)) & 1);
-            r->over |= n > 34;
-            rs_put_bits(r, v & ((1ull << (n - 1)) - 1), n - 1);
+            if (__builtin_expect(n > 34, 0)) { r->over = 1; t = 0; }
+            else rs_put_bits(r, v & ((1ull << (n - 1)) - 1), n - 1);
         }
-        r->ctx[r->n] = (uint8_t)ctx; r->tok[r->n++] = (uint8_t)t;
-        r->hist[ctx][t < RS_ALPH ? t : 0]++;
+        int sy = ctx * RS_ALPH + t;
+        r->sym[r->n++] = (uint16_t)sy;
+        r->hist[sy]++;
         return;
     }
-    uint32_t *x = &r->x[r->k++ & (RS_NS - 1)];
-    uint32_t slot = *x & (RS_M - 1);
-    uint32_t te = r->tab[ctx][slot];
+    uint32_t x = r->x0;
+    uint32_t te = r->tab[ctx][x & (RS_M - 1)];
     int s = (int)(te >> 25);
-    *x = (te & 0x1FFF) * (*x >> RS_BITS) + ((te >> 13) & 0xFFF);
-    while (*x < RS_L) *x = (*x << 8) | rs_byte(r);
-    if (s < 16) { *u = (uint64_t)s; return; }
-    int nb = (s - 16) / 2 + 3;
-    *u = ((uint64_t)(2 | ((s - 16) & 1)) << nb) | rs_get_bits(r, nb);
+    x = (te & 0x1FFF) * (x >> RS_BITS) + ((te >> 13) & 0xFFF); /* >= 2^11: at most two bytes to read */
+    if (__builtin_expect(r->pos + 2 <= r->end, 1)) {
+        if (x < RS_L) { x = (x << 8) | r->in[r->pos++]; if (x < RS_L) x = (x << 8) | r->in[r->pos++]; }
+    } else {
+        while (x < RS_L) { x = (x << 8) | (r->pos < r->end ? r->in[r->pos] : 0); r->pos++; }
+    }
+    /* this state codes again four values on, mostly under the same context: fetch its entry early */
+    __builtin_prefetch(&r->tab[ctx][x & (RS_M - 1)]);
+    r->x0 = r->x1; r->x1 = r->x2; r->x2 = r->x3; r->x3 = x;
+    int big = s >= 16, nb = big ? ((s - 16) >> 1) + 3 : 0;
+    uint64_t raw = rs_get_bits(r, nb);
+    *u = big ? ((uint64_t)(2 | (s & 1)) << nb) | raw : (uint64_t)s;
 }
 
 RS_INLINE int rs_value(RS *r, int enc, int ctx, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
@@ -193,16 +211,16 @@ RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *co
     return 0;
 }
 
-/* rs_run_of specialised per direction and level */
+/* rs_run_of specialised per direction and level, on a local copy of the coder (kept in registers) */
+#define RS_CASE(e, l) if (enc == e && lv == l) { RS s = *r; int64_t rc = rs_run_of(&s, e, l, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls); *r = s; return rc; }
 static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
                       int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *gcls) {
-#define RS_CASE(e, l) if (enc == e && lv == l) return rs_run_of(r, e, l, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls)
-    int enc = r->ctx != NULL;
+    int enc = r->sym != NULL;
     RS_CASE(1, 1); RS_CASE(1, 2); RS_CASE(1, 3); RS_CASE(1, 4);
     RS_CASE(0, 1); RS_CASE(0, 2); RS_CASE(0, 3); RS_CASE(0, 4);
-#undef RS_CASE
     return -1;
 }
+#undef RS_CASE
 
 /* Frequencies summing to m = 2^b for the counts h[0..ns) (total > 0, ns <= 128 <= m): floor(h m /
  * total), at least 1 where h > 0; the difference to m goes to, or comes one at a time from, the
@@ -241,8 +259,9 @@ static void rs_sym(RSym *s, uint32_t start, uint32_t freq) {
     s->shift = (uint16_t)(sh - 1);
     s->bias = start;
 }
-#define RS_PUT(x, p, sy) do { uint32_t v_ = (x); const RSym *s_ = (sy); \
-    while (v_ >= s_->xmax) { *--(p) = (uint8_t)v_; v_ >>= 8; } \
+#define RS_PUT(x, p, sy) do { uint32_t v_ = (x); const RSym *s_ = (sy); /* at most two bytes out, two bytes of room */ \
+    int n_ = (v_ >= s_->xmax) + ((v_ >> 8) >= s_->xmax); \
+    (p)[-1] = (uint8_t)v_; (p)[-2] = (uint8_t)(v_ >> 8); (p) -= n_; v_ >>= 8 * n_; \
     (x) = v_ + s_->bias + (uint32_t)((((uint64_t)v_ * s_->rcp) >> 32) >> s_->shift) * s_->cmpl; } while (0)
 
 /* Returns bytes written, -3 when cap is too small, -2 out of memory, -5 for values out of range. */
@@ -253,18 +272,16 @@ static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     int64_t nv = 4 * nr + (K ? nr : 0) + (Krest ? nrest : 0);
     int nctx = rs_off[lv][7];
     RS r = {0};
-    r.ctx = (uint8_t *)malloc((size_t)(nv + 1));
-    r.tok = (uint8_t *)malloc((size_t)(nv + 1));
-    r.hist = calloc((size_t)nctx, sizeof *r.hist);
-    r.bcap = 5 * nv + 16;
-    r.bits = (uint8_t *)malloc((size_t)r.bcap);
+    r.sym = (uint16_t *)malloc((size_t)(nv + 1) * sizeof *r.sym);
+    r.hist = (uint32_t *)calloc((size_t)nctx * RS_ALPH, sizeof *r.hist);
+    r.bits = (uint8_t *)malloc((size_t)(5 * nv + 24)); /* at most 34 bits a value, 8 bytes to spare */
     uint8_t *gcls = K ? (uint8_t *)malloc((size_t)(nr + 1)) : NULL;
-    RSym (*es)[RS_ALPH] = calloc((size_t)nctx, sizeof *es);
+    RSym *es = (RSym *)calloc((size_t)nctx * RS_ALPH, sizeof *es);
     int64_t bufcap = 2 * nv + 64;
     uint8_t *buf = (uint8_t *)malloc((size_t)bufcap);
     uint32_t f[RS_ALPH];
     int64_t rc = -2;
-    if (!r.ctx || !r.tok || !r.hist || !r.bits || (K && !gcls) || !es || !buf) goto done;
+    if (!r.sym || !r.hist || !r.bits || (K && !gcls) || !es || !buf) goto done;
     rs_run(&r, lv, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls);
     rs_put_bits(&r, 0, 7); /* flush */
     if (r.over) { rc = -5; goto done; } /* a value the format cannot hold: columns must not decrease */
@@ -274,17 +291,18 @@ static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     for (int x = 0; x < nctx; x++) {
         int ns = 0;
         uint64_t tot = 0;
-        for (int s = 0; s < RS_ALPH; s++) if (r.hist[x][s]) { ns = s + 1; tot += r.hist[x][s]; }
+        const uint32_t *h = r.hist + (size_t)x * RS_ALPH;
+        for (int s = 0; s < RS_ALPH; s++) if (h[s]) { ns = s + 1; tot += h[s]; }
         euint(&te, &tm[0], (uint64_t)ns);
         if (!ns) continue;
         int b = rs_precision(tot);
         euint(&te, &tm[1], (uint64_t)(b - 7));
-        rs_normalize(r.hist[x], ns, 1u << b, f);
+        rs_normalize(h, ns, 1u << b, f);
         uint32_t acc = 0;
         for (int s = 0; s < ns; s++) {
             euint(&te, &tm[2 + imin(s, RS_TM - 3)], f[s]);
             uint32_t f12 = f[s] << (12 - b);
-            if (f12) rs_sym(&es[x][s], acc, f12);
+            if (f12) rs_sym(&es[(size_t)x * RS_ALPH + s], acc, f12);
             acc += f12;
         }
     }
@@ -295,14 +313,14 @@ static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     uint32_t x0 = RS_L, x1 = RS_L, x2 = RS_L, x3 = RS_L;
     int64_t v = r.n;
     for (; v & 3; v--) { /* the last values, state (v - 1) mod 4 */
-        const RSym *sy = &es[r.ctx[v - 1]][r.tok[v - 1]];
+        const RSym *sy = &es[r.sym[v - 1]];
         switch ((v - 1) & 3) { case 0: RS_PUT(x0, p, sy); break; case 1: RS_PUT(x1, p, sy); break; default: RS_PUT(x2, p, sy); }
     }
     for (; v > 0; v -= 4) {
-        RS_PUT(x3, p, &es[r.ctx[v - 1]][r.tok[v - 1]]);
-        RS_PUT(x2, p, &es[r.ctx[v - 2]][r.tok[v - 2]]);
-        RS_PUT(x1, p, &es[r.ctx[v - 3]][r.tok[v - 3]]);
-        RS_PUT(x0, p, &es[r.ctx[v - 4]][r.tok[v - 4]]);
+        RS_PUT(x3, p, &es[r.sym[v - 1]]);
+        RS_PUT(x2, p, &es[r.sym[v - 2]]);
+        RS_PUT(x1, p, &es[r.sym[v - 3]]);
+        RS_PUT(x0, p, &es[r.sym[v - 4]]);
     }
     uint32_t xs[RS_NS] = {x0, x1, x2, x3};
     for (int s = RS_NS - 1; s >= 0; s--) {
@@ -315,8 +333,14 @@ static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     memcpy(out + pos, r.bits, (size_t)r.bpos); pos += r.bpos;
     rc = pos;
 done:
-    free(r.ctx); free(r.tok); free(r.hist); free(r.bits); free(gcls); free(es); free(buf);
+    free(r.sym); free(r.hist); free(r.bits); free(gcls); free(es); free(buf);
     return rc;
+}
+
+static inline uint8_t rs_byte(const uint8_t *in, int64_t *pos, int64_t end, int *bad) {
+    if (*pos < end) return in[(*pos)++];
+    *bad = 1;
+    return 0;
 }
 
 /* Returns bytes consumed, -1 for a malformed stream, -2 out of memory. */
@@ -326,12 +350,11 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     for (int64_t a = 0; a < L; a++) nr += counts[a];
     int nctx = rs_off[lv][7];
     RS r = {0};
-    r.in = in; r.end = len;
-    r.tab = (uint32_t **)malloc((size_t)nctx * sizeof *r.tab);
+    const uint32_t **tab = (const uint32_t **)malloc((size_t)nctx * sizeof *tab);
     uint32_t *tabs = (uint32_t *)malloc((size_t)(nctx + 1) * RS_M * sizeof *tabs), *dummy = tabs + (size_t)nctx * RS_M;
     uint8_t *gcls = K ? (uint8_t *)malloc((size_t)(nr + 1)) : NULL;
     int64_t rc = -2;
-    if (!r.tab || !tabs || (K && !gcls)) goto done;
+    if (!tab || !tabs || (K && !gcls)) goto done;
     for (uint32_t k = 0; k < RS_M; k++) dummy[k] = 1 | k << 13; /* an unused context decodes zeros, fails the end check */
     rc = -1;
     Model tm[RS_TM];
@@ -341,9 +364,10 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
     for (int x = 0; x < nctx; x++) {
         uint64_t ns, b, f;
         if (duint(&td, &tm[0], &ns) || ns > RS_ALPH) goto done;
-        r.tab[x] = dummy;
+        tab[x] = dummy;
         if (!ns) continue;
-        uint32_t *t = r.tab[x] = tabs + (size_t)x * RS_M;
+        uint32_t *t = tabs + (size_t)x * RS_M;
+        tab[x] = t;
         if (duint(&td, &tm[1], &b) || b > 5) goto done;
         b += 7;
         uint32_t acc = 0;
@@ -356,28 +380,36 @@ static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
         if (acc != RS_M) goto done;
     }
     if (td.pos > len) goto done;
-    r.pos = td.pos;
+    int64_t pos = td.pos;
+    int bad = 0;
     uint64_t nb = 0;
     for (int sh = 0; ; sh += 7) {
-        uint8_t b = rs_byte(&r);
+        uint8_t b = rs_byte(in, &pos, len, &bad);
         if (sh > 56) goto done;
         nb |= (uint64_t)(b & 127) << sh;
         if (!(b & 128)) break;
     }
-    if (r.bad || nb > (uint64_t)(len - r.pos) || nb < 4 * RS_NS) goto done;
-    r.end = r.pos + (int64_t)nb;
-    r.rin = in + r.end; r.rlen = len - r.end;
+    if (bad || nb > (uint64_t)(len - pos) || nb < 4 * RS_NS) goto done;
+    int64_t end = pos + (int64_t)nb;
+    uint32_t xs[RS_NS];
     for (int s = 0; s < RS_NS; s++) {
-        uint32_t v = rs_byte(&r);
-        v |= (uint32_t)rs_byte(&r) << 8; v |= (uint32_t)rs_byte(&r) << 16; v |= (uint32_t)rs_byte(&r) << 24;
+        uint32_t v = rs_byte(in, &pos, end, &bad);
+        v |= (uint32_t)rs_byte(in, &pos, end, &bad) << 8; v |= (uint32_t)rs_byte(in, &pos, end, &bad) << 16;
+        v |= (uint32_t)rs_byte(in, &pos, end, &bad) << 24;
         if (v < RS_L || v >= (RS_L << 8)) goto done;
-        r.x[s] = v;
+        xs[s] = v;
     }
+    r.in = in; r.pos = pos; r.end = end;
+    r.rin = in + end; r.rlen = len - end; r.bp = 0;
+    r.x0 = xs[0]; r.x1 = xs[1]; r.x2 = xs[2]; r.x3 = xs[3];
+    r.tab = tab;
     if (rs_run(&r, lv, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls)) goto done;
-    if (r.bad || r.pos != r.end || r.rpos != r.rlen || r.acc != 0 || r.nacc >= 8) goto done;
-    for (int s = 0; s < RS_NS; s++) if (r.x[s] != RS_L) goto done;
+    /* every rANS byte read and none past the part; every raw byte used, fewer than 8 zero padding bits */
+    if (r.pos != r.end || (r.bp + 7) >> 3 != (uint64_t)r.rlen) goto done;
+    if ((r.bp & 7) && (r.rin[r.rlen - 1] >> (r.bp & 7))) goto done;
+    if (r.x0 != RS_L || r.x1 != RS_L || r.x2 != RS_L || r.x3 != RS_L) goto done;
     rc = len;
 done:
-    free(r.tab); free(tabs); free(gcls);
+    free(tab); free(tabs); free(gcls);
     return rc;
 }
