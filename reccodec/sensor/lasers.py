@@ -69,56 +69,61 @@ def nearest_lasers(el: np.ndarray, off: np.ndarray, rxy: np.ndarray, z: np.ndarr
     return k, np.degrees(a)
 
 
-def nearest_laser_angles(el, off, rxy, z, iterations: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`nearest_lasers` with the angle ``atan2(z − o_k, ρ)`` in radians."""
+def nearest_laser_angles(el, off, rxy, z, iterations: int = 2, angles: bool = True):
+    """:func:`nearest_lasers` with the angle ``atan2(z − o_k, ρ)`` in radians (None without
+    ``angles``).
+
+    The cells are looked up by slope: ``(z − o)/ρ`` against the tangents of the cells' edges
+    (arctan is monotonic), and a point within rounding of an edge, or with no finite slope, is
+    placed by its angle in degrees as the cells are defined; so every point gets the laser the
+    angle gives, with one arctan2 per point at most (for the angles returned)."""
     el = np.asarray(el, dtype=np.float64)
     off = np.asarray(off, dtype=np.float64)
     order = np.argsort(-el, kind="stable")  # top first; the identity for a sorted table
     e, o = el[order], off[order]
-    cells = _Cells(e)
+    n = len(e)
+    cells = _Cells(0.5 * (e[::-1][1:] + e[::-1][:-1]))
+    slopes = cells.slopes()
+    offsets = bool(np.any(o))
+
+    def place(d):  # the laser (index into e) whose cell holds atan2(d, ρ) in degrees
+        if slopes is None:
+            return n - 1 - cells.count(np.degrees(np.arctan2(d, rxy)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = d / rxy
+        j, unsure = slopes.count(s, EDGE_SLACK)
+        if unsure is not None:
+            i = np.flatnonzero(unsure)
+            if len(i):
+                j[i] = cells.count(np.degrees(np.arctan2(d[i], rxy[i])))
+        return n - 1 - j
+
     with np.errstate(invalid="ignore"):
-        r = np.arctan2(z, rxy)
-        k = cells.find(np.degrees(r))
-        if not iterations and np.any(o):
-            r = np.arctan2(z - o[k], rxy)
-        elif np.any(o):
-            # a point whose laser stays the same keeps its angle: only the others are looked at
-            # again (the same laser and angle as every point's every round)
-            idx = None
-            for _ in range(iterations):
-                if idx is None:
-                    r = np.arctan2(z - o[k], rxy)
-                    kn = cells.find(np.degrees(r))
-                    idx = np.flatnonzero(kn != k)
-                    k = kn
-                else:
-                    ri = np.arctan2(z[idx] - o[k[idx]], rxy[idx])
-                    kn = cells.find(np.degrees(ri))
-                    r[idx] = ri
-                    moved = kn != k[idx]
-                    k[idx] = kn
-                    idx = idx[moved]
-                if len(idx) == 0:
-                    break
-            if len(idx):
-                r[idx] = np.arctan2(z[idx] - o[k[idx]], rxy[idx])
+        k = place(z)
+        for _ in range(iterations if offsets else 0):
+            kn = place(z - o[k])
+            if np.array_equal(kn, k):
+                break  # no laser moved: the rounds after change nothing
+            k = kn
+        r = (np.arctan2(z - o[k], rxy) if offsets else np.arctan2(z, rxy)) if angles else None
     return order[k], r
 
 
+#: How near (in slope) a cell edge a point must lie to be placed by its angle instead.
+EDGE_SLACK = 1e-10
+
+
 class _Cells:
-    """The elevation cell of laser elevations ``e`` (top first) holding each apparent elevation:
-    ``len(e) - 1 - searchsorted(mids, a)`` (mids: halfway between neighbours). Where the lasers
-    are distinct, a lookup on a grid of a quarter of the closest mids' gap gives the count of
+    """The count of ascending ``mids`` below each value, ``searchsorted(mids, a)``. Where the
+    mids are distinct, a lookup on a grid of a quarter of their closest gap gives the count of
     mids below a quarter cell under a value's cell, and one comparison with the next mid the
     rest (NaN goes to the last cell and past every mid, as the search puts it); otherwise a
     binary search."""
 
     GRID = 1 << 16  # the most grid cells
 
-    def __init__(self, e: np.ndarray):
-        asc = e[::-1]
-        self.mids = mids = 0.5 * (asc[1:] + asc[:-1])
-        self.n = n = len(e)
+    def __init__(self, mids: np.ndarray):
+        self.mids = mids = np.asarray(mids, dtype=np.float64)
         self.lut = None
         m = len(mids)
         if m < 2:
@@ -134,21 +139,35 @@ class _Cells:
         self.lo = lo - 4.0 * step
         self.inv = 1.0 / step
         self.top = cells - 1.0
-        below = np.searchsorted(mids, self.lo + (np.arange(cells) - 0.25) * step)
-        self.lut = (n - 1 - below).astype(np.intp)
-        self.next = np.concatenate([mids, [np.inf]])[below]
+        self.lut = np.searchsorted(mids, self.lo + (np.arange(cells) - 0.25) * step).astype(np.intp)
+        self.ext = np.concatenate([[-np.inf], mids, [np.inf]])  # ext[j + 1] = mids[j]
+        self.next = self.ext[self.lut + 1]
 
-    def find(self, a: np.ndarray) -> np.ndarray:
+    def count(self, a: np.ndarray, slack: float | None = None):
+        """The count of mids below each of ``a``; with ``slack``, also the mask of values within
+        ``slack`` of a mid or not finite (their count is left to the caller)."""
         if self.lut is None:
-            return self.n - 1 - np.searchsorted(self.mids, a)
+            j = np.searchsorted(self.mids, a)
+            return j if slack is None else (j, np.ones(len(j), bool))
         c = a - self.lo
         c *= self.inv
         np.fmin(c, self.top, out=c)  # NaN: the last cell
         np.fmax(c, 0.0, out=c)
         c = c.astype(np.intp)
-        k = self.lut[c]
-        k -= self.next[c] < a
-        return k
+        j = self.lut[c]
+        j += self.next[c] < a
+        if slack is None:
+            return j
+        with np.errstate(invalid="ignore"):
+            sure = (a - self.ext[j] > slack) & (self.ext[j + 1] - a > slack)
+        return j, ~sure
+
+    def slopes(self) -> "_Cells | None":
+        """The cells of the tangents of these mids (degrees), where all lie within ±80 degrees."""
+        if self.lut is None or not np.all(np.abs(self.mids) < 80.0):
+            return None
+        t = _Cells(np.tan(np.radians(self.mids)))
+        return t if t.lut is not None else None
 
 
 def neighbour_gaps(e: np.ndarray) -> np.ndarray:

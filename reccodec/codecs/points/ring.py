@@ -233,7 +233,7 @@ def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
     tilt = np.zeros(2)
     zc = z  # the heights with the head tilt (first order in elevation) taken off; it is fitted once
     for it in range(iterations + 1):
-        ring, raw = nearest_laser_angles(np.degrees(el), off, rxy, zc)
+        ring, raw = nearest_laser_angles(np.degrees(el), off, rxy, zc, angles=it == 0)
         if it == iterations:
             break
         # no tilt yet: the residual is the nearest lasers' own angle less their elevation
