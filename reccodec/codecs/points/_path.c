@@ -1,11 +1,14 @@
 /* The points encoder's per-point path before the entropy coder (path.py has the numpy reference):
  *
+ * rpt_azimuth:     atan2(y, x) of every point by the same IEEE operations as numpy's version;
  * rpt_lookup:      ring of each point from a fixed laser table (slopes against mid-laser slopes);
  * rpt_phases:      per ring, the circular mean of the azimuth on the column grid;
  * rpt_ring_points: quantize every ring point (geometry.py's Frame), keep those within their
  *                  error limit, and put them in coding order (ring rank, column, azimuth offset,
- *                  input order) with a counting sort by ring and a radix sort within a ring.
- * Called through ctypes.
+ *                  input order) with a counting sort by ring and a radix sort within a ring;
+ * rpt_xyz_fast:    the decoder's points back from the integers.
+ * The per-point arithmetic runs two points at a time with SSE2 where the target has it, with the
+ * same results as the scalar code. Called through ctypes.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -13,6 +16,25 @@
 #include <stdlib.h>
 #include <string.h>
 #include <math.h>
+
+/* SSE2 (the x86-64 baseline): two points a lane pair, with GCC vector types; the same IEEE
+ * operations as the scalar code, which the other targets run. */
+#if defined(__SSE2__) && defined(__GNUC__)
+#include <emmintrin.h>
+#define P_SIMD 1
+typedef double v2d __attribute__((vector_size(16)));
+typedef int64_t v2i __attribute__((vector_size(16)));
+#define B(s) ((v2d){(s), (s)})
+static inline v2d v_ld(const double *p) { v2d v; memcpy(&v, p, 16); return v; }
+static inline void v_st(double *p, v2d v) { memcpy(p, &v, 16); }
+static inline void v_sti(int64_t *p, v2i v) { memcpy(p, &v, 16); }
+static inline v2d v_sqrt(v2d a) { return (v2d)_mm_sqrt_pd((__m128d)a); }
+static inline v2d v_abs(v2d a) { return (v2d)((v2i)a & (v2i){INT64_MAX, INT64_MAX}); }
+static inline v2d v_sel(v2i m, v2d a, v2d b) { return (v2d)((m & (v2i)a) | (~m & (v2i)b)); } /* m ? a : b */
+static inline int v_any(v2i m) { return (m[0] | m[1]) != 0; }
+#else
+#define P_SIMD 0
+#endif
 
 static inline double p_rint(double v) { /* round half to even; default rounding mode */
     const double m = 6755399441055744.0; /* 1.5 * 2^52 */
@@ -64,9 +86,48 @@ static inline double p_azimuth(double y, double x) {
 /* coordinate k of point i of an N x 3 float32 (f32) or float64 array */
 #define PT(i, k) (f32 ? (double)((const float *)pv)[3 * (i) + (k)] : ((const double *)pv)[3 * (i) + (k)])
 
+/* The loops below work on blocks of BLK points: a gather into per-coordinate arrays, then
+ * branch-free arithmetic over the block that the compiler vectorizes (the same IEEE operations
+ * per point as the scalar code), then the rare points off the fast path redone by the scalar code. */
+#define BLK 256
+
+#if P_SIMD
+static inline v2d v_azimuth(v2d y, v2d x) { /* p_azimuth of two points */
+    v2d ax = v_abs(x), ay = v_abs(y);
+    v2i swap = ay > ax;
+    v2d num = v_sel(swap, ax, ay), den = v_sel(swap, ay, ax);
+    v2d t = num / v_sel(den > B(0.0), den, B(1.0));
+    v2i hi = t > B(AZ_T2), mid = t > B(AZ_T1);
+    v2d ck = v_sel(hi, B(1.0), v_sel(mid, B(AZ_C1), B(0.0))), base = v_sel(hi, B(AZ_A2), v_sel(mid, B(AZ_A1), B(0.0)));
+    v2d u = (t - ck) / (B(1.0) + t * ck), u2 = u * u, s = B(1.0 / 19);
+    s = B(1.0 / 17) - u2 * s; s = B(1.0 / 15) - u2 * s; s = B(1.0 / 13) - u2 * s; s = B(1.0 / 11) - u2 * s;
+    s = B(1.0 / 9) - u2 * s; s = B(1.0 / 7) - u2 * s; s = B(1.0 / 5) - u2 * s; s = B(1.0 / 3) - u2 * s;
+    v2d a = base + u * (B(1.0) - u2 * s);
+    a = v_sel(swap, B(M_PI / 2) - a, a);
+    a = v_sel(x < B(0.0), B(M_PI) - a, a);
+    return v_sel(y < B(0.0), -a, a);
+}
+#endif
+
+/* the points of a block of an N x 3 float32 (f32) or float64 array into per-coordinate arrays */
+static inline void p_gather(const void *pv, int64_t f32, int64_t i0, int nb, double *bx, double *by, double *bz) {
+    if (f32) { const float *p = (const float *)pv + 3 * i0; for (int i = 0; i < nb; i++) { bx[i] = p[3 * i]; by[i] = p[3 * i + 1]; bz[i] = p[3 * i + 2]; } }
+    else { const double *p = (const double *)pv + 3 * i0; for (int i = 0; i < nb; i++) { bx[i] = p[3 * i]; by[i] = p[3 * i + 1]; bz[i] = p[3 * i + 2]; } }
+    if (nb & 1) { bx[nb] = bx[nb - 1]; by[nb] = by[nb - 1]; bz[nb] = bz[nb - 1]; } /* an even count of lanes */
+}
+
 void rpt_azimuth(int64_t n, const void *pv, int64_t f32, double *phi) {
-    if (f32) { const float *p = (const float *)pv; for (int64_t i = 0; i < n; i++) phi[i] = p_azimuth(p[3 * i + 1], p[3 * i]); }
-    else { const double *p = (const double *)pv; for (int64_t i = 0; i < n; i++) phi[i] = p_azimuth(p[3 * i + 1], p[3 * i]); }
+    double bx[BLK], by[BLK], bz[BLK], bo[BLK];
+    for (int64_t i0 = 0; i0 < n; i0 += BLK) {
+        int nb = n - i0 < BLK ? (int)(n - i0) : BLK;
+        p_gather(pv, f32, i0, nb, bx, by, bz);
+#if P_SIMD
+        for (int i = 0; i < nb; i += 2) v_st(bo + i, v_azimuth(v_ld(by + i), v_ld(bx + i)));
+#else
+        for (int i = 0; i < nb; i++) bo[i] = p_azimuth(by[i], bx[i]);
+#endif
+        memcpy(phi + i0, bo, (size_t)nb * sizeof(double));
+    }
 }
 
 /* count of asc[0..m) <= v (asc ascending), as numpy's searchsorted(asc, v, side="right") */
@@ -75,23 +136,57 @@ static inline int64_t p_right(const double *asc, int64_t m, double v) {
     while (lo < hi) { int64_t mid = (lo + hi) >> 1; if (asc[mid] <= v) lo = mid + 1; else hi = mid; }
     return lo;
 }
+/* the same count without data-dependent branches, for asc sorted without NaN (m > 0) */
+static inline int64_t p_right_sorted(const double *asc, int64_t m, double v) {
+    const double *b = asc;
+    for (int64_t len = m; len > 1;) {
+        int64_t h = len >> 1;
+        b = b[h - 1] <= v ? b + h : b;
+        len -= h;
+    }
+    return (b - asc) + (b[0] <= v);
+}
 
 /* ring[i] = the table laser of point i or -1. Lasers by rank (decreasing elevation); masc the L-1
  * slopes between neighbouring ranks, ascending (rank L-1 .. 0); orank, lo, hi per rank: the
  * offset and the accepted slope interval; lid[rank] the table index. */
 void rpt_lookup(int64_t n, const void *pv, int64_t f32, double ta, double tb, int64_t L, const double *masc,
                 const double *orank, const double *lo, const double *hi, const int64_t *lid, int64_t *ring) {
-    for (int64_t i = 0; i < n; i++) {
-        double x = PT(i, 0), y = PT(i, 1), z = PT(i, 2);
-        double rxy = sqrt(x * x + y * y);
-        ring[i] = -1;
-        if (!(rxy > 1e-3) || !(rxy < 1e30) || !(fabs(z) < 1e30)) continue;
-        double s = (ta * x + tb * y) / rxy;
-        double v = z / rxy - s;
-        int64_t k = (L - 1) - p_right(masc, L - 1, v);
-        v = (z - orank[k]) / rxy - s;
-        k = (L - 1) - p_right(masc, L - 1, v);
-        if (v >= lo[k] && v <= hi[k]) ring[i] = lid[k];
+    int sorted = L > 1;
+    for (int64_t k = 0; k + 1 < L - 1; k++) sorted &= masc[k] <= masc[k + 1];
+    for (int64_t k = 0; k < L - 1; k++) sorted &= masc[k] == masc[k];
+    double bx[BLK], by[BLK], bz[BLK], br[BLK], bs[BLK], bv[BLK];
+    int64_t bg[BLK];
+    for (int64_t i0 = 0; i0 < n; i0 += BLK) {
+        int nb = n - i0 < BLK ? (int)(n - i0) : BLK;
+        p_gather(pv, f32, i0, nb, bx, by, bz);
+#if P_SIMD
+        for (int i = 0; i < nb; i += 2) {
+            v2d x = v_ld(bx + i), y = v_ld(by + i), z = v_ld(bz + i);
+            v2d rxy = v_sqrt(x * x + y * y);
+            v_sti(bg + i, (rxy > B(1e-3)) & (rxy < B(1e30)) & (v_abs(z) < B(1e30)));
+            v2d s = (B(ta) * x + B(tb) * y) / rxy;
+            v_st(br + i, rxy); v_st(bs + i, s); v_st(bv + i, z / rxy - s);
+        }
+#else
+        for (int i = 0; i < nb; i++) {
+            double x = bx[i], y = by[i], z = bz[i];
+            double rxy = sqrt(x * x + y * y);
+            bg[i] = (rxy > 1e-3) && (rxy < 1e30) && (fabs(z) < 1e30);
+            double s = (ta * x + tb * y) / rxy;
+            br[i] = rxy; bs[i] = s; bv[i] = z / rxy - s;
+        }
+#endif
+        int64_t *out = ring + i0;
+        for (int i = 0; i < nb; i++) {
+            out[i] = -1;
+            if (!bg[i]) continue;
+            double rxy = br[i], s = bs[i], v = bv[i];
+            int64_t k = (L - 1) - (sorted ? p_right_sorted(masc, L - 1, v) : p_right(masc, L - 1, v));
+            v = (bz[i] - orank[k]) / rxy - s;
+            k = (L - 1) - (sorted ? p_right_sorted(masc, L - 1, v) : p_right(masc, L - 1, v));
+            if (v >= lo[k] && v <= hi[k]) out[i] = lid[k];
+        }
     }
 }
 
@@ -119,6 +214,40 @@ static void radix_ring(uint64_t *key, int64_t *idx, uint64_t *tk, int64_t *ti, i
     }
 }
 
+/* The constants of rpt_ring_points' quantization. */
+typedef struct {
+    double two_pi, tilt, isr, ist, idaz, s_r, s_t, daz, ta, tb, ncm1;
+} rq_consts;
+
+/* One point's quantization (Rq, cq, Yq, Xq as rounded doubles, its error bound and rho): the
+ * reference for the block loop in rpt_ring_points, which takes its fast path for most points. */
+static void rq_point(const rq_consts *K, double x, double y, double z, double phi, double off, double phase,
+                     double ce, double se, double ice, double *o) {
+    const double s_r = K->s_r, s_t = K->s_t, daz = K->daz, ta = K->ta, tb = K->tb;
+    double zz = z - off;
+    double rxy2 = x * x + y * y, rxy = sqrt(rxy2), r = sqrt(rxy2 + zz * zz), irxy = 1 / rxy;
+    double cphi = x * irxy, sphi = y * irxy;
+    double Rq = p_rint(r * K->isr), rho = (Rq + 0.5) * s_r, irho = 1 / rho;
+    double u = phi - phase + daz / 2;
+    if (u < 0) u += K->two_pi;
+    if (u >= K->two_pi) u -= K->two_pi;
+    u -= daz / 2;
+    double cq = p_rint(u * K->idaz);
+    if (!(cq >= 0)) cq = 0;
+    if (cq > K->ncm1) cq = K->ncm1;
+    double sy = rho * ce * K->ist, du = u - cq * daz;
+    double Yq = p_rint(du * sy), dphi = du - Yq * s_t * irho * ice;
+    double sd, cd;
+    p_sincos(ta * cphi + tb * sphi, &sd, &cd);
+    double sm = se * cd + ce * sd, cm = ce * cd - se * sd;
+    double dth = p_atan(zz * cm - rxy * sm, rxy * cm + zz * sm);
+    double Xq = p_rint(dth * rho * K->ist);
+    double eth = fabs(dth - Xq * s_t * irho) + K->tilt * fabs(dphi);
+    double rh = Rq * s_r, cth = r > 1e-300 ? rxy / r : 0, mm = cth + eth;
+    double err = sqrt((r - rh) * (r - rh) + r * rh * (eth * eth + cth * (mm < 1.0 ? mm : 1.0) * dphi * dphi));
+    o[0] = Rq; o[1] = cq; o[2] = Yq; o[3] = Xq; o[4] = err; o[5] = rho;
+}
+
 /* Quantize the points with ring[i] >= 0 (table index), keep those whose error bound is within the
  * limit (e minus float32 rounding room when out32) and, with tol > 0, whose elevation residual is
  * within tol (|X|·s_t <= tol·ρ), and write them in coding order: rp (input
@@ -129,86 +258,169 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
                         double e, int64_t out32, double tol, int64_t *rp, int64_t *c, int64_t *R, int64_t *X, int64_t *Y,
                         int64_t *counts) {
     const double two_pi = 2 * M_PI, tilt = hypot(ta, tb), isr = 1 / s_r, ist = 1 / s_t, idaz = 1 / daz;
-    const double slack_k = 2.0 * sqrt(3.0), lim64 = e * (1 - 1e-9);
-    double *sin_el = (double *)malloc((size_t)L * sizeof(double)), *ice = (double *)malloc((size_t)L * sizeof(double));
-    int32_t *qc = (int32_t *)malloc((size_t)(n ? n : 1) * 5 * sizeof(int32_t));
+    const double slack_k = 2.0 * sqrt(3.0), lim64 = e * (1 - 1e-9), hdaz = daz / 2, ncm1 = (double)(ncol - 1);
+#if P_SIMD
+    const double M = 6755399441055744.0; /* p_rint's 1.5 * 2^52 */
+#endif
+    const rq_consts K = {two_pi, tilt, isr, ist, idaz, s_r, s_t, daz, ta, tb, ncm1};
+    /* per ring: off, phase, cos, sin, 1 / cos of the elevation; the rank */
+    double *rc = (double *)malloc((size_t)(L ? L : 1) * 5 * sizeof(double));
+    int32_t *rkk = (int32_t *)malloc((size_t)(L ? L : 1) * sizeof(int32_t));
+    int32_t *qc = (int32_t *)malloc((size_t)(n ? n : 1) * 6 * sizeof(int32_t));
     int64_t *start = (int64_t *)calloc((size_t)L + 1, sizeof(int64_t));
-    if (!sin_el || !ice || !qc || !start) { free(sin_el); free(ice); free(qc); free(start); return -2; }
-    for (int64_t k = 0; k < L; k++) { sin_el[k] = sin(el[k]); ice[k] = 1 / cos_el[k]; }
+    if (!rc || !rkk || !qc || !start) { free(rc); free(rkk); free(qc); free(start); return -2; }
+    for (int64_t k = 0; k < L; k++) {
+        double *q = rc + 5 * k;
+        q[0] = off[k]; q[1] = phase[k]; q[2] = cos_el[k]; q[3] = sin(el[k]); q[4] = 1 / cos_el[k]; rkk[k] = (int32_t)rank[k];
+    }
     memset(counts, 0, (size_t)L * sizeof(int64_t));
-    int64_t m = 0; /* kept points, input order, in qc: idx, c, R, X, Y */
-    for (int64_t j = 0; j < n; j++) {
-        int64_t k = ring[j];
-        if (k < 0) continue;
-        double x = PT(j, 0), y = PT(j, 1), z = PT(j, 2), zz = z - off[k];
-        double rxy2 = x * x + y * y, rxy = sqrt(rxy2), r = sqrt(rxy2 + zz * zz), irxy = 1 / rxy;
-        double cphi = x * irxy, sphi = y * irxy;
-        double Rq = p_rint(r * isr), rho = (Rq + 0.5) * s_r, irho = 1 / rho;
-        double u = phi[j] - phase[k] + daz / 2;
-        if (u < 0) u += two_pi;
-        if (u >= two_pi) u -= two_pi;
-        u -= daz / 2;
-        double cq = p_rint(u * idaz);
-        if (!(cq >= 0)) cq = 0;
-        if (cq > (double)(ncol - 1)) cq = (double)(ncol - 1);
-        double sy = rho * cos_el[k] * ist, du = u - cq * daz;
-        double Yq = p_rint(du * sy), dphi = du - Yq * s_t * irho * ice[k];
-        double sd, cd;
-        p_sincos(ta * cphi + tb * sphi, &sd, &cd);
-        double se = sin_el[k], ce = cos_el[k];
-        double sm = se * cd + ce * sd, cm = ce * cd - se * sd;
-        double dth = p_atan(zz * cm - rxy * sm, rxy * cm + zz * sm);
-        double Xq = p_rint(dth * rho * ist);
-        double eth = fabs(dth - Xq * s_t * irho) + tilt * fabs(dphi);
-        double rh = Rq * s_r, cth = r > 1e-300 ? rxy / r : 0, mm = cth + eth;
-        double err = sqrt((r - rh) * (r - rh) + r * rh * (eth * eth + cth * (mm < 1.0 ? mm : 1.0) * dphi * dphi));
-        double lim = lim64;
-        if (out32) { /* 1: from the largest coordinate; 2: from the norm (the point is rotated back) */
-            double a = fabs(x), b = fabs(y), cz = fabs(z), mx = (a > b ? a : b);
-            mx = out32 == 2 ? sqrt(x * x + y * y + z * z) + e : (mx > cz ? mx : cz) + e;
-            float f = (float)mx; /* its float32 spacing, 2^(exponent - 23) */
-            uint32_t fb;
-            memcpy(&fb, &f, 4);
-            uint64_t db = (uint64_t)((fb >> 23) & 255) + 1023 - 127 - 23;
-            double sp;
-            db <<= 52;
-            memcpy(&sp, &db, 8);
-            lim = e - slack_k * sp;
+    /* kept points, input order: index, column, R, X, Y, rank */
+    int32_t *qj = qc, *qcol = qc + n, *qR = qc + 2 * n, *qX = qc + 3 * n, *qY = qc + 4 * n, *qr = qc + 5 * n;
+    /* the (rank, column) histogram of the counting sort below, counted on the way when it is small */
+    int64_t nb = L * ncol;
+    int32_t *cnt = nb >= 0 && nb <= (1 << 22) ? (int32_t *)calloc((size_t)nb + 1, sizeof(int32_t)) : NULL;
+    int64_t m = 0;
+    double bx[BLK], by[BLK], bz[BLK], bphi[BLK], boff[BLK], bph[BLK], bce[BLK], bse[BLK], bice[BLK];
+    double oR[BLK], oc[BLK], oY[BLK], oX[BLK], oe[BLK], orho[BLK];
+    int64_t bslow[BLK], bkeep[BLK], bj[BLK];
+    int32_t brk[BLK];
+    for (int64_t j0 = 0; j0 < n;) {
+        int nb = 0; /* the next BLK ring points */
+        for (; j0 < n && nb < BLK; j0++) { bj[nb] = j0; nb += ring[j0] >= 0; }
+        if (f32) { const float *p = (const float *)pv; for (int i = 0; i < nb; i++) { int64_t j = bj[i]; bx[i] = p[3 * j]; by[i] = p[3 * j + 1]; bz[i] = p[3 * j + 2]; } }
+        else { const double *p = (const double *)pv; for (int i = 0; i < nb; i++) { int64_t j = bj[i]; bx[i] = p[3 * j]; by[i] = p[3 * j + 1]; bz[i] = p[3 * j + 2]; } }
+        for (int i = 0; i < nb; i++) {
+            int64_t j = bj[i], k = ring[j];
+            const double *q = rc + 5 * k;
+            bphi[i] = phi[j]; boff[i] = q[0]; bph[i] = q[1]; bce[i] = q[2]; bse[i] = q[3]; bice[i] = q[4]; brk[i] = rkk[k];
         }
-        if (tol > 0 && fabs(Xq) * s_t > tol * rho) continue; /* too far from its laser */
-        int64_t Ri = p_i64(Rq), Xi = p_i64(Xq), Yi = p_i64(Yq);
-        const int64_t L31 = (int64_t)1 << 31;
-        if (!(err <= lim) || Ri >= L31 || Xi >= L31 || Xi <= -L31 || Yi >= L31 || Yi <= -L31) continue;
-        int32_t *q = qc + 5 * m++; /* every value fits 31 bits, the index too (n < 2^26) */
-        q[0] = (int32_t)j; q[1] = (int32_t)cq; q[2] = (int32_t)Ri; q[3] = (int32_t)Xi; q[4] = (int32_t)Yi;
-        counts[rank[k]]++;
+        if (nb & 1) { /* an even count of lanes */
+            bx[nb] = bx[nb - 1]; by[nb] = by[nb - 1]; bz[nb] = bz[nb - 1]; bphi[nb] = bphi[nb - 1]; boff[nb] = boff[nb - 1];
+            bph[nb] = bph[nb - 1]; bce[nb] = bce[nb - 1]; bse[nb] = bse[nb - 1]; bice[nb] = bice[nb - 1];
+        }
+#if P_SIMD
+        /* rq_point on its common path (p_rint's, p_sincos' and p_atan's series branches); slow
+         * marks the other points, which rq_point redoes */
+        v2i slow = {0, 0};
+        for (int i = 0; i < nb; i += 2) {
+            v2d x = v_ld(bx + i), y = v_ld(by + i), zz = v_ld(bz + i) - v_ld(boff + i), ce = v_ld(bce + i), se = v_ld(bse + i);
+            v2d rxy2 = x * x + y * y, rxy = v_sqrt(rxy2), r = v_sqrt(rxy2 + zz * zz), irxy = B(1.0) / rxy;
+            v2d cphi = x * irxy, sphi = y * irxy;
+            v2d ar = r * B(isr), Rq = (ar + B(M)) - B(M), rho = (Rq + B(0.5)) * B(s_r), irho = B(1.0) / rho;
+            v2d u = v_ld(bphi + i) - v_ld(bph + i) + B(hdaz);
+            u = v_sel(u < B(0.0), u + B(two_pi), u);
+            u = v_sel(u >= B(two_pi), u - B(two_pi), u);
+            u = u - B(hdaz);
+            v2d ac = u * B(idaz), cq = (ac + B(M)) - B(M);
+            cq = v_sel(cq >= B(0.0), cq, B(0.0));
+            cq = v_sel(cq > B(ncm1), B(ncm1), cq);
+            v2d sy = rho * ce * B(ist), du = u - cq * B(daz);
+            v2d ay = du * sy, Yq = (ay + B(M)) - B(M), dphi = du - Yq * B(s_t) * irho * v_ld(bice + i);
+            v2d d = B(ta) * cphi + B(tb) * sphi, d2 = d * d;
+            v2d sd = d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42))));
+            v2d cd = B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30)));
+            v2d sm = se * cd + ce * sd, cm = ce * cd - se * sd;
+            v2d num = zz * cm - rxy * sm, den = rxy * cm + zz * sm, an = v_abs(num);
+            v2d t = num / den, t2 = t * t;
+            v2d a5 = t * (B(1.0) - t2 * (B(1.0 / 3) - t2 * (B(1.0 / 5) - t2 * (B(1.0 / 7) - t2 * B(1.0 / 9)))));
+            v2d a8 = t * (B(1.0) - t2 * (B(1.0 / 3) - t2 * (B(1.0 / 5) - t2 * (B(1.0 / 7) - t2 * (B(1.0 / 9) - t2 * (B(1.0 / 11) - t2 * (B(1.0 / 13) - t2 * B(1.0 / 15))))))));
+            v2d dth = v_sel(an < B(0.01) * den, a5, a8);
+            v2d ax = dth * rho * B(ist), Xq = (ax + B(M)) - B(M);
+            v2d eth = v_abs(dth - Xq * B(s_t) * irho) + B(tilt) * v_abs(dphi);
+            v2d rh = Rq * B(s_r), cth = v_sel(r > B(1e-300), rxy / r, B(0.0)), mm = cth + eth;
+            v2d err = v_sqrt((r - rh) * (r - rh) + r * rh * (eth * eth + cth * v_sel(mm < B(1.0), mm, B(1.0)) * dphi * dphi));
+            v_st(oR + i, Rq); v_st(oc + i, cq); v_st(oY + i, Yq); v_st(oX + i, Xq); v_st(oe + i, err); v_st(orho + i, rho);
+            v2i sl = ~(v_abs(ar) < B(1e15)) | ~(v_abs(ac) < B(1e15)) | ~(v_abs(ay) < B(1e15)) | ~(v_abs(ax) < B(1e15)) |
+                     ~(d2 < B(1e-4)) | ~(den > B(0.0)) | ~(an < B(0.08) * den);
+            v_sti(bslow + i, sl);
+            slow |= sl;
+        }
+        for (int i = 0; v_any(slow) && i < nb; i++) {
+            if (!bslow[i]) continue;
+#else
+        for (int i = 0; i < nb; i++) {
+#endif
+            double o[6];
+            rq_point(&K, bx[i], by[i], bz[i], bphi[i], boff[i], bph[i], bce[i], bse[i], bice[i], o);
+            oR[i] = o[0]; oc[i] = o[1]; oY[i] = o[2]; oX[i] = o[3]; oe[i] = o[4]; orho[i] = o[5];
+        }
+        /* kept: the error bound within its limit, the integers within 31 bits (a NaN integer
+         * has a NaN bound) and, with tol > 0, close enough to its laser */
+#if P_SIMD
+        for (int i = 0; i < nb; i += 2) {
+            v2d Rq = v_ld(oR + i), Xq = v_ld(oX + i), Yq = v_ld(oY + i), lim = B(lim64);
+            if (out32) { /* 1: from the largest coordinate; 2: from the norm (the point is rotated back) */
+                v2d x = v_ld(bx + i), y = v_ld(by + i), z = v_ld(bz + i);
+                v2d a = v_abs(x), b = v_abs(y), cz = v_abs(z), mx = v_sel(a > b, a, b);
+                mx = out32 == 2 ? v_sqrt(x * x + y * y + z * z) + B(e) : v_sel(mx > cz, mx, cz) + B(e);
+                /* its float32 spacing, 2^(exponent - 23) */
+                __m128i fb = _mm_castps_si128(_mm_cvtpd_ps((__m128d)mx));
+                __m128i ex = _mm_unpacklo_epi32(_mm_and_si128(_mm_srli_epi32(fb, 23), _mm_set1_epi32(255)), _mm_setzero_si128());
+                v2d sp = (v2d)_mm_slli_epi64(_mm_add_epi64(ex, _mm_set1_epi64x(1023 - 127 - 23)), 52);
+                lim = B(e) - B(slack_k) * sp;
+            }
+            const double T31 = 2147483648.0;
+            v2i keep = (v_ld(oe + i) <= lim) & (Rq < B(T31)) & (Xq < B(T31)) & (Xq > B(-T31)) & (Yq < B(T31)) & (Yq > B(-T31));
+            if (tol > 0) keep &= ~(v_abs(Xq) * B(s_t) > B(tol) * v_ld(orho + i));
+            v_sti(bkeep + i, keep);
+        }
+#else
+        for (int i = 0; i < nb; i++) {
+            double Rq = oR[i], Xq = oX[i], Yq = oY[i], lim = lim64;
+            if (out32) { /* 1: from the largest coordinate; 2: from the norm (the point is rotated back) */
+                double x = bx[i], y = by[i], z = bz[i];
+                double a = fabs(x), b = fabs(y), cz = fabs(z), mx = (a > b ? a : b);
+                mx = out32 == 2 ? sqrt(x * x + y * y + z * z) + e : (mx > cz ? mx : cz) + e;
+                float f = (float)mx; /* its float32 spacing, 2^(exponent - 23) */
+                uint32_t fb;
+                memcpy(&fb, &f, 4);
+                uint64_t db = (uint64_t)((fb >> 23) & 255) + 1023 - 127 - 23;
+                double sp;
+                db <<= 52;
+                memcpy(&sp, &db, 8);
+                lim = e - slack_k * sp;
+            }
+            int64_t Ri = p_i64(Rq), Xi = p_i64(Xq), Yi = p_i64(Yq);
+            const int64_t L31 = (int64_t)1 << 31;
+            bkeep[i] = oe[i] <= lim && Ri < L31 && Xi < L31 && Xi > -L31 && Yi < L31 && Yi > -L31 &&
+                       !(tol > 0 && fabs(Xq) * s_t > tol * orho[i]);
+        }
+#endif
+        for (int i = 0; i < nb; i++) {
+            if (!bkeep[i]) continue;
+            /* every value fits 31 bits, the index too (n < 2^26) */
+            int32_t rk = brk[i], col = (int32_t)oc[i];
+            qj[m] = (int32_t)bj[i]; qcol[m] = col; qR[m] = (int32_t)p_i64(oR[i]); qX[m] = (int32_t)p_i64(oX[i]);
+            qY[m] = (int32_t)p_i64(oY[i]); qr[m] = rk;
+            m++;
+            counts[rk]++;
+            if (cnt) cnt[(int64_t)rk * ncol + col + 1]++;
+        }
     }
     /* coding order: a stable counting sort by (rank, column) straight into the outputs, then
      * insertion sort of equal (rank, column) runs by the clipped azimuth offset */
     for (int64_t k = 0; k < L; k++) start[k + 1] = start[k] + counts[k];
-    int64_t nb = L * ncol;
     if (m && nb <= 4 * m + (1 << 22)) {
-        int64_t *cnt = (int64_t *)calloc((size_t)nb + 1, sizeof(int64_t));
-        if (!cnt) { free(sin_el); free(ice); free(qc); free(start); return -2; }
-        for (int64_t i = 0; i < m; i++) { const int32_t *q = qc + 5 * i; cnt[rank[ring[q[0]]] * ncol + q[1] + 1]++; }
+        if (!cnt) { /* not counted above */
+            cnt = (int32_t *)calloc((size_t)nb + 1, sizeof(int32_t));
+            if (!cnt) { free(rc); free(rkk); free(qc); free(start); return -2; }
+            for (int64_t i = 0; i < m; i++) cnt[(int64_t)qr[i] * ncol + qcol[i] + 1]++;
+        }
         for (int64_t b = 0; b < nb; b++) cnt[b + 1] += cnt[b];
         for (int64_t i = 0; i < m; i++) {
-            const int32_t *q = qc + 5 * i;
-            int64_t d = cnt[rank[ring[q[0]]] * ncol + q[1]]++;
-            rp[d] = q[0]; c[d] = q[1]; R[d] = q[2]; X[d] = q[3]; Y[d] = q[4];
+            int64_t d = cnt[(int64_t)qr[i] * ncol + qcol[i]]++;
+            rp[d] = qj[i]; c[d] = qcol[i]; R[d] = qR[i]; X[d] = qX[i]; Y[d] = qY[i];
         }
-        free(cnt);
     } else {
         /* a very fine azimuth grid: by rank, then a stable radix sort of each ring's keys */
         int64_t *pos = (int64_t *)malloc((size_t)(L ? L : 1) * sizeof(int64_t));
         int64_t *ord = (int64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(int64_t));
         uint64_t *key = (uint64_t *)malloc((size_t)(m ? m : 1) * 2 * sizeof(uint64_t));
-        if (!pos || !ord || !key) { free(sin_el); free(ice); free(qc); free(start); free(pos); free(ord); free(key); return -2; }
+        if (!pos || !ord || !key) { free(rc); free(rkk); free(qc); free(start); free(cnt); free(pos); free(ord); free(key); return -2; }
         memcpy(pos, start, (size_t)L * sizeof(int64_t));
         for (int64_t i = 0; i < m; i++) {
-            const int32_t *q = qc + 5 * i;
-            int64_t d = pos[rank[ring[q[0]]]]++;
-            key[d] = (uint64_t)q[1] << 24; /* the column; the offsets are ordered below */
+            int64_t d = pos[qr[i]]++;
+            key[d] = (uint64_t)qcol[i] << 24; /* the column; the offsets are ordered below */
             ord[d] = i;
         }
         for (int64_t k = 0; k < L; k++) {
@@ -218,8 +430,8 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
             radix_ring(key + a, ord + a, key + m, ord + m, b - a, 64 - __builtin_clzll(mx | 1));
         }
         for (int64_t d = 0; d < m; d++) {
-            const int32_t *q = qc + 5 * ord[d];
-            rp[d] = q[0]; c[d] = q[1]; R[d] = q[2]; X[d] = q[3]; Y[d] = q[4];
+            int64_t i = ord[d];
+            rp[d] = qj[i]; c[d] = qcol[i]; R[d] = qR[i]; X[d] = qX[i]; Y[d] = qY[i];
         }
         free(pos); free(ord); free(key);
     }
@@ -241,8 +453,30 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
             rp[j] = t0; c[j] = t1; R[j] = t2; X[j] = t3; Y[j] = t4;
         }
     }
-    free(sin_el); free(ice); free(qc); free(start);
+    free(rc); free(rkk); free(qc); free(start); free(cnt);
     return m;
+}
+
+/* The constants of one ring of rpt_xyz_fast. */
+typedef struct {
+    double se, ce, cp0, sp0, yk, ok, ta, tb, s_r, s_t;
+    int tilted;
+} xq_consts;
+
+/* One decoded point from its range Rd, offsets Xd, Yd and its column's cos/sin (tcc, tsc). */
+static inline void xyz_point(const xq_consts *K, double Rd, double Xd, double Yd, double tcc, double tsc, double *o) {
+    const double se = K->se, ce = K->ce, cp0 = K->cp0, sp0 = K->sp0, s_t = K->s_t;
+    double irho = 1.0 / ((Rd + 0.5) * K->s_r);
+    double ca = cp0 * tcc - sp0 * tsc, sa = sp0 * tcc + cp0 * tsc;
+    double sdp, cdp;
+    p_sincos(Yd * K->yk * irho, &sdp, &cdp);
+    double cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
+    double dt = Xd * s_t * irho;
+    if (K->tilted) dt += K->ta * cp + K->tb * sp;
+    double sdt, cdt;
+    p_sincos(dt, &sdt, &cdt);
+    double r = Rd * K->s_r, rxy = r * (ce * cdt - se * sdt);
+    o[0] = rxy * cp; o[1] = rxy * sp; o[2] = K->ok + r * (se * cdt + ce * sdt);
 }
 
 /* Decoded points (geometry.py's Frame.xyz) of rings in coding order (counts points each, laser
@@ -256,26 +490,55 @@ int64_t rpt_xyz_fast(int64_t L, const int64_t *counts, const int64_t *ringid, co
     double *ts = tc + ncol;
     for (int64_t k = 0; k < ncol; k++) { tc[k] = cos((double)k * daz); ts[k] = sin((double)k * daz); }
     int tilted = ta != 0 || tb != 0;
+    double bR[BLK], bX[BLK], bY[BLK], btc[BLK], bts[BLK], ox[BLK], oy[BLK], oz[BLK];
     int64_t i = 0;
     for (int64_t a = 0; a < L; a++) {
         int64_t k = ringid[a];
         double se = sin(el[k]), ce = cos(el[k]), cp0 = cos(phase[k]), sp0 = sin(phase[k]), yk = s_t / ce, ok = off[k];
-        for (int64_t e = i + counts[a]; i < e; i++) {
-            int64_t col = c[i];
-            if (col < 0 || col >= ncol) col = 0; /* the payload checked the columns */
-            double Rd = (double)R[i], irho = 1.0 / ((Rd + 0.5) * s_r);
-            double ca = cp0 * tc[col] - sp0 * ts[col], sa = sp0 * tc[col] + cp0 * ts[col];
-            double sdp, cdp;
-            p_sincos((double)Y[i] * yk * irho, &sdp, &cdp);
-            double cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
-            double dt = (double)X[i] * s_t * irho;
-            if (tilted) dt += ta * cp + tb * sp;
-            double sdt, cdt;
-            p_sincos(dt, &sdt, &cdt);
-            double r = Rd * s_r, rxy = r * (ce * cdt - se * sdt);
-            double x = rxy * cp, y = rxy * sp, z = ok + r * (se * cdt + ce * sdt);
-            if (out64) { out64[3 * i] = x; out64[3 * i + 1] = y; out64[3 * i + 2] = z; }
-            else { out32[3 * i] = (float)x; out32[3 * i + 1] = (float)y; out32[3 * i + 2] = (float)z; }
+        const xq_consts K = {se, ce, cp0, sp0, yk, ok, ta, tb, s_r, s_t, tilted};
+        for (int64_t e = i + counts[a]; i < e; i += BLK < e - i ? BLK : e - i) {
+            int nb = e - i < BLK ? (int)(e - i) : BLK;
+            for (int j = 0; j < nb; j++) {
+                int64_t col = c[i + j];
+                if (col < 0 || col >= ncol) col = 0; /* the payload checked the columns */
+                btc[j] = tc[col]; bts[j] = ts[col];
+                bR[j] = (double)R[i + j]; bX[j] = (double)X[i + j]; bY[j] = (double)Y[i + j];
+            }
+#if P_SIMD
+            if (nb & 1) { btc[nb] = btc[nb - 1]; bts[nb] = bts[nb - 1]; bR[nb] = bR[nb - 1]; bX[nb] = bX[nb - 1]; bY[nb] = bY[nb - 1]; }
+            /* xyz_point on p_sincos' series branch; slow marks the other points, which it redoes */
+            int64_t bslow[BLK];
+            v2i slow = {0, 0};
+            for (int j = 0; j < nb; j += 2) {
+                v2d Rd = v_ld(bR + j), tcc = v_ld(btc + j), tsc = v_ld(bts + j);
+                v2d irho = B(1.0) / ((Rd + B(0.5)) * B(s_r));
+                v2d ca = B(cp0) * tcc - B(sp0) * tsc, sa = B(sp0) * tcc + B(cp0) * tsc;
+                v2d d = v_ld(bY + j) * B(yk) * irho, d2 = d * d;
+                v2d sdp = d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42))));
+                v2d cdp = B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30)));
+                v2d cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
+                v2d dt = v_ld(bX + j) * B(s_t) * irho;
+                if (tilted) dt = dt + (B(ta) * cp + B(tb) * sp);
+                v2d dt2 = dt * dt;
+                v2d sdt = dt * (B(1.0) - dt2 * B(1.0 / 6) * (B(1.0) - dt2 * B(1.0 / 20) * (B(1.0) - dt2 * B(1.0 / 42))));
+                v2d cdt = B(1.0) - dt2 * B(0.5) * (B(1.0) - dt2 * B(1.0 / 12) * (B(1.0) - dt2 * B(1.0 / 30)));
+                v2d r = Rd * B(s_r), rxy = r * (B(ce) * cdt - B(se) * sdt);
+                v_st(ox + j, rxy * cp); v_st(oy + j, rxy * sp); v_st(oz + j, B(ok) + r * (B(se) * cdt + B(ce) * sdt));
+                v2i sl = ~(d2 < B(1e-4)) | ~(dt2 < B(1e-4));
+                v_sti(bslow + j, sl);
+                slow |= sl;
+            }
+            for (int j = 0; v_any(slow) && j < nb; j++) {
+                if (!bslow[j]) continue;
+#else
+            for (int j = 0; j < nb; j++) {
+#endif
+                double o[3];
+                xyz_point(&K, bR[j], bX[j], bY[j], btc[j], bts[j], o);
+                ox[j] = o[0]; oy[j] = o[1]; oz[j] = o[2];
+            }
+            if (out64) { double *q = out64 + 3 * i; for (int j = 0; j < nb; j++) { q[3 * j] = ox[j]; q[3 * j + 1] = oy[j]; q[3 * j + 2] = oz[j]; } }
+            else { float *q = out32 + 3 * i; for (int j = 0; j < nb; j++) { q[3 * j] = (float)ox[j]; q[3 * j + 1] = (float)oy[j]; q[3 * j + 2] = (float)oz[j]; } }
         }
     }
     free(tc);

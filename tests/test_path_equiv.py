@@ -1,0 +1,107 @@
+"""The points codec's compiled per-point path (``_path.c``) against its numpy reference (path.py)."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reccodec import api
+from reccodec.codecs.points import path, payload
+from reccodec.codecs.points.ring import lookup_tolerance
+
+pytestmark = pytest.mark.skipif(not path.compiled(), reason="the compiled path is not built")
+
+SCAN90 = Path(__file__).resolve().parents[1] / "fixtures" / "kitti00_000090.bin"
+
+
+def _scan(n=30000):
+    return np.fromfile(SCAN90, np.float32).reshape(-1, 4)[:n, :3].copy()
+
+
+def _ring_points_args(xyz):
+    """The arguments the encoder passes to path.ring_points for ``xyz``."""
+    seen = []
+    orig = path.ring_points
+
+    def rec(*a, **k):
+        seen.append((a, k))
+        return orig(*a, **k)
+
+    path.ring_points = rec
+    try:
+        api.compress(xyz, codec="points", max_error=0.01, latent=False)
+    finally:
+        path.ring_points = orig
+    assert seen
+    return seen[0][0]
+
+
+def _same_ring_points(p, phi, ring, rank, fr, e, out32, tol=0.0):
+    got = path.ring_points(p, phi, ring, rank, fr, e, out32, None, tol)
+    room = payload.slack(p, e, out32 == 2) if out32 else None
+    ref = path.ring_points(p, phi, ring, rank, fr, e, out32, room, tol, python=True)
+    assert len(got[0]) > 0.5 * np.count_nonzero(ring >= 0)
+    for a, b in zip(got, ref):
+        assert a.dtype == np.int64 and np.array_equal(a, b)
+
+
+@pytest.fixture(scope="module")
+def args():
+    return _ring_points_args(_scan())
+
+
+@pytest.mark.parametrize("variant", ["float32", "float64", "tilted", "norm", "float64_out", "tol", "odd"])
+def test_ring_points_match_the_reference(args, variant):
+    p, phi, ring, rank, fr, e, out32 = args[:7]
+    p = np.asarray(p)
+    if variant == "float64":
+        p = p.astype(np.float64)
+    elif variant == "tilted":
+        fr = copy.deepcopy(fr)
+        fr.tilt = np.array([0.02, -0.03])
+    elif variant == "norm":
+        out32 = 2
+    elif variant == "float64_out":
+        out32 = 0
+    elif variant == "odd":  # an odd count of points, some off every ring
+        p, phi, ring = p[:1001], phi[:1001], ring[:1001].copy()
+        ring[::7] = -1
+    tol = 0.01 if variant == "tol" else 0.0
+    _same_ring_points(p, phi, ring, rank, fr, e, out32, tol)
+
+
+def test_azimuth_matches_the_reference():
+    rng = np.random.default_rng(1)
+    p = np.concatenate([_scan(5001).astype(np.float64), rng.standard_normal((999, 3)) * 30,
+                        [[0.0, 0.0, 1.0], [-0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [3.0, 3.0, 0.0]]])
+    for q in (p, p.astype(np.float32)):
+        assert path.azimuth(q).tobytes() == path.azimuth(q, python=True).tobytes()
+
+
+def test_lookup_matches_the_reference():
+    xyz = _scan()
+    _, st = payload.encode(xyz, None, 0.01, None)
+    t = st["table"]
+    lk = path.Lookup(t.elevations, t.offset_array(), lookup_tolerance(t))
+    for q, tilt in ((xyz, (0.0, 0.0)), (xyz.astype(np.float64), (0.01, -0.02))):
+        got, ref = lk.rings(q, tilt), lk.rings(q, tilt, python=True)
+        assert np.count_nonzero(got >= 0) > 0.5 * len(q)
+        assert np.array_equal(got, ref)
+
+
+def test_xyz_matches_the_reference(args):
+    p, phi, ring, rank, fr, e, out32 = args[:7]
+    for tilt in ((0.0, 0.0), (0.02, -0.03)):
+        f = copy.deepcopy(fr)
+        f.tilt = np.array(tilt)
+        rp, c, R, X, Y, counts = path.ring_points(p, phi, ring, rank, f, e, 0)
+        lasers = np.argsort(-f.el, kind="stable")
+        for dt in (np.float64, np.float32):
+            got, ref = np.empty((len(c), 3), dt), np.empty((len(c), 3), dt)
+            path.xyz(f, counts, lasers, c, R, X, Y, got)
+            path.xyz(f, counts, lasers, c, R, X, Y, ref, python=True)
+            assert np.allclose(got, ref, rtol=0, atol=1e-5)
+            assert np.all(np.linalg.norm(got - np.asarray(p, np.float64)[rp], axis=1) <= e * (1 + 1e-6) + 1e-5)
