@@ -91,10 +91,10 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS, phi: np.ndarray |
     """Ring ids from firing order: a file written laser by laser (KITTI .bin) wraps its azimuth once
     per laser. None unless the azimuth runs one way between 2..max_rings wraps. ``phi``: the
     points' azimuths, when known."""
-    p = np.asarray(xyz, dtype=np.float64)
-    if len(p) < 256:
+    if len(xyz) < 256:
         return None
     if phi is None:
+        p = np.asarray(xyz, dtype=np.float64)
         phi = np.arctan2(p[:, 1], p[:, 0])
     d = np.diff(phi)
     up = np.count_nonzero((d > 0) & (d < 0.5))
@@ -102,7 +102,7 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS, phi: np.ndarray |
     if max(up, down) < 0.9 * len(d):
         return None
     wrap = d < -np.pi if up >= down else d > np.pi
-    starts = np.concatenate([[0], np.flatnonzero(wrap) + 1, [len(p)]])
+    starts = np.concatenate([[0], np.flatnonzero(wrap) + 1, [len(phi)]])
     seg = np.diff(starts)
     if len(seg) < 2:
         return None
@@ -121,9 +121,15 @@ def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations
     Ring ids come from ``ring_attr`` when usable, else from firing order, else from the
     nearest elevation of ``table`` (None: no table, no rings). ``phi``: the points' azimuths.
     """
-    p = np.asarray(xyz, dtype=np.float64)
+    p = np.asarray(xyz)
+    if p.dtype != np.float32:
+        p = np.asarray(p, dtype=np.float64)
+    # float32 columns stay as they are: every product and difference below takes them to float64
+    # exactly (as a float64 copy of the cloud would), without the copy
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    rxy = np.sqrt(x * x + y * y)
+    rxy = np.multiply(x, x, dtype=np.float64)
+    rxy += np.multiply(y, y, dtype=np.float64)
+    np.sqrt(rxy, out=rxy)
     given = valid_ring(ring_attr, len(p))
     if given is None:
         given = firing_rings(p, phi=phi)
@@ -163,7 +169,8 @@ def _fit_given(ring, rxy, x, y, z):
     """Lasers fitted to given ring ids (on every 4th point); None when the ids disagree with the elevations."""
     L = int(ring.max()) + 1
     sub = slice(None, None, 4) if len(ring) >= 4096 else slice(None)
-    rg, rx, zs = (np.ascontiguousarray(v[sub]) for v in (ring, rxy, z))  # bincount copies strided input per call
+    # contiguous: bincount copies strided input on every call
+    rg, rx, zs = np.ascontiguousarray(ring[sub]), np.ascontiguousarray(rxy[sub]), np.ascontiguousarray(z[sub], np.float64)
     cs, ss = _direction(rx, x[sub], y[sub])
     w = (rx > 1.0).astype(np.float64)
     el, off = _refit(rg, L, rx, zs, w)
@@ -192,7 +199,8 @@ def _fit_given(ring, rxy, x, y, z):
     ok = _within(el, off, tilt, ring, rxy, z, GIVEN_TOL, lambda i: _direction(rxy[i], x[i], y[i]))
     if ok.mean() < 0.8:
         return None
-    return np.where(ok, ring, -1).astype(np.int64, copy=False), el, off, tilt
+    ring[~ok] = -1  # the caller's ids are its own copy (valid_ring, firing_rings)
+    return ring, el, off, tilt
 
 
 def _within(el, off, tilt, ring, rxy, z, tol, direction):
@@ -200,12 +208,14 @@ def _within(el, off, tilt, ring, rxy, z, tol, direction):
     :func:`_res` decides it, with arctan2 taken only where the bound |atan u − atan v| <= |u − v|
     leaves the answer open: a point whose slope u = (z − o)/ρ lies within ``tol`` − |tilt| of
     its laser's tan(el) is within ``tol``. ``direction(idx)`` gives (cos φ, sin φ) of points ``idx``."""
-    d = z - off[ring]
+    d = np.subtract(z, off[ring], dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         u = d / rxy
+    u -= np.tan(el)[ring]
+    np.abs(u, out=u)
     lim = np.asarray(tol, dtype=np.float64)
     margin = lim - math.hypot(float(tilt[0]), float(tilt[1])) - 1e-7
-    ok = np.abs(u - np.tan(el)[ring]) <= (margin[ring] if margin.ndim else margin)
+    ok = u <= (margin[ring] if margin.ndim else margin)
     ok &= rxy > 1e-3
     rest = np.flatnonzero(~ok)
     if len(rest):
@@ -251,7 +261,7 @@ def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
         off = np.where(good, o2, off)
     tol = np.maximum(0.75 * _spacing(el), np.radians(0.02))
     ok = _within(el, off, tilt, ring, rxy, z, tol, lambda i: (cphi[i], sphi[i]))
-    ring = np.where(ok, ring, -1)
+    ring[~ok] = -1
     return ring.astype(np.int64, copy=False), _table(el, off, table.azimuth_step), tilt
 
 
@@ -275,7 +285,7 @@ def azimuth_step(xyz: np.ndarray, ring: np.ndarray, default_deg: float, phi: np.
     """The azimuth grid step (degrees) seen in the data: the median step between neighbours of the
     fullest rings, halved when a share of the steps is half as long (HDL-64E's short firing steps).
     ``phi`` is the azimuth of every point, when known."""
-    L = int(ring.max()) + 1 if len(ring) and ring.max() >= 0 else 0
+    L = max(int(ring.max()) + 1, 0) if len(ring) else 0
     if L == 0:
         return default_deg
     cnt = np.bincount(ring + 1, minlength=L + 1)[1:]  # ring -1 counts in no ring
