@@ -10,23 +10,37 @@ from __future__ import annotations
 
 import numpy as np
 
-from .coder import Decoder, Encoder, Tables, tokenize, zigzag
+from ..tables import LEVEL_P, quantize_table
+from .coder import NTOK, TNRAW, Decoder, Encoder, Tables, tokenize, zigzag
 
 LIMIT = 1 << 38
 
 
 def grid(p: np.ndarray, step: float, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(cells N×3 int64, ok mask) for points p."""
-    q = np.round((p - origin) / step)
-    ok = np.all((q >= 0) & (q < LIMIT), axis=1)
-    return np.where(ok[:, None], q, 0).astype(np.int64), ok
+    q = np.subtract(p, origin, dtype=np.float64)  # round((p − origin) / step), in place
+    q /= step
+    np.round(q, out=q)
+    ok = (q >= 0).all(axis=1) & (q < LIMIT).all(axis=1)
+    q[~ok] = 0
+    return q.astype(np.int64), ok
 
 
 def cells_xyz(q: np.ndarray, step: float, origin: np.ndarray) -> np.ndarray:
-    return origin + q.astype(np.float64) * step
+    """origin + q·step (float64)."""
+    out = q.astype(np.float64)
+    out *= step
+    out += origin
+    return out
 
 
 def sort_order(q: np.ndarray) -> np.ndarray:
+    """The stable order of the cells by (x, y, z): one sort of a packed key where it fits 63 bits."""
+    if len(q):
+        bits = [int(q[:, j].max()).bit_length() for j in range(3)]
+        if sum(bits) <= 63 and int(q.min()) >= 0:
+            key = (q[:, 0] << (bits[1] + bits[2])) | (q[:, 1] << bits[2]) | q[:, 2]
+            return np.argsort(key, kind="stable")
     return np.lexsort((q[:, 2], q[:, 1], q[:, 0]))
 
 
@@ -37,12 +51,35 @@ def _streams(q: np.ndarray):
     return d, cy, cz
 
 
-def fit_tables(q: np.ndarray) -> list[Tables]:
-    d, cy, cz = _streams(q)
-    tx, _ = tokenize(zigzag(d[:, 0]))
-    ty, _ = tokenize(zigzag(d[:, 1]))
-    tz, _ = tokenize(zigzag(d[:, 2]))
-    return [Tables.fit(tx, np.zeros(len(q), np.int64), 1), Tables.fit(ty, cy, 2), Tables.fit(tz, cz, 3)]
+def fit_tables(q: np.ndarray, bits: list | None = None) -> list[Tables]:
+    """The token tables of the sorted cells ``q``, an axis at a time. With ``bits`` (a list),
+    appends the ideal size in bits of :func:`encode` under them: each token's −log2 of its table
+    probability plus its low bits (the ANS stream comes within a few words of it)."""
+    n = len(q)
+    same_x = same_y = None
+    out, total = [], 0.0
+    for a, K in ((0, 1), (1, 2), (2, 3)):
+        d = np.diff(q[:, a], prepend=np.int64(0)) if n else np.zeros(0, np.int64)
+        ctx = np.zeros(n, np.int64) if a == 0 else (same_x.astype(np.int64) if a == 1 else same_x * (1 + same_y))
+        tok = tokenize(zigzag(d))[0]
+        h = np.bincount(ctx * NTOK + tok, minlength=K * NTOK).reshape(K, NTOK)  # as Tables.fit
+        del tok
+        t = Tables([quantize_table(hk) for hk in h])
+        out.append(t)
+        if bits is not None and n:
+            for k, lv in enumerate(t.levels):
+                w = LEVEL_P[lv]
+                used = h[k, :len(lv)] > 0
+                if used.any():
+                    total += float(np.sum(h[k, :len(lv)][used] * -np.log2(w[used] / w.sum())))
+            total += float(np.sum(h.sum(axis=0) * TNRAW))
+        if a == 0:
+            same_x = d == 0
+        elif a == 1:
+            same_y = d == 0
+    if bits is not None:
+        bits.append(total)
+    return out
 
 
 def encode(enc: Encoder, q: np.ndarray, tables: list[Tables]) -> None:

@@ -63,10 +63,6 @@ def slack(p: np.ndarray, e: float, norm: bool = False) -> np.ndarray:
     return 2.0 * np.sqrt(3) * np.spacing(m.astype(np.float32)).astype(np.float64)
 
 
-def _dist(a, b):
-    return np.sqrt(((a - b) ** 2).sum(axis=1))
-
-
 EL_Q, OFF_Q, PH_Q = 1e-4, 1e-4, 1 << 16  # laser table units: degrees, metres, azimuth steps
 
 
@@ -187,8 +183,10 @@ def encode(
     del taken, ring
 
     # ---- the other points: an exact grid the input sits on, else the cubic grid of step s_f
-    pr = np.asarray(xin[rest], dtype=np.float64)
-    exact = _exact_grid(xin[rest], s_f) if len(rest) >= EXACT_MIN else None
+    vr = xin[rest]
+    pr = np.asarray(vr, dtype=np.float64)
+    exact = _exact_grid(vr, s_f) if len(rest) >= EXACT_MIN else None
+    del vr
     if exact is not None:
         qv, offv, kmin, gq = exact
         gok = np.ones(len(rest), bool)
@@ -202,20 +200,33 @@ def encode(
             q = fallback.cells_xyz(gq, s_f, origin)
             if out32:
                 q = q.astype(np.float32).astype(np.float64)
-            gok &= _dist(q, pr.astype(np.float32).astype(np.float64) if out32 else pr) <= lim
-    gp, rawp = rest[gok], rest[~gok]
-    gq = gq[gok]
+            # the distance to the input as decoded (float32 input: pr holds it exactly), in place
+            q -= pr if not out32 or xin.dtype == np.float32 else pr.astype(np.float32).astype(np.float64)
+            np.square(q, out=q)
+            gok &= np.sqrt(q.sum(axis=1)) <= lim
+            del q, lim
+    del pr
+    if gok.all():
+        gp, rawp = rest, rest[:0]
+    else:
+        gp, rawp, gq = rest[gok], rest[~gok], gq[gok]
     go = fallback.sort_order(gq)
     gp, gq = gp[go], gq[go]
-    t_F = fallback.fit_tables(gq)
+    ideal = []
+    t_F = fallback.fit_tables(gq, ideal)
+    table_bits = 8 * sum(len(t.to_bytes()) for t in t_F)
+    # the octree where its estimate beats the sorted grid's deltas: the grid's stream is coded
+    # only when it can win, as its size is never below its ideal size less 64 bits and 0.2 %
+    est = (octree.estimate_bits(gq) if len(gq) >= OCTREE_MIN and int(gq.max()) < 1 << octree.MAX_DEPTH
+           else None)
     words = b""
-    if len(gq):
+    if len(gq) and (est is None or est >= table_bits + 0.998 * ideal[0] - 64):
         enc = Encoder()
         fallback.encode(enc, gq, t_F)
         words = enc.finish().astype("<u4").tobytes()
-    # the octree where its estimate beats the sorted grid's deltas
-    use_octree = (len(gq) >= OCTREE_MIN and int(gq.max()) < 1 << octree.MAX_DEPTH
-                  and octree.estimate_bits(gq) < 8 * (len(words) + sum(len(t.to_bytes()) for t in t_F)))
+        use_octree = est is not None and est < 8 * len(words) + table_bits
+    else:
+        use_octree = est is not None
     if use_octree:
         t_F, words = fallback.fit_tables(gq[:0]), b""
 
