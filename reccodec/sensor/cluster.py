@@ -111,6 +111,7 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt:
     nf = 1 << int(math.ceil(math.log2(2 * nb)))
     lag = np.fft.fftfreq(nf, 1.0 / nf)
     far = np.abs(lag) > max_deg / coarse
+    near = np.flatnonzero(~far)  # the lags searched, in order
     f2 = (2 * math.pi * np.fft.rfftfreq(nf)) ** 2
     rows = np.arange(sectors)
     a = b = 0.0
@@ -122,10 +123,10 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt:
         h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
         fh = np.fft.rfft(h, nf, axis=1)
         xc = np.fft.irfft(fh * (np.conj(fh.sum(axis=0)) * g2)[None], nf, axis=1)
-        xc[:, far] = -np.inf
-        i = np.argmax(xc, axis=1)
-        # parabola through the peak and its neighbours: the shift to a fraction of a bin
-        y0, y1, y2 = (xc[rows, (i + d) % nf] for d in (-1, 0, 1))
+        i = near[np.argmax(xc[:, near], axis=1)]
+        # parabola through the peak and its neighbours (-inf beyond the lags searched): the
+        # shift to a fraction of a bin
+        y0, y1, y2 = (np.where(far[j], -np.inf, xc[rows, j]) for j in ((i + d) % nf for d in (-1, 0, 1)))
         with np.errstate(invalid="ignore", divide="ignore"):
             frac = np.where(np.isfinite(y0 + y2) & (y0 - 2 * y1 + y2 < 0), 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), 0.0)
         shift = (lag[i] + np.clip(frac, -0.5, 0.5)) * coarse
@@ -147,15 +148,23 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt:
     return (-a, b)  # apparent a·sin φ + b·cos φ → the rotation removing it (first order)
 
 
-def _histogram_peaks(rho, z, origins, sigma, min_count, w=None):
-    """(elevations, origin heights) of the prominent peaks of the elevation histograms seen from
-    ``origins``, smoothed by ``sigma`` degrees; each elevation from the sharpest origin there."""
+def _histogram(rho, z, origins, w=None):
+    """(low edge, bins, histograms) of the elevations seen from ``origins`` (one row each), in
+    bins of :data:`BIN` degrees weighted by ``w``."""
     els = [np.degrees(np.arctan2(z - o, rho)) for o in origins]
     lo = min(float(e.min()) for e in els) - 0.1
     hi = max(float(e.max()) for e in els) + 0.1
     nb = max(3, int(math.ceil((hi - lo) / BIN)))
     h = np.stack([np.bincount(np.clip(((e - lo) / BIN).astype(np.int64), 0, nb - 1), w, minlength=nb)
                   for e in els]).astype(np.float64)
+    return lo, nb, h
+
+
+def _histogram_peaks(hist, origins, sigma, min_count):
+    """(elevations, origin heights) of the prominent peaks of the elevation histograms ``hist``
+    (:func:`_histogram`) seen from ``origins``, smoothed by ``sigma`` degrees; each elevation
+    from the sharpest origin there."""
+    lo, nb, h = hist
     hs = _smooth(h, sigma / BIN)
     if len(origins) > 1:
         sharp = _smooth(hs * hs, max(0.3, 4 * sigma) / BIN)
@@ -193,8 +202,9 @@ def cluster(p, tilt=None, search: bool = True, refine: bool = True) -> LaserFit 
     min_count = max(5, int(6e-4 * len(sub))) * float(np.mean(w))
     test = sub[:: max(1, len(sub) // SHARE_POINTS)]
     best = None
+    hist = _histogram(rho, z, ORIGINS, w)  # one histogram, smoothed by each sigma in turn
     for sigma in SIGMAS:
-        c, o = _histogram_peaks(rho, z, ORIGINS, sigma, min_count, w)
+        c, o = _histogram_peaks(hist, ORIGINS, sigma, min_count)
         if len(c) < 4 or np.any(np.diff(c) >= 0):
             continue
         try:

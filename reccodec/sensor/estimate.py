@@ -7,6 +7,7 @@ simulator and the command line all resolve sensors here.
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -124,17 +125,47 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
         if look.tilt is None or math.hypot(*look.tilt) <= SMALL_TILT:
             return _preset(s, look.summary())
         return _rows(s.lasers.with_tilt(look.tilt), f"{look.summary()}; the preset's lasers, tilted")
+    # no ring ids and no firing order: the fit is the elevation histogram's, full or not, and
+    # estimate_table would find the same table again
+    histogram = ring is None and _quick_stride(xyz) != 0
     try:
         fit = _fit(xyz, ring, look, full=True)
     except SensorError as exc:
+        if histogram:
+            _remember(xyz, None)
         return uniform_estimate(xyz, str(exc))
     desc = fit.summary()
     match = matching_preset(fit)
     if match is not None:
         return _preset(PRESETS[match], desc)
     if fit.share < MIN_SHARE or fit.rings < 4:
+        if histogram:
+            _remember(xyz, fit.table)
         return uniform_estimate(xyz, desc)
     return _rows(fit.table, desc)
+
+
+#: The last cloud whose sensor came without a table from the elevation histogram: (its digest,
+#: the table :func:`estimate_table` gives it), so that the table is not fitted twice.
+_LAST: tuple | None = None
+_MISS = object()
+
+
+def _digest(xyz: np.ndarray) -> tuple:
+    p = np.ascontiguousarray(xyz[:, :3])
+    return p.shape, p.dtype.str, hashlib.sha1(p).digest()
+
+
+def _remember(xyz: np.ndarray, table: LaserTable | None) -> None:
+    global _LAST
+    _LAST = (_digest(xyz), table)
+
+
+def _recall(xyz: np.ndarray, ring):
+    last = _LAST
+    if last is None or ring is not None or last[0] != _digest(xyz):
+        return _MISS
+    return last[1]
 
 
 def _rows(t: LaserTable, desc: str) -> Sensor:
@@ -149,6 +180,9 @@ def estimate_table(points: np.ndarray, ring: np.ndarray | None = None) -> LaserT
     preset's (tilted where the mount is) where the cloud's elevations agree with it, else the
     fitted table whatever its share; None where no rings are found."""
     xyz = _check(points)
+    known = _recall(xyz, ring)
+    if known is not _MISS:
+        return known
     look = first_look(xyz)
     if look.preset is not None:
         t = PRESETS[look.preset].lasers

@@ -82,8 +82,10 @@ def nearest_laser_angles(el, off, rxy, z, iterations: int = 2, angles: bool = Tr
     order = np.argsort(-el, kind="stable")  # top first; the identity for a sorted table
     e, o = el[order], off[order]
     n = len(e)
-    cells = _Cells(0.5 * (e[::-1][1:] + e[::-1][:-1]))
-    slopes = cells.slopes()
+    # a lookup grid pays for itself on clouds several times its size
+    grid = min(_Cells.GRID, np.size(z) // 4)
+    cells = _Cells(0.5 * (e[::-1][1:] + e[::-1][:-1]), grid)
+    slopes = cells.slopes(grid)
     offsets = bool(np.any(o))
 
     def place(d):  # the laser (index into e) whose cell holds atan2(d, ρ) in degrees
@@ -117,12 +119,12 @@ class _Cells:
     """The count of ascending ``mids`` below each value, ``searchsorted(mids, a)``. Where the
     mids are distinct, a lookup on a grid of a quarter of their closest gap gives the count of
     mids below a quarter cell under a value's cell, and one comparison with the next mid the
-    rest (NaN goes to the last cell and past every mid, as the search puts it); otherwise a
-    binary search."""
+    rest (NaN goes to the last cell and past every mid, as the search puts it); otherwise (or
+    where the grid would pass ``grid`` cells) a binary search."""
 
     GRID = 1 << 16  # the most grid cells
 
-    def __init__(self, mids: np.ndarray):
+    def __init__(self, mids: np.ndarray, grid: int = GRID):
         self.mids = mids = np.asarray(mids, dtype=np.float64)
         self.lut = None
         m = len(mids)
@@ -134,7 +136,7 @@ class _Cells:
             return
         step = gap / 4.0
         cells = int((hi - lo) / step) + 9
-        if cells > self.GRID:
+        if cells > grid:
             return
         self.lo = lo - 4.0 * step
         self.inv = 1.0 / step
@@ -162,11 +164,11 @@ class _Cells:
             sure = (a - self.ext[j] > slack) & (self.ext[j + 1] - a > slack)
         return j, ~sure
 
-    def slopes(self) -> "_Cells | None":
+    def slopes(self, grid: int = GRID) -> "_Cells | None":
         """The cells of the tangents of these mids (degrees), where all lie within ±80 degrees."""
         if self.lut is None or not np.all(np.abs(self.mids) < 80.0):
             return None
-        t = _Cells(np.tan(np.radians(self.mids)))
+        t = _Cells(np.tan(np.radians(self.mids)), grid)
         return t if t.lut is not None else None
 
 

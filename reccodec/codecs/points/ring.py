@@ -203,27 +203,37 @@ def _fit_given(ring, rxy, x, y, z):
     return ring, el, off, tilt
 
 
-def _within(el, off, tilt, ring, rxy, z, tol, direction):
-    """|_res| <= ``tol`` (radians, one value or one per laser) and rxy > 1e-3 per point, as
-    :func:`_res` decides it, with arctan2 taken only where the bound |atan u − atan v| <= |u − v|
-    leaves the answer open: a point whose slope u = (z − o)/ρ lies within ``tol`` − |tilt| of
-    its laser's tan(el) is within ``tol``. ``direction(idx)`` gives (cos φ, sin φ) of points ``idx``."""
+def _within(el, off, tilt, ring, rxy, z, tol, direction, strict=False, min_rxy=1e-3):
+    """|_res| <= ``tol`` (< with ``strict``; radians, one value or one per laser) and
+    rxy > ``min_rxy`` per point, as :func:`_res` decides it, with arctan2 taken only where the
+    bounds |u − v| / (1 + max(u², v²)) <= |atan u − atan v| <= |u − v| leave the answer open
+    (u = (z − o)/ρ, the point's slope; v = tan(el), its laser's; the tilt moves the residual by
+    |tilt| at most). ``direction(idx)`` gives (cos φ, sin φ) of points ``idx``."""
     d = np.subtract(z, off[ring], dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         u = d / rxy
-    u -= np.tan(el)[ring]
+    v = np.tan(el)
+    u -= v[ring]
     np.abs(u, out=u)
     lim = np.asarray(tol, dtype=np.float64)
-    margin = lim - math.hypot(float(tilt[0]), float(tilt[1])) - 1e-7
-    ok = u <= (margin[ring] if margin.ndim else margin)
-    ok &= rxy > 1e-3
+    t = math.hypot(float(tilt[0]), float(tilt[1]))
+    inner = lim - t - 1e-7
+    ok = u <= (inner[ring] if inner.ndim else inner)
+    ok &= rxy > min_rxy
     rest = np.flatnonzero(~ok)
+    if len(rest):
+        r = ring[rest]
+        with np.errstate(invalid="ignore", over="ignore"):
+            s = d[rest] / rxy[rest]
+            far = u[rest] / (1.0 + np.maximum(s * s, v[r] ** 2)) > (lim[r] if lim.ndim else lim) + t + 1e-7
+        rest = rest[~far]  # surely beyond the tolerance
     if len(rest):
         rr = rxy[rest]
         cs, ss = direction(rest)
         r = ring[rest]
-        res = np.arctan2(d[rest], rr) - el[r] - tilt[0] * cs - tilt[1] * ss
-        ok[rest] = (np.abs(res) <= (lim[r] if lim.ndim else lim)) & (rr > 1e-3)
+        res = np.abs(np.arctan2(d[rest], rr) - el[r] - tilt[0] * cs - tilt[1] * ss)
+        lr = lim[r] if lim.ndim else lim
+        ok[rest] = ((res < lr) if strict else (res <= lr)) & (rr > min_rxy)
     return ok
 
 
@@ -246,10 +256,13 @@ def _assign_nearest(table, rxy, z, cphi, sphi, iterations):
         ring, raw = nearest_laser_angles(np.degrees(el), off, rxy, zc, angles=it == 0)
         if it == iterations:
             break
-        # no tilt yet: the residual is the nearest lasers' own angle less their elevation
-        res = raw - el[ring] if it == 0 else _res(el, off, tilt, ring, rxy, z, cphi, sphi)
         sp = _spacing(el)
-        w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)
+        if it == 0:  # no tilt yet: the residual is the nearest lasers' own angle less their elevation
+            res = raw - el[ring]
+            w = (np.abs(res) < 0.5 * sp[ring]).astype(np.float64) * (rxy > 1.0)
+        else:
+            w = _within(el, off, tilt, ring, rxy, z, 0.5 * sp, lambda i: (cphi[i], sphi[i]), strict=True,
+                        min_rxy=1.0).astype(np.float64)
         if it == 0 and w.sum() > 1000:
             tilt = tilt + _fit_tilt_cs(res, cphi, sphi, w)
             res = res - tilt[0] * cphi - tilt[1] * sphi

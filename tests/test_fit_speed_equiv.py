@@ -1,0 +1,217 @@
+"""The fast paths of the laser fit decide exactly as the plain formulas: the nearest-laser lookup
+(grid and slope cells against a binary search of arctan2 angles), the ring tolerance test
+(slope bound against arctan2), the given-ring fit, and the table estimate a no-table sensor
+leaves for the points codec."""
+
+import numpy as np
+import pytest
+
+from reccodec import sensor
+from reccodec.codecs.points import ring
+from reccodec.sensor import estimate, lasers
+
+
+def _nearest_reference(el, off, rxy, z, iterations=2):
+    """nearest_lasers as a binary search of the angles, every round on every point."""
+    el, off = np.asarray(el, np.float64), np.asarray(off, np.float64)
+    order = np.argsort(-el, kind="stable")
+    e, o = el[order], off[order]
+    asc = e[::-1]
+    mids = 0.5 * (asc[1:] + asc[:-1])
+    n = len(e)
+    with np.errstate(invalid="ignore"):
+        a = np.degrees(np.arctan2(z, rxy))
+        k = n - 1 - np.searchsorted(mids, a)
+        for _ in range(iterations if np.any(o) else 0):
+            a = np.degrees(np.arctan2(z - o[k], rxy))
+            k = n - 1 - np.searchsorted(mids, a)
+        a = np.degrees(np.arctan2(z - o[k], rxy))
+    return order[k], a
+
+
+def _points_on_edges(table, n, rng):
+    """Points whose angles fall on the tables' cell edges, to rounding, and some anywhere."""
+    e = np.sort(np.asarray(table.elevations))
+    mids = 0.5 * (e[1:] + e[:-1])
+    rxy = rng.uniform(0.05, 120.0, n)
+    m = rng.choice(mids, n)
+    z = rxy * np.tan(np.radians(m)) * (1 + rng.normal(size=n) * 1e-15)
+    off = table.offset_array()
+    if np.any(off):
+        z[: n // 2] += rng.choice(off, n // 2)  # edges seen from a laser's origin
+    z[-n // 8:] = rng.normal(size=n // 8) * 5.0
+    rxy[:6] = [0.0, np.nan, 1.0, np.inf, 0.0, 1e-300]
+    z[:6] = [0.0, 1.0, np.nan, 1.0, -1.0, 1.0]
+    return rxy, z
+
+
+@pytest.mark.parametrize("name", sorted(sensor.PRESETS))
+def test_nearest_lasers_match_the_binary_search(name):
+    rng = np.random.default_rng(3)
+    t = sensor.PRESETS[name].lasers
+    rxy, z = _points_on_edges(t, 40000, rng)
+    el, off = np.asarray(t.elevations), t.offset_array()
+    shuffled = rng.permutation(len(el))
+    cases = [(el, off), (el, np.zeros(len(el))), (el[shuffled], rng.normal(size=len(el)) * 0.1),
+             (np.r_[el, el[2]], np.r_[off, 0.0]), (el[:1], off[:1])]
+    on_edge = np.isin(np.degrees(np.arctan2(z, rxy)), 0.5 * (np.sort(el)[1:] + np.sort(el)[:-1]))
+    assert on_edge.sum() > 100  # the draw does test the edges
+    for e, o in cases:
+        for it in (0, 1, 2, 3):
+            k0, a0 = _nearest_reference(e, o, rxy, z, it)
+            k1, a1 = lasers.nearest_lasers(e, o, rxy, z, it)
+            assert np.array_equal(k0, k1)
+            assert np.array_equal(a0, a1, equal_nan=True)
+            k2, r2 = lasers.nearest_laser_angles(e, o, rxy, z, it, angles=False)
+            assert np.array_equal(k0, k2) and r2 is None
+
+
+def test_cells_count_as_searchsorted():
+    rng = np.random.default_rng(1)
+    mids = np.sort(rng.uniform(-30, 10, 63))
+    a = np.concatenate([rng.uniform(-40, 20, 20000), mids, np.nextafter(mids, np.inf), np.nextafter(mids, -np.inf),
+                        [np.nan, np.inf, -np.inf, -1e300, 1e300]])
+    c = lasers._Cells(mids)
+    assert c.lut is not None
+    assert np.array_equal(c.count(a), np.searchsorted(mids, a))
+    j, unsure = c.count(a, 1e-9)
+    assert np.array_equal(j[~unsure], np.searchsorted(mids, a)[~unsure])
+    assert unsure[20000:20000 + len(mids)].all()  # the mids themselves are left to the caller
+
+
+def _within_reference(el, off, tilt, rg, rxy, x, y, z, tol):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c, s = np.where(rxy > 0, x / rxy, 1.0), np.where(rxy > 0, y / rxy, 0.0)
+    res = np.arctan2(z - off[rg], rxy) - el[rg] - tilt[0] * c - tilt[1] * s
+    tol = np.asarray(tol)
+    return (np.abs(res) <= (tol[rg] if tol.ndim else tol)) & (rxy > 1e-3)
+
+
+@pytest.mark.parametrize("tilt", [(0.0, 0.0), (0.004, -0.01), (0.05, 0.03)])
+def test_ring_tolerance_test_matches_arctan2(tilt):
+    rng = np.random.default_rng(7)
+    L, n = 32, 60000
+    el = np.radians(np.linspace(-25, 3, L))
+    off = rng.normal(size=L) * 0.05
+    rg = rng.integers(0, L, n)
+    x, y = rng.normal(size=n) * 20, rng.normal(size=n) * 20
+    x[:3], y[:3] = 0.0, 0.0
+    rxy = np.hypot(x, y)
+    tol = np.full(L, np.radians(0.3))
+    tol[::3] = np.radians(3.0)
+    # residuals spread across the tolerance, many right at it
+    want = rng.choice([-1, 1], n) * tol[rg] * rng.choice([0.2, 1.0, 1.0 + 1e-12, 1.5], n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c, s = np.where(rxy > 0, x / rxy, 1.0), np.where(rxy > 0, y / rxy, 0.0)
+    z = np.tan(el[rg] + tilt[0] * c + tilt[1] * s + want) * rxy + off[rg]
+    t = np.asarray(tilt)
+    ref = _within_reference(el, off, t, rg, rxy, x, y, z, tol)
+    assert 0.2 < ref.mean() < 0.9
+    got = ring._within(el, off, t, rg, rxy, z, tol, lambda i: ring._direction(rxy[i], x[i], y[i]))
+    assert np.array_equal(ref, got)
+    ref3 = _within_reference(el, off, t, rg, rxy, x, y, z, ring.GIVEN_TOL)
+    got3 = ring._within(el, off, t, rg, rxy, z, ring.GIVEN_TOL, lambda i: ring._direction(rxy[i], x[i], y[i]))
+    assert np.array_equal(ref3, got3)
+
+
+def _fit_given_reference(rg_all, rxy, z, cphi, sphi):
+    """The given-ring fit with arctan2 on every point."""
+    L = int(rg_all.max()) + 1
+    sub = slice(None, None, 4) if len(rg_all) >= 4096 else slice(None)
+    rg, rx, zs, cs, ss = rg_all[sub], rxy[sub], z[sub], cphi[sub], sphi[sub]
+    w = (rx > 1.0).astype(np.float64)
+    el, off = ring._refit(rg, L, rx, zs, w)
+    el = np.radians(el)
+    bad = ~np.isfinite(el) | ~(np.abs(off) < 2.0)
+    if bad.any():
+        th = np.arctan2(z, np.maximum(rxy, 1e-9))
+        cnt = np.maximum(np.bincount(rg_all, minlength=L), 1)
+        el = np.where(bad, np.clip(np.bincount(rg_all, weights=th, minlength=L) / cnt, -1.5, 1.5), el)
+        off = np.where(bad, 0.0, off)
+    tilt = np.zeros(2)
+    res = ring._res(el, off, tilt, rg, rx, zs, cs, ss)
+    w = w * (np.abs(res) < ring.GIVEN_TOL)
+    if w.sum() > 250:
+        tilt = ring._fit_tilt_cs(res, cs, ss, w)
+        zc = zs - rx * np.tan(tilt[0] * cs + tilt[1] * ss)
+        e2, o2 = ring._refit(rg, L, rx, zc, w)
+        good = np.isfinite(e2) & (np.abs(o2) < 2.0)
+        el = np.where(good, np.radians(np.where(good, e2, 0.0)), el)
+        off = np.where(good, o2, off)
+        el = np.clip(el, -1.55, 1.55)
+    el = np.radians(np.degrees(el).astype(np.float32).astype(np.float64))
+    off = off.astype(np.float32).astype(np.float64)
+    res = ring._res(el, off, tilt, rg_all, rxy, z, cphi, sphi)
+    ok = (np.abs(res) <= ring.GIVEN_TOL) & (rxy > 1e-3)
+    if ok.mean() < 0.8:
+        return None
+    return np.where(ok, rg_all, -1), el, off, tilt
+
+
+def test_given_ring_fit_matches_reference_on_a_scan():
+    from pathlib import Path
+
+    scans = sorted((Path(__file__).resolve().parents[1] / "fixtures").glob("kitti00_*.bin"))
+    if not scans:
+        pytest.skip("no KITTI fixture scans")
+    pts = np.fromfile(scans[0], np.float32).reshape(-1, 4)[:, :3].copy()
+    pts[::97, 2] += 3.0  # strays off their rings
+    for p in (pts, pts.astype(np.float64)):
+        from reccodec.codecs.points import path
+
+        phi = path.azimuth(np.ascontiguousarray(p))
+        given = ring.firing_rings(p, phi=phi)
+        assert given is not None
+        q = p.astype(np.float64)
+        x, y, z = q[:, 0], q[:, 1], q[:, 2]
+        rxy = np.sqrt(x * x + y * y)
+        cphi, sphi = ring._direction(rxy, x, y)
+        ref = _fit_given_reference(given.copy(), rxy, z, cphi, sphi)
+        r, tab, tilt = ring.assign(p, None, phi=phi)
+        assert ref is not None
+        assert np.array_equal(ref[0], r)
+        assert np.array_equal(np.degrees(ref[1]).astype(np.float32).astype(np.float64), np.asarray(tab.elevations))
+        assert np.array_equal(ref[2], np.asarray(tab.offsets))
+        assert np.array_equal(ref[3], tilt)
+        assert 0 < np.count_nonzero(r < 0) < len(r) // 50
+
+
+def _rings_cloud(lasers, spacing, noise, n=60000, seed=11):
+    """An unordered cloud of ``lasers`` rings ``spacing`` degrees apart, elevations blurred by ``noise``."""
+    rng = np.random.default_rng(seed)
+    el = np.radians(rng.choice(10.0 - spacing * np.arange(lasers), n) + rng.normal(size=n) * noise)
+    r = rng.uniform(3.0, 60.0, n)
+    az = rng.uniform(-np.pi, np.pi, n)
+    return np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1).astype(np.float32)
+
+
+@pytest.mark.parametrize("lasers,spacing,noise,min_share", [(120, 0.3, 0.05, 0.95), (60, 0.5, 0.12, None)])
+def test_no_table_sensor_leaves_the_table_estimate_table_fits(monkeypatch, lasers, spacing, noise, min_share):
+    if min_share is not None:
+        monkeypatch.setattr(estimate, "MIN_SHARE", min_share)  # a fitted table too weak for rows
+    pts = _rings_cloud(lasers, spacing, noise)
+    monkeypatch.setattr(estimate, "_LAST", None)
+    s = sensor.estimate_sensor(pts)
+    assert not s.laser_rows
+    kept = estimate._recall(pts, None)
+    assert kept is not estimate._MISS
+    assert sensor.estimate_table(pts) == kept
+    monkeypatch.setattr(estimate, "_LAST", None)
+    fresh = sensor.estimate_table(pts)  # fitted anew
+    assert fresh == kept
+    assert (fresh is None) == (min_share is None)
+
+
+def test_table_estimate_is_kept_for_its_cloud_only(monkeypatch):
+    pts = _rings_cloud(13, 3.0, 0.01, n=5000)
+    monkeypatch.setattr(estimate, "_LAST", None)
+    t = sensor.PRESETS["vlp16"].lasers
+    estimate._remember(pts, t)
+    assert estimate._recall(pts, None) == t
+    assert sensor.estimate_table(pts) is t
+    moved = pts.copy()
+    moved[0, 2] += 1.0
+    assert estimate._recall(moved, None) is estimate._MISS
+    assert estimate._recall(pts.astype(np.float64), None) is estimate._MISS
+    assert estimate._recall(pts, np.zeros(len(pts), np.int64)) is estimate._MISS
+    assert sensor.estimate_table(moved) != t  # fitted on its own: 13 rings, not the VLP-16's 16
