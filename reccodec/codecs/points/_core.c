@@ -38,24 +38,25 @@ static inline int lg(int64_t v) { /* floor(log2(1 + |v|)) */
 }
 static inline int imin(int a, int b) { return a < b ? a : b; }
 static inline int64_t i64abs(int64_t v) { return v < 0 ? -v : v; }
+#define CORE_INLINE static inline __attribute__((always_inline))
 
 
 /* ------------------------------------------------------------------ encoder */
-static inline void ebit(Enc *e, Bit *b, int bit) {
+CORE_INLINE void ebit(Enc *e, Bit *b, int bit) {
     uint32_t bound = (e->range >> 16) * prob(b);
     if (!bit) e->range = bound;
     else { e->low += bound; e->range -= bound; }
     adapt(b, bit);
     while (e->range < TOP) { e->range <<= 8; shift_low(e); }
 }
-static inline void edirect(Enc *e, uint64_t v, int n) {
+CORE_INLINE void edirect(Enc *e, uint64_t v, int n) {
     for (int k = n - 1; k >= 0; k--) {
         e->range >>= 1;
         if ((v >> k) & 1) e->low += e->range;
         while (e->range < TOP) { e->range <<= 8; shift_low(e); }
     }
 }
-static void euint(Enc *e, Model *m, uint64_t v) { /* v < 2^41 - 1 */
+CORE_INLINE void euint(Enc *e, Model *m, uint64_t v) { /* v < 2^41 - 1 */
     uint64_t w = v + 1;
     int n = 63 - __builtin_clzll(w);
     for (int k = 0; k < n; k++) ebit(e, &m->exp[k], 1);
@@ -69,7 +70,7 @@ static void euint(Enc *e, Model *m, uint64_t v) { /* v < 2^41 - 1 */
         }
     }
 }
-static void esint(Enc *e, Model *m, int64_t v) {
+CORE_INLINE void esint(Enc *e, Model *m, int64_t v) {
     ebit(e, &m->zero, v != 0);
     if (!v) return;
     ebit(e, &m->sign, v < 0);
@@ -77,7 +78,7 @@ static void esint(Enc *e, Model *m, int64_t v) {
 }
 
 /* ------------------------------------------------------------------ decoder */
-static inline int dbit(Dec *d, Bit *b) {
+CORE_INLINE int dbit(Dec *d, Bit *b) {
     uint32_t bound = (d->range >> 16) * prob(b);
     int bit;
     if (d->code < bound) { d->range = bound; bit = 0; }
@@ -86,7 +87,7 @@ static inline int dbit(Dec *d, Bit *b) {
     while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
     return bit;
 }
-static inline uint64_t ddirect(Dec *d, int n) {
+CORE_INLINE uint64_t ddirect(Dec *d, int n) {
     uint64_t v = 0;
     for (int k = 0; k < n; k++) {
         d->range >>= 1;
@@ -97,7 +98,7 @@ static inline uint64_t ddirect(Dec *d, int n) {
     }
     return v;
 }
-static int duint(Dec *d, Model *m, uint64_t *out) {
+CORE_INLINE int duint(Dec *d, Model *m, uint64_t *out) {
     int n = 0;
     while (dbit(d, &m->exp[n])) { if (++n >= NEXP) return -1; }
     uint64_t w = 1;
@@ -112,7 +113,7 @@ static int duint(Dec *d, Model *m, uint64_t *out) {
     *out = w - 1;
     return 0;
 }
-static int dsint(Dec *d, Model *m, int64_t *out) {
+CORE_INLINE int dsint(Dec *d, Model *m, int64_t *out) {
     if (!dbit(d, &m->zero)) { *out = 0; return 0; }
     int neg = dbit(d, &m->sign);
     uint64_t u;
@@ -158,7 +159,7 @@ static inline int o_ctx(int64_t eR, int reset, int64_t R, int64_t prev) {
 
 /* *v = pred + e with e signed under model m: encoding reads *v, decoding writes it and requires
  * lo <= *v < hi. Returns 0, or -1 for a malformed stream. */
-static inline int code_value(Enc *enc, Dec *dec, Model *m, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
+CORE_INLINE int code_value(Enc *enc, Dec *dec, Model *m, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
     if (enc) { *e = *v - pred; esint(enc, m, *e); return 0; }
     if (dsint(dec, m, e)) return -1;
     *v = pred + *e;
@@ -175,7 +176,7 @@ static inline int64_t nearest(const int64_t *c, int64_t hi, int64_t *j, int64_t 
 /* Intensity of ring points, after the geometry: per ring, the points at ring-local index
  * t = 0 mod 8 as steps along the ring, then levels h = 4, 2, 1: t = h mod 2h from the mean of the
  * neighbours at t - h and t + h (t - h alone past the ring's end). */
-static int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const int64_t *counts, int64_t *K, const uint8_t *g) {
+CORE_INLINE int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const int64_t *counts, int64_t *K, const uint8_t *g) {
     int64_t start = 0;
     for (int64_t a = 0; a < L; a++) {
         int64_t n = counts[a], prev = 0, pd = 0;
@@ -198,10 +199,15 @@ static int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const int64_t
 
 #include "_rans_cm.h"
 
-/* One routine for both directions: enc != NULL encodes the given arrays, else decodes into them.
- * lv 5, or 6-9 for intensity_cm. */
-static int64_t run(int lv, Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset,
-                   int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest) {
+/* One routine for both directions: is_enc encodes the given arrays with e, else decodes into them
+ * with d (each coder copied to a local, kept in registers, and back). lv 5, or 6-9 for intensity_cm. */
+CORE_INLINE int64_t run_of(int lv, int is_enc, Enc *e, Dec *d, int64_t L, const int64_t *counts, int64_t dtyp,
+                           int64_t treset, int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest,
+                           int64_t *Krest) {
+    Enc el; Dec dl;
+    if (is_enc) el = *e; else dl = *d;
+    Enc *enc = is_enc ? &el : NULL;
+    Dec *dec = is_enc ? NULL : &dl;
     Models M;
     if (alloc_models(&M)) return -2;
     int64_t nr = 0;
@@ -217,7 +223,7 @@ static int64_t run(int lv, Enc *enc, Dec *dec, int64_t L, const int64_t *counts,
             int t = (int)(i - start);
             int64_t dc, eR, eX, eY;
             Model *md = &M.dc[dc_ctx(t, pdc, dtyp, treset)];
-            if (enc) { dc = t ? c[i] - c[i - 1] : c[i]; euint(enc, md, (uint64_t)dc); }
+            if (is_enc) { dc = t ? c[i] - c[i - 1] : c[i]; euint(enc, md, (uint64_t)dc); }
             else {
                 uint64_t u;
                 if (duint(dec, md, &u)) { rc = -1; break; }
@@ -240,7 +246,11 @@ static int64_t run(int lv, Enc *enc, Dec *dec, int64_t L, const int64_t *counts,
         if (n) { pstart = start; pend = end; }
         start = end;
     }
-    if (!rc && K) rc = lv >= 6 ? intensity_cm(enc, dec, lv, L, counts, K, gcls, R, c) : intensity(enc, dec, &M, L, counts, K, gcls);
+    if (!rc && K && lv >= 6) {
+        if (is_enc) *e = el; else *d = dl;
+        rc = intensity_cm(is_enc ? e : NULL, is_enc ? NULL : d, lv, L, counts, K, gcls, R, c);
+        if (is_enc) el = *e; else dl = *d;
+    } else if (!rc && K) rc = intensity(enc, dec, &M, L, counts, K, gcls);
     free(gcls);
     if (!rc && Krest) {
         int64_t prev = 0, pd = 0;
@@ -251,7 +261,13 @@ static int64_t run(int lv, Enc *enc, Dec *dec, int64_t L, const int64_t *counts,
         }
     }
     free(M.dc);
+    if (is_enc) *e = el; else *d = dl;
     return rc;
+}
+static int64_t run(int lv, Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset,
+                   int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest) {
+    if (enc) return run_of(lv, 1, enc, NULL, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
+    return run_of(lv, 0, NULL, dec, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
 }
 
 #include "_rans.h"

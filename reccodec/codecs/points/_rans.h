@@ -77,7 +77,7 @@ static inline uint64_t rs_get_bits(RS *r, int nb) { /* nb <= 33 */
 
 /* encoding records the symbol and writes the raw bits; decoding writes u of context ctx to *u */
 #define RS_INLINE static inline __attribute__((always_inline))
-RS_INLINE void rs_code(RS *r, int enc, int ctx, uint64_t *u) {
+RS_INLINE void rs_code(RS *r, int enc, int ctx, uint64_t *u, int bl) { /* bl: without branches */
     if (enc) {
         uint64_t v = *u;
         int t = (int)v;
@@ -97,22 +97,34 @@ RS_INLINE void rs_code(RS *r, int enc, int ctx, uint64_t *u) {
     int s = (int)(te >> 25);
     x = (te & 0x1FFF) * (x >> RS_BITS) + ((te >> 13) & 0xFFF); /* >= 2^11: at most two bytes to read */
     if (__builtin_expect(r->pos + 2 <= r->end, 1)) {
-        if (x < RS_L) { x = (x << 8) | r->in[r->pos++]; if (x < RS_L) x = (x << 8) | r->in[r->pos++]; }
+        if (bl) {
+            int n = (x < RS_L) + (x < (RS_L >> 8));
+            uint64_t w = ((uint64_t)x << 16) | (uint32_t)r->in[r->pos] << 8 | r->in[r->pos + 1];
+            x = (uint32_t)(w >> (16 - 8 * n));
+            r->pos += n;
+        } else if (x < RS_L) { x = (x << 8) | r->in[r->pos++]; if (x < RS_L) x = (x << 8) | r->in[r->pos++]; }
     } else {
         while (x < RS_L) { x = (x << 8) | (r->pos < r->end ? r->in[r->pos] : 0); r->pos++; }
     }
     /* this state codes again four values on, mostly under the same context: fetch its entry early */
     __builtin_prefetch(&r->tab[ctx][x & (RS_M - 1)]);
     r->x0 = r->x1; r->x1 = r->x2; r->x2 = r->x3; r->x3 = x;
+    if (bl) { /* u = s below 16, else (2 + m) << nb | nb raw bits, with masks */
+        uint32_t big = -(uint32_t)(s >= 16);
+        int nb = (int)((uint32_t)(((s - 16) >> 1) + 3) & big);
+        uint64_t v = ((uint64_t)(2 | (s & 1)) << nb) | rs_get_bits(r, nb);
+        *u = (uint64_t)s ^ ((v ^ (uint64_t)s) & (uint64_t)(int64_t)(int32_t)big);
+        return;
+    }
     int big = s >= 16, nb = big ? ((s - 16) >> 1) + 3 : 0;
     uint64_t raw = rs_get_bits(r, nb);
     *u = big ? ((uint64_t)(2 | (s & 1)) << nb) | raw : (uint64_t)s;
 }
 
-RS_INLINE int rs_value(RS *r, int enc, int ctx, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
+RS_INLINE int rs_value(RS *r, int enc, int ctx, int64_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e, int bl) {
     uint64_t u;
-    if (enc) { *e = *v - pred; u = rs_zz(*e); rs_code(r, 1, ctx, &u); return 0; }
-    rs_code(r, 0, ctx, &u);
+    if (enc) { *e = *v - pred; u = rs_zz(*e); rs_code(r, 1, ctx, &u, bl); return 0; }
+    rs_code(r, 0, ctx, &u, bl);
     *e = rs_unzz(u);
     *v = pred + *e;
     return *v >= lo && *v < hi ? 0 : -1;
@@ -161,7 +173,7 @@ RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *co
             int t = (int)(i - start);
             int64_t dc, eR, eX, eY;
             uint64_t u = t ? (uint64_t)(c[i] - c[i - 1]) : (uint64_t)c[i];
-            rs_code(r, enc, o[0] + (lv == 1 ? t != 0 : dc_ctx(t, pdc, dtyp, treset)), &u);
+            rs_code(r, enc, o[0] + (lv == 1 ? t != 0 : dc_ctx(t, pdc, dtyp, treset)), &u, 0);
             if (!enc) {
                 if (u >= (uint64_t)LIM31) return -1;
                 c[i] = t ? c[i - 1] + (int64_t)u : (int64_t)u;
@@ -173,10 +185,10 @@ RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *co
             int64_t B = hasref && (lv >= 3 || reset) ? R[nearest(c, pend, &j, c[i])] : 0;
             if (t == 0) Bp = B;
             int64_t pred = reset ? B : R[i - 1];
-            if (rs_value(r, enc, o[1] + rs_r_ctx(lv, hasref, B, Bp, reset, dc, dtyp, peR), &R[i], pred, 0, LIM31, &eR)) return -1;
+            if (rs_value(r, enc, o[1] + rs_r_ctx(lv, hasref, B, Bp, reset, dc, dtyp, peR), &R[i], pred, 0, LIM31, &eR, 0)) return -1;
             int64_t px = reset ? 0 : X[i - 1], py = reset ? 0 : Y[i - 1];
-            if (rs_value(r, enc, o[2] + rs_o_ctx(lv, eR, reset, peX), &X[i], px, 1 - LIM31, LIM31, &eX)) return -1;
-            if (rs_value(r, enc, o[3] + rs_o_ctx(lv, eR, reset, eX), &Y[i], py, 1 - LIM31, LIM31, &eY)) return -1;
+            if (rs_value(r, enc, o[2] + rs_o_ctx(lv, eR, reset, peX), &X[i], px, 1 - LIM31, LIM31, &eX, 0)) return -1;
+            if (rs_value(r, enc, o[3] + rs_o_ctx(lv, eR, reset, eX), &Y[i], py, 1 - LIM31, LIM31, &eY, 0)) return -1;
             if (lv >= 3 && gcls) gcls[i] = (uint8_t)(imin(lg(eR), 3) + 4 * reset);
             pdc = t ? dc : dtyp; Bp = B; peR = eR; peX = eX;
         }
@@ -189,13 +201,13 @@ RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *co
             int64_t n = counts[a], prev = 0, pd = 0, e;
             for (int64_t t = 0; t < n; t += 8) {
                 int64_t i = start + t;
-                if (rs_value(r, enc, o[4] + rs_kb_ctx(lv, lv >= 3 ? gcls[i] : 0, pd), &K[i], prev, 0, LIM33, &e)) return -1;
+                if (rs_value(r, enc, o[4] + rs_kb_ctx(lv, lv >= 3 ? gcls[i] : 0, pd), &K[i], prev, 0, LIM33, &e, 1)) return -1;
                 prev = K[i]; pd = e;
             }
             for (int h = 4, hl = 0; h >= 1; h >>= 1, hl++) {
                 for (int64_t t = h; t < n; t += 2 * h) {
                     int64_t i = start + t, ka = K[i - h], kb = t + h < n ? K[i + h] : ka, pk = (ka + kb) >> 1;
-                    if (rs_value(r, enc, o[5] + rs_kl_ctx(lv, hl, lv >= 3 ? gcls[i] : 0, ka, kb, pk), &K[i], pk, 0, LIM33, &e)) return -1;
+                    if (rs_value(r, enc, o[5] + rs_kl_ctx(lv, hl, lv >= 3 ? gcls[i] : 0, ka, kb, pk), &K[i], pk, 0, LIM33, &e, 1)) return -1;
                 }
             }
             start += n;
@@ -204,7 +216,7 @@ RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *co
     if (Krest) {
         int64_t prev = 0, pd = 0, e;
         for (int64_t i = 0; i < nrest; i++) {
-            if (rs_value(r, enc, o[6] + (lv == 1 ? 0 : imin(lg(pd), 1)), &Krest[i], prev, 0, LIM33, &e)) return -1;
+            if (rs_value(r, enc, o[6] + (lv == 1 ? 0 : imin(lg(pd), 1)), &Krest[i], prev, 0, LIM33, &e, 1)) return -1;
             prev = Krest[i]; pd = e;
         }
     }

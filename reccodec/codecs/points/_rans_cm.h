@@ -24,7 +24,7 @@
 
 typedef struct { uint16_t p; uint8_t n; } CmSlot; /* probability of a 1 in 1/65536, visits */
 
-static int16_t cm_stretch_t[4096]; /* filled once when the library loads */
+static int16_t cm_stretch_t[4096], cm_squash_t[4095]; /* filled once when the library loads (squash of d at d + 2047) */
 static int cm_squash(int d) { /* 12-bit probability of ln odds d / 256 */
     static const int t[33] = {1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047,
                               2549, 2994, 3348, 3607, 3785, 3901, 3975, 4022, 4050, 4068, 4079, 4085, 4089, 4092, 4093, 4094};
@@ -41,6 +41,7 @@ __attribute__((constructor)) static void cm_init(void) {
         pi = v + 1;
     }
     for (int i = pi; i < 4096; i++) cm_stretch_t[i] = 2047;
+    for (int x = -2047; x <= 2047; x++) cm_squash_t[x + 2047] = (int16_t)cm_squash(x);
 }
 static inline int64_t cm_asr(int64_t v, int s) { return v >= 0 ? v >> s : -((-v - 1) >> s) - 1; } /* floor(v / 2^s) */
 
@@ -51,13 +52,15 @@ static const int cm_nm[10] = {0, 0, 0, 0, 0, 0, 3, 4, 6, 10};
 #define CM_SH 16
 
 typedef struct {
-    Enc *e; Dec *d; int nm;
+    int nm;
     CmSlot *slot[CM_NM]; int nctx[CM_NM];
     int32_t w[CM_NSETS][CM_NM];
     uint16_t rt[256];
     int ctx[CM_NM], hl, ws; /* contexts of the value being coded, its mixer weight set */
+    CmSlot *row[CM_NM]; /* each model's slots of its context */
 } Cm;
 
+#define CM_INLINE static inline __attribute__((always_inline))
 static int cm_alloc(Cm *m, int lv) {
     static const int nctx[CM_NM] = {6 * 8 * 4 * 4, 4 * 24 * 4, 4 * 24 * 24, 4 * 9 * 24, 4 * 9 * 13 * 3, 4 * 24 * 24,
                                     128 * 4 * 3, 4 * 8 * 6 * 3, 4 * 9 * 2 * 2 * 16, 128 * 24};
@@ -75,34 +78,33 @@ static int cm_alloc(Cm *m, int lv) {
 }
 static void cm_free(Cm *m) { for (int i = 0; i < CM_NM; i++) free(m->slot[i]); }
 
-/* One binary decision at node (kind: 0 zero, 1 sign, 2.. exponent, 9 mantissa); encoding codes bit. */
-static inline int cm_bit(Cm *m, int node, int kind, int bit) {
+/* One binary decision at node (kind: 0 zero, 1 sign, 2.. exponent, 9 mantissa) with nm models (a
+ * constant in each copy); encoding (e set) codes bit, decoding (d set) returns it. */
+CM_INLINE int cm_bit(Cm *m, const int nm, Enc *e, Dec *d, int node, int kind, int bit) {
     CmSlot *s[CM_NM];
     int st[CM_NM];
     int32_t *w = m->w[kind * 16 + m->ws];
     int64_t dot = 0;
-    for (int i = 0; i < m->nm; i++) {
-        s[i] = &m->slot[i][(int64_t)m->ctx[i] * CM_NODES + node];
+    for (int i = 0; i < nm; i++) {
+        s[i] = m->row[i] + node;
         st[i] = cm_stretch_t[s[i]->p >> 4];
         dot += (int64_t)w[i] * st[i];
     }
     int64_t dd = cm_asr(dot, 16);
-    int p1 = cm_squash((int)(dd > 2047 ? 2047 : (dd < -2047 ? -2047 : dd)));
+    int p1 = cm_squash_t[(dd > 2047 ? 2047 : (dd < -2047 ? -2047 : dd)) + 2047];
     uint32_t p0 = (uint32_t)(4096 - p1) << 4;
-    if (m->e) {
-        Enc *e = m->e;
+    if (e) {
         uint32_t bound = (e->range >> 16) * p0;
         if (!bit) e->range = bound; else { e->low += bound; e->range -= bound; }
         while (e->range < TOP) { e->range <<= 8; shift_low(e); }
     } else {
-        Dec *d = m->d;
         uint32_t bound = (d->range >> 16) * p0;
         if (d->code < bound) { d->range = bound; bit = 0; }
         else { d->code -= bound; d->range -= bound; bit = 1; }
         while (d->range < TOP) { d->range <<= 8; d->code = (d->code << 8) | get_byte(d); }
     }
     int64_t err = (int64_t)((bit << 12) - p1) * CM_LR;
-    for (int i = 0; i < m->nm; i++) {
+    for (int i = 0; i < nm; i++) {
         int64_t nw = w[i] + cm_asr(st[i] * err, CM_SH);
         w[i] = (int32_t)(nw > (1 << 22) ? (1 << 22) : (nw < -(1 << 22) ? -(1 << 22) : nw));
         CmSlot *q = s[i];
@@ -115,29 +117,28 @@ static inline int cm_bit(Cm *m, int node, int kind, int bit) {
 }
 
 /* the signed residual e (encoding) or the decoded one; 0, or -1 for a malformed stream */
-static int cm_sint(Cm *m, int64_t *ev) {
-    int enc = m->e != NULL;
+CM_INLINE int cm_sint(Cm *m, const int nm, Enc *enc, Dec *dec, int64_t *ev) {
     int64_t e = enc ? *ev : 0;
-    if (!cm_bit(m, 0, 0, e != 0)) { *ev = 0; return 0; }
-    int neg = cm_bit(m, 1, 1, e < 0);
+    if (!cm_bit(m, nm, enc, dec, 0, 0, e != 0)) { *ev = 0; return 0; }
+    int neg = cm_bit(m, nm, enc, dec, 1, 1, e < 0);
     uint64_t w = enc ? (uint64_t)i64abs(e) : 0; /* |e| >= 1 is w, leading one at n */
     int n = enc ? 63 - __builtin_clzll(w) : 0;
     if (enc) {
-        for (int k = 0; k < n; k++) cm_bit(m, 2 + imin(k, CM_NEXP - 1), 2 + imin(k, 6), 1);
-        cm_bit(m, 2 + imin(n, CM_NEXP - 1), 2 + imin(n, 6), 0);
+        for (int k = 0; k < n; k++) cm_bit(m, nm, enc, dec, 2 + imin(k, CM_NEXP - 1), 2 + imin(k, 6), 1);
+        cm_bit(m, nm, enc, dec, 2 + imin(n, CM_NEXP - 1), 2 + imin(n, 6), 0);
     } else {
-        while (cm_bit(m, 2 + imin(n, CM_NEXP - 1), 2 + imin(n, 6), 0)) if (++n >= NEXP) return -1;
+        while (cm_bit(m, nm, enc, dec, 2 + imin(n, CM_NEXP - 1), 2 + imin(n, 6), 0)) if (++n >= NEXP) return -1;
     }
     uint64_t v = 1;
-    int nm = n <= CM_NMANT ? imin(n, CM_MB) : 0, base = 2 + CM_NEXP + (n - 1) * CM_TREE;
-    for (int k = 0; k < nm; k++) {
+    int mb = n <= CM_NMANT ? imin(n, CM_MB) : 0, base = 2 + CM_NEXP + (n - 1) * CM_TREE;
+    for (int k = 0; k < mb; k++) {
         int b = enc ? (int)((w >> (n - 1 - k)) & 1) : 0;
-        b = cm_bit(m, base + (int)v - 1, 9, b);
+        b = cm_bit(m, nm, enc, dec, base + (int)v - 1, 9, b);
         v = (v << 1) | (uint64_t)b;
     }
-    if (n > nm) {
-        if (enc) edirect(m->e, w, n - nm);
-        else v = (v << (n - nm)) | ddirect(m->d, n - nm);
+    if (n > mb) {
+        if (enc) edirect(enc, w, n - mb);
+        else v = (v << (n - mb)) | ddirect(dec, n - mb);
     }
     if (!enc) *ev = neg ? -(int64_t)v : (int64_t)v;
     return 0;
@@ -150,14 +151,17 @@ static inline int cm_kq(int64_t k) { /* fine intensity bucket, 0..23 */
 }
 
 /* Intensity of ring points (levels 6-9), after the geometry, in level 5's order. */
-static int64_t intensity_cm(Enc *enc, Dec *dec, int lv, int64_t L, const int64_t *counts, int64_t *K, const uint8_t *g,
-                            const int64_t *R, const int64_t *c) {
+CM_INLINE int64_t intensity_cm_of(const int nm, int is_enc, Enc *enc0, Dec *dec0, int lv, int64_t L, const int64_t *counts,
+                                  int64_t *K, const uint8_t *g, const int64_t *R, const int64_t *c) {
     Cm m;
+    Enc el; Dec dl; /* the coder in registers */
+    if (is_enc) el = *enc0; else dl = *dec0;
+    Enc *enc = is_enc ? &el : NULL;
+    Dec *dec = is_enc ? NULL : &dl;
     int64_t nr = 0;
     for (int64_t a = 0; a < L; a++) nr += counts[a];
-    uint8_t *el = (uint8_t *)calloc((size_t)(nr + 1), 1); /* lg of each point's residual */
-    if (!el || cm_alloc(&m, lv)) { free(el); cm_free(&m); return -2; }
-    m.e = enc; m.d = dec;
+    uint8_t *elg = (uint8_t *)calloc((size_t)(nr + 1), 1); /* lg of each point's residual */
+    if (!elg || cm_alloc(&m, lv)) { free(elg); cm_free(&m); return -2; }
     int64_t start = 0, pstart = -1, pend = -1, rc = 0;
     for (int64_t a = 0; a < L && !rc; a++) {
         int64_t n = counts[a], prev = 0;
@@ -180,7 +184,7 @@ static int64_t intensity_cm(Enc *enc, Dec *dec, int lv, int64_t L, const int64_t
                 int sp = pe < 0 ? 4 - imin(lg(pe), 4) : 4 + imin(lg(pe), 4);
                 m.hl = hl;
                 m.ws = hl * 4 + imin(act, 3);
-                int na = hl == 3 ? (t ? el[i - 8] : 0) : el[i - h], nb = hl == 3 ? na : (t + h < n ? el[i + h] : na);
+                int na = hl == 3 ? (t ? elg[i - 8] : 0) : elg[i - h], nb = hl == 3 ? na : (t + h < n ? elg[i + h] : na);
                 m.ctx[0] = ((act * 8 + imin(lg(pk), 7)) * 4 + hl) * 4 + (gi >> 2) * 2 + ((gi & 3) != 0);
                 m.ctx[1] = (hl * 24 + kq) * 4 + imin(act, 3);
                 m.ctx[2] = (hl * 24 + cm_kq(t >= step ? K[i - step] : pk)) * 24 + kq;
@@ -191,18 +195,34 @@ static int64_t intensity_cm(Enc *enc, Dec *dec, int lv, int64_t L, const int64_t
                 m.ctx[7] = ((hl * 8 + cm_clampi(lg(R[i]) - 6, 0, 7)) * 6 + imin(lg(dn), 5)) * 3 + edge;
                 m.ctx[8] = (((hl * 9 + (du < 0 ? 4 - imin(lg(du), 4) : 4 + imin(lg(du), 4))) * 2 + (dup < 8)) * 2 + ((gi & 3) != 0)) * 16 + imin(cm_kq(up), 15);
                 m.ctx[9] = ring * 24 + kq;
+                for (int q = 0; q < nm; q++) { /* each model's slots of this value, fetched while the first is coded */
+                    m.row[q] = m.slot[q] + (int64_t)m.ctx[q] * CM_NODES;
+                    __builtin_prefetch(m.row[q]);
+                    __builtin_prefetch(m.row[q] + 16);
+                }
                 int64_t e = K[i] - pk;
-                if (cm_sint(&m, &e)) { rc = -1; break; }
+                if (cm_sint(&m, nm, enc, dec, &e)) { rc = -1; break; }
                 if (!enc) { K[i] = pk + e; if (K[i] < 0 || K[i] >= LIM33) { rc = -1; break; } }
                 if (hl == 3) prev = K[i];
                 pe = e;
-                el[i] = (uint8_t)imin(lg(e), 6);
+                elg[i] = (uint8_t)imin(lg(e), 6);
             }
         }
         if (n) { pstart = start; pend = start + n; }
         start += n;
     }
     cm_free(&m);
-    free(el);
+    free(elg);
+    if (is_enc) *enc0 = el; else *dec0 = dl;
     return rc;
+}
+
+/* intensity_cm_of specialised per direction and number of models */
+static int64_t intensity_cm(Enc *enc, Dec *dec, int lv, int64_t L, const int64_t *counts, int64_t *K, const uint8_t *g,
+                            const int64_t *R, const int64_t *c) {
+#define CM_CASE(n) if (cm_nm[lv] == n) return enc ? intensity_cm_of(n, 1, enc, NULL, lv, L, counts, K, g, R, c) \
+                                            : intensity_cm_of(n, 0, NULL, dec, lv, L, counts, K, g, R, c)
+    CM_CASE(3); CM_CASE(4); CM_CASE(6); CM_CASE(10);
+#undef CM_CASE
+    return -1;
 }

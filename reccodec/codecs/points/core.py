@@ -107,12 +107,13 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
         if not python:
             warn_if_slow()
         return _py_level(level).run(True, counts, dtyp, treset, c, R, X, Y, K, Krest)
-    nv = len(c) * (5 if K is not None else 4) + (0 if Krest is None else len(Krest))
+    nrest = 0 if Krest is None else len(Krest)
+    nv = len(c) * (5 if K is not None else 4) + nrest
+    args = (level, len(counts), counts.ctypes.data, int(dtyp), int(treset), c.ctypes.data, R.ctypes.data,
+            X.ctypes.data, Y.ctypes.data, _ptr(K), nrest, _ptr(Krest))
     for cap in (2 * nv + 65536, 100 * nv + 65536):
         out = np.empty(cap, np.uint8)
-        n = _LIB.rpt_encode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R),
-                                  _ptr(X), _ptr(Y), _ptr(K), 0 if Krest is None else len(Krest), _ptr(Krest),
-                                  _ptr(out), cap)
+        n = _LIB.rpt_encode_level(*args, out.ctypes.data, cap)
         if n >= 0:
             return out[:n].tobytes()
         if n == -5:
@@ -128,24 +129,36 @@ def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, 
     level = check_level(level)
     counts = _i64(counts)
     nr = int(counts.sum())
-    c, R, X, Y = (np.zeros(nr, np.int64) for _ in range(4))
-    K = np.zeros(nr, np.int64) if has_k else None
-    Kr = np.zeros(nrest, np.int64) if has_k else None
     if _LIB is None or python:
         if not python:
             warn_if_slow()
+        c, R, X, Y = (np.zeros(nr, np.int64) for _ in range(4))
+        K = np.zeros(nr, np.int64) if has_k else None
+        Kr = np.zeros(nrest, np.int64) if has_k else None
         _py_level(level).run(False, counts, dtyp, treset, c, R, X, Y, K, Kr, buf)
+        return c, R, X, Y, K, Kr
+    # one block for every output (a decoded stream writes each value, a failed one is not returned)
+    nk, nkr = (nr, nrest) if has_k else (0, 0)
+    out = np.empty(4 * nr + nk + nkr, np.int64)
+    p = out.ctypes.data
+    if isinstance(buf, bytes) and buf:
+        src = buf
     else:
         src = np.frombuffer(buf, np.uint8) if len(buf) else np.zeros(1, np.uint8)
-        n = _LIB.rpt_decode_level(level, len(counts), _ptr(counts), int(dtyp), int(treset), _ptr(c), _ptr(R),
-                                  _ptr(X), _ptr(Y), _ptr(K), nrest if has_k else 0, _ptr(Kr), _ptr(src), len(buf))
-        if n == -2:
-            raise MemoryError("points coder")
-        if n < 0:
-            raise CoreError("malformed ring stream")
-        if n != len(buf):
-            raise CoreError("ring stream length does not match")
-    return c, R, X, Y, K, Kr
+        src = src.ctypes.data
+    n = _LIB.rpt_decode_level(level, len(counts), counts.ctypes.data, int(dtyp), int(treset), p, p + 8 * nr,
+                              p + 16 * nr, p + 24 * nr, p + 32 * nr if has_k else None, nkr,
+                              p + 8 * (4 * nr + nk) if has_k else None, src, len(buf))
+    if n == -2:
+        raise MemoryError("points coder")
+    if n < 0:
+        raise CoreError("malformed ring stream")
+    if n != len(buf):
+        raise CoreError("ring stream length does not match")
+    c, R, X, Y = out[:nr], out[nr:2 * nr], out[2 * nr:3 * nr], out[3 * nr:4 * nr]
+    if not has_k:
+        return c, R, X, Y, None, None
+    return c, R, X, Y, out[4 * nr:5 * nr], out[5 * nr:]
 
 
 # --------------------------------------------------------------------------- reference
