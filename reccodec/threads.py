@@ -44,18 +44,19 @@ def limit_process_threads(n: int = 1, torch_n: int | None = None, load_torch: bo
         sys.modules["torch"].set_num_threads(int(n if torch_n is None else torch_n))
 
 
-_BLAS = None
+_BLAS: list = [None, -1]  # the controller, and the module count when it scanned
 
 
 def _controller():
-    """The process's threadpoolctl controller: the library scan runs once per process
-    (threadpoolctl's ``threadpool_limits`` repeats it, ~1 ms a call)."""
-    global _BLAS
-    if _BLAS is None:
+    """The process's threadpoolctl controller: the library scan (threadpoolctl's
+    ``threadpool_limits`` repeats it, ~1 ms a call) runs again only once modules were imported
+    since the last, as one may bring its own BLAS (scipy ships a second OpenBLAS)."""
+    if _BLAS[0] is None or _BLAS[1] != len(sys.modules):
         from threadpoolctl import ThreadpoolController
 
-        _BLAS = ThreadpoolController()
-    return _BLAS
+        ctl = ThreadpoolController()
+        _BLAS[:] = [ctl, len(sys.modules)]
+    return _BLAS[0]
 
 
 @contextmanager

@@ -14,11 +14,12 @@ import numpy as np
 from .. import container
 from ..cloud import Cloud
 from ..codecs import codec_class, codec_ids, get_codec
+from ..codecs.base import ImageCodec
 from ..errors import CodecError, InputError, SensorError
 from ..numeric import finite_rows
 from ..projection import ProjectionStats, project
 from ..sensor import Sensor, get_sensor
-from ..threads import blas_one_thread
+from ..threads import blas_one_thread, codec_threads
 from .options import CompressOptions
 
 __all__ = ["CompressInfo", "compress", "encode_frame", "as_cloud", "latent_descriptor", "choose_codec", "DEFAULT_CODEC",
@@ -172,7 +173,23 @@ def encode_frame(cloud: Cloud, opts: CompressOptions, source: dict | None = None
     if codec == "auto":
         codec, choice = choose_codec(sens, **codec_options)
     enc = get_codec(codec, **codec_options)
-    params, payload = enc.encode(Cloud(pts, inten, extra, sens))
+    want = bool(opts.latent and len(pts))
+    # a codec that projects no image: its descriptors need only the points, and with -T > 1
+    # they are computed beside the payload (the same bytes: the same azimuths either way)
+    pointwise = not isinstance(enc, ImageCodec)
+    pool = desc = None
+    if want and pointwise and codec_threads() > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(1)
+        desc = pool.submit(_descriptors, None, pts, sens, None, True)
+    try:
+        params, payload = enc.encode(Cloud(pts, inten, extra, sens))
+        if desc is not None:
+            desc = desc.result()
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True)
     stats = enc.stats if enc.stats is not None else ProjectionStats(input=len(pts), kept=len(pts))
     stats.input += n_nonfinite
     stats.nonfinite += n_nonfinite
@@ -188,14 +205,30 @@ def encode_frame(cloud: Cloud, opts: CompressOptions, source: dict | None = None
     if meta:
         header["meta"] = dict(meta)
     header.update(enc.header_extras())
-    if opts.latent and "latent" not in header and (enc.image is not None or len(pts)):
-        header.update(latent_descriptor(enc.image, pts, sens, enc.azimuth))
-    if opts.latent and len(pts):
-        from ..search.place import place_header
-
-        header.update(place_header(pts, enc.azimuth))
+    if want:
+        if desc is None:
+            desc = _descriptors(enc.image, pts, sens, enc.azimuth, pointwise, "latent" not in header)
+        header.update({k: v for k, v in desc.items() if k not in ("latent", "model") or "latent" not in header})
+    elif opts.latent and "latent" not in header and enc.image is not None:
+        header.update(latent_descriptor(enc.image, pts, sens))
     data = container.pack_frame(header, payload)
     return data, CompressInfo(header, sens, stats, choice, len(data), dict(enc.stream_options))
+
+
+def _descriptors(image, pts, sens, azimuth, pointwise: bool, latent: bool = True) -> dict:
+    """Header keys of the descriptors: the latent (:func:`latent_descriptor`, unless ``latent``
+    is false) and the place code. A codec without a range image (``pointwise``) gets them from
+    the deterministic azimuths of the points coder (its own, or computed here), an image codec
+    from its image and numpy's atan2."""
+    from ..search.place import place_header
+
+    if pointwise and azimuth is None:
+        from ..codecs.points.path import azimuth as point_azimuth
+
+        azimuth = point_azimuth(pts)
+    out = latent_descriptor(image, pts, sens, azimuth) if latent else {}
+    out.update(place_header(pts, azimuth))
+    return out
 
 
 def latent_descriptor(image, points=None, sensor=None, azimuth=None) -> dict:
