@@ -198,10 +198,10 @@ def encode(
         if len(rest):
             lim = max_error - slack(pr, max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
             q = fallback.cells_xyz(gq, s_f, origin)
-            if out32:
-                q = q.astype(np.float32).astype(np.float64)
             # the distance to the input as decoded (float32 input: pr holds it exactly), in place
-            q -= pr if not out32 or xin.dtype == np.float32 else pr.astype(np.float32).astype(np.float64)
+            ref = pr if not out32 or xin.dtype == np.float32 else pr.astype(np.float32).astype(np.float64)
+            np.subtract(q.astype(np.float32) if out32 else q, ref, out=q)
+            del ref
             np.square(q, out=q)
             gok &= np.sqrt(q.sum(axis=1)) <= lim
             del q, lim
