@@ -57,20 +57,20 @@ def _find_peaks(y: np.ndarray, prominence: float) -> np.ndarray:
     neighbouring maxima by ``prominence`` of their height (lower ones are dropped first, and the
     valleys taken again, until all stand out)."""
     d = np.diff(y)
-    pk = np.flatnonzero((np.r_[1.0, d] > 0) & (np.r_[d, -1.0] <= 0) & (y > 0))
+    pk = np.flatnonzero((np.concatenate(([1.0], d)) > 0) & (np.concatenate((d, [-1.0])) <= 0) & (y > 0))
     ok = np.ones(len(pk), dtype=bool)
     for _ in range(8):
         if len(pk) < 2:
             break
         mins = np.minimum.reduceat(y, pk)  # from each maximum to the next (the last: to the end)
-        left = np.r_[y[: pk[0] + 1].min(), mins[:-1]]
+        left = np.concatenate(([y[: pk[0] + 1].min()], mins[:-1]))
         base = np.maximum(left, mins)
         ok = y[pk] - base >= prominence * y[pk]
         if ok.all():
             break
         # a failing maximum lower than a neighbour goes; the valleys are then taken again
         hy = y[pk]
-        top = hy >= np.maximum(np.r_[hy[1:], 0.0], np.r_[0.0, hy[:-1]])
+        top = hy >= np.maximum(np.concatenate((hy[1:], [0.0])), np.concatenate(([0.0], hy[:-1])))
         pk, ok = pk[ok | top], ok[ok | top]
     return pk[ok]
 

@@ -153,7 +153,7 @@ _MISS = object()
 
 def _digest(xyz: np.ndarray) -> tuple:
     p = np.ascontiguousarray(xyz[:, :3])
-    return p.shape, p.dtype.str, hashlib.sha1(p).digest()
+    return p.shape, p.dtype.str, hashlib.sha1(p, usedforsecurity=False).digest()
 
 
 def _remember(xyz: np.ndarray, table: LaserTable | None) -> None:

@@ -181,7 +181,7 @@ def neighbour_gaps(e: np.ndarray) -> np.ndarray:
     o = np.argsort(-e, kind="stable")
     g = -np.diff(e[o])
     out = np.empty(len(e))
-    out[o] = np.minimum(np.r_[g[0], g], np.r_[g, g[-1]])
+    out[o] = np.minimum(np.concatenate((g[:1], g)), np.concatenate((g, g[-1:])))
     return out
 
 

@@ -125,7 +125,7 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
         live = cnt >= floor
         if np.count_nonzero(live) < need:
             return None
-        w = (has & np.r_[live, False][ll]).astype(np.float64)
+        w = (has & np.concatenate((live, [False]))[ll]).astype(np.float64)
         # start from points near their ring's median elevation (a few strays in a ring's ids
         # would otherwise lever its cone fit)
         if it == 0 or not authoritative:

@@ -37,7 +37,7 @@ def matching_preset(fit: LaserFit) -> str | None:
         pe = np.asarray(pt.elevations)
         pa = np.degrees(np.arctan2(rk[:, None] * np.tan(np.radians(pe))[None] + pt.offset_array()[None], rk[:, None]))
         g = -np.diff(pe)
-        gap = 0.5 * (np.r_[g[0], g] + np.r_[g, g[-1]])
+        gap = 0.5 * (np.concatenate((g[:1], g)) + np.concatenate((g, g[-1:])))
         j = np.argmin(np.abs(fa[:, None] - pa), axis=1)
         err = np.abs(fa - pa[np.arange(len(e)), j])
         ok = err <= np.maximum(0.5 * gap[j], 0.1)
