@@ -1,7 +1,8 @@
 """Real-time figures of the ``points`` codec against Cloudini, Draco and zstd, per sensor.
 
     python benchmarks/bench_realtime.py [--limit N] [--repeat 5] [--sensors kitti,fixtures,vlp16,hdl32,os1-64,os1-128]
-                                        [--data DIR] [--seed S] [--no-stages] [--no-archive] [--json OUT]
+                                        [--data DIR] [--seed S] [--no-stages] [--no-archive] [--threads N]
+                                        [--json OUT]
 
 Sources: ``kitti`` (the real KITTI 00 scans under ../shared/data, float32 x, y, z, reflectance),
 ``fixtures`` (the three KITTI scans in fixtures/) and simulated scans of other sensors
@@ -29,7 +30,9 @@ Python's traced allocations (tracemalloc: numpy buffers and Python objects, not 
 library's own heap) while encoding and decoding, as a multiple of the raw cloud's bytes.
 Every decode is checked against the bound once, outside the timings.
 
-Then where the ``points`` encode spends its time (the library's functions wrapped from
+Then one file with ``-T 1`` against ``-T N`` (``--threads``, default 2 on a machine of 2 cores or
+more): wall ms of ``reccodec.compress`` with the descriptors on and of ``reccodec.decompress`` per
+level, the bytes checked equal. Then where the ``points`` encode spends its time (the library's functions wrapped from
 outside for the measurement, nothing changed in them): the sensor fit, the laser table, the
 payload's stages, the descriptors (``latent=True``) and the frame. Then the archive path:
 ``reccodec compress -r DIR -o X.rec --codec points -T 1`` against one Python process that reads
@@ -662,6 +665,49 @@ def print_archive(title: str, r: dict) -> None:
               f"{v['scans_s'] / SENSOR_HZ:>5.1f}x {v['ms_per_scan'] / ref['ms_per_scan']:>10.2f}x")
 
 
+# --------------------------------------------------------------------------- -T
+
+
+def threads_split(files: list[Path], levels, repeat: int, n: int) -> dict:
+    """Wall ms per scan of one file's ``reccodec.compress`` (the descriptors on, as the command's
+    default) and ``reccodec.decompress`` with ``-T 1`` and ``-T n`` (reccodec.threads), the runs
+    interleaved, median over scans of the per-scan minimum; the bytes are checked equal."""
+    import reccodec
+    from reccodec.threads import set_codec_threads
+
+    out = {}
+    for lv in levels:
+        rows = {"enc 1": [], f"enc {n}": [], "dec 1": [], f"dec {n}": []}
+        for f in files:
+            a = load(f)
+            blobs = {}
+            best = {k: float("inf") for k in rows}
+            for _ in range(repeat):
+                for t in (1, n):
+                    set_codec_threads(t)
+                    t0 = time.perf_counter()
+                    blobs[t] = reccodec.compress(a, codec="points", max_error=E, level=lv)
+                    best[f"enc {t}"] = min(best[f"enc {t}"], time.perf_counter() - t0)
+                    t0 = time.perf_counter()
+                    reccodec.decompress(blobs[t])
+                    best[f"dec {t}"] = min(best[f"dec {t}"], time.perf_counter() - t0)
+            set_codec_threads(1)
+            if blobs[1] != blobs[n]:
+                raise SystemExit(f"level {lv}: -T {n} changed the bytes of {f}")
+            for k, v in best.items():
+                rows[k].append(1e3 * v)
+        out[lv] = {k: float(np.median(v)) for k, v in rows.items()}
+    return out
+
+
+def print_threads(title: str, r: dict, n: int) -> None:
+    print(f"\n{title}: one file with -T 1 and -T {n} (wall ms, descriptors on; the same bytes)")
+    print(f"  {'level':<7} {'enc -T 1':>9} {f'enc -T {n}':>9} {'speed-up':>9} {'dec -T 1':>9} {f'dec -T {n}':>9} {'speed-up':>9}")
+    for lv, v in r.items():
+        print(f"  {lv:<7} {v['enc 1']:>9.1f} {v[f'enc {n}']:>9.1f} {v['enc 1'] / v[f'enc {n}']:>8.2f}x "
+              f"{v['dec 1']:>9.1f} {v[f'dec {n}']:>9.1f} {v['dec 1'] / v[f'dec {n}']:>8.2f}x")
+
+
 # --------------------------------------------------------------------------- main
 
 
@@ -675,6 +721,8 @@ def main() -> None:
     ap.add_argument("--no-archive", action="store_true", help="skip the archive-path comparison")
     ap.add_argument("--no-stages", action="store_true", help="skip the encode-stage breakdown")
     ap.add_argument("--levels", default="1,5,9", help="points levels to run (comma-separated, 1..9)")
+    ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 2),
+                    help="-T of the one-file split comparison (default 2 where there are 2 cores; 1 skips it)")
     ap.add_argument("--json", metavar="OUT", help="also write every figure to this JSON file")
     args = ap.parse_args()
     args.levels = [int(v) for v in args.levels.split(",") if v.strip()]
@@ -729,6 +777,10 @@ def main() -> None:
                 st = stage_breakdown(files, args.repeat)
                 print_stages(title, st)
                 entry["stages_ms"] = st
+            if args.threads > 1:
+                tr = threads_split(files, args.levels, args.repeat, args.threads)
+                print_threads(title, tr, args.threads)
+                entry["threads"] = tr
             if not args.no_archive:
                 ar = archive_path(files, args.repeat)
                 print_archive(title, ar)
