@@ -215,3 +215,13 @@ def test_table_estimate_is_kept_for_its_cloud_only(monkeypatch):
     assert estimate._recall(pts.astype(np.float64), None) is estimate._MISS
     assert estimate._recall(pts, np.zeros(len(pts), np.int64)) is estimate._MISS
     assert sensor.estimate_table(moved) != t  # fitted on its own: 13 rings, not the VLP-16's 16
+
+
+def test_nearest_lasers_broadcast_as_before():
+    t = sensor.PRESETS["hdl64"].lasers
+    el, off = np.asarray(t.elevations), t.offset_array()
+    for rxy, z in [(10.0, np.linspace(-5, 1, 50)), (np.linspace(1, 50, 50), 0.3), (5.0, -1.0),
+                   (np.full((4, 5), 7.0), np.linspace(-3, 1, 20).reshape(4, 5))]:
+        k0, a0 = _nearest_reference(el, off, rxy, z)
+        k1, a1 = lasers.nearest_lasers(el, off, rxy, z)
+        assert np.shape(k1) == np.shape(k0) and np.array_equal(k0, k1) and np.array_equal(a0, a1)

@@ -79,6 +79,11 @@ def nearest_laser_angles(el, off, rxy, z, iterations: int = 2, angles: bool = Tr
     angle gives, with one arctan2 per point at most (for the angles returned)."""
     el = np.asarray(el, dtype=np.float64)
     off = np.asarray(off, dtype=np.float64)
+    shape = np.broadcast_shapes(np.shape(rxy), np.shape(z))
+    if np.shape(rxy) != shape or np.shape(z) != shape or len(shape) != 1:
+        k, r = nearest_laser_angles(el, off, np.broadcast_to(rxy, shape).ravel(), np.broadcast_to(z, shape).ravel(),
+                                    iterations, angles)
+        return k.reshape(shape), None if r is None else r.reshape(shape)
     order = np.argsort(-el, kind="stable")  # top first; the identity for a sorted table
     e, o = el[order], off[order]
     n = len(e)
