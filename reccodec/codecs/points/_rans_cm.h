@@ -22,8 +22,11 @@
 #define CM_NM 10
 #define CM_NSETS (10 * 4 * 4)
 
-typedef struct { uint16_t p; uint8_t n; } CmSlot; /* probability of a 1 in 1/65536, visits */
+/* probability of a 1 in 1/65536 (held as p ^ 32768, so that a slot starts zeroed), visits */
+typedef struct { uint16_t px; uint8_t n; } CmSlot;
+#define CM_PX 32768u
 
+static uint16_t cm_rt[256]; /* the adaptation rate after n visits: 131072 / (2n + 3) */
 static int16_t cm_stretch_t[4096], cm_squash_t[4095]; /* filled once when the library loads (squash of d at d + 2047) */
 static int cm_squash(int d) { /* 12-bit probability of ln odds d / 256 */
     static const int t[33] = {1, 2, 3, 6, 10, 16, 27, 45, 73, 120, 194, 310, 488, 747, 1101, 1546, 2047,
@@ -42,6 +45,7 @@ __attribute__((constructor)) static void cm_init(void) {
     }
     for (int i = pi; i < 4096; i++) cm_stretch_t[i] = 2047;
     for (int x = -2047; x <= 2047; x++) cm_squash_t[x + 2047] = (int16_t)cm_squash(x);
+    for (int n = 0; n < 256; n++) cm_rt[n] = (uint16_t)(131072 / (2 * n + 3));
 }
 static inline int64_t cm_asr(int64_t v, int s) { return v >= 0 ? v >> s : -((-v - 1) >> s) - 1; } /* floor(v / 2^s) */
 
@@ -55,7 +59,6 @@ typedef struct {
     int nm;
     CmSlot *slot[CM_NM]; int nctx[CM_NM];
     int32_t w[CM_NSETS][CM_NM];
-    uint16_t rt[256];
     int ctx[CM_NM], hl, ws; /* contexts of the value being coded, its mixer weight set */
     CmSlot *row[CM_NM]; /* each model's slots of its context */
 } Cm;
@@ -68,12 +71,10 @@ static int cm_alloc(Cm *m, int lv) {
     m->nm = cm_nm[lv];
     for (int i = 0; i < m->nm; i++) {
         m->nctx[i] = nctx[i];
-        m->slot[i] = (CmSlot *)malloc((size_t)nctx[i] * CM_NODES * sizeof(CmSlot));
+        m->slot[i] = (CmSlot *)calloc((size_t)nctx[i] * CM_NODES, sizeof(CmSlot)); /* p = 32768, no visits */
         if (!m->slot[i]) return -1;
-        for (int64_t k = 0; k < (int64_t)nctx[i] * CM_NODES; k++) { m->slot[i][k].p = 32768; m->slot[i][k].n = 0; }
     }
     for (int s = 0; s < CM_NSETS; s++) for (int i = 0; i < CM_NM; i++) m->w[s][i] = 65536 / m->nm;
-    for (int n = 0; n < 256; n++) m->rt[n] = (uint16_t)(131072 / (2 * n + 3));
     return 0;
 }
 static void cm_free(Cm *m) { for (int i = 0; i < CM_NM; i++) free(m->slot[i]); }
@@ -87,7 +88,7 @@ CM_INLINE int cm_bit(Cm *m, const int nm, Enc *e, Dec *d, int node, int kind, in
     int64_t dot = 0;
     for (int i = 0; i < nm; i++) {
         s[i] = m->row[i] + node;
-        st[i] = cm_stretch_t[s[i]->p >> 4];
+        st[i] = cm_stretch_t[(s[i]->px ^ CM_PX) >> 4];
         dot += (int64_t)w[i] * st[i];
     }
     int64_t dd = cm_asr(dot, 16);
@@ -108,10 +109,10 @@ CM_INLINE int cm_bit(Cm *m, const int nm, Enc *e, Dec *d, int node, int kind, in
         int64_t nw = w[i] + cm_asr(st[i] * err, CM_SH);
         w[i] = (int32_t)(nw > (1 << 22) ? (1 << 22) : (nw < -(1 << 22) ? -(1 << 22) : nw));
         CmSlot *q = s[i];
-        uint32_t r = m->rt[q->n];
-        if (bit) q->p = (uint16_t)(q->p + (((65535u - q->p) * r) >> 16));
-        else q->p = (uint16_t)(q->p - ((q->p * r) >> 16));
-        if (q->n < CM_LIMIT) q->n++;
+        uint32_t p = q->px ^ CM_PX, n = q->n, r = cm_rt[n];
+        uint32_t up = p + (((65535u - p) * r) >> 16), dn = p - ((p * r) >> 16);
+        q->px = (uint16_t)((bit ? up : dn) ^ CM_PX);
+        q->n = (uint8_t)(n + (n < CM_LIMIT));
     }
     return bit;
 }
