@@ -576,9 +576,32 @@ def _decode(buf: bytes, threads: int = 1):
         raise CodingError("ring points without lasers")
     else:
         counts = np.zeros(0, np.int64)
+    out = np.empty((n, 3), dtype=np.float32 if out32 else np.float64)
+    fr = lasers = None
+    if L:
+        fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
+        lasers = np.argsort(-fr.el, kind="stable")
+        ncol = np.ceil(2 * np.pi / daz)
+
+    def ring_xyz(a, k, o, c, R, X, Y):
+        """Check the decoded rings a … a + k − 1 (points from o on) and write their coordinates."""
+        m = len(c)
+        if not m:
+            return
+        if (c.max() >= ncol or R.min() < 0 or R.max() >= R_LIMIT or X.min() <= -R_LIMIT or X.max() >= R_LIMIT
+                or Y.min() <= -R_LIMIT or Y.max() >= R_LIMIT):
+            raise CodingError("decoded ring value out of range")
+        if Rm is None:
+            path.xyz(fr, counts[a:a + k], lasers[a:a + k], c, R, X, Y, out[o:o + m])
+        else:  # sensor frame, then back into the cloud's: p = R^T p_s
+            ps = np.empty((m, 3))
+            path.xyz(fr, counts[a:a + k], lasers[a:a + k], c, R, X, Y, ps)
+            out[o:o + m] = rotate(ps, Rm.T)
+
     if ver == 1:
         c, R, X, Y, gq, K = _decode_v1(side, sp, words, counts, dtyp, treset, ng, nraw, has_i)
         parts = [(c, R, X, Y, K[:len(c)] if has_i else None)]
+        ring_xyz(0, L, 0, c, R, X, Y)
         krest = K[len(c):] if has_i else None
         kg = None
     else:
@@ -592,7 +615,7 @@ def _decode(buf: bytes, threads: int = 1):
             raise CodingError("inconsistent header")
         oct_mode = bool(rest_mode & REST_OCTREE)
         parts, krest = _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i,
-                                        nraw if oct_mode else ng + nraw, level, threads)
+                                        nraw if oct_mode else ng + nraw, level, threads, ring_xyz)
         gq, kg = np.zeros((0, 3), np.int64), None
         if oct_mode:
             try:
@@ -619,28 +642,10 @@ def _decode(buf: bytes, threads: int = 1):
                 I[o:o + len(k)] = inten.from_ints(imode, iscale, ioff, k)
                 o += len(k)
     nr = sum(len(q[0]) for q in parts)
-    out = np.empty((n, 3), dtype=np.float32 if out32 else np.float64)
     ring = None
     if nr:
-        ncol = np.ceil(2 * np.pi / daz)
-        for c, R, X, Y, _ in parts:
-            if len(c) and (c.max() >= ncol or R.min() < 0 or R.max() >= R_LIMIT or X.min() <= -R_LIMIT
-                           or X.max() >= R_LIMIT or Y.min() <= -R_LIMIT or Y.max() >= R_LIMIT):
-                raise CodingError("decoded ring value out of range")
-        fr = Frame(el, off, ph, (ta, tb), s_r, s_t, daz)
-        lasers = np.argsort(-fr.el, kind="stable")
         ring = np.full(n, -1, np.int16)
         ring[:nr] = np.repeat(lasers.astype(np.int16), counts)
-        a = o = 0
-        for k, (c, R, X, Y, _) in zip(seg_rings, parts):
-            m = len(c)
-            if Rm is None:
-                path.xyz(fr, counts[a:a + k], lasers[a:a + k], c, R, X, Y, out[o:o + m])
-            else:  # sensor frame, then back into the cloud's: p = R^T p_s
-                ps = np.empty((m, 3))
-                path.xyz(fr, counts[a:a + k], lasers[a:a + k], c, R, X, Y, ps)
-                out[o:o + m] = rotate(ps, Rm.T)
-            a, o = a + k, o + m
     if ng:
         if gq.min() < 0 or gq.max() >= fallback.LIMIT:
             raise CodingError("decoded grid cell out of range")
@@ -657,20 +662,23 @@ def _decode(buf: bytes, threads: int = 1):
     return out, I, info
 
 
-def _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i, nrest, level, threads):
+def _decode_segments(stream, seg_rings, seg_len, counts, dtyp, treset, has_i, nrest, level, threads, ring_xyz):
     """([(c, R, X, Y, K) per ring segment], the other points' intensity or None): the last
-    segment's stream also holds the other points' intensity."""
-    jobs, a, p = [], 0, 0
+    segment's stream also holds the other points' intensity. Each segment's job also writes its
+    coordinates (``ring_xyz(first ring, rings, first point, c, R, X, Y)``)."""
+    jobs, a, p, o = [], 0, 0, 0
     for s, (k, m) in enumerate(zip(seg_rings, seg_len)):
         last = s == len(seg_rings) - 1
-        jobs.append((stream[p:p + m], counts[a:a + k], nrest if last else 0))
-        a, p = a + k, p + m
+        jobs.append((stream[p:p + m], counts[a:a + k], nrest if last else 0, a, k, o))
+        a, p, o = a + k, p + m, o + int(counts[a:a + k].sum())
 
     def one(j):
         try:
-            return core.decode(j[0], j[1], dtyp, treset, has_i, j[2], level=level)
+            q = core.decode(j[0], j[1], dtyp, treset, has_i, j[2], level=level)
         except core.CoreError as exc:
             raise CodingError(str(exc)) from None
+        ring_xyz(j[3], j[4], j[5], *q[:4])
+        return q
 
     parts = _run(one, jobs, threads)
     return [tuple(q[:4]) + ((q[4] if has_i else None),) for q in parts], (parts[-1][5] if has_i else None)
