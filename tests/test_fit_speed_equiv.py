@@ -225,3 +225,50 @@ def test_nearest_lasers_broadcast_as_before():
         k0, a0 = _nearest_reference(el, off, rxy, z)
         k1, a1 = lasers.nearest_lasers(el, off, rxy, z)
         assert np.shape(k1) == np.shape(k0) and np.array_equal(k0, k1) and np.array_equal(a0, a1)
+
+
+def _azimuth_step_reference(ring_ids, phi, default_deg):
+    from reccodec.numeric import median
+
+    L = int(ring_ids.max()) + 1 if len(ring_ids) and ring_ids.max() >= 0 else 0
+    if L == 0:
+        return default_deg
+    cnt = np.bincount(ring_ids[ring_ids >= 0], minlength=L)
+    top = np.argsort(cnt)[::-1][:8]
+    top = top[cnt[top] >= 64]
+    if len(top) == 0:
+        return default_deg
+    slot = np.full(L + 1, -1, np.int64)
+    slot[top] = np.arange(len(top))
+    rs = slot[ring_ids]
+    sel = np.flatnonzero(rs >= 0)
+    ks = np.sort(rs[sel] * 8.0 + (phi[sel] + 4.0))
+    d = np.diff(ks)
+    d = d[(d > 1e-6) & (d < 1.0)]
+    if len(d) < 64:
+        return default_deg
+    m = median(d)
+    if not 1e-5 < m < 0.2:
+        return default_deg
+    near = d[(d > 0.7 * m) & (d < 1.3 * m)]
+    m = float(np.mean(near)) if len(near) else m
+    if np.count_nonzero((d > 0.35 * m) & (d < 0.65 * m)) > 0.05 * len(d):
+        m /= 2
+    return float(np.float32(np.degrees(m)))
+
+
+@pytest.mark.parametrize("order", ["runs", "shuffled"])
+def test_azimuth_step_matches_reference(order):
+    rng = np.random.default_rng(4)
+    L, per = 40, 1800
+    ids = np.repeat(np.arange(L), per)
+    ids[rng.choice(len(ids), 200, replace=False)] = -1  # points left to the fallback
+    phi = np.tile(np.linspace(-np.pi, np.pi, per, endpoint=False), L) + rng.normal(size=L * per) * 1e-4
+    if order == "shuffled":
+        o = rng.permutation(len(ids))
+        ids, phi = ids[o], phi[o]
+    xyz = np.zeros((len(ids), 3))
+    assert ring.azimuth_step(xyz, ids, 0.2, phi) == _azimuth_step_reference(ids, phi, 0.2)
+    short = ids.copy()
+    short[short > 3] = -1  # too few points per ring: the default
+    assert ring.azimuth_step(xyz, short, 0.25, phi) == _azimuth_step_reference(short, phi, 0.25)

@@ -55,11 +55,12 @@ def table_for(cloud, sensor=None) -> LaserTable | None:
 
 def _refit(ring, L, rxy, z, w):
     """Per-ring least squares z = rxy·t + o (weights w 0/1); rings with too few points keep NaN."""
+    wr = w * rxy  # (w·rxy)·rxy and (w·rxy)·z are w·rxy·rxy and w·rxy·z, bit for bit
     n = np.bincount(ring, weights=w, minlength=L)
-    sx = np.bincount(ring, weights=w * rxy, minlength=L)
-    sxx = np.bincount(ring, weights=w * rxy * rxy, minlength=L)
+    sx = np.bincount(ring, weights=wr, minlength=L)
+    sxx = np.bincount(ring, weights=wr * rxy, minlength=L)
     sz = np.bincount(ring, weights=w * z, minlength=L)
-    sxz = np.bincount(ring, weights=w * rxy * z, minlength=L)
+    sxz = np.bincount(ring, weights=wr * z, minlength=L)
     det = n * sxx - sx * sx
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (n * sxz - sx * sz) / det
@@ -301,17 +302,34 @@ def azimuth_step(xyz: np.ndarray, ring: np.ndarray, default_deg: float, phi: np.
     L = max(int(ring.max()) + 1, 0) if len(ring) else 0
     if L == 0:
         return default_deg
-    cnt = np.bincount(ring + 1, minlength=L + 1)[1:]  # ring -1 counts in no ring
+    # rings in runs (firing order): counted and picked run by run
+    chg = np.flatnonzero(ring[1:] != ring[:-1]) + 1
+    runs = len(chg) < len(ring) // 16
+    if runs:
+        starts = np.concatenate(([0], chg))
+        lens = np.diff(np.concatenate((starts, [len(ring)])))
+        vals = ring[starts]
+        cnt = np.bincount(vals + 1, weights=lens, minlength=L + 1)[1:].astype(np.int64)
+    else:
+        cnt = np.bincount(ring + 1, minlength=L + 1)[1:]  # ring -1 counts in no ring
     top = np.argsort(cnt)[::-1][:8]
     top = top[cnt[top] >= 64]
     if len(top) == 0:
         return default_deg
     slot = np.full(L + 1, -1, np.int64)
     slot[top] = np.arange(len(top))
-    rs = slot[ring]  # ring -1 maps to the last slot, -1
-    sel = np.flatnonzero(rs >= 0)
+    if runs:
+        rv = slot[vals]  # ring -1 maps to the last slot, -1
+        keep = rv >= 0
+        st, ln = starts[keep], lens[keep]
+        sel = np.arange(int(ln.sum())) + np.repeat(st - (np.cumsum(ln) - ln), ln)
+        rsel = np.repeat(rv[keep], ln)
+    else:
+        rs = slot[ring]
+        sel = np.flatnonzero(rs >= 0)
+        rsel = rs[sel]
     ph = np.arctan2(xyz[sel, 1], xyz[sel, 0]) if phi is None else phi[sel]
-    key = rs[sel] * 8.0 + (ph + 4.0)  # rings apart, azimuth in order within each
+    key = rsel * 8.0 + (ph + 4.0)  # rings apart, azimuth in order within each
     ks = np.sort(key)
     d = np.diff(ks)
     d = d[(d > 1e-6) & (d < 1.0)]  # steps within one ring (rings lie 1.7 or more apart)
