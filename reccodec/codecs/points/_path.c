@@ -17,9 +17,9 @@
 #include <string.h>
 #include <math.h>
 
-/* SSE2 (the x86-64 baseline): two points a lane pair, with GCC vector types; the same IEEE
+/* SSE2 (the x86-64 baseline) with GCC: two points a lane pair in GCC vector types; the same IEEE
  * operations as the scalar code, which the other targets run. */
-#if defined(__SSE2__) && defined(__GNUC__)
+#if defined(__SSE2__) && defined(__GNUC__) && !defined(__clang__)
 #include <emmintrin.h>
 #define P_SIMD 1
 typedef double v2d __attribute__((vector_size(16)));
@@ -90,16 +90,24 @@ static inline double p_azimuth(double y, double x) {
  * branch-free arithmetic over the block that the compiler vectorizes (the same IEEE operations
  * per point as the scalar code), then the rare points off the fast path redone by the scalar code. */
 #define BLK 256
+#define RBLK 128 /* rpt_ring_points' blocks, with more arrays */
 
 #if P_SIMD
-static inline v2d v_azimuth(v2d y, v2d x) { /* p_azimuth of two points */
+/* p_azimuth of two points in two steps (short chains, for the loops over a block to overlap):
+ * the reduced argument u with its base angle, then the series and the octant */
+static inline void v_azimuth_u(v2d y, v2d x, v2d *u, v2d *base, v2i *swap) {
     v2d ax = v_abs(x), ay = v_abs(y);
-    v2i swap = ay > ax;
-    v2d num = v_sel(swap, ax, ay), den = v_sel(swap, ay, ax);
+    v2i sw = ay > ax;
+    v2d num = v_sel(sw, ax, ay), den = v_sel(sw, ay, ax);
     v2d t = num / v_sel(den > B(0.0), den, B(1.0));
     v2i hi = t > B(AZ_T2), mid = t > B(AZ_T1);
-    v2d ck = v_sel(hi, B(1.0), v_sel(mid, B(AZ_C1), B(0.0))), base = v_sel(hi, B(AZ_A2), v_sel(mid, B(AZ_A1), B(0.0)));
-    v2d u = (t - ck) / (B(1.0) + t * ck), u2 = u * u, s = B(1.0 / 19);
+    v2d ck = v_sel(hi, B(1.0), v_sel(mid, B(AZ_C1), B(0.0)));
+    *base = v_sel(hi, B(AZ_A2), v_sel(mid, B(AZ_A1), B(0.0)));
+    *u = (t - ck) / (B(1.0) + t * ck);
+    *swap = sw;
+}
+static inline v2d v_azimuth_a(v2d y, v2d x, v2d u, v2d base, v2i swap) {
+    v2d u2 = u * u, s = B(1.0 / 19);
     s = B(1.0 / 17) - u2 * s; s = B(1.0 / 15) - u2 * s; s = B(1.0 / 13) - u2 * s; s = B(1.0 / 11) - u2 * s;
     s = B(1.0 / 9) - u2 * s; s = B(1.0 / 7) - u2 * s; s = B(1.0 / 5) - u2 * s; s = B(1.0 / 3) - u2 * s;
     v2d a = base + u * (B(1.0) - u2 * s);
@@ -118,11 +126,25 @@ static inline void p_gather(const void *pv, int64_t f32, int64_t i0, int nb, dou
 
 void rpt_azimuth(int64_t n, const void *pv, int64_t f32, double *phi) {
     double bx[BLK], by[BLK], bz[BLK], bo[BLK];
+#if P_SIMD
+    double bu[BLK], bb[BLK];
+    int64_t bw[BLK];
+#endif
     for (int64_t i0 = 0; i0 < n; i0 += BLK) {
         int nb = n - i0 < BLK ? (int)(n - i0) : BLK;
         p_gather(pv, f32, i0, nb, bx, by, bz);
 #if P_SIMD
-        for (int i = 0; i < nb; i += 2) v_st(bo + i, v_azimuth(v_ld(by + i), v_ld(bx + i)));
+        for (int i = 0; i < nb; i += 2) {
+            v2d u, base;
+            v2i sw;
+            v_azimuth_u(v_ld(by + i), v_ld(bx + i), &u, &base, &sw);
+            v_st(bu + i, u); v_st(bb + i, base); v_sti(bw + i, sw);
+        }
+        for (int i = 0; i < nb; i += 2) {
+            v2i sw;
+            memcpy(&sw, bw + i, 16);
+            v_st(bo + i, v_azimuth_a(v_ld(by + i), v_ld(bx + i), v_ld(bu + i), v_ld(bb + i), sw));
+        }
 #else
         for (int i = 0; i < nb; i++) bo[i] = p_azimuth(by[i], bx[i]);
 #endif
@@ -147,6 +169,12 @@ static inline int64_t p_right_sorted(const double *asc, int64_t m, double v) {
     return (b - asc) + (b[0] <= v);
 }
 
+/* the same with a guess h, checked first */
+static inline int64_t p_right_hint(const double *asc, int64_t m, double v, int64_t h) {
+    if ((h == 0 || asc[h - 1] <= v) && (h == m || !(asc[h] <= v))) return h;
+    return p_right_sorted(asc, m, v);
+}
+
 /* ring[i] = the table laser of point i or -1. Lasers by rank (decreasing elevation); masc the L-1
  * slopes between neighbouring ranks, ascending (rank L-1 .. 0); orank, lo, hi per rank: the
  * offset and the accepted slope interval; lid[rank] the table index. */
@@ -155,6 +183,7 @@ void rpt_lookup(int64_t n, const void *pv, int64_t f32, double ta, double tb, in
     int sorted = L > 1;
     for (int64_t k = 0; k + 1 < L - 1; k++) sorted &= masc[k] <= masc[k + 1];
     for (int64_t k = 0; k < L - 1; k++) sorted &= masc[k] == masc[k];
+    int64_t h1 = 0, h2 = 0; /* the last counts: neighbouring points mostly share their laser */
     double bx[BLK], by[BLK], bz[BLK], br[BLK], bs[BLK], bv[BLK];
     int64_t bg[BLK];
     for (int64_t i0 = 0; i0 < n; i0 += BLK) {
@@ -182,9 +211,9 @@ void rpt_lookup(int64_t n, const void *pv, int64_t f32, double ta, double tb, in
             out[i] = -1;
             if (!bg[i]) continue;
             double rxy = br[i], s = bs[i], v = bv[i];
-            int64_t k = (L - 1) - (sorted ? p_right_sorted(masc, L - 1, v) : p_right(masc, L - 1, v));
+            int64_t k = (L - 1) - (sorted ? (h1 = p_right_hint(masc, L - 1, v, h1)) : p_right(masc, L - 1, v));
             v = (bz[i] - orank[k]) / rxy - s;
-            k = (L - 1) - (sorted ? p_right_sorted(masc, L - 1, v) : p_right(masc, L - 1, v));
+            k = (L - 1) - (sorted ? (h2 = p_right_hint(masc, L - 1, v, h2)) : p_right(masc, L - 1, v));
             if (v >= lo[k] && v <= hi[k]) out[i] = lid[k];
         }
     }
@@ -216,7 +245,8 @@ static void radix_ring(uint64_t *key, int64_t *idx, uint64_t *tk, int64_t *ti, i
 
 /* The constants of rpt_ring_points' quantization. */
 typedef struct {
-    double two_pi, tilt, isr, ist, idaz, s_r, s_t, daz, ta, tb, ncm1;
+    double two_pi, tilt, isr, ist, idaz, s_r, s_t, daz, ta, tb, ncm1, e, lim64, slack_k, tol;
+    int64_t out32;
 } rq_consts;
 
 /* One point's quantization (Rq, cq, Yq, Xq as rounded doubles, its error bound and rho): the
@@ -248,6 +278,31 @@ static void rq_point(const rq_consts *K, double x, double y, double z, double ph
     o[0] = Rq; o[1] = cq; o[2] = Yq; o[3] = Xq; o[4] = err; o[5] = rho;
 }
 
+/* Whether a quantized point (o: rq_point's) is kept: its error bound within the limit (e less
+ * the float32 rounding room when out32), its integers within 31 bits and, with tol > 0, close
+ * enough to its laser; iv: its column, R, X, Y. */
+static int64_t rq_keep(const rq_consts *K, double x, double y, double z, const double *o, int32_t *iv) {
+    const double e = K->e;
+    double Rq = o[0], Yq = o[2], Xq = o[3], lim = K->lim64;
+    if (K->out32) { /* 1: from the largest coordinate; 2: from the norm (the point is rotated back) */
+        double a = fabs(x), b = fabs(y), cz = fabs(z), mx = (a > b ? a : b);
+        mx = K->out32 == 2 ? sqrt(x * x + y * y + z * z) + e : (mx > cz ? mx : cz) + e;
+        float f = (float)mx; /* its float32 spacing, 2^(exponent - 23) */
+        uint32_t fb;
+        memcpy(&fb, &f, 4);
+        uint64_t db = (uint64_t)((fb >> 23) & 255) + 1023 - 127 - 23;
+        double sp;
+        db <<= 52;
+        memcpy(&sp, &db, 8);
+        lim = e - K->slack_k * sp;
+    }
+    int64_t Ri = p_i64(Rq), Xi = p_i64(Xq), Yi = p_i64(Yq);
+    const int64_t L31 = (int64_t)1 << 31;
+    iv[0] = (int32_t)o[1]; iv[1] = (int32_t)Ri; iv[2] = (int32_t)Xi; iv[3] = (int32_t)Yi;
+    return o[4] <= lim && Ri < L31 && Xi < L31 && Xi > -L31 && Yi < L31 && Yi > -L31 &&
+           !(K->tol > 0 && fabs(Xq) * K->s_t > K->tol * o[5]);
+}
+
 /* Quantize the points with ring[i] >= 0 (table index), keep those whose error bound is within the
  * limit (e minus float32 rounding room when out32) and, with tol > 0, whose elevation residual is
  * within tol (|X|·s_t <= tol·ρ), and write them in coding order: rp (input
@@ -258,14 +313,14 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
                         double e, int64_t out32, double tol, int64_t *rp, int64_t *c, int64_t *R, int64_t *X, int64_t *Y,
                         int64_t *counts) {
     const double two_pi = 2 * M_PI, tilt = hypot(ta, tb), isr = 1 / s_r, ist = 1 / s_t, idaz = 1 / daz;
-    const double slack_k = 2.0 * sqrt(3.0), lim64 = e * (1 - 1e-9), hdaz = daz / 2, ncm1 = (double)(ncol - 1);
+    const double slack_k = 2.0 * sqrt(3.0), lim64 = e * (1 - 1e-9), ncm1 = (double)(ncol - 1);
 #if P_SIMD
-    const double M = 6755399441055744.0; /* p_rint's 1.5 * 2^52 */
+    const double M = 6755399441055744.0, hdaz = daz / 2; /* p_rint's 1.5 * 2^52 */
 #endif
-    const rq_consts K = {two_pi, tilt, isr, ist, idaz, s_r, s_t, daz, ta, tb, ncm1};
+    const rq_consts K = {two_pi, tilt, isr, ist, idaz, s_r, s_t, daz, ta, tb, ncm1, e, lim64, slack_k, tol, out32};
     /* per ring: off, phase, cos, sin, 1 / cos of the elevation; the rank */
-    double *rc = (double *)malloc((size_t)(L ? L : 1) * 5 * sizeof(double));
-    int32_t *rkk = (int32_t *)malloc((size_t)(L ? L : 1) * sizeof(int32_t));
+    double *rc = (double *)calloc((size_t)(L ? L : 1) * 5, sizeof(double));
+    int32_t *rkk = (int32_t *)calloc((size_t)(L ? L : 1), sizeof(int32_t));
     int32_t *qc = (int32_t *)malloc((size_t)(n ? n : 1) * 6 * sizeof(int32_t));
     int64_t *start = (int64_t *)calloc((size_t)L + 1, sizeof(int64_t));
     if (!rc || !rkk || !qc || !start) { free(rc); free(rkk); free(qc); free(start); return -2; }
@@ -280,33 +335,62 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
     int64_t nb = L * ncol;
     int32_t *cnt = nb >= 0 && nb <= (1 << 22) ? (int32_t *)calloc((size_t)nb + 1, sizeof(int32_t)) : NULL;
     int64_t m = 0;
-    double bx[BLK], by[BLK], bz[BLK], bphi[BLK], boff[BLK], bph[BLK], bce[BLK], bse[BLK], bice[BLK];
-    double oR[BLK], oc[BLK], oY[BLK], oX[BLK], oe[BLK], orho[BLK];
-    int64_t bslow[BLK], bkeep[BLK], bj[BLK];
-    int32_t brk[BLK];
+    double bx[RBLK], by[RBLK], bz[RBLK], bphi[RBLK], boff[RBLK], bph[RBLK], bce[RBLK], bse[RBLK], bice[RBLK];
+    int64_t bkeep[RBLK], bj[RBLK];
+    int32_t brk[RBLK];
+#if P_SIMD
+    double tzz[RBLK], trxy[RBLK], tr[RBLK], tirho[RBLK], td[RBLK], tsd[RBLK], tcd[RBLK], tdphi[RBLK], tnum[RBLK], tden[RBLK], tt[RBLK], tdth[RBLK];
+    double oR[RBLK], oc[RBLK], oY[RBLK], orho[RBLK];
+    int64_t bslow[RBLK];
+#endif
+    int32_t ic[RBLK], iR[RBLK], iX[RBLK], iY[RBLK];
     for (int64_t j0 = 0; j0 < n;) {
-        int nb = 0; /* the next BLK ring points */
-        for (; j0 < n && nb < BLK; j0++) { bj[nb] = j0; nb += ring[j0] >= 0; }
-        if (f32) { const float *p = (const float *)pv; for (int i = 0; i < nb; i++) { int64_t j = bj[i]; bx[i] = p[3 * j]; by[i] = p[3 * j + 1]; bz[i] = p[3 * j + 2]; } }
-        else { const double *p = (const double *)pv; for (int i = 0; i < nb; i++) { int64_t j = bj[i]; bx[i] = p[3 * j]; by[i] = p[3 * j + 1]; bz[i] = p[3 * j + 2]; } }
-        for (int i = 0; i < nb; i++) {
-            int64_t j = bj[i], k = ring[j];
-            const double *q = rc + 5 * k;
-            bphi[i] = phi[j]; boff[i] = q[0]; bph[i] = q[1]; bce[i] = q[2]; bse[i] = q[3]; bice[i] = q[4]; brk[i] = rkk[k];
-        }
+        int nb = 0; /* the next RBLK ring points, written in place and kept when on a ring */
+#define RP_GATHER(T)                                                                                   \
+    {                                                                                                  \
+        const T *p = (const T *)pv;                                                                    \
+        for (; j0 < n && nb < RBLK; j0++) {                                                            \
+            int64_t k = ring[j0], kk = k < 0 ? 0 : k;                                                  \
+            const double *q = rc + 5 * kk;                                                             \
+            bj[nb] = j0; bx[nb] = p[3 * j0]; by[nb] = p[3 * j0 + 1]; bz[nb] = p[3 * j0 + 2]; bphi[nb] = phi[j0]; \
+            boff[nb] = q[0]; bph[nb] = q[1]; bce[nb] = q[2]; bse[nb] = q[3]; bice[nb] = q[4]; brk[nb] = rkk[kk]; \
+            nb += k >= 0;                                                                              \
+        }                                                                                              \
+    }
+        if (f32) RP_GATHER(float) else RP_GATHER(double)
+#undef RP_GATHER
         if (nb & 1) { /* an even count of lanes */
             bx[nb] = bx[nb - 1]; by[nb] = by[nb - 1]; bz[nb] = bz[nb - 1]; bphi[nb] = bphi[nb - 1]; boff[nb] = boff[nb - 1];
             bph[nb] = bph[nb - 1]; bce[nb] = bce[nb - 1]; bse[nb] = bse[nb - 1]; bice[nb] = bice[nb - 1];
         }
 #if P_SIMD
-        /* rq_point on its common path (p_rint's, p_sincos' and p_atan's series branches); slow
-         * marks the other points, which rq_point redoes */
-        v2i slow = {0, 0};
-        for (int i = 0; i < nb; i += 2) {
-            v2d x = v_ld(bx + i), y = v_ld(by + i), zz = v_ld(bz + i) - v_ld(boff + i), ce = v_ld(bce + i), se = v_ld(bse + i);
+        /* rq_point in steps over the block (short dependency chains), on p_rint's fast path:
+         * slow marks the other points, which rq_point redoes; p_sincos' and p_atan's maths
+         * library branches are taken point by point */
+        v2i slow = {0, 0}, fix = {0, 0};
+        for (int i = 0; i < nb; i += 2) { /* ranges, the range step, the tilt's angle */
+            v2d x = v_ld(bx + i), y = v_ld(by + i), zz = v_ld(bz + i) - v_ld(boff + i);
             v2d rxy2 = x * x + y * y, rxy = v_sqrt(rxy2), r = v_sqrt(rxy2 + zz * zz), irxy = B(1.0) / rxy;
             v2d cphi = x * irxy, sphi = y * irxy;
-            v2d ar = r * B(isr), Rq = (ar + B(M)) - B(M), rho = (Rq + B(0.5)) * B(s_r), irho = B(1.0) / rho;
+            v2d ar = r * B(isr), Rq = (ar + B(M)) - B(M), rho = (Rq + B(0.5)) * B(s_r);
+            v_st(tzz + i, zz); v_st(trxy + i, rxy); v_st(tr + i, r); v_st(oR + i, Rq); v_st(orho + i, rho);
+            v_st(tirho + i, B(1.0) / rho); v_st(td + i, B(ta) * cphi + B(tb) * sphi);
+            v2i sl = ~(v_abs(ar) < B(1e15));
+            v_sti(bslow + i, sl);
+            slow |= sl;
+        }
+        for (int i = 0; i < nb; i += 2) { /* p_sincos' series */
+            v2d d = v_ld(td + i), d2 = d * d;
+            v_st(tsd + i, d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42)))));
+            v_st(tcd + i, B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30))));
+            fix |= ~(d2 < B(1e-4));
+        }
+        for (int i = 0; v_any(fix) && i < nb; i++) {
+            double d = td[i], d2 = d * d;
+            if (!(d2 < 1e-4)) { tsd[i] = sin(d); tcd[i] = cos(d); }
+        }
+        for (int i = 0; i < nb; i += 2) { /* the column and the azimuth offset */
+            v2d rho = v_ld(orho + i);
             v2d u = v_ld(bphi + i) - v_ld(bph + i) + B(hdaz);
             u = v_sel(u < B(0.0), u + B(two_pi), u);
             u = v_sel(u >= B(two_pi), u - B(two_pi), u);
@@ -314,25 +398,64 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
             v2d ac = u * B(idaz), cq = (ac + B(M)) - B(M);
             cq = v_sel(cq >= B(0.0), cq, B(0.0));
             cq = v_sel(cq > B(ncm1), B(ncm1), cq);
-            v2d sy = rho * ce * B(ist), du = u - cq * B(daz);
-            v2d ay = du * sy, Yq = (ay + B(M)) - B(M), dphi = du - Yq * B(s_t) * irho * v_ld(bice + i);
-            v2d d = B(ta) * cphi + B(tb) * sphi, d2 = d * d;
-            v2d sd = d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42))));
-            v2d cd = B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30)));
+            v2d sy = rho * v_ld(bce + i) * B(ist), du = u - cq * B(daz);
+            v2d ay = du * sy, Yq = (ay + B(M)) - B(M);
+            v_st(oc + i, cq); v_st(oY + i, Yq); v_st(tdphi + i, du - Yq * B(s_t) * v_ld(tirho + i) * v_ld(bice + i));
+            v2i sl = ~(v_abs(ac) < B(1e15)) | ~(v_abs(ay) < B(1e15));
+            v2i o;
+            memcpy(&o, bslow + i, 16);
+            v_sti(bslow + i, o | sl);
+            slow |= sl;
+        }
+        fix = (v2i){0, 0};
+        for (int i = 0; i < nb; i += 2) { /* the elevation offset's tangent */
+            v2d zz = v_ld(tzz + i), rxy = v_ld(trxy + i), ce = v_ld(bce + i), se = v_ld(bse + i), sd = v_ld(tsd + i), cd = v_ld(tcd + i);
             v2d sm = se * cd + ce * sd, cm = ce * cd - se * sd;
-            v2d num = zz * cm - rxy * sm, den = rxy * cm + zz * sm, an = v_abs(num);
-            v2d t = num / den, t2 = t * t;
+            v2d num = zz * cm - rxy * sm, den = rxy * cm + zz * sm;
+            v_st(tnum + i, num); v_st(tden + i, den); v_st(tt + i, num / den);
+            fix |= ~(den > B(0.0)) | ~(v_abs(num) < B(0.08) * den);
+        }
+        for (int i = 0; i < nb; i += 2) { /* p_atan's series */
+            v2d t = v_ld(tt + i), t2 = t * t;
             v2d a5 = t * (B(1.0) - t2 * (B(1.0 / 3) - t2 * (B(1.0 / 5) - t2 * (B(1.0 / 7) - t2 * B(1.0 / 9)))));
             v2d a8 = t * (B(1.0) - t2 * (B(1.0 / 3) - t2 * (B(1.0 / 5) - t2 * (B(1.0 / 7) - t2 * (B(1.0 / 9) - t2 * (B(1.0 / 11) - t2 * (B(1.0 / 13) - t2 * B(1.0 / 15))))))));
-            v2d dth = v_sel(an < B(0.01) * den, a5, a8);
+            v_st(tdth + i, v_sel(v_abs(v_ld(tnum + i)) < B(0.01) * v_ld(tden + i), a5, a8));
+        }
+        for (int i = 0; v_any(fix) && i < nb; i++) {
+            double num = tnum[i], den = tden[i];
+            if (!(den > 0 && fabs(num) < 0.08 * den)) tdth[i] = atan2(num, den);
+        }
+        for (int i = 0; i < nb; i += 2) { /* the elevation offset, the error bound, rq_keep */
+            v2d dth = v_ld(tdth + i), rho = v_ld(orho + i), irho = v_ld(tirho + i), r = v_ld(tr + i), rxy = v_ld(trxy + i);
+            v2d dphi = v_ld(tdphi + i), Rq = v_ld(oR + i), Yq = v_ld(oY + i);
             v2d ax = dth * rho * B(ist), Xq = (ax + B(M)) - B(M);
             v2d eth = v_abs(dth - Xq * B(s_t) * irho) + B(tilt) * v_abs(dphi);
             v2d rh = Rq * B(s_r), cth = v_sel(r > B(1e-300), rxy / r, B(0.0)), mm = cth + eth;
             v2d err = v_sqrt((r - rh) * (r - rh) + r * rh * (eth * eth + cth * v_sel(mm < B(1.0), mm, B(1.0)) * dphi * dphi));
-            v_st(oR + i, Rq); v_st(oc + i, cq); v_st(oY + i, Yq); v_st(oX + i, Xq); v_st(oe + i, err); v_st(orho + i, rho);
-            v2i sl = ~(v_abs(ar) < B(1e15)) | ~(v_abs(ac) < B(1e15)) | ~(v_abs(ay) < B(1e15)) | ~(v_abs(ax) < B(1e15)) |
-                     ~(d2 < B(1e-4)) | ~(den > B(0.0)) | ~(an < B(0.08) * den);
-            v_sti(bslow + i, sl);
+            v2d lim = B(lim64);
+            if (out32) {
+                v2d x = v_ld(bx + i), y = v_ld(by + i), z = v_ld(bz + i);
+                v2d a = v_abs(x), b = v_abs(y), cz = v_abs(z), mx = v_sel(a > b, a, b);
+                mx = out32 == 2 ? v_sqrt(x * x + y * y + z * z) + B(e) : v_sel(mx > cz, mx, cz) + B(e);
+                __m128i fb = _mm_castps_si128(_mm_cvtpd_ps((__m128d)mx));
+                __m128i ex = _mm_unpacklo_epi32(_mm_and_si128(_mm_srli_epi32(fb, 23), _mm_set1_epi32(255)), _mm_setzero_si128());
+                v2d sp = (v2d)_mm_slli_epi64(_mm_add_epi64(ex, _mm_set1_epi64x(1023 - 127 - 23)), 52);
+                lim = B(e) - B(slack_k) * sp;
+            }
+            /* a NaN integer has a NaN bound; the integers are exact once kept (the range's below
+             * -2^31 by rq_keep) */
+            const double T31 = 2147483648.0;
+            v2i keep = (err <= lim) & (Rq < B(T31)) & (Xq < B(T31)) & (Xq > B(-T31)) & (Yq < B(T31)) & (Yq > B(-T31));
+            if (tol > 0) keep &= ~(v_abs(Xq) * B(s_t) > B(tol) * rho);
+            v_sti(bkeep + i, keep);
+            _mm_storel_epi64((__m128i *)(ic + i), _mm_cvttpd_epi32((__m128d)v_ld(oc + i)));
+            _mm_storel_epi64((__m128i *)(iR + i), _mm_cvttpd_epi32((__m128d)Rq));
+            _mm_storel_epi64((__m128i *)(iX + i), _mm_cvttpd_epi32((__m128d)Xq));
+            _mm_storel_epi64((__m128i *)(iY + i), _mm_cvttpd_epi32((__m128d)Yq));
+            v2i sl = ~(v_abs(ax) < B(1e15)) | ~(Rq > B(-T31));
+            v2i o;
+            memcpy(&o, bslow + i, 16);
+            v_sti(bslow + i, o | sl);
             slow |= sl;
         }
         for (int i = 0; v_any(slow) && i < nb; i++) {
@@ -341,60 +464,17 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
         for (int i = 0; i < nb; i++) {
 #endif
             double o[6];
+            int32_t iv[4];
             rq_point(&K, bx[i], by[i], bz[i], bphi[i], boff[i], bph[i], bce[i], bse[i], bice[i], o);
-            oR[i] = o[0]; oc[i] = o[1]; oY[i] = o[2]; oX[i] = o[3]; oe[i] = o[4]; orho[i] = o[5];
+            bkeep[i] = rq_keep(&K, bx[i], by[i], bz[i], o, iv);
+            ic[i] = iv[0]; iR[i] = iv[1]; iX[i] = iv[2]; iY[i] = iv[3];
         }
-        /* kept: the error bound within its limit, the integers within 31 bits (a NaN integer
-         * has a NaN bound) and, with tol > 0, close enough to its laser */
-#if P_SIMD
-        for (int i = 0; i < nb; i += 2) {
-            v2d Rq = v_ld(oR + i), Xq = v_ld(oX + i), Yq = v_ld(oY + i), lim = B(lim64);
-            if (out32) { /* 1: from the largest coordinate; 2: from the norm (the point is rotated back) */
-                v2d x = v_ld(bx + i), y = v_ld(by + i), z = v_ld(bz + i);
-                v2d a = v_abs(x), b = v_abs(y), cz = v_abs(z), mx = v_sel(a > b, a, b);
-                mx = out32 == 2 ? v_sqrt(x * x + y * y + z * z) + B(e) : v_sel(mx > cz, mx, cz) + B(e);
-                /* its float32 spacing, 2^(exponent - 23) */
-                __m128i fb = _mm_castps_si128(_mm_cvtpd_ps((__m128d)mx));
-                __m128i ex = _mm_unpacklo_epi32(_mm_and_si128(_mm_srli_epi32(fb, 23), _mm_set1_epi32(255)), _mm_setzero_si128());
-                v2d sp = (v2d)_mm_slli_epi64(_mm_add_epi64(ex, _mm_set1_epi64x(1023 - 127 - 23)), 52);
-                lim = B(e) - B(slack_k) * sp;
-            }
-            const double T31 = 2147483648.0;
-            v2i keep = (v_ld(oe + i) <= lim) & (Rq < B(T31)) & (Xq < B(T31)) & (Xq > B(-T31)) & (Yq < B(T31)) & (Yq > B(-T31));
-            if (tol > 0) keep &= ~(v_abs(Xq) * B(s_t) > B(tol) * v_ld(orho + i));
-            v_sti(bkeep + i, keep);
-        }
-#else
-        for (int i = 0; i < nb; i++) {
-            double Rq = oR[i], Xq = oX[i], Yq = oY[i], lim = lim64;
-            if (out32) { /* 1: from the largest coordinate; 2: from the norm (the point is rotated back) */
-                double x = bx[i], y = by[i], z = bz[i];
-                double a = fabs(x), b = fabs(y), cz = fabs(z), mx = (a > b ? a : b);
-                mx = out32 == 2 ? sqrt(x * x + y * y + z * z) + e : (mx > cz ? mx : cz) + e;
-                float f = (float)mx; /* its float32 spacing, 2^(exponent - 23) */
-                uint32_t fb;
-                memcpy(&fb, &f, 4);
-                uint64_t db = (uint64_t)((fb >> 23) & 255) + 1023 - 127 - 23;
-                double sp;
-                db <<= 52;
-                memcpy(&sp, &db, 8);
-                lim = e - slack_k * sp;
-            }
-            int64_t Ri = p_i64(Rq), Xi = p_i64(Xq), Yi = p_i64(Yq);
-            const int64_t L31 = (int64_t)1 << 31;
-            bkeep[i] = oe[i] <= lim && Ri < L31 && Xi < L31 && Xi > -L31 && Yi < L31 && Yi > -L31 &&
-                       !(tol > 0 && fabs(Xq) * s_t > tol * orho[i]);
-        }
-#endif
-        for (int i = 0; i < nb; i++) {
-            if (!bkeep[i]) continue;
-            /* every value fits 31 bits, the index too (n < 2^26) */
-            int32_t rk = brk[i], col = (int32_t)oc[i];
-            qj[m] = (int32_t)bj[i]; qcol[m] = col; qR[m] = (int32_t)p_i64(oR[i]); qX[m] = (int32_t)p_i64(oX[i]);
-            qY[m] = (int32_t)p_i64(oY[i]); qr[m] = rk;
-            m++;
-            counts[rk]++;
-            if (cnt) cnt[(int64_t)rk * ncol + col + 1]++;
+        for (int i = 0; i < nb; i++) { /* every value fits 31 bits, the index too (n < 2^26) */
+            int32_t k = (int32_t)(bkeep[i] & 1), rk = brk[i], col = ic[i];
+            qj[m] = (int32_t)bj[i]; qcol[m] = col; qR[m] = iR[i]; qX[m] = iX[i]; qY[m] = iY[i]; qr[m] = rk;
+            counts[rk] += k;
+            if (cnt) cnt[(int64_t)rk * ncol + col + 1] += k;
+            m += k;
         }
     }
     /* coding order: a stable counting sort by (rank, column) straight into the outputs, then
@@ -406,7 +486,8 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
             if (!cnt) { free(rc); free(rkk); free(qc); free(start); return -2; }
             for (int64_t i = 0; i < m; i++) cnt[(int64_t)qr[i] * ncol + qcol[i] + 1]++;
         }
-        for (int64_t b = 0; b < nb; b++) cnt[b + 1] += cnt[b];
+        int32_t sum = 0;
+        for (int64_t b = 0; b <= nb; b++) { sum += cnt[b]; cnt[b] = sum; }
         for (int64_t i = 0; i < m; i++) {
             int64_t d = cnt[(int64_t)qr[i] * ncol + qcol[i]]++;
             rp[d] = qj[i]; c[d] = qcol[i]; R[d] = qR[i]; X[d] = qX[i]; Y[d] = qY[i];
@@ -491,11 +572,13 @@ int64_t rpt_xyz_fast(int64_t L, const int64_t *counts, const int64_t *ringid, co
     for (int64_t k = 0; k < ncol; k++) { tc[k] = cos((double)k * daz); ts[k] = sin((double)k * daz); }
     int tilted = ta != 0 || tb != 0;
     double bR[BLK], bX[BLK], bY[BLK], btc[BLK], bts[BLK], ox[BLK], oy[BLK], oz[BLK];
+#if P_SIMD
+    double tir[BLK], td[BLK], tsd[BLK], tcd[BLK], tcp[BLK], tsp[BLK];
+#endif
     int64_t i = 0;
     for (int64_t a = 0; a < L; a++) {
         int64_t k = ringid[a];
         double se = sin(el[k]), ce = cos(el[k]), cp0 = cos(phase[k]), sp0 = sin(phase[k]), yk = s_t / ce, ok = off[k];
-        const xq_consts K = {se, ce, cp0, sp0, yk, ok, ta, tb, s_r, s_t, tilted};
         for (int64_t e = i + counts[a]; i < e; i += BLK < e - i ? BLK : e - i) {
             int nb = e - i < BLK ? (int)(e - i) : BLK;
             for (int j = 0; j < nb; j++) {
@@ -506,37 +589,51 @@ int64_t rpt_xyz_fast(int64_t L, const int64_t *counts, const int64_t *ringid, co
             }
 #if P_SIMD
             if (nb & 1) { btc[nb] = btc[nb - 1]; bts[nb] = bts[nb - 1]; bR[nb] = bR[nb - 1]; bX[nb] = bX[nb - 1]; bY[nb] = bY[nb - 1]; }
-            /* xyz_point on p_sincos' series branch; slow marks the other points, which it redoes */
-            int64_t bslow[BLK];
-            v2i slow = {0, 0};
-            for (int j = 0; j < nb; j += 2) {
-                v2d Rd = v_ld(bR + j), tcc = v_ld(btc + j), tsc = v_ld(bts + j);
-                v2d irho = B(1.0) / ((Rd + B(0.5)) * B(s_r));
-                v2d ca = B(cp0) * tcc - B(sp0) * tsc, sa = B(sp0) * tcc + B(cp0) * tsc;
+            /* xyz_point in steps over the block (short dependency chains), p_sincos' maths library
+             * branch taken point by point */
+            v2i fix = {0, 0};
+            for (int j = 0; j < nb; j += 2) { /* the range step, the azimuth offset's angle (series) */
+                v2d irho = B(1.0) / ((v_ld(bR + j) + B(0.5)) * B(s_r));
                 v2d d = v_ld(bY + j) * B(yk) * irho, d2 = d * d;
-                v2d sdp = d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42))));
-                v2d cdp = B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30)));
+                v_st(tir + j, irho); v_st(td + j, d);
+                v_st(tsd + j, d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42)))));
+                v_st(tcd + j, B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30))));
+                fix |= ~(d2 < B(1e-4));
+            }
+            for (int j = 0; v_any(fix) && j < nb; j++) {
+                double d = td[j], d2 = d * d;
+                if (!(d2 < 1e-4)) { tsd[j] = sin(d); tcd[j] = cos(d); }
+            }
+            fix = (v2i){0, 0};
+            for (int j = 0; j < nb; j += 2) { /* the azimuth, the elevation offset's angle (series) */
+                v2d tcc = v_ld(btc + j), tsc = v_ld(bts + j), sdp = v_ld(tsd + j), cdp = v_ld(tcd + j);
+                v2d ca = B(cp0) * tcc - B(sp0) * tsc, sa = B(sp0) * tcc + B(cp0) * tsc;
                 v2d cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
-                v2d dt = v_ld(bX + j) * B(s_t) * irho;
+                v2d dt = v_ld(bX + j) * B(s_t) * v_ld(tir + j);
                 if (tilted) dt = dt + (B(ta) * cp + B(tb) * sp);
                 v2d dt2 = dt * dt;
-                v2d sdt = dt * (B(1.0) - dt2 * B(1.0 / 6) * (B(1.0) - dt2 * B(1.0 / 20) * (B(1.0) - dt2 * B(1.0 / 42))));
-                v2d cdt = B(1.0) - dt2 * B(0.5) * (B(1.0) - dt2 * B(1.0 / 12) * (B(1.0) - dt2 * B(1.0 / 30)));
-                v2d r = Rd * B(s_r), rxy = r * (B(ce) * cdt - B(se) * sdt);
-                v_st(ox + j, rxy * cp); v_st(oy + j, rxy * sp); v_st(oz + j, B(ok) + r * (B(se) * cdt + B(ce) * sdt));
-                v2i sl = ~(d2 < B(1e-4)) | ~(dt2 < B(1e-4));
-                v_sti(bslow + j, sl);
-                slow |= sl;
+                v_st(tcp + j, cp); v_st(tsp + j, sp); v_st(td + j, dt);
+                v_st(tsd + j, dt * (B(1.0) - dt2 * B(1.0 / 6) * (B(1.0) - dt2 * B(1.0 / 20) * (B(1.0) - dt2 * B(1.0 / 42)))));
+                v_st(tcd + j, B(1.0) - dt2 * B(0.5) * (B(1.0) - dt2 * B(1.0 / 12) * (B(1.0) - dt2 * B(1.0 / 30))));
+                fix |= ~(dt2 < B(1e-4));
             }
-            for (int j = 0; v_any(slow) && j < nb; j++) {
-                if (!bslow[j]) continue;
+            for (int j = 0; v_any(fix) && j < nb; j++) {
+                double d = td[j], d2 = d * d;
+                if (!(d2 < 1e-4)) { tsd[j] = sin(d); tcd[j] = cos(d); }
+            }
+            for (int j = 0; j < nb; j += 2) {
+                v2d sdt = v_ld(tsd + j), cdt = v_ld(tcd + j), cp = v_ld(tcp + j), sp = v_ld(tsp + j);
+                v2d r = v_ld(bR + j) * B(s_r), rxy = r * (B(ce) * cdt - B(se) * sdt);
+                v_st(ox + j, rxy * cp); v_st(oy + j, rxy * sp); v_st(oz + j, B(ok) + r * (B(se) * cdt + B(ce) * sdt));
+            }
 #else
+            const xq_consts K = {se, ce, cp0, sp0, yk, ok, ta, tb, s_r, s_t, tilted};
             for (int j = 0; j < nb; j++) {
-#endif
                 double o[3];
                 xyz_point(&K, bR[j], bX[j], bY[j], btc[j], bts[j], o);
                 ox[j] = o[0]; oy[j] = o[1]; oz[j] = o[2];
             }
+#endif
             if (out64) { double *q = out64 + 3 * i; for (int j = 0; j < nb; j++) { q[3 * j] = ox[j]; q[3 * j + 1] = oy[j]; q[3 * j + 2] = oz[j]; } }
             else { float *q = out32 + 3 * i; for (int j = 0; j < nb; j++) { q[3 * j] = (float)ox[j]; q[3 * j + 1] = (float)oy[j]; q[3 * j + 2] = (float)oz[j]; } }
         }

@@ -159,7 +159,7 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
     if _LIB is not None and not python:
         q, f32 = _pts(p)
         n = len(q)
-        rp, c, R, X, Y = (np.empty(n, np.int64) for _ in range(5))
+        rp, c, R, X, Y = np.empty((5, n), np.int64)  # one block: fewer fresh pages to fault in
         counts = np.empty(max(L, 1), np.int64)
         consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
         m = _LIB.rpt_ring_points(n, _p(q), f32, _p(phi), _p(ring), L, _p(rank), *map(_p, consts), float(fr.tilt[0]),
