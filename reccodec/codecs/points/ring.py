@@ -98,8 +98,8 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS, phi: np.ndarray |
         p = np.asarray(xyz, dtype=np.float64)
         phi = np.arctan2(p[:, 1], p[:, 0])
     d = np.diff(phi)
-    up = np.count_nonzero((d > 0) & (d < 0.5))
-    down = np.count_nonzero((d < 0) & (d > -0.5))
+    up = np.count_nonzero(d > 0) - np.count_nonzero(d >= 0.5)  # steps in (0, 0.5)
+    down = np.count_nonzero(d < 0) - np.count_nonzero(d <= -0.5)  # steps in (-0.5, 0)
     if max(up, down) < 0.9 * len(d):
         return None
     wrap = d < -np.pi if up >= down else d > np.pi
