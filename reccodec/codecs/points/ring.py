@@ -185,7 +185,7 @@ def _fit_given(ring, rxy, x, y, z):
         el = np.where(bad, np.clip(np.bincount(ring[sel], weights=th, minlength=L) / n, -1.5, 1.5), el)
         off = np.where(bad, 0.0, off)
     tilt = np.zeros(2)
-    res = _res(el, off, tilt, rg, rx, zs, cs, ss)
+    res = np.arctan2(zs - np.take(off, rg), rx) - np.take(el, rg)  # _res with no tilt yet
     w = w * (np.abs(res) < GIVEN_TOL)
     if w.sum() > 250:
         tilt = _fit_tilt_cs(res, cs, ss, w)
@@ -210,11 +210,11 @@ def _within(el, off, tilt, ring, rxy, z, tol, direction, strict=False, min_rxy=1
     bounds |u − v| / (1 + max(u², v²)) <= |atan u − atan v| <= |u − v| leave the answer open
     (u = (z − o)/ρ, the point's slope; v = tan(el), its laser's; the tilt moves the residual by
     |tilt| at most). ``direction(idx)`` gives (cos φ, sin φ) of points ``idx``."""
-    d = np.subtract(z, off[ring], dtype=np.float64)
+    d = np.subtract(z, np.take(off, ring), dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         u = d / rxy
     v = np.tan(el)
-    u -= v[ring]
+    u -= np.take(v, ring)
     np.abs(u, out=u)
     lim = np.asarray(tol, dtype=np.float64)
     t = math.hypot(float(tilt[0]), float(tilt[1]))
