@@ -118,13 +118,14 @@ VECTORS = {
     "archive_v1.rec": _archive,
     "range_v1.rec": _range_frame,
     "range_lasers_v1.rec": _range_lasers_frame,
-    # points_v1.rec, points_writer_v1.rec (payload version 1) and points_writer_v2.rec (version 2)
-    # stay reader vectors; these pin the writer's version 3: three levels and both rest modes.
+    # points_v1.rec, points_writer_v1.rec (payload version 1), points_writer_v2.rec (version 2),
+    # points_octree_v3.rec and points_exact_v3.rec (octree attribute coder 1) stay reader vectors;
+    # these pin the writer's version 3: three levels and both rest modes, octree attribute coder 2.
     "points_writer_v3.rec": _points_frame,
     "points_level1_v3.rec": _points_level_frame(1),
     "points_level9_v3.rec": _points_level_frame(9),
-    "points_octree_v3.rec": _points_octree_frame,
-    "points_exact_v3.rec": _points_exact_frame,
+    "points_octree_attr2_v3.rec": _points_octree_frame,
+    "points_exact_attr2_v3.rec": _points_exact_frame,
     "points_lossless_v1.rec": _points_lossless_frame,
     "place_v1.rec": _place_frame,
 }
@@ -165,7 +166,8 @@ def test_reader_decodes_golden(regen_golden):
     got["points_v1.rec"] = {"points": len(cloud), "sha256": _digest(cloud.xyz),
                             "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
     for name in ("points_writer_v1.rec", "points_writer_v2.rec", "points_writer_v3.rec", "points_level1_v3.rec",
-                 "points_level9_v3.rec", "points_octree_v3.rec", "points_exact_v3.rec", "points_lossless_v1.rec"):
+                 "points_level9_v3.rec", "points_octree_v3.rec", "points_exact_v3.rec", "points_octree_attr2_v3.rec",
+                 "points_exact_attr2_v3.rec", "points_lossless_v1.rec"):
         wcloud = api.decompress((GOLDEN / name).read_bytes())
         got[name] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
                      "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
@@ -183,9 +185,14 @@ def test_reader_decodes_golden(regen_golden):
     assert p["ring_coded"] > 0 and p["fallback"] > 0 and p["raw"] > 0  # all three sections
     for name, level, rest in (("points_writer_v3.rec", 5, "grid"), ("points_level1_v3.rec", 1, None),
                               ("points_level9_v3.rec", 9, None), ("points_octree_v3.rec", 5, "octree"),
-                              ("points_exact_v3.rec", 5, "octree, exact")):
+                              ("points_exact_v3.rec", 5, "octree, exact"), ("points_octree_attr2_v3.rec", 5, "octree"),
+                              ("points_exact_attr2_v3.rec", 5, "octree, exact")):
         h = api.decompress((GOLDEN / name).read_bytes()).header
         assert h["codec_params"]["level"] == level and (rest is None or h["codec_params"]["rest"] == rest), name
+    for old in ("points_octree_v3.rec", "points_exact_v3.rec"):  # the same clouds under both attribute coders
+        new = old.replace("_v3", "_attr2_v3")
+        assert got[new] == got[old], new
+        assert (GOLDEN / new).stat().st_size < (GOLDEN / old).stat().st_size, new
     lossless = api.decompress((GOLDEN / "points_lossless_v1.rec").read_bytes())
     src = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
     assert np.array_equal(lossless.xyz, src[:, :3]) and np.array_equal(lossless.intensity, src[:, 3])

@@ -10,6 +10,7 @@ import pytest
 
 from reccodec.codecs.points import octree
 from reccodec.codecs.points.octree import OctreeError
+from reccodec.codecs.varint import read_varint
 
 
 def _planar(rng, n=400):
@@ -80,6 +81,69 @@ def test_reference_and_compiled_core_agree(name):
                 np.testing.assert_array_equal(gk, k[o1])
 
 
+def _intensities(rng, n):
+    """Attribute sets of every shape the coders meet: reflectance-like, flat, wide, at the limits."""
+    base = rng.integers(0, 101, n)
+    return {
+        "reflectance": base,
+        "smooth": (np.arange(n) // 7 + rng.integers(0, 3, n)) % 101,
+        "constant": np.full(n, 42),
+        "wide": rng.integers(0, 1 << 24, n),
+        "limits": np.where(rng.integers(0, 2, n) == 1, (1 << 40) - 1, 0),
+        "full range": rng.integers(0, 1 << 40, n),
+    }
+
+
+@pytest.mark.parametrize("coder", [1, 2])
+def test_attribute_coders_reference_and_compiled_agree(coder):
+    rng = np.random.default_rng(21)
+    for cells in (rng.integers(0, 1000, (200, 3)), rng.integers(0, 6, (150, 3)), CLOUDS["planar"][:200],
+                  CLOUDS["max depth"], CLOUDS["single"]):
+        for name, K in _intensities(rng, len(cells)).items():
+            fast, order = octree.encode(cells, K, attr_coder=coder)
+            slow, _ = octree.encode(cells, K, python=True, attr_coder=coder)
+            assert fast == slow, name
+            assert (fast[0] & 0x80 != 0) == (coder == 2)
+            for py in (False, True) if name in ("reflectance", "limits") else (False,):
+                got, gk = octree.decode(fast, len(cells), True, python=py)
+                np.testing.assert_array_equal(got, cells[order])
+                np.testing.assert_array_equal(gk, K[order])
+
+
+def test_attribute_coder_flag_and_reserved_bits():
+    cells = CLOUDS["random"]
+    K = _attrs(cells)
+    v2, order = octree.encode(cells, K)
+    v1, _ = octree.encode(cells, K, attr_coder=1)
+    plain, _ = octree.encode(cells)
+    assert v2[0] == 0x80 | 10 and v1[0] == 10 and plain[0] == 10
+    assert v1[1:] != v2[1:] and v1[1:v1[1] + 2] == v2[1:v2[1] + 2]  # the same geometry, other attributes
+    for buf in (v1, v2):  # both coders decode, whatever the writer's choice
+        np.testing.assert_array_equal(octree.decode(buf, len(cells), True)[1], K[order])
+    for bit in (0x20, 0x40):
+        for buf, has_k in ((v1, True), (v2, True), (plain, False)):
+            with pytest.raises(OctreeError, match="reserved"):
+                octree.decode(bytes([buf[0] | bit]) + buf[1:], len(cells), has_k)
+    with pytest.raises(OctreeError):
+        octree.decode(bytes([plain[0] | 0x80]) + plain[1:], len(cells), False)  # coder 2 needs intensity
+    with pytest.raises(ValueError):
+        octree.encode(cells, K, attr_coder=3)
+    for flipped in (bytes([v2[0] & 0x7F]) + v2[1:], bytes([v1[0] | 0x80]) + v1[1:]):  # the other coder's stream
+        for py in (False, True):
+            assert _expect_clean(flipped, len(cells), True, python=py) in (0, 1)
+
+
+def test_attribute_coder_2_saves_bits_on_reflectance():
+    # a reflectance-like field on a surface: coder 2 codes it in fewer bits than coder 1
+    rng = np.random.default_rng(22)
+    cells = _planar(rng, 4000)
+    K = np.clip(30 + cells[:, 0] // 20 + rng.normal(0, 4, len(cells)).round(), 0, 100).astype(np.int64)
+    geom = len(octree.encode(cells)[0])
+    a1 = len(octree.encode(cells, K, attr_coder=1)[0]) - geom
+    a2 = len(octree.encode(cells, K)[0]) - geom
+    assert a2 < 0.97 * a1, (a1, a2)
+
+
 def test_empty_cloud():
     buf, order = octree.encode(np.zeros((0, 3), np.int64), np.zeros(0, np.int64))
     assert buf == b"" and len(order) == 0
@@ -139,12 +203,12 @@ def _expect_clean(buf, n, has_k, python=False):
     return 0
 
 
-@pytest.mark.parametrize("has_k", [False, True])
-def test_hostile_streams_raise_cleanly_and_quickly(has_k):
+@pytest.mark.parametrize("has_k,coder", [(False, 2), (True, 1), (True, 2)])
+def test_hostile_streams_raise_cleanly_and_quickly(has_k, coder):
     rng = np.random.default_rng(11)
     cells = np.r_[CLOUDS["planar"], CLOUDS["random"]]
     K = _attrs(cells) if has_k else None
-    buf, _ = octree.encode(cells, K)
+    buf, _ = octree.encode(cells, K, attr_coder=coder)
     n = len(cells)
     t0 = time.perf_counter()
     errors = 0
@@ -163,6 +227,35 @@ def test_hostile_streams_raise_cleanly_and_quickly(has_k):
     for wrong in (n - 1, n + 1, 1, 10**12, (1 << 40) - 1):
         assert _expect_clean(buf, wrong, has_k) == 1
     assert time.perf_counter() - t0 < 30
+
+
+@pytest.mark.parametrize("coder", [1, 2])
+def test_hostile_attribute_streams(coder):
+    # a valid geometry followed by a damaged, absurd or random attribute stream: a clean
+    # OctreeError or n values within [0, 2^40), from the compiled core and the reference alike
+    rng = np.random.default_rng(13)
+    cells = CLOUDS["random"][:120]
+    K = _intensities(rng, len(cells))["reflectance"]
+    buf, _ = octree.encode(cells, K, attr_coder=coder)
+    glen, pos = read_varint(buf, 1)
+    head, tail = buf[:pos + glen], buf[pos + glen:]
+    bodies = [tail[:cut] for cut in range(0, len(tail), max(1, len(tail) // 12))]
+    bodies += [b"\xff" * size for size in (1, 8, 64, 600)] + [b"\x00" * size for size in (1, 8, 600)]
+    bodies += [rng.integers(0, 256, size, dtype=np.uint8).tobytes() for size in (3, 30, 300, 3000)]
+    for _ in range(40):
+        b = bytearray(tail)
+        b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+        bodies.append(bytes(b))
+    t0 = time.perf_counter()
+    for body in bodies:
+        for py in (False, True):
+            try:
+                _, got = octree.decode(head + body, len(cells), True, python=py)
+            except OctreeError:
+                continue
+            assert got.shape == (len(cells),) and (got >= 0).all() and (got < (1 << 40)).all()
+    assert _expect_clean(head + tail[:-1], len(cells), True) == 1
+    assert time.perf_counter() - t0 < 60
 
 
 def test_hostile_streams_in_the_reference():

@@ -14,9 +14,11 @@
  * first codes a direct flag: one or two points then follow as raw bits. Every point (leaf or
  * direct) codes its duplicate count as a flag and an integer.
  *
- * Attributes: one integer per point in Morton order, predicted as the inverse-distance mean of
- * the three nearest of the previous KW points, the residual coded under a context of the
- * nearest distance, the neighbours' spread and the previous residual.
+ * Attributes: one integer per point in Morton order. Coder 1: predicted as the inverse-distance
+ * mean of the three nearest of the previous KW points, the residual coded under a context of
+ * the nearest distance, the neighbours' spread and the previous residual. Coder 2 (flagged by
+ * bit 7 of the stream's first byte): the four nearest of the previous KW2 points, each bit of
+ * the residual mixing three models (attrs2).
  */
 #include <stdint.h>
 #include <stdlib.h>
@@ -464,6 +466,128 @@ int64_t oct_k_decode(int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *i
     Dec d;
     dec_init(&d, in, len);
     int64_t rc = attrs(NULL, &d, n, xyz, K);
+    if (rc >= 0 && d.pos != len) return -1;
+    return rc;
+}
+
+/* ------------------------------------------------------------------ attributes, coder 2 */
+/* The up to NK2 nearest of the previous KW2 points give the prediction; the residual's bits
+ * each mix NIN2 models: the nearest distance and the neighbours' spread, the prediction's level,
+ * and the two nearest neighbours' offsets from the prediction. */
+#define KW2 64
+#define NK2 4
+#define NIN2 3
+#define N_NODE2 (42 + 16 * 40) /* zero, sign, 40 exponent bits, 16 mantissa nodes per exponent */
+#define KM2_A 0                /* 49 models: 1 + 8 * min(lg nearest, 5) + min(lg spread, 7) */
+#define KM2_C 49               /* 64: the prediction's level */
+#define KM2_F 113              /* 65: the two nearest values' offsets from the prediction */
+#define N_KM2 178
+#define N_WS2 36 /* weight sets: 18 by bit class, without and with neighbours */
+typedef struct { Bit b[N_NODE2]; } Model2;
+
+static inline int level2(int64_t v) { /* v >= 0: v itself below 32, then four steps per octave */
+    if (v < 32) return (int)v;
+    int l = lg(v);
+    return 32 + imin(4 * (l - 5) + (int)(((v + 1) >> (l - 2)) & 3), 31);
+}
+static inline int sbin(int64_t v) { return 2 * imin(lg(v), 3) + (v < 0); } /* 0..7 */
+static inline int k2bit(Enc *e, Dec *d, const Mix *t, Model2 *const *m, int32_t *w, int node, int bit) {
+    Bit *bs[NIN2];
+    for (int k = 0; k < NIN2; k++) bs[k] = &m[k]->b[node];
+    return mbit(e, d, t, bs, w, bit, NIN2);
+}
+
+static int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K) {
+    Model2 *M = malloc(N_KM2 * sizeof(Model2));
+    Mix *mx = malloc(sizeof(Mix));
+    int32_t *X = malloc((size_t)(n ? n : 1) * 12); /* the cells (below 2^21) as three int32 rows */
+    int64_t rc = 0;
+    if (!M || !mx || !X) { rc = -2; goto done; }
+    init_bits(M, N_KM2 * sizeof(Model2));
+    make_mix(mx);
+    int32_t *Y = X + n, *Z = X + 2 * n;
+    for (int64_t i = 0; i < n; i++) {
+        X[i] = (int32_t)xyz[3 * i]; Y[i] = (int32_t)xyz[3 * i + 1]; Z[i] = (int32_t)xyz[3 * i + 2];
+    }
+    int32_t W[N_WS2 * NIN2];
+    for (int k = 0; k < N_WS2 * NIN2; k++) W[k] = 65536 / NIN2;
+    for (int64_t i = 0; i < n; i++) {
+        if (d && d->pos > d->len + 8) { rc = -1; goto done; }
+        int64_t j0 = i > KW2 ? i - KW2 : 0;
+        int w = (int)(i - j0);
+        int32_t bd[NK2];
+        int64_t bk[NK2];
+        const int32_t px = X[i], py = Y[i], pz = Z[i];
+        /* the NK2 smallest of (distance, age) as one key (distance < 3 * 2^21, age < 64): nearest
+         * first, a later point before an earlier one; NK2 minimum passes over the window */
+        uint32_t key[KW2], bb[NK2];
+        for (int t = 0; t < w; t++) {
+            int64_t j = j0 + t;
+            int32_t dx = px - X[j], dy = py - Y[j], dz = pz - Z[j];
+            uint32_t dd = (uint32_t)((dx < 0 ? -dx : dx) + (dy < 0 ? -dy : dy) + (dz < 0 ? -dz : dz));
+            key[t] = (dd << 6) | (uint32_t)(w - 1 - t);
+        }
+        int nb = w < NK2 ? w : NK2;
+        for (int s = 0; s < nb; s++) {
+            uint32_t mn = UINT32_MAX;
+            for (int t = 0; t < w; t++) mn = key[t] < mn ? key[t] : mn;
+            bb[s] = mn;
+            key[w - 1 - (int)(mn & 63)] = UINT32_MAX;
+        }
+        for (int t = 0; t < nb; t++) { bd[t] = (int32_t)(bb[t] >> 6); bk[t] = K[i - 1 - (bb[t] & 63)]; }
+        int64_t pred = 0;
+        int ca = 0, cc = 0, cf = 0;
+        if (nb) {
+            int64_t sw = 0, swk = 0, lo = bk[0], hi = bk[0];
+            for (int t = 0; t < nb; t++) {
+                int64_t wt = 65536 / (1 + (int64_t)bd[t]) + 1;
+                sw += wt; swk += wt * bk[t];
+                if (bk[t] < lo) lo = bk[t];
+                if (bk[t] > hi) hi = bk[t];
+            }
+            pred = (swk + sw / 2) / sw;
+            ca = 1 + imin(lg(bd[0]), 5) * 8 + imin(lg(hi - lo), 7);
+            cc = level2(pred);
+            cf = 1 + sbin(bk[0] - pred) * 8 + sbin(nb > 1 ? bk[1] - pred : 0);
+        }
+        Model2 *m[NIN2] = {M + KM2_A + ca, M + KM2_C + cc, M + KM2_F + cf};
+        int32_t *ws = W + (nb ? 18 : 0) * NIN2;
+        int64_t r = e ? K[i] - pred : 0;
+        if (k2bit(e, d, mx, m, ws, 0, r != 0)) {
+            int neg = k2bit(e, d, mx, m, ws + NIN2, 1, r < 0);
+            uint64_t v = e ? (uint64_t)(r < 0 ? -r : r) : 0;
+            int nn = e ? 63 - __builtin_clzll(v) : 0, q = 0;
+            while (k2bit(e, d, mx, m, ws + (2 + imin(q, 7)) * NIN2, 2 + q, q < nn))
+                if (++q >= 40) { rc = -1; goto done; }
+            nn = q;
+            int mb = imin(nn, 4);
+            uint64_t u = 1;
+            for (int t = 0; t < mb; t++)
+                u = 2 * u + (uint64_t)k2bit(e, d, mx, m, ws + (10 + imin(nn, 7)) * NIN2, 42 + 16 * nn + (int)u,
+                                            (int)((v >> (nn - 1 - t)) & 1));
+            if (nn > mb) u = (u << (nn - mb)) | cdirect(e, d, v, nn - mb);
+            r = neg ? -(int64_t)u : (int64_t)u;
+        } else r = 0;
+        if (!e) {
+            if (pred + r < 0 || pred + r >= KLIM) { rc = -1; goto done; }
+            K[i] = pred + r;
+        }
+    }
+done:
+    free(M); free(mx); free(X);
+    return rc;
+}
+
+int64_t oct_k2_encode(int64_t n, const int64_t *xyz, const int64_t *K, uint8_t *out, int64_t cap) {
+    Enc e;
+    enc_init(&e, out, cap);
+    int64_t rc = attrs2(&e, NULL, n, xyz, (int64_t *)K);
+    return rc < 0 ? rc : enc_finish(&e);
+}
+int64_t oct_k2_decode(int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
+    Dec d;
+    dec_init(&d, in, len);
+    int64_t rc = attrs2(NULL, &d, n, xyz, K);
     if (rc >= 0 && d.pos != len) return -1;
     return rc;
 }

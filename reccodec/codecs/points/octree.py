@@ -11,13 +11,18 @@ form also the child position, the bits already set and the occupancy of the chil
 face neighbours one level down (siblings coded before it, or children of the lower neighbours).
 A node with no face neighbours, two levels or more above the leaves, codes a direct flag; a
 direct node sends its point (the stream allows two) as raw bits. Each point codes its duplicate
-count (a flag, then the count). Attributes are coded per point in Morton order: the
-prediction is the inverse-distance mean of the three nearest of the previous 32 points, the
-residual is coded adaptively.
+count (a flag, then the count). Attributes are coded per point in Morton order. Coder 2 (the
+writer's): the prediction is the inverse-distance mean of the four nearest of the previous 64
+points, and each bit of the residual's binarisation (zero, sign, exponent, four modelled
+mantissa bits, raw bits) mixes three models: the nearest distance and the neighbours' spread,
+the prediction's level and the two nearest values' offsets from the prediction. Coder 1 (read,
+and written on request): the three nearest of the previous 32 points, the residual coded under
+one context.
 
-Stream: one byte ``D``; with attributes, a varint byte length of the geometry stream; the geometry
-range-coder stream; the attribute range-coder stream. The decoded order is Morton order of the
-cells (x bit above y bit above z bit), duplicates kept in input order.
+Stream: one byte ``D | flags`` (bit 7: attribute coder 2; bits 5 and 6 reserved); with
+attributes, a varint byte length of the geometry stream; the geometry range-coder stream; the
+attribute range-coder stream. The decoded order is Morton order of the cells (x bit above y bit
+above z bit), duplicates kept in input order.
 
 The compiled core (``_octree.c``) and the pure-Python reference below give the same bytes; the
 reference runs when the compiled core is missing.
@@ -50,6 +55,7 @@ N_NBO = 257 * 256
 WMAX = 1 << 22
 N_KM = 1 + 6 * 8 * 4
 AX = (4, 2, 1)
+ATTR2 = 0x80  # bit 7 of the first byte: attribute coder 2 (bits 5 and 6 are reserved, 0)
 
 
 class OctreeError(ValueError):
@@ -65,8 +71,11 @@ def _load():
     lib.oct_geom_decode.argtypes = [C, I, P, I, I, P, P]
     lib.oct_k_encode.argtypes = [I, P, P, P, I]
     lib.oct_k_decode.argtypes = [I, P, P, P, I]
+    lib.oct_k2_encode.argtypes = [I, P, P, P, I]
+    lib.oct_k2_decode.argtypes = [I, P, P, P, I]
     lib.oct_morton_sort.argtypes = [I, C, P, P, P]
-    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_morton_sort):
+    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_k2_encode,
+              lib.oct_k2_decode, lib.oct_morton_sort):
         f.restype = I
     return lib
 
@@ -147,11 +156,15 @@ def _sorted_distinct(c, D=MAX_DEPTH, python=False):
 
 
 # --------------------------------------------------------------------------- public API
-def encode(cells, K=None, depth=None, python: bool = False):
+def encode(cells, K=None, depth=None, python: bool = False, attr_coder: int = 2):
     """(stream, order) of the N×3 non-negative integer ``cells`` (coordinates below 2^depth; the
     depth defaults to the bit length of the largest coordinate) and optional integer attributes
     ``K`` (N values in [0, 2^40)). ``order`` lists the input rows in decoding order: the cells'
-    Morton order, duplicates in input order. ``python`` runs the pure-Python reference."""
+    Morton order, duplicates in input order. ``python`` runs the pure-Python reference.
+    ``attr_coder`` picks the attribute coder (2, flagged in the first byte; 1, the original
+    one, kept so that its streams stay testable)."""
+    if attr_coder not in (1, 2):
+        raise ValueError("attr_coder must be 1 or 2")
     c, D = _check_cells(cells, depth)
     n = len(c)
     if K is not None:
@@ -169,8 +182,9 @@ def encode(cells, K=None, depth=None, python: bool = False):
     g = _geom_encode(D, U, counts, n, python)
     if K is None:
         return bytes([D]) + g, order
-    kb = _k_encode(np.ascontiguousarray(c[order]), np.ascontiguousarray(K[order]), python)
-    return bytes([D]) + write_varint(len(g)) + g + kb, order
+    kb = _k_encode(np.ascontiguousarray(c[order]), np.ascontiguousarray(K[order]), python, attr_coder)
+    head = D | (ATTR2 if attr_coder == 2 else 0)
+    return bytes([head]) + write_varint(len(g)) + g + kb, order
 
 
 def decode(buf, n: int, has_k: bool, python: bool = False):
@@ -187,9 +201,14 @@ def decode(buf, n: int, has_k: bool, python: bool = False):
         return np.zeros((0, 3), np.int64), (np.zeros(0, np.int64) if has_k else None)
     if not buf:
         raise OctreeError("empty stream")
-    D, pos = buf[0], 1
+    D, pos = buf[0] & 0x1F, 1
+    if buf[0] & 0x60:
+        raise OctreeError("reserved header bits set")
     if D > MAX_DEPTH:
         raise OctreeError("depth out of range")
+    coder = 2 if buf[0] & ATTR2 else 1
+    if coder == 2 and not has_k:
+        raise OctreeError("attribute coder flag without attributes")
     if has_k:
         glen, pos = read_varint(buf, 1, max_bytes=8, canonical=True, error=OctreeError)
         if pos + glen > len(buf):
@@ -206,7 +225,7 @@ def decode(buf, n: int, has_k: bool, python: bool = False):
     cells = np.repeat(unmorton(keys), counts, axis=0)
     if not has_k:
         return cells, None
-    return cells, _k_decode(cells, buf[pos + glen:], python)
+    return cells, _k_decode(cells, buf[pos + glen:], python, coder)
 
 
 def estimate_bits(cells, depth=None) -> float:
@@ -274,13 +293,15 @@ def _geom_decode(D, n, g, python):
         raise OctreeError("malformed octree stream")
 
 
-def _k_encode(cells, K, python):
+def _k_encode(cells, K, python, coder=2):
     if _LIB is None or python:
-        return _py_attrs(True, cells.tolist(), K.tolist())
+        return (_py_attrs2 if coder == 2 else _py_attrs)(True, cells.tolist(), K.tolist())
     n = len(K)
-    for cap in (4096 + 8 * n, 4096 + 32 * n):
+    fn = _LIB.oct_k2_encode if coder == 2 else _LIB.oct_k_encode
+    # a point costs at most 47 coded bits of 12 bits or less and 36 direct bits: below 75 bytes
+    for cap in (4096 + 8 * n, 4096 + 80 * n):
         out = np.empty(cap, np.uint8)
-        r = _LIB.oct_k_encode(n, _ptr(cells), _ptr(K), _ptr(out), cap)
+        r = fn(n, _ptr(cells), _ptr(K), _ptr(out), cap)
         if r >= 0:
             return out[:r].tobytes()
         if r == -2:
@@ -288,14 +309,14 @@ def _k_encode(cells, K, python):
     raise AssertionError("octree coder output bound")
 
 
-def _k_decode(cells, kb, python):
+def _k_decode(cells, kb, python, coder=2):
     n = len(cells)
     if _LIB is None or python:
-        return np.array(_py_attrs(False, cells.tolist(), [0] * n, kb), np.int64)
+        return np.array((_py_attrs2 if coder == 2 else _py_attrs)(False, cells.tolist(), [0] * n, kb), np.int64)
     cells = np.ascontiguousarray(cells, dtype=np.int64)
     K = np.zeros(n, np.int64)
     src = np.frombuffer(kb, np.uint8) if kb else np.zeros(1, np.uint8)
-    r = _LIB.oct_k_decode(n, _ptr(cells), _ptr(K), _ptr(src), len(kb))
+    r = (_LIB.oct_k2_decode if coder == 2 else _LIB.oct_k_decode)(n, _ptr(cells), _ptr(K), _ptr(src), len(kb))
     if r == -2:
         raise MemoryError("octree coder")
     if r < 0:
@@ -586,6 +607,88 @@ def _py_attrs(enc, xyz, K, buf=None):
                 raise OctreeError("attribute out of range")
             K[i] = pred + r
         pe = r
+    if enc:
+        return rc.finish()
+    if rc.pos != len(rc.buf):
+        raise OctreeError("stream length does not match")
+    return K
+
+
+KW2, NK2 = 64, 4
+N_NODE2 = 42 + 16 * 40
+KM2_C, KM2_F, N_KM2 = 49, 113, 178
+
+
+def _level2(v: int) -> int:
+    if v < 32:
+        return v
+    b = _lg(v)
+    return 32 + min(4 * (b - 5) + (((v + 1) >> (b - 2)) & 3), 31)
+
+
+def _sbin(v: int) -> int:
+    return 2 * min(_lg(v), 3) + int(v < 0)
+
+
+def _py_attrs2(enc, xyz, K, buf=None):
+    """The reference of ``attrs2`` in _octree.c (attribute coder 2): the stream (enc), or the
+    decoded values."""
+    rc = _RC(N_KM2 * N_NODE2, None if enc else bytes(buf))
+    W = [[65536 // 3] * 3 for _ in range(36)]
+    for i in range(len(K)):
+        if rc.overrun():
+            raise OctreeError("truncated stream")
+        px, py, pz = xyz[i]
+        best = []  # [distance, value], nearest first, ties to the later point
+        for j in range(i - 1, max(-1, i - KW2 - 1), -1):
+            qx, qy, qz = xyz[j]
+            dd = abs(px - qx) + abs(py - qy) + abs(pz - qz)
+            if len(best) == NK2 and dd >= best[-1][0]:
+                continue
+            s = len(best)
+            while s > 0 and best[s - 1][0] > dd:
+                s -= 1
+            best.insert(s, (dd, K[j]))
+            del best[NK2:]
+        pred = ca = cc = cf = 0
+        if best:
+            sw = swk = 0
+            for dd, k in best:
+                w = 65536 // (1 + dd) + 1
+                sw += w
+                swk += w * k
+            vals = [k for _, k in best]
+            pred = (swk + sw // 2) // sw
+            ca = 1 + min(_lg(best[0][0]), 5) * 8 + min(_lg(max(vals) - min(vals)), 7)
+            cc = _level2(pred)
+            cf = 1 + _sbin(vals[0] - pred) * 8 + _sbin(vals[1] - pred if len(vals) > 1 else 0)
+        ms = (ca * N_NODE2, (KM2_C + cc) * N_NODE2, (KM2_F + cf) * N_NODE2)
+        ws = 18 if best else 0
+        r = K[i] - pred if enc else 0
+        if rc.mix([m for m in ms], W[ws], int(r != 0)):
+            neg = rc.mix([m + 1 for m in ms], W[ws + 1], int(r < 0))
+            v = abs(r)
+            nn = v.bit_length() - 1 if enc else 0
+            q = 0
+            while rc.mix([m + 2 + q for m in ms], W[ws + 2 + min(q, 7)], int(q < nn)):
+                q += 1
+                if q >= 40:
+                    raise OctreeError("attribute residual too long")
+            nn = q
+            mb = min(nn, 4)
+            u = 1
+            for t in range(mb):
+                node = 42 + 16 * nn + u
+                u = 2 * u + rc.mix([m + node for m in ms], W[ws + 10 + min(nn, 7)], (v >> (nn - 1 - t)) & 1)
+            if nn > mb:
+                u = (u << (nn - mb)) | rc.direct(v, nn - mb)
+            r = -u if neg else u
+        else:
+            r = 0
+        if not enc:
+            if not 0 <= pred + r < K_LIMIT:
+                raise OctreeError("attribute out of range")
+            K[i] = pred + r
     if enc:
         return rc.finish()
     if rc.pos != len(rc.buf):
