@@ -56,7 +56,7 @@ CORE_INLINE void edirect(Enc *e, uint64_t v, int n) {
         while (e->range < TOP) { e->range <<= 8; shift_low(e); }
     }
 }
-CORE_INLINE void euint(Enc *e, Model *m, uint64_t v) { /* v < 2^41 - 1 */
+static void euint(Enc *e, Model *m, uint64_t v) { /* v < 2^41 - 1 */
     uint64_t w = v + 1;
     int n = 63 - __builtin_clzll(w);
     for (int k = 0; k < n; k++) ebit(e, &m->exp[k], 1);
@@ -70,7 +70,7 @@ CORE_INLINE void euint(Enc *e, Model *m, uint64_t v) { /* v < 2^41 - 1 */
         }
     }
 }
-CORE_INLINE void esint(Enc *e, Model *m, int64_t v) {
+static void esint(Enc *e, Model *m, int64_t v) {
     ebit(e, &m->zero, v != 0);
     if (!v) return;
     ebit(e, &m->sign, v < 0);
@@ -200,7 +200,8 @@ CORE_INLINE int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const in
 #include "_rans_cm.h"
 
 /* One routine for both directions: is_enc encodes the given arrays with e, else decodes into them
- * with d (each coder copied to a local, kept in registers, and back). lv 5, or 6-9 for intensity_cm. */
+ * with d (each coder copied to a local and back: the decoder's stays in registers). lv 5, or 6-9 for
+ * intensity_cm. */
 CORE_INLINE int64_t run_of(int lv, int is_enc, Enc *e, Dec *d, int64_t L, const int64_t *counts, int64_t dtyp,
                            int64_t treset, int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest,
                            int64_t *Krest) {
