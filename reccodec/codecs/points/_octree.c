@@ -456,19 +456,6 @@ static int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K) 
     return 0;
 }
 
-int64_t oct_k_encode(int64_t n, const int64_t *xyz, const int64_t *K, uint8_t *out, int64_t cap) {
-    Enc e;
-    enc_init(&e, out, cap);
-    int64_t rc = attrs(&e, NULL, n, xyz, (int64_t *)K);
-    return rc < 0 ? rc : enc_finish(&e);
-}
-int64_t oct_k_decode(int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
-    Dec d;
-    dec_init(&d, in, len);
-    int64_t rc = attrs(NULL, &d, n, xyz, K);
-    if (rc >= 0 && d.pos != len) return -1;
-    return rc;
-}
 
 /* ------------------------------------------------------------------ attributes, coder 2 */
 /* The up to NK2 nearest of the previous KW2 points give the prediction; the residual's bits
@@ -578,16 +565,17 @@ done:
     return rc;
 }
 
-int64_t oct_k2_encode(int64_t n, const int64_t *xyz, const int64_t *K, uint8_t *out, int64_t cap) {
+/* The attribute stream of attribute coder 1 or 2 (coder), encoded into out or decoded into K. */
+int64_t oct_k_encode(int64_t coder, int64_t n, const int64_t *xyz, const int64_t *K, uint8_t *out, int64_t cap) {
     Enc e;
     enc_init(&e, out, cap);
-    int64_t rc = attrs2(&e, NULL, n, xyz, (int64_t *)K);
+    int64_t rc = (coder == 2 ? attrs2 : attrs)(&e, NULL, n, xyz, (int64_t *)K);
     return rc < 0 ? rc : enc_finish(&e);
 }
-int64_t oct_k2_decode(int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
+int64_t oct_k_decode(int64_t coder, int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
     Dec d;
     dec_init(&d, in, len);
-    int64_t rc = attrs2(NULL, &d, n, xyz, K);
+    int64_t rc = (coder == 2 ? attrs2 : attrs)(NULL, &d, n, xyz, K);
     if (rc >= 0 && d.pos != len) return -1;
     return rc;
 }

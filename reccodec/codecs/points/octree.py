@@ -69,13 +69,10 @@ def _load():
     P, I, C = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
     lib.oct_geom_encode.argtypes = [C, I, P, P, I, P, I]
     lib.oct_geom_decode.argtypes = [C, I, P, I, I, P, P]
-    lib.oct_k_encode.argtypes = [I, P, P, P, I]
-    lib.oct_k_decode.argtypes = [I, P, P, P, I]
-    lib.oct_k2_encode.argtypes = [I, P, P, P, I]
-    lib.oct_k2_decode.argtypes = [I, P, P, P, I]
+    lib.oct_k_encode.argtypes = [I, I, P, P, P, I]
+    lib.oct_k_decode.argtypes = [I, I, P, P, P, I]
     lib.oct_morton_sort.argtypes = [I, C, P, P, P]
-    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_k2_encode,
-              lib.oct_k2_decode, lib.oct_morton_sort):
+    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_morton_sort):
         f.restype = I
     return lib
 
@@ -297,11 +294,10 @@ def _k_encode(cells, K, python, coder=2):
     if _LIB is None or python:
         return (_py_attrs2 if coder == 2 else _py_attrs)(True, cells.tolist(), K.tolist())
     n = len(K)
-    fn = _LIB.oct_k2_encode if coder == 2 else _LIB.oct_k_encode
     # a point costs at most 47 coded bits of 12 bits or less and 36 direct bits: below 75 bytes
     for cap in (4096 + 8 * n, 4096 + 80 * n):
         out = np.empty(cap, np.uint8)
-        r = fn(n, _ptr(cells), _ptr(K), _ptr(out), cap)
+        r = _LIB.oct_k_encode(coder, n, _ptr(cells), _ptr(K), _ptr(out), cap)
         if r >= 0:
             return out[:r].tobytes()
         if r == -2:
@@ -316,7 +312,7 @@ def _k_decode(cells, kb, python, coder=2):
     cells = np.ascontiguousarray(cells, dtype=np.int64)
     K = np.zeros(n, np.int64)
     src = np.frombuffer(kb, np.uint8) if kb else np.zeros(1, np.uint8)
-    r = (_LIB.oct_k2_decode if coder == 2 else _LIB.oct_k_decode)(n, _ptr(cells), _ptr(K), _ptr(src), len(kb))
+    r = _LIB.oct_k_decode(coder, n, _ptr(cells), _ptr(K), _ptr(src), len(kb))
     if r == -2:
         raise MemoryError("octree coder")
     if r < 0:
@@ -573,6 +569,29 @@ def _py_geom(enc, D, U, C, n, buf=None):
     return okey, ocnt
 
 
+def _neighbours(xyz, K, i, window: int, keep: int):
+    """(the up to ``keep`` nearest of the previous ``window`` points by L1 cell distance as
+    (distance, value), nearest first, a later point before an earlier one of equal distance;
+    their prediction ⌊(Σ ω k + ⌊Σω/2⌋) / Σω⌋ with ω = ⌊65536/(1 + δ)⌋ + 1, 0 with none)."""
+    px, py, pz = xyz[i]
+    best = []
+    for j in range(i - 1, max(-1, i - window - 1), -1):
+        qx, qy, qz = xyz[j]
+        dd = abs(px - qx) + abs(py - qy) + abs(pz - qz)
+        s = len(best)
+        while s > 0 and best[s - 1][0] > dd:
+            s -= 1
+        if s < keep:
+            best.insert(s, (dd, K[j]))
+            del best[keep:]
+    sw = swk = 0
+    for dd, k in best:
+        w = 65536 // (1 + dd) + 1
+        sw += w
+        swk += w * k
+    return best, ((swk + sw // 2) // sw if best else 0)
+
+
 def _py_attrs(enc, xyz, K, buf=None):
     """The reference of ``attrs`` in _octree.c: the stream (enc), or the decoded values."""
     rc = _RC(N_KM * NBITS, None if enc else bytes(buf))
@@ -580,26 +599,10 @@ def _py_attrs(enc, xyz, K, buf=None):
     for i in range(len(K)):
         if rc.overrun():
             raise OctreeError("truncated stream")
-        px, py, pz = xyz[i]
-        best = []  # (distance, value), nearest first, ties to the later point
-        for j in range(i - 1, max(-1, i - KW - 1), -1):
-            qx, qy, qz = xyz[j]
-            dd = abs(px - qx) + abs(py - qy) + abs(pz - qz)
-            s = len(best)
-            while s > 0 and best[s - 1][0] > dd:
-                s -= 1
-            if s < 3:
-                best.insert(s, (dd, K[j]))
-                del best[3:]
-        pred = ctx = 0
+        best, pred = _neighbours(xyz, K, i, KW, 3)
+        ctx = 0
         if best:
-            sw = swk = 0
-            for dd, k in best:
-                w = 65536 // (1 + dd) + 1
-                sw += w
-                swk += w * k
             vals = [k for _, k in best]
-            pred = (swk + sw // 2) // sw
             ctx = 1 + (min(_lg(best[0][0]), 5) * 8 + min(_lg(max(vals) - min(vals)), 7)) * 4 + min(_lg(pe), 3)
         r = rc.sint(ctx * NBITS, K[i] - pred if enc else 0)
         if not enc:
@@ -638,27 +641,10 @@ def _py_attrs2(enc, xyz, K, buf=None):
     for i in range(len(K)):
         if rc.overrun():
             raise OctreeError("truncated stream")
-        px, py, pz = xyz[i]
-        best = []  # [distance, value], nearest first, ties to the later point
-        for j in range(i - 1, max(-1, i - KW2 - 1), -1):
-            qx, qy, qz = xyz[j]
-            dd = abs(px - qx) + abs(py - qy) + abs(pz - qz)
-            if len(best) == NK2 and dd >= best[-1][0]:
-                continue
-            s = len(best)
-            while s > 0 and best[s - 1][0] > dd:
-                s -= 1
-            best.insert(s, (dd, K[j]))
-            del best[NK2:]
-        pred = ca = cc = cf = 0
+        best, pred = _neighbours(xyz, K, i, KW2, NK2)
+        ca = cc = cf = 0
         if best:
-            sw = swk = 0
-            for dd, k in best:
-                w = 65536 // (1 + dd) + 1
-                sw += w
-                swk += w * k
             vals = [k for _, k in best]
-            pred = (swk + sw // 2) // sw
             ca = 1 + min(_lg(best[0][0]), 5) * 8 + min(_lg(max(vals) - min(vals)), 7)
             cc = _level2(pred)
             cf = 1 + _sbin(vals[0] - pred) * 8 + _sbin(vals[1] - pred if len(vals) > 1 else 0)
