@@ -13,7 +13,8 @@ Per cloud: reccodec ``points`` bytes (``max_error=0.01``, no latent), Draco byte
 largest extent) plus zstd-19 of the float32 intensity, their ratio (reccodec / Draco+zstd, below
 1 is better), the encode time of each, the largest nearest-neighbour distance from an input
 point to Draco's decoded cloud (a lower bound of its error), and reccodec's peak traced memory
-(tracemalloc) while encoding. Times are single-threaded wall clock, one run each.
+(tracemalloc) while encoding, from a second run. Times are single-threaded wall clock, one run each, after one
+warm-up call of each codec (imports and first-call costs left out).
 """
 
 import os
@@ -140,10 +141,13 @@ def draco(cloud):
 
 
 def ours(cloud):
-    tracemalloc.start()
+    """(bytes, encode ms, peak traced bytes): the time from a run without tracemalloc (which
+    slows every allocation), the peak from a second, traced run."""
     t0 = time.perf_counter()
     data = reccodec.compress(cloud, codec="points", max_error=MAX_ERROR, latent=False)
     ms = 1e3 * (time.perf_counter() - t0)
+    tracemalloc.start()
+    reccodec.compress(cloud, codec="points", max_error=MAX_ERROR, latent=False)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return len(data), ms, peak
@@ -156,6 +160,8 @@ def main():
     ap.add_argument("--calib", default=CALIB)
     ap.add_argument("--merge", type=int, default=20)
     a = ap.parse_args()
+    warm = load(sorted(glob.glob(os.path.join(a.kitti, "*.bin")))[0])[::50]
+    ours(warm), draco(warm)  # imports and first calls outside the timings
     print(f"{'cloud':<30} {'points':>9} {'reccodec B':>11} {'draco+zstd B':>12} {'ratio':>6} {'rec ms':>8} "
           f"{'draco ms':>8} {'bits':>4} {'draco err':>9} {'rec peak MB':>11}")
     for name, c in clouds(a):
