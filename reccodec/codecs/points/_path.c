@@ -51,6 +51,22 @@ static inline void p_sincos(double d, double *sn, double *cs) { /* |d| small: se
     }
     *sn = sin(d); *cs = cos(d);
 }
+#if P_SIMD
+/* p_sincos' series on two lanes, stored to sn and cs; returns the lanes off the series */
+static inline v2i v_sincos(v2d d, double *sn, double *cs) {
+    v2d d2 = d * d;
+    v_st(sn, d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42)))));
+    v_st(cs, B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30))));
+    return ~(d2 < B(1e-4));
+}
+/* the maths library for the angles d[0..n) off the series, as p_sincos */
+static void sincos_fix(int n, const double *d, double *sn, double *cs) {
+    for (int i = 0; i < n; i++) {
+        double v = d[i];
+        if (!(v * v < 1e-4)) { sn[i] = sin(v); cs[i] = cos(v); }
+    }
+}
+#endif
 static inline double p_atan(double num, double den) {
     if (den > 0 && fabs(num) < 0.01 * den) { /* five terms: error below 1e-23 */
         double t = num / den, t2 = t * t;
@@ -379,16 +395,8 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
             v_sti(bslow + i, sl);
             slow |= sl;
         }
-        for (int i = 0; i < nb; i += 2) { /* p_sincos' series */
-            v2d d = v_ld(td + i), d2 = d * d;
-            v_st(tsd + i, d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42)))));
-            v_st(tcd + i, B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30))));
-            fix |= ~(d2 < B(1e-4));
-        }
-        for (int i = 0; v_any(fix) && i < nb; i++) {
-            double d = td[i], d2 = d * d;
-            if (!(d2 < 1e-4)) { tsd[i] = sin(d); tcd[i] = cos(d); }
-        }
+        for (int i = 0; i < nb; i += 2) fix |= v_sincos(v_ld(td + i), tsd + i, tcd + i);
+        if (v_any(fix)) sincos_fix(nb, td, tsd, tcd);
         for (int i = 0; i < nb; i += 2) { /* the column and the azimuth offset */
             v2d rho = v_ld(orho + i);
             v2d u = v_ld(bphi + i) - v_ld(bph + i) + B(hdaz);
@@ -594,16 +602,11 @@ int64_t rpt_xyz_fast(int64_t L, const int64_t *counts, const int64_t *ringid, co
             v2i fix = {0, 0};
             for (int j = 0; j < nb; j += 2) { /* the range step, the azimuth offset's angle (series) */
                 v2d irho = B(1.0) / ((v_ld(bR + j) + B(0.5)) * B(s_r));
-                v2d d = v_ld(bY + j) * B(yk) * irho, d2 = d * d;
+                v2d d = v_ld(bY + j) * B(yk) * irho;
                 v_st(tir + j, irho); v_st(td + j, d);
-                v_st(tsd + j, d * (B(1.0) - d2 * B(1.0 / 6) * (B(1.0) - d2 * B(1.0 / 20) * (B(1.0) - d2 * B(1.0 / 42)))));
-                v_st(tcd + j, B(1.0) - d2 * B(0.5) * (B(1.0) - d2 * B(1.0 / 12) * (B(1.0) - d2 * B(1.0 / 30))));
-                fix |= ~(d2 < B(1e-4));
+                fix |= v_sincos(d, tsd + j, tcd + j);
             }
-            for (int j = 0; v_any(fix) && j < nb; j++) {
-                double d = td[j], d2 = d * d;
-                if (!(d2 < 1e-4)) { tsd[j] = sin(d); tcd[j] = cos(d); }
-            }
+            if (v_any(fix)) sincos_fix(nb, td, tsd, tcd);
             fix = (v2i){0, 0};
             for (int j = 0; j < nb; j += 2) { /* the azimuth, the elevation offset's angle (series) */
                 v2d tcc = v_ld(btc + j), tsc = v_ld(bts + j), sdp = v_ld(tsd + j), cdp = v_ld(tcd + j);
@@ -611,16 +614,10 @@ int64_t rpt_xyz_fast(int64_t L, const int64_t *counts, const int64_t *ringid, co
                 v2d cp = ca * cdp - sa * sdp, sp = sa * cdp + ca * sdp;
                 v2d dt = v_ld(bX + j) * B(s_t) * v_ld(tir + j);
                 if (tilted) dt = dt + (B(ta) * cp + B(tb) * sp);
-                v2d dt2 = dt * dt;
                 v_st(tcp + j, cp); v_st(tsp + j, sp); v_st(td + j, dt);
-                v_st(tsd + j, dt * (B(1.0) - dt2 * B(1.0 / 6) * (B(1.0) - dt2 * B(1.0 / 20) * (B(1.0) - dt2 * B(1.0 / 42)))));
-                v_st(tcd + j, B(1.0) - dt2 * B(0.5) * (B(1.0) - dt2 * B(1.0 / 12) * (B(1.0) - dt2 * B(1.0 / 30))));
-                fix |= ~(dt2 < B(1e-4));
+                fix |= v_sincos(dt, tsd + j, tcd + j);
             }
-            for (int j = 0; v_any(fix) && j < nb; j++) {
-                double d = td[j], d2 = d * d;
-                if (!(d2 < 1e-4)) { tsd[j] = sin(d); tcd[j] = cos(d); }
-            }
+            if (v_any(fix)) sincos_fix(nb, td, tsd, tcd);
             for (int j = 0; j < nb; j += 2) {
                 v2d sdt = v_ld(tsd + j), cdt = v_ld(tcd + j), cp = v_ld(tcp + j), sp = v_ld(tsp + j);
                 v2d r = v_ld(bR + j) * B(s_r), rxy = r * (B(ce) * cdt - B(se) * sdt);
