@@ -173,11 +173,10 @@ def test_damaged_streams_fail_cleanly(level):
 
 def _tables(values):
     """A stream whose tables hold the given (model, integer) pairs."""
-    te = core.RangeEncoder()
-    tc = core.BitCoder(te, None, levels_rans.TM)
+    tc = core.BitCoder(levels_rans.TM)
     for m, v in values:
         tc.uint(m, v)
-    return te.finish() + bytes(64)
+    return tc.finish() + bytes(64)
 
 
 @pytest.mark.parametrize("level", [1, 2, 3, 4])

@@ -26,8 +26,8 @@ import numpy as np
 
 from .native import native_library
 
-from .rangecoder import (HALF, K_LIMIT, LIMIT, NBITS, NEXP, TOP, BitCoder, CoreError, RangeDecoder,  # noqa: F401
-                         RangeEncoder, dc_ctx, lg, nearest)
+from .rangecoder import (HALF, K_LIMIT, LIMIT, NBITS, NEXP, TOP, BitCoder, CoreError,  # noqa: F401
+                         dc_ctx, lg, nearest)
 
 N_DC, N_R, N_O, N_IB, N_IR = 5, 8 * 3 * 3 * 6 + 6, 8 * 4 * 3, 6 * 8 * 4, 8
 N_I = N_IB + 8 * 4
@@ -201,9 +201,7 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b"", level
     """The reference: mirrors ``run`` in _core.c. Encodes from, or decodes into, the arrays; level 5,
     or 6-9 with levels_cm.py's intensity."""
     dtyp, treset = int(dtyp), int(treset)
-    e = RangeEncoder() if enc_mode else None
-    d = None if enc_mode else RangeDecoder(bytes(buf))
-    cd = BitCoder(e, d, N_DC + N_R + 2 * N_O + N_I + N_IR)
+    cd = BitCoder(N_DC + N_R + 2 * N_O + N_I + N_IR, None if enc_mode else bytes(buf))
     oR, oX = N_DC, N_DC + N_R
     oY, oI = oX + N_O, oX + 2 * N_O
     oIR = oI + N_I
@@ -257,10 +255,10 @@ def _py_run(enc_mode, counts, dtyp, treset, c, R, X, Y, K, Krest, buf=b"", level
         if not enc_mode:
             Krest[:] = kr
     if enc_mode:
-        return e.finish()
+        return cd.finish()
     for a, lst in ((c, cl), (R, Rl), (X, Xl), (Y, Yl)) + (((K, Kl),) if K is not None else ()):
         a[:] = lst
-    if d.pos != len(d.buf):
+    if cd.pos != len(cd.buf):
         raise CoreError("ring stream length does not match")
     return None
 

@@ -57,7 +57,7 @@ def _clamp(v, lo, hi):
 
 
 class Mixer:
-    """The models, the mixer and the binarisation over a core.BitCoder's range coder."""
+    """The models, the mixer and the binarisation over a core.BitCoder."""
 
     def __init__(self, cd, level: int):
         self.cd, self.nm = cd, NM[level]
@@ -73,7 +73,7 @@ class Mixer:
         dd = sum(w[i] * st[i] for i in range(self.nm)) >> 16
         p1 = squash(_clamp(dd, -2047, 2047))
         p0 = (4096 - p1) << 4
-        bit = self.cd.decide(p0, bit)
+        bit = self.cd.chance(p0, bit)
         err = ((bit << 12) - p1) * LR
         for i in range(self.nm):
             w[i] = _clamp(w[i] + ((st[i] * err) >> SH), -(1 << 22), 1 << 22)
@@ -86,7 +86,7 @@ class Mixer:
 
     def sint(self, e: int = 0) -> int:
         """Codes e (encoding) or returns the decoded residual (``cm_sint``)."""
-        enc = self.cd.e is not None
+        enc = self.cd.enc
         if not self.bit(0, 0, int(e != 0)):
             return 0
         neg = self.bit(1, 1, int(e < 0))
@@ -122,7 +122,7 @@ def intensity(cd, level: int, counts: list, Kl: list, g: list, Rl: list, cl: lis
     """Codes (encoding) or decodes into Kl the ring intensities (``intensity_cm``)."""
     m = Mixer(cd, level)
     nm = m.nm
-    enc = cd.e is not None
+    enc = cd.enc
     el = [0] * len(Kl)
     start, pstart, pend = 0, -1, -1
     for a, n in enumerate(counts):

@@ -9,7 +9,7 @@ the stream.
 
 from __future__ import annotations
 
-from .rangecoder import LIMIT, K_LIMIT, BitCoder, CoreError, RangeDecoder, RangeEncoder, dc_ctx, lg, nearest
+from .rangecoder import LIMIT, K_LIMIT, BitCoder, CoreError, dc_ctx, lg, nearest
 
 BITS, M, L, NS, ALPH, TM = 12, 1 << 12, 1 << 23, 4, 78, 24
 #: per level: first context of dc, R, X, Y, intensity base, intensity lifting, other intensity; total
@@ -116,8 +116,7 @@ class _Reader:
     def __init__(self, buf: bytes, nctx: int):
         self.buf, self.end, self.bad, self.k = buf, len(buf), False, 0
         self.freq, self.cum, self.sym = [], [], []
-        td = RangeDecoder(buf)
-        tc = BitCoder(None, td, TM)
+        tc = BitCoder(TM, buf)
         for _ in range(nctx):
             ns = tc.uint(0)
             if ns > ALPH:
@@ -143,9 +142,9 @@ class _Reader:
             self.freq.append(fr)
             self.cum.append(cu)
             self.sym.append(sy)
-        if td.pos > len(buf):
+        if tc.pos > len(buf):
             raise CoreError("truncated tables")
-        self.pos = td.pos
+        self.pos = tc.pos
         nb, sh = 0, 0
         while True:
             b = self.byte()
@@ -281,8 +280,7 @@ def _encode(lv, items) -> bytes:
     toks = [token(u) for _, u in items]
     for (ctx, _), t in zip(items, toks):
         hist[ctx][t] += 1
-    te = RangeEncoder()
-    tc = BitCoder(te, None, TM)
+    tc = BitCoder(TM)
     freq, cum = [None] * nctx, [None] * nctx
     for x in range(nctx):
         used = [s for s in range(ALPH) if hist[x][s]]
@@ -300,7 +298,7 @@ def _encode(lv, items) -> bytes:
             f12.append(v << (12 - b))
             acc += f12[-1]
         freq[x], cum[x] = f12, cu
-    out = bytearray(te.finish())
+    out = bytearray(tc.finish())
     raw, nraw = 0, 0
     for (_, u), t in zip(items, toks):
         if t >= 16:

@@ -322,7 +322,9 @@ def _k_decode(cells, kb, python, coder=2):
 
 # --------------------------------------------------------------------------- reference
 class _RC(AdaptiveCoder):
-    """The shared adaptive binary coder with the octree's mixed bits, direct bits and integers."""
+    """The shared adaptive binary coder with the octree's mixed bits."""
+
+    error = OctreeError
 
     def mix(self, ks, w, bit: int = 0) -> int:
         """One bit under the models ks mixed in the logistic domain by the weights w (``mbit``)."""
@@ -336,58 +338,12 @@ class _RC(AdaptiveCoder):
             dot += w[j] * s
         dot >>= 16
         p1 = _squash(min(max(dot, -2047), 2047))
-        bit = self.decide((self.range >> 16) * ((4096 - p1) << 4), bit)
+        bit = self.chance((4096 - p1) << 4, bit)
         err = (bit << 12) - p1
         for j, k in enumerate(ks):
             w[j] = min(max(w[j] + ((st[j] * err) >> 11), -WMAX), WMAX)
             self.adapt(k, bit)
         return bit
-
-    def direct(self, v: int, n: int) -> int:
-        out = 0
-        for k in range(n - 1, -1, -1):
-            self.range >>= 1
-            if self.enc:
-                bit = (v >> k) & 1
-                if bit:
-                    self.low += self.range
-            else:
-                bit = int(self.code >= self.range)
-                if bit:
-                    self.code -= self.range
-            self.norm()
-            out = (out << 1) | bit
-        return out
-
-    def uint(self, m: int, v: int = 0) -> int:
-        ex, mt = m + 2, m + 2 + NEXP + 1
-        w = v + 1
-        if self.enc:
-            n = w.bit_length() - 1
-            for k in range(n):
-                self.bit(ex + k, 1)
-            self.bit(ex + n, 0)
-        else:
-            n = 0
-            while self.bit(ex + n):
-                n += 1
-                if n >= NEXP:
-                    raise OctreeError("integer too long")
-        r = 1
-        if n >= 1:
-            b1 = self.bit(mt + 3 * n, (w >> (n - 1)) & 1)
-            r = (r << 1) | b1
-            if n >= 2:
-                r = (r << 1) | self.bit(mt + 3 * n + 1 + b1, (w >> (n - 2)) & 1)
-                r = (r << (n - 2)) | self.direct(w, n - 2)
-        return r - 1
-
-    def sint(self, m: int, v: int = 0) -> int:
-        if not self.bit(m, int(v != 0)):
-            return 0
-        neg = self.bit(m + 1, int(v < 0))
-        u = self.uint(m, abs(v) - 1) + 1
-        return -u if neg else u
 
     def overrun(self) -> bool:
         return not self.enc and self.pos > len(self.buf) + 8

@@ -1,7 +1,8 @@
 """The adaptive binary range coder of the points core in pure Python (the reference of _core.c's
 coder: LZMA-style carry handling, two-rate probabilities, integers as zero flag, sign, unary
-exponent and two modelled mantissa bits), shared by the level references (core, levels_rans,
-levels_cm). docs/FORMAT.md ("Core stream") specifies it bit for bit.
+exponent and two modelled mantissa bits): one coder object, :class:`AdaptiveCoder`, under the
+octree and lossless references, and :class:`BitCoder`, its model layout of the level references
+(core, levels_rans, levels_cm). docs/FORMAT.md ("Core stream") specifies it bit for bit.
 """
 
 from __future__ import annotations
@@ -61,14 +62,16 @@ class RangeDecoder:
 
 
 class AdaptiveCoder:
-    """One object that encodes (``buf`` None) or decodes ``buf`` with the same range coder and the
-    same two-rate binary models (``nbits`` of them), for the references that code their own
-    symbols on top (the octree, the lossless stream): :meth:`decide` codes one binary decision
-    of a given bound, :meth:`bit` one under model k, :meth:`norm` renormalises."""
+    """One object that encodes (``buf`` None) or decodes ``buf`` with the range coder and the
+    two-rate binary models (``nbits`` of them): :meth:`decide` codes one binary decision of a
+    given bound, :meth:`bit` one under model k, :meth:`direct` raw bits, :meth:`uint` and
+    :meth:`sint` the integers whose models start at a base offset (zero, sign, exponent,
+    mantissa nodes), :meth:`norm` renormalises. A malformed integer raises ``error``."""
 
     shift_low = RangeEncoder.shift_low
     finish = RangeEncoder.finish
     byte = RangeDecoder.byte
+    error = CoreError
 
     def __init__(self, nbits: int, buf: bytes | None = None):
         self.pa, self.pb = [HALF] * nbits, [HALF] * nbits
@@ -106,6 +109,10 @@ class AdaptiveCoder:
         self.norm()
         return bit
 
+    def chance(self, p: int, bit: int = 0) -> int:
+        """One binary decision with a 0 of chance ``p``/65536."""
+        return self.decide((self.range >> 16) * p, bit)
+
     def adapt(self, k: int, bit: int) -> None:
         a, b = self.pa[k], self.pb[k]
         if bit:
@@ -118,124 +125,72 @@ class AdaptiveCoder:
         self.adapt(k, bit)
         return bit
 
-
-class BitCoder:
-    """Bit and integer coding over flat probability arrays (model k's bits at k·NBITS)."""
-
-    def __init__(self, enc: RangeEncoder | None, dec: RangeDecoder | None, nmodels: int):
-        self.e, self.d = enc, dec
-        self.pa = [HALF] * (nmodels * NBITS)
-        self.pb = [HALF] * (nmodels * NBITS)
-
-    def decide(self, p: int, bit: int = 0) -> int:
-        """One binary decision with a 0 of chance ``p``/65536: encodes bit, or decodes and returns it."""
-        if self.e is not None:
-            e = self.e
-            bound = (e.range >> 16) * p
-            if not bit:
-                e.range = bound
-            else:
-                e.low += bound
-                e.range -= bound
-            while e.range < TOP:
-                e.range = (e.range << 8) & 0xFFFFFFFF
-                e.shift_low()
-            return bit
-        d = self.d
-        bound = (d.range >> 16) * p
-        if d.code < bound:
-            d.range, bit = bound, 0
-        else:
-            d.code -= bound
-            d.range -= bound
-            bit = 1
-        while d.range < TOP:
-            d.range = (d.range << 8) & 0xFFFFFFFF
-            d.code = ((d.code << 8) | d.byte()) & 0xFFFFFFFF
-        return bit
-
-    def bit(self, k: int, bit: int = 0) -> int:
-        pa, pb = self.pa, self.pb
-        a, b = pa[k], pb[k]
-        bit = self.decide((a + b) >> 1, bit)
-        if bit:
-            pa[k], pb[k] = a - (a >> 4), b - (b >> 7)
-        else:
-            pa[k], pb[k] = a + ((65536 - a) >> 4), b + ((65536 - b) >> 7)
-        return bit
-
     def direct(self, v: int, n: int) -> int:
+        """The n low bits of v, most significant first, at chance 1/2 (decoding: returns them)."""
         out = 0
         for k in range(n - 1, -1, -1):
-            if self.e is not None:
-                e = self.e
-                e.range >>= 1
+            self.range >>= 1
+            if self.enc:
                 bit = (v >> k) & 1
                 if bit:
-                    e.low += e.range
-                while e.range < TOP:
-                    e.range = (e.range << 8) & 0xFFFFFFFF
-                    e.shift_low()
+                    self.low += self.range
             else:
-                d = self.d
-                d.range >>= 1
-                bit = int(d.code >= d.range)
+                bit = int(self.code >= self.range)
                 if bit:
-                    d.code -= d.range
-                while d.range < TOP:
-                    d.range = (d.range << 8) & 0xFFFFFFFF
-                    d.code = ((d.code << 8) | d.byte()) & 0xFFFFFFFF
+                    self.code -= self.range
+            self.norm()
             out = (out << 1) | bit
         return out
 
     def uint(self, m: int, v: int = 0) -> int:
-        base = m * NBITS
-        ex, mt = base + 2, base + 2 + NEXP + 1
-        if self.e is not None:
-            w = v + 1
+        """v ≥ 0 (encoding) or the decoded value, under the integer models from offset m."""
+        ex, mt = m + 2, m + 2 + NEXP + 1
+        w = v + 1
+        if self.enc:
             n = w.bit_length() - 1
             for k in range(n):
                 self.bit(ex + k, 1)
             self.bit(ex + n, 0)
-            if n >= 1:
-                b1 = (w >> (n - 1)) & 1
-                self.bit(mt + 3 * n, b1)
-                if n >= 2:
-                    self.bit(mt + 3 * n + 1 + b1, (w >> (n - 2)) & 1)
-                    self.direct(w, n - 2)
-            return v
-        n = 0
-        while self.bit(ex + n):
-            n += 1
-            if n >= NEXP:
-                raise CoreError("integer too long")
-        w = 1
+        else:
+            n = 0
+            while self.bit(ex + n):
+                n += 1
+                if n >= NEXP:
+                    raise self.error("integer too long")
+        r = 1
         if n >= 1:
-            b1 = self.bit(mt + 3 * n)
-            w = (w << 1) | b1
+            b1 = self.bit(mt + 3 * n, (w >> (n - 1)) & 1)
+            r = (r << 1) | b1
             if n >= 2:
-                w = (w << 1) | self.bit(mt + 3 * n + 1 + b1)
-                w = (w << (n - 2)) | self.direct(0, n - 2)
-        return w - 1
+                r = (r << 1) | self.bit(mt + 3 * n + 1 + b1, (w >> (n - 2)) & 1)
+                r = (r << (n - 2)) | self.direct(w, n - 2)
+        return r - 1
 
     def sint(self, m: int, v: int = 0) -> int:
-        base = m * NBITS
-        if self.e is not None:
-            self.bit(base, int(v != 0))
-            if v:
-                self.bit(base + 1, int(v < 0))
-                self.uint(m, abs(v) - 1)
-            return v
-        if not self.bit(base):
+        """Signed v (encoding) or the decoded value: zero flag at m, sign at m + 1, then |v| − 1."""
+        if not self.bit(m, int(v != 0)):
             return 0
-        neg = self.bit(base + 1)
-        u = self.uint(m) + 1
+        neg = self.bit(m + 1, int(v < 0))
+        u = AdaptiveCoder.uint(self, m, abs(v) - 1) + 1
         return -u if neg else u
+
+
+class BitCoder(AdaptiveCoder):
+    """The points core's coder (``_core.c``): integer model k's nodes at k·NBITS."""
+
+    def __init__(self, nmodels: int, buf: bytes | None = None):
+        super().__init__(nmodels * NBITS, buf)
+
+    def uint(self, m: int, v: int = 0) -> int:
+        return super().uint(m * NBITS, v)
+
+    def sint(self, m: int, v: int = 0) -> int:
+        return super().sint(m * NBITS, v)
 
     def value(self, m: int, arr: list, i: int, pred: int, lo: int, hi: int) -> int:
         """arr[i] = pred + e with e signed under model m (``code_value`` in _core.c): encoding
         reads arr[i], decoding writes it and requires lo <= arr[i] < hi. Returns e."""
-        if self.e is not None:
+        if self.enc:
             return self.sint(m, arr[i] - pred)
         e = self.sint(m)
         if not lo <= pred + e < hi:
