@@ -381,33 +381,134 @@ static inline uint64_t spread3(uint64_t v) {
     v = (v | (v << 4)) & 0x10C30C30C30C30C3ull;
     return (v | (v << 2)) & 0x1249249249249249ull;
 }
-/* keys (sorted) and order: the Morton keys of n cells (coordinates below 2^D) in stable sorted
- * order, by an LSD radix sort. Returns 0, or -2 out of memory. */
-int64_t oct_morton_sort(int64_t n, int D, const int64_t *xyz, uint64_t *keys, int64_t *order) {
+/* keys (sorted) and order (may be NULL): the Morton keys of n cells (coordinates below 2^D) in
+ * stable sorted order, by an LSD radix sort of 11-bit digits. Returns 0, or -2 out of memory. */
+#define RDX 11
+static int sort_keys(int64_t n, int D, const int64_t *xyz, uint64_t *keys, int64_t *order) {
     uint64_t *k2 = malloc((size_t)(n ? n : 1) * 8);
-    int64_t *o2 = malloc((size_t)(n ? n : 1) * 8);
-    if (!k2 || !o2) { free(k2); free(o2); return -2; }
+    int64_t *o2 = order ? malloc((size_t)(n ? n : 1) * 8) : NULL, *cnt = malloc(((1 << RDX) + 1) * 8);
+    if (!k2 || !cnt || (order && !o2)) { free(k2); free(o2); free(cnt); return -2; }
     for (int64_t i = 0; i < n; i++) {
         const uint64_t *p = (const uint64_t *)xyz + 3 * i;
         keys[i] = (spread3(p[0]) << 2) | (spread3(p[1]) << 1) | spread3(p[2]);
-        order[i] = i;
+        if (order) order[i] = i;
     }
     uint64_t *ka = keys, *kb = k2;
     int64_t *oa = order, *ob = o2;
-    for (int sh = 0; sh < 3 * D; sh += 8) {
-        int64_t cnt[257] = {0};
-        for (int64_t i = 0; i < n; i++) cnt[((ka[i] >> sh) & 255) + 1]++;
-        for (int v = 0; v < 256; v++) cnt[v + 1] += cnt[v];
-        for (int64_t i = 0; i < n; i++) {
-            int64_t t = cnt[(ka[i] >> sh) & 255]++;
-            kb[t] = ka[i]; ob[t] = oa[i];
-        }
+    const uint64_t mask = (1u << RDX) - 1;
+    for (int sh = 0; sh < 3 * D; sh += RDX) {
+        memset(cnt, 0, ((1 << RDX) + 1) * 8);
+        for (int64_t i = 0; i < n; i++) cnt[((ka[i] >> sh) & mask) + 1]++;
+        if (cnt[((ka[0] >> sh) & mask) + 1] == n) continue; /* one digit value: the order stands */
+        for (int v = 0; v < (1 << RDX); v++) cnt[v + 1] += cnt[v];
+        if (order)
+            for (int64_t i = 0; i < n; i++) { int64_t t = cnt[(ka[i] >> sh) & mask]++; kb[t] = ka[i]; ob[t] = oa[i]; }
+        else
+            for (int64_t i = 0; i < n; i++) kb[cnt[(ka[i] >> sh) & mask]++] = ka[i];
         uint64_t *tk = ka; ka = kb; kb = tk;
         int64_t *to = oa; oa = ob; ob = to;
     }
-    if (ka != keys) { memcpy(keys, ka, (size_t)n * 8); memcpy(order, oa, (size_t)n * 8); }
-    free(k2); free(o2);
+    if (ka != keys) { memcpy(keys, ka, (size_t)n * 8); if (order) memcpy(order, oa, (size_t)n * 8); }
+    free(k2); free(o2); free(cnt);
     return 0;
+}
+int64_t oct_morton_sort(int64_t n, int D, const int64_t *xyz, uint64_t *keys, int64_t *order) {
+    return n ? sort_keys(n, D, xyz, keys, order) : 0;
+}
+
+/* The pieces of estimate_bits: the distinct cells' count and those with duplicates (stats[0],
+ * stats[1]), and per level the pairs of consecutive distinct keys that first separate there
+ * (hist, D values) for pairs whose highest differing bit is below 40; the others' key xors go to
+ * big (stats[2] of them; octree.py bins them as before). 0, -2 out of memory, -3 more than bcap. */
+int64_t oct_estimate(int64_t n, int D, const int64_t *xyz, int64_t *hist, int64_t *stats, uint64_t *big, int64_t bcap) {
+    uint64_t *k = malloc((size_t)(n ? n : 1) * 8);
+    if (!k) return -2;
+    if (n && sort_keys(n, D, xyz, k, NULL)) { free(k); return -2; }
+    int64_t nd = n ? 1 : 0, dup = 0, nb = 0, rc = 0;
+    for (int l = 0; l < D; l++) hist[l] = 0;
+    int run = 1;
+    for (int64_t i = 1; i < n; i++) {
+        uint64_t x = k[i] ^ k[i - 1];
+        if (!x) { run++; continue; }
+        dup += run > 1; run = 1; nd++;
+        int m = 63 - __builtin_clzll(x);
+        if (m < 40) hist[D - 1 - m / 3]++;
+        else if (nb < bcap) big[nb++] = x;
+        else { rc = -3; break; }
+    }
+    dup += n && run > 1;
+    stats[0] = nd; stats[1] = dup; stats[2] = nb;
+    free(k);
+    return rc;
+}
+
+/* The whole encoder: the cells' stable Morton order (into order), the geometry stream and, with
+ * K, the attribute stream of coder 1 or 2, into buffers the caller frees with oct_free (res:
+ * geometry pointer and length, attribute pointer and length). 0, -2 out of memory, -4 encoder
+ * state, -5 more than max_distinct distinct cells. */
+void oct_free(void *p) { free(p); }
+static int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K);
+static int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order);
+int64_t oct_encode(int D, int64_t n, const int64_t *xyz, const int64_t *K, int64_t coder, int64_t *order,
+                   int64_t max_distinct, int64_t *res) {
+    uint64_t *U = malloc((size_t)(n ? n : 1) * 8);
+    int64_t *C = NULL, rc = 0, nd = 0;
+    uint8_t *gb = NULL, *kb = NULL;
+    res[0] = res[1] = res[2] = res[3] = 0;
+    if (!U || sort_keys(n, D, xyz, U, order)) { rc = -2; goto fail; }
+    for (int64_t i = 0; i < n; i++) nd += !i || U[i] != U[i - 1];
+    if (nd > max_distinct) { rc = -5; goto fail; }
+    C = malloc((size_t)(nd ? nd : 1) * 8);
+    if (!C) { rc = -2; goto fail; }
+    for (int64_t i = 0, j = -1; i < n; i++) {
+        if (!i || U[i] != U[j]) { U[++j] = U[i]; C[j] = 1; }
+        else C[j]++;
+    }
+    for (int t = 0; t < 2; t++) {
+        int64_t cap = 4096 + 16 * nd + (t ? 64 * nd * (D > 1 ? D : 1) : 0);
+        free(gb);
+        if (!(gb = malloc((size_t)cap))) { rc = -2; goto fail; }
+        Enc e;
+        enc_init(&e, gb, cap);
+        int64_t r = geom(&e, NULL, D, U, C, nd, n, nd, NULL, NULL);
+        if (r == -2) { rc = -2; goto fail; }
+        if (r < 0) { rc = -4; goto fail; }
+        if ((r = enc_finish(&e)) >= 0) { res[1] = r; break; }
+        if (t) { rc = -4; goto fail; }
+    }
+    free(U); free(C); U = NULL; C = NULL;
+    res[0] = (int64_t)(intptr_t)gb;
+    if (K) {
+        for (int t = 0; t < 2; t++) {
+            int64_t cap = 4096 + (t ? 80 : 8) * n;
+            free(kb);
+            if (!(kb = malloc((size_t)cap))) { rc = -2; goto fail; }
+            Enc e;
+            enc_init(&e, kb, cap);
+            int64_t r;
+            if (coder == 2) r = attrs2(&e, NULL, n, xyz, (int64_t *)K, order);
+            else {
+                int64_t *xs = malloc((size_t)(n ? n : 1) * 32), *ks = xs + 3 * n;
+                if (!xs) { rc = -2; goto fail; }
+                for (int64_t i = 0; i < n; i++) {
+                    int64_t s = order[i];
+                    xs[3 * i] = xyz[3 * s]; xs[3 * i + 1] = xyz[3 * s + 1]; xs[3 * i + 2] = xyz[3 * s + 2]; ks[i] = K[s];
+                }
+                r = attrs(&e, NULL, n, xs, ks);
+                free(xs);
+            }
+            if (r == -2) { rc = -2; goto fail; }
+            if (r < 0) { rc = -4; goto fail; }
+            if ((r = enc_finish(&e)) >= 0) { res[3] = r; break; }
+            if (t) { rc = -4; goto fail; }
+        }
+        res[2] = (int64_t)(intptr_t)kb;
+    }
+    return 0;
+fail:
+    free(U); free(C); free(gb); free(kb);
+    res[0] = res[1] = res[2] = res[3] = 0;
+    return rc;
 }
 
 /* ------------------------------------------------------------------ attributes */
@@ -484,18 +585,23 @@ static inline int k2bit(Enc *e, Dec *d, const Mix *t, Model2 *const *m, int32_t 
     return mbit(e, d, t, bs, w, bit, NIN2);
 }
 
-static int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K) {
+/* order (encoder, may be NULL): row order[i] of xyz and K is point i */
+static int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order) {
     Model2 *M = malloc(N_KM2 * sizeof(Model2));
     Mix *mx = malloc(sizeof(Mix));
     int32_t *X = malloc((size_t)(n ? n : 1) * 12); /* the cells (below 2^21) as three int32 rows */
+    int64_t *KO = order ? malloc((size_t)(n ? n : 1) * 8) : NULL;
     int64_t rc = 0;
-    if (!M || !mx || !X) { rc = -2; goto done; }
+    if (!M || !mx || !X || (order && !KO)) { rc = -2; goto done; }
     init_bits(M, N_KM2 * sizeof(Model2));
     make_mix(mx);
     int32_t *Y = X + n, *Z = X + 2 * n;
     for (int64_t i = 0; i < n; i++) {
-        X[i] = (int32_t)xyz[3 * i]; Y[i] = (int32_t)xyz[3 * i + 1]; Z[i] = (int32_t)xyz[3 * i + 2];
+        int64_t s = order ? order[i] : i;
+        X[i] = (int32_t)xyz[3 * s]; Y[i] = (int32_t)xyz[3 * s + 1]; Z[i] = (int32_t)xyz[3 * s + 2];
+        if (KO) KO[i] = K[s];
     }
+    if (KO) K = KO;
     int32_t W[N_WS2 * NIN2];
     for (int k = 0; k < N_WS2 * NIN2; k++) W[k] = 65536 / NIN2;
     for (int64_t i = 0; i < n; i++) {
@@ -561,7 +667,7 @@ static int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K)
         }
     }
 done:
-    free(M); free(mx); free(X);
+    free(M); free(mx); free(X); free(KO);
     return rc;
 }
 
@@ -569,13 +675,13 @@ done:
 int64_t oct_k_encode(int64_t coder, int64_t n, const int64_t *xyz, const int64_t *K, uint8_t *out, int64_t cap) {
     Enc e;
     enc_init(&e, out, cap);
-    int64_t rc = (coder == 2 ? attrs2 : attrs)(&e, NULL, n, xyz, (int64_t *)K);
+    int64_t rc = coder == 2 ? attrs2(&e, NULL, n, xyz, (int64_t *)K, NULL) : attrs(&e, NULL, n, xyz, (int64_t *)K);
     return rc < 0 ? rc : enc_finish(&e);
 }
 int64_t oct_k_decode(int64_t coder, int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
     Dec d;
     dec_init(&d, in, len);
-    int64_t rc = (coder == 2 ? attrs2 : attrs)(NULL, &d, n, xyz, K);
+    int64_t rc = coder == 2 ? attrs2(NULL, &d, n, xyz, K, NULL) : attrs(NULL, &d, n, xyz, K);
     if (rc >= 0 && d.pos != len) return -1;
     return rc;
 }

@@ -72,7 +72,12 @@ def _load():
     lib.oct_k_encode.argtypes = [I, I, P, P, P, I]
     lib.oct_k_decode.argtypes = [I, I, P, P, P, I]
     lib.oct_morton_sort.argtypes = [I, C, P, P, P]
-    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_morton_sort):
+    lib.oct_estimate.argtypes = [I, C, P, P, P, P, I]
+    lib.oct_encode.argtypes = [C, I, P, P, I, P, I, P]
+    lib.oct_free.argtypes = [P]
+    lib.oct_free.restype = None
+    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_morton_sort,
+              lib.oct_estimate, lib.oct_encode):
         f.restype = I
     return lib
 
@@ -168,11 +173,16 @@ def encode(cells, K=None, depth=None, python: bool = False, attr_coder: int = 2)
         K = np.asarray(K)
         if K.shape != (n,) or (n and not np.issubdtype(K.dtype, np.integer)):
             raise ValueError("K must be N integers")
-        K = K.astype(np.int64)
+        K = np.ascontiguousarray(K, dtype=np.int64)
         if n and (int(K.min()) < 0 or int(K.max()) >= K_LIMIT):
             raise ValueError("K must lie in [0, 2^40)")
     if n == 0:
         return b"", np.zeros(0, np.int64)
+    if _LIB is not None and not python:
+        order, g, kb = _encode_c(D, c, K, attr_coder)
+        if K is None:
+            return bytes([D]) + g, order
+        return bytes([D | (ATTR2 if attr_coder == 2 else 0)]) + write_varint(len(g)) + g + kb, order
     order, U, counts = _sorted_distinct(c, D, python)
     if len(U) > MAX_DISTINCT:
         raise ValueError("too many distinct cells")
@@ -232,26 +242,80 @@ def estimate_bits(cells, depth=None) -> float:
     c, D = _check_cells(cells, depth)
     if len(c) == 0:
         return 0.0
-    _, U, counts = _sorted_distinct(c, D)
     nodes = np.ones(D + 1)
+    got = _estimate_c(c, D)
+    if got is not None:  # the histogram below from the compiled core, without the key arrays
+        nd, dup, hist, big = got
+        if len(big):
+            hist = hist + _split_hist(big, D)
+        if nd > 1:
+            nodes[1:] += np.cumsum(hist)
+        return _estimate_sum(D, nodes, nd, dup)
+    _, U, counts = _sorted_distinct(c, D)
     if len(U) > 1:
-        x = U[1:] ^ U[:-1]
-        top = np.floor(np.log2(x.astype(np.float64))).astype(np.int64) // 3  # highest differing triple
-        split = D - 1 - top  # the level whose node's children first separate the two keys
-        hist = np.bincount(split, minlength=D)[:D]
+        hist = _split_hist(U[1:] ^ U[:-1], D)
         nodes[1:] += np.cumsum(hist)
+    return _estimate_sum(D, nodes, len(U), int(np.count_nonzero(counts > 1)))
+
+
+def _split_hist(x, D):
+    top = np.floor(np.log2(x.astype(np.float64))).astype(np.int64) // 3  # highest differing triple
+    split = D - 1 - top  # the level whose node's children first separate the two keys
+    return np.bincount(split, minlength=D)[:D]
+
+
+def _estimate_sum(D, nodes, nd, dup):
     bits = 8.0
     for lv in range(D):
         p = min(max(nodes[lv + 1] / (8 * nodes[lv]), 1e-9), 1 - 1e-9)
         h = -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
         bits += 0.68 * 8 * nodes[lv] * h
-    dup = int(np.count_nonzero(counts > 1))
-    return float(bits + 0.1 * len(U) + 4.0 * dup)
+    return float(bits + 0.1 * nd + 4.0 * dup)
 
 
 # --------------------------------------------------------------------------- compiled core calls
 def _ptr(a):
     return a.ctypes.data
+
+
+def _estimate_c(c, D):
+    """(distinct cells, those with duplicates, split histogram, xors of the pairs it leaves out)
+    from the compiled core, or None."""
+    if _LIB is None:
+        return None
+    hist, stats, big = np.zeros(max(D, 1), np.int64), np.zeros(3, np.int64), np.empty(1 << 16, np.uint64)
+    r = _LIB.oct_estimate(len(c), D, _ptr(c), _ptr(hist), _ptr(stats), _ptr(big), len(big))
+    if r == -2:
+        raise MemoryError("octree estimate")
+    if r < 0:
+        return None
+    return int(stats[0]), int(stats[1]), hist[:D], big[:int(stats[2])]
+
+
+def _take(ptr, size):
+    try:
+        return ctypes.string_at(ptr, size) if size else b""
+    finally:
+        if ptr:
+            _LIB.oct_free(ptr)
+
+
+def _encode_c(D, c, K, coder):
+    """(order, geometry stream, attribute stream) from the compiled core in one call: the sort, the
+    distinct cells and the reordered attributes stay in its own buffers."""
+    n = len(c)
+    order = np.empty(n, np.int64)
+    res = np.zeros(4, np.int64)
+    r = _LIB.oct_encode(D, n, _ptr(c), None if K is None else _ptr(K), coder, _ptr(order), MAX_DISTINCT, _ptr(res))
+    if r == -5:
+        raise ValueError("too many distinct cells")
+    if r == -2:
+        raise MemoryError("octree coder")
+    if r != 0:
+        raise AssertionError("octree encoder state")
+    g = _take(int(res[0]), int(res[1]))
+    kb = _take(int(res[2]), int(res[3]))
+    return order, g, kb
 
 
 def _geom_encode(D, U, counts, n, python):
