@@ -78,11 +78,25 @@ def sample(points: np.ndarray, m: int = SAMPLE) -> np.ndarray:
     float64: the same draw for the same cloud."""
     xyz = np.asarray(points)
     n = len(xyz)
-    idx = np.random.default_rng(n).integers(0, n, m) if n > m else np.arange(n)
+    idx = _draw(n, m) if n > m else np.arange(n)
     with np.errstate(invalid="ignore", over="ignore"):
         p = xyz[idx, :3].astype(np.float64)
         r2 = np.einsum("ij,ij->i", p, p)
     return p[np.isfinite(r2) & (r2 > 1e-6)]
+
+
+_DRAWS: dict = {}
+
+
+def _draw(n: int, m: int) -> np.ndarray:
+    """``default_rng(n).integers(0, n, m)``, kept for the last few (n, m)."""
+    idx = _DRAWS.get((n, m))
+    if idx is None:
+        if len(_DRAWS) >= 8:
+            _DRAWS.pop(next(iter(_DRAWS)))
+        idx = _DRAWS[(n, m)] = np.random.default_rng(n).integers(0, n, m)
+        idx.flags.writeable = False
+    return idx
 
 
 _TABLES: dict = {}
@@ -112,8 +126,23 @@ def _tables() -> dict:
     return _TABLES
 
 
+_CELLS: dict = {}
+
+
+def _cells(name: str):
+    """Per cell of preset ``name``'s lookup grid, its nearest laser's elevation and gap."""
+    c = _CELLS.get(name)
+    if c is None:
+        e, _, g, _, _, lut = _tables()[name]
+        c = _CELLS[name] = (e[lut], g[lut])
+    return c
+
+
 def _cell(el: np.ndarray) -> np.ndarray:
-    c = np.minimum(np.maximum((el + 90.0) * (1.0 / _BIN), 0.0), _NBIN - 1.0)
+    c = el + 90.0
+    c *= 1.0 / _BIN
+    np.maximum(c, 0.0, out=c)
+    np.minimum(c, _NBIN - 1.0, out=c)
     return c.astype(np.int64)
 
 
@@ -131,8 +160,15 @@ class _View:
         w = np.minimum(rho, 60.0) ** 2
         self.w = w * far if np.count_nonzero(far) >= 300 else w
         self.wsum = max(float(self.w.sum()), 1e-12)
-        # the apparent elevation seen from a laser origin o above: el − o·ρ/(ρ² + z²), first order
-        self.dodeg = np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
+        self._dodeg = None
+
+    @property
+    def dodeg(self) -> np.ndarray:
+        """The apparent elevation seen from a laser origin o above: el − o·ρ/(ρ² + z²), first order."""
+        if self._dodeg is None:
+            rho, z = self.rho, self.z
+            self._dodeg = np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
+        return self._dodeg
 
     def residuals(self, name: str):
         """(nearest laser, residual as a share of its spacing, inside the fan) per point."""
@@ -150,7 +186,12 @@ def preset_scores(p: np.ndarray, names=None) -> list[tuple[float, float, bool, s
     for the points ``p`` (N×3, sensor frame), best first. The score's kernel is 1 − 12 r² (r: the
     residual as a share of the laser's spacing, |r| ≤ ½), whose mean over a spread uniform
     across the lasers is 0."""
-    v = _View(p)
+    return _scores(_View(p), names)
+
+
+def _scores(v: _View, names=None) -> list[tuple[float, float, bool, str]]:
+    """:func:`preset_scores` of a sample's view."""
+    p = v.p
     srt = np.sort(v.el[:: max(1, len(v.el) // 512)])
     lo_el, hi_el = (float(srt[int(0.01 * (len(srt) - 1))]), float(srt[int(0.99 * (len(srt) - 1))])) if len(srt) else (0, 0)
     out = []
@@ -218,16 +259,16 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
     straight = Look(name, score, second, share, None, p, n)
     if (name is not None and score >= STRONG) or not tilted:
         return straight
+    frames = _Frames(p)
     if (name is not None and score >= 0.5 * STRONG
-            and math.hypot(*refine_tilt(p, (0.0, 0.0), name, rounds=1)) < 0.5 * SMALL_TILT):
+            and math.hypot(*_refine_tilt(frames, (0.0, 0.0), name, rounds=1)) < 0.5 * SMALL_TILT):
         return straight  # a fair score, and its residuals show no tilt
     tilt = _tilt(p)
     if tilt is None:
         return straight
     # the search's tilt is good to a few tenths of a degree; each preset's lasers whose fan
     # spans the cloud's elevations take it the rest
-    q = rotate(p, tilt_matrix(tilt))
-    el = np.degrees(np.arctan2(q[:, 2], np.hypot(q[:, 0], q[:, 1])))
+    el = frames.rotated(tilt)[2]
     srt = np.sort(el[:: max(1, len(el) // 512)])
     lo_el, hi_el = float(srt[int(0.02 * (len(srt) - 1))]), float(srt[int(0.98 * (len(srt) - 1))])
     cands = []
@@ -241,36 +282,88 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
     # grid about it (the search missed by more than the lasers' spacing)
     for start in ("search", "grid"):
         for cand in cands:
-            t = refine_tilt(p, tilt if start == "search" else grid_tilt(p, tilt, cand), cand)
-            sc = preset_scores(rotate(p, tilt_matrix(t)), [cand])[0]
+            t = _refine_tilt(frames, tilt if start == "search" else _grid_tilt(frames, tilt, cand), cand)
+            view = frames.view(t)
+            sc = _scores(view, [cand])[0]
             if best is None or sc[0] > best[0][0]:
-                best = (sc, t)
+                best = (sc, t, view)
             if best[0][0] >= STRONG:
                 break
         if best is not None and best[0][0] >= STRONG:
             break
     if best is None:
         return straight if name is not None else Look(None, score, second, share, tilt, p, n)
-    (top, share_t, cov, cand), t = best
+    (top, share_t, cov, cand), t, view = best
     if name is not None and top <= score:
         return straight
-    others = preset_scores(rotate(p, tilt_matrix(t)))
-    second = max([o[0] for o in others if o[3] != cand] + [0.0])
+    rest = [o for o in _tables() if o != cand]
+    second = max([o[0] for o in (_scores(view, rest) if rest else [])] + [0.0])
     ok = top >= MIN_SCORE and top >= MARGIN * max(second, 0.0) and cov
     return Look(cand if ok else None, top, second, share_t, t, p, n)
+
+
+class _Frames:
+    """A sample seen through the rotations a first look tries: per tilt the rotated points,
+    their horizontal ranges and elevations, of all points or of those that can lie beyond
+    :data:`FAR` (3-D range over it, which a rotation keeps), each computed once."""
+
+    def __init__(self, p: np.ndarray):
+        self.p = p
+        r2 = np.einsum("ij,ij->i", p, p)
+        self.far_idx = np.flatnonzero(r2 > (0.999 * FAR) ** 2)
+        self.pf = p[self.far_idx]
+        self._full: dict = {}
+        self._far: dict = {}
+        self._views: dict = {}
+
+    @staticmethod
+    def _frame(p, tilt):
+        q = rotate(p, tilt_matrix(tilt))
+        rho = np.hypot(q[:, 0], q[:, 1])
+        return q, rho, np.degrees(np.arctan2(q[:, 2], rho))
+
+    def rotated(self, tilt):
+        """(points, ρ, elevation degrees) of the whole sample rotated by ``tilt``."""
+        key = tuple(tilt)
+        f = self._full.get(key)
+        if f is None:
+            f = self._full[key] = self._frame(self.p, key)
+        return f
+
+    def far(self, tilt):
+        """:meth:`rotated` of the points that can lie beyond FAR (rows of ``far_idx``)."""
+        key = tuple(tilt)
+        f = self._far.get(key)
+        if f is None:
+            full = self._full.get(key)
+            if full is not None:
+                f = tuple(v[self.far_idx] for v in full)
+            else:
+                f = self._frame(self.pf, key)
+            self._far[key] = f
+        return f
+
+    def view(self, tilt) -> _View:
+        key = tuple(tilt)
+        v = self._views.get(key)
+        if v is None:
+            v = self._views[key] = _View(rotate(self.p, tilt_matrix(key)))
+        return v
 
 
 def refine_tilt(p: np.ndarray, tilt, name: str, rounds: int = 3):
     """``tilt`` (roll, pitch degrees) refined against preset ``name``'s lasers: the sinusoid in
     azimuth that the sample's residuals to their nearest lasers share, taken off, up to
     ``rounds`` times (the points within a third of a spacing of a laser, far ones only)."""
+    return _refine_tilt(_Frames(np.asarray(p, dtype=np.float64)), tilt, name, rounds)
+
+
+def _refine_tilt(frames: _Frames, tilt, name: str, rounds: int = 3):
     roll, pitch = tilt
     e, off, g, lo, hi, lut = _tables()[name]
     for _ in range(rounds):
-        q = rotate(p, tilt_matrix((roll, pitch)))
+        q, rho, el = frames.far((roll, pitch))
         x, y, z = q[:, 0], q[:, 1], q[:, 2]
-        rho = np.hypot(x, y)
-        el = np.degrees(np.arctan2(z, rho))
         k = lut[_cell(el)]
         if off is not None:
             el = el - off[k] * np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
@@ -288,31 +381,51 @@ def refine_tilt(p: np.ndarray, tilt, name: str, rounds: int = 3):
     return (roll, pitch)
 
 
+_GRIDS: dict = {}
+
+
 def grid_tilt(p: np.ndarray, tilt, name: str, span: float = 0.9, step: float = 0.15, m: int = 400):
     """The tilt of a grid (±``span`` degrees in ``step``s of roll and pitch about ``tilt``) that
     scores best against preset ``name``'s lasers, on ``m`` of the far points: a small change of
     tilt moves a point's elevation by Δroll·sin φ − Δpitch·cos φ, so one rotation serves the
     whole grid."""
-    q = rotate(p, tilt_matrix(tilt))
-    rho = np.hypot(q[:, 0], q[:, 1])
+    return _grid_tilt(_Frames(np.asarray(p, dtype=np.float64)), tilt, name, span, step, m)
+
+
+def _grid_tilt(frames: _Frames, tilt, name: str, span: float = 0.9, step: float = 0.15, m: int = 400):
+    q, rho, el = frames.far(tilt)
     far = np.flatnonzero(rho > FAR)
     if len(far) < 100:
+        q, rho, el = frames.rotated(tilt)
         far = np.arange(len(q))
     far = far[:: max(1, len(far) // m)]
-    q, rho = q[far], rho[far]
-    el = np.degrees(np.arctan2(q[:, 2], rho))
+    q, rho, el = q[far], rho[far], el[far]
     s, c = q[:, 1] / rho, q[:, 0] / rho
     e, off, g, lo, hi, lut = _tables()[name]
     if off is not None:
         k0 = lut[_cell(el)]
         el = el - off[k0] * np.degrees(rho / (rho * rho + q[:, 2] ** 2))
-    d = np.arange(-span, span + 1e-9, step)
-    dr, dp = (v.ravel() for v in np.meshgrid(d, d, indexing="ij"))
-    a = el[None, :] + dr[:, None] * s[None, :] - dp[:, None] * c[None, :]
-    k = lut[_cell(a)]
-    r = (a - e[k]) / g[k]
+    ce, cg = _cells(name)
+    grid = _GRIDS.get((span, step))
+    if grid is None:
+        d = np.arange(-span, span + 1e-9, step)
+        grid = _GRIDS[(span, step)] = tuple(v.ravel() for v in np.meshgrid(d, d, indexing="ij"))
+    dr, dp = grid
+    # el + Δroll·s − Δpitch·c, in place (the same sums)
+    a = np.multiply.outer(dr, s)
+    a += el
+    a -= np.multiply.outer(dp, c)
+    cell = _cell(a)
+    r = ce[cell]
+    np.subtract(a, r, out=r)
+    r /= cg[cell]
     inside = (a > lo) & (a < hi)
-    score = np.sum(inside * (1.0 - 12.0 * np.minimum(r * r, 0.25)), axis=1)
+    r *= r
+    np.minimum(r, 0.25, out=r)
+    r *= 12.0
+    np.subtract(1.0, r, out=r)
+    r *= inside
+    score = np.sum(r, axis=1)
     i = int(np.argmax(score))
     return rotation_tilt(tilt_matrix((float(dr[i]), float(dp[i]))) @ tilt_matrix(tilt))
 
