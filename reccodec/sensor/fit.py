@@ -119,16 +119,23 @@ def _labels_from_order(p, idx, gap: float = 5.0) -> tuple[np.ndarray | None, str
     d = np.diff(phi)
     cont = np.abs(d) < gap
     if len(d) and np.mean(cont) > 0.8:
-        s = 1.0 if median(d[cont]) >= 0 else -1.0
-        sd = s * d
+        s = 1.0 if _median_at_least_zero(d[cont]) else -1.0
         # unwrapped azimuth along the file: one turn per ring
-        u = s * phi + 360.0 * np.concatenate([[0], np.cumsum((sd < -180.0).astype(np.int64) - (sd > 180.0))])
+        wraps = (d > 180.0) if s < 0 else (d < -180.0)
+        back = (d < -180.0) if s < 0 else (d > 180.0)
+        turn = np.empty(len(phi), dtype=np.int64)
+        turn[0] = 0
+        np.cumsum(wraps.view(np.int8).astype(np.int64) - back, out=turn[1:])
+        u = s * phi + 360.0 * turn
         if 4 <= (u.max() - u.min()) / 360.0 <= MAX_LASERS:
             # a point far in azimuth from both neighbours is no part of a ring's sweep (a stray)
             alone = ~np.concatenate([[False], cont]) & ~np.concatenate([cont, [False]])
-            lab = _cut_rings(p[~alone], u[~alone])
+            lone = bool(alone.any())
+            lab = _cut_rings(p[~alone], u[~alone]) if lone else _cut_rings(p, u)
             cnt = np.bincount(lab)
             if 4 <= np.count_nonzero(cnt >= 20) <= MAX_LASERS:
+                if not lone:
+                    return lab, "firing order", phi
                 full = np.full(len(p), -1, dtype=np.int64)
                 full[~alone] = lab
                 return full, "firing order", phi
@@ -146,6 +153,18 @@ def _labels_from_order(p, idx, gap: float = 5.0) -> tuple[np.ndarray | None, str
         if best is not None:
             return best[1].astype(np.int64), "firing order (columns)", phi
     return None, "", phi
+
+
+def _median_at_least_zero(v) -> bool:
+    """``median(v) >= 0`` for finite ``v`` by counting: only a median between a negative and
+    a non-negative middle value needs those two values."""
+    n = len(v)
+    neg = v < 0
+    c = int(np.count_nonzero(neg))
+    k = n // 2
+    if n % 2 or c != k:
+        return c <= k if n % 2 else c < k
+    return (float(v[neg].max()) + float(v[~neg].min())) / 2 >= 0
 
 
 def _cut_rings(p, u) -> np.ndarray:

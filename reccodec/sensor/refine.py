@@ -212,13 +212,21 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
         okr = row >= 0
         ta = np.tan(np.radians(ea))
         rs = np.maximum(row, 0)
-        resid = np.where(okr, _resid(rho, z, ta[rs], oa[rs]), np.nan)
+        # _resid of each point to its own ring, in place, with 1 + t² per ring
+        with np.errstate(invalid="ignore", divide="ignore"):
+            resid = z - oa[rs] if np.any(oa) else z.copy()
+            resid /= rho
+            resid -= ta[rs]
+            resid /= (1.0 + ta * ta)[rs]
+            np.degrees(resid, out=resid)
+            np.abs(resid, out=resid)
+            on = okr & (resid <= thr[rs])
     else:
         a = table.assign(full_p)
         row, resid, q = a.row, a.residual, a.xyz
         rho = np.hypot(q[:, 0], q[:, 1])
-    with np.errstate(invalid="ignore"):
-        on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
+        with np.errstate(invalid="ignore"):
+            on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
     row = np.where(on, row, -1)
     order_lab = full_lab if method.startswith("firing order") else None
     phi = phi if table.tilt is None and q is full_p else None  # azimuths of the unrotated points only
@@ -227,8 +235,11 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
     sub = slice(None, None, k)  # each ring's median range, from the subsample
     on_s = on[sub]
     if np.any(on_s):
-        o2 = np.lexsort((rho[sub][on_s], row[sub][on_s]))
-        rr, rw = rho[sub][on_s][o2], row[sub][on_s][o2]
+        # sorted by row, then range (lexsort's order: a stable sort by row of the range order)
+        rr, rw = rho[sub][on_s], row[sub][on_s]
+        o2 = np.argsort(rr)
+        o2 = o2[np.argsort(rw[o2].astype(np.int16 if len(table) < 32768 else np.int64), kind="stable")]
+        rr, rw = rr[o2], rw[o2]
         first = np.searchsorted(rw, np.arange(len(table)))
         last = np.searchsorted(rw, np.arange(len(table)), side="right")
         has_r = last > first
