@@ -44,8 +44,8 @@ def _same_ring_points(p, phi, ring, rank, fr, e, out32, tol=0.0):
     room = payload.slack(p, e, out32 == 2) if out32 else None
     ref = path.ring_points(p, phi, ring, rank, fr, e, out32, room, tol, python=True)
     assert len(got[0]) > 0.5 * np.count_nonzero(ring >= 0)
-    for a, b in zip(got, ref):
-        assert a.dtype == np.int64 and np.array_equal(a, b)
+    for k, (a, b) in enumerate(zip(got, ref)):  # rp, c, R, X, Y int32; the counts int64
+        assert a.dtype == b.dtype == (np.int32 if k < 5 else np.int64) and np.array_equal(a, b)
 
 
 @pytest.fixture(scope="module")

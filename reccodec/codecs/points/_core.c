@@ -166,8 +166,22 @@ CORE_INLINE int code_value(Enc *enc, Dec *dec, Model *m, int64_t *v, int64_t pre
     return *v >= lo && *v < hi ? 0 : -1;
 }
 
+/* *v = pred + e as code_value, for the int32 arrays (c, R, X, Y: lo and hi within 32 bits). */
+CORE_INLINE int code_value32(Enc *enc, Dec *dec, Model *m, int32_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e) {
+    if (enc) { *e = *v - pred; esint(enc, m, *e); return 0; }
+    if (dsint(dec, m, e)) return -1;
+    int64_t w = pred + *e;
+    if (w < lo || w >= hi) return -1;
+    *v = (int32_t)w;
+    return 0;
+}
 /* Reference point of ring b nearest to column cc (ties: the left one); *j walks forward. */
 static inline int64_t nearest(const int64_t *c, int64_t hi, int64_t *j, int64_t cc) {
+    while (*j + 1 < hi && c[*j + 1] <= cc) (*j)++;
+    if (*j + 1 < hi && i64abs(c[*j + 1] - cc) < i64abs(c[*j] - cc)) return *j + 1;
+    return *j;
+}
+static inline int64_t nearest32(const int32_t *c, int64_t hi, int64_t *j, int64_t cc) {
     while (*j + 1 < hi && c[*j + 1] <= cc) (*j)++;
     if (*j + 1 < hi && i64abs(c[*j + 1] - cc) < i64abs(c[*j] - cc)) return *j + 1;
     return *j;
@@ -203,7 +217,7 @@ CORE_INLINE int64_t intensity(Enc *enc, Dec *dec, Models *M, int64_t L, const in
  * with d (each coder copied to a local and back: the decoder's stays in registers). lv 5, or 6-9 for
  * intensity_cm. */
 CORE_INLINE int64_t run_of(int lv, int is_enc, Enc *e, Dec *d, int64_t L, const int64_t *counts, int64_t dtyp,
-                           int64_t treset, int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest,
+                           int64_t treset, int32_t *c, int32_t *R, int32_t *X, int32_t *Y, int64_t *K, int64_t nrest,
                            int64_t *Krest) {
     Enc el; Dec dl;
     if (is_enc) el = *e; else dl = *d;
@@ -224,23 +238,24 @@ CORE_INLINE int64_t run_of(int lv, int is_enc, Enc *e, Dec *d, int64_t L, const 
             int t = (int)(i - start);
             int64_t dc, eR, eX, eY;
             Model *md = &M.dc[dc_ctx(t, pdc, dtyp, treset)];
-            if (is_enc) { dc = t ? c[i] - c[i - 1] : c[i]; euint(enc, md, (uint64_t)dc); }
+            if (is_enc) { dc = t ? (int64_t)c[i] - c[i - 1] : c[i]; euint(enc, md, (uint64_t)dc); }
             else {
                 uint64_t u;
                 if (duint(dec, md, &u)) { rc = -1; break; }
                 dc = (int64_t)u;
-                c[i] = t ? c[i - 1] + dc : dc;
-                if (c[i] >= LIM31) { rc = -1; break; }
+                int64_t cv = t ? c[i - 1] + dc : dc;
+                if (u >= (uint64_t)LIM31 || cv >= LIM31) { rc = -1; break; }
+                c[i] = (int32_t)cv;
             }
             int reset = t == 0 || dc > treset;
-            int64_t jr = hasref ? nearest(c, pend, &j, c[i]) : -1;
+            int64_t jr = hasref ? nearest32(c, pend, &j, c[i]) : -1;
             int64_t B = hasref ? R[jr] : 0;
             if (t == 0) Bp = B;
             int64_t pred = reset ? B : R[i - 1];
-            if (code_value(enc, dec, &M.r[r_ctx(hasref, B, Bp, reset, dc, dtyp, peR)], &R[i], pred, 0, LIM31, &eR)) { rc = -1; break; }
+            if (code_value32(enc, dec, &M.r[r_ctx(hasref, B, Bp, reset, dc, dtyp, peR)], &R[i], pred, 0, LIM31, &eR)) { rc = -1; break; }
             int64_t px = reset ? 0 : X[i - 1], py = reset ? 0 : Y[i - 1];
-            if (code_value(enc, dec, &M.x[o_ctx(eR, reset, R[i], peX)], &X[i], px, 1 - LIM31, LIM31, &eX)) { rc = -1; break; }
-            if (code_value(enc, dec, &M.y[o_ctx(eR, reset, R[i], eX)], &Y[i], py, 1 - LIM31, LIM31, &eY)) { rc = -1; break; }
+            if (code_value32(enc, dec, &M.x[o_ctx(eR, reset, R[i], peX)], &X[i], px, 1 - LIM31, LIM31, &eX)) { rc = -1; break; }
+            if (code_value32(enc, dec, &M.y[o_ctx(eR, reset, R[i], eX)], &Y[i], py, 1 - LIM31, LIM31, &eY)) { rc = -1; break; }
             if (gcls) gcls[i] = (uint8_t)(imin(lg(eR), 3) + 4 * reset);
             pdc = t ? dc : dtyp; Bp = B; peR = eR; peX = eX;
         }
@@ -248,9 +263,16 @@ CORE_INLINE int64_t run_of(int lv, int is_enc, Enc *e, Dec *d, int64_t L, const 
         start = end;
     }
     if (!rc && K && lv >= 6) {
-        if (is_enc) *e = el; else *d = dl;
-        rc = intensity_cm(is_enc ? e : NULL, is_enc ? NULL : d, lv, L, counts, K, gcls, R, c);
-        if (is_enc) el = *e; else dl = *d;
+        /* _rans_cm.h reads int64 ranges and columns */
+        int64_t *R64 = (int64_t *)malloc((size_t)(nr ? nr : 1) * 2 * sizeof(int64_t)), *c64 = R64 + nr;
+        if (!R64) rc = -2;
+        else {
+            for (int64_t i = 0; i < nr; i++) { R64[i] = R[i]; c64[i] = c[i]; }
+            if (is_enc) *e = el; else *d = dl;
+            rc = intensity_cm(is_enc ? e : NULL, is_enc ? NULL : d, lv, L, counts, K, gcls, R64, c64);
+            if (is_enc) el = *e; else dl = *d;
+            free(R64);
+        }
     } else if (!rc && K) rc = intensity(enc, dec, &M, L, counts, K, gcls);
     free(gcls);
     if (!rc && Krest) {
@@ -266,23 +288,23 @@ CORE_INLINE int64_t run_of(int lv, int is_enc, Enc *e, Dec *d, int64_t L, const 
     return rc;
 }
 static int64_t run(int lv, Enc *enc, Dec *dec, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset,
-                   int64_t *c, int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest) {
+                   int32_t *c, int32_t *R, int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest) {
     if (enc) return run_of(lv, 1, enc, NULL, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
     return run_of(lv, 0, NULL, dec, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
 }
 
 #include "_rans.h"
 
-static int64_t encode_ac(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
-                         int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
+static int64_t encode_ac(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c, int32_t *R,
+                         int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
     Enc e = {0, 0xFFFFFFFFu, 0, 1, out, 0, cap, 0};
     int64_t rc = run(lv, &e, NULL, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
     if (rc) return rc;
     for (int k = 0; k < 5; k++) shift_low(&e);
     return e.over ? -3 : e.pos;
 }
-static int64_t decode_ac(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
-                         int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
+static int64_t decode_ac(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c, int32_t *R,
+                         int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
     Dec d = {0, 0xFFFFFFFFu, in, 0, len};
     for (int k = 0; k < 5; k++) d.code = (d.code << 8) | get_byte(&d);
     int64_t rc = run(lv, NULL, &d, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest);
@@ -291,27 +313,27 @@ static int64_t decode_ac(int lv, int64_t L, const int64_t *counts, int64_t dtyp,
 }
 
 /* Returns the number of bytes written, -3 when cap is too small, -2 out of memory. */
-int64_t rpt_encode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
-                   int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
+int64_t rpt_encode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c, int32_t *R,
+                   int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
     return encode_ac(5, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
 }
 
 /* Returns the number of bytes consumed, -1 for a malformed stream, -2 out of memory. */
-int64_t rpt_decode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
-                   int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
+int64_t rpt_decode(int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c, int32_t *R,
+                   int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
     return decode_ac(5, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
 }
 
 /* rpt_encode / rpt_decode at a level 1..9 (5: the two above); -4 for a level out of range. */
-int64_t rpt_encode_level(int64_t level, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
-                         int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out,
+int64_t rpt_encode_level(int64_t level, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c,
+                         int32_t *R, int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out,
                          int64_t cap) {
     if (level >= 1 && level <= 4) return rs_encode((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
     if (level >= 5 && level <= 9) return encode_ac((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, out, cap);
     return -4;
 }
-int64_t rpt_decode_level(int64_t level, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
-                         int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest,
+int64_t rpt_decode_level(int64_t level, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c,
+                         int32_t *R, int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest,
                          const uint8_t *in, int64_t len) {
     if (level >= 1 && level <= 4) return rs_decode((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);
     if (level >= 5 && level <= 9) return decode_ac((int)level, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, in, len);

@@ -322,11 +322,11 @@ static int64_t rq_keep(const rq_consts *K, double x, double y, double z, const d
 /* Quantize the points with ring[i] >= 0 (table index), keep those whose error bound is within the
  * limit (e minus float32 rounding room when out32) and, with tol > 0, whose elevation residual is
  * within tol (|X|·s_t <= tol·ρ), and write them in coding order: rp (input
- * index), c, R, X, Y; counts per rank. Returns the number kept, or -2 out of memory. */
+ * index), c, R, X, Y (int32); counts per rank. Returns the number kept, or -2 out of memory. */
 int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *phi, const int64_t *ring, int64_t L,
                         const int64_t *rank, const double *el, const double *off, const double *phase,
                         const double *cos_el, double ta, double tb, double s_r, double s_t, double daz, int64_t ncol,
-                        double e, int64_t out32, double tol, int64_t *rp, int64_t *c, int64_t *R, int64_t *X, int64_t *Y,
+                        double e, int64_t out32, double tol, int32_t *rp, int32_t *c, int32_t *R, int32_t *X, int32_t *Y,
                         int64_t *counts) {
     const double two_pi = 2 * M_PI, tilt = hypot(ta, tb), isr = 1 / s_r, ist = 1 / s_t, idaz = 1 / daz;
     const double slack_k = 2.0 * sqrt(3.0), lim64 = e * (1 - 1e-9), ncm1 = (double)(ncol - 1);
@@ -537,7 +537,7 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
                 j--;
             }
             if (j == i) continue;
-            int64_t t0 = rp[i], t1 = c[i], t2 = R[i], t3 = X[i], t4 = Y[i];
+            int32_t t0 = rp[i], t1 = c[i], t2 = R[i], t3 = X[i], t4 = Y[i];
             for (int64_t h = i; h > j; h--) { rp[h] = rp[h - 1]; c[h] = c[h - 1]; R[h] = R[h - 1]; X[h] = X[h - 1]; Y[h] = Y[h - 1]; }
             rp[j] = t0; c[j] = t1; R[j] = t2; X[j] = t3; Y[j] = t4;
         }
@@ -573,7 +573,7 @@ static inline void xyz_point(const xq_consts *K, double Rd, double Xd, double Yd
  * cos/sin(c·daz) rotated by each laser's phase, and one division a point. Returns 0, or -2. */
 int64_t rpt_xyz_fast(int64_t L, const int64_t *counts, const int64_t *ringid, const double *el, const double *off,
                      const double *phase, double ta, double tb, double s_r, double s_t, double daz, int64_t ncol,
-                     const int64_t *c, const int64_t *R, const int64_t *X, const int64_t *Y, double *out64, float *out32) {
+                     const int32_t *c, const int32_t *R, const int32_t *X, const int32_t *Y, double *out64, float *out32) {
     double *tc = (double *)malloc((size_t)(ncol > 0 ? ncol : 1) * 2 * sizeof(double));
     if (!tc) return -2;
     double *ts = tc + ncol;

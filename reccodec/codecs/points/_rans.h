@@ -130,6 +130,17 @@ RS_INLINE int rs_value(RS *r, int enc, int ctx, int64_t *v, int64_t pred, int64_
     return *v >= lo && *v < hi ? 0 : -1;
 }
 
+RS_INLINE int rs_value32(RS *r, int enc, int ctx, int32_t *v, int64_t pred, int64_t lo, int64_t hi, int64_t *e, int bl) {
+    uint64_t u;
+    if (enc) { *e = *v - pred; u = rs_zz(*e); rs_code(r, 1, ctx, &u, bl); return 0; }
+    rs_code(r, 0, ctx, &u, bl);
+    *e = rs_unzz(u);
+    int64_t w = pred + *e;
+    if (w < lo || w >= hi) return -1;
+    *v = (int32_t)w;
+    return 0;
+}
+
 /* contexts, relative to the stream's first */
 static inline int rs_r_ctx(int lv, int hasB, int64_t B, int64_t Bp, int reset, int64_t dc, int64_t dtyp, int64_t peR) {
     int dcb = reset ? 2 : (dc > dtyp), q = imin(lg(peR), 3);
@@ -161,8 +172,8 @@ static inline int rs_kl_ctx(int lv, int hl, int g, int64_t ka, int64_t kb, int64
 }
 
 /* The traversal of run() (level 5) with these contexts. */
-RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
-                      int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *gcls) {
+RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c,
+                      int32_t *R, int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *gcls) {
     const int *o = rs_off[lv];
     int64_t start = 0, pstart = -1, pend = -1;
     for (int64_t a = 0; a < L; a++) {
@@ -172,23 +183,24 @@ RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *co
         for (int64_t i = start; i < end; i++) {
             int t = (int)(i - start);
             int64_t dc, eR, eX, eY;
-            uint64_t u = t ? (uint64_t)(c[i] - c[i - 1]) : (uint64_t)c[i];
+            uint64_t u = t ? (uint64_t)((int64_t)c[i] - c[i - 1]) : (uint64_t)(int64_t)c[i];
             rs_code(r, enc, o[0] + (lv == 1 ? t != 0 : dc_ctx(t, pdc, dtyp, treset)), &u, 0);
             if (!enc) {
                 if (u >= (uint64_t)LIM31) return -1;
-                c[i] = t ? c[i - 1] + (int64_t)u : (int64_t)u;
-                if (c[i] >= LIM31) return -1;
+                int64_t cv = t ? c[i - 1] + (int64_t)u : (int64_t)u;
+                if (cv >= LIM31) return -1;
+                c[i] = (int32_t)cv;
             }
             dc = (int64_t)u;
             int reset = t == 0 || dc > treset;
             /* levels 1-2 need the reference only at a reset (the walk gives the same point either way) */
-            int64_t B = hasref && (lv >= 3 || reset) ? R[nearest(c, pend, &j, c[i])] : 0;
+            int64_t B = hasref && (lv >= 3 || reset) ? R[nearest32(c, pend, &j, c[i])] : 0;
             if (t == 0) Bp = B;
             int64_t pred = reset ? B : R[i - 1];
-            if (rs_value(r, enc, o[1] + rs_r_ctx(lv, hasref, B, Bp, reset, dc, dtyp, peR), &R[i], pred, 0, LIM31, &eR, 0)) return -1;
+            if (rs_value32(r, enc, o[1] + rs_r_ctx(lv, hasref, B, Bp, reset, dc, dtyp, peR), &R[i], pred, 0, LIM31, &eR, 0)) return -1;
             int64_t px = reset ? 0 : X[i - 1], py = reset ? 0 : Y[i - 1];
-            if (rs_value(r, enc, o[2] + rs_o_ctx(lv, eR, reset, peX), &X[i], px, 1 - LIM31, LIM31, &eX, 0)) return -1;
-            if (rs_value(r, enc, o[3] + rs_o_ctx(lv, eR, reset, eX), &Y[i], py, 1 - LIM31, LIM31, &eY, 0)) return -1;
+            if (rs_value32(r, enc, o[2] + rs_o_ctx(lv, eR, reset, peX), &X[i], px, 1 - LIM31, LIM31, &eX, 0)) return -1;
+            if (rs_value32(r, enc, o[3] + rs_o_ctx(lv, eR, reset, eX), &Y[i], py, 1 - LIM31, LIM31, &eY, 0)) return -1;
             if (lv >= 3 && gcls) gcls[i] = (uint8_t)(imin(lg(eR), 3) + 4 * reset);
             pdc = t ? dc : dtyp; Bp = B; peR = eR; peX = eX;
         }
@@ -225,8 +237,8 @@ RS_INLINE int64_t rs_run_of(RS *r, int enc, int lv, int64_t L, const int64_t *co
 
 /* rs_run_of specialised per direction and level, on a local copy of the coder (kept in registers) */
 #define RS_CASE(e, l) if (enc == e && lv == l) { RS s = *r; int64_t rc = rs_run_of(&s, e, l, L, counts, dtyp, treset, c, R, X, Y, K, nrest, Krest, gcls); *r = s; return rc; }
-static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c,
-                      int64_t *R, int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *gcls) {
+static int64_t rs_run(RS *r, int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c,
+                      int32_t *R, int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *gcls) {
     int enc = r->sym != NULL;
     RS_CASE(1, 1); RS_CASE(1, 2); RS_CASE(1, 3); RS_CASE(1, 4);
     RS_CASE(0, 1); RS_CASE(0, 2); RS_CASE(0, 3); RS_CASE(0, 4);
@@ -277,8 +289,8 @@ static void rs_sym(RSym *s, uint32_t start, uint32_t freq) {
     (x) = v_ + s_->bias + (uint32_t)((((uint64_t)v_ * s_->rcp) >> 32) >> s_->shift) * s_->cmpl; } while (0)
 
 /* Returns bytes written, -3 when cap is too small, -2 out of memory, -5 for values out of range. */
-static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
-                         int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
+static int64_t rs_encode(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c, int32_t *R,
+                         int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, uint8_t *out, int64_t cap) {
     int64_t nr = 0;
     for (int64_t a = 0; a < L; a++) nr += counts[a];
     int64_t nv = 4 * nr + (K ? nr : 0) + (Krest ? nrest : 0);
@@ -356,8 +368,8 @@ static inline uint8_t rs_byte(const uint8_t *in, int64_t *pos, int64_t end, int 
 }
 
 /* Returns bytes consumed, -1 for a malformed stream, -2 out of memory. */
-static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int64_t *c, int64_t *R,
-                         int64_t *X, int64_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
+static int64_t rs_decode(int lv, int64_t L, const int64_t *counts, int64_t dtyp, int64_t treset, int32_t *c, int32_t *R,
+                         int32_t *X, int32_t *Y, int64_t *K, int64_t nrest, int64_t *Krest, const uint8_t *in, int64_t len) {
     int64_t nr = 0;
     for (int64_t a = 0; a < L; a++) nr += counts[a];
     int nctx = rs_off[lv][7];

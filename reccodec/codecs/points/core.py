@@ -95,12 +95,27 @@ def _i64(a):
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
+_I32 = np.iinfo(np.int32)
+
+
+def _i32(a):
+    """``a`` as contiguous int32 (as it is when it is one); ValueError for a value beyond 32 bits."""
+    a = np.asarray(a)
+    if a.dtype != np.int32:
+        if a.size and (a.min() < _I32.min or a.max() > _I32.max):
+            raise ValueError("points coder: a value out of range (columns must not decrease within a ring)")
+        a = a.astype(np.int32)
+    return np.ascontiguousarray(a)
+
+
 def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, python: bool = False, *,
            level: int = DEFAULT_LEVEL) -> bytes:
     """The coded stream of ring points (coding order, rings of ``counts`` points) and intensities,
-    at ``level`` (1 fastest .. 9 smallest, see :data:`LEVELS`); decode with the same level."""
+    at ``level`` (1 fastest .. 9 smallest, see :data:`LEVELS`); decode with the same level.
+    c, R, X and Y go to the compiled core as int32 (no copy when they are)."""
     level = check_level(level)
-    counts, c, R, X, Y = map(_i64, (counts, c, R, X, Y))
+    counts = _i64(counts)
+    c, R, X, Y = map(_i32, (c, R, X, Y))
     K = None if K is None else _i64(K)
     Krest = None if Krest is None else _i64(Krest)
     if _LIB is None or python:
@@ -125,40 +140,42 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
 
 def decode(buf: bytes, counts, dtyp: int, treset: int, has_k: bool, nrest: int, python: bool = False, *,
            level: int = DEFAULT_LEVEL):
-    """(c, R, X, Y, K or None, Krest or None) from a stream of :func:`encode` at ``level``."""
+    """(c, R, X, Y as int32, K or None, Krest or None as int64) from a stream of :func:`encode` at ``level``."""
     level = check_level(level)
     counts = _i64(counts)
     nr = int(counts.sum())
     if _LIB is None or python:
         if not python:
             warn_if_slow()
-        c, R, X, Y = (np.zeros(nr, np.int64) for _ in range(4))
+        c, R, X, Y = (np.zeros(nr, np.int32) for _ in range(4))
         K = np.zeros(nr, np.int64) if has_k else None
         Kr = np.zeros(nrest, np.int64) if has_k else None
         _py_level(level).run(False, counts, dtyp, treset, c, R, X, Y, K, Kr, buf)
         return c, R, X, Y, K, Kr
-    # one block for every output (a decoded stream writes each value, a failed one is not returned)
+    # one block for every output, c, R, X, Y as int32 first (a decoded stream writes each value,
+    # a failed one is not returned)
     nk, nkr = (nr, nrest) if has_k else (0, 0)
-    out = np.empty(4 * nr + nk + nkr, np.int64)
+    out = np.empty(2 * nr + nk + nkr, np.int64)
     p = out.ctypes.data
     if isinstance(buf, bytes) and buf:
         src = buf
     else:
         src = np.frombuffer(buf, np.uint8) if len(buf) else np.zeros(1, np.uint8)
         src = src.ctypes.data
-    n = _LIB.rpt_decode_level(level, len(counts), counts.ctypes.data, int(dtyp), int(treset), p, p + 8 * nr,
-                              p + 16 * nr, p + 24 * nr, p + 32 * nr if has_k else None, nkr,
-                              p + 8 * (4 * nr + nk) if has_k else None, src, len(buf))
+    n = _LIB.rpt_decode_level(level, len(counts), counts.ctypes.data, int(dtyp), int(treset), p, p + 4 * nr,
+                              p + 8 * nr, p + 12 * nr, p + 16 * nr if has_k else None, nkr,
+                              p + 8 * (2 * nr + nk) if has_k else None, src, len(buf))
     if n == -2:
         raise MemoryError("points coder")
     if n < 0:
         raise CoreError("malformed ring stream")
     if n != len(buf):
         raise CoreError("ring stream length does not match")
-    c, R, X, Y = out[:nr], out[nr:2 * nr], out[2 * nr:3 * nr], out[3 * nr:4 * nr]
+    v = out[:2 * nr].view(np.int32)
+    c, R, X, Y = v[:nr], v[nr:2 * nr], v[2 * nr:3 * nr], v[3 * nr:]
     if not has_k:
         return c, R, X, Y, None, None
-    return c, R, X, Y, out[4 * nr:5 * nr], out[5 * nr:]
+    return c, R, X, Y, out[2 * nr:3 * nr], out[3 * nr:]
 
 
 # --------------------------------------------------------------------------- reference

@@ -57,7 +57,7 @@ def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndar
     return FLOAT, 1.0, float(m), k - m
 
 
-_CHUNK = 1 << 15  # values a pass takes at a time: the temporaries stay small
+_CHUNK = 1 << 13  # values a pass takes at a time: the temporaries stay small
 
 
 def _on_grid(v32: np.ndarray, s: float, base: float, k: np.ndarray | None = None) -> bool:

@@ -53,6 +53,10 @@ def _i64(a):
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
+def _i32(a):
+    return np.ascontiguousarray(a, dtype=np.int32)
+
+
 def _pts(p):
     """(N×3 array for the compiled path, whether it is float32): float32 points go as they are."""
     a = np.asarray(p)
@@ -146,7 +150,7 @@ def phase_sums(phi: np.ndarray, ring: np.ndarray, L: int, daz: float, python: bo
 
 def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarray, fr: Frame, e: float,
                 out32: bool, slack=None, tol: float = 0.0, python: bool = False):
-    """The ring-coded points in coding order: (rp input index, c, R, X, Y, counts per rank).
+    """The ring-coded points in coding order: (rp input index, c, R, X, Y as int32, counts per rank).
 
     A point of ring ``ring[i] >= 0`` is kept when its error bound is within ``e`` (less the
     float32 rounding room ``slack`` when the output is float32: ``out32`` 1 from the largest
@@ -159,7 +163,8 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
     if _LIB is not None and not python:
         q, f32 = _pts(p)
         n = len(q)
-        rp, c, R, X, Y = np.empty((5, n), np.int64)  # one block: fewer fresh pages to fault in
+        rp = np.empty(n, np.int32)  # apart: the caller frees it before coding
+        c, R, X, Y = np.empty((4, n), np.int32)  # one block: fewer fresh pages to fault in
         counts = np.empty(max(L, 1), np.int64)
         consts = [_f64(v) for v in (fr.el, fr.off, fr.phase, fr.cos_el)]
         m = _LIB.rpt_ring_points(n, _p(q), f32, _p(phi), _p(ring), L, _p(rank), *map(_p, consts), float(fr.tilt[0]),
@@ -167,7 +172,7 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
                                  float(tol), _p(rp), _p(c), _p(R), _p(X), _p(Y), _p(counts))
         if m < 0:
             raise MemoryError("points encoder")
-        return rp[:m], c[:m], R[:m], X[:m], Y[:m], counts[:L]
+        return rp[:m], c[:m], R[:m], X[:m], Y[:m], counts[:L]  # views of the block: no copies
     p = _f64(p)
     idx = np.flatnonzero(ring >= 0)
     c, R, X, Y, err = fr.quantize(p[idx], ring[idx], phi[idx])
@@ -181,16 +186,17 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
     rk = rank[ring[idx]]
     key = (rk << 44) | (c << 24) | np.clip(Y + (1 << 23), 0, (1 << 24) - 1)
     o = np.argsort(key, kind="stable")
-    return idx[o], c[o], R[o], X[o], Y[o], np.bincount(rk, minlength=L)[:L]
+    return (*(v[o].astype(np.int32) for v in (idx, c, R, X, Y)), np.bincount(rk, minlength=L)[:L])
 
 
 def xyz(fr: Frame, counts: np.ndarray, lasers: np.ndarray, c, R, X, Y, out: np.ndarray, python: bool = False) -> None:
     """The decoded ring points (Frame.xyz) written into ``out`` (N×3, float32 or float64, C order):
     rings in coding order of ``counts`` points each, ``lasers`` the table index of each ring."""
-    counts, lasers, c, R, X, Y = map(_i64, (counts, lasers, c, R, X, Y))
+    counts, lasers = _i64(counts), _i64(lasers)
     if _LIB is None or python:
-        out[:] = fr.xyz(np.repeat(lasers, counts), c, R, X, Y)
+        out[:] = fr.xyz(np.repeat(lasers, counts), *map(_i64, (c, R, X, Y)))
         return
+    c, R, X, Y = map(_i32, (c, R, X, Y))
     if not out.flags.c_contiguous or out.shape != (len(c), 3) or out.dtype not in (np.float32, np.float64):
         raise ValueError("xyz needs a C-contiguous N x 3 float32 or float64 output")
     o64 = out.ctypes.data if out.dtype == np.float64 else None

@@ -97,8 +97,57 @@ def _value_crc(rings, gq, K) -> int:
     ring segments), and ``K`` the intensity's pieces (or None), so that nothing is concatenated."""
     crc = 0
     for a in [v for piece in rings for v in piece] + [gq.reshape(-1)] + (list(K) if K is not None else []):
-        crc = zlib.crc32(np.ascontiguousarray(a, dtype="<i4"), crc)
+        if a.dtype == np.int32 and a.flags.c_contiguous:
+            crc = zlib.crc32(a, crc)
+            continue
+        for i in range(0, len(a), _CHUNK):  # other types in chunks: no full-size copy
+            crc = zlib.crc32(np.ascontiguousarray(a[i:i + _CHUNK], dtype="<i4"), crc)
     return crc
+
+
+_CHUNK = 1 << 15
+
+
+def _gather(src: np.ndarray, parts, n: int, dtype) -> np.ndarray:
+    """``src`` at the concatenated index arrays ``parts`` (n in all) as ``dtype``, in chunks."""
+    out = np.empty(n, dtype)
+    o = 0
+    for idx in parts:
+        for i in range(0, len(idx), _CHUNK):
+            j = idx[i:i + _CHUNK]
+            out[o:o + len(j)] = src[j]
+            o += len(j)
+    return out
+
+
+def _typical_step(c: np.ndarray, starts: np.ndarray) -> int:
+    """max(1, median_int of the column steps within rings), counted chunk by chunk (the same value)."""
+    first = np.zeros(len(c), bool)
+    first[starts] = True
+
+    def steps():
+        for a in range(1, len(c), _CHUNK):
+            b = min(a + _CHUNK, len(c))
+            d = np.subtract(c[a:b], c[a - 1:b - 1], dtype=np.int64)
+            yield d[~first[a:b]]
+
+    m, lo, hi = 0, 0, 0
+    for d in steps():
+        if len(d):
+            lo, hi = (int(d.min()), int(d.max())) if not m else (min(lo, int(d.min())), max(hi, int(d.max())))
+            m += len(d)
+    if not m:
+        return 1
+    if lo < 0 or hi > max(4 * m, 1 << 16):  # median_int's own fallback
+        return max(int(median_int(np.concatenate(list(steps())))), 1)
+    cnt = np.zeros(hi + 1, np.int64)
+    for d in steps():
+        cnt += np.bincount(d, minlength=hi + 1)
+    np.cumsum(cnt, out=cnt)
+    k = m // 2
+    top = int(np.searchsorted(cnt, k, side="right"))
+    med = float(top) if m % 2 else (int(np.searchsorted(cnt, k - 1, side="right")) + top) / 2
+    return max(int(med), 1)
 
 
 def _segcumsum(v: np.ndarray, reset: np.ndarray, lr: np.ndarray | None = None) -> np.ndarray:
@@ -233,27 +282,25 @@ def encode(
     # ---- column steps
     nr = len(rp)
     ends = np.cumsum(counts)
-    first = np.zeros(nr, bool)
-    first[(ends - counts)[counts > 0]] = True  # ring starts
-    pos_dc = np.diff(c, prepend=0)[~first]
-    dtyp = max(int(median_int(pos_dc)) if len(pos_dc) else 1, 1)
+    dtyp = _typical_step(c, (ends - counts)[counts > 0])
     treset = 4 * dtyp
-    del pos_dc, first
 
     # ---- intensity (output order: ring, grid, raw)
     has_i = intensity is not None
     K = None
     octs = b""
     if has_i:
-        imode, iscale, ioff, Kin = inten.to_ints(np.asarray(intensity) if n else np.zeros(0), intensity_bits)
-    if use_octree:
-        octs, oo = octree.encode(gq, Kin[gp] if has_i else None)
-        gp, gq = gp[oo], gq[oo]
+        # the values in output order first (to_ints maps each value alone: the same integers)
+        v = _gather(np.asarray(intensity).reshape(-1), (rp, gp, rawp), n, np.float32) if n else np.zeros(0)
+    del rp  # its own block: freed here
     if has_i:
-        K = np.empty(n, np.int64)
-        for o, idx in ((0, rp), (nr, gp), (nr + len(gp), rawp)):
-            np.take(Kin, idx, out=K[o:o + len(idx)])
-        del Kin
+        imode, iscale, ioff, K = inten.to_ints(v, intensity_bits)
+        del v
+    if use_octree:
+        octs, oo = octree.encode(gq, K[nr:nr + len(gp)] if has_i else None)
+        gp, gq = gp[oo], gq[oo]
+        if has_i:
+            K[nr:nr + len(gp)] = K[nr:nr + len(gp)][oo]
     krest = K[nr + len(gp):] if use_octree and has_i else (K[nr:] if has_i else None)
 
     # ---- ring segments, coded independently (in parallel with threads > 1)

@@ -103,7 +103,9 @@ def firing_rings(xyz: np.ndarray, max_rings: int = MAX_LASERS, phi: np.ndarray |
     if max(up, down) < 0.9 * len(d):
         return None
     wrap = d < -np.pi if up >= down else d > np.pi
+    del d
     starts = np.concatenate([[0], np.flatnonzero(wrap) + 1, [len(phi)]])
+    del wrap
     seg = np.diff(starts)
     if len(seg) < 2:
         return None
@@ -128,22 +130,28 @@ def assign(xyz: np.ndarray, table: LaserTable | None, ring_attr=None, iterations
     # float32 columns stay as they are: every product and difference below takes them to float64
     # exactly (as a float64 copy of the cloud would), without the copy
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    rxy = np.multiply(x, x, dtype=np.float64)
-    rxy += np.multiply(y, y, dtype=np.float64)
-    np.sqrt(rxy, out=rxy)
     given = valid_ring(ring_attr, len(p))
     if given is None:
         given = firing_rings(p, phi=phi)
     if given is not None:
-        out = _fit_given(given, rxy, x, y, z)
+        out = _fit_given(given, x, y, z)
         if out is not None:
             ring, el, off, tilt = out
             step = table.azimuth_step if table is not None else 0.1
             return ring, _table(el, off, step), tilt
+    rxy = _horizontal(x, y, slice(None))
     if table is None:
         return np.full(len(p), -1, np.int64), None, np.zeros(2)
     cphi, sphi = _direction(rxy, x, y)
     return _assign_nearest(table, rxy, z, cphi, sphi, iterations)
+
+
+def _horizontal(x, y, i):
+    """sqrt(x² + y²) in float64 of the points ``i`` (the same bits for any selection)."""
+    xi, yi = x[i], y[i]
+    r = np.multiply(xi, xi, dtype=np.float64)
+    r += np.multiply(yi, yi, dtype=np.float64)
+    return np.sqrt(r, out=r)
 
 
 def _direction(rxy, x, y):
@@ -166,12 +174,12 @@ def _res(el, off, tilt, ring, rxy, z, cphi, sphi):
     return np.arctan2(z - off[ring], rxy) - el[ring] - tilt[0] * cphi - tilt[1] * sphi
 
 
-def _fit_given(ring, rxy, x, y, z):
+def _fit_given(ring, x, y, z):
     """Lasers fitted to given ring ids (on every 4th point); None when the ids disagree with the elevations."""
     L = int(ring.max()) + 1
     sub = slice(None, None, 4) if len(ring) >= 4096 else slice(None)
     # contiguous: bincount copies strided input on every call
-    rg, rx, zs = np.ascontiguousarray(ring[sub]), np.ascontiguousarray(rxy[sub]), np.ascontiguousarray(z[sub], np.float64)
+    rg, rx, zs = np.ascontiguousarray(ring[sub]), _horizontal(x, y, sub), np.ascontiguousarray(z[sub], np.float64)
     cs, ss = _direction(rx, x[sub], y[sub])
     w = (rx > 1.0).astype(np.float64)
     el, off = _refit(rg, L, rx, zs, w)
@@ -180,7 +188,7 @@ def _fit_given(ring, rxy, x, y, z):
     if bad.any():  # too few points for a line: mean elevation from the sensor origin
         # the points of those rings only (bincount adds a bin's points in order: the same sums)
         sel = np.flatnonzero(bad[ring])
-        th = np.arctan2(z[sel], np.maximum(rxy[sel], 1e-9))
+        th = np.arctan2(z[sel], np.maximum(_horizontal(x, y, sel), 1e-9))
         n = np.maximum(np.bincount(ring, minlength=L), 1)
         el = np.where(bad, np.clip(np.bincount(ring[sel], weights=th, minlength=L) / n, -1.5, 1.5), el)
         off = np.where(bad, 0.0, off)
@@ -189,22 +197,42 @@ def _fit_given(ring, rxy, x, y, z):
     w = w * (np.abs(res) < GIVEN_TOL)
     if w.sum() > 250:
         tilt = _fit_tilt_cs(res, cs, ss, w)
+        del res
         zc = zs - rx * np.tan(tilt[0] * cs + tilt[1] * ss)
+        del cs, ss
         e2, o2 = _refit(rg, L, rx, zc, w)
+        del zc
         good = np.isfinite(e2) & (np.abs(o2) < 2.0)
         el = np.where(good, np.radians(np.where(good, e2, 0.0)), el)
         off = np.where(good, o2, off)
         el = np.clip(el, -1.55, 1.55)
     el = np.radians(np.degrees(el).astype(np.float32).astype(np.float64))
     off = off.astype(np.float32).astype(np.float64)
-    ok = _within(el, off, tilt, ring, rxy, z, GIVEN_TOL, lambda i: _direction(rxy[i], x[i], y[i]))
+    del rg, rx, zs, w  # the subsample's arrays, before the full-size pass
+    ok = _within(el, off, tilt, ring, lambda i: _horizontal(x, y, i), z, GIVEN_TOL,
+                 lambda i: _direction(_horizontal(x, y, i), x[i], y[i]))
     if ok.mean() < 0.8:
         return None
     ring[~ok] = -1  # the caller's ids are its own copy (valid_ring, firing_rings)
     return ring, el, off, tilt
 
 
+_CHUNK = 1 << 15  # points a pass of _within takes at a time: the temporaries stay small
+
+
 def _within(el, off, tilt, ring, rxy, z, tol, direction, strict=False, min_rxy=1e-3):
+    """:func:`_within_part` over chunks of the points (elementwise: the same answer as one pass);
+    ``rxy`` an array or a function of a selection of the points."""
+    n = len(ring)
+    ok = np.empty(n, bool)
+    for a in range(0, n, _CHUNK):
+        b = min(a + _CHUNK, n)
+        r = rxy(slice(a, b)) if callable(rxy) else rxy[a:b]
+        ok[a:b] = _within_part(el, off, tilt, ring[a:b], r, z[a:b], tol, lambda i: direction(i + a), strict, min_rxy)
+    return ok
+
+
+def _within_part(el, off, tilt, ring, rxy, z, tol, direction, strict=False, min_rxy=1e-3):
     """|_res| <= ``tol`` (< with ``strict``; radians, one value or one per laser) and
     rxy > ``min_rxy`` per point, as :func:`_res` decides it, with arctan2 taken only where the
     bounds |u − v| / (1 + max(u², v²)) <= |atan u − atan v| <= |u − v| leave the answer open
