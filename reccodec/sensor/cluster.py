@@ -211,7 +211,7 @@ def cluster(p, tilt=None, search: bool = True, refine: bool = True) -> LaserFit 
             table = LaserTable(tuple(c.tolist()), tuple(o.tolist()) if np.any(o) else None, 0.2, tilt)
         except LaserTableError:
             continue
-        a = table.assign(test)
+        a = table.assign_rho(test, ranges=False)[0]
         tol = ring_tolerance(table)
         with np.errstate(invalid="ignore"):
             share = float(np.mean((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)])))
@@ -225,7 +225,7 @@ def cluster(p, tilt=None, search: bool = True, refine: bool = True) -> LaserFit 
         return LaserFit(table, np.full(len(p), -1, dtype=np.int64), "clustering", len(p), n_on)
     # label the points refine_rings iterates on (every k-th); it assigns every point at the end
     k = max(1, len(p) // SUBSAMPLE)
-    a = table.assign(p[::k])
+    a = table.assign_rho(p[::k], ranges=False)[0]
     tol = ring_tolerance(table)
     lab = np.full(len(p), -1, dtype=np.int64)
     with np.errstate(invalid="ignore"):

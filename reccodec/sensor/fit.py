@@ -14,7 +14,6 @@ import math
 import numpy as np
 
 from ..errors import SensorError
-from ..numeric import median
 from .cluster import cluster
 from .lasers import MAX_LASERS, LaserTable, rotate, tilt_matrix
 from .refine import MIN_POINTS, LaserFit, fit_cones, refine_rings

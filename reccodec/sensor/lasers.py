@@ -329,6 +329,11 @@ class LaserTable:
         (:func:`nearest_lasers`, ``iterations`` refinements of the origin); points beyond the
         fan's :attr:`edges` (or non-finite) get row −1.
         """
+        return self.assign_rho(xyz, iterations)[0]
+
+    def assign_rho(self, xyz: np.ndarray, iterations: int = 2, ranges: bool = True) -> tuple[Assignment, np.ndarray]:
+        """:meth:`assign` and the points' horizontal range in the sensor frame; without
+        ``ranges`` the assignment's ``range`` is None (not computed)."""
         p = np.asarray(xyz, dtype=np.float64)[:, :3]
         if self.tilt is not None:
             p = rotate(p, tilt_matrix(self.tilt))
@@ -342,9 +347,10 @@ class LaserTable:
             top, bottom = self.edges
             ok = np.isfinite(el) & (el < top) & (el >= bottom)
         k = np.where(ok, k, -1)
-        res = np.where(ok, el - e[np.clip(k, 0, n - 1)], np.nan)
-        rng = np.hypot(rho, z - offs[np.clip(k, 0, n - 1)])
-        return Assignment(k.astype(np.int64), res, rng, p)
+        kc = np.clip(k, 0, n - 1)
+        res = np.where(ok, el - e[kc], np.nan)
+        rng = np.hypot(rho, z - offs[kc]) if ranges else None
+        return Assignment(k.astype(np.int64), res, rng, p), rho
 
     def spacing(self) -> np.ndarray:
         """Per laser, the smaller gap to a neighbour (degrees)."""

@@ -227,8 +227,7 @@ def comb_score(p: np.ndarray, table) -> float:
     """The score of :func:`preset_scores` for any :class:`~reccodec.sensor.LaserTable` (tilt and
     offsets applied): about 0 for elevations that know nothing of its lasers (a solid-state
     sensor's pattern), well above :data:`MIN_SCORE` for a spinning sensor's rings."""
-    a = table.assign(p)
-    rho = np.hypot(a.xyz[:, 0], a.xyz[:, 1])
+    a, rho = table.assign_rho(p, ranges=False)
     far = rho > FAR
     w = np.minimum(rho, 60.0) ** 2
     if np.count_nonzero(far) >= 300:

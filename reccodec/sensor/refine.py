@@ -183,7 +183,7 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
             np.maximum.at(sig_row, grp, sig[order])
             thr = np.clip(np.maximum(3.0 * sig_row, TOL * spacing), TOL_MIN, 2.0)
         else:
-            a = table.assign(p)
+            a = table.assign_rho(p, ranges=False)[0]
             row, resid = a.row, a.residual
             thr = np.clip(TOL * spacing, TOL_MIN, TOL_MAX)
         with np.errstate(invalid="ignore"):
@@ -222,9 +222,8 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
             np.abs(resid, out=resid)
             on = okr & (resid <= thr[rs])
     else:
-        a = table.assign(full_p)
+        a, rho = table.assign_rho(full_p, ranges=False)
         row, resid, q = a.row, a.residual, a.xyz
-        rho = np.hypot(q[:, 0], q[:, 1])
         with np.errstate(invalid="ignore"):
             on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
     row = np.where(on, row, -1)
@@ -306,10 +305,14 @@ def _azimuth_step(q, row, order_lab=None, phi=None) -> float:
             return float(min(max(np.mean(d), 0.001), 10.0))
     cnt = np.bincount(row[on])
     full = np.argsort(-cnt, kind="stable")[:6]
-    on &= np.isin(row, full)
+    pick = np.zeros(max(len(cnt), int(row.max()) + 1), dtype=bool)
+    pick[full] = True
+    on &= pick[np.maximum(row, 0)]
     phi = np.degrees(np.arctan2(q[on, 1], q[on, 0])) if phi is None else phi[on]
     r = row[on]
-    o = np.lexsort((phi, r))
+    # sorted by ring, then azimuth (lexsort's order: a stable sort by ring of the azimuth order)
+    o = np.argsort(phi)
+    o = o[np.argsort(r[o].astype(np.int16 if len(pick) < 32768 else np.int64), kind="stable")]
     d = np.diff(phi[o])
     same = (r[o][1:] == r[o][:-1]) & (d > 1e-4)
     if not same.any():
