@@ -550,9 +550,10 @@ def _print_info(d: dict) -> None:
             f", {human(d['projected_points'])} kept as range-image pixels" if d["projected_points"] and d["codec"] != "points" else "")
         if d["frames"] > 1 else
         f"  points      {human(d['points'])} in, " + (
-            f"{human(sum(int(d['codec_params'].get(k, 0)) for k in ('ring_coded', 'fallback', 'raw')))} back "
-            f"({human(d['codec_params'].get('ring_coded', 0))} ring-coded, "
-            f"{human(d['codec_params'].get('fallback', 0))} grid, {human(d['codec_params'].get('raw', 0))} raw)"
+            (f"{human(d['points'])} back (small stream: the cloud's distinct cells)" if d["codec_params"].get("small") else
+             f"{human(sum(int(d['codec_params'].get(k, 0)) for k in ('ring_coded', 'fallback', 'raw')))} back "
+             f"({human(d['codec_params'].get('ring_coded', 0))} ring-coded, "
+             f"{human(d['codec_params'].get('fallback', 0))} grid, {human(d['codec_params'].get('raw', 0))} raw)")
             if d["codec"] == "points" else f"{human(d['projected_points'] or 0)} kept as range-image pixels"),
         f"  sizes       header {human(d['header_bytes'])} B, payload {human(d['payload_bytes'])} B, "
         f"file {human(d['file_bytes'])} B" + (f", ratio {d['ratio']:.2f}x" if d.get("ratio") else ""),

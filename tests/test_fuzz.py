@@ -14,9 +14,9 @@ from reccodec.errors import RecError
 
 
 @pytest.fixture(scope="module", params=["range", "recnet", "points", "points-1", "points-9", "points-octree",
-                                        "points-lossless"])
+                                        "points-lossless", "points-small"])
 def rec_bytes(request, kitti_points):
-    """A frame of each codec, and of the points levels, rest modes and lossless stream."""
+    """A frame of each codec, and of the points levels, rest modes, lossless and small streams."""
     pts = kitti_points[::4, :3].copy()
     codec, _, kind = request.param.partition("-")
     kw = {}
@@ -27,6 +27,8 @@ def rec_bytes(request, kitti_points):
         pts = np.concatenate([pts[::2], pts[1::2] + np.float32(4.0)])[rng.permutation(len(pts))]
     elif kind == "lossless":
         kw["max_error"] = 0
+    elif kind == "small":  # a few points, one of them repeated
+        pts = np.concatenate([pts[:40], np.repeat(pts[40:41], 8, axis=0)])
     inten = np.linspace(0, 1, len(pts), dtype=np.float32)
     return api.compress(pts, codec=codec, sensor="kitti-hdl64", intensity=inten if codec == "points" else None, **kw)
 

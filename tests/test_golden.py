@@ -108,6 +108,14 @@ def _points_lossless_frame() -> bytes:
     return api.compress(pts[:, :3].copy(), intensity=pts[:, 3].copy(), codec="points", max_error=0, latent=False)
 
 
+def _points_small_frame() -> bytes:
+    """Eight points, one of them three times: the small stream, with cell counts."""
+    xyz = np.array([[1.5, -2.25, 0.75], [12.0, 3.5, -1.25], [-40.125, 0.0, 2.0], [0.004, 0.004, 0.004],
+                    [7.0, 7.0, 7.0], [-3.3, 8.8, -0.6], [1.5, -2.25, 0.75], [1.5, -2.25, 0.75]], np.float32)
+    inten = np.array([0.5, 0.25, 1.0, 0.0, 3.0, 0.125, 0.75, 0.5], np.float32)
+    return api.compress(xyz, intensity=inten, codec="points", sensor="kitti-hdl64", max_error=0.01, latent=False)
+
+
 def _place_frame() -> bytes:
     """A frame with a place code and no latent (no RecNet model fits a VLP-16): the header's ``place`` map."""
     return api.compress(_small_cloud(), codec="range", sensor="vlp16", max_error=0.05)
@@ -127,6 +135,7 @@ VECTORS = {
     "points_octree_attr2_v3.rec": _points_octree_frame,
     "points_exact_attr2_v3.rec": _points_exact_frame,
     "points_lossless_v1.rec": _points_lossless_frame,
+    "points_small_v1.rec": _points_small_frame,
     "place_v1.rec": _place_frame,
 }
 
@@ -167,7 +176,7 @@ def test_reader_decodes_golden(regen_golden):
                             "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
     for name in ("points_writer_v1.rec", "points_writer_v2.rec", "points_writer_v3.rec", "points_level1_v3.rec",
                  "points_level9_v3.rec", "points_octree_v3.rec", "points_exact_v3.rec", "points_octree_attr2_v3.rec",
-                 "points_exact_attr2_v3.rec", "points_lossless_v1.rec"):
+                 "points_exact_attr2_v3.rec", "points_lossless_v1.rec", "points_small_v1.rec"):
         wcloud = api.decompress((GOLDEN / name).read_bytes())
         got[name] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
                      "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
@@ -193,6 +202,8 @@ def test_reader_decodes_golden(regen_golden):
         new = old.replace("_v3", "_attr2_v3")
         assert got[new] == got[old], new
         assert (GOLDEN / new).stat().st_size < (GOLDEN / old).stat().st_size, new
+    sm = api.decompress((GOLDEN / "points_small_v1.rec").read_bytes())
+    assert sm.header["codec_params"]["small"] is True and "stats" not in sm.header and len(sm) == 8
     lossless = api.decompress((GOLDEN / "points_lossless_v1.rec").read_bytes())
     src = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
     assert np.array_equal(lossless.xyz, src[:, :3]) and np.array_equal(lossless.intensity, src[:, 3])

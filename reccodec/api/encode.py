@@ -198,8 +198,9 @@ def encode_frame(cloud: Cloud, opts: CompressOptions, source: dict | None = None
         "codec_params": params,
         "sensor": sens.to_dict(),
         "points": int(n),
-        "stats": stats.to_dict(),
     }
+    if not (enc.omit_stats and n_nonfinite == 0):
+        header["stats"] = stats.to_dict()
     if source:
         header["source"] = dict(source)
     if meta:

@@ -40,6 +40,9 @@ class Codec(ABC):
     #: after :meth:`encode`, codec options for the later frames of a stream (``points``: the
     #: laser table it refitted on this frame); empty when there is nothing to carry
     stream_options: dict = {}
+    #: after :meth:`encode`, True when the header may leave out ``stats`` (they say nothing that
+    #: ``points`` does not: every input point kept, none non-finite)
+    omit_stats: bool = False
 
     @abstractmethod
     def encode(self, cloud: Cloud) -> tuple[dict, bytes]:

@@ -26,7 +26,9 @@ from ...sensor import LaserTable, Sensor
 from .. import register_codec
 from ..base import Codec
 from ...threads import codec_threads
-from . import lossless
+import msgpack
+
+from . import lossless, small
 from .payload import DEFAULT_LEVEL, FIXED_TABLE_MAX, check_level, decode as decode_payload, encode as encode_payload, fit_table
 from .ring import table_for
 
@@ -83,6 +85,13 @@ class PointsCodec(Codec):
                   "raw": st["raw"], "lasers": st["lasers"], "intensity": inten is not None}
         if st["intensity_lossy"]:  # --intensity-bits on values off a grid of that many levels
             params["intensity_bits"] = self.intensity_bits
+        self.omit_stats = False
+        tiny = small.encode(xyz, inten, self.max_error) if small.candidate(xyz) else None
+        if tiny is not None:  # a few distinct cells: the small stream where it is smaller
+            tparams = {"max_error": self.max_error, "intensity": inten is not None, "small": True}
+            if len(tiny) + len(msgpack.packb(tparams)) <= len(payload) + len(msgpack.packb(params)):
+                self.stream_options, self.azimuth, self.omit_stats = {}, None, True
+                return tparams, tiny
         return params, payload
 
     def _encode_lossless(self, cloud: Cloud) -> tuple[dict, bytes]:
@@ -101,6 +110,12 @@ class PointsCodec(Codec):
         return {"max_error": 0.0, "level": self.level, "lossless": True, "intensity": "intensity" in fields}, payload
 
     def decode(self, params: dict, payload: bytes, sensor: Sensor) -> Cloud:
+        if bytes(payload[:3]) == small.MAGIC:
+            try:
+                xyz, inten = small.decode(payload)
+            except small.SmallError as exc:
+                raise CodecError(f"corrupt small points payload: {exc}") from None
+            return Cloud(xyz, inten, {}, sensor)
         if bytes(payload[:4]) == lossless.MAGIC:
             try:
                 xyz, fields = lossless.decode(payload)
