@@ -175,21 +175,29 @@ def _cut_rings(p, u) -> np.ndarray:
     irho = 1.0 / np.maximum(rho, 1e-9)
     prods = (rho, z, rho * rho, rho * z)
 
-    def best_cut(cs, k=1):  # the cut (degrees) of ``cs`` whose rings fit best; k: every k-th point
+    def costs(cs, k=1):  # per cut (degrees) of ``cs``, how badly its rings fit; k: every k-th point
         uk, zk, ik = uu[::k], z[::k], irho[::k]
-        lab = np.floor(uk[None, :] - (start + cs)[:, None] / 360.0).astype(np.int64)
-        lab -= lab.min(axis=1, keepdims=True)
-        n = lab.max(axis=1) + 1
-        lab += (np.cumsum(n) - n)[:, None]  # one label space for all cuts
+        a = (start + cs) / 360.0
+        # floor(u − a) is monotonic in u: each cut's lowest and highest ring from the extremes
+        lo = np.floor(uk.min() - a).astype(np.int64)
+        n = np.floor(uk.max() - a).astype(np.int64) - lo + 1
+        lab = np.floor(uk[None, :] - a[:, None]).astype(np.int64)
+        lab += (np.cumsum(n) - n - lo)[:, None]  # one label space for all cuts
         t, o, _ = fit_cones([np.tile(v[::k], len(cs)) for v in prods], lab.ravel(), int(n.sum()))
         tl = t[lab]
         res = ((zk - o[lab]) * ik - tl) / (1.0 + tl * tl)  # elevation residual, to first order
-        cost = np.mean(np.minimum(res * res, 1e-3), axis=1)
-        return float(cs[int(np.argmin(cost))])
+        return np.mean(np.minimum(res * res, 1e-3), axis=1)
 
     start = float(u.min())
-    best = best_cut(np.arange(-90.0, 31.0, 10.0), 2)
-    best = best_cut(best + np.arange(-8.0, 9.0, 2.0))
-    best = best_cut(best + np.arange(-1.0, 2.0, 1.0))
+    cs = np.arange(-90.0, 31.0, 10.0)
+    best = float(cs[int(np.argmin(costs(cs, 2)))])
+    cs = best + np.arange(-8.0, 9.0, 2.0)
+    c2 = costs(cs)
+    i = int(np.argmin(c2))
+    best = float(cs[i])
+    # the last round's middle cut is this round's best: its cost is known
+    cs = best + np.arange(-1.0, 2.0, 1.0)
+    side = costs(cs[[0, 2]])
+    best = float(cs[int(np.argmin(np.array([side[0], c2[i], side[1]])))])
     lab = np.floor((u - start - best) / 360.0).astype(np.int64)
     return lab - lab.min()

@@ -281,6 +281,26 @@ def _median_mad(lab, v, n):
     return med, np.maximum(mad, 0.0)
 
 
+def _median(v: np.ndarray) -> float:
+    """:func:`~reccodec.numeric.median` of a long array of finite values: the middle values are
+    picked from the values between two quantiles of a sample, where they lie (else from all)."""
+    n = len(v)
+    if n < 4096:
+        return median(v)
+    s = np.sort(v[:: n // 1024])
+    lo, hi = float(s[int(0.4 * (len(s) - 1))]), float(s[int(0.6 * (len(s) - 1))])
+    below = int(np.count_nonzero(v < lo))
+    band = v[(v >= lo) & (v <= hi)]
+    k = n // 2
+    first = k - 1 if n % 2 == 0 else k
+    if not (below <= first and k < below + len(band)):
+        return median(v)
+    if n % 2:
+        return float(np.partition(band, k - below)[k - below])
+    part = np.partition(band, (k - 1 - below, k - below))
+    return (float(part[k - 1 - below]) + float(part[k - below])) / 2
+
+
 def _no_offset(rho, z, lab, n, w):
     S = np.bincount(lab, w * rho * rho, n)
     t = np.bincount(lab, w * rho * z, n) / np.maximum(S, 1e-300)
@@ -301,7 +321,7 @@ def _azimuth_step(q, row, order_lab=None, phi=None) -> float:
         same = on[1:] & on[:-1] & (order_lab[1:] == order_lab[:-1]) & (d > 1e-4) & (d < 5.0)
         if np.count_nonzero(same) >= 10:
             d = d[same]
-            d = d[d < 1.5 * median(d)]  # mean over single steps (KITTI: six long, one half)
+            d = d[d < 1.5 * _median(d)]  # mean over single steps (KITTI: six long, one half)
             return float(min(max(np.mean(d), 0.001), 10.0))
     cnt = np.bincount(row[on])
     full = np.argsort(-cnt, kind="stable")[:6]
