@@ -87,7 +87,7 @@ static void make_mix(Mix *t) {
     for (int x = -2047; x <= 2047; x++) SQUASH[x + 2047] = (int16_t)squash(x);
 }
 /* one bit under NIN adaptive models mixed in the logistic domain by the weight set w */
-static inline int mbit(Enc *e, Dec *d, const Mix *t, Bit **b, int32_t *w, int bit, const int nin) {
+static __attribute__((always_inline)) inline int mbit(Enc *e, Dec *d, const Mix *t, Bit **b, int32_t *w, int bit, const int nin) {
     int st[NIN];
     int64_t dot = 0;
     for (int k = 0; k < nin; k++) {
@@ -117,7 +117,7 @@ static inline int mbit(Enc *e, Dec *d, const Mix *t, Bit **b, int32_t *w, int bi
     return bit;
 }
 /* n raw bits of v, most significant first */
-static uint64_t cdirect(Enc *e, Dec *d, uint64_t v, int n) {
+static __attribute__((always_inline)) inline uint64_t cdirect(Enc *e, Dec *d, uint64_t v, int n) {
     uint64_t out = 0;
     for (int k = n - 1; k >= 0; k--) {
         int bit;
@@ -137,7 +137,7 @@ static uint64_t cdirect(Enc *e, Dec *d, uint64_t v, int n) {
     return out;
 }
 /* v < 2^41 - 1: unary exponent, two modelled mantissa bits, the rest raw; -1 when malformed */
-static int cuint(Enc *e, Dec *d, Model *m, uint64_t *v) {
+static __attribute__((always_inline)) inline int cuint(Enc *e, Dec *d, Model *m, uint64_t *v) {
     uint64_t w = e ? *v + 1 : 0;
     int n = 0;
     if (e) {
@@ -159,7 +159,7 @@ static int cuint(Enc *e, Dec *d, Model *m, uint64_t *v) {
     *v = r - 1;
     return 0;
 }
-static int csint(Enc *e, Dec *d, Model *m, int64_t *v) {
+static __attribute__((always_inline)) inline int csint(Enc *e, Dec *d, Model *m, int64_t *v) {
     int nz = code_bit(e, d, &m->zero, e ? *v != 0 : 0);
     if (!nz) { *v = 0; return 0; }
     int neg = code_bit(e, d, &m->sign, e ? *v < 0 : 0);
@@ -170,25 +170,40 @@ static int csint(Enc *e, Dec *d, Model *m, int64_t *v) {
 }
 
 /* ------------------------------------------------------------------ geometry */
-typedef struct { uint64_t *key; int32_t *nb, *fc; uint8_t *occ, *dir, *ppc; int64_t *st, *en; int64_t cnt; } Level;
+/* One level's nodes in Morton order: face neighbours (-x, +x, -y, +y, -z, +z; -1 none), first
+ * child's index, occupancy, fl (the parent's child count, bit 7: a direct node), and the key
+ * (decoder) or the first distinct key's index (encoder); a node's keys are those sharing its prefix. */
+typedef struct { uint64_t *key; int32_t *nb, *fc; uint8_t *occ, *fl; int64_t *st; int64_t cnt; } Level;
+#define FL_DIR 128 /* in fl; code_node flags a direct node with 256 */
+#define DIRECT 256
 
 static void free_level(Level *L) {
-    free(L->key); free(L->nb); free(L->fc); free(L->occ); free(L->dir); free(L->ppc); free(L->st); free(L->en);
+    free(L->key); free(L->nb); free(L->fc); free(L->occ); free(L->fl); free(L->st);
+    memset(L, 0, sizeof *L);
 }
-static int alloc_level(Level *L, int64_t cap) {
-    size_t c = (size_t)cap + 1;
-    L->key = malloc(c * 8); L->nb = malloc(c * 24); L->fc = malloc(c * 4);
-    L->occ = malloc(c); L->dir = malloc(c); L->ppc = malloc(c); L->st = malloc(c * 8); L->en = malloc(c * 8);
-    L->cnt = 0;
-    return L->key && L->nb && L->fc && L->occ && L->dir && L->ppc && L->st && L->en ? 0 : -1;
+static int alloc_level(Level *L, int64_t cnt, int enc) {
+    size_t c = (size_t)cnt + 1;
+    L->nb = malloc(c * 24); L->fc = malloc(c * 4); L->occ = malloc(c); L->fl = malloc(c);
+    if (enc) L->st = malloc(c * 8); else L->key = malloc(c * 8);
+    L->cnt = cnt;
+    return L->nb && L->fc && L->occ && L->fl && (enc ? L->st != NULL : L->key != NULL) ? 0 : -1;
 }
 static inline int32_t child_at(const Level *A, int32_t q, int c) {
-    if (q < 0 || A->dir[q] || !((A->occ[q] >> c) & 1)) return -1;
+    if (q < 0 || (A->fl[q] & FL_DIR) || !((A->occ[q] >> c) & 1)) return -1;
     return A->fc[q] + pop8(A->occ[q] & ((1u << c) - 1));
+}
+/* the face neighbours of child c of A's node i */
+static inline void child_nb(const Level *A, int64_t i, int c, int32_t *bn) {
+    static const int AX[3] = {4, 2, 1};
+    for (int a = 0; a < 3; a++) {
+        int m = AX[a];
+        bn[2 * a] = (c & m) ? child_at(A, (int32_t)i, c ^ m) : child_at(A, A->nb[6 * i + 2 * a], c | m);
+        bn[2 * a + 1] = (c & m) ? child_at(A, A->nb[6 * i + 2 * a + 1], c ^ m) : child_at(A, (int32_t)i, c | m);
+    }
 }
 
 /* duplicate count of one point: a flag after the previous point's flag, then count - 2 */
-static int code_dup(Enc *e, Dec *d, GModels *g, int *prev, int64_t *cnt, int64_t left) {
+static __attribute__((always_inline)) inline int code_dup(Enc *e, Dec *d, GModels *g, int *prev, int64_t *cnt, int64_t left) {
     int f = code_bit(e, d, &g->dupf[*prev], e ? *cnt > 1 : 0);
     *prev = f;
     if (!f) { *cnt = 1; return left >= 1 ? 0 : -1; }
@@ -199,147 +214,219 @@ static int code_dup(Enc *e, Dec *d, GModels *g, int *prev, int64_t *cnt, int64_t
     return 0;
 }
 
+/* the coder's state over one geometry stream */
+typedef struct {
+    Enc *e; Dec *d; GModels *g;
+    const uint64_t *U; const int64_t *C; int64_t nd, n, cap, nout, total;
+    uint64_t *okey; int64_t *ocnt;
+    int prevdup;
+    int32_t W[6 * NIN]; /* weight sets by bits set so far and whether the node has face neighbours */
+    int32_t WS[2 * 4], WP[3 * 4]; /* single-child flag (by face neighbours present), position bits (by axis) */
+} Geo;
+
+/* One node of height r >= 1 (its level's occupancy so far in locc, its neighbours nb, the
+ * parent's child count ppc, its key or first key index st): its occupancy (of a direct node: its
+ * points' children), DIRECT added for a direct node; -1 malformed, -3 more than cap points. */
+static __attribute__((always_inline)) inline int code_node(Geo *s, int r, const uint8_t *locc, const int32_t *nb,
+                                                           int ppc, uint64_t key, int64_t st) {
+    static const int AX[3] = {4, 2, 1};
+    Enc *e = s->e; Dec *d = s->d; GModels *g = s->g;
+    const uint64_t *U = s->U;
+    if (d && d->pos > d->len + 8) return -1;
+    int shift = 3 * (r - 1), rb = r > 1;
+    uint64_t pre = e ? U[st] >> (3 * r) : 0;
+    int n6 = 0;
+    for (int k = 0; k < 6; k++) n6 |= (nb[k] >= 0) << k;
+    if (r >= 2 && n6 == 0) {
+        int64_t ndi = 1;
+        if (e) while (ndi < 3 && st + ndi < s->nd && (U[st + ndi] >> (3 * r)) == pre) ndi++;
+        if (code_bit(e, d, &g->dflag[(imin(ppc, 3) - 1) * 4 + imin(r - 2, 3)], e ? ndi <= DMAX : 0)) {
+            int two = code_bit(e, d, &g->two, e ? ndi == 2 : 0), vocc = 0;
+            uint64_t prev = 0;
+            for (int p = 0; p <= two; p++) {
+                uint64_t rel = cdirect(e, d, e ? U[st + p] : 0, 3 * r) & ((((uint64_t)1) << (3 * r)) - 1);
+                if (p && rel <= prev) return -1;
+                prev = rel;
+                vocc |= 1 << (rel >> shift);
+                int64_t c = e ? s->C[st + p] : 0;
+                if (code_dup(e, d, g, &s->prevdup, &c, s->n - s->total)) return -1;
+                s->total += c;
+                if (!e) {
+                    if (s->nout >= s->cap) return -3;
+                    s->okey[s->nout] = (key << (3 * r)) | rel; s->ocnt[s->nout++] = c;
+                }
+            }
+            return vocc | DIRECT;
+        }
+    }
+    int occ = 0, part = 0, pc = 0;
+    if (e) for (int64_t j = st; j < s->nd && (U[j] >> (3 * r)) == pre; j++) occ |= 1 << ((U[j] >> shift) & 7);
+    Bit *base = g->occ + (size_t)((rb * 3) * 64 + n6) * 64;
+    /* the lower face neighbours' occupancy (256: no such neighbour) */
+    int ox = nb[0] >= 0 ? locc[nb[0]] : 256, oy = nb[2] >= 0 ? locc[nb[2]] : 256;
+    int oz = nb[4] >= 0 ? locc[nb[4]] : 256;
+    /* one child: a flag, then its x, y and z bits (tn2: the bits so far under a leading 1) */
+    int single = pop8(occ) == 1;
+    {
+        Bit *bs[4] = {g->sfl + rb * 64 + n6, g->nbo[0] + ox * 256, g->nbo[1] + oy * 256, g->nbo[2] + oz * 256};
+        single = mbit(e, d, &g->mix, bs, s->WS + (n6 == 0) * 4, single, 4);
+    }
+    if (single) {
+        int tn2 = 1;
+        for (int j = 0; j < 3; j++) {
+            Bit *bs[4] = {g->spf + (rb * 64 + n6) * 8 + tn2, g->spn[0] + ox * 8 + tn2, g->spn[1] + oy * 8 + tn2,
+                          g->spn[2] + oz * 8 + tn2};
+            int cc = e ? __builtin_ctz(occ) : 0;
+            int b = mbit(e, d, &g->mix, bs, s->WP + j * 4, (cc >> (2 - j)) & 1, 4);
+            tn2 = (tn2 << 1) | b;
+        }
+        return 1 << (tn2 & 7);
+    }
+    /* two children or more: the eight bits, the last ones forced where they must be set */
+    for (int c = 0; c < 8; c++) {
+        int l3 = 0;
+        for (int a = 0; a < 3; a++) {
+            int m = AX[a], lo;
+            if (c & m) lo = (part >> (c ^ m)) & 1;
+            else { int32_t q = nb[2 * a]; lo = q >= 0 && ((locc[q] >> (c | m)) & 1); }
+            l3 |= lo << a;
+        }
+        int bit = 1;
+        if (pc >= 2 || 8 - c > 2 - pc) {
+            int tn = (1 << c) | part; /* the bits coded so far and their count, as one index */
+            Bit *bs[NIN] = {base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, g->part + (tn * 8 + l3),
+                            g->nbo[0] + ox * 256 + tn, g->nbo[1] + oy * 256 + tn, g->nbo[2] + oz * 256 + tn};
+            bit = mbit(e, d, &g->mix, bs, s->W + (imin(pc, 2) * 2 + (n6 == 0)) * NIN, (occ >> c) & 1, NIN);
+        }
+        part |= bit << c;
+        pc += bit;
+    }
+    return part;
+}
+
+/* the leaves under a node of height 1 (occupancy occ, key or first key index st) */
+static inline int code_leaves(Geo *s, uint64_t key, int64_t st, int occ) {
+    for (int c = 0, t = 0; c < 8; c++) {
+        if (!((occ >> c) & 1)) continue;
+        int64_t cnt = s->e ? s->C[st + t++] : 0;
+        if (code_dup(s->e, s->d, s->g, &s->prevdup, &cnt, s->n - s->total)) return -1;
+        s->total += cnt;
+        if (!s->e) {
+            if (s->nout >= s->cap) return -3;
+            s->okey[s->nout] = (key << 3) | (uint64_t)c; s->ocnt[s->nout++] = cnt;
+        }
+    }
+    return 0;
+}
+
+/* first child indices of A's nodes; their count */
+static int64_t first_children(Level *A) {
+    int64_t tot = 0;
+    for (int64_t i = 0; i < A->cnt; i++) {
+        A->fc[i] = (int32_t)tot;
+        if (!(A->fl[i] & FL_DIR)) tot += pop8(A->occ[i]);
+    }
+    return tot;
+}
+
 /* Encoder (e != NULL): nd sorted distinct keys U with counts C. Decoder: up to cap distinct
  * points into okey/ocnt, n points in all. Returns the number of points written (decoder), 0
- * (encoder), -1 malformed, -2 out of memory, -3 more than cap distinct points. */
-static int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C, int64_t nd, int64_t n,
-                    int64_t cap, uint64_t *okey, int64_t *ocnt) {
-    static const int AX[3] = {4, 2, 1};
+ * (encoder), -1 malformed, -2 out of memory, -3 more than cap distinct points. Two levels are
+ * held at a time; the level above the leaves keeps only its occupancy (its neighbours and keys
+ * come from its parents when needed), and the leaves none. */
+static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C,
+                                                          int64_t nd, int64_t n, int64_t cap, uint64_t *okey, int64_t *ocnt) {
+    Geo *s = malloc(sizeof(Geo));
     GModels *g = malloc(sizeof(GModels));
-    Level lv[2];
-    memset(lv, 0, sizeof lv);
-    int64_t rc = 0, nout = 0, total = 0;
+    Level A, B;
+    memset(&A, 0, sizeof A); memset(&B, 0, sizeof B);
+    uint8_t *locc = NULL;
+    int64_t rc = 0;
     if (e) cap = nd;
-    if (!g || alloc_level(&lv[0], cap) || alloc_level(&lv[1], cap)) { rc = -2; goto done; }
+    if (!g || !s || alloc_level(&A, 1, e != NULL)) { rc = -2; goto done; }
+    memset(s, 0, sizeof *s);
+    s->e = e; s->d = d; s->g = g; s->U = U; s->C = C; s->nd = nd; s->n = n; s->cap = cap; s->okey = okey; s->ocnt = ocnt;
     init_bits(g, sizeof(GModels));
     make_mix(&g->mix);
-    int32_t W[6 * NIN]; /* weight sets by bits set so far and whether the node has face neighbours */
-    for (int k = 0; k < 6 * NIN; k++) W[k] = 65536 / NIN;
-    int32_t WS[2 * 4], WP[3 * 4]; /* single-child flag (by face neighbours present), position bits (by axis) */
-    for (int k = 0; k < 8; k++) WS[k] = 65536 / 4;
-    for (int k = 0; k < 12; k++) WP[k] = 65536 / 4;
-    int prevdup = 0;
-    Level *A = &lv[0];
-    A->cnt = 1; A->key[0] = 0; A->ppc[0] = 1; A->st[0] = 0; A->en[0] = nd;
-    for (int k = 0; k < 6; k++) A->nb[k] = -1;
-    for (int l = 0; l <= D; l++) {
+    for (int k = 0; k < 6 * NIN; k++) s->W[k] = 65536 / NIN;
+    for (int k = 0; k < 8; k++) s->WS[k] = 65536 / 4;
+    for (int k = 0; k < 12; k++) s->WP[k] = 65536 / 4;
+    if (e) A.st[0] = 0; else A.key[0] = 0;
+    A.fl[0] = 1;
+    for (int k = 0; k < 6; k++) A.nb[k] = -1;
+    if (D == 0) { /* the root is a leaf */
+        int64_t c = e ? C[0] : 0;
+        if (code_dup(e, d, g, &s->prevdup, &c, n)) { rc = -1; goto done; }
+        s->total = c;
+        if (!e) { if (cap < 1) { rc = -3; goto done; } okey[0] = 0; ocnt[0] = c; s->nout = 1; }
+    }
+    for (int l = 0; l < D; l++) {
         int r = D - l;
-        A = &lv[l & 1];
-        if (r == 0) { /* leaves */
-            for (int64_t i = 0; i < A->cnt; i++) {
-                int64_t c = e ? C[A->st[i]] : 0;
-                if (code_dup(e, d, g, &prevdup, &c, n - total)) { rc = -1; goto done; }
-                total += c;
-                if (!e) { if (nout >= cap) { rc = -3; goto done; } okey[nout] = A->key[i]; ocnt[nout++] = c; }
+        for (int64_t i = 0; i < A.cnt; i++) {
+            int o = code_node(s, r, A.occ, A.nb + 6 * i, A.fl[i], e ? 0 : A.key[i], e ? A.st[i] : 0);
+            if (o < 0) { rc = o; goto done; }
+            A.occ[i] = (uint8_t)o;
+            A.fl[i] = (uint8_t)(A.fl[i] | (o & DIRECT ? FL_DIR : 0));
+        }
+        int64_t tot = first_children(&A);
+        if (tot > cap) { rc = e ? -1 : -3; goto done; }
+        if (r == 1) { /* D == 1: the root's leaves */
+            for (int64_t i = 0; i < A.cnt; i++)
+                if ((rc = code_leaves(s, e ? 0 : A.key[i], e ? A.st[i] : 0, A.occ[i]))) goto done;
+            break;
+        }
+        int shift = 3 * (r - 1);
+        if (r == 2) { /* the level above the leaves, from A: its occupancy, then its leaves */
+            if (!(locc = malloc((size_t)tot + 1))) { rc = -2; goto done; }
+            for (int pass = 0; pass < 2; pass++) {
+                int64_t k = 0, ntot = 0;
+                for (int64_t i = 0; i < A.cnt; i++) {
+                    if (A.fl[i] & FL_DIR) continue;
+                    int64_t j = e ? A.st[i] : 0;
+                    int occ = A.occ[i], pcnt = pop8(occ);
+                    for (int c = 0; c < 8; c++) {
+                        if (!((occ >> c) & 1)) continue;
+                        uint64_t key = e ? 0 : (A.key[i] << 3) | (uint64_t)c;
+                        int64_t st = j;
+                        if (e) { uint64_t ck = (U[j] >> shift); while (j < nd && (U[j] >> shift) == ck) j++; }
+                        if (pass == 0) {
+                            int32_t bn[6];
+                            child_nb(&A, i, c, bn);
+                            int o = code_node(s, 1, locc, bn, pcnt, key, st);
+                            if (o < 0) { rc = o; goto done; }
+                            locc[k] = (uint8_t)o;
+                            ntot += pop8(o);
+                        } else if ((rc = code_leaves(s, key, st, locc[k]))) goto done;
+                        k++;
+                    }
+                }
+                if (pass == 0 && ntot > cap) { rc = e ? -1 : -3; goto done; }
             }
             break;
         }
-        int shift = 3 * (r - 1), rb = r > 1;
-        for (int64_t i = 0; i < A->cnt; i++) {
-            if (d && d->pos > d->len + 8) { rc = -1; goto done; }
-            const int32_t *nb = A->nb + 6 * i;
-            int n6 = 0;
-            for (int k = 0; k < 6; k++) n6 |= (nb[k] >= 0) << k;
-            A->dir[i] = 0;
-            if (r >= 2 && n6 == 0) {
-                int64_t s = e ? A->st[i] : 0, ndi = e ? A->en[i] - s : 0;
-                if (code_bit(e, d, &g->dflag[(imin(A->ppc[i], 3) - 1) * 4 + imin(r - 2, 3)], e ? ndi <= DMAX : 0)) {
-                    int two = code_bit(e, d, &g->two, e ? ndi == 2 : 0), vocc = 0;
-                    uint64_t prev = 0;
-                    for (int p = 0; p <= two; p++) {
-                        uint64_t rel = cdirect(e, d, e ? U[s + p] : 0, 3 * r) & ((((uint64_t)1) << (3 * r)) - 1);
-                        if (p && rel <= prev) { rc = -1; goto done; }
-                        prev = rel;
-                        vocc |= 1 << (rel >> shift);
-                        int64_t c = e ? C[s + p] : 0;
-                        if (code_dup(e, d, g, &prevdup, &c, n - total)) { rc = -1; goto done; }
-                        total += c;
-                        if (!e) {
-                            if (nout >= cap) { rc = -3; goto done; }
-                            okey[nout] = (A->key[i] << (3 * r)) | rel; ocnt[nout++] = c;
-                        }
-                    }
-                    A->dir[i] = 1; A->occ[i] = (uint8_t)vocc;
-                    continue;
-                }
-            }
-            int occ = 0, part = 0, pc = 0;
-            if (e) for (int64_t j = A->st[i]; j < A->en[i]; j++) occ |= 1 << ((U[j] >> shift) & 7);
-            Bit *base = g->occ + (size_t)((rb * 3) * 64 + n6) * 64;
-            /* the lower face neighbours' occupancy (256: no such neighbour) */
-            int ox = nb[0] >= 0 ? A->occ[nb[0]] : 256, oy = nb[2] >= 0 ? A->occ[nb[2]] : 256;
-            int oz = nb[4] >= 0 ? A->occ[nb[4]] : 256;
-            /* one child: a flag, then its x, y and z bits (tn2: the bits so far under a leading 1) */
-            int single = pop8(occ) == 1;
-            {
-                Bit *bs[4] = {g->sfl + rb * 64 + n6, g->nbo[0] + ox * 256, g->nbo[1] + oy * 256, g->nbo[2] + oz * 256};
-                single = mbit(e, d, &g->mix, bs, WS + (n6 == 0) * 4, single, 4);
-            }
-            if (single) {
-                int tn2 = 1;
-                for (int j = 0; j < 3; j++) {
-                    Bit *bs[4] = {g->spf + (rb * 64 + n6) * 8 + tn2, g->spn[0] + ox * 8 + tn2, g->spn[1] + oy * 8 + tn2,
-                                  g->spn[2] + oz * 8 + tn2};
-                    int cc = e ? __builtin_ctz(occ) : 0;
-                    int b = mbit(e, d, &g->mix, bs, WP + j * 4, (cc >> (2 - j)) & 1, 4);
-                    tn2 = (tn2 << 1) | b;
-                }
-                A->occ[i] = (uint8_t)(1 << (tn2 & 7));
-                continue;
-            }
-            /* two children or more: the eight bits, the last ones forced where they must be set */
-            for (int c = 0; c < 8; c++) {
-                int l3 = 0;
-                for (int a = 0; a < 3; a++) {
-                    int m = AX[a], lo;
-                    if (c & m) lo = (part >> (c ^ m)) & 1;
-                    else { int32_t q = nb[2 * a]; lo = q >= 0 && ((A->occ[q] >> (c | m)) & 1); }
-                    l3 |= lo << a;
-                }
-                int bit = 1;
-                if (pc >= 2 || 8 - c > 2 - pc) {
-                    int tn = (1 << c) | part; /* the bits coded so far and their count, as one index */
-                    Bit *bs[NIN] = {base + (size_t)imin(pc, 2) * 64 * 64 + c * 8 + l3, g->part + (tn * 8 + l3),
-                                    g->nbo[0] + ox * 256 + tn, g->nbo[1] + oy * 256 + tn, g->nbo[2] + oz * 256 + tn};
-                    bit = mbit(e, d, &g->mix, bs, W + (imin(pc, 2) * 2 + (n6 == 0)) * NIN, (occ >> c) & 1, NIN);
-                }
-                part |= bit << c;
-                pc += bit;
-            }
-            A->occ[i] = (uint8_t)part;
-        }
         /* the next level: children in Morton order, with their face neighbours */
-        Level *B = &lv[(l + 1) & 1];
-        int64_t tot = 0;
-        for (int64_t i = 0; i < A->cnt; i++) {
-            A->fc[i] = (int32_t)tot;
-            if (!A->dir[i]) tot += pop8(A->occ[i]);
-        }
-        if (tot > cap) { rc = e ? -1 : -3; goto done; }
-        B->cnt = tot;
-        for (int64_t i = 0; i < A->cnt; i++) {
-            if (A->dir[i]) continue;
-            int64_t j = e ? A->st[i] : 0, k = A->fc[i];
-            int occ = A->occ[i], pcnt = pop8(occ);
+        if (alloc_level(&B, tot, e != NULL)) { rc = -2; goto done; }
+        for (int64_t i = 0; i < A.cnt; i++) {
+            if (A.fl[i] & FL_DIR) continue;
+            int64_t j = e ? A.st[i] : 0, k = A.fc[i];
+            int occ = A.occ[i], pcnt = pop8(occ);
             for (int c = 0; c < 8; c++) {
                 if (!((occ >> c) & 1)) continue;
-                B->key[k] = (A->key[i] << 3) | (uint64_t)c;
-                B->ppc[k] = (uint8_t)pcnt;
-                if (e) { B->st[k] = j; while (j < A->en[i] && (int)((U[j] >> shift) & 7) == c) j++; B->en[k] = j; }
-                int32_t *bn = B->nb + 6 * k;
-                for (int a = 0; a < 3; a++) {
-                    int m = AX[a];
-                    bn[2 * a] = (c & m) ? child_at(A, (int32_t)i, c ^ m) : child_at(A, A->nb[6 * i + 2 * a], c | m);
-                    bn[2 * a + 1] = (c & m) ? child_at(A, A->nb[6 * i + 2 * a + 1], c ^ m) : child_at(A, (int32_t)i, c | m);
-                }
+                if (e) { B.st[k] = j; uint64_t ck = U[j] >> shift; while (j < nd && (U[j] >> shift) == ck) j++; }
+                else B.key[k] = (A.key[i] << 3) | (uint64_t)c;
+                B.fl[k] = (uint8_t)pcnt;
+                child_nb(&A, i, c, B.nb + 6 * k);
                 k++;
             }
         }
+        free_level(&A);
+        A = B;
+        memset(&B, 0, sizeof B);
     }
-    if (total != n) rc = -1;
-    else if (!e) rc = nout;
+    if (s->total != n) rc = -1;
+    else if (!e) rc = s->nout;
 done:
-    free_level(&lv[0]); free_level(&lv[1]); free(g);
+    free_level(&A); free_level(&B); free(locc); free(g); free(s);
     return rc;
 }
 
@@ -447,8 +534,8 @@ int64_t oct_estimate(int64_t n, int D, const int64_t *xyz, int64_t *hist, int64_
  * geometry pointer and length, attribute pointer and length). 0, -2 out of memory, -4 encoder
  * state, -5 more than max_distinct distinct cells. */
 void oct_free(void *p) { free(p); }
-static int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K);
-static int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order);
+static __attribute__((always_inline)) inline int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K);
+static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order);
 int64_t oct_encode(int D, int64_t n, const int64_t *xyz, const int64_t *K, int64_t coder, int64_t *order,
                    int64_t max_distinct, int64_t *res) {
     uint64_t *U = malloc((size_t)(n ? n : 1) * 8);
@@ -512,7 +599,7 @@ fail:
 }
 
 /* ------------------------------------------------------------------ attributes */
-static int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K) {
+static __attribute__((always_inline)) inline int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K) {
     Model *M = malloc(N_KM * sizeof(Model));
     if (!M) return -2;
     init_bits(M, N_KM * sizeof(Model));
@@ -586,7 +673,7 @@ static inline int k2bit(Enc *e, Dec *d, const Mix *t, Model2 *const *m, int32_t 
 }
 
 /* order (encoder, may be NULL): row order[i] of xyz and K is point i */
-static int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order) {
+static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order) {
     Model2 *M = malloc(N_KM2 * sizeof(Model2));
     Mix *mx = malloc(sizeof(Mix));
     int32_t *X = malloc((size_t)(n ? n : 1) * 12); /* the cells (below 2^21) as three int32 rows */
