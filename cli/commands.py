@@ -433,6 +433,7 @@ def _restored_name(path: str, src: dict, fmt: str | None) -> str:
 def _describe(path: str) -> dict:
     """Header summary and checksum status of every frame (payloads verified, not decoded)."""
     from reccodec.container import RecFile
+    from reccodec.container.archive import kept_points
     from reccodec.errors import ChecksumError
 
     with RecFile.open(path) as rf:
@@ -458,7 +459,7 @@ def _describe(path: str) -> dict:
         "sensor": {k: sensor.get(k) for k in ("name", "fov_up", "fov_down", "height", "width", "max_range")}
         | ({"projection": sensor["projection"]} if "projection" in sensor else {}),
         "points": h["points"],
-        "projected_points": (h.get("stats") or {}).get("kept"),
+        "projected_points": kept_points(h),
         "stats": h.get("stats", {}),
         "source": src,
         "model": h.get("model"),
@@ -475,7 +476,7 @@ def _describe(path: str) -> dict:
     if len(frames) > 1:  # an archive: totals over its frames (the rest describes frame 0)
         hs = [f.header for f, _ in frames]
         out["points"] = sum(int(x.get("points") or 0) for x in hs)
-        kept = [(x.get("stats") or {}).get("kept") for x in hs]
+        kept = [kept_points(x) for x in hs]
         out["projected_points"] = sum(kept) if all(isinstance(k, int) for k in kept) else None
         srcs = [x.get("source") if isinstance(x.get("source"), dict) else {} for x in hs]
         src_bytes = [x.get("bytes") for x in srcs]

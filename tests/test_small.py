@@ -158,3 +158,13 @@ def test_damaged_small_frame_is_a_clean_error_through_the_api():
     data, h = _frame([[1.0, 2.0, 3.0]], [1.0])
     with pytest.raises(RecError):
         api.decompress(data[:-9] + bytes([data[-9] ^ 0x10]) + data[-8:])
+
+
+def test_kept_points_of_a_small_frame():
+    from reccodec.container.archive import entry_for, kept_points
+
+    _, h = _frame(np.tile([[3.0, 4.0, -1.0]], (50, 1)))
+    assert "stats" not in h and kept_points(h) == 50 and entry_for(h, 100, 200)["kept"] == 50
+    _, g = _frame(np.fromfile("fixtures/kitti00_000000.bin", np.float32).reshape(-1, 4)[::500, :3])
+    assert kept_points(g) == g["stats"]["kept"] == g["points"]
+    assert kept_points({"codec": "range", "points": 3}) is None

@@ -20,17 +20,29 @@ from .frame import (
     FrameInfo, canonical, crc, open_binary, pack_frame, read_frame_header, unpack_frame,
 )
 
-__all__ = ["RecFile", "ArchiveWriter", "walk_frames", "is_archive", "entry_for", "MIN_FRAME"]
+__all__ = ["RecFile", "ArchiveWriter", "walk_frames", "is_archive", "entry_for", "kept_points", "MIN_FRAME"]
 
 MIN_FRAME = 28  # prefix + header CRC + frame CRC
+
+
+def kept_points(header: dict) -> int | None:
+    """The points a frame decodes to: ``stats.kept``, or ``points`` for a ``points`` small
+    stream (which leaves out stats that say nothing); None when the header does not say."""
+    st = header.get("stats")
+    if isinstance(st, dict):
+        return st["kept"] if isinstance(st.get("kept"), int) else None
+    params = header.get("codec_params")
+    if header.get("codec") == "points" and isinstance(params, dict) and params.get("small") is True:
+        return int(header["points"]) if isinstance(header.get("points"), int) else None
+    return None
 
 
 def entry_for(header: dict, header_length: int, length: int) -> dict:
     """The index entry of a frame (without ``offset``), from its header."""
     e = {"length": int(length), "header_length": int(header_length), "codec": header["codec"],
          "points": int(header["points"])}
-    kept = (header.get("stats") or {}).get("kept") if isinstance(header.get("stats"), dict) else None
-    if isinstance(kept, int):
+    kept = kept_points(header)
+    if kept is not None:
         e["kept"] = kept
     lat = header.get("latent")
     if isinstance(lat, dict):
