@@ -83,6 +83,23 @@ def _subsample(p: np.ndarray, m: int) -> np.ndarray:
     return p[np.sort(np.random.default_rng(len(p)).integers(0, len(p), m))]
 
 
+_LAGS: dict = {}
+
+
+def _lags(nf: int, max_deg: float, coarse: float):
+    """The lags of an ``nf``-point correlation, those beyond ``max_deg`` degrees, the others,
+    the squared angular frequencies, and the Gaussians' |G|² by sigma (filled in as used)."""
+    key = (nf, max_deg, coarse)
+    c = _LAGS.get(key)
+    if c is None:
+        if len(_LAGS) >= 16:
+            _LAGS.clear()
+        lag = np.fft.fftfreq(nf, 1.0 / nf)
+        far = np.abs(lag) > max_deg / coarse
+        c = _LAGS[key] = (lag, far, np.flatnonzero(~far), (2 * math.pi * np.fft.rfftfreq(nf)) ** 2, {})
+    return c
+
+
 def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt: float = MIN_TILT,
                 sigmas: tuple = (0.3,)):
     """The tilt (roll, pitch) whose removal lines the sectors' elevation histograms up, or None
@@ -109,15 +126,15 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt:
     lo = float(el.min()) - max_deg - 1.0
     nb = int(math.ceil((float(el.max()) + max_deg + 1.0 - lo) / coarse))
     nf = 1 << int(math.ceil(math.log2(2 * nb)))
-    lag = np.fft.fftfreq(nf, 1.0 / nf)
-    far = np.abs(lag) > max_deg / coarse
-    near = np.flatnonzero(~far)  # the lags searched, in order
-    f2 = (2 * math.pi * np.fft.rfftfreq(nf)) ** 2
+    lag, far, near, f2, g2s = _lags(nf, max_deg, coarse)  # near: the lags searched, in order
     rows = np.arange(sectors)
     a = b = 0.0
     for it in range(4):
         # |G|^2 of a Gaussian, both histograms smoothed by it
-        g2 = np.exp(-f2 * (sigmas[min(it, len(sigmas) - 1)] / coarse) ** 2)
+        sigma = sigmas[min(it, len(sigmas) - 1)]
+        g2 = g2s.get(sigma)
+        if g2 is None:
+            g2 = g2s[sigma] = np.exp(-f2 * (sigma / coarse) ** 2)
         e = el - a * s - b * c
         k = np.minimum(np.maximum((e - lo) * (1.0 / coarse), 0.0), nb - 1.0).astype(np.int64)
         h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
@@ -211,10 +228,7 @@ def cluster(p, tilt=None, search: bool = True, refine: bool = True) -> LaserFit 
             table = LaserTable(tuple(c.tolist()), tuple(o.tolist()) if np.any(o) else None, 0.2, tilt)
         except LaserTableError:
             continue
-        a = table.assign_rho(test, ranges=False)[0]
-        tol = ring_tolerance(table)
-        with np.errstate(invalid="ignore"):
-            share = float(np.mean((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)])))
+        share = float(np.mean(table.within(test, ring_tolerance(table))[0] >= 0))
         if best is None or share > best[0] + 0.01:
             best = (share, table)
     if best is None:
@@ -225,9 +239,6 @@ def cluster(p, tilt=None, search: bool = True, refine: bool = True) -> LaserFit 
         return LaserFit(table, np.full(len(p), -1, dtype=np.int64), "clustering", len(p), n_on)
     # label the points refine_rings iterates on (every k-th); it assigns every point at the end
     k = max(1, len(p) // SUBSAMPLE)
-    a = table.assign_rho(p[::k], ranges=False)[0]
-    tol = ring_tolerance(table)
     lab = np.full(len(p), -1, dtype=np.int64)
-    with np.errstate(invalid="ignore"):
-        lab[::k] = np.where((a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)]), a.row, -1)
+    lab[::k] = table.within(p[::k], ring_tolerance(table))[0]
     return refine_rings(p, lab, "clustering", authoritative=False, tilt=tilt, min_pts=max(10, int(3e-4 * len(p))))

@@ -60,7 +60,7 @@ def get_sensor(spec: "str | Sensor | dict", points: np.ndarray | None = None, ri
     raise SensorError(f"unknown sensor {spec!r}; choose one of: auto, {', '.join(PRESETS)}")
 
 
-def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
+def _fit(points: np.ndarray, ring, look: Look, full: bool, stride: int | None = None) -> LaserFit:
     """The laser fit of a cloud no preset fits: from its ring field or its firing order where it
     has them (a first look on every k-th point; ``full``: then on every point), else from the
     elevation histogram of a sample of :data:`CLUSTER_POINTS` points with the first look's
@@ -69,9 +69,9 @@ def _fit(points: np.ndarray, ring, look: Look, full: bool) -> LaserFit:
     forward-looking pattern: a spinning sensor's rings go round, and a cropped scan of one still
     shows a preset's lasers to the first look), or where the lasers its elevation histogram
     gives explain its elevations no better than chance (:func:`.quick.comb_score`: a merge of
-    scans, random points)."""
+    scans, random points). ``stride``: :func:`_quick_stride` of the cloud, where known."""
     fit = None
-    if ring is not None or _quick_stride(points) == 0:
+    if ring is not None or (_quick_stride(points) if stride is None else stride) == 0:
         k = max(1, len(points) // QUICK_POINTS)
         try:
             fit = fit_lasers(points, ring, stride=k) if k > 1 else fit_lasers(points, ring)
@@ -127,9 +127,10 @@ def estimate_sensor(points: np.ndarray, ring: np.ndarray | None = None) -> Senso
         return _rows(s.lasers.with_tilt(look.tilt), f"{look.summary()}; the preset's lasers, tilted")
     # no ring ids and no firing order: the fit is the elevation histogram's, full or not, and
     # estimate_table would find the same table again
-    histogram = ring is None and _quick_stride(xyz) != 0
+    stride = _quick_stride(xyz) if ring is None else None
+    histogram = ring is None and stride != 0
     try:
-        fit = _fit(xyz, ring, look, full=True)
+        fit = _fit(xyz, ring, look, full=True, stride=stride)
     except SensorError as exc:
         if histogram:
             _remember(xyz, None)

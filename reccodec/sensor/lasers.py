@@ -352,6 +352,43 @@ class LaserTable:
         rng = np.hypot(rho, z - offs[kc]) if ranges else None
         return Assignment(k.astype(np.int64), res, rng, p), rho
 
+    def within(self, xyz: np.ndarray, tol, iterations: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row, ρ, points in the sensor frame): per point its :meth:`assign` row where its
+        residual is within ``tol`` degrees (per laser) of that laser, else −1. The test is made
+        on slopes, ``(z − o_k)/ρ`` against the tangents of the bounds, and by the angle for the
+        points within rounding of a bound: the same rows as testing :meth:`assign`'s residuals,
+        with no arctangent for most points."""
+        e = np.asarray(self.elevations, dtype=np.float64)
+        tol = np.broadcast_to(np.asarray(tol, dtype=np.float64), e.shape)
+        top, bottom = self.edges
+        lo, hi = np.maximum(e - tol, bottom), np.minimum(e + tol, top)
+        if not (np.all(np.abs(lo) < 80.0) and np.all(np.abs(hi) < 80.0)):
+            a, rho = self.assign_rho(xyz, iterations, ranges=False)
+            with np.errstate(invalid="ignore"):
+                on = (a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)])
+            return np.where(on, a.row, -1), rho, a.xyz
+        p = np.asarray(xyz, dtype=np.float64)[:, :3]
+        if self.tilt is not None:
+            p = rotate(p, tilt_matrix(self.tilt))
+        rho = np.hypot(p[:, 0], p[:, 1])
+        z = p[:, 2]
+        offs = self.offset_array()
+        k = nearest_laser_angles(e, offs, rho, z, iterations, angles=False)[0]
+        offsets = bool(np.any(offs))
+        slo, shi = np.tan(np.radians(lo)), np.tan(np.radians(hi))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sl = (z - offs[k]) / rho if offsets else z / rho
+            a, b = slo[k], shi[k]
+            inside = (sl > a + EDGE_SLACK) & (sl < b - EDGE_SLACK)
+            unsure = ~inside & ~((sl < a - EDGE_SLACK) | (sl > b + EDGE_SLACK))
+            i = np.flatnonzero(unsure)
+            if len(i):
+                ki = k[i]
+                el = np.degrees(np.arctan2(z[i] - offs[ki], rho[i]) if offsets else np.arctan2(z[i], rho[i]))
+                ok = np.isfinite(el) & (el < top) & (el >= bottom)
+                inside[i] = ok & (np.abs(el - e[ki]) <= tol[ki])
+        return np.where(inside, k, -1).astype(np.int64), rho, p
+
     def spacing(self) -> np.ndarray:
         """Per laser, the smaller gap to a neighbour (degrees)."""
         return neighbour_gaps(np.asarray(self.elevations, dtype=np.float64))

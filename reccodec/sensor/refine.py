@@ -222,10 +222,8 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
             np.abs(resid, out=resid)
             on = okr & (resid <= thr[rs])
     else:
-        a, rho = table.assign_rho(full_p, ranges=False)
-        row, resid, q = a.row, a.residual, a.xyz
-        with np.errstate(invalid="ignore"):
-            on = (row >= 0) & (np.abs(resid) <= thr[np.maximum(row, 0)])
+        row, rho, q = table.within(full_p, thr)
+        on = row >= 0
     row = np.where(on, row, -1)
     order_lab = full_lab if method.startswith("firing order") else None
     phi = phi if table.tilt is None and q is full_p else None  # azimuths of the unrotated points only

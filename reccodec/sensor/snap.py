@@ -99,7 +99,11 @@ def _count_rings(xyz: np.ndarray, elev: np.ndarray, width: float = 0.5) -> int:
     """Distinct elevations (gaps over 0.2 deg) inside ``width``-degree azimuth slices, 95th percentile."""
     az = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
     sl = np.floor((az + 180.0) / width).astype(np.int64)
-    order = np.lexsort((elev, sl))
+    # sorted by slice, then elevation (lexsort's order: a stable sort by slice of the elevation order)
+    order = np.argsort(elev)
+    lo, hi = (int(sl.min()), int(sl.max())) if len(sl) else (0, 0)
+    key = sl[order].astype(np.int16) if -32768 <= lo and hi < 32768 else sl[order]
+    order = order[np.argsort(key, kind="stable")]
     s, e = sl[order], elev[order]
     new = np.ones(len(e), dtype=bool)
     new[1:] = (s[1:] != s[:-1]) | (np.diff(e) > 0.2)
