@@ -165,6 +165,7 @@ def test_kept_points_of_a_small_frame():
 
     _, h = _frame(np.tile([[3.0, 4.0, -1.0]], (50, 1)))
     assert "stats" not in h and kept_points(h) == 50 and entry_for(h, 100, 200)["kept"] == 50
-    _, g = _frame(np.fromfile("fixtures/kitti00_000000.bin", np.float32).reshape(-1, 4)[::500, :3])
+    pts = np.fromfile("fixtures/kitti00_000000.bin", np.float32).reshape(-1, 4)[::500]
+    _, g = _frame(pts[:, :3], pts[:, 3])
     assert kept_points(g) == g["stats"]["kept"] == g["points"]
     assert kept_points({"codec": "range", "points": 3}) is None
