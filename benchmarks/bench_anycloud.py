@@ -1,7 +1,8 @@
 """Benchmark the ``points`` codec on clouds that are not one scan of a spinning LiDAR in its own
 frame, against Draco at the same error bound.
 
-    python benchmarks/bench_anycloud.py [--kitti DIR] [--poses FILE] [--calib FILE] [--merge 20]
+    python benchmarks/bench_anycloud.py [--kitti DIR] [--poses FILE] [--calib FILE] [--merge 20] [--repeat 3]
+        [--only SUBSTRING]
 
 Clouds: two KITTI scans merged (the second shifted 3 m), ``--merge`` KITTI scans merged in the
 world frame by their poses (``T_world_velo = T_world_cam · Tr``), a scan tilted by 10 deg, a
@@ -11,10 +12,14 @@ random points, a plane, a single point, all points equal, and a cloud 1e7 m acro
 Per cloud: reccodec ``points`` bytes (``max_error=0.01``, no latent), Draco bytes at the matched
 1 cm bound (the fewest quantisation bits whose cell diagonal/2 is within 1 cm over the cloud's
 largest extent) plus zstd-19 of the float32 intensity, their ratio (reccodec / Draco+zstd, below
-1 is better), the encode time of each, the largest nearest-neighbour distance from an input
-point to Draco's decoded cloud (a lower bound of its error), and reccodec's peak traced memory
-(tracemalloc) while encoding, from a second run. Times are single-threaded wall clock, one run each, after one
-warm-up call of each codec (imports and first-call costs left out).
+1 is better), the encode time of each and the part of reccodec's inside the octree coder (``oct
+ms``: octree.estimate_bits and octree.encode), the largest nearest-neighbour distance from an
+input point to Draco's decoded cloud (a lower bound of its error), and reccodec's peak traced
+memory (tracemalloc) while encoding, from a separate run: in MB, as a multiple of the raw cloud
+(N × 16 bytes: float32 x, y, z, intensity) and the part above what the caller held when the octree
+coder was entered (``oct MB``). Times are single-threaded wall clock, the minimum of ``--repeat``
+runs of each codec, alternating in one process, after one warm-up call of each (imports and
+first-call costs left out).
 """
 
 import os
@@ -140,17 +145,59 @@ def draco(cloud):
     return len(data) + len(zi), ms, bits, err
 
 
+class _OctreeMeter:
+    """Time in octree.estimate_bits and octree.encode, and (traced) the peak above the memory held
+    on entering octree.encode."""
+
+    def __init__(self):
+        from reccodec.codecs.points import octree
+
+        self.mod, self.orig = octree, (octree.estimate_bits, octree.encode)
+        self.ms = self.extra = self.peak = 0.0
+
+    def __enter__(self):
+        est, enc = self.orig
+
+        def timed(f, traced=False):
+            def call(*a, **k):
+                if traced and tracemalloc.is_tracing():
+                    cur, peak = tracemalloc.get_traced_memory()
+                    tracemalloc.reset_peak()
+                t0 = time.perf_counter()
+                try:
+                    return f(*a, **k)
+                finally:
+                    self.ms += 1e3 * (time.perf_counter() - t0)
+                    if traced and tracemalloc.is_tracing():
+                        inner = tracemalloc.get_traced_memory()[1]
+                        self.extra = max(self.extra, inner - cur)
+                        self.peak = max(self.peak, peak, inner)  # the peaks before and inside
+            return call
+
+        self.mod.estimate_bits, self.mod.encode = timed(est), timed(enc, True)
+        return self
+
+    def __exit__(self, *exc):
+        self.mod.estimate_bits, self.mod.encode = self.orig
+
+
 def ours(cloud):
-    """(bytes, encode ms, peak traced bytes): the time from a run without tracemalloc (which
-    slows every allocation), the peak from a second, traced run."""
-    t0 = time.perf_counter()
-    data = reccodec.compress(cloud, codec="points", max_error=MAX_ERROR, latent=False)
-    ms = 1e3 * (time.perf_counter() - t0)
-    tracemalloc.start()
-    reccodec.compress(cloud, codec="points", max_error=MAX_ERROR, latent=False)
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    return len(data), ms, peak
+    """(bytes, encode ms, octree ms, peak traced bytes, octree's part of it): the time from a run
+    without tracemalloc (which slows every allocation), the peak from a second, traced run."""
+    with _OctreeMeter() as m:
+        t0 = time.perf_counter()
+        data = reccodec.compress(cloud, codec="points", max_error=MAX_ERROR, latent=False)
+        ms = 1e3 * (time.perf_counter() - t0)
+    return len(data), ms, m.ms
+
+
+def ours_peak(cloud):
+    with _OctreeMeter() as m:
+        tracemalloc.start()
+        reccodec.compress(cloud, codec="points", max_error=MAX_ERROR, latent=False)
+        peak = max(tracemalloc.get_traced_memory()[1], m.peak)
+        tracemalloc.stop()
+    return peak, m.extra
 
 
 def main():
@@ -159,16 +206,26 @@ def main():
     ap.add_argument("--poses", default=POSES)
     ap.add_argument("--calib", default=CALIB)
     ap.add_argument("--merge", type=int, default=20)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--only", default="", help="only the clouds whose name holds this")
     a = ap.parse_args()
     warm = load(sorted(glob.glob(os.path.join(a.kitti, "*.bin")))[0])[::50]
     ours(warm), draco(warm)  # imports and first calls outside the timings
     print(f"{'cloud':<30} {'points':>9} {'reccodec B':>11} {'draco+zstd B':>12} {'ratio':>6} {'rec ms':>8} "
-          f"{'draco ms':>8} {'bits':>4} {'draco err':>9} {'rec peak MB':>11}")
+          f"{'oct ms':>7} {'draco ms':>8} {'bits':>4} {'draco err':>9} {'rec peak MB':>11} {'x raw':>6} {'oct MB':>7}")
     for name, c in clouds(a):
-        b, ms, peak = ours(c)
-        db, dms, bits, derr = draco(c)
-        print(f"{name:<30} {len(c):>9,} {b:>11,} {db:>12,} {b / db:>6.2f} {ms:>8.0f} {dms:>8.0f} {bits:>4} "
-              f"{derr:>9.4f} {peak / 2**20:>11.1f}", flush=True)
+        if a.only not in name:
+            continue
+        ms = oms = dms = float("inf")
+        for _ in range(max(a.repeat, 1)):
+            b, t, ot = ours(c)
+            if t < ms:
+                ms, oms = t, ot
+            db, dt, bits, derr = draco(c)
+            dms = min(dms, dt)
+        peak, extra = ours_peak(c)
+        print(f"{name:<30} {len(c):>9,} {b:>11,} {db:>12,} {b / db:>6.2f} {ms:>8.0f} {oms:>7.0f} {dms:>8.0f} {bits:>4} "
+              f"{derr:>9.4f} {peak / 2**20:>11.1f} {peak / (16 * max(len(c), 1)):>6.1f} {extra / 2**20:>7.1f}", flush=True)
 
 
 if __name__ == "__main__":
