@@ -272,3 +272,245 @@ def test_azimuth_step_matches_reference(order):
     short = ids.copy()
     short[short > 3] = -1  # too few points per ring: the default
     assert ring.azimuth_step(xyz, short, 0.25, phi) == _azimuth_step_reference(short, phi, 0.25)
+
+
+# --------------------------------------------------------------------------------------------
+# the fit's fast paths against the straightforward formulas they replace
+
+
+def _kitti(i=0):
+    from pathlib import Path
+
+    scans = sorted((Path(__file__).resolve().parents[1] / "fixtures").glob("kitti00_*.bin"))
+    if not scans:
+        pytest.skip("no KITTI fixture scans")
+    return np.fromfile(scans[i], np.float32).reshape(-1, 4)[:, :3].copy()
+
+
+def _rows_within_reference(table, xyz, tol):
+    a = table.assign(xyz)
+    tol = np.broadcast_to(np.asarray(tol, np.float64), (len(table),))
+    with np.errstate(invalid="ignore"):
+        on = (a.row >= 0) & (np.abs(a.residual) <= tol[np.maximum(a.row, 0)])
+    return np.where(on, a.row, -1)
+
+
+def _on_bounds(table, tol, n, rng):
+    """Points at a laser's tolerance bounds and the fan's edges, to rounding, in the cloud frame."""
+    e, off = np.asarray(table.elevations), table.offset_array()
+    k = rng.integers(0, len(e), n)
+    b = np.where(rng.random(n) < 0.5, e[k] - tol[k], e[k] + tol[k])
+    b[: n // 10] = np.asarray(table.edges)[rng.integers(0, 2, n // 10)]
+    rxy = rng.uniform(0.1, 80.0, n)
+    z = rxy * np.tan(np.radians(b)) * (1 + rng.normal(size=n) * 1e-15) + off[k]
+    az = rng.uniform(-np.pi, np.pi, n)
+    q = np.stack([rxy * np.cos(az), rxy * np.sin(az), z], 1)
+    q[:5] = [[0, 0, 0], [0, 0, 1.0], [np.nan, 1, 1], [1e-300, 0, 1e-300], [5.0, 0.0, -1.0]]
+    return q @ lasers.tilt_matrix(table.tilt) if table.tilt is not None else q
+
+
+@pytest.mark.parametrize("name", sorted(sensor.PRESETS))
+def test_within_matches_the_assignment_residuals(name):
+    from reccodec.sensor.refine import ring_tolerance
+
+    rng = np.random.default_rng(8)
+    t = sensor.PRESETS[name].lasers
+    pts = _kitti()
+    for table in (t, t.with_tilt((2.0, -3.0)), lasers.LaserTable((85.0, 10.0, 0.0))):
+        tol = ring_tolerance(table)
+        q = _on_bounds(table, tol, 20000, rng)
+        for xyz in (pts, q):
+            for tl in (tol, 0.3, np.full(len(table), 2.0)):
+                row, rho, p = table.within(xyz, tl)
+                assert np.array_equal(row, _rows_within_reference(table, xyz, tl))
+                a = table.assign(xyz)
+                assert np.array_equal(p, a.xyz, equal_nan=True)
+                assert np.array_equal(rho, np.hypot(a.xyz[:, 0], a.xyz[:, 1]), equal_nan=True)
+
+
+def test_median_helpers_match_the_median():
+    from reccodec.numeric import median
+    from reccodec.sensor.fit import _median_at_least_zero
+    from reccodec.sensor.refine import _median
+
+    rng = np.random.default_rng(2)
+    for t in range(400):
+        n = int(rng.integers(1, 60000)) if t % 2 else int(rng.integers(4090, 4200))
+        v = [rng.normal(size=n), np.round(rng.normal(size=n), 1), rng.exponential(size=n),
+             0.2 + (rng.random(n) < 0.2), np.sign(rng.normal(size=n)) * (rng.random(n) < 0.5)][t % 5]
+        assert _median(v) == median(v)
+        assert _median_at_least_zero(v) == (median(v) >= 0)
+    for v in ([-1.0, 1.0], [-1.0, 2.0], [-2.0, 1.0], [-0.0, 0.0], [-1.0], [0.0, -1.0, -1.0]):
+        assert _median_at_least_zero(np.array(v)) == (median(np.array(v)) >= 0)
+
+
+def _cut_rings_reference(p, u):
+    from reccodec.sensor.refine import fit_cones
+
+    sub = slice(None, None, max(1, len(p) // 12000))
+    rho, z, uu = np.hypot(p[sub, 0], p[sub, 1]), p[sub, 2], u[sub] / 360.0
+    irho = 1.0 / np.maximum(rho, 1e-9)
+    prods = (rho, z, rho * rho, rho * z)
+
+    def best_cut(cs, k=1):
+        uk, zk, ik = uu[::k], z[::k], irho[::k]
+        lab = np.floor(uk[None, :] - (start + cs)[:, None] / 360.0).astype(np.int64)
+        lab -= lab.min(axis=1, keepdims=True)
+        n = lab.max(axis=1) + 1
+        lab += (np.cumsum(n) - n)[:, None]
+        t, o, _ = fit_cones([np.tile(v[::k], len(cs)) for v in prods], lab.ravel(), int(n.sum()))
+        tl = t[lab]
+        res = ((zk - o[lab]) * ik - tl) / (1.0 + tl * tl)
+        cost = np.mean(np.minimum(res * res, 1e-3), axis=1)
+        return float(cs[int(np.argmin(cost))])
+
+    start = float(u.min())
+    best = best_cut(np.arange(-90.0, 31.0, 10.0), 2)
+    best = best_cut(best + np.arange(-8.0, 9.0, 2.0))
+    best = best_cut(best + np.arange(-1.0, 2.0, 1.0))
+    lab = np.floor((u - start - best) / 360.0).astype(np.int64)
+    return lab - lab.min()
+
+
+def test_ring_cut_matches_the_reference():
+    from reccodec.sensor import fit
+
+    for i in range(3):
+        p = _kitti(i).astype(np.float64)
+        for q in (p, p[: len(p) // 3], p @ lasers.tilt_matrix((3.0, -2.0)).T):
+            phi = np.degrees(np.arctan2(q[:, 1], q[:, 0]))
+            d = np.diff(phi)
+            u = phi + 360.0 * np.concatenate([[0], np.cumsum((d < -180.0).astype(np.int64) - (d > 180.0))])
+            assert np.array_equal(fit._cut_rings(q, u), _cut_rings_reference(q, u))
+
+
+def _azimuth_fallback_reference(q, row):
+    from reccodec.numeric import median
+
+    on = row >= 0
+    cnt = np.bincount(row[on])
+    full = np.argsort(-cnt, kind="stable")[:6]
+    on &= np.isin(row, full)
+    phi = np.degrees(np.arctan2(q[on, 1], q[on, 0]))
+    r = row[on]
+    o = np.lexsort((phi, r))
+    d = np.diff(phi[o])
+    same = (r[o][1:] == r[o][:-1]) & (d > 1e-4)
+    return float(min(max(median(d[same]), 0.001), 10.0))
+
+
+def test_shuffled_fit_matches_the_plain_assignment():
+    """The clusterer's rows (every point tested on slopes) and azimuth step (argsorts) against
+    the assignment's residuals and a lexsort."""
+    from reccodec.sensor import refine
+    from reccodec.sensor.refine import ring_tolerance
+
+    rng = np.random.default_rng(0)
+    for i in (0, 2):
+        p = _kitti(i)
+        q = p[rng.permutation(len(p))]
+        f = sensor.fit_lasers(q)
+        assert f.method == "clustering"
+        t = f.table
+        assert np.array_equal(f.row, _rows_within_reference(t, q, ring_tolerance(t)))
+        a = t.assign(q)
+        assert refine._azimuth_step(a.xyz, f.row) == _azimuth_fallback_reference(a.xyz, f.row)
+
+
+def test_ring_count_matches_the_lexsort():
+    from reccodec.sensor import snap
+
+    rng = np.random.default_rng(1)
+    p = _kitti(1)[::9].astype(np.float64)
+    r = np.linalg.norm(p, axis=1)
+    elev = np.degrees(np.arcsin(np.clip(p[:, 2] / r, -1.0, 1.0)))
+    for width in (0.5, 4.5):
+        az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
+        sl = np.floor((az + 180.0) / width).astype(np.int64)
+        o = np.lexsort((elev, sl))
+        s, e = sl[o], elev[o]
+        new = np.ones(len(e), dtype=bool)
+        new[1:] = (s[1:] != s[:-1]) | (np.diff(e) > 0.2)
+        c = np.bincount(s, weights=new)
+        want = int(round(float(np.percentile(c[c > 0], 95))))
+        assert snap._count_rings(p, elev, width) == want
+    del rng
+
+
+def _refine_tilt_reference(p, tilt, name, rounds=3):
+    from reccodec.sensor import quick
+    from reccodec.sensor.refine import sinusoid
+
+    roll, pitch = tilt
+    e, off, g, lo, hi, lut = quick._tables()[name]
+    for _ in range(rounds):
+        q = lasers.rotate(p, lasers.tilt_matrix((roll, pitch)))
+        x, y, z = q[:, 0], q[:, 1], q[:, 2]
+        rho = np.hypot(x, y)
+        el = np.degrees(np.arctan2(z, rho))
+        k = lut[quick._cell(el)]
+        if off is not None:
+            el = el - off[k] * np.degrees(rho / np.maximum(rho * rho + z * z, 1e-12))
+            k = lut[quick._cell(el)]
+        res = el - e[k]
+        near = np.flatnonzero((np.abs(res) <= 0.35 * g[k]) & (rho > quick.FAR) & (el > lo) & (el < hi))
+        if len(near) < 50:
+            break
+        ab = sinusoid(x[near], y[near], rho[near], res[near])
+        if ab is None:
+            break
+        roll, pitch = roll - float(ab[0]), pitch + float(ab[1])
+        if np.hypot(*ab) < 0.01:
+            break
+    return (roll, pitch)
+
+
+def _grid_tilt_reference(p, tilt, name, span=0.9, step=0.15, m=400):
+    from reccodec.sensor import quick
+
+    q = lasers.rotate(p, lasers.tilt_matrix(tilt))
+    rho = np.hypot(q[:, 0], q[:, 1])
+    far = np.flatnonzero(rho > quick.FAR)
+    if len(far) < 100:
+        far = np.arange(len(q))
+    far = far[:: max(1, len(far) // m)]
+    q, rho = q[far], rho[far]
+    el = np.degrees(np.arctan2(q[:, 2], rho))
+    s, c = q[:, 1] / rho, q[:, 0] / rho
+    e, off, g, lo, hi, lut = quick._tables()[name]
+    if off is not None:
+        k0 = lut[quick._cell(el)]
+        el = el - off[k0] * np.degrees(rho / (rho * rho + q[:, 2] ** 2))
+    d = np.arange(-span, span + 1e-9, step)
+    dr, dp = (v.ravel() for v in np.meshgrid(d, d, indexing="ij"))
+    a = el[None, :] + dr[:, None] * s[None, :] - dp[:, None] * c[None, :]
+    k = lut[quick._cell(a)]
+    r = (a - e[k]) / g[k]
+    inside = (a > lo) & (a < hi)
+    score = np.sum(inside * (1.0 - 12.0 * np.minimum(r * r, 0.25)), axis=1)
+    i = int(np.argmax(score))
+    return quick.rotation_tilt(lasers.tilt_matrix((float(dr[i]), float(dp[i]))) @ lasers.tilt_matrix(tilt))
+
+
+@pytest.mark.parametrize("tilt", [(10.0, -7.0), (2.0, -4.0)])
+def test_first_look_tilt_steps_match_the_plain_ones(tilt):
+    """The first look's shared rotations (far points only, each rotation once) and in-place grid
+    give the tilts of the plain formulas."""
+    from reccodec.sensor import quick
+
+    p = _kitti() @ lasers.tilt_matrix(tilt).T.astype(np.float32)
+    s = quick.sample(p)
+    few = np.concatenate([s[np.linalg.norm(s, axis=1) < 10.0][:300], s[np.linalg.norm(s, axis=1) > 14.0][:60]])
+    assert len(quick._Frames(few).far_idx) < 100  # too few far points: the grid takes all
+    for pts in (s, few):
+        frames = quick._Frames(pts)
+        for name in quick._tables():
+            for start in ((tilt[0] * -0.97, tilt[1] * 0.98), (0.0, 0.0)):
+                want = _refine_tilt_reference(pts, start, name)
+                assert quick.refine_tilt(pts, start, name) == want
+                assert quick._refine_tilt(frames, start, name) == want
+                g = _grid_tilt_reference(pts, start, name)
+                assert quick.grid_tilt(pts, start, name) == g
+                assert quick._grid_tilt(frames, start, name) == g
+                v = frames.view(want)
+                assert quick._scores(v, [name]) == quick.preset_scores(lasers.rotate(pts, lasers.tilt_matrix(want)), [name])
