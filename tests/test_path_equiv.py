@@ -105,3 +105,47 @@ def test_xyz_matches_the_reference(args):
             path.xyz(f, counts, lasers, c, R, X, Y, ref, python=True)
             assert np.allclose(got, ref, rtol=0, atol=1e-5)
             assert np.all(np.linalg.norm(got - np.asarray(p, np.float64)[rp], axis=1) <= e * (1 + 1e-6) + 1e-5)
+
+
+def test_rest_and_typical_step_match_the_reference():
+    from reccodec.numeric import median_int
+
+    rng = np.random.default_rng(5)
+    for t in range(300):
+        n = int(rng.integers(0, 3000))
+        L = int(rng.integers(1, 40))
+        cuts = np.sort(rng.integers(0, n + 1, L - 1))
+        counts = np.diff(np.concatenate([[0], cuts, [n]]))
+        scale = int(rng.choice([1, 2, 3, 50, 10 ** 6]))
+        c = np.concatenate([np.cumsum(rng.integers(0, scale, k)) for k in counts]).astype(np.int32)
+        if t % 7 == 0 and n > 3:
+            c[rng.integers(0, n)] -= 5  # a negative step: median_int's fallback
+        first = np.zeros(n, bool)
+        first[(np.cumsum(counts) - counts)[counts > 0]] = True
+        steps = np.diff(c.astype(np.int64), prepend=0)[~first]
+        want = max(int(median_int(steps)) if len(steps) else 1, 1)
+        assert path.typical_step(c, counts) == path.typical_step(c, counts, python=True) == want
+        rp = rng.permutation(n)[:int(rng.integers(0, n + 1))].astype(np.int32)
+        assert np.array_equal(path.rest(n, rp), path.rest(n, rp, python=True))
+
+
+def test_intensity_grid_check_matches_the_reference(monkeypatch):
+    from reccodec.codecs.points import intensity
+
+    rng = np.random.default_rng(2)
+    for t in range(400):
+        s = float(rng.choice(intensity._SCALES))
+        n = int(rng.integers(1, 3000))
+        if t % 3 == 0:
+            v = (rng.integers(0, 256, n) * s).astype(np.float32)
+        elif t % 3 == 1:
+            v = (np.round(rng.random(n) * 100, 2)).astype(np.float32)
+        else:
+            v = (rng.integers(-10 ** 6, 10 ** 6, n) * s + rng.choice([0.0, 1e-3, 1e5])).astype(np.float32)
+        base = np.round(float(v.min()) / s)
+        k1, k2 = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        got = intensity._on_grid(v, s, base, k1)
+        with monkeypatch.context() as m:
+            m.setattr(intensity, "_lib", lambda: None)
+            want = intensity._on_grid(v, s, base, k2)
+        assert got == want and (not got or np.array_equal(k1, k2))

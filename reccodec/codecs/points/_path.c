@@ -546,6 +546,67 @@ int64_t rpt_ring_points(int64_t n, const void *pv, int64_t f32, const double *ph
     return m;
 }
 
+/* The input indices (ascending) of the n points not among the m of rp (rp: distinct, < n) into rest
+ * (n - m of them). Returns 0, or -2 out of memory. */
+int64_t rpt_rest(int64_t n, int64_t m, const int32_t *rp, int64_t *rest) {
+    uint8_t *t = (uint8_t *)calloc((size_t)(n ? n : 1), 1);
+    if (!t) return -2;
+    for (int64_t i = 0; i < m; i++) t[rp[i]] = 1;
+    for (int64_t i = 0, k = 0; i < n; i++) if (!t[i]) rest[k++] = i;
+    free(t);
+    return 0;
+}
+
+/* The median column step within rings (numeric.median_int of c[i] - c[i - 1] over the points past
+ * each ring's first, L rings of counts points), at least 1; -1 when a step is negative or beyond
+ * max(4·steps, 2^16) (median_int's own fallback), -2 out of memory. */
+int64_t rpt_typical_step(int64_t L, const int64_t *counts, const int32_t *c) {
+    int64_t m = 0, hi = 0, s = 0;
+    for (int64_t a = 0; a < L; a++) {
+        for (int64_t i = s + 1; i < s + counts[a]; i++) {
+            int64_t d = (int64_t)c[i] - c[i - 1];
+            if (d < 0) return -1;
+            hi = d > hi ? d : hi;
+        }
+        m += counts[a] > 0 ? counts[a] - 1 : 0;
+        s += counts[a];
+    }
+    if (!m) return 1;
+    if (hi > (4 * m > 65536 ? 4 * m : 65536)) return -1;
+    int64_t *cnt = (int64_t *)calloc((size_t)hi + 1, sizeof(int64_t));
+    if (!cnt) return -2;
+    s = 0;
+    for (int64_t a = 0; a < L; a++) {
+        for (int64_t i = s + 1; i < s + counts[a]; i++) cnt[(int64_t)c[i] - c[i - 1]]++;
+        s += counts[a];
+    }
+    /* the values at sorted indices k - 1 and k (k = m / 2) */
+    int64_t k = m / 2, acc = 0, vlo = -1, vhi = -1;
+    for (int64_t v = 0; v <= hi && vhi < 0; v++) {
+        acc += cnt[v];
+        if (vlo < 0 && acc > k - 1) vlo = v;
+        if (acc > k) vhi = v;
+    }
+    free(cnt);
+    int64_t med = m % 2 ? vhi : (vlo + vhi) / 2; /* int() of a non-negative half-integer */
+    return med > 1 ? med : 1;
+}
+
+/* Whether every value of v is off + k·s exactly in float32 (off = base·s, k = rint(v / s) − base:
+ * intensity.py's _on_grid, the same operations), writing k when given; 1 or 0. */
+int64_t rpt_on_grid(int64_t n, const float *v, double s, double base, int64_t *k) {
+    const double off = base * s;
+    for (int64_t i = 0; i < n; i++) {
+        double q = rint((double)v[i] / s) - base;
+        if (!(fabs(q) < 9.2e18)) return 0;
+        int64_t ki = (int64_t)q;
+        float f = (float)(off + (double)ki * s);
+        if (!(f == v[i])) return 0;
+        if (k) k[i] = ki;
+    }
+    return 1;
+}
+
 /* The constants of one ring of rpt_xyz_fast. */
 typedef struct {
     double se, ce, cp0, sp0, yk, ok, ta, tb, s_r, s_t;

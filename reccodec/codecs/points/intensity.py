@@ -60,9 +60,21 @@ def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndar
 _CHUNK = 1 << 13  # values a pass takes at a time: the temporaries stay small
 
 
+def _lib():
+    from . import path
+
+    lib = path._LIB
+    return lib if lib is not None and hasattr(lib, "rpt_on_grid") else None
+
+
 def _on_grid(v32: np.ndarray, s: float, base: float, k: np.ndarray | None = None) -> bool:
     """Whether every value is offset + k·s exactly (offset = base·s, k = round(v/s) − base),
-    writing k into ``k`` when given; chunk by chunk, the same values as one pass."""
+    writing k into ``k`` when given; chunk by chunk, the same values as one pass (compiled:
+    _path.c's rpt_on_grid, the same operations)."""
+    lib = _lib()
+    if lib is not None and v32.dtype == np.float32 and v32.flags.c_contiguous and (k is None or k.flags.c_contiguous):
+        return bool(lib.rpt_on_grid(len(v32), v32.ctypes.data, float(s), float(base),
+                                    None if k is None else k.ctypes.data))
     for a in range(0, len(v32), _CHUNK):
         v = v32[a:a + _CHUNK]
         kc = (np.round(v.astype(np.float64) / s) - base).astype(np.int64)

@@ -9,6 +9,7 @@ import ctypes
 
 import numpy as np
 
+from ...numeric import median_int
 from .geometry import Frame
 from .native import native_library
 
@@ -29,6 +30,12 @@ def _load():
         lib.rpt_xyz_fast.restype = I
         lib.rpt_azimuth.argtypes = [I, P, I, P]
         lib.rpt_azimuth.restype = None
+        lib.rpt_rest.argtypes = [I, I, P, P]
+        lib.rpt_rest.restype = I
+        lib.rpt_typical_step.argtypes = [I, P, P]
+        lib.rpt_typical_step.restype = I
+        lib.rpt_on_grid.argtypes = [I, P, D, D, P]
+        lib.rpt_on_grid.restype = I
     except AttributeError:  # a library of an older build, without these functions
         return None
     return lib
@@ -187,6 +194,66 @@ def ring_points(p: np.ndarray, phi: np.ndarray, ring: np.ndarray, rank: np.ndarr
     key = (rk << 44) | (c << 24) | np.clip(Y + (1 << 23), 0, (1 << 24) - 1)
     o = np.argsort(key, kind="stable")
     return (*(v[o].astype(np.int32) for v in (idx, c, R, X, Y)), np.bincount(rk, minlength=L)[:L])
+
+
+_CHUNK = 1 << 15
+
+
+def rest(n: int, rp: np.ndarray, python: bool = False) -> np.ndarray:
+    """The input indices (int64, ascending) of the n points not in ``rp`` (distinct indices)."""
+    if _LIB is not None and not python:
+        rp = _i32(rp)
+        out = np.empty(n - len(rp), np.int64)
+        if _LIB.rpt_rest(n, len(rp), _p(rp), _p(out)):
+            raise MemoryError("points encoder")
+        return out
+    taken = np.zeros(n, bool)
+    taken[rp] = True
+    return np.flatnonzero(~taken)
+
+
+def typical_step(c: np.ndarray, counts: np.ndarray, python: bool = False) -> int:
+    """max(1, median_int of the column steps within rings): rings in coding order of ``counts`` points."""
+    counts = _i64(counts)
+    if _LIB is not None and not python:
+        c = _i32(c)
+        v = _LIB.rpt_typical_step(len(counts), _p(counts), _p(c))
+        if v == -2:
+            raise MemoryError("points encoder")
+        if v > 0:
+            return int(v)
+    return _typical_step(c, counts)
+
+
+def _typical_step(c: np.ndarray, counts: np.ndarray) -> int:
+    """max(1, median_int of the column steps within rings), counted chunk by chunk (the same value)."""
+    first = np.zeros(len(c), bool)
+    first[(np.cumsum(counts) - counts)[counts > 0]] = True
+
+    def steps():
+        for a in range(1, len(c), _CHUNK):
+            b = min(a + _CHUNK, len(c))
+            d = np.subtract(c[a:b], c[a - 1:b - 1], dtype=np.int64)
+            yield d[~first[a:b]]
+
+    m, lo, hi = 0, 0, 0
+    for d in steps():
+        if len(d):
+            lo, hi = (int(d.min()), int(d.max())) if not m else (min(lo, int(d.min())), max(hi, int(d.max())))
+            m += len(d)
+    if not m:
+        return 1
+    if lo < 0 or hi > max(4 * m, 1 << 16):  # median_int's own fallback
+        return max(int(median_int(np.concatenate(list(steps())))), 1)
+    cnt = np.zeros(hi + 1, np.int64)
+    for d in steps():
+        cnt += np.bincount(d, minlength=hi + 1)
+    np.cumsum(cnt, out=cnt)
+    k = m // 2
+    top = int(np.searchsorted(cnt, k, side="right"))
+    med = float(top) if m % 2 else (int(np.searchsorted(cnt, k - 1, side="right")) + top) / 2
+    return max(int(med), 1)
+
 
 
 def xyz(fr: Frame, counts: np.ndarray, lasers: np.ndarray, c, R, X, Y, out: np.ndarray, python: bool = False) -> None:

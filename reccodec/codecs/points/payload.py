@@ -120,36 +120,6 @@ def _gather(src: np.ndarray, parts, n: int, dtype) -> np.ndarray:
     return out
 
 
-def _typical_step(c: np.ndarray, starts: np.ndarray) -> int:
-    """max(1, median_int of the column steps within rings), counted chunk by chunk (the same value)."""
-    first = np.zeros(len(c), bool)
-    first[starts] = True
-
-    def steps():
-        for a in range(1, len(c), _CHUNK):
-            b = min(a + _CHUNK, len(c))
-            d = np.subtract(c[a:b], c[a - 1:b - 1], dtype=np.int64)
-            yield d[~first[a:b]]
-
-    m, lo, hi = 0, 0, 0
-    for d in steps():
-        if len(d):
-            lo, hi = (int(d.min()), int(d.max())) if not m else (min(lo, int(d.min())), max(hi, int(d.max())))
-            m += len(d)
-    if not m:
-        return 1
-    if lo < 0 or hi > max(4 * m, 1 << 16):  # median_int's own fallback
-        return max(int(median_int(np.concatenate(list(steps())))), 1)
-    cnt = np.zeros(hi + 1, np.int64)
-    for d in steps():
-        cnt += np.bincount(d, minlength=hi + 1)
-    np.cumsum(cnt, out=cnt)
-    k = m // 2
-    top = int(np.searchsorted(cnt, k, side="right"))
-    med = float(top) if m % 2 else (int(np.searchsorted(cnt, k - 1, side="right")) + top) / 2
-    return max(int(med), 1)
-
-
 def _segcumsum(v: np.ndarray, reset: np.ndarray, lr: np.ndarray | None = None) -> np.ndarray:
     """Cumulative sums restarting at every reset; ``lr`` (index of the last reset) may be given."""
     cs = np.cumsum(v)
@@ -226,10 +196,8 @@ def encode(
             if not use_fixed or len(rp) >= FIXED_MIN_SHARE * n:
                 break
             use_fixed = False  # the stream's table no longer fits: refit on this cloud
-    taken = np.zeros(n, bool)
-    taken[rp] = True
-    rest = np.flatnonzero(~taken)
-    del taken, ring
+    rest = path.rest(n, rp)
+    del ring
 
     # ---- the other points: an exact grid the input sits on, else the cubic grid of step s_f
     vr = xin[rest]
@@ -282,7 +250,7 @@ def encode(
     # ---- column steps
     nr = len(rp)
     ends = np.cumsum(counts)
-    dtyp = _typical_step(c, (ends - counts)[counts > 0])
+    dtyp = path.typical_step(c, counts)
     treset = 4 * dtyp
 
     # ---- intensity (output order: ring, grid, raw)
@@ -685,10 +653,12 @@ def _decode(buf: bytes, threads: int = 1):
         I = np.empty(n, np.float32)
         o = 0
         for k in ks:
-            if k is not None and len(k):
-                I[o:o + len(k)] = inten.from_ints(imode, iscale, ioff, k)
-                o += len(k)
+            for a in range(0, len(k) if k is not None else 0, _CHUNK):  # in chunks: small temporaries
+                kc = k[a:a + _CHUNK]
+                I[o:o + len(kc)] = inten.from_ints(imode, iscale, ioff, kc)
+                o += len(kc)
     nr = sum(len(q[0]) for q in parts)
+    del parts, ks, krest, kg  # the decoded integers, checked and used
     ring = None
     if nr:
         ring = np.full(n, -1, np.int16)
@@ -701,7 +671,8 @@ def _decode(buf: bytes, threads: int = 1):
         else:
             out[nr : nr + ng] = fallback.cells_xyz(gq, s_f, np.array([ox, oy, oz]))
     out[nr + ng :] = raw
-    if not np.isfinite(out).all():
+    flat = out.reshape(-1)
+    if not all(np.isfinite(flat[a:a + 3 * _CHUNK]).all() for a in range(0, len(flat), 3 * _CHUNK)):
         raise CodingError("decoded point not finite")
     info = {"ring_coded": nr, "fallback": ng, "raw": nraw, "lasers": L, "max_error": e, "level": level}
     if ring is not None:
