@@ -414,7 +414,14 @@ def _grid_tilt(frames: _Frames, tilt, name: str, span: float = 0.9, step: float 
     a = np.multiply.outer(dr, s)
     a += el
     a -= np.multiply.outer(dp, c)
-    cell = _cell(a)
+    # |Δ| <= span·(|sin| + |cos|): well inside ±90 degrees the cells need no clamping
+    reach = span * 1.5 + 0.01
+    if len(el) and float(el.min()) - reach > -89.0 and float(el.max()) + reach < 89.0:
+        cell = a + 90.0
+        cell *= 1.0 / _BIN
+        cell = cell.astype(np.int64)
+    else:
+        cell = _cell(a)
     r = ce[cell]
     np.subtract(a, r, out=r)
     r /= cg[cell]
