@@ -23,8 +23,10 @@ The timing table (first) gives the minimum of --repeat runs of ``estimate_sensor
 ``estimate_table`` (wall clock, and process CPU time, which a busy machine inflates less) on the
 first KITTI scan and on frame 1 of simulated vlp16, hdl32, os1-64, os1-128 and livox-avia
 drives (``reccodec sim --scans 2 --seed 1 --sensor NAME``, written under --sim-root unless
-there already), each in file order, shuffled and tilted by 10/-7 deg (roll/pitch); with
---bytes also the ``points`` codec's bytes for the fitted sensor.
+there already) and of a drive of the non-uniform 128-beam sensor (no preset's table: the
+firing-order fit of every point, and the elevation histogram when shuffled), each in file
+order, shuffled and tilted by 10/-7 deg (roll/pitch); with --bytes also the ``points`` codec's
+bytes for the fitted sensor.
 """
 
 import os
@@ -142,13 +144,13 @@ def sim_cases(repeat):
 TIMING_SIMS = ("vlp16", "hdl32", "os1-64", "os1-128", "livox-avia")
 
 
-def _sim_frame(root, name):
+def _sim_frame(root, name, model=None):
     from reccodec import sim
 
     d = os.path.join(root, name)
     f = os.path.join(d, "sequences", "00", "velodyne", "000001.bin")
     if not os.path.exists(f):
-        sim.write_sequence(d, 2, seed=1, sensor=name, nthreads=1, force=True)
+        sim.write_sequence(d, 2, seed=1, sensor=model or name, nthreads=1, force=True)
     return np.fromfile(f, dtype="<f4").reshape(-1, 4)
 
 
@@ -171,6 +173,9 @@ def timing_cases(kitti_dir, sim_root, repeat, with_bytes):
         scans["KITTI 000000"] = np.fromfile(files[0], dtype="<f4").reshape(-1, 4)
     for name in TIMING_SIMS:
         scans[f"sim {name}"] = _sim_frame(sim_root, name)
+    from reccodec import sim
+
+    scans["sim non-uniform 128"] = _sim_frame(sim_root, "nu128", sim.BeamModel("nu128", NONUNIFORM_128, 1800, max_range=120.0))
     rng = np.random.default_rng(0)
     R = tilt_matrix((10.0, -7.0))
     print(f"{'scan':<22} {'variant':<9} {'points':>8} {'sensor ms':>10} {'(cpu)':>6} {'table ms':>9} {'(cpu)':>6}  "
