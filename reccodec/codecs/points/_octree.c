@@ -170,10 +170,13 @@ static __attribute__((always_inline)) inline int csint(Enc *e, Dec *d, Model *m,
 }
 
 /* ------------------------------------------------------------------ geometry */
-/* One level's nodes in Morton order: face neighbours (-x, +x, -y, +y, -z, +z; -1 none), first
- * child's index, occupancy, fl (the parent's child count, bit 7: a direct node), and the key
- * (decoder) or the first distinct key's index (encoder); a node's keys are those sharing its prefix. */
+/* One level's nodes in Morton order: the lower face neighbours (-x, -y, -z; -1 none), first
+ * child's index, occupancy, fl, and the key (decoder) or the first distinct key's index
+ * (encoder); a node's keys are those sharing its prefix. fl: the parent's child count (bits 0-3),
+ * whether the +x, +y, +z neighbours exist (bits 4-6: the nodes whose lower neighbour it is),
+ * a direct node (bit 7). */
 typedef struct { uint64_t *key; int32_t *nb, *fc; uint8_t *occ, *fl; int64_t *st; int64_t cnt; } Level;
+#define FL_UP 16
 #define FL_DIR 128 /* in fl; code_node flags a direct node with 256 */
 #define DIRECT 256
 
@@ -183,7 +186,7 @@ static void free_level(Level *L) {
 }
 static int alloc_level(Level *L, int64_t cnt, int enc) {
     size_t c = (size_t)cnt + 1;
-    L->nb = malloc(c * 24); L->fc = malloc(c * 4); L->occ = malloc(c); L->fl = malloc(c);
+    L->nb = malloc(c * 12); L->fc = malloc(c * 4); L->occ = malloc(c); L->fl = malloc(c);
     if (enc) L->st = malloc(c * 8); else L->key = malloc(c * 8);
     L->cnt = cnt;
     return L->nb && L->fc && L->occ && L->fl && (enc ? L->st != NULL : L->key != NULL) ? 0 : -1;
@@ -192,14 +195,17 @@ static inline int32_t child_at(const Level *A, int32_t q, int c) {
     if (q < 0 || (A->fl[q] & FL_DIR) || !((A->occ[q] >> c) & 1)) return -1;
     return A->fc[q] + pop8(A->occ[q] & ((1u << c) - 1));
 }
-/* the face neighbours of child c of A's node i */
+/* the lower face neighbours of child c of A's node i */
 static inline void child_nb(const Level *A, int64_t i, int c, int32_t *bn) {
     static const int AX[3] = {4, 2, 1};
     for (int a = 0; a < 3; a++) {
         int m = AX[a];
-        bn[2 * a] = (c & m) ? child_at(A, (int32_t)i, c ^ m) : child_at(A, A->nb[6 * i + 2 * a], c | m);
-        bn[2 * a + 1] = (c & m) ? child_at(A, A->nb[6 * i + 2 * a + 1], c ^ m) : child_at(A, (int32_t)i, c | m);
+        bn[a] = (c & m) ? child_at(A, (int32_t)i, c ^ m) : child_at(A, A->nb[3 * i + a], c | m);
     }
+}
+/* the upper neighbours' flags: node q has one along axis a where q is a lower neighbour */
+static inline void mark_up(uint8_t *fl, const int32_t *bn) {
+    for (int a = 0; a < 3; a++) if (bn[a] >= 0) fl[bn[a]] |= (uint8_t)(FL_UP << a);
 }
 
 /* duplicate count of one point: a flag after the previous point's flag, then count - 2 */
@@ -224,19 +230,19 @@ typedef struct {
     int32_t WS[2 * 4], WP[3 * 4]; /* single-child flag (by face neighbours present), position bits (by axis) */
 } Geo;
 
-/* One node of height r >= 1 (its level's occupancy so far in locc, its neighbours nb, the
- * parent's child count ppc, its key or first key index st): its occupancy (of a direct node: its
- * points' children), DIRECT added for a direct node; -1 malformed, -3 more than cap points. */
+/* One node of height r >= 1 (its level's occupancy so far in locc, its lower neighbours nb, its
+ * fl, its key or first key index st): its occupancy (of a direct node: its points' children),
+ * DIRECT added for a direct node; -1 malformed, -3 more than cap points. */
 static __attribute__((always_inline)) inline int code_node(Geo *s, int r, const uint8_t *locc, const int32_t *nb,
-                                                           int ppc, uint64_t key, int64_t st) {
+                                                           int fl, uint64_t key, int64_t st) {
     static const int AX[3] = {4, 2, 1};
     Enc *e = s->e; Dec *d = s->d; GModels *g = s->g;
     const uint64_t *U = s->U;
     if (d && d->pos > d->len + 8) return -1;
     int shift = 3 * (r - 1), rb = r > 1;
     uint64_t pre = e ? U[st] >> (3 * r) : 0;
-    int n6 = 0;
-    for (int k = 0; k < 6; k++) n6 |= (nb[k] >= 0) << k;
+    int ppc = fl & 15, n6 = 0; /* the six face neighbours present: -x, +x, -y, +y, -z, +z */
+    for (int a = 0; a < 3; a++) n6 |= ((nb[a] >= 0) | (((fl >> (4 + a)) & 1) << 1)) << (2 * a);
     if (r >= 2 && n6 == 0) {
         int64_t ndi = 1;
         if (e) while (ndi < 3 && st + ndi < s->nd && (U[st + ndi] >> (3 * r)) == pre) ndi++;
@@ -263,8 +269,8 @@ static __attribute__((always_inline)) inline int code_node(Geo *s, int r, const 
     if (e) for (int64_t j = st; j < s->nd && (U[j] >> (3 * r)) == pre; j++) occ |= 1 << ((U[j] >> shift) & 7);
     Bit *base = g->occ + (size_t)((rb * 3) * 64 + n6) * 64;
     /* the lower face neighbours' occupancy (256: no such neighbour) */
-    int ox = nb[0] >= 0 ? locc[nb[0]] : 256, oy = nb[2] >= 0 ? locc[nb[2]] : 256;
-    int oz = nb[4] >= 0 ? locc[nb[4]] : 256;
+    int ox = nb[0] >= 0 ? locc[nb[0]] : 256, oy = nb[1] >= 0 ? locc[nb[1]] : 256;
+    int oz = nb[2] >= 0 ? locc[nb[2]] : 256;
     /* one child: a flag, then its x, y and z bits (tn2: the bits so far under a leading 1) */
     int single = pop8(occ) == 1;
     {
@@ -288,7 +294,7 @@ static __attribute__((always_inline)) inline int code_node(Geo *s, int r, const 
         for (int a = 0; a < 3; a++) {
             int m = AX[a], lo;
             if (c & m) lo = (part >> (c ^ m)) & 1;
-            else { int32_t q = nb[2 * a]; lo = q >= 0 && ((locc[q] >> (c | m)) & 1); }
+            else { int32_t q = nb[a]; lo = q >= 0 && ((locc[q] >> (c | m)) & 1); }
             l3 |= lo << a;
         }
         int bit = 1;
@@ -353,7 +359,7 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
     for (int k = 0; k < 12; k++) s->WP[k] = 65536 / 4;
     if (e) A.st[0] = 0; else A.key[0] = 0;
     A.fl[0] = 1;
-    for (int k = 0; k < 6; k++) A.nb[k] = -1;
+    for (int k = 0; k < 3; k++) A.nb[k] = -1;
     if (D == 0) { /* the root is a leaf */
         int64_t c = e ? C[0] : 0;
         if (code_dup(e, d, g, &s->prevdup, &c, n)) { rc = -1; goto done; }
@@ -363,7 +369,7 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
     for (int l = 0; l < D; l++) {
         int r = D - l;
         for (int64_t i = 0; i < A.cnt; i++) {
-            int o = code_node(s, r, A.occ, A.nb + 6 * i, A.fl[i], e ? 0 : A.key[i], e ? A.st[i] : 0);
+            int o = code_node(s, r, A.occ, A.nb + 3 * i, A.fl[i], e ? 0 : A.key[i], e ? A.st[i] : 0);
             if (o < 0) { rc = o; goto done; }
             A.occ[i] = (uint8_t)o;
             A.fl[i] = (uint8_t)(A.fl[i] | (o & DIRECT ? FL_DIR : 0));
@@ -377,8 +383,10 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
         }
         int shift = 3 * (r - 1);
         if (r == 2) { /* the level above the leaves, from A: its occupancy, then its leaves */
-            if (!(locc = malloc((size_t)tot + 1))) { rc = -2; goto done; }
-            for (int pass = 0; pass < 2; pass++) {
+            if (!(locc = malloc(2 * (size_t)tot + 1))) { rc = -2; goto done; }
+            uint8_t *lfl = locc + tot;
+            memset(lfl, 0, (size_t)tot);
+            for (int pass = -1; pass < 2; pass++) {
                 int64_t k = 0, ntot = 0;
                 for (int64_t i = 0; i < A.cnt; i++) {
                     if (A.fl[i] & FL_DIR) continue;
@@ -386,13 +394,14 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
                     int occ = A.occ[i], pcnt = pop8(occ);
                     for (int c = 0; c < 8; c++) {
                         if (!((occ >> c) & 1)) continue;
+                        int32_t bn[3];
+                        if (pass < 0) { child_nb(&A, i, c, bn); mark_up(lfl, bn); k++; continue; }
                         uint64_t key = e ? 0 : (A.key[i] << 3) | (uint64_t)c;
                         int64_t st = j;
                         if (e) { uint64_t ck = (U[j] >> shift); while (j < nd && (U[j] >> shift) == ck) j++; }
                         if (pass == 0) {
-                            int32_t bn[6];
                             child_nb(&A, i, c, bn);
-                            int o = code_node(s, 1, locc, bn, pcnt, key, st);
+                            int o = code_node(s, 1, locc, bn, pcnt | lfl[k], key, st);
                             if (o < 0) { rc = o; goto done; }
                             locc[k] = (uint8_t)o;
                             ntot += pop8(o);
@@ -404,7 +413,7 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
             }
             break;
         }
-        /* the next level: children in Morton order, with their face neighbours */
+        /* the next level: children in Morton order, with their lower neighbours, then the upper ones' flags */
         if (alloc_level(&B, tot, e != NULL)) { rc = -2; goto done; }
         for (int64_t i = 0; i < A.cnt; i++) {
             if (A.fl[i] & FL_DIR) continue;
@@ -415,10 +424,11 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
                 if (e) { B.st[k] = j; uint64_t ck = U[j] >> shift; while (j < nd && (U[j] >> shift) == ck) j++; }
                 else B.key[k] = (A.key[i] << 3) | (uint64_t)c;
                 B.fl[k] = (uint8_t)pcnt;
-                child_nb(&A, i, c, B.nb + 6 * k);
+                child_nb(&A, i, c, B.nb + 3 * k);
                 k++;
             }
         }
+        for (int64_t k = 0; k < B.cnt; k++) mark_up(B.fl, B.nb + 3 * k);
         free_level(&A);
         A = B;
         memset(&B, 0, sizeof B);
