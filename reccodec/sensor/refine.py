@@ -248,7 +248,9 @@ def sinusoid(x, y, h, v):
     """Least squares v ≈ α sin φ + β cos φ over the azimuths φ of points (x, y), h = hypot(x, y)
     (normal equations)."""
     ok = h > 0
-    s, c, v = y[ok] / h[ok], x[ok] / h[ok], v[ok]
+    if not ok.all():
+        x, y, h, v = x[ok], y[ok], h[ok], v[ok]
+    s, c = y / h, x / h
     ss, sc, cc = float(s @ s), float(s @ c), float(c @ c)
     det = ss * cc - sc * sc
     if not det > 1e-9 * max(ss + cc, 1e-30) ** 2:
