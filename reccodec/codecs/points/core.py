@@ -126,7 +126,7 @@ def encode(counts, dtyp: int, treset: int, c, R, X, Y, K=None, Krest=None, pytho
     nv = len(c) * (5 if K is not None else 4) + nrest
     args = (level, len(counts), counts.ctypes.data, int(dtyp), int(treset), c.ctypes.data, R.ctypes.data,
             X.ctypes.data, Y.ctypes.data, _ptr(K), nrest, _ptr(Krest))
-    for cap in (2 * nv + 65536, 100 * nv + 65536):
+    for cap in (3 * nv // 2 + 65536, 100 * nv + 65536):  # 1.5 B a value first (streams take 0.25-0.85)
         out = np.empty(cap, np.uint8)
         n = _LIB.rpt_encode_level(*args, out.ctypes.data, cap)
         if n >= 0:
