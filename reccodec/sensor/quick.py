@@ -301,6 +301,12 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
     return Look(cand if ok else None, top, second, share_t, t, p, n)
 
 
+def _key(tilt) -> tuple:
+    """A tilt as a cache key that tells −0.0 from 0.0 (their rotations differ in zeros' signs)."""
+    r, p = float(tilt[0]), float(tilt[1])
+    return (r, p, math.copysign(1.0, r), math.copysign(1.0, p))
+
+
 class _Frames:
     """A sample seen through the rotations a first look tries: per tilt the rotated points,
     their horizontal ranges and elevations, of all points or of those that can lie beyond
@@ -323,30 +329,30 @@ class _Frames:
 
     def rotated(self, tilt):
         """(points, ρ, elevation degrees) of the whole sample rotated by ``tilt``."""
-        key = tuple(tilt)
+        key = _key(tilt)
         f = self._full.get(key)
         if f is None:
-            f = self._full[key] = self._frame(self.p, key)
+            f = self._full[key] = self._frame(self.p, key[:2])
         return f
 
     def far(self, tilt):
         """:meth:`rotated` of the points that can lie beyond FAR (rows of ``far_idx``)."""
-        key = tuple(tilt)
+        key = _key(tilt)
         f = self._far.get(key)
         if f is None:
             full = self._full.get(key)
             if full is not None:
                 f = tuple(v[self.far_idx] for v in full)
             else:
-                f = self._frame(self.pf, key)
+                f = self._frame(self.pf, key[:2])
             self._far[key] = f
         return f
 
     def view(self, tilt) -> _View:
-        key = tuple(tilt)
+        key = _key(tilt)
         v = self._views.get(key)
         if v is None:
-            v = self._views[key] = _View(rotate(self.p, tilt_matrix(key)))
+            v = self._views[key] = _View(rotate(self.p, tilt_matrix(key[:2])))
         return v
 
 
