@@ -101,14 +101,15 @@ def _lags(nf: int, max_deg: float, coarse: float):
 
 
 def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt: float = MIN_TILT,
-                sigmas: tuple = (0.3,)):
+                sigmas: tuple = (0.3,), el=None):
     """The tilt (roll, pitch) whose removal lines the sectors' elevation histograms up, or None
     below ``min_tilt`` degrees: the shift of each sector's coarse histogram against the cloud's, a
     sinusoid fitted to the shifts, up to four rounds. The histograms are smoothed in the Fourier
     domain, where they are correlated, by ``sigmas`` degrees in the rounds in turn (a wide one
     first sees the fan's envelope rather than a comb of lasers). The shift is first order in the tilt; past a few degrees
     rotating by it and searching again (:func:`cluster` does) takes the rest."""
-    el = np.degrees(np.arctan2(z, rho))
+    if el is None:
+        el = np.degrees(np.arctan2(z, rho))
     s, c = np.sin(phi), np.cos(phi)
     sec = np.minimum(((phi + math.pi) / (2 * math.pi) * sectors).astype(np.int64), sectors - 1)
     cnt = np.bincount(sec, minlength=sectors)

@@ -254,7 +254,8 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
     n = len(np.asarray(points))
     if len(p) < 50:
         return Look(None, 0.0, 0.0, 0.0, None, p, n)
-    name, score, second, share = _winner(preset_scores(p))
+    v0 = _View(p)
+    name, score, second, share = _winner(_scores(v0))
     straight = Look(name, score, second, share, None, p, n)
     if (name is not None and score >= STRONG) or not tilted:
         return straight
@@ -262,7 +263,7 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
     if (name is not None and score >= 0.5 * STRONG
             and math.hypot(*_refine_tilt(frames, (0.0, 0.0), name, rounds=1)) < 0.5 * SMALL_TILT):
         return straight  # a fair score, and its residuals show no tilt
-    tilt = _tilt(p)
+    tilt = _tilt(p, v0)
     if tilt is None:
         return straight
     # the search's tilt is good to a few tenths of a degree; each preset's lasers whose fan
@@ -442,12 +443,15 @@ def _grid_tilt(frames: _Frames, tilt, name: str, span: float = 0.9, step: float 
     return rotation_tilt(tilt_matrix((float(dr[i]), float(dp[i]))) @ tilt_matrix(tilt))
 
 
-def _tilt(p: np.ndarray):
+def _tilt(p: np.ndarray, view: "_View | None" = None):
     """The mount's tilt (roll, pitch degrees) from the sampled points, or None: the first-order
-    search, then once more with that rotation removed (the shift is first order in the tilt)."""
-    p = p[:: max(1, len(p) // TILT_SEARCH_POINTS)]
-    rho = np.hypot(p[:, 0], p[:, 1])
-    tilt = search_tilt(rho, p[:, 2], np.arctan2(p[:, 1], p[:, 0]), sigmas=TILT_SIGMAS)
+    search, then once more with that rotation removed (the shift is first order in the tilt).
+    ``view``: the sample's :class:`_View`, whose ranges and elevations it reuses."""
+    step = max(1, len(p) // TILT_SEARCH_POINTS)
+    p = p[::step]
+    rho = np.hypot(p[:, 0], p[:, 1]) if view is None else view.rho[::step]
+    el = None if view is None else view.el[::step]
+    tilt = search_tilt(rho, p[:, 2], np.arctan2(p[:, 1], p[:, 0]), sigmas=TILT_SIGMAS, el=el)
     if tilt is None or math.hypot(*tilt) < 2.0:
         return tilt
     R = tilt_matrix(tilt)
