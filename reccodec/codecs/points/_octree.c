@@ -220,10 +220,17 @@ static __attribute__((always_inline)) inline int code_dup(Enc *e, Dec *d, GModel
     return 0;
 }
 
+/* the end of the run of equal keys at U[j] (n keys) */
+static inline int64_t run_end(const uint64_t *U, int64_t n, int64_t j) {
+    uint64_t v = U[j];
+    while (++j < n && U[j] == v) {}
+    return j;
+}
+
 /* the coder's state over one geometry stream */
 typedef struct {
     Enc *e; Dec *d; GModels *g;
-    const uint64_t *U; const int64_t *C; int64_t nd, n, cap, nout, total;
+    const uint64_t *U; int64_t nd, n, cap, nout, total; /* encoder: nd sorted keys U, repeats kept */
     uint64_t *okey; int64_t *ocnt;
     int prevdup;
     int32_t W[6 * NIN]; /* weight sets by bits set so far and whether the node has face neighbours */
@@ -244,17 +251,19 @@ static __attribute__((always_inline)) inline int code_node(Geo *s, int r, const 
     int ppc = fl & 15, n6 = 0; /* the six face neighbours present: -x, +x, -y, +y, -z, +z */
     for (int a = 0; a < 3; a++) n6 |= ((nb[a] >= 0) | (((fl >> (4 + a)) & 1) << 1)) << (2 * a);
     if (r >= 2 && n6 == 0) {
-        int64_t ndi = 1;
-        if (e) while (ndi < 3 && st + ndi < s->nd && (U[st + ndi] >> (3 * r)) == pre) ndi++;
+        int64_t ndi = 1; /* distinct keys, up to 3 */
+        if (e) for (int64_t j = st + 1; ndi < 3 && j < s->nd && (U[j] >> (3 * r)) == pre; j++) ndi += U[j] != U[j - 1];
         if (code_bit(e, d, &g->dflag[(imin(ppc, 3) - 1) * 4 + imin(r - 2, 3)], e ? ndi <= DMAX : 0)) {
             int two = code_bit(e, d, &g->two, e ? ndi == 2 : 0), vocc = 0;
             uint64_t prev = 0;
-            for (int p = 0; p <= two; p++) {
-                uint64_t rel = cdirect(e, d, e ? U[st + p] : 0, 3 * r) & ((((uint64_t)1) << (3 * r)) - 1);
+            for (int p = 0, q = 0; p <= two; p++) {
+                int64_t q1 = e ? run_end(U, s->nd, st + q) : 0;
+                uint64_t rel = cdirect(e, d, e ? U[st + q] : 0, 3 * r) & ((((uint64_t)1) << (3 * r)) - 1);
                 if (p && rel <= prev) return -1;
                 prev = rel;
                 vocc |= 1 << (rel >> shift);
-                int64_t c = e ? s->C[st + p] : 0;
+                int64_t c = e ? q1 - (st + q) : 0;
+                q = (int)(q1 - st);
                 if (code_dup(e, d, g, &s->prevdup, &c, s->n - s->total)) return -1;
                 s->total += c;
                 if (!e) {
@@ -312,9 +321,10 @@ static __attribute__((always_inline)) inline int code_node(Geo *s, int r, const 
 
 /* the leaves under a node of height 1 (occupancy occ, key or first key index st) */
 static inline int code_leaves(Geo *s, uint64_t key, int64_t st, int occ) {
-    for (int c = 0, t = 0; c < 8; c++) {
+    for (int c = 0; c < 8; c++) {
         if (!((occ >> c) & 1)) continue;
-        int64_t cnt = s->e ? s->C[st + t++] : 0;
+        int64_t cnt = 0;
+        if (s->e) { int64_t j = run_end(s->U, s->nd, st); cnt = j - st; st = j; }
         if (code_dup(s->e, s->d, s->g, &s->prevdup, &cnt, s->n - s->total)) return -1;
         s->total += cnt;
         if (!s->e) {
@@ -335,13 +345,12 @@ static int64_t first_children(Level *A) {
     return tot;
 }
 
-/* Encoder (e != NULL): nd sorted distinct keys U with counts C. Decoder: up to cap distinct
+/* Encoder (e != NULL): nd sorted keys U (a key's repeats are its duplicates). Decoder: up to cap distinct
  * points into okey/ocnt, n points in all. Returns the number of points written (decoder), 0
  * (encoder), -1 malformed, -2 out of memory, -3 more than cap distinct points. Two levels are
  * held at a time; the level above the leaves keeps only its occupancy (its neighbours and keys
  * come from its parents when needed), and the leaves none. */
-static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, const int64_t *C,
-                                                          int64_t nd, int64_t n, int64_t cap, uint64_t *okey, int64_t *ocnt) {
+static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D, const uint64_t *U, int64_t nd, int64_t n, int64_t cap, uint64_t *okey, int64_t *ocnt) {
     Geo *s = malloc(sizeof(Geo));
     GModels *g = malloc(sizeof(GModels));
     Level A, B;
@@ -351,7 +360,7 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
     if (e) cap = nd;
     if (!g || !s || alloc_level(&A, 1, e != NULL)) { rc = -2; goto done; }
     memset(s, 0, sizeof *s);
-    s->e = e; s->d = d; s->g = g; s->U = U; s->C = C; s->nd = nd; s->n = n; s->cap = cap; s->okey = okey; s->ocnt = ocnt;
+    s->e = e; s->d = d; s->g = g; s->U = U; s->nd = nd; s->n = n; s->cap = cap; s->okey = okey; s->ocnt = ocnt;
     init_bits(g, sizeof(GModels));
     make_mix(&g->mix);
     for (int k = 0; k < 6 * NIN; k++) s->W[k] = 65536 / NIN;
@@ -361,7 +370,7 @@ static __attribute__((always_inline)) inline int64_t geom(Enc *e, Dec *d, int D,
     A.fl[0] = 1;
     for (int k = 0; k < 3; k++) A.nb[k] = -1;
     if (D == 0) { /* the root is a leaf */
-        int64_t c = e ? C[0] : 0;
+        int64_t c = e ? nd : 0;
         if (code_dup(e, d, g, &s->prevdup, &c, n)) { rc = -1; goto done; }
         s->total = c;
         if (!e) { if (cap < 1) { rc = -3; goto done; } okey[0] = 0; ocnt[0] = c; s->nout = 1; }
@@ -452,19 +461,12 @@ static int64_t enc_finish(Enc *e) {
     return e->pos > e->cap ? -3 : e->pos;
 }
 
-/* bytes written, -2 out of memory, -3 output over cap */
-int64_t oct_geom_encode(int D, int64_t nd, const uint64_t *U, const int64_t *C, int64_t n, uint8_t *out, int64_t cap) {
-    Enc e;
-    enc_init(&e, out, cap);
-    int64_t rc = geom(&e, NULL, D, U, C, nd, n, nd, NULL, NULL);
-    return rc < 0 ? (rc == -1 ? -4 : rc) : enc_finish(&e);
-}
 /* distinct points decoded (keys in okey, counts in ocnt), -1 malformed (or not every byte read),
  * -2 out of memory, -3 more than cap distinct points */
 int64_t oct_geom_decode(int D, int64_t n, const uint8_t *in, int64_t len, int64_t cap, uint64_t *okey, int64_t *ocnt) {
     Dec d;
     dec_init(&d, in, len);
-    int64_t rc = geom(NULL, &d, D, NULL, NULL, 0, n, cap, okey, ocnt);
+    int64_t rc = geom(NULL, &d, D, NULL, 0, n, cap, okey, ocnt);
     if (rc >= 0 && d.pos != len) return -1;
     return rc;
 }
@@ -549,31 +551,25 @@ static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int6
 int64_t oct_encode(int D, int64_t n, const int64_t *xyz, const int64_t *K, int64_t coder, int64_t *order,
                    int64_t max_distinct, int64_t *res) {
     uint64_t *U = malloc((size_t)(n ? n : 1) * 8);
-    int64_t *C = NULL, rc = 0, nd = 0;
+    int64_t rc = 0, nd = 0;
     uint8_t *gb = NULL, *kb = NULL;
     res[0] = res[1] = res[2] = res[3] = 0;
     if (!U || sort_keys(n, D, xyz, U, order)) { rc = -2; goto fail; }
     for (int64_t i = 0; i < n; i++) nd += !i || U[i] != U[i - 1];
     if (nd > max_distinct) { rc = -5; goto fail; }
-    C = malloc((size_t)(nd ? nd : 1) * 8);
-    if (!C) { rc = -2; goto fail; }
-    for (int64_t i = 0, j = -1; i < n; i++) {
-        if (!i || U[i] != U[j]) { U[++j] = U[i]; C[j] = 1; }
-        else C[j]++;
-    }
     for (int t = 0; t < 2; t++) {
         int64_t cap = 4096 + 16 * nd + (t ? 64 * nd * (D > 1 ? D : 1) : 0);
         free(gb);
         if (!(gb = malloc((size_t)cap))) { rc = -2; goto fail; }
         Enc e;
         enc_init(&e, gb, cap);
-        int64_t r = geom(&e, NULL, D, U, C, nd, n, nd, NULL, NULL);
+        int64_t r = geom(&e, NULL, D, U, n, n, n, NULL, NULL);
         if (r == -2) { rc = -2; goto fail; }
         if (r < 0) { rc = -4; goto fail; }
         if ((r = enc_finish(&e)) >= 0) { res[1] = r; break; }
         if (t) { rc = -4; goto fail; }
     }
-    free(U); free(C); U = NULL; C = NULL;
+    free(U); U = NULL;
     res[0] = (int64_t)(intptr_t)gb;
     if (K) {
         for (int t = 0; t < 2; t++) {
@@ -603,7 +599,7 @@ int64_t oct_encode(int D, int64_t n, const int64_t *xyz, const int64_t *K, int64
     }
     return 0;
 fail:
-    free(U); free(C); free(gb); free(kb);
+    free(U); free(gb); free(kb);
     res[0] = res[1] = res[2] = res[3] = 0;
     return rc;
 }
@@ -768,13 +764,7 @@ done:
     return rc;
 }
 
-/* The attribute stream of attribute coder 1 or 2 (coder), encoded into out or decoded into K. */
-int64_t oct_k_encode(int64_t coder, int64_t n, const int64_t *xyz, const int64_t *K, uint8_t *out, int64_t cap) {
-    Enc e;
-    enc_init(&e, out, cap);
-    int64_t rc = coder == 2 ? attrs2(&e, NULL, n, xyz, (int64_t *)K, NULL) : attrs(&e, NULL, n, xyz, (int64_t *)K);
-    return rc < 0 ? rc : enc_finish(&e);
-}
+/* The attribute stream of attribute coder 1 or 2 (coder) decoded into K (oct_encode encodes it). */
 int64_t oct_k_decode(int64_t coder, int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
     Dec d;
     dec_init(&d, in, len);

@@ -67,16 +67,14 @@ def _load():
     if lib is None:
         return None
     P, I, C = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
-    lib.oct_geom_encode.argtypes = [C, I, P, P, I, P, I]
     lib.oct_geom_decode.argtypes = [C, I, P, I, I, P, P]
-    lib.oct_k_encode.argtypes = [I, I, P, P, P, I]
     lib.oct_k_decode.argtypes = [I, I, P, P, P, I]
     lib.oct_morton_sort.argtypes = [I, C, P, P, P]
     lib.oct_estimate.argtypes = [I, C, P, P, P, P, I]
     lib.oct_encode.argtypes = [C, I, P, P, I, P, I, P]
     lib.oct_free.argtypes = [P]
     lib.oct_free.restype = None
-    for f in (lib.oct_geom_encode, lib.oct_geom_decode, lib.oct_k_encode, lib.oct_k_decode, lib.oct_morton_sort,
+    for f in (lib.oct_geom_decode, lib.oct_k_decode, lib.oct_morton_sort,
               lib.oct_estimate, lib.oct_encode):
         f.restype = I
     return lib
@@ -319,19 +317,7 @@ def _encode_c(D, c, K, coder):
 
 
 def _geom_encode(D, U, counts, n, python):
-    if _LIB is None or python:
-        return _py_geom(True, D, U.tolist(), counts.tolist(), n)
-    nd = len(U)
-    for cap in (4096 + 16 * nd, 4096 + 16 * nd + 64 * nd * max(D, 1)):
-        out = np.empty(cap, np.uint8)
-        r = _LIB.oct_geom_encode(D, nd, _ptr(U), _ptr(counts), n, _ptr(out), cap)
-        if r >= 0:
-            return out[:r].tobytes()
-        if r == -2:
-            raise MemoryError("octree coder")
-        if r != -3:
-            raise AssertionError("octree encoder state")
-    raise AssertionError("octree coder output bound")
+    return _py_geom(True, D, U.tolist(), counts.tolist(), n)  # the compiled encoder is _encode_c
 
 
 def _geom_decode(D, n, g, python):
@@ -355,18 +341,7 @@ def _geom_decode(D, n, g, python):
 
 
 def _k_encode(cells, K, python, coder=2):
-    if _LIB is None or python:
-        return (_py_attrs2 if coder == 2 else _py_attrs)(True, cells.tolist(), K.tolist())
-    n = len(K)
-    # a point costs at most 47 coded bits of 12 bits or less and 36 direct bits: below 75 bytes
-    for cap in (4096 + 8 * n, 4096 + 80 * n):
-        out = np.empty(cap, np.uint8)
-        r = _LIB.oct_k_encode(coder, n, _ptr(cells), _ptr(K), _ptr(out), cap)
-        if r >= 0:
-            return out[:r].tobytes()
-        if r == -2:
-            raise MemoryError("octree coder")
-    raise AssertionError("octree coder output bound")
+    return (_py_attrs2 if coder == 2 else _py_attrs)(True, cells.tolist(), K.tolist())  # compiled: _encode_c
 
 
 def _k_decode(cells, kb, python, coder=2):
