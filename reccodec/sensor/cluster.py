@@ -130,28 +130,28 @@ def search_tilt(rho, z, phi, sectors: int = 12, max_deg: float = 15.0, min_tilt:
     lag, far, near, f2, g2s = _lags(nf, max_deg, coarse)  # near: the lags searched, in order
     rows = np.arange(sectors)
     a = b = 0.0
-    for it in range(4):
-        # |G|^2 of a Gaussian, both histograms smoothed by it
-        sigma = sigmas[min(it, len(sigmas) - 1)]
-        g2 = g2s.get(sigma)
-        if g2 is None:
-            g2 = g2s[sigma] = np.exp(-f2 * (sigma / coarse) ** 2)
-        e = el - a * s - b * c
-        k = np.minimum(np.maximum((e - lo) * (1.0 / coarse), 0.0), nb - 1.0).astype(np.int64)
-        h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
-        fh = np.fft.rfft(h, nf, axis=1)
-        xc = np.fft.irfft(fh * (np.conj(fh.sum(axis=0)) * g2)[None], nf, axis=1)
-        i = near[np.argmax(xc[:, near], axis=1)]
-        # parabola through the peak and its neighbours (-inf beyond the lags searched): the
-        # shift to a fraction of a bin
-        y0, y1, y2 = (np.where(far[j], -np.inf, xc[rows, j]) for j in ((i + d) % nf for d in (-1, 0, 1)))
-        with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # the parabola's 0/0, once for all rounds
+        for it in range(4):
+            # |G|^2 of a Gaussian, both histograms smoothed by it
+            sigma = sigmas[min(it, len(sigmas) - 1)]
+            g2 = g2s.get(sigma)
+            if g2 is None:
+                g2 = g2s[sigma] = np.exp(-f2 * (sigma / coarse) ** 2)
+            e = el - a * s - b * c
+            k = np.minimum(np.maximum((e - lo) * (1.0 / coarse), 0.0), nb - 1.0).astype(np.int64)
+            h = np.bincount(sec * nb + k, minlength=sectors * nb).reshape(sectors, nb).astype(np.float64)
+            fh = np.fft.rfft(h, nf, axis=1)
+            xc = np.fft.irfft(fh * (np.conj(fh.sum(axis=0)) * g2)[None], nf, axis=1)
+            i = near[np.argmax(xc[:, near], axis=1)]
+            # parabola through the peak and its neighbours (-inf beyond the lags searched): the
+            # shift to a fraction of a bin
+            y0, y1, y2 = (np.where(far[j], -np.inf, xc[rows, j]) for j in ((i + d) % nf for d in (-1, 0, 1)))
             frac = np.where(np.isfinite(y0 + y2) & (y0 - 2 * y1 + y2 < 0), 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), 0.0)
-        shift = (lag[i] + np.clip(frac, -0.5, 0.5)) * coarse
-        sol = AtA_inv @ (A.T @ (shift * w))
-        a, b = a + float(sol[0]), b + float(sol[1])
-        if math.hypot(*sol) < 0.02 and it >= len(sigmas) - 1:
-            break
+            shift = (lag[i] + np.clip(frac, -0.5, 0.5)) * coarse
+            sol = AtA_inv @ (A.T @ (shift * w))
+            a, b = a + float(sol[0]), b + float(sol[1])
+            if math.hypot(*sol) < 0.02 and it >= len(sigmas) - 1:
+                break
     if math.hypot(a, b) < min_tilt or math.hypot(a, b) > 2 * max_deg:
         return None
     if min_tilt <= 0:

@@ -178,7 +178,12 @@ class _View:
         if off is not None:
             a = self.el - off[k] * self.dodeg
             k = lut[_cell(a)]
-        return k, (a - e[k]) / g[k], (a > lo) & (a < hi)
+        r = e[k]
+        np.subtract(a, r, out=r)
+        r /= g[k]
+        inside = a > lo
+        inside &= a < hi
+        return k, r, inside
 
 
 def preset_scores(p: np.ndarray, names=None) -> list[tuple[float, float, bool, str]]:
@@ -196,16 +201,21 @@ def _scores(v: _View, names=None) -> list[tuple[float, float, bool, str]]:
     lo_el, hi_el = (float(srt[int(0.01 * (len(srt) - 1))]), float(srt[int(0.99 * (len(srt) - 1))])) if len(srt) else (0, 0)
     out = []
     for name in names or _tables():
-        k, r, inside = v.residuals(name)
-        r2 = np.minimum(r * r, 0.25)
-        score = float((v.w * inside) @ (1.0 - 12.0 * r2)) / v.wsum
-        on = inside & (r2 <= 0.0625)
+        k, r2, inside = v.residuals(name)
+        r2 *= r2  # in place: min(r², ¼), then 1 − 12·that
+        np.minimum(r2, 0.25, out=r2)
+        on = r2 <= 0.0625
+        on &= inside
+        r2 *= 12.0
+        np.subtract(1.0, r2, out=r2)
+        score = float((v.w * inside) @ r2) / v.wsum
         share = float(np.count_nonzero(on)) / max(len(p), 1)
         # the lasers inside the cloud's span hold points (a table with twice the lasers of the
         # sensor would score as well, with every other laser empty)
         e = _tables()[name][0]
         span = (e >= lo_el) & (e <= hi_el)
-        held = np.bincount(k[on], minlength=len(e)) > 0
+        held = np.zeros(len(e), dtype=bool)
+        held[k[on]] = True
         ns = int(np.count_nonzero(span))
         cov = bool(ns == 0 or np.count_nonzero(held & span) >= COVERAGE * ns)
         out.append((score, share, cov, name))
