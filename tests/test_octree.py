@@ -316,3 +316,31 @@ def test_concurrent_calls_agree():
         dec = list(pool.map(lambda b: octree.decode(b, len(cells), True)[1], got))
     assert all(b == want for b in got)
     assert all(np.array_equal(k, dec[0]) for k in dec)
+
+
+def test_estimate_bits_compiled_and_numpy_agree(monkeypatch):
+    rng = np.random.default_rng(11)
+    clouds = list(CLOUDS.values()) + [
+        rng.integers(0, 1 << 21, (3000, 3)),  # key pairs above bit 40: binned by numpy beside the core
+        rng.integers(0, 1 << 21, (70000, 3)),  # too many such pairs: the numpy path
+        np.repeat(rng.integers(0, 1 << 12, (500, 3)), 3, axis=0),
+    ]
+    fast = [octree.estimate_bits(c) for c in clouds]
+    monkeypatch.setattr(octree, "_LIB", None)
+    assert fast == [octree.estimate_bits(c) for c in clouds]
+
+
+def test_encoder_traced_memory_is_the_order_and_the_stream():
+    import tracemalloc
+
+    rng = np.random.default_rng(12)
+    n = 200_000
+    cells = rng.integers(0, 1 << 14, (n, 3))
+    K = rng.integers(0, 256, n)
+    tracemalloc.start()
+    try:
+        buf, order = octree.encode(cells, K)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < order.nbytes + 3 * len(buf) + (1 << 20), (peak, order.nbytes, len(buf))
