@@ -149,3 +149,16 @@ def test_intensity_grid_check_matches_the_reference(monkeypatch):
             m.setattr(intensity, "_lib", lambda: None)
             want = intensity._on_grid(v, s, base, k2)
         assert got == want and (not got or np.array_equal(k1, k2))
+
+
+def test_ring_refit_sums_match_the_reference():
+    from reccodec.codecs.points import ring as ring_fit
+
+    rng = np.random.default_rng(3)
+    for t in range(60):
+        n, L = int(rng.integers(0, 20000)), int(rng.integers(1, 130))
+        r = rng.integers(0, L, n).astype(np.int64)
+        rxy, z = rng.random(n) * 80, (rng.random(n) - 0.5) * 5
+        w = (rng.random(n) > 0.2).astype(np.float64)
+        got, want = ring_fit._refit(r, L, rxy, z, w), ring_fit._refit(r, L, rxy, z, w, python=True)
+        assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(got, want))

@@ -607,6 +607,21 @@ int64_t rpt_on_grid(int64_t n, const float *v, double s, double base, int64_t *k
     return 1;
 }
 
+/* ring.py's _refit sums per ring (numpy's bincount order, the same products): n, Σw·ρ, Σ(w·ρ)·ρ,
+ * Σw·z, Σ(w·ρ)·z into out[0..5L). Returns 0, or -1 for a ring outside 0..L-1 (nothing summed). */
+int64_t rpt_ring_sums(int64_t m, const int64_t *ring, const double *w, const double *rxy, const double *z, int64_t L,
+                      double *out) {
+    for (int64_t i = 0; i < m; i++) if (ring[i] < 0 || ring[i] >= L) return -1;
+    double *n = out, *sx = out + L, *sxx = out + 2 * L, *sz = out + 3 * L, *sxz = out + 4 * L;
+    memset(out, 0, (size_t)(5 * L) * sizeof(double));
+    for (int64_t i = 0; i < m; i++) {
+        int64_t k = ring[i];
+        double wr = w[i] * rxy[i];
+        n[k] += w[i]; sx[k] += wr; sxx[k] += wr * rxy[i]; sz[k] += w[i] * z[i]; sxz[k] += wr * z[i];
+    }
+    return 0;
+}
+
 /* The constants of one ring of rpt_xyz_fast. */
 typedef struct {
     double se, ce, cp0, sp0, yk, ok, ta, tb, s_r, s_t;

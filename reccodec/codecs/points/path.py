@@ -36,6 +36,8 @@ def _load():
         lib.rpt_typical_step.restype = I
         lib.rpt_on_grid.argtypes = [I, P, D, D, P]
         lib.rpt_on_grid.restype = I
+        lib.rpt_ring_sums.argtypes = [I, P, P, P, P, I, P]
+        lib.rpt_ring_sums.restype = I
     except AttributeError:  # a library of an older build, without these functions
         return None
     return lib
@@ -141,6 +143,18 @@ class Lookup:
             k = (self.L - 1) - np.searchsorted(self.masc, v, side="right")
             ok = good & (v >= self.lo[k]) & (v <= self.hi[k])
         return np.where(ok, self.lid[k], -1).astype(np.int64)
+
+
+def ring_sums(ring, L: int, rxy, z, w):
+    """(n, Σw·ρ, Σ(w·ρ)·ρ, Σw·z, Σ(w·ρ)·z) per ring as ring.py's _refit's bincounts give them, or
+    None without the compiled path (or for a ring outside 0..L-1)."""
+    if _LIB is None:
+        return None
+    ring, rxy, z, w = _i64(ring), _f64(rxy), _f64(z), _f64(w)
+    out = np.empty(5 * max(L, 1))
+    if _LIB.rpt_ring_sums(len(ring), _p(ring), _p(w), _p(rxy), _p(z), L, _p(out)):
+        return None
+    return tuple(out[k * L:(k + 1) * L] for k in range(5))
 
 
 def phase_sums(phi: np.ndarray, ring: np.ndarray, L: int, daz: float, python: bool = False):

@@ -22,6 +22,7 @@ from ...errors import SensorError
 from ...numeric import median
 from ...sensor import LaserTable, estimate_table, get_sensor
 from ...sensor.lasers import MAX_LASERS, nearest_laser_angles, neighbour_gaps
+from . import path
 
 #: Fewest points a table is fitted to when the cloud comes without one.
 MIN_FIT_POINTS = 64
@@ -53,14 +54,18 @@ def table_for(cloud, sensor=None) -> LaserTable | None:
     return estimate_table(np.asarray(xyz)[:, :3], attrs.get("ring"))
 
 
-def _refit(ring, L, rxy, z, w):
+def _refit(ring, L, rxy, z, w, python: bool = False):
     """Per-ring least squares z = rxy·t + o (weights w 0/1); rings with too few points keep NaN."""
-    wr = w * rxy  # (w·rxy)·rxy and (w·rxy)·z are w·rxy·rxy and w·rxy·z, bit for bit
-    n = np.bincount(ring, weights=w, minlength=L)
-    sx = np.bincount(ring, weights=wr, minlength=L)
-    sxx = np.bincount(ring, weights=wr * rxy, minlength=L)
-    sz = np.bincount(ring, weights=w * z, minlength=L)
-    sxz = np.bincount(ring, weights=wr * z, minlength=L)
+    sums = None if python or len(ring) != len(w) else path.ring_sums(ring, L, rxy, z, w)  # compiled: the same sums
+    if sums is not None:
+        n, sx, sxx, sz, sxz = sums
+    else:
+        wr = w * rxy  # (w·rxy)·rxy and (w·rxy)·z are w·rxy·rxy and w·rxy·z, bit for bit
+        n = np.bincount(ring, weights=w, minlength=L)
+        sx = np.bincount(ring, weights=wr, minlength=L)
+        sxx = np.bincount(ring, weights=wr * rxy, minlength=L)
+        sz = np.bincount(ring, weights=w * z, minlength=L)
+        sxz = np.bincount(ring, weights=wr * z, minlength=L)
     det = n * sxx - sx * sx
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (n * sxz - sx * sz) / det
