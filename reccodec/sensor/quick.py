@@ -93,7 +93,7 @@ def _draw(n: int, m: int) -> np.ndarray:
     idx = _DRAWS.get((n, m))
     if idx is None:
         if len(_DRAWS) >= 8:
-            _DRAWS.pop(next(iter(_DRAWS)))
+            _DRAWS.clear()  # (atomic, where threads share the cache)
         idx = _DRAWS[(n, m)] = np.random.default_rng(n).integers(0, n, m)
         idx.flags.writeable = False
     return idx
