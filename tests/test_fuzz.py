@@ -14,9 +14,11 @@ from reccodec.errors import RecError
 
 
 @pytest.fixture(scope="module", params=["range", "recnet", "points", "points-1", "points-9", "points-octree",
-                                        "points-lossless", "points-small"])
+                                        "points-lossless", "points-small",
+                                        "points-palette"])
 def rec_bytes(request, kitti_points):
-    """A frame of each codec, and of the points levels, rest modes, lossless and small streams."""
+    """A frame of each codec, and of the points levels, rest modes, lossless and small streams and
+    the intensity palette."""
     pts = kitti_points[::4, :3].copy()
     codec, _, kind = request.param.partition("-")
     kw = {}
@@ -30,6 +32,8 @@ def rec_bytes(request, kitti_points):
     elif kind == "small":  # a few points, one of them repeated
         pts = np.concatenate([pts[:40], np.repeat(pts[40:41], 8, axis=0)])
     inten = np.linspace(0, 1, len(pts), dtype=np.float32)
+    if kind == "palette":  # 100 values on no grid
+        inten = np.sqrt(np.arange(len(pts)) % 100 / 100.0).astype(np.float32)
     return api.compress(pts, codec=codec, sensor="kitti-hdl64", intensity=inten if codec == "points" else None, **kw)
 
 

@@ -74,6 +74,19 @@ def _points_frame() -> bytes:
                         max_error=0.01, source=src, latent=False)
 
 
+def _points_far_frame() -> bytes:
+    """The same cloud and points near 1e5 m: far points whose float32 values the fallback grid
+    gives back exactly are grid points; those it misses by float32 rounding (1e5 m) stay raw."""
+    pts = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
+    extra = np.array([[5.0 + 0.1 * i, -2.0, 20.0 + 0.05 * i, 0.5] for i in range(8)]
+                     + [[1e6, 2e6, 3.0, 0.25], [-1e6, 5.0, 7.0, 0.75]], np.float32)
+    near = np.random.default_rng(1).uniform(70_000, 130_000, (6, 4)).astype(np.float32)
+    near[:, 3] = 0.5
+    pts = np.concatenate([pts, extra, near])
+    return api.compress(pts[:, :3].copy(), intensity=pts[:, 3].copy(), codec="points", sensor="kitti-hdl64",
+                        max_error=0.01, latent=False)
+
+
 def _points_level_frame(level: int):
     """Level 1 against a fixed table (a stream's later frame), level 9 refitting it."""
     def make() -> bytes:
@@ -108,6 +121,14 @@ def _points_lossless_frame() -> bytes:
     return api.compress(pts[:, :3].copy(), intensity=pts[:, 3].copy(), codec="points", max_error=0, latent=False)
 
 
+def _points_palette_frame() -> bytes:
+    """Intensity through a square-root table (101 values on no grid): the intensity palette."""
+    pts = np.fromfile(KITTI_SCANS[0], np.float32).reshape(-1, 4)[::40]
+    inten = np.sqrt(np.round(pts[:, 3] * 100) / 100.0).astype(np.float32)
+    return api.compress(pts[:, :3].copy(), intensity=inten, codec="points", sensor="kitti-hdl64", max_error=0.01,
+                        latent=False)
+
+
 def _points_small_frame() -> bytes:
     """Eight points, one of them three times: the small stream, with cell counts."""
     xyz = np.array([[1.5, -2.25, 0.75], [12.0, 3.5, -1.25], [-40.125, 0.0, 2.0], [0.004, 0.004, 0.004],
@@ -127,15 +148,17 @@ VECTORS = {
     "range_v1.rec": _range_frame,
     "range_lasers_v1.rec": _range_lasers_frame,
     # points_v1.rec, points_writer_v1.rec (payload version 1), points_writer_v2.rec (version 2),
-    # points_octree_v3.rec and points_exact_v3.rec (octree attribute coder 1) stay reader vectors;
-    # these pin the writer's version 3: three levels and both rest modes, octree attribute coder 2.
-    "points_writer_v3.rec": _points_frame,
+    # points_octree_v3.rec and points_exact_v3.rec (octree attribute coder 1) and points_writer_v3.rec
+    # (far points raw that the grid now holds) stay reader vectors; these pin the writer's version 3:
+    # three levels and both rest modes, octree attribute coder 2.
+    "points_writer_far_v3.rec": _points_far_frame,
     "points_level1_v3.rec": _points_level_frame(1),
     "points_level9_v3.rec": _points_level_frame(9),
     "points_octree_attr2_v3.rec": _points_octree_frame,
     "points_exact_attr2_v3.rec": _points_exact_frame,
     "points_lossless_v1.rec": _points_lossless_frame,
     "points_small_v1.rec": _points_small_frame,
+    "points_palette_v3.rec": _points_palette_frame,
     "place_v1.rec": _place_frame,
 }
 
@@ -174,9 +197,11 @@ def test_reader_decodes_golden(regen_golden):
     pheader = cloud.header
     got["points_v1.rec"] = {"points": len(cloud), "sha256": _digest(cloud.xyz),
                             "intensity_sha256": hashlib.sha256(cloud.intensity.astype("<f4").tobytes()).hexdigest()}
-    for name in ("points_writer_v1.rec", "points_writer_v2.rec", "points_writer_v3.rec", "points_level1_v3.rec",
+    for name in ("points_writer_v1.rec", "points_writer_v2.rec", "points_writer_v3.rec", "points_writer_far_v3.rec",
+                 "points_level1_v3.rec",
                  "points_level9_v3.rec", "points_octree_v3.rec", "points_exact_v3.rec", "points_octree_attr2_v3.rec",
-                 "points_exact_attr2_v3.rec", "points_lossless_v1.rec", "points_small_v1.rec"):
+                 "points_exact_attr2_v3.rec", "points_lossless_v1.rec", "points_small_v1.rec",
+                 "points_palette_v3.rec"):
         wcloud = api.decompress((GOLDEN / name).read_bytes())
         got[name] = {"points": len(wcloud), "sha256": _digest(wcloud.xyz),
                      "intensity_sha256": hashlib.sha256(wcloud.intensity.astype("<f4").tobytes()).hexdigest()}
@@ -192,7 +217,12 @@ def test_reader_decodes_golden(regen_golden):
     p = pheader["codec_params"]
     assert pheader["codec"] == "points" and p["ring_coded"] + p["fallback"] + p["raw"] == len(cloud)
     assert p["ring_coded"] > 0 and p["fallback"] > 0 and p["raw"] > 0  # all three sections
-    for name, level, rest in (("points_writer_v3.rec", 5, "grid"), ("points_level1_v3.rec", 1, None),
+    far = api.decompress((GOLDEN / "points_writer_far_v3.rec").read_bytes())
+    fp = far.header["codec_params"]
+    assert fp["ring_coded"] > 0 and fp["fallback"] > 0 and fp["raw"] > 0
+    assert (np.abs(far.xyz[fp["ring_coded"] + fp["fallback"]:]) < 2e5).all()  # the 1e6 m points on the grid
+    for name, level, rest in (("points_writer_v3.rec", 5, "grid"), ("points_writer_far_v3.rec", 5, "grid"),
+                              ("points_level1_v3.rec", 1, None),
                               ("points_level9_v3.rec", 9, None), ("points_octree_v3.rec", 5, "octree"),
                               ("points_exact_v3.rec", 5, "octree, exact"), ("points_octree_attr2_v3.rec", 5, "octree"),
                               ("points_exact_attr2_v3.rec", 5, "octree, exact")):
@@ -202,6 +232,8 @@ def test_reader_decodes_golden(regen_golden):
         new = old.replace("_v3", "_attr2_v3")
         assert got[new] == got[old], new
         assert (GOLDEN / new).stat().st_size < (GOLDEN / old).stat().st_size, new
+    pal = api.decompress((GOLDEN / "points_palette_v3.rec").read_bytes())
+    assert len(np.unique(pal.intensity)) <= 101 and not np.allclose(pal.intensity * 100, np.round(pal.intensity * 100))
     sm = api.decompress((GOLDEN / "points_small_v1.rec").read_bytes())
     assert sm.header["codec_params"]["small"] is True and "stats" not in sm.header and len(sm) == 8
     lossless = api.decompress((GOLDEN / "points_lossless_v1.rec").read_bytes())

@@ -2,7 +2,8 @@
 
 Modes (payload byte): 0 none, 1 grid (value = offset + k·scale, exact in float32), 2 lossy
 (k in 0..2^bits-1 spread over [offset, offset + scale·(2^bits-1)]), 3 float32 bit patterns
-(lossless for anything else, mapped so that the integer order follows the value order).
+(lossless for anything else, mapped so that the integer order follows the value order), 4 palette
+(k indexes the sorted distinct values, lossless, for few distinct values off every grid).
 """
 
 from __future__ import annotations
@@ -11,7 +12,10 @@ import numpy as np
 
 from ...errors import CodecError
 
-NONE, GRID, LOSSY, FLOAT = 0, 1, 2, 3
+NONE, GRID, LOSSY, FLOAT, PALETTE = 0, 1, 2, 3, 4
+PALETTE_MAX = 1 << 16  # distinct values at most, and at most one in PALETTE_SHARE of the points
+PALETTE_SHARE = 8
+PALETTE_SPAN = 4096  # grid steps from the lowest to the highest value above which a palette is tried
 _SCALES = (1.0, 0.01, 0.001, 1 / 255, 1 / 256, 1 / 65535, 1 / 65536, 0.1, 0.5, 0.25, 0.05, 0.0001)
 
 
@@ -26,16 +30,27 @@ def _unsortable(k: np.ndarray) -> np.ndarray:
     return (b & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
 
 
-def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndarray]:
-    """(mode, scale, offset, integers k >= 0) for the intensity of every point."""
+def _bit_patterns(v32: np.ndarray) -> tuple:
+    """FLOAT (k = ordinal − its minimum), or PALETTE when there are few distinct values (k = the
+    rank of the value; the palette, sorted ordinals, as the 5th item)."""
+    k = _sortable(v32)
+    u = np.unique(k) if len(k) // PALETTE_SHARE >= 1 else None
+    if u is not None and len(u) <= min(PALETTE_MAX, len(k) // PALETTE_SHARE):
+        return PALETTE, 1.0, 0.0, np.searchsorted(u, k).astype(np.int64), u
+    m = int(k.min())
+    return FLOAT, 1.0, float(m), k - m
+
+
+def to_ints(values, bits: int | None = None) -> tuple:
+    """(mode, scale, offset, integers k >= 0) for the intensity of every point; PALETTE adds the
+    palette (sorted float32 ordinals) as a 5th item."""
     v32 = np.ascontiguousarray(np.asarray(values), dtype=np.float32)
     if len(v32) == 0:
         return GRID, 1.0, 0.0, np.zeros(0, np.int64)
     fin = np.isfinite(v32)
     if not fin.all():
         if bits is None:  # NaN or inf values: their bit patterns, losslessly
-            k = _sortable(v32)
-            return FLOAT, 1.0, float(k.min()), k - int(k.min())
+            return _bit_patterns(v32)
         v32 = np.where(fin, v32, v32[fin].min() if fin.any() else 0.0).astype(np.float32)
     lo, hi = float(v32.min()), float(v32.max())
     if bits is not None:
@@ -51,10 +66,16 @@ def to_ints(values, bits: int | None = None) -> tuple[int, float, float, np.ndar
         return LOSSY, scale, lo, k
     g = _grid(v32, lo, hi, 2**31)
     if g is not None:
+        k = g[3]
+        span = int(k.max())
+        if PALETTE_SPAN < span < 1 << 24:  # a wide grid: its values may be few (16-bit counts of 100 levels)
+            present = np.flatnonzero(np.bincount(k, minlength=span + 1))
+            if len(present) <= min(PALETTE_MAX, len(k) // PALETTE_SHARE, span // 4):
+                rank = np.zeros(span + 1, np.int64)
+                rank[present] = np.arange(len(present))
+                return PALETTE, 1.0, 0.0, rank[k], _sortable(from_ints(GRID, g[1], g[2], present))
         return g
-    k = _sortable(v32)
-    m = int(k.min())
-    return FLOAT, 1.0, float(m), k - m
+    return _bit_patterns(v32)
 
 
 _CHUNK = 1 << 13  # values a pass takes at a time: the temporaries stay small
@@ -100,7 +121,36 @@ def _grid(v32: np.ndarray, lo: float, hi: float, max_steps: float):
     return None
 
 
-def from_ints(mode: int, scale: float, offset: float, k: np.ndarray) -> np.ndarray:
+def pack_palette(u: np.ndarray) -> bytes:
+    """The palette after the intensity head: its size, the first ordinal (zigzag), then each
+    step to the next less one (varints)."""
+    from ..varint import write_varint, write_varints
+
+    first = int(u[0])
+    return write_varint(len(u)) + write_varint((first << 1) ^ (first >> 63)) + write_varints(np.diff(u) - 1)
+
+
+def unpack_palette(buf: bytes, pos: int, n: int, error) -> tuple[np.ndarray, int]:
+    """(float32 palette values, position after) of :func:`pack_palette`; ``error`` for a size of
+    0 or above min(PALETTE_MAX, n), or ordinals outside float32's."""
+    from ..varint import read_varint, read_varints
+
+    m, pos = read_varint(buf, pos, error=error)
+    if not 1 <= m <= min(PALETTE_MAX, n):
+        raise error(f"bad intensity palette size {m}")
+    z, pos = read_varint(buf, pos, error=error)
+    steps, pos = read_varints(buf, pos, m - 1, max_bits=33, error=error, too_large="bad intensity palette")
+    u = ((z >> 1) ^ -(z & 1)) + np.concatenate([[0], np.cumsum(steps + 1)])
+    if u[0] < -(1 << 31) or u[-1] >= 1 << 31:
+        raise error("bad intensity palette")
+    return _unsortable(u), pos
+
+
+def from_ints(mode: int, scale: float, offset: float, k: np.ndarray, palette: np.ndarray | None = None) -> np.ndarray:
+    if mode == PALETTE:
+        if len(k) and (int(k.min()) < 0 or int(k.max()) >= len(palette)):
+            raise CodecError("intensity index outside its palette")
+        return palette[k]
     if mode == FLOAT:
         return _unsortable(k + int(offset))
     return (offset + k.astype(np.float64) * scale).astype(np.float32)

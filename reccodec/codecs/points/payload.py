@@ -213,7 +213,7 @@ def encode(
         origin = pr.min(axis=0) if len(rest) else np.zeros(3)
         gq, gok = fallback.grid(pr, s_f, origin)
         if len(rest):
-            lim = max_error - slack(pr, max_error) if out32 else np.full(len(rest), max_error * (1 - 1e-9))
+            lim = max_error * (1 - 1e-9)  # exact: the decoder computes these very float32 values (f64, then rounded)
             q = fallback.cells_xyz(gq, s_f, origin)
             # the distance to the input as decoded (float32 input: pr holds it exactly), in place
             ref = pr if not out32 or xin.dtype == np.float32 else pr.astype(np.float32).astype(np.float64)
@@ -262,7 +262,7 @@ def encode(
         v = _gather(np.asarray(intensity).reshape(-1), (rp, gp, rawp), n, np.float32) if n else np.zeros(0)
     del rp  # its own block: freed here
     if has_i:
-        imode, iscale, ioff, K = inten.to_ints(v, intensity_bits)
+        imode, iscale, ioff, K, *pal = inten.to_ints(v, intensity_bits)
         del v
     if use_octree:
         octs, oo = octree.encode(gq, K[nr:nr + len(gp)] if has_i else None)
@@ -309,6 +309,8 @@ def encode(
         head += struct.pack("<2f", *rot[1])
     if has_i:
         head += struct.pack("<Bdd", imode, iscale, ioff)
+        if imode == inten.PALETTE:
+            head += inten.pack_palette(pal[0])
     head += struct.pack("<I", _value_crc([[c], [R], [X], [Y]], gq, None if K is None else [K]))
     body = b"".join([bytes(head), zside, words, octs, *streams, raw])
     blob = body + struct.pack("<I", zlib.crc32(body))
@@ -556,13 +558,16 @@ def _decode(buf: bytes, threads: int = 1):
         if not (np.isfinite(roll) and np.isfinite(pitch)) or max(abs(roll), abs(pitch)) > ROTATE_MAX:
             raise CodingError("bad mount rotation")
         Rm = rotation_matrix(float(roll), float(pitch))
+    palette = None
     if has_i:
         if pos + 17 > len(buf):
             raise CodingError("truncated header")
         imode, iscale, ioff = struct.unpack_from("<Bdd", buf, pos)
         pos += 17
-        if imode not in (1, 2, 3) or not (np.isfinite(iscale) and np.isfinite(ioff)):
+        if imode not in ((1, 2, 3, 4) if ver >= 3 else (1, 2, 3)) or not (np.isfinite(iscale) and np.isfinite(ioff)):
             raise CodingError("bad intensity mode")
+        if imode == inten.PALETTE:
+            palette, pos = inten.unpack_palette(buf, pos, n, CodingError)
     if pos + 4 > len(buf):
         raise CodingError("truncated header")
     (vcrc,) = struct.unpack_from("<I", buf, pos)
@@ -655,7 +660,7 @@ def _decode(buf: bytes, threads: int = 1):
         for k in ks:
             for a in range(0, len(k) if k is not None else 0, _CHUNK):  # in chunks: small temporaries
                 kc = k[a:a + _CHUNK]
-                I[o:o + len(kc)] = inten.from_ints(imode, iscale, ioff, kc)
+                I[o:o + len(kc)] = inten.from_ints(imode, iscale, ioff, kc, palette)
                 o += len(kc)
     nr = sum(len(q[0]) for q in parts)
     del parts, ks, krest, kg  # the decoded integers, checked and used
