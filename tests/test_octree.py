@@ -344,3 +344,15 @@ def test_encoder_traced_memory_is_the_order_and_the_stream():
     finally:
         tracemalloc.stop()
     assert peak < order.nbytes + 3 * len(buf) + (1 << 20), (peak, order.nbytes, len(buf))
+
+
+@pytest.mark.parametrize("name", ["random", "duplicates", "planar", "max depth", "line"])
+def test_int32_cells_are_coded_as_int64_cells(name):
+    cells = CLOUDS[name]
+    K = _attrs(cells)
+    want = octree.encode(cells, K)
+    for py in (False, True):
+        got = octree.encode(cells.astype(np.int32), K, python=py)
+        assert got[0] == want[0]
+        np.testing.assert_array_equal(got[1], want[1])
+    assert octree.estimate_bits(cells.astype(np.int32)) == octree.estimate_bits(cells)

@@ -483,13 +483,16 @@ static inline uint64_t spread3(uint64_t v) {
 /* keys (sorted) and order (may be NULL): the Morton keys of n cells (coordinates below 2^D) in
  * stable sorted order, by an LSD radix sort of 11-bit digits. Returns 0, or -2 out of memory. */
 #define RDX 11
-static int sort_keys(int64_t n, int D, const int64_t *xyz, uint64_t *keys, int64_t *order) {
+/* coordinate i of cells stored as int32 (w 4) or int64 (w 8) */
+static inline uint64_t cell(const void *xyz, int w, int64_t i) {
+    return w == 4 ? (uint64_t)((const int32_t *)xyz)[i] : (uint64_t)((const int64_t *)xyz)[i];
+}
+static int sort_keys(int64_t n, int D, const void *xyz, int w, uint64_t *keys, int64_t *order) {
     uint64_t *k2 = malloc((size_t)(n ? n : 1) * 8);
     int64_t *o2 = order ? malloc((size_t)(n ? n : 1) * 8) : NULL, *cnt = malloc(((1 << RDX) + 1) * 8);
     if (!k2 || !cnt || (order && !o2)) { free(k2); free(o2); free(cnt); return -2; }
     for (int64_t i = 0; i < n; i++) {
-        const uint64_t *p = (const uint64_t *)xyz + 3 * i;
-        keys[i] = (spread3(p[0]) << 2) | (spread3(p[1]) << 1) | spread3(p[2]);
+        keys[i] = (spread3(cell(xyz, w, 3 * i)) << 2) | (spread3(cell(xyz, w, 3 * i + 1)) << 1) | spread3(cell(xyz, w, 3 * i + 2));
         if (order) order[i] = i;
     }
     uint64_t *ka = keys, *kb = k2;
@@ -511,18 +514,19 @@ static int sort_keys(int64_t n, int D, const int64_t *xyz, uint64_t *keys, int64
     free(k2); free(o2); free(cnt);
     return 0;
 }
-int64_t oct_morton_sort(int64_t n, int D, const int64_t *xyz, uint64_t *keys, int64_t *order) {
-    return n ? sort_keys(n, D, xyz, keys, order) : 0;
+int64_t oct_morton_sort(int64_t n, int D, const void *xyz, int64_t w, uint64_t *keys, int64_t *order) {
+    return n ? sort_keys(n, D, xyz, (int)w, keys, order) : 0;
 }
 
 /* The pieces of estimate_bits: the distinct cells' count and those with duplicates (stats[0],
  * stats[1]), and per level the pairs of consecutive distinct keys that first separate there
  * (hist, D values) for pairs whose highest differing bit is below 40; the others' key xors go to
  * big (stats[2] of them; octree.py bins them as before). 0, -2 out of memory, -3 more than bcap. */
-int64_t oct_estimate(int64_t n, int D, const int64_t *xyz, int64_t *hist, int64_t *stats, uint64_t *big, int64_t bcap) {
+int64_t oct_estimate(int64_t n, int D, const void *xyz, int64_t w, int64_t *hist, int64_t *stats, uint64_t *big,
+                     int64_t bcap) {
     uint64_t *k = malloc((size_t)(n ? n : 1) * 8);
     if (!k) return -2;
-    if (n && sort_keys(n, D, xyz, k, NULL)) { free(k); return -2; }
+    if (n && sort_keys(n, D, xyz, (int)w, k, NULL)) { free(k); return -2; }
     int64_t nd = n ? 1 : 0, dup = 0, nb = 0, rc = 0;
     for (int l = 0; l < D; l++) hist[l] = 0;
     int run = 1;
@@ -547,14 +551,15 @@ int64_t oct_estimate(int64_t n, int D, const int64_t *xyz, int64_t *hist, int64_
  * state, -5 more than max_distinct distinct cells. */
 void oct_free(void *p) { free(p); }
 static __attribute__((always_inline)) inline int64_t attrs(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K);
-static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order);
-int64_t oct_encode(int D, int64_t n, const int64_t *xyz, const int64_t *K, int64_t coder, int64_t *order,
+static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int64_t n, const void *xyz, int w, int64_t *K,
+                                                            const int64_t *order);
+int64_t oct_encode(int D, int64_t n, const void *xyz, int64_t w, const int64_t *K, int64_t coder, int64_t *order,
                    int64_t max_distinct, int64_t *res) {
     uint64_t *U = malloc((size_t)(n ? n : 1) * 8);
     int64_t rc = 0, nd = 0;
     uint8_t *gb = NULL, *kb = NULL;
     res[0] = res[1] = res[2] = res[3] = 0;
-    if (!U || sort_keys(n, D, xyz, U, order)) { rc = -2; goto fail; }
+    if (!U || sort_keys(n, D, xyz, (int)w, U, order)) { rc = -2; goto fail; }
     for (int64_t i = 0; i < n; i++) nd += !i || U[i] != U[i - 1];
     if (nd > max_distinct) { rc = -5; goto fail; }
     for (int t = 0; t < 2; t++) {
@@ -579,13 +584,14 @@ int64_t oct_encode(int D, int64_t n, const int64_t *xyz, const int64_t *K, int64
             Enc e;
             enc_init(&e, kb, cap);
             int64_t r;
-            if (coder == 2) r = attrs2(&e, NULL, n, xyz, (int64_t *)K, order);
+            if (coder == 2) r = attrs2(&e, NULL, n, xyz, (int)w, (int64_t *)K, order);
             else {
                 int64_t *xs = malloc((size_t)(n ? n : 1) * 32), *ks = xs + 3 * n;
                 if (!xs) { rc = -2; goto fail; }
                 for (int64_t i = 0; i < n; i++) {
                     int64_t s = order[i];
-                    xs[3 * i] = xyz[3 * s]; xs[3 * i + 1] = xyz[3 * s + 1]; xs[3 * i + 2] = xyz[3 * s + 2]; ks[i] = K[s];
+                    for (int a = 0; a < 3; a++) xs[3 * i + a] = (int64_t)cell(xyz, (int)w, 3 * s + a);
+                    ks[i] = K[s];
                 }
                 r = attrs(&e, NULL, n, xs, ks);
                 free(xs);
@@ -678,8 +684,9 @@ static inline int k2bit(Enc *e, Dec *d, const Mix *t, Model2 *const *m, int32_t 
     return mbit(e, d, t, bs, w, bit, NIN2);
 }
 
-/* order (encoder, may be NULL): row order[i] of xyz and K is point i */
-static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int64_t n, const int64_t *xyz, int64_t *K, const int64_t *order) {
+/* order (encoder, may be NULL): row order[i] of xyz (int32 or int64 as w) and K is point i */
+static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int64_t n, const void *xyz, int w, int64_t *K,
+                                                            const int64_t *order) {
     Model2 *M = malloc(N_KM2 * sizeof(Model2));
     Mix *mx = malloc(sizeof(Mix));
     int32_t *X = malloc((size_t)(n ? n : 1) * 12); /* the cells (below 2^21) as three int32 rows */
@@ -691,7 +698,7 @@ static __attribute__((always_inline)) inline int64_t attrs2(Enc *e, Dec *d, int6
     int32_t *Y = X + n, *Z = X + 2 * n;
     for (int64_t i = 0; i < n; i++) {
         int64_t s = order ? order[i] : i;
-        X[i] = (int32_t)xyz[3 * s]; Y[i] = (int32_t)xyz[3 * s + 1]; Z[i] = (int32_t)xyz[3 * s + 2];
+        X[i] = (int32_t)cell(xyz, w, 3 * s); Y[i] = (int32_t)cell(xyz, w, 3 * s + 1); Z[i] = (int32_t)cell(xyz, w, 3 * s + 2);
         if (KO) KO[i] = K[s];
     }
     if (KO) K = KO;
@@ -768,7 +775,7 @@ done:
 int64_t oct_k_decode(int64_t coder, int64_t n, const int64_t *xyz, int64_t *K, const uint8_t *in, int64_t len) {
     Dec d;
     dec_init(&d, in, len);
-    int64_t rc = coder == 2 ? attrs2(NULL, &d, n, xyz, K, NULL) : attrs(NULL, &d, n, xyz, K);
+    int64_t rc = coder == 2 ? attrs2(NULL, &d, n, xyz, 8, K, NULL) : attrs(NULL, &d, n, xyz, K);
     if (rc >= 0 && d.pos != len) return -1;
     return rc;
 }

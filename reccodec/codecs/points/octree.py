@@ -69,9 +69,9 @@ def _load():
     P, I, C = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
     lib.oct_geom_decode.argtypes = [C, I, P, I, I, P, P]
     lib.oct_k_decode.argtypes = [I, I, P, P, P, I]
-    lib.oct_morton_sort.argtypes = [I, C, P, P, P]
-    lib.oct_estimate.argtypes = [I, C, P, P, P, P, I]
-    lib.oct_encode.argtypes = [C, I, P, P, I, P, I, P]
+    lib.oct_morton_sort.argtypes = [I, C, P, I, P, P]
+    lib.oct_estimate.argtypes = [I, C, P, I, P, P, P, I]
+    lib.oct_encode.argtypes = [C, I, P, I, P, I, P, I, P]
     lib.oct_free.argtypes = [P]
     lib.oct_free.restype = None
     for f in (lib.oct_geom_decode, lib.oct_k_decode, lib.oct_morton_sort,
@@ -127,7 +127,7 @@ def _check_cells(cells, depth):
         raise ValueError("cells must be N x 3")
     if len(c) and not np.issubdtype(c.dtype, np.integer):
         raise ValueError("cells must be integers")
-    c = np.ascontiguousarray(c, dtype=np.int64)
+    c = np.ascontiguousarray(c, dtype=np.int32 if c.dtype == np.int32 else np.int64)  # int32 cells: no copy
     if len(c) > MAX_POINTS:
         raise ValueError("too many points")
     mx = int(c.max()) if len(c) else 0
@@ -148,7 +148,7 @@ def _sorted_distinct(c, D=MAX_DEPTH, python=False):
     else:
         sk = np.empty(len(c), np.uint64)
         order = np.empty(len(c), np.int64)
-        if _LIB.oct_morton_sort(len(c), D, _ptr(c), _ptr(sk), _ptr(order)) != 0:
+        if _LIB.oct_morton_sort(len(c), D, _ptr(c), c.itemsize, _ptr(sk), _ptr(order)) != 0:
             raise MemoryError("octree sort")
     first = np.flatnonzero(np.r_[True, sk[1:] != sk[:-1]])
     counts = np.diff(np.r_[first, len(sk)]).astype(np.int64)
@@ -282,7 +282,7 @@ def _estimate_c(c, D):
     if _LIB is None:
         return None
     hist, stats, big = np.zeros(max(D, 1), np.int64), np.zeros(3, np.int64), np.empty(1 << 16, np.uint64)
-    r = _LIB.oct_estimate(len(c), D, _ptr(c), _ptr(hist), _ptr(stats), _ptr(big), len(big))
+    r = _LIB.oct_estimate(len(c), D, _ptr(c), c.itemsize, _ptr(hist), _ptr(stats), _ptr(big), len(big))
     if r == -2:
         raise MemoryError("octree estimate")
     if r < 0:
@@ -304,7 +304,8 @@ def _encode_c(D, c, K, coder):
     n = len(c)
     order = np.empty(n, np.int64)
     res = np.zeros(4, np.int64)
-    r = _LIB.oct_encode(D, n, _ptr(c), None if K is None else _ptr(K), coder, _ptr(order), MAX_DISTINCT, _ptr(res))
+    r = _LIB.oct_encode(D, n, _ptr(c), c.itemsize, None if K is None else _ptr(K), coder, _ptr(order), MAX_DISTINCT,
+                        _ptr(res))
     if r == -5:
         raise ValueError("too many distinct cells")
     if r == -2:
