@@ -514,3 +514,23 @@ def test_first_look_tilt_steps_match_the_plain_ones(tilt):
                 assert quick._grid_tilt(frames, start, name) == g
                 v = frames.view(want)
                 assert quick._scores(v, [name]) == quick.preset_scores(lasers.rotate(pts, lasers.tilt_matrix(want)), [name])
+
+
+def test_tilt_gate_gives_the_full_fits_table():
+    """A tilt past the gate comes back before the points are assigned, with the table the full
+    refinement fits; below it the refinement is the same."""
+    from reccodec.sensor import fit, refine
+
+    straight = _kitti().astype(np.float64)
+    for tilt in ((4.0, -3.0), (0.0, 0.0)):
+        p = straight @ lasers.tilt_matrix(tilt).T
+        labels, how, phi = fit._labels_from_order(p, np.arange(len(p)))
+        full = refine.refine_rings(p, labels, how, phi=phi)
+        gated = refine.refine_rings(p, labels, how, phi=phi, tilt_gate=0.5)
+        if tilt[0]:
+            assert isinstance(gated, refine.Tilted) and np.hypot(*gated.table.tilt) > 0.5
+            t, g = full.table, gated.table
+            assert (t.elevations, t.offsets, t.tilt) == (g.elevations, g.offsets, g.tilt)
+        else:
+            assert isinstance(gated, refine.LaserFit) and gated.table == full.table
+            assert np.array_equal(gated.row, full.row)

@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import SensorError
 from .cluster import cluster
 from .lasers import MAX_LASERS, LaserTable, rotate, tilt_matrix
-from .refine import MIN_POINTS, LaserFit, fit_cones, refine_rings
+from .refine import MIN_POINTS, LaserFit, Tilted, fit_cones, refine_rings
 
 __all__ = ["LaserFit", "fit_lasers"]
 
@@ -64,8 +64,9 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int =
     if fit is None:
         labels, how, phi = _labels_from_order(p, idx, 5.0 * stride ** 0.5 if stride > 1 else 5.0)
         if labels is not None:
-            fit = refine_rings(p, labels, how, iterations=rounds, phi=phi)
-            tilted = fit is not None and fit.table.tilt is not None and math.hypot(*fit.table.tilt) > 0.5
+            # a tilt over 0.5 deg: the table's tilt only, no points assigned (they are cut again)
+            fit = refine_rings(p, labels, how, iterations=rounds, phi=phi, tilt_gate=0.5)
+            tilted = isinstance(fit, Tilted)
             if tilted and stride > 1:
                 fit, gave_up = None, True
             elif tilted:

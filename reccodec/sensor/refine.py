@@ -18,7 +18,7 @@ import numpy as np
 from ..numeric import median
 from .lasers import LaserTable, LaserTableError, rotate, tilt_matrix
 
-__all__ = ["LaserFit", "refine_rings", "fit_cones", "sinusoid", "ring_tolerance", "MIN_POINTS", "SUBSAMPLE", "TOL", "TOL_MIN",
+__all__ = ["LaserFit", "Tilted", "refine_rings", "fit_cones", "sinusoid", "ring_tolerance", "MIN_POINTS", "SUBSAMPLE", "TOL", "TOL_MIN",
            "TOL_MAX"]
 
 #: Fewest valid points a fit is tried on.
@@ -70,6 +70,14 @@ class LaserFit:
 
 
 
+@dataclass
+class Tilted:
+    """:func:`refine_rings`' answer for rings whose fitted tilt passes its ``tilt_gate``: the
+    table (its tilt fitted), no points assigned."""
+
+    table: LaserTable
+
+
 # --------------------------------------------------------------------------------------------
 # fitting rings to labels
 
@@ -97,7 +105,7 @@ def fit_cones(sums, lab, n, w=None, prior=0.05):
 
 
 def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None, iterations=10,
-                 phi=None) -> LaserFit | None:
+                 phi=None, tilt_gate=None) -> "LaserFit | Tilted | None":
     """Fit a cone per label (−1: no ring) of the N×3 cloud ``p``, then the shared tilt, and
     assign points; None when too few rings. ``method`` names the labels' source in the fit's
     summary; ``tilt`` starts the tilt search; ``min_pts`` is the fewest points a ring needs;
@@ -106,6 +114,9 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
     With ``authoritative`` labels (a ring field, the firing order) a point stays on its own
     ring unless it lies beyond 3 σ of it (σ: the ring's spread after clipping); otherwise
     points go to the nearest laser within ``TOL`` of its spacing.
+
+    With ``tilt_gate`` (degrees), a fitted tilt beyond it returns :class:`Tilted` (the table)
+    before any point is assigned: the caller cuts the rings again.
     """
     full_p, full_lab = p, np.asarray(labels, dtype=np.int64)
     k = max(1, len(p) // SUBSAMPLE)
@@ -203,6 +214,8 @@ def refine_rings(p, labels, method, authoritative=True, tilt=None, min_pts=None,
         break
     if tilt is not None and math.hypot(*tilt) < 0.05:
         table = table.with_tilt(None)
+    if tilt_gate is not None and table.tilt is not None and math.hypot(*table.tilt) > tilt_gate:
+        return Tilted(table)
     # every point: its own ring within 3 σ (authoritative labels) or the nearest laser
     if authoritative:
         q = rotate(full_p, tilt_matrix(table.tilt)) if table.tilt is not None else full_p
