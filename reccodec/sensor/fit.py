@@ -41,11 +41,12 @@ def fit_lasers(points: np.ndarray, ring: np.ndarray | None = None, stride: int =
     # a first look reads its points only (the finite test included)
     look = np.arange(0, len(xyz), stride) if stride > 1 else None
     sel = xyz[look, :3] if look is not None else xyz[:, :3]
+    q = np.array(sel, dtype=np.float64, order="C")  # a copy
     with np.errstate(invalid="ignore", over="ignore"):
-        x, y, z = (sel[:, i].astype(np.float64) for i in range(3))
+        x, y, z = q[:, 0], q[:, 1], q[:, 2]
         r2 = x * x + y * y + z * z
     idx = np.flatnonzero(np.isfinite(r2) & (r2 > 1e-6))
-    p = np.stack([x[idx], y[idx], z[idx]], axis=1) if len(idx) < len(sel) else np.stack([x, y, z], axis=1)
+    p = q[idx] if len(idx) < len(sel) else q
     if look is not None:
         idx = look[idx]
     if len(idx) < MIN_POINTS:
