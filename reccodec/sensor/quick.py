@@ -278,8 +278,7 @@ def first_look(points: np.ndarray, tilted: bool = True) -> Look:
         return straight
     # the search's tilt is good to a few tenths of a degree; each preset's lasers whose fan
     # spans the cloud's elevations take it the rest
-    el = frames.rotated(tilt)[2]
-    srt = np.sort(el[:: max(1, len(el) // 512)])
+    srt = np.sort(_Frames._frame(p[:: max(1, len(p) // 512)], tilt)[2])
     lo_el, hi_el = float(srt[int(0.02 * (len(srt) - 1))]), float(srt[int(0.98 * (len(srt) - 1))])
     cands = []
     for cand, (_, _, _, lo, hi, _) in _tables().items():
