@@ -595,14 +595,26 @@ int64_t rpt_typical_step(int64_t L, const int64_t *counts, const int32_t *c) {
 /* Whether every value of v is off + k·s exactly in float32 (off = base·s, k = rint(v / s) − base:
  * intensity.py's _on_grid, the same operations), writing k when given; 1 or 0. */
 int64_t rpt_on_grid(int64_t n, const float *v, double s, double base, int64_t *k) {
-    const double off = base * s;
-    for (int64_t i = 0; i < n; i++) {
-        double q = rint((double)v[i] / s) - base;
-        if (!(fabs(q) < 9.2e18)) return 0;
-        int64_t ki = (int64_t)q;
-        float f = (float)(off + (double)ki * s);
-        if (!(f == v[i])) return 0;
-        if (k) k[i] = ki;
+    const double off = base * s, M = 6755399441055744.0; /* p_rint's 1.5 * 2^52 */
+    double q[BLK];
+    for (int64_t i0 = 0; i0 < n; i0 += BLK) {
+        int nb = n - i0 < BLK ? (int)(n - i0) : BLK, bad = 0;
+        for (int j = 0; j < nb; j++) { /* p_rint's fast path, k kept as a double (exact below 2^53) */
+            double a = (double)v[i0 + j] / s, qq = ((a + M) - M) - base;
+            q[j] = qq;
+            bad |= !(fabs(a) < 1e15) | !(fabs(qq) < 9e15) | !((float)(off + qq * s) == v[i0 + j]);
+        }
+        if (!bad) {
+            if (k) for (int j = 0; j < nb; j++) k[i0 + j] = (int64_t)q[j];
+            continue;
+        }
+        for (int j = 0; j < nb; j++) { /* the reference, value by value */
+            double qq = p_rint((double)v[i0 + j] / s) - base;
+            if (!(fabs(qq) < 9.2e18)) return 0;
+            int64_t ki = (int64_t)qq;
+            if (!((float)(off + (double)ki * s) == v[i0 + j])) return 0;
+            if (k) k[i0 + j] = ki;
+        }
     }
     return 1;
 }
