@@ -8,7 +8,8 @@ Each is quantized to a grid of step 2·bound/√3, so every voxel centre lies wi
 
 Rows: octree geometry bytes (and with the intensity on a 1/100 grid as attributes), the
 :func:`octree.estimate_bits` guess, Draco (level 7) at the smallest quantization bits whose
-measured max nearest-neighbour error is within the bound, and zstd-19 of the int32 cells. Times are
+measured max nearest-neighbour error is within the bound, zstd-19 of the int32 cells, and the
+traced peak (tracemalloc) of the octree encoder with the attributes, above its inputs. Times are
 process CPU milliseconds (single-threaded, robust to other load on the machine), the minimum of
 ``--repeat`` runs; the octree times include the Morton sort and the reordering.
 """
@@ -20,6 +21,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+import tracemalloc  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -116,7 +118,7 @@ def main():
     step = 2 * a.bound / np.sqrt(3)
     print(f"octree compiled: {octree.compiled()}; grid step {step * 1000:.3f} mm (bound {a.bound * 1000:.0f} mm)")
     hdr = (f"{'cloud':18s} {'points':>8s} {'octree B':>9s} {'bpp':>5s} {'est B':>9s} {'enc ms':>7s} {'dec ms':>7s} "
-           f"{'+K B':>9s} {'Draco B':>9s} {'q':>3s} {'Draco enc':>9s} {'dec':>6s} {'oct/Dr':>6s} {'zstd B':>9s}")
+           f"{'+K B':>9s} {'Draco B':>9s} {'q':>3s} {'Draco enc':>9s} {'dec':>6s} {'oct/Dr':>6s} {'zstd B':>9s} {'enc MB':>7s}")
     print(hdr)
     for name, p, inten in clouds(a.data, a.scans):
         lo = p.min(0)
@@ -127,7 +129,10 @@ def main():
         (buf, order), te = timed(lambda: octree.encode(cells), a.repeat)
         (dc, _), td = timed(lambda: octree.decode(buf, len(cells), False), a.repeat)
         assert np.array_equal(dc, cells[order])
+        tracemalloc.start()
         bk, _ = octree.encode(cells, K)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
         dk = octree.decode(bk, len(cells), True)[1]
         assert np.array_equal(dk, K[order])
         est = octree.estimate_bits(cells) / 8
@@ -139,7 +144,7 @@ def main():
             dr = draco(p, a.bound, a.repeat)
         ratio = len(buf) / dr[0] if dr[0] else float("nan")
         print(f"{name:18s} {n:8d} {len(buf):9d} {8 * len(buf) / n:5.2f} {est:9.0f} {te:7.1f} {td:7.1f} {len(bk):9d} "
-              f"{dr[0]:9d} {dr[3]:3d} {dr[1]:9.1f} {dr[2]:6.1f} {ratio:6.3f} {z:9d}", flush=True)
+              f"{dr[0]:9d} {dr[3]:3d} {dr[1]:9.1f} {dr[2]:6.1f} {ratio:6.3f} {z:9d} {peak / 2**20:7.1f}", flush=True)
 
 
 if __name__ == "__main__":
