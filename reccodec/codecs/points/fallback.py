@@ -14,16 +14,22 @@ from ..tables import LEVEL_P, quantize_table
 from .coder import NTOK, TNRAW, Decoder, Encoder, Tables, tokenize, zigzag
 
 LIMIT = 1 << 38
+_CHUNK = 1 << 18  # points or cells a pass takes at a time: the temporaries stay small
 
 
 def grid(p: np.ndarray, step: float, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(cells N×3 int64, ok mask) for points p."""
-    q = np.subtract(p, origin, dtype=np.float64)  # round((p − origin) / step), in place
-    q /= step
-    np.round(q, out=q)
-    ok = (q >= 0).all(axis=1) & (q < LIMIT).all(axis=1)
-    q[~ok] = 0
-    return q.astype(np.int64), ok
+    """(cells N×3 int64, ok mask) for points p: round((p − origin) / step), in chunks."""
+    n = len(p)
+    cells, ok = np.empty((n, 3), np.int64), np.empty(n, bool)
+    for s in range(0, n, _CHUNK):
+        q = np.subtract(p[s:s + _CHUNK], origin, dtype=np.float64)
+        q /= step
+        np.round(q, out=q)
+        okc = (q >= 0).all(axis=1) & (q < LIMIT).all(axis=1)
+        q[~okc] = 0
+        cells[s:s + len(q)] = q
+        ok[s:s + len(q)] = okc
+    return cells, ok
 
 
 def cells_xyz(q: np.ndarray, step: float, origin: np.ndarray) -> np.ndarray:
@@ -39,7 +45,9 @@ def sort_order(q: np.ndarray) -> np.ndarray:
     if len(q):
         bits = [int(q[:, j].max()).bit_length() for j in range(3)]
         if sum(bits) <= 63 and int(q.min()) >= 0:
-            key = (q[:, 0] << (bits[1] + bits[2])) | (q[:, 1] << bits[2]) | q[:, 2]
+            key = np.left_shift(q[:, 0], bits[1] + bits[2], dtype=np.int64)
+            key |= np.left_shift(q[:, 1], bits[2], dtype=np.int64)
+            key |= q[:, 2]
             return np.argsort(key, kind="stable")
     return np.lexsort((q[:, 2], q[:, 1], q[:, 0]))
 
@@ -54,16 +62,26 @@ def _streams(q: np.ndarray):
 def fit_tables(q: np.ndarray, bits: list | None = None) -> list[Tables]:
     """The token tables of the sorted cells ``q``, an axis at a time. With ``bits`` (a list),
     appends the ideal size in bits of :func:`encode` under them: each token's −log2 of its table
-    probability plus its low bits (the ANS stream comes within a few words of it)."""
+    probability plus its low bits (the ANS stream comes within a few words of it). The token
+    histograms are counted in chunks of cells (the same counts as one pass)."""
     n = len(q)
-    same_x = same_y = None
+    hs = [np.zeros(K * NTOK, np.int64) for K in (1, 2, 3)]
+    for s in range(0, n, _CHUNK):
+        c = np.asarray(q[s:s + _CHUNK], dtype=np.int64)
+        prev = np.asarray(q[s - 1:s], dtype=np.int64) if s else np.zeros((1, 3), np.int64)
+        d = np.diff(c, axis=0, prepend=prev)
+        same_x = d[:, 0] == 0
+        for a, K in ((0, 1), (1, 2), (2, 3)):
+            tok = tokenize(zigzag(d[:, a]))[0]
+            if a == 1:
+                tok += same_x * NTOK
+            elif a == 2:
+                tok += same_x * (1 + (d[:, 1] == 0)) * NTOK
+            hs[a] += np.bincount(tok, minlength=K * NTOK)
+            del tok
     out, total = [], 0.0
     for a, K in ((0, 1), (1, 2), (2, 3)):
-        d = np.diff(q[:, a], prepend=np.int64(0)) if n else np.zeros(0, np.int64)
-        ctx = np.zeros(n, np.int64) if a == 0 else (same_x.astype(np.int64) if a == 1 else same_x * (1 + same_y))
-        tok = tokenize(zigzag(d))[0]
-        h = np.bincount(ctx * NTOK + tok, minlength=K * NTOK).reshape(K, NTOK)  # as Tables.fit
-        del tok
+        h = hs[a].reshape(K, NTOK)  # as Tables.fit
         t = Tables([quantize_table(hk) for hk in h])
         out.append(t)
         if bits is not None and n:
@@ -73,10 +91,6 @@ def fit_tables(q: np.ndarray, bits: list | None = None) -> list[Tables]:
                 if used.any():
                     total += float(np.sum(h[k, :len(lv)][used] * -np.log2(w[used] / w.sum())))
             total += float(np.sum(h.sum(axis=0) * TNRAW))
-        if a == 0:
-            same_x = d == 0
-        elif a == 1:
-            same_y = d == 0
     if bits is not None:
         bits.append(total)
     return out
