@@ -17,10 +17,11 @@ LIMIT = 1 << 38
 _CHUNK = 1 << 18  # points or cells a pass takes at a time: the temporaries stay small
 
 
-def grid(p: np.ndarray, step: float, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(cells N×3 int64, ok mask) for points p: round((p − origin) / step), in chunks."""
+def grid(p: np.ndarray, step: float, origin: np.ndarray, dtype=np.int64) -> tuple[np.ndarray, np.ndarray]:
+    """(cells N×3, ok mask) for points p: round((p − origin) / step), in chunks; ``dtype`` int32
+    where the caller knows every cell fits it."""
     n = len(p)
-    cells, ok = np.empty((n, 3), np.int64), np.empty(n, bool)
+    cells, ok = np.empty((n, 3), dtype), np.empty(n, bool)
     for s in range(0, n, _CHUNK):
         q = np.subtract(p[s:s + _CHUNK], origin, dtype=np.float64)
         q /= step

@@ -91,17 +91,30 @@ def _unpack_lasers(buf: bytes, pos: int, L: int):
     return np.cumsum(vals[:, 0]), np.cumsum(vals[:, 1]), vals[:, 2], vals[:, 3], pos
 
 
-def _value_crc(rings, gq, K) -> int:
+def _value_crc(rings, gq, K, gorder=None) -> int:
     """CRC-32 of the decoded integers (int32 little-endian, decoding order): c, R, X, Y, grid
     cells, intensity. ``rings``: the c, R, X and Y arrays, each a list of consecutive pieces (the
-    ring segments), and ``K`` the intensity's pieces (or None), so that nothing is concatenated."""
+    ring segments), ``K`` the intensity's pieces (or None), and ``gorder`` the cells' decoding
+    order when it is not theirs (the octree's), so that nothing is concatenated or permuted."""
     crc = 0
-    for a in [v for piece in rings for v in piece] + [gq.reshape(-1)] + (list(K) if K is not None else []):
-        if a.dtype == np.int32 and a.flags.c_contiguous:
-            crc = zlib.crc32(a, crc)
-            continue
-        for i in range(0, len(a), _CHUNK):  # other types in chunks: no full-size copy
-            crc = zlib.crc32(np.ascontiguousarray(a[i:i + _CHUNK], dtype="<i4"), crc)
+    for a in [v for piece in rings for v in piece]:
+        crc = _crc32_i4(a, crc)
+    if gorder is None:
+        crc = _crc32_i4(gq.reshape(-1), crc)
+    else:
+        for i in range(0, len(gorder), _CHUNK):
+            crc = zlib.crc32(np.ascontiguousarray(gq[gorder[i:i + _CHUNK]], dtype="<i4"), crc)
+    for a in list(K) if K is not None else []:
+        crc = _crc32_i4(a, crc)
+    return crc
+
+
+def _crc32_i4(a: np.ndarray, crc: int) -> int:
+    """CRC-32 of ``a`` as int32 little-endian, continuing ``crc``."""
+    if a.dtype == np.int32 and a.flags.c_contiguous:
+        return zlib.crc32(a, crc)
+    for i in range(0, len(a), _CHUNK):  # other types in chunks: no full-size copy
+        crc = zlib.crc32(np.ascontiguousarray(a[i:i + _CHUNK], dtype="<i4"), crc)
     return crc
 
 
@@ -201,34 +214,27 @@ def encode(
 
     # ---- the other points: an exact grid the input sits on, else the cubic grid of step s_f
     vr = xin[rest]
-    pr = np.asarray(vr, dtype=np.float64)
     exact = _exact_grid(vr, s_f) if len(rest) >= EXACT_MIN else None
-    del vr
     if exact is not None:
         qv, offv, kmin, gq = exact
         gok = np.ones(len(rest), bool)
         origin = offv
     else:
         qv = offv = kmin = None
-        origin = pr.min(axis=0) if len(rest) else np.zeros(3)
-        gq, gok = fallback.grid(pr, s_f, origin)
-        if len(rest):
-            lim = max_error * (1 - 1e-9)  # exact: the decoder computes these very float32 values (f64, then rounded)
-            q = fallback.cells_xyz(gq, s_f, origin)
-            # the distance to the input as decoded (float32 input: pr holds it exactly), in place
-            ref = pr if not out32 or xin.dtype == np.float32 else pr.astype(np.float32).astype(np.float64)
-            np.subtract(q.astype(np.float32) if out32 else q, ref, out=q)
-            del ref
-            np.square(q, out=q)
-            gok &= np.sqrt(q.sum(axis=1)) <= lim
-            del q, lim
-    del pr
+        origin = np.asarray(vr.min(axis=0), dtype=np.float64) if len(rest) else np.zeros(3)
+        top = (np.asarray(vr.max(axis=0), dtype=np.float64) - origin) / s_f if len(rest) else np.zeros(3)
+        gq, gok = fallback.grid(vr, s_f, origin, np.int32 if float(top.max()) < 2**31 - 2 else np.int64)
+        _grid_check(vr, gq, gok, s_f, origin, max_error, out32)
+    del vr
     if gok.all():
         gp, rawp = rest, rest[:0]
     else:
         gp, rawp, gq = rest[gok], rest[~gok], gq[gok]
+    del rest, gok
     go = fallback.sort_order(gq)
-    gp, gq = gp[go], gq[go]
+    gp = gp[go]
+    gq = gq[go]
+    del go
     ideal = []
     t_F = fallback.fit_tables(gq, ideal)
     table_bits = 8 * sum(len(t.to_bytes()) for t in t_F)
@@ -257,6 +263,7 @@ def encode(
     has_i = intensity is not None
     K = None
     octs = b""
+    gorder = None
     if has_i:
         # the values in output order first (to_ints maps each value alone: the same integers)
         v = _gather(np.asarray(intensity).reshape(-1), (rp, gp, rawp), n, np.float32) if n else np.zeros(0)
@@ -266,7 +273,7 @@ def encode(
         del v
     if use_octree:
         octs, oo = octree.encode(gq, K[nr:nr + len(gp)] if has_i else None)
-        gp, gq = gp[oo], gq[oo]
+        gorder = oo  # the cells in the octree's order: only the value CRC reads them
         if has_i:
             K[nr:nr + len(gp)] = K[nr:nr + len(gp)][oo]
     krest = K[nr + len(gp):] if use_octree and has_i else (K[nr:] if has_i else None)
@@ -311,7 +318,7 @@ def encode(
         head += struct.pack("<Bdd", imode, iscale, ioff)
         if imode == inten.PALETTE:
             head += inten.pack_palette(pal[0])
-    head += struct.pack("<I", _value_crc([[c], [R], [X], [Y]], gq, None if K is None else [K]))
+    head += struct.pack("<I", _value_crc([[c], [R], [X], [Y]], gq, None if K is None else [K], gorder))
     body = b"".join([bytes(head), zside, words, octs, *streams, raw])
     blob = body + struct.pack("<I", zlib.crc32(body))
     stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L,
@@ -321,6 +328,22 @@ def encode(
     if refit and nr and (not fixed or level <= FIXED_TABLE_MAX):  # a first fit, or the fixed table failed
         stats["table"] = refined_table(tab, fr.tilt, fr.daz, rot[1] if rot is not None else None)
     return blob, stats
+
+
+def _grid_check(v: np.ndarray, gq: np.ndarray, gok: np.ndarray, s_f: float, origin: np.ndarray, e: float,
+                out32: bool) -> None:
+    """Clears ``gok`` where a cell decodes (origin + cell·s_f in f64, rounded to the output's
+    float type) farther than e from its point of ``v``: the very values the decoder makes, so the
+    check is exact (in chunks: small temporaries)."""
+    lim = e * (1 - 1e-9)
+    for a in range(0, len(v), 1 << 16):
+        q = fallback.cells_xyz(gq[a:a + (1 << 16)], s_f, origin)
+        ref = np.asarray(v[a:a + (1 << 16)], dtype=np.float64)
+        if out32 and v.dtype != np.float32:
+            ref = ref.astype(np.float32).astype(np.float64)
+        np.subtract(q.astype(np.float32) if out32 else q, ref, out=q)
+        np.square(q, out=q)
+        gok[a:a + len(q)] &= np.sqrt(q.sum(axis=1)) <= lim
 
 
 def _exact_grid(v: np.ndarray, s_f: float):
