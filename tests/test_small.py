@@ -169,3 +169,17 @@ def test_kept_points_of_a_small_frame():
     _, g = _frame(pts[:, :3], pts[:, 3])
     assert kept_points(g) == g["stats"]["kept"] == g["points"]
     assert kept_points({"codec": "range", "points": 3}) is None
+
+
+def test_ring_coded_clouds_keep_the_general_payload_and_their_rings():
+    """A small spinning scan (a few hundred points with a ring field) keeps its rings: the small
+    stream carries none."""
+    pts = np.fromfile("fixtures/kitti00_000000.bin", np.float32).reshape(-1, 4)[::600]
+    from reccodec.cloud import Cloud
+
+    ring = np.arange(len(pts)) * 64 // len(pts)
+    data = api.compress(Cloud(pts[:, :3], pts[:, 3], {"ring": ring.astype(np.int16)}), codec="points",
+                        max_error=E, latent=False)
+    h = unpack_frame(data)[0].header
+    assert "small" not in h["codec_params"] and h["codec_params"]["ring_coded"] > 0
+    assert "ring" in api.decompress(data).attrs

@@ -86,8 +86,11 @@ class PointsCodec(Codec):
         if st["intensity_lossy"]:  # --intensity-bits on values off a grid of that many levels
             params["intensity_bits"] = self.intensity_bits
         self.omit_stats = False
-        tiny = small.encode(xyz, inten, self.max_error) if small.candidate(xyz) else None
-        if tiny is not None:  # a few distinct cells: the small stream where it is smaller
+        # a few distinct cells: the small stream where it is smaller, unless the cloud has a ring
+        # field that its ring-coded points give back (the small stream carries none)
+        keep_rings = cloud.attrs.get("ring") is not None and st["ring_coded"]
+        tiny = small.encode(xyz, inten, self.max_error) if small.candidate(xyz) and not keep_rings else None
+        if tiny is not None:
             tparams = {"max_error": self.max_error, "intensity": inten is not None, "small": True}
             if len(tiny) + len(msgpack.packb(tparams)) <= len(payload) + len(msgpack.packb(params)):
                 self.stream_options, self.azimuth, self.omit_stats = {}, None, True

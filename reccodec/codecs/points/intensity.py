@@ -84,8 +84,7 @@ _CHUNK = 1 << 13  # values a pass takes at a time: the temporaries stay small
 def _lib():
     from . import path
 
-    lib = path._LIB
-    return lib if lib is not None and hasattr(lib, "rpt_on_grid") else None
+    return path.library("rpt_on_grid")
 
 
 def _on_grid(v32: np.ndarray, s: float, base: float, k: np.ndarray | None = None) -> bool:

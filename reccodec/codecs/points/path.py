@@ -50,6 +50,11 @@ def compiled() -> bool:
     return _LIB is not None
 
 
+def library(symbol: str):
+    """The compiled path library when it is built and exports ``symbol``, else None."""
+    return _LIB if _LIB is not None and hasattr(_LIB, symbol) else None
+
+
 def _p(a):
     return a.ctypes.data
 
