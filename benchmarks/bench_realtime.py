@@ -777,14 +777,16 @@ def main() -> None:
                 st = stage_breakdown(files, args.repeat)
                 print_stages(title, st)
                 entry["stages_ms"] = st
-            if args.threads > 1:
-                tr = threads_split(files, args.levels, args.repeat, args.threads)
-                print_threads(title, tr, args.threads)
-                entry["threads"] = tr
+            # the archive path before the -T N runs: after them its one-thread descriptors
+            # measured up to 1.4x slower in this process (74 against 102 ms a scan)
             if not args.no_archive:
                 ar = archive_path(files, args.repeat)
                 print_archive(title, ar)
                 entry["archive"] = ar
+            if args.threads > 1:
+                tr = threads_split(files, args.levels, args.repeat, args.threads)
+                print_threads(title, tr, args.threads)
+                entry["threads"] = tr
             report["sources"][src] = entry
             sys.stdout.flush()
     if args.json:
