@@ -7,9 +7,11 @@ from the previous point of the ring (contexts from the ring above at the same az
 elevation and azimuth offsets as tangential distances scaled by the decoded range. Points no
 laser takes go through a uniform-grid fallback (:mod:`.fallback`); points the grid cannot hold
 within the bound (float32 rounding far from the origin) are stored raw. Intensity is integer
-coded, lossless on a detected grid (:mod:`.intensity`). Ring points and intensity are entropy
+coded, lossless on a detected grid or as a palette (:mod:`.intensity`). Ring points and intensity are entropy
 coded by an adaptive binary range coder (:mod:`.core`: a compiled core with a pure-Python
-reference); the fallback grid by static token tables and ANS (:mod:`.coder`). Byte layout:
+reference); the fallback grid by static token tables and ANS (:mod:`.coder`). A cloud of a few
+distinct cells (one point, copies of one point) may go as the small stream instead
+(:mod:`.small`), and ``max_error=0`` as the lossless stream (:mod:`.lossless`). Byte layout:
 docs/FORMAT.md.
 """
 
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import msgpack
 import numpy as np
 
 from ...cloud import Cloud
@@ -26,8 +29,6 @@ from ...sensor import LaserTable, Sensor
 from .. import register_codec
 from ..base import Codec
 from ...threads import codec_threads
-import msgpack
-
 from . import lossless, small
 from .payload import DEFAULT_LEVEL, FIXED_TABLE_MAX, check_level, decode as decode_payload, encode as encode_payload, fit_table
 from .ring import table_for
