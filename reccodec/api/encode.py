@@ -183,6 +183,7 @@ def encode_frame(cloud: Cloud, opts: CompressOptions, source: dict | None = None
 
         pool = ThreadPoolExecutor(1)
         desc = pool.submit(_descriptors, None, pts, sens, None, True)
+    enc.want_azimuth = want and desc is None  # the descriptors below read the codec's azimuths
     try:
         params, payload = enc.encode(Cloud(pts, inten, extra, sens))
         if desc is not None:

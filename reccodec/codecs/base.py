@@ -37,6 +37,9 @@ class Codec(ABC):
     #: after :meth:`encode`, atan2(y, x) of every input point when the codec computed it (the
     #: place code and the latent's projection reuse it); None otherwise
     azimuth: np.ndarray | None = None
+    #: before :meth:`encode`: whether the caller will read :attr:`azimuth` (False lets a codec
+    #: free them early)
+    want_azimuth: bool = True
     #: after :meth:`encode`, codec options for the later frames of a stream (``points``: the
     #: laser table it refitted on this frame); empty when there is nothing to carry
     stream_options: dict = {}

@@ -77,7 +77,7 @@ class PointsCodec(Codec):
         inten = cloud.intensity if self.keep_intensity else None
         payload, st = encode_payload(xyz, inten, self.max_error, table, cloud.attrs.get("ring"),
                                      intensity_bits=self.intensity_bits, level=self.level, threads=codec_threads(),
-                                     fixed=self.table is not None)
+                                     fixed=self.table is not None, keep_azimuth=self.want_azimuth)
         # a stream codes its later frames against this frame's refitted table
         self.stream_options = {"table": st["table"]} if "table" in st else {}
         self.azimuth = st["azimuth"]

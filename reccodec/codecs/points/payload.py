@@ -155,6 +155,7 @@ def encode(
     level: int = DEFAULT_LEVEL,
     threads: int = 1,
     fixed: bool = False,
+    keep_azimuth: bool = True,
 ) -> tuple[bytes, dict]:
     """Encode finite points at ``level`` (1 fastest … 9 smallest); returns (payload, stats).
 
@@ -162,6 +163,8 @@ def encode(
     levels up to FIXED_TABLE_MAX code against ``table`` as it is (a ring lookup, no refit);
     otherwise the table is refitted to the cloud, and ``stats["table"]`` is the refitted one.
     ``threads`` codes the level's ring segments in parallel; the bytes do not depend on it.
+    ``stats["azimuth"]`` holds the points' azimuths for the descriptors, unless ``keep_azimuth``
+    is false (they are freed once the rings are coded).
     """
     level = check_level(level)
     xin = np.asarray(xyz)
@@ -211,6 +214,8 @@ def encode(
             use_fixed = False  # the stream's table no longer fits: refit on this cloud
     rest = path.rest(n, rp)
     del ring
+    if not keep_azimuth:
+        phi = None
 
     # ---- the other points: an exact grid the input sits on, else the cubic grid of step s_f
     vr = xin[rest]
