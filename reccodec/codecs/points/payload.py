@@ -272,16 +272,18 @@ def encode(
     if has_i:
         # the values in output order first (to_ints maps each value alone: the same integers)
         v = _gather(np.asarray(intensity).reshape(-1), (rp, gp, rawp), n, np.float32) if n else np.zeros(0)
+    ng = len(gp)
+    del gp  # the grid points' indices: only their count from here
     del rp  # its own block: freed here
     if has_i:
         imode, iscale, ioff, K, *pal = inten.to_ints(v, intensity_bits)
         del v
     if use_octree:
-        octs, oo = octree.encode(gq, K[nr:nr + len(gp)] if has_i else None)
+        octs, oo = octree.encode(gq, K[nr:nr + ng] if has_i else None)
         gorder = oo  # the cells in the octree's order: only the value CRC reads them
         if has_i:
-            K[nr:nr + len(gp)] = K[nr:nr + len(gp)][oo]
-    krest = K[nr + len(gp):] if use_octree and has_i else (K[nr:] if has_i else None)
+            K[nr:nr + ng] = K[nr:nr + ng][oo]
+    krest = K[nr + ng:] if use_octree and has_i else (K[nr:] if has_i else None)
 
     # ---- ring segments, coded independently (in parallel with threads > 1)
     seg = segments(counts, level)
@@ -308,7 +310,7 @@ def encode(
     rest_mode = (REST_OCTREE if use_octree else 0) | (REST_EXACT if exact is not None else 0) \
         | (MODE_ROTATED if rot is not None and nr else 0)
     head = bytearray(MAGIC + bytes([VERSION, flags, level, rest_mode]))
-    for v in (n, nr, len(gp), len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(octs), len(streams)):
+    for v in (n, nr, ng, len(rawp), L, dtyp, treset, len(zside), len(words) // 4, len(octs), len(streams)):
         head += write_varint(int(v))
     for s, st in enumerate(streams):
         head += write_varint(int(seg[s + 1] - seg[s])) + write_varint(len(st))
@@ -326,7 +328,7 @@ def encode(
     head += struct.pack("<I", _value_crc([[c], [R], [X], [Y]], gq, None if K is None else [K], gorder))
     body = b"".join([bytes(head), zside, words, octs, *streams, raw])
     blob = body + struct.pack("<I", zlib.crc32(body))
-    stats = {"points": n, "ring_coded": int(nr), "fallback": int(len(gp)), "raw": int(len(rawp)), "lasers": L,
+    stats = {"points": n, "ring_coded": int(nr), "fallback": int(ng), "raw": int(len(rawp)), "lasers": L,
              "intensity_lossy": bool(has_i and imode == inten.LOSSY), "level": level,
              "rest": ("octree" if use_octree else "grid") + (", exact" if exact is not None else ""),
              "azimuth": phi if rot is None else None}  # atan2(y, x) of the input points, for the descriptors
