@@ -56,7 +56,8 @@ def test_palette_round_trip_of_the_pack():
 
 
 @pytest.mark.parametrize("blob", [b"\x00", b"\x05\x00\x00", b"\x03\xfe\xff\xff\xff\x1f\x00\x00",
-                                  b"\x02\x00\xff\xff\xff\xff\x7f"])
+                                  b"\x02\x00\xff\xff\xff\xff\x7f",
+                                  b"\x02" + b"\xff" * 9 + b"\x01\x00"])  # a first ordinal of 2^63
 def test_bad_palettes_are_errors(blob):
     with pytest.raises(ValueError):
         inten.unpack_palette(blob, 0, 4, ValueError)

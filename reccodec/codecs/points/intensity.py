@@ -138,6 +138,8 @@ def unpack_palette(buf: bytes, pos: int, n: int, error) -> tuple[np.ndarray, int
     if not 1 <= m <= min(PALETTE_MAX, n):
         raise error(f"bad intensity palette size {m}")
     z, pos = read_varint(buf, pos, error=error)
+    if z >= 1 << 32:
+        raise error("bad intensity palette")
     steps, pos = read_varints(buf, pos, m - 1, max_bits=33, error=error, too_large="bad intensity palette")
     u = ((z >> 1) ^ -(z & 1)) + np.concatenate([[0], np.cumsum(steps + 1)])
     if u[0] < -(1 << 31) or u[-1] >= 1 << 31:
