@@ -34,9 +34,10 @@ def _bit_patterns(v32: np.ndarray) -> tuple:
     """FLOAT (k = ordinal − its minimum), or PALETTE when there are few distinct values (k = the
     rank of the value; the palette, sorted ordinals, as the 5th item)."""
     k = _sortable(v32)
-    u = np.unique(k) if len(k) // PALETTE_SHARE >= 1 else None
-    if u is not None and len(u) <= min(PALETTE_MAX, len(k) // PALETTE_SHARE):
-        return PALETTE, 1.0, 0.0, np.searchsorted(u, k).astype(np.int64), u
+    if len(k) >= PALETTE_SHARE:
+        u = np.unique(k)
+        if len(u) <= min(PALETTE_MAX, len(k) // PALETTE_SHARE):
+            return PALETTE, 1.0, 0.0, np.searchsorted(u, k).astype(np.int64), u
     m = int(k.min())
     return FLOAT, 1.0, float(m), k - m
 

@@ -343,9 +343,9 @@ def _grid_check(v: np.ndarray, gq: np.ndarray, gok: np.ndarray, s_f: float, orig
     float type) farther than e from its point of ``v``: the very values the decoder makes, so the
     check is exact (in chunks: small temporaries)."""
     lim = e * (1 - 1e-9)
-    for a in range(0, len(v), 1 << 16):
-        q = fallback.cells_xyz(gq[a:a + (1 << 16)], s_f, origin)
-        ref = np.asarray(v[a:a + (1 << 16)], dtype=np.float64)
+    for a in range(0, len(v), _CHUNK):
+        q = fallback.cells_xyz(gq[a:a + _CHUNK], s_f, origin)
+        ref = np.asarray(v[a:a + _CHUNK], dtype=np.float64)
         if out32 and v.dtype != np.float32:
             ref = ref.astype(np.float32).astype(np.float64)
         np.subtract(q.astype(np.float32) if out32 else q, ref, out=q)
